@@ -1,0 +1,25 @@
+//! The one flyscan binary: parses the command line and hands each subcommand to its module.
+
+use clap::{Parser, Subcommand};
+
+/// flyscan: rectify motion-distorted aerial laser scans with panoramic video.
+#[derive(Debug, Parser)]
+#[command(name = "flyscan", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {}
+}

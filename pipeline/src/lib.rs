@@ -1,0 +1,24 @@
+//! flyscan's science as a pure synchronous library: sensor models and frames, file formats,
+//! and (as they land) calibration, tracking, motion, rectification, alignment and evaluation.
+//!
+//! No tokio, SQL or HTTP here: every stage is a plain function from typed inputs and a config
+//! to a typed output with diagnostics, so the CLI, the worker and the tests call the same code.
+//!
+//! Conventions (DESIGN §2), written down once:
+//! - metres, radians, seconds; timestamps are absolute f64 seconds on one timeline;
+//! - transforms are named by their frames: `t_world_camera` maps camera coordinates into the
+//!   world (`p_W = t_world_camera * p_C`); the extrinsic `extrinsic_camera_scanner` maps
+//!   scanner coordinates into the camera (`p_C = R p_L + T`);
+//! - a 6-vector pose increment is `[ωx, ωy, ωz, vx, vy, vz]`: a rotation vector first, then a
+//!   translation; see [`geometry::apply_increment`].
+
+pub mod capture;
+pub mod error;
+pub mod formats;
+pub mod frames;
+pub mod geometry;
+pub mod rig;
+pub mod scan;
+pub mod trajectory;
+
+pub use error::{Error, Result};
