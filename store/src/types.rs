@@ -1,0 +1,777 @@
+//! The store's records and the parameter structs of its operations (one struct per operation
+//! that takes more than an id, River style), shared by every backend.
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+use std::time::Duration;
+
+/// Wall-clock instant as stored (milliseconds since the Unix epoch in the database).
+pub type Timestamp = DateTime<Utc>;
+
+macro_rules! id_type {
+    ($(#[$doc:meta])* $name:ident) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+        #[serde(transparent)]
+        pub struct $name(pub uuid::Uuid);
+
+        impl $name {
+            /// A fresh, time-ordered id (UUID v7), so ids sort by creation time.
+            pub fn new() -> Self {
+                Self(uuid::Uuid::now_v7())
+            }
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                Self::new()
+            }
+        }
+
+        impl fmt::Display for $name {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                self.0.fmt(f)
+            }
+        }
+
+        impl FromStr for $name {
+            type Err = uuid::Error;
+            fn from_str(s: &str) -> Result<Self, Self::Err> {
+                uuid::Uuid::parse_str(s).map(Self)
+            }
+        }
+    };
+}
+
+id_type!(
+    /// A project: the unit of tenancy; every other record belongs to one.
+    ProjectId
+);
+id_type!(
+    /// An API token (its id, not its secret).
+    TokenId
+);
+id_type!(
+    /// A resumable upload.
+    UploadId
+);
+id_type!(
+    /// A capture: a set of uploaded files that forms one capture.
+    CaptureId
+);
+id_type!(
+    /// A job in the queue.
+    JobId
+);
+
+/// A project.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Project {
+    pub id: ProjectId,
+    pub name: String,
+    pub created_at: Timestamp,
+}
+
+/// What a token may do inside its project.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Uploads captures and submits jobs; reads them too.
+    Uploader,
+    /// Reads captures, jobs and artifacts.
+    Viewer,
+    /// Everything, including tokens.
+    Admin,
+}
+
+impl Role {
+    /// The role's name as stored and shown.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Uploader => "uploader",
+            Role::Viewer => "viewer",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+impl fmt::Display for Role {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Role {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "uploader" => Ok(Role::Uploader),
+            "viewer" => Ok(Role::Viewer),
+            "admin" => Ok(Role::Admin),
+            other => Err(format!(
+                "unknown role {other:?} (expected uploader, viewer or admin)"
+            )),
+        }
+    }
+}
+
+/// Parameters of [`crate::Store::token_create`].
+#[derive(Debug, Clone)]
+pub struct TokenCreate {
+    pub project_id: ProjectId,
+    pub role: Role,
+    /// Free text shown in listings ("field laptop 3").
+    pub label: String,
+}
+
+/// A token's record; the secret itself is never stored (only its SHA-256).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Token {
+    pub id: TokenId,
+    pub project_id: ProjectId,
+    pub role: Role,
+    pub label: String,
+    pub created_at: Timestamp,
+    pub revoked_at: Option<Timestamp>,
+}
+
+/// A token just created, with its secret: shown once, then only its hash exists.
+#[derive(Debug, Clone)]
+pub struct NewToken {
+    pub token: Token,
+    pub secret: String,
+}
+
+/// Who a request is: the result of [`crate::Store::token_authenticate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Principal {
+    pub token_id: TokenId,
+    pub project_id: ProjectId,
+    pub project_name: String,
+    pub role: Role,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Uploads (tus)
+
+/// Parameters of [`crate::Store::upload_create`].
+#[derive(Debug, Clone)]
+pub struct UploadCreate {
+    pub project_id: ProjectId,
+    /// Total length in bytes (tus `Upload-Length`).
+    pub length: u64,
+    /// tus `Upload-Metadata`, decoded.
+    pub metadata: BTreeMap<String, String>,
+    /// Where the bytes go in object storage.
+    pub object_key: String,
+    /// The multipart upload id from [`crate::BlobStore::multipart_create`], when streaming.
+    pub multipart_id: Option<String>,
+    /// The capture this file belongs to, and its path inside the capture folder.
+    pub capture_id: Option<CaptureId>,
+    pub file_path: Option<String>,
+    /// When the upload expires if it does not complete (tus expiration).
+    pub expires_at: Timestamp,
+}
+
+/// State of an upload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UploadState {
+    /// Receiving bytes.
+    Active,
+    /// All bytes received and verified; the object exists under `object_key`.
+    Completed,
+}
+
+impl UploadState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            UploadState::Active => "active",
+            UploadState::Completed => "completed",
+        }
+    }
+}
+
+/// One finished multipart part: its number (from 1) and the ETag the object store returned.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct UploadPart {
+    pub number: u32,
+    pub etag: String,
+    pub size: u64,
+}
+
+/// A resumable upload's state, enough to resume after a server restart.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Upload {
+    pub id: UploadId,
+    pub project_id: ProjectId,
+    pub state: UploadState,
+    pub length: u64,
+    /// Bytes acknowledged so far (tus `Upload-Offset`).
+    pub offset: u64,
+    pub metadata: BTreeMap<String, String>,
+    pub object_key: String,
+    pub multipart_id: Option<String>,
+    /// Finished parts, in part-number order (S3 has no ListParts, so they live here).
+    pub parts: Vec<UploadPart>,
+    /// Opaque running-checksum state chosen by the server (e.g. bytes not yet in a part, or a
+    /// serialised hasher), saved with each acknowledged offset.
+    pub checksum_state: Option<Vec<u8>>,
+    /// SHA-256 (hex) of the whole file, set on completion.
+    pub sha256: Option<String>,
+    pub capture_id: Option<CaptureId>,
+    pub file_path: Option<String>,
+    pub created_at: Timestamp,
+    pub updated_at: Timestamp,
+    pub expires_at: Timestamp,
+}
+
+/// Parameters of [`crate::Store::upload_append_progress`]: moves the offset from
+/// `expected_offset` to `new_offset` only if nobody else moved it (optimistic concurrency).
+#[derive(Debug, Clone)]
+pub struct UploadAppend {
+    pub id: UploadId,
+    pub expected_offset: u64,
+    pub new_offset: u64,
+    /// A multipart part finished by this append, if any.
+    pub part: Option<UploadPart>,
+    pub checksum_state: Option<Vec<u8>>,
+    /// Pushes the expiry on (activity keeps an upload alive).
+    pub expires_at: Timestamp,
+}
+
+/// Parameters of [`crate::Store::upload_complete`].
+#[derive(Debug, Clone)]
+pub struct UploadComplete {
+    pub id: UploadId,
+    pub sha256: String,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Captures
+
+/// Parameters of [`crate::Store::capture_create`].
+#[derive(Debug, Clone)]
+pub struct CaptureCreate {
+    pub project_id: ProjectId,
+    pub name: String,
+    /// `aerial` or `static` (DESIGN §3); free text for the store.
+    pub kind: String,
+}
+
+/// State of a capture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CaptureState {
+    /// Files are being added.
+    Open,
+    /// Validated without problems; jobs may use it.
+    Valid,
+    /// Validated with problems (see the files' and the capture's problems).
+    Invalid,
+}
+
+impl CaptureState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CaptureState::Open => "open",
+            CaptureState::Valid => "valid",
+            CaptureState::Invalid => "invalid",
+        }
+    }
+}
+
+/// One file of a capture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaptureFile {
+    /// Path inside the capture folder, with `/` separators (`frames/000001.jpg`).
+    pub path: String,
+    pub object_key: String,
+    pub size: u64,
+    pub sha256: String,
+    /// Problems found by validation for this file (empty when fine or not yet validated).
+    pub problems: Vec<String>,
+}
+
+/// A capture and its files.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Capture {
+    pub id: CaptureId,
+    pub project_id: ProjectId,
+    pub name: String,
+    pub kind: String,
+    pub state: CaptureState,
+    pub files: Vec<CaptureFile>,
+    /// Problems not tied to one file (e.g. "no scan file").
+    pub problems: Vec<String>,
+    pub created_at: Timestamp,
+    pub updated_at: Timestamp,
+    pub validated_at: Option<Timestamp>,
+}
+
+/// Parameters of [`crate::Store::capture_file_add`] (adds or replaces by path).
+#[derive(Debug, Clone)]
+pub struct CaptureFileAdd {
+    pub capture_id: CaptureId,
+    pub path: String,
+    pub object_key: String,
+    pub size: u64,
+    pub sha256: String,
+}
+
+/// Parameters of [`crate::Store::capture_validation_set`]: the outcome of validation.
+#[derive(Debug, Clone)]
+pub struct CaptureValidation {
+    pub capture_id: CaptureId,
+    /// Problems per file path; paths not named have none.
+    pub file_problems: BTreeMap<String, Vec<String>>,
+    pub problems: Vec<String>,
+}
+
+/// Parameters of [`crate::Store::capture_list`].
+#[derive(Debug, Clone)]
+pub struct CaptureList {
+    pub project_id: ProjectId,
+    pub limit: u32,
+    /// Cursor from a previous page's `next`.
+    pub after: Option<CaptureId>,
+}
+
+/// One page of a listing; `next` is the cursor of the following page, if any.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Page<T, C> {
+    pub items: Vec<T>,
+    pub next: Option<C>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Jobs
+
+/// A job's life: see store/README.md for who moves a job from one state to the next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobState {
+    /// Waiting for a worker (possibly not before `scheduled_at`, after a retryable failure).
+    Queued,
+    /// Claimed by a worker that holds a lease on it.
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    /// Every state, in life order (for metrics).
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Cancelled,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// A state the job never leaves by itself.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
+    }
+}
+
+impl fmt::Display for JobState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for JobState {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        JobState::ALL
+            .into_iter()
+            .find(|st| st.as_str() == s)
+            .ok_or_else(|| format!("unknown job state {s:?}"))
+    }
+}
+
+/// Why an attempt failed: a stable machine code, a human message, and whether trying again
+/// may help (I/O hiccup) or not (bad input).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct JobError {
+    pub code: String,
+    pub message: String,
+    pub retryable: bool,
+}
+
+/// Progress of one stage of a job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageProgress {
+    pub name: String,
+    /// 0–1, never decreasing (a resumed attempt does not move it back).
+    pub fraction: f64,
+    /// Set once the stage's output is checkpointed: a later attempt skips the stage.
+    pub checkpoint_key: Option<String>,
+    pub started_at: Timestamp,
+    pub finished_at: Option<Timestamp>,
+}
+
+/// A job as stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Job {
+    pub id: JobId,
+    pub project_id: ProjectId,
+    pub kind: String,
+    /// Kind-specific parameters (capture ids, configuration), as given at creation.
+    pub params: serde_json::Value,
+    pub state: JobState,
+    /// Higher runs first.
+    pub priority: i32,
+    /// Attempts started so far; also the fencing token of the current attempt.
+    pub attempt: i32,
+    /// The job fails for good when an attempt numbered `max_attempts` fails.
+    pub max_attempts: i32,
+    pub idempotency_key: Option<String>,
+    /// The job that created this one (survey fan-out).
+    pub parent_id: Option<JobId>,
+    /// The worker holding the current attempt (while running).
+    pub worker_id: Option<String>,
+    /// Set by a cancel of a running job; the worker stops and confirms.
+    pub cancel_requested: bool,
+    /// Stage most recently reported.
+    pub stage: Option<String>,
+    /// Overall fraction 0–1, never decreasing.
+    pub progress: f64,
+    /// Per-stage progress in the order stages started (filled by `job_get`; `job_list` too).
+    pub stages: Vec<StageProgress>,
+    pub last_error: Option<JobError>,
+    /// What the job kind returned on success (a summary; files are artifacts).
+    pub result: Option<serde_json::Value>,
+    pub created_at: Timestamp,
+    /// Not claimed before this instant (creation time, or the end of a retry backoff).
+    pub scheduled_at: Timestamp,
+    /// First attempt's start.
+    pub started_at: Option<Timestamp>,
+    /// Current or last attempt's start.
+    pub attempted_at: Option<Timestamp>,
+    pub finished_at: Option<Timestamp>,
+    pub lease_expires_at: Option<Timestamp>,
+    pub updated_at: Timestamp,
+    /// Bumped by every change: the ETag of the job's status.
+    pub version: i64,
+    /// Number of log lines so far.
+    pub log_lines: i64,
+}
+
+impl Job {
+    /// Strong ETag of the job's status representation.
+    pub fn etag(&self) -> String {
+        format!("\"{}-{}\"", self.id, self.version)
+    }
+}
+
+/// Parameters of [`crate::Store::job_create`].
+#[derive(Debug, Clone)]
+pub struct JobCreate {
+    pub project_id: ProjectId,
+    pub kind: String,
+    pub params: serde_json::Value,
+    pub priority: i32,
+    pub max_attempts: i32,
+    /// Same key + same project → the same job, not a new one.
+    pub idempotency_key: Option<String>,
+    pub parent_id: Option<JobId>,
+    /// Not before (defaults to now).
+    pub scheduled_at: Option<Timestamp>,
+}
+
+impl JobCreate {
+    /// A job of `kind` with default priority (0) and attempts (3).
+    pub fn new(project_id: ProjectId, kind: impl Into<String>, params: serde_json::Value) -> Self {
+        JobCreate {
+            project_id,
+            kind: kind.into(),
+            params,
+            priority: 0,
+            max_attempts: DEFAULT_MAX_ATTEMPTS,
+            idempotency_key: None,
+            parent_id: None,
+            scheduled_at: None,
+        }
+    }
+}
+
+/// Attempts a job gets unless its creator says otherwise.
+pub const DEFAULT_MAX_ATTEMPTS: i32 = 3;
+
+/// What [`crate::Store::job_create`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobCreated {
+    pub job: Job,
+    /// False when the idempotency key matched an existing job (which is returned).
+    pub created: bool,
+    /// With `created == false`: whether the existing job has the same kind and params (a
+    /// server answers a mismatch with 422, per the Idempotency-Key draft).
+    pub same_request: bool,
+}
+
+/// Parameters of [`crate::Store::job_list`]; newest first.
+#[derive(Debug, Clone)]
+pub struct JobList {
+    pub project_id: ProjectId,
+    pub state: Option<JobState>,
+    pub kind: Option<String>,
+    pub parent_id: Option<JobId>,
+    pub limit: u32,
+    /// Cursor: the last id of the previous page.
+    pub before: Option<JobId>,
+}
+
+/// Parameters of [`crate::Store::job_claim`].
+#[derive(Debug, Clone)]
+pub struct JobClaim {
+    pub worker_id: String,
+    /// Kinds this worker can run; empty means any.
+    pub kinds: Vec<String>,
+    pub lease: Duration,
+}
+
+/// Identifies one attempt of a job: every write by a worker carries it, and the store refuses
+/// it ([`crate::StoreError::Fenced`]) once the attempt is no longer the live one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Attempt {
+    pub job_id: JobId,
+    pub attempt: i32,
+}
+
+impl Attempt {
+    /// The attempt a claimed job is on.
+    pub fn of(job: &Job) -> Attempt {
+        Attempt {
+            job_id: job.id,
+            attempt: job.attempt,
+        }
+    }
+}
+
+/// Answer to a heartbeat.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Heartbeat {
+    pub lease_expires_at: Timestamp,
+    /// Someone asked to cancel: stop and call `job_cancel_confirm`.
+    pub cancel_requested: bool,
+}
+
+/// Parameters of [`crate::Store::job_progress`].
+#[derive(Debug, Clone)]
+pub struct JobProgress {
+    pub attempt: Attempt,
+    pub stage: String,
+    pub stage_fraction: f64,
+    pub overall_fraction: f64,
+}
+
+/// Parameters of [`crate::Store::job_checkpoint_stage`]: the stage finished and its output
+/// is in object storage under `checkpoint_key`.
+#[derive(Debug, Clone)]
+pub struct JobCheckpoint {
+    pub attempt: Attempt,
+    pub stage: String,
+    pub checkpoint_key: String,
+}
+
+/// Retry delays: attempt n waits a random time in `[d/2, d]`, `d = min(max, base · 2^(n-1))`
+/// ("equal jitter"), so a burst of failures does not retry in lockstep.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Backoff {
+    pub base: Duration,
+    pub max: Duration,
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Backoff {
+            base: Duration::from_secs(5),
+            max: Duration::from_secs(600),
+        }
+    }
+}
+
+impl Backoff {
+    /// The upper bound of the delay after attempt `attempt` (1-based) failed.
+    pub fn ceiling(&self, attempt: i32) -> Duration {
+        let exp = attempt.clamp(1, 31) as u32 - 1;
+        self.base
+            .checked_mul(1u32 << exp.min(30))
+            .unwrap_or(self.max)
+            .min(self.max)
+    }
+
+    /// A delay drawn in `[ceiling/2, ceiling]` from `unit` in [0, 1).
+    pub fn delay(&self, attempt: i32, unit: f64) -> Duration {
+        let d = self.ceiling(attempt);
+        d.mul_f64(0.5 + 0.5 * unit.clamp(0.0, 1.0))
+    }
+}
+
+/// Parameters of [`crate::Store::job_fail`].
+#[derive(Debug, Clone)]
+pub struct JobFail {
+    pub attempt: Attempt,
+    pub error: JobError,
+    pub backoff: Backoff,
+}
+
+/// Parameters of [`crate::Store::job_cancel`] (a user's request).
+#[derive(Debug, Clone)]
+pub struct JobCancel {
+    pub job_id: JobId,
+    /// Scope: refuse jobs of other projects (None: any, for admin tools).
+    pub project_id: Option<ProjectId>,
+    pub reason: String,
+}
+
+/// Parameters of [`crate::Store::job_retry`] (a user's request on a failed/cancelled job).
+#[derive(Debug, Clone)]
+pub struct JobRetry {
+    pub job_id: JobId,
+    pub project_id: Option<ProjectId>,
+    /// Further attempts granted (defaults to the job's original budget).
+    pub extra_attempts: Option<i32>,
+}
+
+/// Parameters of [`crate::Store::job_rescue_expired`].
+#[derive(Debug, Clone, Copy)]
+pub struct JobRescue {
+    /// At most this many jobs per pass.
+    pub limit: u32,
+    /// Backoff for jobs whose worker vanished (counted as a retryable failure).
+    pub backoff: Backoff,
+}
+
+/// What one rescue pass did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RescueCounts {
+    pub requeued: u64,
+    pub failed: u64,
+    pub cancelled: u64,
+}
+
+/// A job log line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogLine {
+    /// 0-based line number within the job's log (the offset to read from).
+    pub seq: i64,
+    pub attempt: i32,
+    pub at: Timestamp,
+    pub line: String,
+}
+
+/// Lines read from a log, and the offset to read from next.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogChunk {
+    pub lines: Vec<LogLine>,
+    pub next_offset: i64,
+}
+
+/// Something that happened to a job: the feed behind the SSE stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobEvent {
+    /// Global, increasing: use as the SSE event id (`Last-Event-ID`).
+    pub seq: i64,
+    pub job_id: JobId,
+    pub at: Timestamp,
+    /// `created`, `claimed`, `progress`, `stage_finished`, `cancel_requested`, `succeeded`,
+    /// `failed`, `retrying`, `cancelled`, `requeued`, `artifact`.
+    pub kind: String,
+    pub data: serde_json::Value,
+}
+
+/// A file a job produced.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Artifact {
+    pub job_id: JobId,
+    pub name: String,
+    pub size: u64,
+    pub sha256: String,
+    pub object_key: String,
+    pub content_type: String,
+    pub created_at: Timestamp,
+}
+
+/// Parameters of [`crate::Store::artifact_put`] (replaces one of the same name).
+#[derive(Debug, Clone)]
+pub struct ArtifactPut {
+    pub attempt: Attempt,
+    pub name: String,
+    pub size: u64,
+    pub sha256: String,
+    pub object_key: String,
+    pub content_type: String,
+}
+
+/// Counts for metrics and `/readyz`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct QueueStats {
+    /// Jobs per (kind, state).
+    pub counts: BTreeMap<(String, JobState), u64>,
+    /// Queued jobs whose `scheduled_at` has passed (claimable now).
+    pub ready: u64,
+    /// Age of the oldest claimable job.
+    pub oldest_ready_age: Option<Duration>,
+}
+
+impl QueueStats {
+    /// Jobs in `state`, all kinds together.
+    pub fn in_state(&self, state: JobState) -> u64 {
+        self.counts
+            .iter()
+            .filter(|((_, s), _)| *s == state)
+            .map(|(_, n)| n)
+            .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_up_to_the_cap_and_jitters_in_the_upper_half() {
+        let b = Backoff {
+            base: Duration::from_secs(2),
+            max: Duration::from_secs(20),
+        };
+        assert_eq!(b.ceiling(1), Duration::from_secs(2));
+        assert_eq!(b.ceiling(2), Duration::from_secs(4));
+        assert_eq!(b.ceiling(4), Duration::from_secs(16));
+        assert_eq!(b.ceiling(5), Duration::from_secs(20));
+        assert_eq!(b.ceiling(1000), Duration::from_secs(20));
+        assert_eq!(b.delay(2, 0.0), Duration::from_secs(2));
+        assert_eq!(b.delay(2, 1.0), Duration::from_secs(4));
+    }
+
+    #[test]
+    fn states_and_roles_round_trip_through_text() {
+        for s in JobState::ALL {
+            assert_eq!(s.as_str().parse::<JobState>(), Ok(s));
+        }
+        for r in [Role::Uploader, Role::Viewer, Role::Admin] {
+            assert_eq!(r.as_str().parse::<Role>(), Ok(r));
+        }
+        assert!("root".parse::<Role>().is_err());
+    }
+}
