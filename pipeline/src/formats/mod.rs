@@ -2,6 +2,8 @@
 //! writer per format. Every reader returns the scans of a file as [`Scan`]s, validated
 //! (finite coordinates and times, consistent counts), and names the file in its errors.
 
+pub mod e57;
+
 use crate::error::{Error, Result};
 use crate::scan::Scan;
 use std::io::Write as _;
@@ -83,10 +85,14 @@ pub fn temporary_sibling(path: &Path) -> std::path::PathBuf {
 /// Reads every scan in a file, choosing the reader by extension.
 pub fn read_scans(path: &Path) -> Result<Vec<Scan>> {
     let format = ScanFormat::of_path(path)?;
-    Err(Error::unsupported(
-        path,
-        format!("no reader for {format:?} yet"),
-    ))
+    match format {
+        ScanFormat::E57 => e57::read(path),
+        #[allow(unreachable_patterns)]
+        _ => Err(Error::unsupported(
+            path,
+            format!("no reader for {format:?} yet"),
+        )),
+    }
 }
 
 /// Reads a file that must hold exactly one scan (a capture's scan).
