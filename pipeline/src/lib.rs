@@ -19,6 +19,7 @@ pub mod frames;
 pub mod geometry;
 pub mod rig;
 pub mod scan;
+pub mod track;
 pub mod trajectory;
 
 pub use error::{Error, Result};

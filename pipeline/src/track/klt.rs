@@ -1,0 +1,360 @@
+//! The pyramidal Lucas–Kanade kernel (translation model, inverse compositional: the template's
+//! gradients and Hessian are computed once per level and reused by every iteration).
+//!
+//! Written here rather than taken from `optical-flow-lk` because a panorama's patches must wrap
+//! at the seam and continue past the poles, which that crate's clamped borders cannot do; the
+//! padded [`Level`]s make that free and let one set of bilinear weights serve a whole patch.
+//!
+//! [`track_serial`] is the reference; [`track_parallel`] is its rayon twin with the same
+//! signature and bit-identical output (each point is computed independently, results keep the
+//! input order).
+
+use super::pyramid::{Level, Pyramid};
+use rayon::prelude::*;
+
+/// Kernel settings (pixel units are those of level 0 unless named otherwise).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KltParams {
+    /// Half window: the patch is (2 r + 1)² pixels on every level.
+    pub window_radius: usize,
+    /// Iterations per level before moving on.
+    pub max_iterations: u32,
+    /// Stop a level's iterations when the update is shorter than this, in that level's pixels.
+    pub epsilon_px: f32,
+    /// Smallest eigenvalue of the patch's structure tensor divided by the patch area, in
+    /// (grey levels / pixel)²: below it the patch has too little texture to track (level 0).
+    pub min_eigenvalue: f32,
+    /// Largest mean absolute intensity difference (grey levels) between the template and the
+    /// tracked patch at level 0: more means the patch changed (occlusion, specularity).
+    pub max_residual: f32,
+}
+
+/// Why a point was, or was not, tracked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FlowStatus {
+    Tracked,
+    /// The template has too little texture (smallest eigenvalue below the threshold).
+    LowTexture,
+    /// The estimate left the image vertically (beyond a pole) or became non-finite.
+    OutOfImage,
+    /// Converged, but the patch does not match the template well enough.
+    HighResidual,
+}
+
+/// The tracked position of one point in the next frame (DESIGN §2 pixels, u in [0, W)).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Flow {
+    pub u: f64,
+    pub v: f64,
+    pub status: FlowStatus,
+    /// Mean absolute intensity difference at level 0 after convergence, grey levels.
+    pub residual: f32,
+    /// Iterations used at level 0.
+    pub iterations: u32,
+}
+
+/// Per-worker buffers, reused across points.
+struct Scratch {
+    template: Vec<f32>,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    patch: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(r: usize) -> Scratch {
+        let n = 2 * r + 1;
+        Scratch {
+            template: vec![0.0; (n + 2) * (n + 2)],
+            gx: vec![0.0; n * n],
+            gy: vec![0.0; n * n],
+            patch: vec![0.0; n * n],
+        }
+    }
+}
+
+/// Tracks `points` from `prev` to `next`. `guesses` (same length) are initial positions in
+/// `next` (for example a motion prediction); without them each point starts where it was.
+pub fn track_serial(
+    prev: &Pyramid,
+    next: &Pyramid,
+    points: &[(f64, f64)],
+    guesses: Option<&[(f64, f64)]>,
+    params: &KltParams,
+) -> Vec<Flow> {
+    let mut scratch = Scratch::new(params.window_radius);
+    points
+        .iter()
+        .enumerate()
+        .map(|(k, &p)| {
+            let g = guesses.map_or(p, |g| g[k]);
+            track_one(prev, next, p, g, params, &mut scratch)
+        })
+        .collect()
+}
+
+/// The rayon twin of [`track_serial`]: same arguments, identical results.
+pub fn track_parallel(
+    prev: &Pyramid,
+    next: &Pyramid,
+    points: &[(f64, f64)],
+    guesses: Option<&[(f64, f64)]>,
+    params: &KltParams,
+) -> Vec<Flow> {
+    points
+        .par_iter()
+        .enumerate()
+        .with_min_len(16)
+        .map_init(
+            || Scratch::new(params.window_radius),
+            |scratch, (k, &p)| {
+                let g = guesses.map_or(p, |g| g[k]);
+                track_one(prev, next, p, g, params, scratch)
+            },
+        )
+        .collect()
+}
+
+/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) with one set of bilinear
+/// weights; x is reduced into the level's width, y clamped to the padded rows.
+fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
+    let w = level.width as f64;
+    let x = (x + 0.5).rem_euclid(w) - 0.5;
+    let lim = (level.margin - rad - 1) as f64;
+    let y = y.clamp(-lim, level.height as f64 - 1.0 + lim - 1.0);
+    let (x0, y0) = (x.floor(), y.floor());
+    let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
+    let (w00, w01, w10, w11) = (
+        (1.0 - fx) * (1.0 - fy),
+        fx * (1.0 - fy),
+        (1.0 - fx) * fy,
+        fx * fy,
+    );
+    let n = 2 * rad + 1;
+    let (x0, y0) = (x0 as isize - rad as isize, y0 as isize - rad as isize);
+    for (b, row) in out.chunks_exact_mut(n).enumerate() {
+        let o = level.index(x0, y0 + b as isize);
+        let top = level.slice(o, n + 1);
+        let bottom = level.slice(o + level.stride, n + 1);
+        for (a, dst) in row.iter_mut().enumerate() {
+            *dst = w00 * top[a] + w01 * top[a + 1] + w10 * bottom[a] + w11 * bottom[a + 1];
+        }
+    }
+}
+
+/// Tracks one point through the pyramid, coarse to fine.
+fn track_one(
+    prev: &Pyramid,
+    next: &Pyramid,
+    p: (f64, f64),
+    guess: (f64, f64),
+    params: &KltParams,
+    s: &mut Scratch,
+) -> Flow {
+    let r = params.window_radius;
+    let n = 2 * r + 1;
+    let area = (n * n) as f32;
+    let lost = |status| Flow {
+        u: f64::NAN,
+        v: f64::NAN,
+        status,
+        residual: f32::NAN,
+        iterations: 0,
+    };
+    if !(p.0.is_finite() && p.1.is_finite() && guess.0.is_finite() && guess.1.is_finite()) {
+        return lost(FlowStatus::OutOfImage);
+    }
+    let top = prev.levels.len().min(next.levels.len()) - 1;
+    // Position in `next`, in index units (x = u - 0.5) of the current level.
+    let scale_top = 0.5f64.powi(top as i32);
+    let mut q = (guess.0 * scale_top - 0.5, guess.1 * scale_top - 0.5);
+    let mut iterations = 0;
+    for l in (0..=top).rev() {
+        let scale = 0.5f64.powi(l as i32);
+        if l < top {
+            q = (2.0 * q.0 + 0.5, 2.0 * q.1 + 0.5);
+        }
+        let (lp, ln) = (&prev.levels[l], &next.levels[l]);
+        let px = (p.0 * scale - 0.5, p.1 * scale - 0.5);
+        sample_patch(lp, px.0, px.1, r + 1, &mut s.template);
+        // Template gradients by central differences, and the 2x2 Hessian.
+        let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
+        let tn = n + 2;
+        for b in 0..n {
+            for a in 0..n {
+                let c = (b + 1) * tn + a + 1;
+                let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
+                let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
+                s.gx[b * n + a] = gx;
+                s.gy[b * n + a] = gy;
+                hxx += gx * gx;
+                hxy += gx * gy;
+                hyy += gy * gy;
+            }
+        }
+        let det = hxx * hyy - hxy * hxy;
+        let min_eig = 0.5 * (hxx + hyy - ((hxx - hyy).powi(2) + 4.0 * hxy * hxy).sqrt()) / area;
+        if min_eig < params.min_eigenvalue || det <= f32::EPSILON * area * area {
+            if l == 0 {
+                return lost(FlowStatus::LowTexture);
+            }
+            continue;
+        }
+        let inv = 1.0 / det;
+        let mut last_step = (0.0f32, 0.0f32);
+        iterations = 0;
+        for it in 0..params.max_iterations {
+            if !(q.1 > -1.0 && q.1 < ln.height as f64) || !q.0.is_finite() {
+                return lost(FlowStatus::OutOfImage);
+            }
+            sample_patch(ln, q.0, q.1, r, &mut s.patch);
+            let (mut bx, mut by) = (0.0f32, 0.0f32);
+            for b in 0..n {
+                let trow = &s.template[(b + 1) * tn + 1..(b + 1) * tn + 1 + n];
+                let prow = &s.patch[b * n..(b + 1) * n];
+                let gxr = &s.gx[b * n..(b + 1) * n];
+                let gyr = &s.gy[b * n..(b + 1) * n];
+                for a in 0..n {
+                    let e = prow[a] - trow[a];
+                    bx += e * gxr[a];
+                    by += e * gyr[a];
+                }
+            }
+            let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
+            q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
+            iterations = it + 1;
+            let eps2 = params.epsilon_px * params.epsilon_px;
+            if step.0 * step.0 + step.1 * step.1 < eps2 {
+                break;
+            }
+            // Oscillating between two positions: settle in the middle (as OpenCV does).
+            let (ox, oy) = (step.0 + last_step.0, step.1 + last_step.1);
+            if it > 0 && ox * ox + oy * oy < eps2 {
+                q = (q.0 + 0.5 * f64::from(step.0), q.1 + 0.5 * f64::from(step.1));
+                break;
+            }
+            last_step = step;
+        }
+    }
+    let l0 = &next.levels[0];
+    if !(q.1 > -1.0 && q.1 < l0.height as f64) || !q.0.is_finite() {
+        return lost(FlowStatus::OutOfImage);
+    }
+    sample_patch(l0, q.0, q.1, r, &mut s.patch);
+    let tn = n + 2;
+    let mut sum = 0.0f32;
+    for b in 0..n {
+        for a in 0..n {
+            sum += (s.patch[b * n + a] - s.template[(b + 1) * tn + a + 1]).abs();
+        }
+    }
+    let residual = sum / area;
+    let u = (q.0 + 0.5).rem_euclid(l0.width as f64);
+    let v = q.1 + 0.5;
+    Flow {
+        u,
+        v,
+        status: if residual <= params.max_residual {
+            FlowStatus::Tracked
+        } else {
+            FlowStatus::HighResidual
+        },
+        residual,
+        iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A smooth random texture that wraps horizontally: a sum of periodic sinusoids.
+    fn texture(w: u32, h: u32, dx: f64, dy: f64) -> image::GrayImage {
+        let waves: Vec<(f64, f64, f64)> = (0..24)
+            .map(|k| {
+                let kf = f64::from(k);
+                ((1 + k % 7) as f64, 2.0 + (kf * 1.7) % 9.0, kf * 0.9)
+            })
+            .collect();
+        image::GrayImage::from_fn(w, h, |i, j| {
+            let u = f64::from(i) + 0.5 - dx;
+            let v = f64::from(j) + 0.5 - dy;
+            let mut s = 0.0;
+            for (kx, ky, ph) in &waves {
+                s += (2.0 * std::f64::consts::PI * (kx * 4.0 * u / f64::from(w) + ky * v / 64.0)
+                    + ph)
+                    .sin();
+            }
+            image::Luma([(128.0 + 18.0 * s).clamp(0.0, 255.0) as u8])
+        })
+    }
+
+    fn params() -> KltParams {
+        KltParams {
+            window_radius: 7,
+            max_iterations: 30,
+            epsilon_px: 0.01,
+            min_eigenvalue: 1.0,
+            max_residual: 20.0,
+        }
+    }
+
+    #[test]
+    fn recovers_a_known_shift_across_the_seam() {
+        let (w, h) = (256, 128);
+        let a = texture(w, h, 0.0, 0.0);
+        let b = texture(w, h, 3.4, -1.7);
+        let pa = Pyramid::build(&a, 3, 10, 8, false);
+        let pb = Pyramid::build(&b, 3, 10, 8, false);
+        let pts: Vec<(f64, f64)> = vec![(254.5, 60.0), (1.2, 70.3), (128.0, 64.0), (40.7, 30.2)];
+        let flows = track_serial(&pa, &pb, &pts, None, &params());
+        for (p, f) in pts.iter().zip(&flows) {
+            assert_eq!(f.status, FlowStatus::Tracked, "{p:?}: {f:?}");
+            let du = (f.u - (p.0 + 3.4)).rem_euclid(256.0);
+            let du = if du > 128.0 { du - 256.0 } else { du };
+            assert!(du.abs() < 0.1 && (f.v - (p.1 - 1.7)).abs() < 0.1, "{p:?}: {f:?}");
+            assert!((0.0..256.0).contains(&f.u));
+        }
+    }
+
+    #[test]
+    fn flat_patch_is_low_texture() {
+        let a = image::GrayImage::from_pixel(128, 64, image::Luma([90]));
+        let pa = Pyramid::build(&a, 3, 10, 8, false);
+        let f = track_serial(&pa, &pa, &[(60.0, 30.0)], None, &params());
+        assert_eq!(f[0].status, FlowStatus::LowTexture);
+    }
+
+    #[test]
+    fn non_finite_input_is_lost_not_a_panic() {
+        let a = texture(128, 64, 0.0, 0.0);
+        let pa = Pyramid::build(&a, 3, 10, 8, false);
+        let f = track_serial(&pa, &pa, &[(f64::NAN, 3.0), (1e300, 3.0)], None, &params());
+        assert_ne!(f[0].status, FlowStatus::Tracked);
+        assert!(f[1].u.is_nan() || (0.0..128.0).contains(&f[1].u));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn parallel_twin_matches_serial(dx in -4.0f64..4.0, dy in -3.0f64..3.0, seed in 0u32..1000) {
+            let a = texture(192, 96, 0.0, 0.0);
+            let b = texture(192, 96, dx, dy);
+            let pa = Pyramid::build(&a, 3, 10, 8, false);
+            let pb = Pyramid::build(&b, 3, 10, 8, false);
+            let pts: Vec<(f64, f64)> = (0..40u32)
+                .map(|k| {
+                    let x = (k.wrapping_mul(2_654_435_761) ^ seed) % 19_200;
+                    (f64::from(x) / 100.0, 20.0 + f64::from(k))
+                })
+                .collect();
+            let s = track_serial(&pa, &pb, &pts, None, &params());
+            let p = track_parallel(&pa, &pb, &pts, None, &params());
+            for (x, y) in s.iter().zip(&p) {
+                prop_assert_eq!(x.status, y.status);
+                prop_assert!(x.u.to_bits() == y.u.to_bits() || (x.u.is_nan() && y.u.is_nan()));
+            }
+        }
+    }
+}
