@@ -74,7 +74,8 @@ pub fn describe(pyramid: &Pyramid, u: f64, v: f64) -> [u8; DESCRIPTOR_BYTES] {
         let (qu, qv) = equirect_project(&q, w, h);
         *value = level.sample_uv(qu * scale, qv * scale);
     }
-    let at = |x: i32, y: i32| patch[((y + PATCH_RADIUS) as usize) * n + (x + PATCH_RADIUS) as usize];
+    let at =
+        |x: i32, y: i32| patch[((y + PATCH_RADIUS) as usize) * n + (x + PATCH_RADIUS) as usize];
     let mut out = [0u8; DESCRIPTOR_BYTES];
     for (bit, p) in test_pairs().iter().enumerate() {
         if at(p[0], p[1]) < at(p[2], p[3]) {

@@ -105,7 +105,9 @@ impl CellGrid {
 
     /// Pixel index bounds `(i0, i1, j0, j1)` (half-open) of a cell.
     fn bounds(&self, cell: usize) -> (usize, usize, usize, usize) {
-        let k = self.bands.partition_point(|b| b.first_cell + b.cols <= cell);
+        let k = self
+            .bands
+            .partition_point(|b| b.first_cell + b.cols <= cell);
         let b = &self.bands[k];
         let c = cell - b.first_cell;
         let i0 = c * self.width / b.cols;
@@ -115,7 +117,11 @@ impl CellGrid {
 }
 
 /// The best corner of one cell, if any scores at least `min_score`.
-fn best_in_cell(level: &Level, bounds: (usize, usize, usize, usize), min_score: f32) -> Option<Candidate> {
+fn best_in_cell(
+    level: &Level,
+    bounds: (usize, usize, usize, usize),
+    min_score: f32,
+) -> Option<Candidate> {
     let (i0, i1, j0, j1) = bounds;
     let (i0, i1, j0, j1) = (i0 as isize, i1 as isize, j0 as isize, j1 as isize);
     let gw = (i1 - i0 + 2) as usize;
@@ -198,7 +204,10 @@ mod tests {
         let eq = g.cell_of(0.5, 512.0).expect("equator");
         let eq_next = g.cell_of(2047.5, 512.0).expect("equator");
         assert!(eq_next - eq + 1 >= 60);
-        assert!(g.cell_of(10.0, 10.0).is_none(), "polar cap is outside the grid");
+        assert!(
+            g.cell_of(10.0, 10.0).is_none(),
+            "polar cap is outside the grid"
+        );
         for cell in 0..g.len() {
             let (i0, i1, j0, j1) = g.bounds(cell);
             let centre = ((i0 + i1) as f64 * 0.5, (j0 + j1) as f64 * 0.5);
@@ -211,7 +220,11 @@ mod tests {
     #[test]
     fn finds_a_corner_and_skips_occupied_cells() {
         let img = image::GrayImage::from_fn(256, 128, |i, j| {
-            image::Luma([if (100..140).contains(&i) && (50..80).contains(&j) { 200 } else { 40 }])
+            image::Luma([if (100..140).contains(&i) && (50..80).contains(&j) {
+                200
+            } else {
+                40
+            }])
         });
         let p = super::super::pyramid::Pyramid::build(&img, 1, 8, 2, false);
         let g = CellGrid::new(256, 128, 16.0, 80f64.to_radians(), 8);

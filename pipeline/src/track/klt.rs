@@ -313,7 +313,10 @@ mod tests {
             assert_eq!(f.status, FlowStatus::Tracked, "{p:?}: {f:?}");
             let du = (f.u - (p.0 + 3.4)).rem_euclid(256.0);
             let du = if du > 128.0 { du - 256.0 } else { du };
-            assert!(du.abs() < 0.1 && (f.v - (p.1 - 1.7)).abs() < 0.1, "{p:?}: {f:?}");
+            assert!(
+                du.abs() < 0.1 && (f.v - (p.1 - 1.7)).abs() < 0.1,
+                "{p:?}: {f:?}"
+            );
             assert!((0.0..256.0).contains(&f.u));
         }
     }

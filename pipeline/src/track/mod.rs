@@ -97,16 +97,28 @@ impl TrackConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Stage(format!("track config: {m}")));
         if !(1..=32).contains(&self.window_radius_px) {
-            return bad(format!("window_radius_px {} not in 1..=32", self.window_radius_px));
+            return bad(format!(
+                "window_radius_px {} not in 1..=32",
+                self.window_radius_px
+            ));
         }
         if !(1..=10).contains(&self.pyramid_levels) {
-            return bad(format!("pyramid_levels {} not in 1..=10", self.pyramid_levels));
+            return bad(format!(
+                "pyramid_levels {} not in 1..=10",
+                self.pyramid_levels
+            ));
         }
         if !(1..=1000).contains(&self.max_iterations) {
-            return bad(format!("max_iterations {} not in 1..=1000", self.max_iterations));
+            return bad(format!(
+                "max_iterations {} not in 1..=1000",
+                self.max_iterations
+            ));
         }
         if !(1..=1_000_000).contains(&self.max_features) {
-            return bad(format!("max_features {} not in 1..=1000000", self.max_features));
+            return bad(format!(
+                "max_features {} not in 1..=1000000",
+                self.max_features
+            ));
         }
         for (name, value) in [
             ("epsilon_px", self.epsilon_px),
@@ -127,7 +139,10 @@ impl TrackConfig {
             }
         }
         if !(self.lat_limit_deg > 0.0 && self.lat_limit_deg <= 89.0) {
-            return bad(format!("lat_limit_deg {} not in (0, 89]", self.lat_limit_deg));
+            return bad(format!(
+                "lat_limit_deg {} not in (0, 89]",
+                self.lat_limit_deg
+            ));
         }
         Ok(())
     }
@@ -452,7 +467,11 @@ pub fn track_panoramas(
     stats[0].alive = alive.len() as u32;
     progress(if n_frames == 1 { 1.0 } else { 0.0 });
 
-    let mut cur = if n_frames > 1 { Some(load(1, size)?) } else { None };
+    let mut cur = if n_frames > 1 {
+        Some(load(1, size)?)
+    } else {
+        None
+    };
     for i in 1..n_frames {
         let Some(this) = cur.take() else { break };
         stats[i].decode_ms = this.decode_ms;
@@ -466,7 +485,13 @@ pub fn track_panoramas(
             let fwd_pts: Vec<(f64, f64)> = fwd
                 .iter()
                 .zip(&pts)
-                .map(|(f, p)| if f.status == FlowStatus::Tracked { (f.u, f.v) } else { *p })
+                .map(|(f, p)| {
+                    if f.status == FlowStatus::Tracked {
+                        (f.u, f.v)
+                    } else {
+                        *p
+                    }
+                })
                 .collect();
             let bwd = run_klt(&this.pyramid, &prev.pyramid, &fwd_pts);
             let mut kept = Vec::with_capacity(alive.len());
@@ -559,7 +584,11 @@ fn median(values: &mut [f64]) -> f64 {
 }
 
 /// Unit bearing in the camera frame of an observation (for the stages that consume tracks).
-pub fn observation_bearing(obs: &TrackObservation, width: u32, height: u32) -> nalgebra::Vector3<f64> {
+pub fn observation_bearing(
+    obs: &TrackObservation,
+    width: u32,
+    height: u32,
+) -> nalgebra::Vector3<f64> {
     equirect_unproject(obs.u, obs.v, f64::from(width), f64::from(height))
 }
 
@@ -598,7 +627,9 @@ mod tests {
         let odd = |_: usize| Ok(image::GrayImage::new(257, 128));
         assert!(track_panoramas(2, &odd, &cfg, &|_| {}).is_err());
         let sizes = |i: usize| Ok(image::GrayImage::new(256 + 2 * i as u32, 128));
-        let e = track_panoramas(2, &sizes, &cfg, &|_| {}).unwrap_err().to_string();
+        let e = track_panoramas(2, &sizes, &cfg, &|_| {})
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("frame 1"), "{e}");
         let failing = |i: usize| {
             if i == 0 {
@@ -607,7 +638,9 @@ mod tests {
                 Err(Error::Stage("frame 1 does not decode".into()))
             }
         };
-        let e = track_panoramas(3, &failing, &cfg, &|_| {}).unwrap_err().to_string();
+        let e = track_panoramas(3, &failing, &cfg, &|_| {})
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("does not decode"), "{e}");
     }
 

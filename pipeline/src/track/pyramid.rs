@@ -72,7 +72,11 @@ impl Level {
     /// Copies the spherical continuation into the margins: first rows past the poles (from
     /// the interior, half a turn round), then the wrapped columns of every row.
     fn fill_border(&mut self) {
-        let (w, h, m) = (self.width as isize, self.height as isize, self.margin as isize);
+        let (w, h, m) = (
+            self.width as isize,
+            self.height as isize,
+            self.margin as isize,
+        );
         let half = w / 2;
         for k in 0..m {
             // Row -1-k continues from row k (or the last row, for tiny images), half a turn on.
@@ -251,7 +255,10 @@ mod tests {
         let img = noise_image(6 * 4 * 2, 24, 1);
         let p = Pyramid::build(&img, 6, 4, 2, false);
         // 48 -> 24 -> 12 -> 6 -> 3 (odd: no further level).
-        assert_eq!(p.levels.iter().map(|l| l.width).collect::<Vec<_>>(), [48, 24, 12, 6, 3]);
+        assert_eq!(
+            p.levels.iter().map(|l| l.width).collect::<Vec<_>>(),
+            [48, 24, 12, 6, 3]
+        );
     }
 
     #[test]
