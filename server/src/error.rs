@@ -1,0 +1,257 @@
+//! The server's one error type, and the ONE place errors become HTTP: every failure is an
+//! RFC 9457 problem document (`application/problem+json`) with a stable `code` and a
+//! `retryable` flag. Details of 5xx errors are logged here and never sent to the client.
+
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use flyscan_api::{ItemProblem, PROBLEM_JSON, Problem};
+use flyscan_store::error::StoreError;
+
+/// Everything a request can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// No token, or an unknown or revoked one.
+    #[error("{0}")]
+    Unauthorized(String),
+    /// The token's role does not allow the operation.
+    #[error("{0}")]
+    Forbidden(String),
+    /// No such resource in the caller's project.
+    #[error("{0}")]
+    NotFound(String),
+    /// Malformed request (headers, query, body).
+    #[error("{detail}")]
+    BadRequest { code: &'static str, detail: String },
+    /// Well-formed but unacceptable content, with per-item problems.
+    #[error("{detail}")]
+    Invalid {
+        detail: String,
+        errors: Vec<ItemProblem>,
+    },
+    /// The request conflicts with the resource's state.
+    #[error("{detail}")]
+    Conflict { code: &'static str, detail: String },
+    /// tus: the `Upload-Offset` sent is not the server's offset.
+    #[error("Upload-Offset is {sent}, the upload is at {actual}")]
+    OffsetMismatch { sent: u64, actual: u64 },
+    /// tus checksum extension: the chunk's checksum does not match (status 460).
+    #[error("{0}")]
+    ChecksumMismatch(String),
+    /// A tus client speaking another protocol version.
+    #[error("unsupported Tus-Resumable version {0:?} (1.0.0 is supported)")]
+    TusVersion(String),
+    /// The request body's media type is not the one this route takes.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// The request or the file is larger than the limits allow.
+    #[error("{0}")]
+    TooLarge(String),
+    /// The upload expired before it completed.
+    #[error("{0}")]
+    Gone(String),
+    /// A Range the resource cannot satisfy; carries the resource's size.
+    #[error("range not satisfiable (size {size})")]
+    RangeNotSatisfiable { size: u64 },
+    /// Not enough free disk space to accept the upload.
+    #[error("{0}")]
+    InsufficientStorage(String),
+    /// A dependency is temporarily unavailable (logged, retryable).
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+    /// A bug or an unexpected failure (logged, not retryable).
+    #[error("internal: {0}")]
+    Internal(String),
+}
+
+/// Shorthand for handler results.
+pub type ApiResult<T> = Result<T, ApiError>;
+
+impl ApiError {
+    /// A 400 with a code.
+    pub fn bad_request(code: &'static str, detail: impl Into<String>) -> Self {
+        ApiError::BadRequest {
+            code,
+            detail: detail.into(),
+        }
+    }
+
+    /// A 422 without per-item problems.
+    pub fn invalid(detail: impl Into<String>) -> Self {
+        ApiError::Invalid {
+            detail: detail.into(),
+            errors: Vec::new(),
+        }
+    }
+
+    /// A 409 with a code.
+    pub fn conflict(code: &'static str, detail: impl Into<String>) -> Self {
+        ApiError::Conflict {
+            code,
+            detail: detail.into(),
+        }
+    }
+
+    /// Status, stable code, retryable flag and title of this error.
+    fn parts(&self) -> (StatusCode, &'static str, bool) {
+        let checksum = StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST);
+        match self {
+            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "unauthorized", false),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "forbidden", false),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found", false),
+            ApiError::BadRequest { code, .. } => (StatusCode::BAD_REQUEST, code, false),
+            ApiError::Invalid { .. } => (StatusCode::UNPROCESSABLE_ENTITY, "invalid", false),
+            ApiError::Conflict { code, .. } => (StatusCode::CONFLICT, code, false),
+            ApiError::OffsetMismatch { .. } => (StatusCode::CONFLICT, "offset_mismatch", true),
+            ApiError::ChecksumMismatch(_) => (checksum, "checksum_mismatch", true),
+            ApiError::TusVersion(_) => {
+                (StatusCode::PRECONDITION_FAILED, "tus_version", false)
+            }
+            ApiError::UnsupportedMediaType(_) => (
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                false,
+            ),
+            ApiError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "too_large", false),
+            ApiError::Gone(_) => (StatusCode::GONE, "gone", false),
+            ApiError::RangeNotSatisfiable { .. } => (
+                StatusCode::RANGE_NOT_SATISFIABLE,
+                "range_not_satisfiable",
+                false,
+            ),
+            ApiError::InsufficientStorage(_) => (
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                true,
+            ),
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable", true),
+            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal", false),
+        }
+    }
+
+    /// The problem document of this error (5xx details replaced by a generic sentence).
+    pub fn problem(&self) -> Problem {
+        let (status, code, retryable) = self.parts();
+        let detail = if status.is_server_error() {
+            match self {
+                ApiError::InsufficientStorage(detail) => Some(detail.clone()),
+                _ => Some("the server could not complete the request; see its log".to_owned()),
+            }
+        } else {
+            Some(self.to_string())
+        };
+        let errors = match self {
+            ApiError::Invalid { errors, .. } => errors.clone(),
+            _ => Vec::new(),
+        };
+        Problem {
+            type_uri: "about:blank".to_owned(),
+            title: status.canonical_reason().unwrap_or("Checksum Mismatch").to_owned(),
+            status: status.as_u16(),
+            detail,
+            instance: None,
+            code: code.to_owned(),
+            retryable,
+            request_id: None,
+            errors,
+        }
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(error: StoreError) -> Self {
+        match error {
+            StoreError::NotFound { what } => ApiError::NotFound(format!("{what} not found")),
+            StoreError::Conflict(detail) => ApiError::conflict("conflict", detail),
+            StoreError::Invalid(detail) => ApiError::invalid(detail),
+            other if other.is_retryable() => ApiError::Unavailable(other.to_string()),
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<std::io::Error> for ApiError {
+    fn from(error: std::io::Error) -> Self {
+        ApiError::Internal(format!("i/o: {error}"))
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let problem = self.problem();
+        let status = StatusCode::from_u16(problem.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        if status.is_server_error() {
+            tracing::error!(error = %self, code = problem.code, "request failed");
+        } else {
+            tracing::debug!(error = %self, code = problem.code, "request refused");
+        }
+        let mut response = problem_response(&problem);
+        match &self {
+            ApiError::TusVersion(_) => {
+                response.headers_mut().insert(
+                    flyscan_api::tus::TUS_VERSION,
+                    HeaderValue::from_static(flyscan_api::tus::VERSION),
+                );
+            }
+            ApiError::RangeNotSatisfiable { size } => {
+                if let Ok(value) = HeaderValue::from_str(&format!("bytes */{size}")) {
+                    response.headers_mut().insert(header::CONTENT_RANGE, value);
+                }
+            }
+            ApiError::Unauthorized(_) => {
+                response
+                    .headers_mut()
+                    .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            _ => {}
+        }
+        response
+    }
+}
+
+/// Renders a problem document; the problem also travels in the response's extensions so the
+/// request-id middleware can stamp it.
+pub fn problem_response(problem: &Problem) -> Response {
+    let status = StatusCode::from_u16(problem.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    let body = serde_json::to_vec(problem).unwrap_or_default();
+    let mut response = (status, body).into_response();
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+    response.extensions_mut().insert(problem.clone());
+    response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn server_errors_hide_details() {
+        let problem = ApiError::Internal("password=hunter2 in DSN".into()).problem();
+        assert_eq!(problem.status, 500);
+        assert!(!problem.detail.unwrap_or_default().contains("hunter2"));
+        let problem = ApiError::Unavailable("pool timed out at 10.0.0.1".into()).problem();
+        assert!(problem.retryable);
+        assert!(!problem.detail.unwrap_or_default().contains("10.0.0.1"));
+    }
+
+    #[test]
+    fn client_errors_explain_themselves() {
+        let problem = ApiError::OffsetMismatch { sent: 5, actual: 7 }.problem();
+        assert_eq!((problem.status, problem.code.as_str()), (409, "offset_mismatch"));
+        assert!(problem.detail.unwrap_or_default().contains('7'));
+        let problem = ApiError::ChecksumMismatch("chunk".into()).problem();
+        assert_eq!(problem.status, 460);
+        assert_eq!(problem.title, "Checksum Mismatch");
+    }
+
+    #[test]
+    fn store_errors_map_by_fault() {
+        let error: ApiError = StoreError::NotFound { what: "job".into() }.into();
+        assert_eq!(error.problem().status, 404);
+        let error: ApiError = StoreError::Conflict("running".into()).into();
+        assert_eq!(error.problem().status, 409);
+        let error: ApiError = StoreError::Io(std::io::Error::other("disk")).into();
+        assert_eq!(error.problem().status, 503);
+    }
+}
