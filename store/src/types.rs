@@ -351,7 +351,7 @@ pub struct Page<T, C> {
 // Jobs
 
 /// A job's life: see store/README.md for who moves a job from one state to the next.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum JobState {
     /// Waiting for a worker (possibly not before `scheduled_at`, after a retryable failure).

@@ -1,0 +1,548 @@
+//! Object storage for uploads, checkpoints and artifacts: one `BlobStore` over object_store,
+//! either a local folder (single machine) or S3 (scale-out), with the same operations on both,
+//! including multipart uploads whose part ids the caller keeps (S3 has no ListParts).
+
+use crate::error::{Result, StoreError};
+use crate::types::UploadPart;
+use bytes::Bytes;
+use futures_util::stream::{BoxStream, Stream, StreamExt, TryStreamExt};
+use object_store::WriteMultipart;
+use object_store::aws::{AmazonS3, AmazonS3Builder};
+use object_store::local::LocalFileSystem;
+use object_store::multipart::{MultipartStore, PartId};
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tokio::io::AsyncWriteExt;
+
+/// Smallest part S3 accepts for every part but the last.
+pub const S3_MIN_PART_SIZE: u64 = 5 * 1024 * 1024;
+/// Chunk size of streaming uploads (each chunk is one multipart part).
+const STREAM_CHUNK: usize = 8 * 1024 * 1024;
+/// Parts of a streaming upload in flight at once.
+const STREAM_CONCURRENCY: usize = 4;
+/// Where the local folder keeps parts of unfinished multipart uploads.
+const LOCAL_PARTS_PREFIX: &str = "_multipart";
+
+/// Where the objects live.
+#[derive(Debug, Clone)]
+enum Backend {
+    Local { root: PathBuf },
+    S3 { s3: Arc<AmazonS3>, bucket: String },
+}
+
+/// S3 settings given explicitly (tests, or when the environment is not the source).
+#[derive(Debug, Clone, Default)]
+pub struct S3Config {
+    pub bucket: String,
+    /// Key prefix inside the bucket ("" for none).
+    pub prefix: String,
+    /// E.g. `http://127.0.0.1:5000` for a local server; None for AWS.
+    pub endpoint: Option<String>,
+    pub region: String,
+    pub access_key_id: Option<String>,
+    pub secret_access_key: Option<String>,
+}
+
+/// An object's size and ETag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObjectInfo {
+    /// The key relative to the store's prefix.
+    pub key: String,
+    pub size: u64,
+    pub etag: Option<String>,
+}
+
+/// The object store of the service.
+#[derive(Debug, Clone)]
+pub struct BlobStore {
+    inner: Arc<dyn ObjectStore>,
+    backend: Backend,
+    /// Prepended to every key (`prefix/key`); empty for none.
+    prefix: String,
+}
+
+impl BlobStore {
+    /// From `FLYSCAN_STORE_URL`'s syntax: `s3://bucket/prefix` (settings from the AWS_*
+    /// variables; an `http://` AWS_ENDPOINT implies AWS_ALLOW_HTTP) or a folder path
+    /// (optionally `file://`).
+    pub fn from_url(url: &str) -> Result<BlobStore> {
+        if let Some(rest) = url.strip_prefix("s3://") {
+            let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+            if bucket.is_empty() {
+                return Err(StoreError::Invalid(format!("no bucket in {url:?}")));
+            }
+            let mut builder = AmazonS3Builder::from_env().with_bucket_name(bucket);
+            let endpoint = std::env::var("AWS_ENDPOINT")
+                .or_else(|_| std::env::var("AWS_ENDPOINT_URL"))
+                .ok();
+            if let Some(e) = endpoint {
+                if e.starts_with("http://") {
+                    builder = builder.with_allow_http(true);
+                }
+                builder = builder.with_endpoint(e);
+            }
+            if std::env::var("AWS_REGION").is_err() && std::env::var("AWS_DEFAULT_REGION").is_err()
+            {
+                builder = builder.with_region("us-east-1");
+            }
+            Self::from_s3_builder(builder, bucket, prefix)
+        } else if url.contains("://") && !url.starts_with("file://") {
+            Err(StoreError::Invalid(format!(
+                "unsupported object store URL {url:?} (use a folder path or s3://bucket/prefix)"
+            )))
+        } else {
+            Self::local(Path::new(url.strip_prefix("file://").unwrap_or(url)))
+        }
+    }
+
+    /// A local folder (created if missing).
+    pub fn local(root: &Path) -> Result<BlobStore> {
+        std::fs::create_dir_all(root)?;
+        let root = root.canonicalize()?;
+        let fs = LocalFileSystem::new_with_prefix(&root)?.with_automatic_cleanup(true);
+        Ok(BlobStore {
+            inner: Arc::new(fs),
+            backend: Backend::Local { root },
+            prefix: String::new(),
+        })
+    }
+
+    /// S3 (or an S3-compatible server) with explicit settings.
+    pub fn s3(config: &S3Config) -> Result<BlobStore> {
+        let mut builder = AmazonS3Builder::new()
+            .with_bucket_name(&config.bucket)
+            .with_region(&config.region);
+        if let Some(e) = &config.endpoint {
+            builder = builder
+                .with_endpoint(e)
+                .with_allow_http(e.starts_with("http://"));
+        }
+        if let Some(k) = &config.access_key_id {
+            builder = builder.with_access_key_id(k);
+        }
+        if let Some(s) = &config.secret_access_key {
+            builder = builder.with_secret_access_key(s);
+        }
+        Self::from_s3_builder(builder, &config.bucket, &config.prefix)
+    }
+
+    fn from_s3_builder(builder: AmazonS3Builder, bucket: &str, prefix: &str) -> Result<BlobStore> {
+        let s3 = Arc::new(builder.build()?);
+        Ok(BlobStore {
+            inner: s3.clone(),
+            backend: Backend::S3 {
+                s3,
+                bucket: bucket.to_string(),
+            },
+            prefix: prefix.trim_matches('/').to_string(),
+        })
+    }
+
+    /// The same store with `sub` appended to the prefix (e.g. one folder per test).
+    pub fn scoped(&self, sub: &str) -> BlobStore {
+        let sub = sub.trim_matches('/');
+        let prefix = match (self.prefix.is_empty(), sub.is_empty()) {
+            (_, true) => self.prefix.clone(),
+            (true, false) => sub.to_string(),
+            (false, false) => format!("{}/{sub}", self.prefix),
+        };
+        BlobStore {
+            prefix,
+            ..self.clone()
+        }
+    }
+
+    /// `local:<folder>` or `s3://bucket/prefix`, for logs.
+    pub fn describe(&self) -> String {
+        match &self.backend {
+            Backend::Local { root } => format!("local:{}", root.join(&self.prefix).display()),
+            Backend::S3 { bucket, .. } => format!("s3://{bucket}/{}", self.prefix),
+        }
+    }
+
+    /// The local folder, when the store is one (lets callers check free space).
+    pub fn local_root(&self) -> Option<PathBuf> {
+        match &self.backend {
+            Backend::Local { root } => Some(root.join(&self.prefix)),
+            Backend::S3 { .. } => None,
+        }
+    }
+
+    /// Smallest size of a multipart part other than the last.
+    pub fn min_part_size(&self) -> u64 {
+        match self.backend {
+            Backend::Local { .. } => 1,
+            Backend::S3 { .. } => S3_MIN_PART_SIZE,
+        }
+    }
+
+    fn path(&self, key: &str) -> Result<ObjectPath> {
+        let key = key.trim_matches('/');
+        if key.is_empty()
+            || key
+                .split('/')
+                .any(|s| s.is_empty() || s == "." || s == "..")
+        {
+            return Err(StoreError::Invalid(format!("bad object key {key:?}")));
+        }
+        let full = if self.prefix.is_empty() {
+            key.to_string()
+        } else {
+            format!("{}/{key}", self.prefix)
+        };
+        ObjectPath::parse(&full)
+            .map_err(|e| StoreError::Invalid(format!("bad object key {key:?}: {e}")))
+    }
+
+    fn key_of(&self, path: &ObjectPath) -> String {
+        let p = path.as_ref();
+        if self.prefix.is_empty() {
+            p.to_string()
+        } else {
+            p.strip_prefix(&format!("{}/", self.prefix))
+                .unwrap_or(p)
+                .to_string()
+        }
+    }
+
+    /// Writes a small object in one request.
+    pub async fn put(&self, key: &str, bytes: Bytes) -> Result<()> {
+        self.inner
+            .put(&self.path(key)?, PutPayload::from(bytes))
+            .await?;
+        Ok(())
+    }
+
+    /// Streams an object in (any size, bounded memory: chunks of 8 MiB, 4 in flight).
+    /// Returns the bytes written. On an error of the stream the partial object is discarded.
+    pub async fn put_stream<S, E>(&self, key: &str, stream: S) -> Result<u64>
+    where
+        S: Stream<Item = std::result::Result<Bytes, E>> + Send,
+        E: Into<StoreError>,
+    {
+        let upload = self.inner.put_multipart(&self.path(key)?).await?;
+        let mut writer = WriteMultipart::new_with_chunk_size(upload, STREAM_CHUNK);
+        let mut stream = std::pin::pin!(stream);
+        let mut total = 0u64;
+        while let Some(chunk) = stream.next().await {
+            let chunk = match chunk {
+                Ok(c) => c,
+                Err(e) => {
+                    let _ = writer.abort().await;
+                    return Err(e.into());
+                }
+            };
+            if let Err(e) = writer.wait_for_capacity(STREAM_CONCURRENCY).await {
+                let _ = writer.abort().await;
+                return Err(e.into());
+            }
+            total += chunk.len() as u64;
+            writer.put(chunk);
+        }
+        writer.finish().await?;
+        Ok(total)
+    }
+
+    /// Streams a local file in.
+    pub async fn put_file(&self, key: &str, file: &Path) -> Result<u64> {
+        let f = tokio::fs::File::open(file).await?;
+        let stream = tokio_util_like::file_chunks(f);
+        self.put_stream(key, stream).await
+    }
+
+    /// Reads a whole object (for small ones: checkpoints, JSON).
+    pub async fn get(&self, key: &str) -> Result<Bytes> {
+        Ok(self.inner.get(&self.path(key)?).await?.bytes().await?)
+    }
+
+    /// An object's size and a stream of its bytes.
+    pub async fn get_stream(
+        &self,
+        key: &str,
+    ) -> Result<(ObjectInfo, BoxStream<'static, Result<Bytes>>)> {
+        let got = self.inner.get(&self.path(key)?).await?;
+        let info = ObjectInfo {
+            key: key.to_string(),
+            size: got.meta.size,
+            etag: got.meta.e_tag.clone(),
+        };
+        Ok((info, got.into_stream().map_err(StoreError::from).boxed()))
+    }
+
+    /// Bytes `range` of an object (HTTP Range requests).
+    pub async fn get_range(&self, key: &str, range: Range<u64>) -> Result<Bytes> {
+        if range.start > range.end {
+            return Err(StoreError::Invalid(format!(
+                "range {}..{} is reversed",
+                range.start, range.end
+            )));
+        }
+        Ok(self.inner.get_range(&self.path(key)?, range).await?)
+    }
+
+    /// Streams an object into a local file (created or truncated); returns its size.
+    pub async fn get_to_file(&self, key: &str, file: &Path) -> Result<u64> {
+        let (_, mut stream) = self.get_stream(key).await?;
+        if let Some(parent) = file.parent() {
+            tokio::fs::create_dir_all(parent).await?;
+        }
+        let mut out = tokio::fs::File::create(file).await?;
+        let mut total = 0u64;
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk?;
+            total += chunk.len() as u64;
+            out.write_all(&chunk).await?;
+        }
+        out.flush().await?;
+        Ok(total)
+    }
+
+    /// Size and ETag, or None if there is no such object.
+    pub async fn head(&self, key: &str) -> Result<Option<ObjectInfo>> {
+        match self.inner.head(&self.path(key)?).await {
+            Ok(meta) => Ok(Some(ObjectInfo {
+                key: key.to_string(),
+                size: meta.size,
+                etag: meta.e_tag,
+            })),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Deletes an object; deleting a missing one is fine (deletes are retried).
+    pub async fn delete(&self, key: &str) -> Result<()> {
+        match self.inner.delete(&self.path(key)?).await {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Objects under `prefix` (a folder-like key prefix), sorted by key.
+    pub async fn list(&self, prefix: &str) -> Result<Vec<ObjectInfo>> {
+        let path = if prefix.trim_matches('/').is_empty() {
+            if self.prefix.is_empty() {
+                None
+            } else {
+                Some(ObjectPath::from(self.prefix.as_str()))
+            }
+        } else {
+            Some(self.path(prefix)?)
+        };
+        let mut out: Vec<ObjectInfo> = self
+            .inner
+            .list(path.as_ref())
+            .map_ok(|m| ObjectInfo {
+                key: self.key_of(&m.location),
+                size: m.size,
+                etag: m.e_tag,
+            })
+            .try_collect()
+            .await?;
+        out.sort_by(|a, b| a.key.cmp(&b.key));
+        Ok(out)
+    }
+
+    /// Deletes every object under `prefix`; returns how many.
+    pub async fn delete_prefix(&self, prefix: &str) -> Result<usize> {
+        let objects = self.list(prefix).await?;
+        for o in &objects {
+            self.delete(&o.key).await?;
+        }
+        Ok(objects.len())
+    }
+
+    // --- multipart: resumable uploads whose parts survive a restart ---------------------------
+
+    /// Starts a multipart upload of `key`; keep the returned id (and each part's ETag) in the
+    /// database to resume.
+    pub async fn multipart_create(&self, key: &str) -> Result<String> {
+        let path = self.path(key)?;
+        match &self.backend {
+            Backend::S3 { s3, .. } => Ok(s3.create_multipart(&path).await?),
+            Backend::Local { .. } => Ok(uuid::Uuid::new_v4().simple().to_string()),
+        }
+    }
+
+    fn local_part_key(id: &str, number: u32) -> Result<String> {
+        if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric()) {
+            return Err(StoreError::Invalid(format!("bad multipart id {id:?}")));
+        }
+        Ok(format!("{LOCAL_PARTS_PREFIX}/{id}/{number:06}"))
+    }
+
+    /// Uploads part `number` (1-based, contiguous) and returns its ETag. On S3 every part
+    /// but the last must be at least [`S3_MIN_PART_SIZE`].
+    pub async fn multipart_put_part(
+        &self,
+        key: &str,
+        id: &str,
+        number: u32,
+        bytes: Bytes,
+    ) -> Result<String> {
+        if number == 0 || number > 10_000 {
+            return Err(StoreError::Invalid(format!(
+                "part number {number} is outside 1..=10000"
+            )));
+        }
+        let path = self.path(key)?;
+        match &self.backend {
+            Backend::S3 { s3, .. } => {
+                let part = s3
+                    .put_part(
+                        &path,
+                        &id.to_string(),
+                        number as usize - 1,
+                        PutPayload::from(bytes),
+                    )
+                    .await?;
+                Ok(part.content_id)
+            }
+            Backend::Local { .. } => {
+                use sha2::Digest;
+                let etag = format!("\"{}\"", hex::encode(sha2::Sha256::digest(&bytes)));
+                self.put(&Self::local_part_key(id, number)?, bytes).await?;
+                Ok(etag)
+            }
+        }
+    }
+
+    /// Assembles the parts (numbers 1..=N, in order) into the object.
+    pub async fn multipart_complete(
+        &self,
+        key: &str,
+        id: &str,
+        parts: &[UploadPart],
+    ) -> Result<()> {
+        for (i, p) in parts.iter().enumerate() {
+            if p.number as usize != i + 1 {
+                return Err(StoreError::Invalid(format!(
+                    "parts must be numbered 1..={} in order; found {} at position {}",
+                    parts.len(),
+                    p.number,
+                    i + 1
+                )));
+            }
+        }
+        let path = self.path(key)?;
+        match &self.backend {
+            Backend::S3 { s3, .. } => {
+                let ids = parts
+                    .iter()
+                    .map(|p| PartId {
+                        content_id: p.etag.clone(),
+                    })
+                    .collect();
+                s3.complete_multipart(&path, &id.to_string(), ids).await?;
+                Ok(())
+            }
+            Backend::Local { .. } => {
+                let upload = self.inner.put_multipart(&path).await?;
+                let mut writer = WriteMultipart::new_with_chunk_size(upload, STREAM_CHUNK);
+                for p in parts {
+                    let part_key = Self::local_part_key(id, p.number)?;
+                    let (_, mut stream) = match self.get_stream(&part_key).await {
+                        Ok(s) => s,
+                        Err(e) => {
+                            let _ = writer.abort().await;
+                            return Err(e);
+                        }
+                    };
+                    while let Some(chunk) = stream.next().await {
+                        let chunk = match chunk {
+                            Ok(c) => c,
+                            Err(e) => {
+                                let _ = writer.abort().await;
+                                return Err(e);
+                            }
+                        };
+                        writer.wait_for_capacity(STREAM_CONCURRENCY).await?;
+                        writer.put(chunk);
+                    }
+                }
+                writer.finish().await?;
+                self.delete_prefix(&format!("{LOCAL_PARTS_PREFIX}/{id}"))
+                    .await?;
+                Ok(())
+            }
+        }
+    }
+
+    /// Abandons a multipart upload and its parts.
+    pub async fn multipart_abort(&self, key: &str, id: &str) -> Result<()> {
+        let path = self.path(key)?;
+        match &self.backend {
+            Backend::S3 { s3, .. } => match s3.abort_multipart(&path, &id.to_string()).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(e.into()),
+            },
+            Backend::Local { .. } => {
+                Self::local_part_key(id, 1)?;
+                self.delete_prefix(&format!("{LOCAL_PARTS_PREFIX}/{id}"))
+                    .await?;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Reading a file as a stream of chunks (tokio-util's ReaderStream does this; a dozen lines
+/// here save a dependency).
+mod tokio_util_like {
+    use bytes::{Bytes, BytesMut};
+    use futures_util::stream::{self, Stream};
+    use tokio::io::AsyncReadExt;
+
+    const CHUNK: usize = 1024 * 1024;
+
+    pub(super) fn file_chunks(
+        file: tokio::fs::File,
+    ) -> impl Stream<Item = std::io::Result<Bytes>> + Send {
+        stream::try_unfold(file, |mut f| async move {
+            let mut buf = BytesMut::with_capacity(CHUNK);
+            while buf.len() < CHUNK {
+                if f.read_buf(&mut buf).await? == 0 {
+                    break;
+                }
+            }
+            if buf.is_empty() {
+                Ok(None)
+            } else {
+                Ok(Some((buf.freeze(), f)))
+            }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_with_empty_or_dot_segments_are_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = BlobStore::local(dir.path()).expect("local store");
+        for bad in ["", "a//b", "../x", "a/./b", "a/../b"] {
+            assert!(
+                matches!(store.path(bad), Err(StoreError::Invalid(_))),
+                "{bad:?}"
+            );
+        }
+        assert_eq!(
+            store.scoped("t1").path("a/b").expect("path").as_ref(),
+            "t1/a/b"
+        );
+    }
+
+    #[test]
+    fn urls_pick_the_backend() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let local = BlobStore::from_url(&dir.path().display().to_string()).expect("local");
+        assert!(local.local_root().is_some());
+        assert!(BlobStore::from_url("gs://bucket/x").is_err());
+        assert!(BlobStore::from_url("s3:///x").is_err());
+    }
+}
