@@ -14,10 +14,13 @@
 
 pub mod capture;
 pub mod error;
+pub mod evaluate;
 pub mod formats;
 pub mod frames;
 pub mod geometry;
+pub mod rectify;
 pub mod rig;
+pub mod rigid_fit;
 pub mod scan;
 pub mod track;
 pub mod trajectory;
