@@ -13,6 +13,8 @@ use rayon::prelude::*;
 /// 3x3-averaged structure tensor, (grey levels / pixel)²).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Candidate {
+    /// The grid cell it was found in.
+    pub cell: usize,
     pub u: f64,
     pub v: f64,
     pub score: f32,
@@ -117,12 +119,8 @@ impl CellGrid {
 }
 
 /// The best corner of one cell, if any scores at least `min_score`.
-fn best_in_cell(
-    level: &Level,
-    bounds: (usize, usize, usize, usize),
-    min_score: f32,
-) -> Option<Candidate> {
-    let (i0, i1, j0, j1) = bounds;
+fn best_in_cell(level: &Level, grid: &CellGrid, cell: usize, min_score: f32) -> Option<Candidate> {
+    let (i0, i1, j0, j1) = grid.bounds(cell);
     let (i0, i1, j0, j1) = (i0 as isize, i1 as isize, j0 as isize, j1 as isize);
     let gw = (i1 - i0 + 2) as usize;
     let gh = (j1 - j0 + 2) as usize;
@@ -159,6 +157,7 @@ fn best_in_cell(
             let score = 0.5 * (sxx + syy - ((sxx - syy).powi(2) + 4.0 * sxy * sxy).sqrt());
             if score >= min_score && best.is_none_or(|c| score > c.score) {
                 best = Some(Candidate {
+                    cell,
                     u: (i0 + a as isize - 1) as f64 + 0.5,
                     v: (j0 + b as isize - 1) as f64 + 0.5,
                     score,
@@ -182,7 +181,7 @@ pub fn detect_in_empty_cells(
         if occupied.get(cell).copied().unwrap_or(false) {
             None
         } else {
-            best_in_cell(level, grid.bounds(cell), min_score)
+            best_in_cell(level, grid, cell, min_score)
         }
     };
     if parallel {

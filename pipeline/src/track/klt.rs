@@ -137,7 +137,9 @@ fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
         let top = level.slice(o, n + 1);
         let bottom = level.slice(o + level.stride, n + 1);
         for (a, dst) in row.iter_mut().enumerate() {
-            *dst = w00 * top[a] + w01 * top[a + 1] + w10 * bottom[a] + w11 * bottom[a + 1];
+            let (p00, p01) = (f32::from(top[a]), f32::from(top[a + 1]));
+            let (p10, p11) = (f32::from(bottom[a]), f32::from(bottom[a + 1]));
+            *dst = w00 * p00 + w01 * p01 + w10 * p10 + w11 * p11;
         }
     }
 }

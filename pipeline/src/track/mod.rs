@@ -52,7 +52,8 @@ pub struct TrackConfig {
     pub min_eigenvalue: f64,
     /// Largest mean absolute intensity difference (grey levels) of a tracked patch.
     pub max_residual: f64,
-    /// Cap on live tracks per frame; also sets the detection grid (about this many cells).
+    /// Cap on live tracks per frame; also sets the detection grid (twice this many cells, so
+    /// that the cap can be met where parts of the view have no texture).
     pub max_features: u32,
     /// Smallest distance in pixels between a new feature and any live one.
     pub min_distance_px: f64,
@@ -63,6 +64,9 @@ pub struct TrackConfig {
     pub fb_threshold_px: f64,
     /// Features are detected and kept only within ±this latitude, degrees.
     pub lat_limit_deg: f64,
+    /// A grid cell where detection found no corner is not searched again for this many
+    /// frames (sky and blank walls would otherwise be re-scanned on every frame).
+    pub barren_cell_cooldown_frames: u32,
     /// Tracks with fewer observations are left out of the result.
     pub min_track_length: u32,
     /// Compute a descriptor for every track at its first detection.
@@ -82,9 +86,10 @@ impl Default for TrackConfig {
             max_residual: 30.0,
             max_features: 2000,
             min_distance_px: 6.0,
-            detect_min_score: 20.0,
+            detect_min_score: 5.0,
             fb_threshold_px: 0.5,
             lat_limit_deg: 70.0,
+            barren_cell_cooldown_frames: 5,
             min_track_length: 2,
             descriptors: true,
             parallel: true,
@@ -374,7 +379,7 @@ pub fn track_panoramas(
     let (wf, hf) = (f64::from(w), f64::from(h));
     let lat_limit = config.lat_limit_deg.to_radians();
     let band_area = wf * hf * (2.0 / std::f64::consts::PI) * lat_limit.sin();
-    let cell_px = (band_area / f64::from(config.max_features))
+    let cell_px = (band_area / (2.0 * f64::from(config.max_features)))
         .sqrt()
         .max(config.min_distance_px);
     let grid = CellGrid::new(w as usize, h as usize, cell_px, lat_limit, r + 2);
@@ -404,13 +409,15 @@ pub fn track_panoramas(
     let redetect = |pyr: &Pyramid,
                     frame: u32,
                     alive: &mut Vec<(usize, (f64, f64))>,
-                    tracks: &mut Vec<FeatureTrack>|
+                    tracks: &mut Vec<FeatureTrack>,
+                    barren_until: &mut Vec<u32>|
      -> u32 {
         let budget = (config.max_features as usize).saturating_sub(alive.len());
         if budget == 0 {
             return 0;
         }
-        let mut occupied = vec![false; grid.len()];
+        // Cells cooling down after a barren search count as occupied for this search.
+        let mut occupied: Vec<bool> = barren_until.iter().map(|&f| frame < f).collect();
         let mut spacing = SpacingHash::new(config.min_distance_px, wf);
         for &(_, p) in alive.iter() {
             if let Some(c) = grid.cell_of(p.0, p.1) {
@@ -425,6 +432,15 @@ pub fn track_panoramas(
             config.detect_min_score as f32,
             config.parallel,
         );
+        let mut searched = occupied.iter().map(|o| !o).collect::<Vec<bool>>();
+        for c in &candidates {
+            searched[c.cell] = false;
+        }
+        for (cell, barren) in searched.into_iter().enumerate() {
+            if barren {
+                barren_until[cell] = frame.saturating_add(config.barren_cell_cooldown_frames);
+            }
+        }
         // Strongest first; ties by position, so the order never depends on threads.
         candidates.sort_by(|a, b| {
             b.score
@@ -461,8 +477,9 @@ pub fn track_panoramas(
         chosen.len() as u32
     };
 
+    let mut barren_until = vec![0u32; grid.len()];
     let t = Instant::now();
-    stats[0].new = redetect(&prev.pyramid, 0, &mut alive, &mut tracks);
+    stats[0].new = redetect(&prev.pyramid, 0, &mut alive, &mut tracks, &mut barren_until);
     stats[0].detect_ms = ms_since(t);
     stats[0].alive = alive.len() as u32;
     progress(if n_frames == 1 { 1.0 } else { 0.0 });
@@ -478,6 +495,7 @@ pub fn track_panoramas(
         stats[i].pyramid_ms = this.pyramid_ms;
         let step = |alive: &mut Vec<(usize, (f64, f64))>,
                     tracks: &mut Vec<FeatureTrack>,
+                    barren_until: &mut Vec<u32>,
                     st: &mut FrameTrackStats| {
             let t = Instant::now();
             let pts: Vec<(f64, f64)> = alive.iter().map(|a| a.1).collect();
@@ -523,7 +541,7 @@ pub fn track_panoramas(
             st.fb_error_median_px = median(&mut fb_errors);
             st.track_ms = ms_since(t);
             let t = Instant::now();
-            st.new = redetect(&this.pyramid, st.frame, alive, tracks);
+            st.new = redetect(&this.pyramid, st.frame, alive, tracks, barren_until);
             st.detect_ms = ms_since(t);
             st.alive = alive.len() as u32;
         };
@@ -531,11 +549,11 @@ pub fn track_panoramas(
         let next = if config.parallel {
             let (next, ()) = rayon::join(
                 || (i + 1 < n_frames).then(|| load(i + 1, size)),
-                || step(&mut alive, &mut tracks, st),
+                || step(&mut alive, &mut tracks, &mut barren_until, st),
             );
             next
         } else {
-            step(&mut alive, &mut tracks, st);
+            step(&mut alive, &mut tracks, &mut barren_until, st);
             (i + 1 < n_frames).then(|| load(i + 1, size))
         };
         cur = next.transpose()?;

@@ -11,29 +11,19 @@
 
 use rayon::prelude::*;
 
-/// One level: `width` x `height` pixels (grey levels 0..255 as f32) plus `margin` padded
-/// pixels on every side.
+/// One level: `width` x `height` 8-bit grey pixels plus `margin` padded pixels on every side.
+/// Eight bits, as OpenCV keeps them: level 0 is the camera's own data, coarse levels only seed
+/// the finer ones, and a quarter of the memory traffic of f32 halves the pyramid's cost.
 #[derive(Debug, Clone)]
 pub struct Level {
     pub width: usize,
     pub height: usize,
     pub margin: usize,
     pub stride: usize,
-    data: Vec<f32>,
+    data: Vec<u8>,
 }
 
 impl Level {
-    /// A level from unpadded row-major grey values; fills the spherical border.
-    pub fn from_values(width: usize, height: usize, margin: usize, values: &[f32]) -> Level {
-        let mut level = Level::blank(width, height, margin);
-        for j in 0..height {
-            let row = level.row_offset(j as isize) + margin;
-            level.data[row..row + width].copy_from_slice(&values[j * width..(j + 1) * width]);
-        }
-        level.fill_border();
-        level
-    }
-
     fn blank(width: usize, height: usize, margin: usize) -> Level {
         let stride = width + 2 * margin;
         Level {
@@ -41,7 +31,7 @@ impl Level {
             height,
             margin,
             stride,
-            data: vec![0.0; stride * (height + 2 * margin)],
+            data: vec![0; stride * (height + 2 * margin)],
         }
     }
 
@@ -59,14 +49,14 @@ impl Level {
 
     /// `n` consecutive stored values from flat index `o`.
     #[inline]
-    pub(crate) fn slice(&self, o: usize, n: usize) -> &[f32] {
+    pub(crate) fn slice(&self, o: usize, n: usize) -> &[u8] {
         &self.data[o..o + n]
     }
 
     /// Pixel value at integer indices, `i` in [-margin, width + margin), `j` likewise.
     #[inline]
     pub fn at(&self, i: isize, j: isize) -> f32 {
-        self.data[self.row_offset(j) + (i + self.margin as isize) as usize]
+        f32::from(self.data[self.row_offset(j) + (i + self.margin as isize) as usize])
     }
 
     /// Copies the spherical continuation into the margins: first rows past the poles (from
@@ -84,7 +74,7 @@ impl Level {
             let src_bottom = (h - 1 - k).max(0);
             for (dst, src) in [(-1 - k, src_top), (h + k, src_bottom)] {
                 for i in 0..w {
-                    let v = self.at((i + half).rem_euclid(w), src);
+                    let v = self.data[self.index((i + half).rem_euclid(w), src)];
                     let o = self.row_offset(dst) + (i + m) as usize;
                     self.data[o] = v;
                 }
@@ -114,10 +104,10 @@ impl Level {
         let fx = x - x0;
         let fy = y - y0;
         let o = self.row_offset(y0 as isize) + (x0 as isize + self.margin as isize) as usize;
-        let a = self.data[o];
-        let b = self.data[o + 1];
-        let c = self.data[o + self.stride];
-        let d = self.data[o + self.stride + 1];
+        let a = f32::from(self.data[o]);
+        let b = f32::from(self.data[o + 1]);
+        let c = f32::from(self.data[o + self.stride]);
+        let d = f32::from(self.data[o + self.stride + 1]);
         let top = a + fx * (b - a);
         let bottom = c + fx * (d - c);
         top + fy * (bottom - top)
@@ -129,37 +119,72 @@ impl Level {
         self.sample_xy((u - 0.5) as f32, (v - 0.5) as f32)
     }
 
-    /// Halves the level with the [1 3 3 1]/8 kernel in both directions. Requires an even
-    /// width (the seam must stay exact); an odd height takes its last coarse row half from
-    /// beyond the pole.
+    /// Level 0 straight from an 8-bit image.
+    fn from_gray(image: &image::GrayImage, margin: usize, parallel: bool) -> Level {
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        let mut level = Level::blank(w, h, margin);
+        let stride = level.stride;
+        let raw = image.as_raw();
+        let start = margin * stride;
+        let body = &mut level.data[start..start + h * stride];
+        let fill = |(j, row): (usize, &mut [u8])| {
+            row[margin..margin + w].copy_from_slice(&raw[j * w..(j + 1) * w]);
+        };
+        if parallel {
+            body.par_chunks_mut(stride).enumerate().for_each(fill);
+        } else {
+            body.chunks_mut(stride).enumerate().for_each(fill);
+        }
+        level.fill_border();
+        level
+    }
+
+    /// Halves the level with the [1 3 3 1]/8 kernel in both directions (separable: a
+    /// horizontal pass over every fine row, then a vertical one). Requires an even width (the
+    /// seam must stay exact); an odd height takes its last coarse row half from beyond the
+    /// pole. Integer arithmetic, rounded to nearest.
     fn downsample(&self, margin: usize, parallel: bool) -> Level {
         let (w2, h2) = (self.width / 2, self.height.div_ceil(2));
+        // Horizontal pass over fine rows -1 ..= 2 h2 (stored from index 0).
+        let rows = 2 * h2 + 2;
+        let mut tmp = vec![0u16; rows * w2];
+        let horizontal = |(r, out): (usize, &mut [u16])| {
+            let src = self.row_offset(r as isize - 1) + self.margin;
+            // Fine pixels 2i-1, 2i, 2i+1, 2i+2 feed coarse pixel i.
+            let s = &self.data[src - 1..src + 2 * w2 + 1];
+            for (i, o) in out.iter_mut().enumerate() {
+                let k = 2 * i;
+                let (a, b, c, d) = (s[k], s[k + 1], s[k + 2], s[k + 3]);
+                *o = u16::from(a) + 3 * (u16::from(b) + u16::from(c)) + u16::from(d);
+            }
+        };
+        if parallel {
+            tmp.par_chunks_mut(w2).enumerate().for_each(horizontal);
+        } else {
+            tmp.chunks_mut(w2).enumerate().for_each(horizontal);
+        }
         let mut out = Level::blank(w2, h2, margin);
         let stride = out.stride;
-        let fill_row = |j: usize, row: &mut [f32]| {
-            let mut acc = vec![0.0f32; w2];
-            for (dy, wy) in [(-1isize, 1.0f32), (0, 3.0), (1, 3.0), (2, 1.0)] {
-                let src = self.row_offset(2 * j as isize + dy) + self.margin;
-                let s = &self.data[src - 1..src + 2 * w2 + 1];
-                for (i, a) in acc.iter_mut().enumerate() {
-                    let k = 2 * i;
-                    *a += wy * (s[k] + 3.0 * (s[k + 1] + s[k + 2]) + s[k + 3]);
-                }
-            }
-            for (dst, a) in row[margin..margin + w2].iter_mut().zip(&acc) {
-                *dst = a * (1.0 / 64.0);
+        let vertical = |(j, row): (usize, &mut [u8])| {
+            let t = |r: usize| &tmp[r * w2..(r + 1) * w2];
+            let (a, b, c, d) = (t(2 * j), t(2 * j + 1), t(2 * j + 2), t(2 * j + 3));
+            for (i, dst) in row[margin..margin + w2].iter_mut().enumerate() {
+                let sum =
+                    u32::from(a[i]) + 3 * (u32::from(b[i]) + u32::from(c[i])) + u32::from(d[i]);
+                *dst = ((sum + 32) >> 6) as u8;
             }
         };
         let start = margin * stride;
-        let body = &mut out.data[start..start + h2 * stride];
         if parallel {
-            body.par_chunks_mut(stride)
+            out.data[start..start + h2 * stride]
+                .par_chunks_mut(stride)
                 .enumerate()
-                .for_each(|(j, row)| fill_row(j, row));
+                .for_each(vertical);
         } else {
-            body.chunks_mut(stride)
+            out.data[start..start + h2 * stride]
+                .chunks_mut(stride)
                 .enumerate()
-                .for_each(|(j, row)| fill_row(j, row));
+                .for_each(vertical);
         }
         out.fill_border();
         out
@@ -183,9 +208,7 @@ impl Pyramid {
         min_size: usize,
         parallel: bool,
     ) -> Pyramid {
-        let (w, h) = (image.width() as usize, image.height() as usize);
-        let values: Vec<f32> = image.as_raw().iter().map(|&p| f32::from(p)).collect();
-        let mut levels = vec![Level::from_values(w, h, margin, &values)];
+        let mut levels = vec![Level::from_gray(image, margin, parallel)];
         while levels.len() < max_levels.max(1) {
             let last = &levels[levels.len() - 1];
             if last.width % 2 != 0 || last.height.div_ceil(2) < min_size.max(2) {
