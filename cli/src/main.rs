@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod sim_cmd;
+
 /// flyscan: rectify motion-distorted aerial laser scans with panoramic video.
 #[derive(Debug, Parser)]
 #[command(name = "flyscan", version, about)]
@@ -11,7 +13,10 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Simulate a capture with ground truth.
+    Sim(sim_cmd::SimArgs),
+}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -21,5 +26,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Sim(args) => sim_cmd::run(args),
+    }
 }
