@@ -56,6 +56,8 @@ pub struct Flow {
 /// Per-worker buffers, reused across points.
 struct Scratch {
     template: Vec<f32>,
+    /// The template's (2 r + 1)² interior, contiguous.
+    inner: Vec<f32>,
     gx: Vec<f32>,
     gy: Vec<f32>,
     patch: Vec<f32>,
@@ -66,6 +68,7 @@ impl Scratch {
         let n = 2 * r + 1;
         Scratch {
             template: vec![0.0; (n + 2) * (n + 2)],
+            inner: vec![0.0; n * n],
             gx: vec![0.0; n * n],
             gy: vec![0.0; n * n],
             patch: vec![0.0; n * n],
@@ -115,23 +118,34 @@ pub fn track_parallel(
         .collect()
 }
 
-/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) with one set of bilinear
-/// weights; x is reduced into the level's width, y clamped to the padded rows.
-fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
+/// Top-left pixel indices of a (2 rad + 1)² patch centred at index coordinates (x, y), and
+/// the bilinear weights every sample of it shares; x is reduced into the level's width, y
+/// clamped to the padded rows.
+#[inline]
+fn patch_origin(level: &Level, x: f64, y: f64, rad: usize) -> (isize, isize, [f32; 4]) {
     let w = level.width as f64;
     let x = (x + 0.5).rem_euclid(w) - 0.5;
     let lim = (level.margin - rad - 1) as f64;
     let y = y.clamp(-lim, level.height as f64 - 1.0 + lim - 1.0);
     let (x0, y0) = (x.floor(), y.floor());
     let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-    let (w00, w01, w10, w11) = (
+    let weights = [
         (1.0 - fx) * (1.0 - fy),
         fx * (1.0 - fy),
         (1.0 - fx) * fy,
         fx * fy,
-    );
+    ];
+    (
+        x0 as isize - rad as isize,
+        y0 as isize - rad as isize,
+        weights,
+    )
+}
+
+/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) into `out`.
+fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
+    let (x0, y0, [w00, w01, w10, w11]) = patch_origin(level, x, y, rad);
     let n = 2 * rad + 1;
-    let (x0, y0) = (x0 as isize - rad as isize, y0 as isize - rad as isize);
     for (b, row) in out.chunks_exact_mut(n).enumerate() {
         let o = level.index(x0, y0 + b as isize);
         let top = level.slice(o, n + 1);
@@ -142,6 +156,40 @@ fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
             *dst = w00 * p00 + w01 * p01 + w10 * p10 + w11 * p11;
         }
     }
+}
+
+/// The steepest-descent vector Σ (J(x) - T(x)) ∇T(x) of the patch of `level` centred at
+/// (x, y) against the template `tpl` with gradients `gx`, `gy` (all (2 rad + 1)², row-major):
+/// sampling and accumulation in one pass, the kernel's hot loop.
+fn mismatch(
+    level: &Level,
+    x: f64,
+    y: f64,
+    rad: usize,
+    tpl: &[f32],
+    gx: &[f32],
+    gy: &[f32],
+) -> (f32, f32) {
+    let (x0, y0, [w00, w01, w10, w11]) = patch_origin(level, x, y, rad);
+    let n = 2 * rad + 1;
+    let (mut bx, mut by) = (0.0f32, 0.0f32);
+    for b in 0..n {
+        let o = level.index(x0, y0 + b as isize);
+        let top = level.slice(o, n + 1);
+        let bottom = level.slice(o + level.stride, n + 1);
+        let rows = tpl[b * n..(b + 1) * n]
+            .iter()
+            .zip(&gx[b * n..(b + 1) * n])
+            .zip(&gy[b * n..(b + 1) * n]);
+        for (a, ((&t, &gxa), &gya)) in rows.enumerate() {
+            let (p00, p01) = (f32::from(top[a]), f32::from(top[a + 1]));
+            let (p10, p11) = (f32::from(bottom[a]), f32::from(bottom[a + 1]));
+            let e = w00 * p00 + w01 * p01 + w10 * p10 + w11 * p11 - t;
+            bx += e * gxa;
+            by += e * gya;
+        }
+    }
+    (bx, by)
 }
 
 /// Tracks one point through the pyramid, coarse to fine.
@@ -187,6 +235,7 @@ fn track_one(
                 let c = (b + 1) * tn + a + 1;
                 let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
                 let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
+                s.inner[b * n + a] = s.template[c];
                 s.gx[b * n + a] = gx;
                 s.gy[b * n + a] = gy;
                 hxx += gx * gx;
@@ -209,19 +258,7 @@ fn track_one(
             if !(q.1 > -1.0 && q.1 < ln.height as f64) || !q.0.is_finite() {
                 return lost(FlowStatus::OutOfImage);
             }
-            sample_patch(ln, q.0, q.1, r, &mut s.patch);
-            let (mut bx, mut by) = (0.0f32, 0.0f32);
-            for b in 0..n {
-                let trow = &s.template[(b + 1) * tn + 1..(b + 1) * tn + 1 + n];
-                let prow = &s.patch[b * n..(b + 1) * n];
-                let gxr = &s.gx[b * n..(b + 1) * n];
-                let gyr = &s.gy[b * n..(b + 1) * n];
-                for a in 0..n {
-                    let e = prow[a] - trow[a];
-                    bx += e * gxr[a];
-                    by += e * gyr[a];
-                }
-            }
+            let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
             let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
             q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
             iterations = it + 1;

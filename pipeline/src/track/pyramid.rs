@@ -139,52 +139,48 @@ impl Level {
         level
     }
 
-    /// Halves the level with the [1 3 3 1]/8 kernel in both directions (separable: a
-    /// horizontal pass over every fine row, then a vertical one). Requires an even width (the
-    /// seam must stay exact); an odd height takes its last coarse row half from beyond the
-    /// pole. Integer arithmetic, rounded to nearest.
+    /// Halves the level with the [1 3 3 1]/8 kernel in both directions (separable: for each
+    /// coarse row, a vertical pass over four fine rows, then a horizontal one). Requires an
+    /// even width (the seam must stay exact); an odd height takes its last coarse row half
+    /// from beyond the pole. Integer arithmetic, rounded to nearest.
     fn downsample(&self, margin: usize, parallel: bool) -> Level {
         let (w2, h2) = (self.width / 2, self.height.div_ceil(2));
-        // Horizontal pass over fine rows -1 ..= 2 h2 (stored from index 0).
-        let rows = 2 * h2 + 2;
-        let mut tmp = vec![0u16; rows * w2];
-        let horizontal = |(r, out): (usize, &mut [u16])| {
-            let src = self.row_offset(r as isize - 1) + self.margin;
-            // Fine pixels 2i-1, 2i, 2i+1, 2i+2 feed coarse pixel i.
-            let s = &self.data[src - 1..src + 2 * w2 + 1];
-            for (i, o) in out.iter_mut().enumerate() {
-                let k = 2 * i;
-                let (a, b, c, d) = (s[k], s[k + 1], s[k + 2], s[k + 3]);
-                *o = u16::from(a) + 3 * (u16::from(b) + u16::from(c)) + u16::from(d);
-            }
-        };
-        if parallel {
-            tmp.par_chunks_mut(w2).enumerate().for_each(horizontal);
-        } else {
-            tmp.chunks_mut(w2).enumerate().for_each(horizontal);
-        }
         let mut out = Level::blank(w2, h2, margin);
         let stride = out.stride;
-        let vertical = |(j, row): (usize, &mut [u8])| {
-            let t = |r: usize| &tmp[r * w2..(r + 1) * w2];
-            let (a, b, c, d) = (t(2 * j), t(2 * j + 1), t(2 * j + 2), t(2 * j + 3));
-            for (i, dst) in row[margin..margin + w2].iter_mut().enumerate() {
+        // Fine columns -1 ..= 2 w2 feed coarse columns 0 .. w2.
+        let span = 2 * w2 + 2;
+        let row_of = |j: isize| {
+            let o = self.row_offset(j) + self.margin - 1;
+            &self.data[o..o + span]
+        };
+        let coarse_row = |scratch: &mut Vec<u16>, (j, row): (usize, &mut [u8])| {
+            // Fine rows 2j-1, 2j, 2j+1, 2j+2 feed coarse row j.
+            let j = 2 * j as isize;
+            let (a, b, c, d) = (row_of(j - 1), row_of(j), row_of(j + 1), row_of(j + 2));
+            scratch.clear();
+            scratch.extend(a.iter().zip(b).zip(c).zip(d).map(|(((&a, &b), &c), &d)| {
+                u16::from(a) + 3 * (u16::from(b) + u16::from(c)) + u16::from(d)
+            }));
+            for (dst, t) in row[margin..margin + w2]
+                .iter_mut()
+                .zip(scratch.windows(4).step_by(2))
+            {
                 let sum =
-                    u32::from(a[i]) + 3 * (u32::from(b[i]) + u32::from(c[i])) + u32::from(d[i]);
+                    u32::from(t[0]) + 3 * (u32::from(t[1]) + u32::from(t[2])) + u32::from(t[3]);
                 *dst = ((sum + 32) >> 6) as u8;
             }
         };
         let start = margin * stride;
+        let body = &mut out.data[start..start + h2 * stride];
         if parallel {
-            out.data[start..start + h2 * stride]
-                .par_chunks_mut(stride)
+            body.par_chunks_mut(stride)
                 .enumerate()
-                .for_each(vertical);
+                .for_each_init(|| Vec::with_capacity(span), coarse_row);
         } else {
-            out.data[start..start + h2 * stride]
-                .chunks_mut(stride)
+            let mut scratch = Vec::with_capacity(span);
+            body.chunks_mut(stride)
                 .enumerate()
-                .for_each(vertical);
+                .for_each(|item| coarse_row(&mut scratch, item));
         }
         out.fill_border();
         out
