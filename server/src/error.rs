@@ -221,6 +221,47 @@ pub fn problem_response(problem: &Problem) -> Response {
     response
 }
 
+/// A problem document for an error answer that was not made from [`ApiError`] (a framework
+/// rejection, a layer's refusal): the code follows the status, the text becomes the detail
+/// for 4xx.
+pub fn problem_for_status(status: StatusCode, text: &str) -> Problem {
+    let (code, retryable) = match status.as_u16() {
+        400 => ("bad_request", false),
+        401 => ("unauthorized", false),
+        403 => ("forbidden", false),
+        404 => ("not_found", false),
+        405 => ("method_not_allowed", false),
+        408 => ("timeout", true),
+        413 => ("too_large", false),
+        415 => ("unsupported_media_type", false),
+        422 => ("invalid", false),
+        429 => ("rate_limited", true),
+        503 => ("unavailable", true),
+        504 => ("timeout", true),
+        s if s >= 500 => ("internal", false),
+        _ => ("error", false),
+    };
+    if status.is_server_error() {
+        tracing::error!(status = status.as_u16(), body = %text, "error answer from a layer");
+    }
+    let detail = if status.is_server_error() || text.trim().is_empty() {
+        None
+    } else {
+        Some(text.trim().chars().take(1000).collect())
+    };
+    Problem {
+        type_uri: "about:blank".to_owned(),
+        title: status.canonical_reason().unwrap_or("Error").to_owned(),
+        status: status.as_u16(),
+        detail,
+        instance: None,
+        code: code.to_owned(),
+        retryable,
+        request_id: None,
+        errors: Vec::new(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,8 +3,18 @@
 //! engine, job event streams, metrics and the OpenAPI document. It never runs the pipeline:
 //! jobs are queued in the store and run by workers (the CLI composes the two).
 
+pub mod app;
+pub mod auth;
+pub mod capture_check;
 pub mod config;
+pub mod convert;
 pub mod error;
+pub mod metrics;
+pub mod routes;
+pub mod state;
+pub mod upload_engine;
 
+pub use app::{Running, StartError, open_state, router, start};
 pub use config::{Limits, ServerConfig};
 pub use error::{ApiError, ApiResult};
+pub use state::AppState;

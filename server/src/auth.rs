@@ -1,0 +1,95 @@
+//! Authentication as an extractor: `Authorization: Bearer <token>` becomes the caller's
+//! project and role. Handlers take [`Caller`] and call [`Caller::require`]; a token only ever
+//! sees its own project, because every store call is scoped by `caller.project_id`.
+
+use axum::extract::FromRequestParts;
+use axum::http::header;
+use axum::http::request::Parts;
+use flyscan_api::Role;
+use flyscan_store::{Principal, ProjectId, StoreError, TokenId};
+
+use crate::error::ApiError;
+use crate::state::AppState;
+
+/// The authenticated caller of a request.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    pub token_id: TokenId,
+    pub project_id: ProjectId,
+    pub project_name: String,
+    pub role: Role,
+}
+
+impl Caller {
+    /// Refuses the request (403) unless the caller's role includes `needed`.
+    pub fn require(&self, needed: Role) -> Result<(), ApiError> {
+        if self.role.allows(needed) {
+            Ok(())
+        } else {
+            Err(ApiError::Forbidden(format!(
+                "this needs the {} role; the token has {}",
+                needed.as_str(),
+                self.role.as_str()
+            )))
+        }
+    }
+
+    /// The project scope passed to every store read.
+    pub fn scope(&self) -> Option<ProjectId> {
+        Some(self.project_id)
+    }
+}
+
+/// Maps the store's role to the wire's.
+pub fn role_to_api(role: flyscan_store::Role) -> Role {
+    match role {
+        flyscan_store::Role::Viewer => Role::Viewer,
+        flyscan_store::Role::Uploader => Role::Uploader,
+        flyscan_store::Role::Admin => Role::Admin,
+    }
+}
+
+/// Maps the wire's role to the store's.
+pub fn role_to_store(role: Role) -> flyscan_store::Role {
+    match role {
+        Role::Viewer => flyscan_store::Role::Viewer,
+        Role::Uploader => flyscan_store::Role::Uploader,
+        Role::Admin => flyscan_store::Role::Admin,
+    }
+}
+
+impl FromRequestParts<AppState> for Caller {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let value = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .ok_or_else(|| ApiError::Unauthorized("send `Authorization: Bearer <token>`".into()))?;
+        let text = value
+            .to_str()
+            .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
+        let secret = text
+            .strip_prefix("Bearer ")
+            .or_else(|| text.strip_prefix("bearer "))
+            .map(str::trim)
+            .filter(|secret| !secret.is_empty())
+            .ok_or_else(|| ApiError::Unauthorized("the Authorization scheme must be Bearer".into()))?;
+        if secret.len() > 256 {
+            return Err(ApiError::Unauthorized("unknown or revoked token".into()));
+        }
+        let principal: Principal = match state.store.token_authenticate(secret).await {
+            Ok(principal) => principal,
+            Err(StoreError::NotFound { .. }) => {
+                return Err(ApiError::Unauthorized("unknown or revoked token".into()));
+            }
+            Err(other) => return Err(other.into()),
+        };
+        Ok(Caller {
+            token_id: principal.token_id,
+            project_id: principal.project_id,
+            project_name: principal.project_name,
+            role: role_to_api(principal.role),
+        })
+    }
+}

@@ -1,0 +1,198 @@
+//! `/v1/jobs/{id}/artifacts`: a job's output files with size and SHA-256, and downloads that
+//! honour single `Range` requests (resumable downloads), streamed from the object store.
+
+use std::ops::Range;
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use bytes::Bytes;
+use flyscan_api::{ArtifactList, Problem};
+use flyscan_store::{BlobStore, JobId};
+use futures_util::StreamExt;
+use utoipa_axum::{router::OpenApiRouter, routes};
+use uuid::Uuid;
+
+use crate::auth::Caller;
+use crate::convert;
+use crate::error::{ApiError, ApiResult};
+use crate::state::AppState;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list_artifacts))
+        .routes(routes!(download_artifact))
+}
+
+/// Bytes read from the object store per request while serving a range.
+const RANGE_SLICE: u64 = 4 << 20;
+
+/// The artifacts of a job.
+#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts", tag = "artifacts", params(("id" = Uuid, Path)),
+    responses((status = 200, body = ArtifactList), (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn list_artifacts(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<Json<ArtifactList>> {
+    let job = state.store.job_get(JobId(id), caller.scope()).await?;
+    let artifacts = state.store.artifact_list(job.id).await?;
+    Ok(Json(ArtifactList {
+        artifacts: artifacts.into_iter().map(convert::artifact).collect(),
+    }))
+}
+
+/// Downloads an artifact (`name` URL-encoded when it contains `/`). Honours one
+/// `Range: bytes=…` (206 with `Content-Range`); `ETag` is the content's SHA-256.
+#[utoipa::path(get, path = "/v1/jobs/{id}/artifacts/{name}", tag = "artifacts",
+    params(("id" = Uuid, Path), ("name" = String, Path), ("Range" = Option<String>, Header, description = "bytes=START-[END] or bytes=-SUFFIX")),
+    responses(
+        (status = 200, content_type = "application/octet-stream", description = "The whole file"),
+        (status = 206, content_type = "application/octet-stream", description = "The requested range"),
+        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 416, body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn download_artifact(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path((id, name)): Path<(Uuid, String)>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let job = state.store.job_get(JobId(id), caller.scope()).await?;
+    let artifact = state.store.artifact_get(job.id, &name).await?;
+    let size = artifact.size;
+    let range = match headers.get(header::RANGE).and_then(|v| v.to_str().ok()) {
+        None => None,
+        Some(text) => parse_range(text, size)?,
+    };
+    let etag = format!("\"{}\"", artifact.sha256);
+    // If-Range: serve the range only if the file is still the one the client started on.
+    let range = match headers.get(header::IF_RANGE).and_then(|v| v.to_str().ok()) {
+        Some(tag) if tag != etag => None,
+        _ => range,
+    };
+    let (status, span) = match range {
+        Some(span) => (StatusCode::PARTIAL_CONTENT, span),
+        None => (StatusCode::OK, 0..size),
+    };
+    let body = if status == StatusCode::OK {
+        let (_, stream) = state.blobs.get_stream(&artifact.object_key).await?;
+        Body::from_stream(stream.map(|chunk| chunk.map_err(std::io::Error::other)))
+    } else {
+        Body::from_stream(range_stream(state.blobs.clone(), artifact.object_key.clone(), span.clone()))
+    };
+    let mut response = (status, body).into_response();
+    let headers = response.headers_mut();
+    let content_type = HeaderValue::from_str(&artifact.content_type)
+        .unwrap_or_else(|_| HeaderValue::from_static("application/octet-stream"));
+    headers.insert(header::CONTENT_TYPE, content_type);
+    headers.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
+    insert(headers, header::CONTENT_LENGTH, (span.end - span.start).to_string());
+    insert(headers, header::ETAG, etag);
+    if status == StatusCode::PARTIAL_CONTENT {
+        insert(
+            headers,
+            header::CONTENT_RANGE,
+            format!("bytes {}-{}/{size}", span.start, span.end.saturating_sub(1)),
+        );
+    }
+    Ok(response)
+}
+
+fn insert(headers: &mut HeaderMap, name: header::HeaderName, value: String) {
+    if let Ok(value) = HeaderValue::from_str(&value) {
+        headers.insert(name, value);
+    }
+}
+
+/// Streams `span` of an object in slices, so a large range never sits whole in memory.
+fn range_stream(
+    blobs: BlobStore,
+    key: String,
+    span: Range<u64>,
+) -> impl futures_util::Stream<Item = Result<Bytes, std::io::Error>> {
+    futures_util::stream::try_unfold(span.start, move |at| {
+        let blobs = blobs.clone();
+        let key = key.clone();
+        let end = span.end;
+        async move {
+            if at >= end {
+                return Ok(None);
+            }
+            let to = (at + RANGE_SLICE).min(end);
+            let bytes = blobs
+                .get_range(&key, at..to)
+                .await
+                .map_err(std::io::Error::other)?;
+            Ok(Some((bytes, to)))
+        }
+    })
+}
+
+/// Parses a `Range` header for a resource of `size` bytes into a byte span. Multiple ranges
+/// and other units are ignored (the whole file is served, as RFC 9110 allows); a range
+/// starting past the end is a 416.
+pub fn parse_range(text: &str, size: u64) -> ApiResult<Option<Range<u64>>> {
+    let Some(spec) = text.trim().strip_prefix("bytes=") else {
+        return Ok(None);
+    };
+    if spec.contains(',') {
+        return Ok(None);
+    }
+    let Some((start, end)) = spec.trim().split_once('-') else {
+        return Ok(None);
+    };
+    let unsatisfiable = ApiError::RangeNotSatisfiable { size };
+    let span = match (start.trim(), end.trim()) {
+        ("", "") => return Ok(None),
+        ("", suffix) => {
+            let Ok(n) = suffix.parse::<u64>() else {
+                return Ok(None);
+            };
+            if n == 0 {
+                return Err(unsatisfiable);
+            }
+            size.saturating_sub(n)..size
+        }
+        (start, end) => {
+            let Ok(first) = start.parse::<u64>() else {
+                return Ok(None);
+            };
+            let last = if end.is_empty() {
+                size.saturating_sub(1)
+            } else {
+                match end.parse::<u64>() {
+                    Ok(last) if last >= first => last.min(size.saturating_sub(1)),
+                    _ => return Ok(None),
+                }
+            };
+            if first >= size {
+                return Err(unsatisfiable);
+            }
+            first..last + 1
+        }
+    };
+    Ok(Some(span))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_parse_per_rfc_9110() {
+        assert_eq!(parse_range("bytes=0-9", 100).unwrap(), Some(0..10));
+        assert_eq!(parse_range("bytes=90-", 100).unwrap(), Some(90..100));
+        assert_eq!(parse_range("bytes=-10", 100).unwrap(), Some(90..100));
+        assert_eq!(parse_range("bytes=-500", 100).unwrap(), Some(0..100));
+        assert_eq!(parse_range("bytes=95-200", 100).unwrap(), Some(95..100));
+        assert!(parse_range("bytes=100-", 100).is_err());
+        assert!(parse_range("bytes=-0", 100).is_err());
+        assert_eq!(parse_range("bytes=5-2", 100).unwrap(), None);
+        assert_eq!(parse_range("bytes=0-1,5-6", 100).unwrap(), None);
+        assert_eq!(parse_range("items=0-1", 100).unwrap(), None);
+        assert_eq!(parse_range("bytes=x-y", 100).unwrap(), None);
+    }
+}

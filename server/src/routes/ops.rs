@@ -1,0 +1,86 @@
+//! Operations endpoints: liveness, readiness (database and object store answer), Prometheus
+//! metrics, and the OpenAPI document generated from the routes.
+
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::{Extension, Json};
+use flyscan_api::Health;
+use utoipa_axum::{router::OpenApiRouter, routes};
+
+use crate::state::AppState;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .routes(routes!(openapi_json))
+}
+
+/// The process is up.
+#[utoipa::path(get, path = "/healthz", tag = "ops", security(()), responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+        checks: Default::default(),
+    })
+}
+
+/// The database and the object store answer (503 otherwise).
+#[utoipa::path(get, path = "/readyz", tag = "ops", security(()),
+    responses((status = 200, body = Health), (status = 503, body = Health)))]
+pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Health>) {
+    let mut checks = std::collections::BTreeMap::new();
+    let database = state.store.ping().await;
+    let objects = state.blobs.head("readyz-probe").await;
+    let mut ok = true;
+    match database {
+        Ok(()) => checks.insert("database".into(), "ok".into()),
+        Err(error) => {
+            tracing::warn!(%error, "readiness: database");
+            ok = false;
+            checks.insert("database".into(), "unavailable".into())
+        }
+    };
+    match objects {
+        Ok(_) => checks.insert("objects".into(), "ok".into()),
+        Err(error) => {
+            tracing::warn!(%error, "readiness: object store");
+            ok = false;
+            checks.insert("objects".into(), "unavailable".into())
+        }
+    };
+    let status = if ok { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    let health = Health {
+        status: if ok { "ok" } else { "unavailable" }.into(),
+        checks,
+    };
+    (status, Json(health))
+}
+
+/// Prometheus metrics: queue depth, jobs by kind and state, stage durations, upload bytes,
+/// requests.
+#[utoipa::path(get, path = "/metrics", tag = "ops", security(()),
+    responses((status = 200, content_type = "text/plain", description = "Prometheus text format")))]
+pub async fn metrics(State(state): State<AppState>) -> Response {
+    match state.store.queue_stats().await {
+        Ok(stats) => crate::metrics::record_queue(&stats),
+        Err(error) => tracing::warn!(%error, "metrics: queue stats unavailable"),
+    }
+    let mut response = state.metrics.render().into_response();
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/plain; version=0.0.4"),
+    );
+    response
+}
+
+/// This document (OpenAPI 3.1, generated from the code).
+#[utoipa::path(get, path = "/openapi.json", tag = "ops", security(()),
+    responses((status = 200, content_type = "application/json", description = "The OpenAPI document")))]
+pub async fn openapi_json(Extension(doc): Extension<Arc<utoipa::openapi::OpenApi>>) -> Response {
+    Json(doc.as_ref().clone()).into_response()
+}

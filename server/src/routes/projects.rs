@@ -1,0 +1,85 @@
+//! `/v1/projects`: the caller's project, and creating new ones (admin; the answer carries the
+//! new project's first admin token, since the caller's token cannot see it).
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+use flyscan_api::{Problem, Project, ProjectCreate, ProjectCreated, ProjectList, Role, TokenCreated};
+use flyscan_store::{ProjectId, TokenCreate};
+use utoipa_axum::{router::OpenApiRouter, routes};
+use uuid::Uuid;
+
+use crate::auth::{Caller, role_to_store};
+use crate::convert;
+use crate::error::{ApiError, ApiResult};
+use crate::state::AppState;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list_projects, create_project))
+        .routes(routes!(get_project))
+}
+
+/// The projects the token sees: its own.
+#[utoipa::path(get, path = "/v1/projects", tag = "projects",
+    responses((status = 200, body = ProjectList), (status = 401, body = Problem, content_type = "application/problem+json")))]
+pub async fn list_projects(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<ProjectList>> {
+    let project = state.store.project_get(caller.project_id).await?;
+    Ok(Json(ProjectList {
+        projects: vec![convert::project(project)],
+    }))
+}
+
+/// Creates a project and its first admin token (admin).
+#[utoipa::path(post, path = "/v1/projects", tag = "projects", request_body = ProjectCreate,
+    responses(
+        (status = 201, body = ProjectCreated),
+        (status = 403, body = Problem, content_type = "application/problem+json"),
+        (status = 409, body = Problem, content_type = "application/problem+json", description = "The name is taken"),
+        (status = 422, body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn create_project(
+    State(state): State<AppState>,
+    caller: Caller,
+    Json(body): Json<ProjectCreate>,
+) -> ApiResult<(StatusCode, Json<ProjectCreated>)> {
+    caller.require(Role::Admin)?;
+    let name = body.name.trim();
+    if name.is_empty() || name.chars().count() > 100 || name.chars().any(char::is_control) {
+        return Err(ApiError::invalid("a project name has 1–100 printable characters"));
+    }
+    let project = state.store.project_create(name).await?;
+    let token = state
+        .store
+        .token_create(TokenCreate {
+            project_id: project.id,
+            role: role_to_store(Role::Admin),
+            label: format!("created by token {}", caller.token_id),
+        })
+        .await?;
+    tracing::info!(project = %project.id, by = %caller.project_id, "project created");
+    Ok((
+        StatusCode::CREATED,
+        Json(ProjectCreated {
+            project: convert::project(project),
+            token: TokenCreated {
+                token: token.secret,
+                info: convert::token(token.token),
+            },
+        }),
+    ))
+}
+
+/// One project (only the caller's own exists for it).
+#[utoipa::path(get, path = "/v1/projects/{id}", tag = "projects", params(("id" = Uuid, Path)),
+    responses((status = 200, body = Project), (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn get_project(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<Json<Project>> {
+    if ProjectId(id) != caller.project_id {
+        return Err(ApiError::NotFound(format!("project {id} not found")));
+    }
+    Ok(Json(convert::project(state.store.project_get(caller.project_id).await?)))
+}

@@ -1,0 +1,79 @@
+//! `/v1/tokens`: API tokens of the caller's project (admin only). Secrets are shown once, in
+//! the creation answer; the store keeps only their hashes.
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+use flyscan_api::{Problem, Role, TokenCreate, TokenCreated, TokenList};
+use flyscan_store::TokenId;
+use utoipa_axum::{router::OpenApiRouter, routes};
+use uuid::Uuid;
+
+use crate::auth::{Caller, role_to_store};
+use crate::convert;
+use crate::error::{ApiError, ApiResult};
+use crate::state::AppState;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list_tokens, create_token))
+        .routes(routes!(revoke_token))
+}
+
+/// The project's live tokens (admin).
+#[utoipa::path(get, path = "/v1/tokens", tag = "tokens",
+    responses((status = 200, body = TokenList), (status = 403, body = Problem, content_type = "application/problem+json")))]
+pub async fn list_tokens(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<TokenList>> {
+    caller.require(Role::Admin)?;
+    let tokens = state.store.token_list(caller.project_id).await?;
+    Ok(Json(TokenList {
+        tokens: tokens
+            .into_iter()
+            .filter(|t| t.revoked_at.is_none())
+            .map(convert::token)
+            .collect(),
+    }))
+}
+
+/// Creates a token in the caller's project (admin); the secret is in this answer only.
+#[utoipa::path(post, path = "/v1/tokens", tag = "tokens", request_body = TokenCreate,
+    responses((status = 201, body = TokenCreated), (status = 403, body = Problem, content_type = "application/problem+json")))]
+pub async fn create_token(
+    State(state): State<AppState>,
+    caller: Caller,
+    Json(body): Json<TokenCreate>,
+) -> ApiResult<(StatusCode, Json<TokenCreated>)> {
+    caller.require(Role::Admin)?;
+    if body.name.chars().count() > 200 {
+        return Err(ApiError::invalid("a token name has at most 200 characters"));
+    }
+    let token = state
+        .store
+        .token_create(flyscan_store::TokenCreate {
+            project_id: caller.project_id,
+            role: role_to_store(body.role),
+            label: body.name,
+        })
+        .await?;
+    tracing::info!(token = %token.token.id, role = body.role.as_str(), "token created");
+    Ok((
+        StatusCode::CREATED,
+        Json(TokenCreated {
+            token: token.secret,
+            info: convert::token(token.token),
+        }),
+    ))
+}
+
+/// Revokes a token of the caller's project (admin).
+#[utoipa::path(delete, path = "/v1/tokens/{id}", tag = "tokens", params(("id" = Uuid, Path)),
+    responses((status = 204, description = "Revoked"), (status = 404, body = Problem, content_type = "application/problem+json")))]
+pub async fn revoke_token(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<StatusCode> {
+    caller.require(Role::Admin)?;
+    state.store.token_revoke(TokenId(id), caller.scope()).await?;
+    Ok(StatusCode::NO_CONTENT)
+}

@@ -1,0 +1,396 @@
+//! `/v1/uploads`: the tus 1.0 protocol (core, creation, creation-with-upload, checksum,
+//! termination, expiration) over the upload engine, plus a JSON view of an upload.
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderName, HeaderValue, Method, Request, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use flyscan_api::{Role, UploadInfo, tus};
+use flyscan_store::{Upload, UploadCreate, UploadId, UploadState};
+use utoipa_axum::{router::OpenApiRouter, routes};
+use uuid::Uuid;
+
+use crate::auth::Caller;
+use crate::convert;
+use crate::error::{ApiError, ApiResult};
+use crate::state::AppState;
+use crate::upload_engine;
+
+/// The uploads router (tus headers checked and stamped on every response).
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(options_uploads, create_upload))
+        .routes(routes!(head_upload, patch_upload, delete_upload, get_upload))
+}
+
+/// Checks `Tus-Resumable` on tus requests (412 otherwise) and adds it to every answer.
+pub async fn tus_headers(request: Request<Body>, next: Next) -> Response {
+    let needs_version = matches!(
+        *request.method(),
+        Method::POST | Method::HEAD | Method::PATCH | Method::DELETE
+    );
+    if needs_version {
+        let sent = request
+            .headers()
+            .get(tus::TUS_RESUMABLE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
+        if sent != tus::VERSION {
+            let mut response = ApiError::TusVersion(sent.to_owned()).into_response();
+            stamp(&mut response);
+            return response;
+        }
+    }
+    let mut response = next.run(request).await;
+    stamp(&mut response);
+    response
+}
+
+fn stamp(response: &mut Response) {
+    response
+        .headers_mut()
+        .insert(tus::TUS_RESUMABLE, HeaderValue::from_static(tus::VERSION));
+}
+
+fn header_str<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
+    headers.get(name).and_then(|v| v.to_str().ok())
+}
+
+fn set(response: &mut Response, name: &'static str, value: impl ToString) {
+    if let Ok(value) = HeaderValue::from_str(&value.to_string()) {
+        response
+            .headers_mut()
+            .insert(HeaderName::from_static(name), value);
+    }
+}
+
+/// An HTTP-date (RFC 9110), as `Upload-Expires` needs.
+fn http_date(at: chrono::DateTime<chrono::Utc>) -> String {
+    at.format("%a, %d %b %Y %H:%M:%S GMT").to_string()
+}
+
+fn upload_headers(response: &mut Response, upload: &Upload) {
+    set(response, tus::UPLOAD_OFFSET, upload.offset);
+    set(response, tus::UPLOAD_LENGTH, upload.length);
+    if upload.state == UploadState::Active {
+        set(response, tus::UPLOAD_EXPIRES, http_date(upload.expires_at));
+    }
+    response
+        .headers_mut()
+        .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+}
+
+/// Loads an upload of the caller's project that may still receive bytes.
+async fn load_active(state: &AppState, caller: &Caller, id: Uuid) -> ApiResult<Upload> {
+    let upload = state.store.upload_get(UploadId(id), caller.scope()).await?;
+    if upload.state == UploadState::Active && upload.expires_at < state.store.now() {
+        return Err(ApiError::Gone(format!("upload {id} expired")));
+    }
+    Ok(upload)
+}
+
+/// Server capabilities (tus discovery). Needs no token.
+#[utoipa::path(
+    options, path = "/v1/uploads", tag = "uploads", security(()),
+    responses((status = 204, description = "Tus-Version, Tus-Extension, Tus-Max-Size, Tus-Checksum-Algorithm headers"))
+)]
+pub async fn options_uploads(State(state): State<AppState>) -> Response {
+    let mut response = StatusCode::NO_CONTENT.into_response();
+    set(&mut response, tus::TUS_VERSION, tus::VERSION);
+    set(&mut response, tus::TUS_EXTENSION, tus::EXTENSIONS);
+    set(&mut response, tus::TUS_MAX_SIZE, state.limits.max_upload_bytes);
+    set(&mut response, tus::TUS_CHECKSUM_ALGORITHM, tus::CHECKSUM_ALGORITHMS);
+    response
+}
+
+/// Creates an upload (tus creation). `Upload-Length` is required; `Upload-Metadata` may
+/// carry `filename` and `sha256` (hex, verified when the last byte arrives). A body of type
+/// `application/offset+octet-stream` is appended at once (creation-with-upload).
+#[utoipa::path(
+    post, path = "/v1/uploads", tag = "uploads",
+    params(
+        ("Tus-Resumable" = String, Header, description = "1.0.0"),
+        ("Upload-Length" = u64, Header, description = "Total size in bytes"),
+        ("Upload-Metadata" = Option<String>, Header, description = "tus metadata: filename, sha256"),
+    ),
+    responses(
+        (status = 201, description = "Created; Location names the upload, Upload-Offset and Upload-Expires are set"),
+        (status = 400, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 413, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 507, body = flyscan_api::Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn create_upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    caller.require(Role::Uploader)?;
+    if headers.contains_key(tus::UPLOAD_DEFER_LENGTH) {
+        return Err(ApiError::bad_request(
+            "defer_length_unsupported",
+            "Upload-Defer-Length is not supported: send Upload-Length",
+        ));
+    }
+    let length: u64 = header_str(&headers, tus::UPLOAD_LENGTH)
+        .ok_or_else(|| ApiError::bad_request("missing_length", "Upload-Length is required"))?
+        .trim()
+        .parse()
+        .map_err(|_| ApiError::bad_request("bad_length", "Upload-Length must be a non-negative integer"))?;
+    if length > state.limits.max_upload_bytes {
+        return Err(ApiError::TooLarge(format!(
+            "Upload-Length {length} is over the limit of {} bytes",
+            state.limits.max_upload_bytes
+        )));
+    }
+    let metadata = match header_str(&headers, tus::UPLOAD_METADATA) {
+        Some(text) => tus::decode_metadata(text).map_err(|e| ApiError::bad_request("bad_metadata", e))?,
+        None => Vec::new(),
+    };
+    let metadata: std::collections::BTreeMap<String, String> = metadata.into_iter().collect();
+    if let Some(sha) = metadata.get(tus::META_SHA256)
+        && (sha.len() != 64 || !sha.bytes().all(|b| b.is_ascii_hexdigit()))
+    {
+        return Err(ApiError::bad_request(
+            "bad_metadata",
+            "metadata sha256 must be 64 hex digits",
+        ));
+    }
+    if metadata.values().map(String::len).sum::<usize>() > 16 << 10 {
+        return Err(ApiError::TooLarge("Upload-Metadata is over 16 KiB".into()));
+    }
+    check_free_space(&state, length)?;
+
+    let prefix = format!("uploads/{}", Uuid::new_v4().simple());
+    let object_key = upload_engine::data_key(&prefix);
+    let multipart_id = state.blobs.multipart_create(&object_key).await?;
+    let mut upload = state
+        .store
+        .upload_create(UploadCreate {
+            project_id: caller.project_id,
+            length,
+            metadata,
+            object_key,
+            multipart_id: Some(multipart_id),
+            capture_id: None,
+            file_path: None,
+            expires_at: upload_engine::expiry(&state),
+        })
+        .await?;
+    tracing::info!(upload = %upload.id, length, "upload created");
+    if length == 0 {
+        upload = upload_engine::finalize(&state, upload).await?;
+    } else if header_str(&headers, header::CONTENT_TYPE.as_str()) == Some(tus::OFFSET_OCTET_STREAM) {
+        let checksum = parse_checksum(&headers)?;
+        let lock = state.upload_lock(upload.id);
+        let _held = lock.lock().await;
+        upload = upload_engine::append(&state, upload, body, checksum).await?;
+    }
+    let mut response = StatusCode::CREATED.into_response();
+    set(&mut response, "location", format!("/v1/uploads/{}", upload.id));
+    upload_headers(&mut response, &upload);
+    Ok(response)
+}
+
+/// Refuses an upload that would leave less than the configured free space on the data disk.
+fn check_free_space(state: &AppState, length: u64) -> ApiResult<()> {
+    let Some(root) = state.blobs.local_root() else {
+        return Ok(());
+    };
+    let probe = if root.exists() { root } else { state.data_dir.clone() };
+    let available = match fs4::available_space(&probe) {
+        Ok(bytes) => bytes,
+        Err(error) => {
+            tracing::warn!(%error, path = %probe.display(), "cannot read free space");
+            return Ok(());
+        }
+    };
+    let needed = length.saturating_add(state.limits.min_free_bytes);
+    if available < needed {
+        return Err(ApiError::InsufficientStorage(format!(
+            "the server has {available} bytes free and keeps {} in reserve: a {length}-byte upload does not fit",
+            state.limits.min_free_bytes
+        )));
+    }
+    Ok(())
+}
+
+fn parse_checksum(headers: &HeaderMap) -> ApiResult<Option<(tus::ChecksumAlgorithm, Vec<u8>)>> {
+    match header_str(headers, tus::UPLOAD_CHECKSUM) {
+        None => Ok(None),
+        Some(text) => match tus::parse_checksum(text) {
+            Ok(parsed) => Ok(Some(parsed)),
+            Err(None) => Err(ApiError::bad_request(
+                "unsupported_checksum",
+                format!("Upload-Checksum algorithm not supported (use {})", tus::CHECKSUM_ALGORITHMS),
+            )),
+            Err(Some(detail)) => Err(ApiError::bad_request("bad_checksum", detail)),
+        },
+    }
+}
+
+/// The upload's offset (tus HEAD).
+#[utoipa::path(
+    head, path = "/v1/uploads/{id}", tag = "uploads",
+    params(("id" = Uuid, Path), ("Tus-Resumable" = String, Header, description = "1.0.0")),
+    responses(
+        (status = 200, description = "Upload-Offset, Upload-Length, Upload-Expires, Upload-Metadata headers"),
+        (status = 404, description = "No such upload"),
+        (status = 410, description = "The upload expired"),
+    )
+)]
+pub async fn head_upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<Response> {
+    let mut upload = load_active(&state, &caller, id).await?;
+    if upload.state == UploadState::Active && upload.offset == upload.length {
+        let lock = state.upload_lock(upload.id);
+        let _held = lock.lock().await;
+        upload = upload_engine::finalize(&state, upload).await?;
+    }
+    let mut response = StatusCode::OK.into_response();
+    upload_headers(&mut response, &upload);
+    let meta = tus::encode_metadata(upload.metadata.iter().map(|(k, v)| (k.as_str(), v.as_str())));
+    if !meta.is_empty() {
+        set(&mut response, tus::UPLOAD_METADATA, meta);
+    }
+    Ok(response)
+}
+
+/// Appends bytes at `Upload-Offset` (tus core); `Upload-Checksum` (sha1 or sha256) makes the
+/// server verify the body and keep none of it on mismatch (460).
+#[utoipa::path(
+    patch, path = "/v1/uploads/{id}", tag = "uploads",
+    params(
+        ("id" = Uuid, Path),
+        ("Tus-Resumable" = String, Header, description = "1.0.0"),
+        ("Upload-Offset" = u64, Header, description = "The offset the body starts at"),
+        ("Upload-Checksum" = Option<String>, Header, description = "`sha1|sha256 <base64 digest>` of the body"),
+    ),
+    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"),
+    responses(
+        (status = 204, description = "Stored; Upload-Offset is the new offset"),
+        (status = 409, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Upload-Offset is not the server's offset"),
+        (status = 410, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 415, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 460, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Checksum mismatch"),
+    )
+)]
+pub async fn patch_upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    caller.require(Role::Uploader)?;
+    if header_str(&headers, header::CONTENT_TYPE.as_str()) != Some(tus::OFFSET_OCTET_STREAM) {
+        return Err(ApiError::UnsupportedMediaType(format!(
+            "PATCH bodies must be {}",
+            tus::OFFSET_OCTET_STREAM
+        )));
+    }
+    let sent: u64 = header_str(&headers, tus::UPLOAD_OFFSET)
+        .ok_or_else(|| ApiError::bad_request("missing_offset", "Upload-Offset is required"))?
+        .trim()
+        .parse()
+        .map_err(|_| ApiError::bad_request("bad_offset", "Upload-Offset must be a non-negative integer"))?;
+    let checksum = parse_checksum(&headers)?;
+    let lock = state.upload_lock(UploadId(id));
+    let _held = match lock.try_lock() {
+        Ok(held) => held,
+        Err(_) => {
+            return Err(ApiError::conflict(
+                "upload_locked",
+                "another request is writing this upload",
+            ));
+        }
+    };
+    let upload = load_active(&state, &caller, id).await?;
+    if sent != upload.offset {
+        return Err(ApiError::OffsetMismatch {
+            sent,
+            actual: upload.offset,
+        });
+    }
+    if upload.state == UploadState::Completed {
+        return Err(ApiError::conflict("upload_complete", "the upload is already complete"));
+    }
+    let upload = upload_engine::append(&state, upload, body, checksum).await?;
+    let mut response = StatusCode::NO_CONTENT.into_response();
+    upload_headers(&mut response, &upload);
+    Ok(response)
+}
+
+/// Terminates an incomplete upload and deletes its bytes (tus termination). A completed
+/// upload is an input of captures and cannot be terminated.
+#[utoipa::path(
+    delete, path = "/v1/uploads/{id}", tag = "uploads",
+    params(("id" = Uuid, Path), ("Tus-Resumable" = String, Header, description = "1.0.0")),
+    responses(
+        (status = 204, description = "Terminated"),
+        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 409, body = flyscan_api::Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn delete_upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<Response> {
+    caller.require(Role::Uploader)?;
+    let lock = state.upload_lock(UploadId(id));
+    let _held = lock.lock().await;
+    let upload = state.store.upload_get(UploadId(id), caller.scope()).await?;
+    if upload.state == UploadState::Completed {
+        return Err(ApiError::conflict(
+            "upload_complete",
+            "a completed upload cannot be terminated",
+        ));
+    }
+    state.store.upload_delete(upload.id, caller.scope()).await?;
+    upload_engine::discard(&state, &upload).await?;
+    tracing::info!(upload = %upload.id, "upload terminated");
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// An upload's record: offset, length, and the verified SHA-256 once complete.
+#[utoipa::path(
+    get, path = "/v1/uploads/{id}", tag = "uploads",
+    params(("id" = Uuid, Path)),
+    responses(
+        (status = 200, body = UploadInfo),
+        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json"),
+    )
+)]
+pub async fn get_upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<Json<UploadInfo>> {
+    let mut upload = state.store.upload_get(UploadId(id), caller.scope()).await?;
+    if upload.state == UploadState::Active && upload.offset == upload.length {
+        let lock = state.upload_lock(upload.id);
+        let _held = lock.lock().await;
+        upload = upload_engine::finalize(&state, upload).await?;
+    }
+    Ok(Json(convert::upload(&upload)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn http_dates_are_imf_fixdate() {
+        let at = chrono::DateTime::parse_from_rfc3339("1994-11-06T08:49:37Z")
+            .unwrap()
+            .with_timezone(&chrono::Utc);
+        assert_eq!(http_date(at), "Sun, 06 Nov 1994 08:49:37 GMT");
+    }
+}
