@@ -3,6 +3,10 @@
 //! (finite coordinates and times, consistent counts), and names the file in its errors.
 
 pub mod e57;
+pub mod las;
+pub mod pcd;
+pub mod ply;
+pub mod ptx;
 
 use crate::error::{Error, Result};
 use crate::scan::Scan;
@@ -87,10 +91,24 @@ pub fn read_scans(path: &Path) -> Result<Vec<Scan>> {
     let format = ScanFormat::of_path(path)?;
     match format {
         ScanFormat::E57 => e57::read(path),
-        #[allow(unreachable_patterns)]
-        _ => Err(Error::unsupported(
+        ScanFormat::Las | ScanFormat::Laz => las::read(path),
+        ScanFormat::Ply => ply::read(path),
+        ScanFormat::Ptx => ptx::read(path),
+        ScanFormat::Pcd => pcd::read(path),
+    }
+}
+
+/// Writes one scan in `format`, atomically. LAS/LAZ and PLY store points, intensity, time and
+/// colour (PLY also row and column); PTX and PCD are read-only here.
+pub fn write_scan(path: &Path, scan: &Scan, format: ScanFormat) -> Result<()> {
+    match format {
+        ScanFormat::E57 => e57::write(path, std::slice::from_ref(scan)),
+        ScanFormat::Las => las::write(path, scan, false),
+        ScanFormat::Laz => las::write(path, scan, true),
+        ScanFormat::Ply => ply::write(path, scan),
+        ScanFormat::Ptx | ScanFormat::Pcd => Err(Error::unsupported(
             path,
-            format!("no reader for {format:?} yet"),
+            format!("flyscan does not write {format:?} (write e57, las, laz or ply)"),
         )),
     }
 }
