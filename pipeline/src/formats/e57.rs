@@ -317,26 +317,20 @@ impl Range01 {
     }
 }
 
-/// The range to normalise a field with: the file's limits, else the field type's, else none.
+/// The range to normalise a field with: the file's limits, else the field type's own range,
+/// else `None` (the data's observed range, see [`Layout::finish`]). A limit pair that is not a
+/// usable range (reversed, a single value, not finite, or the whole float range some writers
+/// put there) falls through to the next source rather than failing the read.
 fn normalisation_range(
     field: &Field,
     limits: Option<(&RecordValue, &RecordValue)>,
-    what: &str,
-    scan_index: usize,
-    name: &Path,
-) -> Result<Option<Range01>> {
-    let range = match limits {
-        Some((lo, hi)) => Some((field.limit_value(lo), field.limit_value(hi))),
-        None => field.type_range(),
+) -> Option<Range01> {
+    let usable = |r: Option<(f64, f64)>| {
+        r.filter(|(lo, hi)| lo.is_finite() && hi.is_finite() && hi > lo && hi - lo < 1e30)
+            .map(|(lo, hi)| Range01 { lo, hi })
     };
-    match range {
-        Some((lo, hi)) if !(lo.is_finite() && hi.is_finite() && lo <= hi) => Err(Error::invalid(
-            name,
-            format!("scan {scan_index}: {what} limits {lo}..{hi} are not a range"),
-        )),
-        Some((lo, hi)) => Ok(Some(Range01 { lo, hi })),
-        None => Ok(None),
-    }
+    usable(limits.map(|(lo, hi)| (field.limit_value(lo), field.limit_value(hi))))
+        .or_else(|| usable(field.type_range()))
 }
 
 /// Where a scan's fields sit in its records, and how to normalise them.
@@ -439,7 +433,7 @@ impl Layout {
                     .intensity_limits
                     .as_ref()
                     .and_then(|l| Some((l.intensity_min.as_ref()?, l.intensity_max.as_ref()?)));
-                let range = normalisation_range(&f, limits, "intensity", scan_index, name)?;
+                let range = normalisation_range(&f, limits);
                 Some((f, range))
             }
             None => None,
@@ -454,9 +448,9 @@ impl Layout {
                 let lr = l.and_then(|l| pair(l.red_min.as_ref(), l.red_max.as_ref()));
                 let lg = l.and_then(|l| pair(l.green_min.as_ref(), l.green_max.as_ref()));
                 let lb = l.and_then(|l| pair(l.blue_min.as_ref(), l.blue_max.as_ref()));
-                let rr = normalisation_range(&r, lr, "red", scan_index, name)?;
-                let rg = normalisation_range(&g, lg, "green", scan_index, name)?;
-                let rb = normalisation_range(&b, lb, "blue", scan_index, name)?;
+                let rr = normalisation_range(&r, lr);
+                let rg = normalisation_range(&g, lg);
+                let rb = normalisation_range(&b, lb);
                 Some([(r, rr), (g, rg), (b, rb)])
             }
             None => None,
