@@ -36,3 +36,6 @@ pub async fn connect(url: &str, clock: Arc<dyn Clock>) -> Result<Arc<dyn Store>>
         )))
     }
 }
+
+#[cfg(feature = "testkit")]
+pub mod testkit;

@@ -1,0 +1,159 @@
+//! Test fixtures (feature `testkit`): a fresh store on SQLite (a temp file) or PostgreSQL (a
+//! schema of its own in `FLYSCAN_TEST_DATABASE_URL`), and a blob store in a temp folder or
+//! under a fresh prefix of the moto bucket. A service that is not configured skips the test
+//! with a message locally, and fails it under `CI=true`.
+
+use crate::{BlobStore, Clock, ManualClock, S3Config, Store};
+use std::sync::Arc;
+
+/// Database backends of the conformance suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DbBackend {
+    Sqlite,
+    Postgres,
+}
+
+/// Object-store backends of the conformance suite.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BlobBackend {
+    Local,
+    S3,
+}
+
+/// A store for one test, with its controllable clock and the URL another process could use.
+pub struct TestDb {
+    pub store: Arc<dyn Store>,
+    pub clock: ManualClock,
+    pub url: String,
+    _dir: Option<tempfile::TempDir>,
+}
+
+/// The value of a service variable, or None (skip) when it is unset outside CI.
+///
+/// # Panics
+/// Under `CI=true` when the variable is unset: a test needing a service must not pass by
+/// skipping in CI.
+pub fn service_var(var: &str, test: &str) -> Option<String> {
+    match std::env::var(var) {
+        Ok(v) if !v.is_empty() => Some(v),
+        _ => {
+            let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+            assert!(
+                !ci,
+                "{var} is not set under CI=true: scripts/services.sh should have started the service for {test}"
+            );
+            eprintln!("SKIPPED {test}: {var} is not set (source scripts/services.sh to run it)");
+            None
+        }
+    }
+}
+
+/// Appends `options[search_path]=schema` to a PostgreSQL URL.
+fn with_search_path(url: &str, schema: &str) -> String {
+    let sep = if url.contains('?') { '&' } else { '?' };
+    format!("{url}{sep}options[search_path]={schema}")
+}
+
+/// A fresh, migrated store on `backend` with a manual clock; None if the backend is not
+/// available here (see [`service_var`]).
+///
+/// # Panics
+/// When the database cannot be opened (a broken test machine).
+pub async fn test_db(backend: DbBackend, test: &str) -> Option<TestDb> {
+    let clock = ManualClock::starting_now();
+    let dyn_clock: Arc<dyn Clock> = Arc::new(clock.clone());
+    match backend {
+        DbBackend::Sqlite => {
+            let dir = tempfile::tempdir().ok()?;
+            let url = format!("sqlite://{}", dir.path().join("test.db").display());
+            let store = crate::connect(&url, dyn_clock)
+                .await
+                .unwrap_or_else(|e| panic!("open {url}: {e}"));
+            Some(TestDb {
+                store,
+                clock,
+                url,
+                _dir: Some(dir),
+            })
+        }
+        DbBackend::Postgres => {
+            let base = service_var("FLYSCAN_TEST_DATABASE_URL", test)?;
+            let schema = format!("t_{}", uuid::Uuid::new_v4().simple());
+            let admin = sqlx::PgPool::connect(&base)
+                .await
+                .unwrap_or_else(|e| panic!("connect to the test database: {e}"));
+            sqlx::query(sqlx::AssertSqlSafe(format!("CREATE SCHEMA {schema}")))
+                .execute(&admin)
+                .await
+                .unwrap_or_else(|e| panic!("create schema: {e}"));
+            admin.close().await;
+            let url = with_search_path(&base, &schema);
+            let store = crate::connect(&url, dyn_clock)
+                .await
+                .unwrap_or_else(|e| panic!("open the test schema: {e}"));
+            Some(TestDb {
+                store,
+                clock,
+                url,
+                _dir: None,
+            })
+        }
+    }
+}
+
+/// A blob store for one test; the TempDir (local) must outlive it.
+pub struct TestBlob {
+    pub blob: BlobStore,
+    _dir: Option<tempfile::TempDir>,
+}
+
+/// A fresh blob store on `backend`: a temp folder, or a new prefix in the moto bucket.
+///
+/// # Panics
+/// When the store cannot be built.
+pub fn test_blob(backend: BlobBackend, test: &str) -> Option<TestBlob> {
+    match backend {
+        BlobBackend::Local => {
+            let dir = tempfile::tempdir().ok()?;
+            let blob = BlobStore::local(dir.path()).unwrap_or_else(|e| panic!("local store: {e}"));
+            Some(TestBlob {
+                blob,
+                _dir: Some(dir),
+            })
+        }
+        BlobBackend::S3 => {
+            let endpoint = service_var("FLYSCAN_TEST_S3_ENDPOINT", test)?;
+            let bucket =
+                std::env::var("FLYSCAN_TEST_S3_BUCKET").unwrap_or_else(|_| "flyscan-test".into());
+            let config = S3Config {
+                bucket,
+                prefix: format!("t-{}", uuid::Uuid::new_v4().simple()),
+                endpoint: Some(endpoint),
+                region: std::env::var("AWS_REGION").unwrap_or_else(|_| "us-east-1".into()),
+                access_key_id: Some(
+                    std::env::var("AWS_ACCESS_KEY_ID").unwrap_or_else(|_| "testing".into()),
+                ),
+                secret_access_key: Some(
+                    std::env::var("AWS_SECRET_ACCESS_KEY").unwrap_or_else(|_| "testing".into()),
+                ),
+            };
+            let blob = BlobStore::s3(&config).unwrap_or_else(|e| panic!("s3 store: {e}"));
+            Some(TestBlob { blob, _dir: None })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn search_path_is_appended_as_a_query_option() {
+        assert_eq!(
+            super::with_search_path("postgres://u@h/db", "s1"),
+            "postgres://u@h/db?options[search_path]=s1"
+        );
+        assert_eq!(
+            super::with_search_path("postgres://u@h/db?sslmode=disable", "s1"),
+            "postgres://u@h/db?sslmode=disable&options[search_path]=s1"
+        );
+    }
+}

@@ -1,0 +1,1106 @@
+//! The Store conformance suite: every test function below runs against SQLite and against
+//! PostgreSQL (River's riverdrivertest idea), so the two backends cannot drift apart.
+#![allow(clippy::unwrap_used)]
+
+use flyscan_store::testkit::{DbBackend, TestDb, test_db};
+use flyscan_store::*;
+use serde_json::json;
+use std::collections::{BTreeMap, HashSet};
+use std::sync::Arc;
+use std::time::Duration;
+
+macro_rules! conformance {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    if let Some(db) = super::test_db(super::DbBackend::Sqlite, stringify!($name)).await {
+                        super::$name(db).await;
+                    }
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $name() {
+                    if let Some(db) = super::test_db(super::DbBackend::Postgres, stringify!($name)).await {
+                        super::$name(db).await;
+                    }
+                }
+            )*
+        }
+    };
+}
+
+conformance!(
+    projects_and_tokens,
+    job_create_is_idempotent_per_project,
+    job_list_filters_and_pages,
+    claim_takes_priority_then_time_and_respects_schedule_and_kinds,
+    concurrent_claimers_never_share_a_job,
+    a_stale_attempt_is_fenced_after_rescue,
+    retryable_failures_back_off_then_fail_after_max_attempts,
+    cancel_queued_running_and_finished_jobs,
+    progress_is_monotonic_and_checkpoints_survive_a_requeue,
+    logs_read_from_an_offset_and_events_follow_versions,
+    artifacts_are_fenced_and_replaced_by_name,
+    uploads_move_offsets_by_compare_and_set_and_expire,
+    captures_collect_files_and_validation_problems,
+    queue_stats_count_by_kind_and_state,
+    lease_loss_on_the_last_attempt_fails_the_job,
+    a_subscriber_hears_a_new_job_quickly,
+    records_of_another_project_are_not_found,
+);
+
+const LEASE: Duration = Duration::from_secs(30);
+
+async fn project(db: &TestDb, name: &str) -> Project {
+    db.store.project_create(name).await.unwrap()
+}
+
+fn claim(kind: &str) -> JobClaim {
+    JobClaim {
+        worker_id: "w1".into(),
+        kinds: vec![kind.to_string()],
+        lease: LEASE,
+    }
+}
+
+async fn queue(db: &TestDb, p: &Project, kind: &str) -> Job {
+    db.store
+        .job_create(JobCreate::new(p.id, kind, json!({"n": 1})))
+        .await
+        .unwrap()
+        .job
+}
+
+fn fenced<T: std::fmt::Debug>(r: Result<T>) -> bool {
+    matches!(r, Err(StoreError::Fenced { .. }))
+}
+
+async fn projects_and_tokens(db: TestDb) {
+    let p = project(&db, "alpha").await;
+    assert!(matches!(
+        db.store.project_create("alpha").await,
+        Err(StoreError::Conflict(_))
+    ));
+    assert_eq!(db.store.project_get_by_name("alpha").await.unwrap(), p);
+    assert_eq!(db.store.project_get(p.id).await.unwrap().name, "alpha");
+    assert!(matches!(
+        db.store.project_create("").await,
+        Err(StoreError::Invalid(_))
+    ));
+
+    let t = db
+        .store
+        .token_create(TokenCreate {
+            project_id: p.id,
+            role: Role::Uploader,
+            label: "laptop".into(),
+        })
+        .await
+        .unwrap();
+    assert!(t.secret.starts_with("fls_") && t.secret.len() == 68);
+    let who = db.store.token_authenticate(&t.secret).await.unwrap();
+    assert_eq!(who.project_id, p.id);
+    assert_eq!(who.project_name, "alpha");
+    assert_eq!(who.role, Role::Uploader);
+    assert!(matches!(
+        db.store.token_authenticate("fls_wrong").await,
+        Err(StoreError::NotFound { .. })
+    ));
+    let listed = db.store.token_list(p.id).await.unwrap();
+    assert_eq!(listed, vec![t.token.clone()]);
+
+    // Revoking from another project's scope does nothing; from its own, it ends the token.
+    let other = project(&db, "beta").await;
+    assert!(
+        db.store
+            .token_revoke(t.token.id, Some(other.id))
+            .await
+            .is_err()
+    );
+    db.store.token_revoke(t.token.id, Some(p.id)).await.unwrap();
+    assert!(db.store.token_authenticate(&t.secret).await.is_err());
+    assert!(
+        db.store
+            .token_create(TokenCreate {
+                project_id: ProjectId::new(),
+                role: Role::Admin,
+                label: String::new(),
+            })
+            .await
+            .is_err()
+    );
+}
+
+async fn job_create_is_idempotent_per_project(db: TestDb) {
+    let p = project(&db, "p").await;
+    let q = project(&db, "q").await;
+    let mut create = JobCreate::new(p.id, "rectify", json!({"capture": "c1"}));
+    create.idempotency_key = Some("key-1".into());
+    let first = db.store.job_create(create.clone()).await.unwrap();
+    assert!(first.created);
+    assert_eq!(first.job.state, JobState::Queued);
+    assert_eq!(first.job.attempt, 0);
+    let again = db.store.job_create(create.clone()).await.unwrap();
+    assert!(!again.created && again.same_request);
+    assert_eq!(again.job.id, first.job.id);
+
+    let mut different = create.clone();
+    different.params = json!({"capture": "c2"});
+    let mismatch = db.store.job_create(different).await.unwrap();
+    assert!(!mismatch.created && !mismatch.same_request);
+    assert_eq!(mismatch.job.id, first.job.id);
+
+    let mut elsewhere = create.clone();
+    elsewhere.project_id = q.id;
+    let other = db.store.job_create(elsewhere).await.unwrap();
+    assert!(other.created);
+    assert_ne!(other.job.id, first.job.id);
+
+    // Without a key, every create is a new job.
+    let a = queue(&db, &p, "rectify").await;
+    let b = queue(&db, &p, "rectify").await;
+    assert_ne!(a.id, b.id);
+
+    let mut bad = JobCreate::new(p.id, "rectify", json!({}));
+    bad.max_attempts = 0;
+    assert!(matches!(
+        db.store.job_create(bad).await,
+        Err(StoreError::Invalid(_))
+    ));
+}
+
+async fn job_list_filters_and_pages(db: TestDb) {
+    let p = project(&db, "p").await;
+    let mut ids = Vec::new();
+    for i in 0..5 {
+        let kind = if i % 2 == 0 { "rectify" } else { "align" };
+        ids.push(queue(&db, &p, kind).await.id);
+    }
+    let running = db.store.job_claim(claim("align")).await.unwrap().unwrap();
+    let list = |state, kind: Option<&str>, before, limit| JobList {
+        project_id: p.id,
+        state,
+        kind: kind.map(String::from),
+        parent_id: None,
+        limit,
+        before,
+    };
+    let page1 = db.store.job_list(list(None, None, None, 2)).await.unwrap();
+    assert_eq!(
+        page1.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        vec![ids[4], ids[3]]
+    );
+    let page2 = db
+        .store
+        .job_list(list(None, None, page1.next, 2))
+        .await
+        .unwrap();
+    assert_eq!(
+        page2.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        vec![ids[2], ids[1]]
+    );
+    let page3 = db
+        .store
+        .job_list(list(None, None, page2.next, 2))
+        .await
+        .unwrap();
+    assert_eq!(page3.items.len(), 1);
+    assert_eq!(page3.next, None);
+
+    let rectify = db
+        .store
+        .job_list(list(None, Some("rectify"), None, 10))
+        .await
+        .unwrap();
+    assert_eq!(rectify.items.len(), 3);
+    let run = db
+        .store
+        .job_list(list(Some(JobState::Running), None, None, 10))
+        .await
+        .unwrap();
+    assert_eq!(
+        run.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        vec![running.id]
+    );
+
+    // Children of a parent (survey fan-out).
+    let mut child = JobCreate::new(p.id, "rectify", json!({}));
+    child.parent_id = Some(ids[0]);
+    let c = db.store.job_create(child).await.unwrap().job;
+    let mut by_parent = list(None, None, None, 10);
+    by_parent.parent_id = Some(ids[0]);
+    let children = db.store.job_list(by_parent).await.unwrap();
+    assert_eq!(
+        children.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        vec![c.id]
+    );
+}
+
+async fn claim_takes_priority_then_time_and_respects_schedule_and_kinds(db: TestDb) {
+    let p = project(&db, "p").await;
+    let low = queue(&db, &p, "k").await;
+    db.clock.advance(Duration::from_millis(5));
+    let low2 = queue(&db, &p, "k").await;
+    let mut urgent = JobCreate::new(p.id, "k", json!({}));
+    urgent.priority = 5;
+    let urgent = db.store.job_create(urgent).await.unwrap().job;
+    let mut later = JobCreate::new(p.id, "k", json!({}));
+    later.priority = 9;
+    later.scheduled_at = Some(db.clock.now() + chrono::Duration::seconds(60));
+    let later = db.store.job_create(later).await.unwrap().job;
+    let other_kind = queue(&db, &p, "other").await;
+
+    let order: Vec<JobId> = {
+        let mut v = Vec::new();
+        while let Some(j) = db.store.job_claim(claim("k")).await.unwrap() {
+            assert_eq!(j.state, JobState::Running);
+            assert_eq!(j.attempt, 1);
+            assert_eq!(j.worker_id.as_deref(), Some("w1"));
+            assert_eq!(
+                j.lease_expires_at,
+                Some(db.clock.now() + chrono::Duration::from_std(LEASE).unwrap())
+            );
+            v.push(j.id);
+        }
+        v
+    };
+    assert_eq!(order, vec![urgent.id, low.id, low2.id]);
+
+    // The scheduled job becomes claimable when its time comes.
+    db.clock.advance(Duration::from_secs(61));
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(j.id, later.id);
+
+    // An empty kind list takes any kind.
+    let any = JobClaim {
+        kinds: vec![],
+        ..claim("k")
+    };
+    let j = db.store.job_claim(any).await.unwrap().unwrap();
+    assert_eq!(j.id, other_kind.id);
+}
+
+async fn concurrent_claimers_never_share_a_job(db: TestDb) {
+    let p = project(&db, "p").await;
+    let n = 60;
+    let mut all = HashSet::new();
+    for _ in 0..n {
+        all.insert(queue(&db, &p, "race").await.id);
+    }
+    let mut tasks = Vec::new();
+    for w in 0..6 {
+        let store = db.store.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut mine = Vec::new();
+            loop {
+                let params = JobClaim {
+                    worker_id: format!("w{w}"),
+                    kinds: vec!["race".into()],
+                    lease: LEASE,
+                };
+                match store.job_claim(params).await.unwrap() {
+                    Some(j) => mine.push((j.id, j.attempt)),
+                    None => break,
+                }
+            }
+            mine
+        }));
+    }
+    let mut seen = HashSet::new();
+    for t in tasks {
+        for (id, attempt) in t.await.unwrap() {
+            assert_eq!(attempt, 1);
+            assert!(seen.insert(id), "job {id} claimed twice");
+        }
+    }
+    assert_eq!(seen, all);
+    let stats = db.store.queue_stats().await.unwrap();
+    assert_eq!(stats.in_state(JobState::Running), n as u64);
+}
+
+async fn a_stale_attempt_is_fenced_after_rescue(db: TestDb) {
+    let p = project(&db, "p").await;
+    let job = queue(&db, &p, "k").await;
+    let first = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    let a1 = Attempt::of(&first);
+    let hb = db.store.job_heartbeat(a1, LEASE).await.unwrap();
+    assert!(!hb.cancel_requested);
+
+    // Nothing to rescue while the lease holds.
+    db.clock.advance(Duration::from_secs(29));
+    let rescue = JobRescue {
+        limit: 100,
+        backoff: Backoff {
+            base: Duration::from_millis(1),
+            max: Duration::from_millis(1),
+        },
+    };
+    assert_eq!(
+        db.store.job_rescue_expired(rescue).await.unwrap(),
+        RescueCounts::default()
+    );
+    // The heartbeat at t0 renewed the lease to t0+30 s; at t0+31 s it has run out.
+    db.clock.advance(Duration::from_secs(2));
+    let counts = db.store.job_rescue_expired(rescue).await.unwrap();
+    assert_eq!(counts.requeued, 1);
+    let requeued = db.store.job_get(job.id, None).await.unwrap();
+    assert_eq!(requeued.state, JobState::Queued);
+    assert_eq!(
+        requeued.last_error.as_ref().map(|e| e.code.as_str()),
+        Some("lease_expired")
+    );
+
+    // The old attempt can no longer write anything.
+    assert!(fenced(db.store.job_heartbeat(a1, LEASE).await));
+    db.clock.advance(Duration::from_millis(5));
+    let second = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(second.id, job.id);
+    assert_eq!(second.attempt, 2);
+    let a2 = Attempt::of(&second);
+    assert!(fenced(db.store.job_heartbeat(a1, LEASE).await));
+    assert!(fenced(
+        db.store
+            .job_progress(JobProgress {
+                attempt: a1,
+                stage: "s".into(),
+                stage_fraction: 0.5,
+                overall_fraction: 0.5,
+            })
+            .await
+    ));
+    assert!(fenced(
+        db.store
+            .job_checkpoint_stage(JobCheckpoint {
+                attempt: a1,
+                stage: "s".into(),
+                checkpoint_key: "x".into(),
+            })
+            .await
+    ));
+    assert!(fenced(db.store.job_log_append(a1, &["stale".into()]).await));
+    assert!(fenced(db.store.job_complete(a1, json!({})).await));
+    assert!(fenced(
+        db.store
+            .job_fail(JobFail {
+                attempt: a1,
+                error: JobError {
+                    code: "x".into(),
+                    message: "x".into(),
+                    retryable: false,
+                },
+                backoff: Backoff::default(),
+            })
+            .await
+    ));
+    assert!(fenced(db.store.job_cancel_confirm(a1).await));
+
+    // The live attempt is untouched and finishes.
+    db.store.job_heartbeat(a2, LEASE).await.unwrap();
+    let done = db
+        .store
+        .job_complete(a2, json!({"ok": true}))
+        .await
+        .unwrap();
+    assert_eq!(done.state, JobState::Succeeded);
+    assert_eq!(done.result, Some(json!({"ok": true})));
+    assert_eq!(done.progress, 1.0);
+    assert!(done.finished_at.is_some());
+    assert!(fenced(db.store.job_complete(a2, json!({})).await));
+}
+
+async fn retryable_failures_back_off_then_fail_after_max_attempts(db: TestDb) {
+    let p = project(&db, "p").await;
+    let job = queue(&db, &p, "k").await;
+    assert_eq!(job.max_attempts, 3);
+    let backoff = Backoff {
+        base: Duration::from_secs(10),
+        max: Duration::from_secs(15),
+    };
+    let err = |retryable| JobError {
+        code: "io".into(),
+        message: "disk hiccup".into(),
+        retryable,
+    };
+    let mut ceilings = Vec::new();
+    for attempt in 1..=3 {
+        let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+        assert_eq!(j.attempt, attempt);
+        let failed_at = db.clock.now();
+        let after = db
+            .store
+            .job_fail(JobFail {
+                attempt: Attempt::of(&j),
+                error: err(true),
+                backoff,
+            })
+            .await
+            .unwrap();
+        if attempt < 3 {
+            assert_eq!(after.state, JobState::Queued);
+            let wait = (after.scheduled_at - failed_at).to_std().unwrap();
+            let ceiling = backoff.ceiling(attempt);
+            assert!(
+                wait >= ceiling / 2 && wait <= ceiling,
+                "attempt {attempt}: waited {wait:?}, ceiling {ceiling:?}"
+            );
+            ceilings.push(ceiling);
+            // Not claimable during the backoff.
+            assert!(db.store.job_claim(claim("k")).await.unwrap().is_none());
+            db.clock.advance(ceiling);
+        } else {
+            assert_eq!(after.state, JobState::Failed);
+            assert_eq!(after.last_error, Some(err(true)));
+            assert!(after.finished_at.is_some());
+        }
+    }
+    assert_eq!(
+        ceilings,
+        vec![Duration::from_secs(10), Duration::from_secs(15)]
+    );
+
+    // A non-retryable error fails at once.
+    let job2 = queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(j.id, job2.id);
+    let after = db
+        .store
+        .job_fail(JobFail {
+            attempt: Attempt::of(&j),
+            error: err(false),
+            backoff,
+        })
+        .await
+        .unwrap();
+    assert_eq!(after.state, JobState::Failed);
+
+    // A user's retry gives more attempts; retrying a queued job is a conflict.
+    let retried = db
+        .store
+        .job_retry(JobRetry {
+            job_id: job.id,
+            project_id: Some(p.id),
+            extra_attempts: Some(1),
+        })
+        .await
+        .unwrap();
+    assert_eq!(retried.state, JobState::Queued);
+    assert_eq!(retried.max_attempts, 4);
+    assert!(matches!(
+        db.store
+            .job_retry(JobRetry {
+                job_id: job.id,
+                project_id: None,
+                extra_attempts: None,
+            })
+            .await,
+        Err(StoreError::Conflict(_))
+    ));
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!((j.id, j.attempt), (job.id, 4));
+}
+
+async fn cancel_queued_running_and_finished_jobs(db: TestDb) {
+    let p = project(&db, "p").await;
+    let cancel = |id| JobCancel {
+        job_id: id,
+        project_id: Some(p.id),
+        reason: "user".into(),
+    };
+    // Queued: cancelled at once, never claimed.
+    let q = queue(&db, &p, "k").await;
+    let c = db.store.job_cancel(cancel(q.id)).await.unwrap();
+    assert_eq!(c.state, JobState::Cancelled);
+    assert!(db.store.job_claim(claim("k")).await.unwrap().is_none());
+    assert!(matches!(
+        db.store.job_cancel(cancel(q.id)).await,
+        Err(StoreError::Conflict(_))
+    ));
+
+    // Running: the worker hears it on its heartbeat and confirms.
+    let r = queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(j.id, r.id);
+    let c = db.store.job_cancel(cancel(r.id)).await.unwrap();
+    assert_eq!(c.state, JobState::Running);
+    assert!(c.cancel_requested);
+    let hb = db
+        .store
+        .job_heartbeat(Attempt::of(&j), LEASE)
+        .await
+        .unwrap();
+    assert!(hb.cancel_requested);
+    let done = db.store.job_cancel_confirm(Attempt::of(&j)).await.unwrap();
+    assert_eq!(done.state, JobState::Cancelled);
+
+    // Running, worker gone: the rescuer cancels it when the lease runs out.
+    let g = queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(j.id, g.id);
+    db.store.job_cancel(cancel(g.id)).await.unwrap();
+    db.clock.advance(LEASE + Duration::from_secs(1));
+    let counts = db
+        .store
+        .job_rescue_expired(JobRescue {
+            limit: 10,
+            backoff: Backoff::default(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(counts.cancelled, 1);
+    assert_eq!(
+        db.store.job_get(g.id, None).await.unwrap().state,
+        JobState::Cancelled
+    );
+
+    // Finished: conflict. Cancelled jobs can be retried.
+    let s = queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    db.store
+        .job_complete(Attempt::of(&j), json!(null))
+        .await
+        .unwrap();
+    assert!(matches!(
+        db.store.job_cancel(cancel(s.id)).await,
+        Err(StoreError::Conflict(_))
+    ));
+    let again = db
+        .store
+        .job_retry(JobRetry {
+            job_id: q.id,
+            project_id: Some(p.id),
+            extra_attempts: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(again.state, JobState::Queued);
+    assert!(!again.cancel_requested);
+}
+
+async fn progress_is_monotonic_and_checkpoints_survive_a_requeue(db: TestDb) {
+    let p = project(&db, "p").await;
+    queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    let a = Attempt::of(&j);
+    let progress = |stage: &str, s: f64, o: f64| JobProgress {
+        attempt: a,
+        stage: stage.into(),
+        stage_fraction: s,
+        overall_fraction: o,
+    };
+    db.store
+        .job_progress(progress("rectify", 0.5, 0.25))
+        .await
+        .unwrap();
+    db.store
+        .job_progress(progress("rectify", 0.3, 0.1))
+        .await
+        .unwrap();
+    let now = db.store.job_get(j.id, None).await.unwrap();
+    assert_eq!(now.stage.as_deref(), Some("rectify"));
+    assert_eq!(now.progress, 0.25);
+    assert_eq!(now.stages.len(), 1);
+    assert_eq!(now.stages[0].fraction, 0.5);
+    assert!(matches!(
+        db.store.job_progress(progress("rectify", 1.5, 0.1)).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        db.store
+            .job_progress(progress("rectify", f64::NAN, 0.1))
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+
+    db.store
+        .job_checkpoint_stage(JobCheckpoint {
+            attempt: a,
+            stage: "rectify".into(),
+            checkpoint_key: "jobs/x/checkpoints/rectify".into(),
+        })
+        .await
+        .unwrap();
+    db.store
+        .job_progress(progress("report", 0.1, 0.6))
+        .await
+        .unwrap();
+    // The worker dies; a new attempt sees the finished stage and its checkpoint.
+    db.clock.advance(LEASE * 2);
+    db.store
+        .job_rescue_expired(JobRescue {
+            limit: 10,
+            backoff: Backoff {
+                base: Duration::ZERO,
+                max: Duration::ZERO,
+            },
+        })
+        .await
+        .unwrap();
+    let j2 = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert_eq!(j2.attempt, 2);
+    let names: Vec<_> = j2.stages.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, vec!["rectify", "report"]);
+    assert_eq!(
+        j2.stages[0].checkpoint_key.as_deref(),
+        Some("jobs/x/checkpoints/rectify")
+    );
+    assert_eq!(j2.stages[0].fraction, 1.0);
+    assert!(j2.stages[0].finished_at.is_some());
+    assert_eq!(j2.stages[1].checkpoint_key, None);
+    assert_eq!(j2.progress, 0.6);
+}
+
+async fn logs_read_from_an_offset_and_events_follow_versions(db: TestDb) {
+    let p = project(&db, "p").await;
+    let created = queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    assert!(j.version > created.version);
+    assert_ne!(j.etag(), created.etag());
+    let a = Attempt::of(&j);
+    let lines: Vec<String> = (0..5).map(|i| format!("line {i}")).collect();
+    db.store.job_log_append(a, &lines[..3]).await.unwrap();
+    db.store.job_log_append(a, &lines[3..]).await.unwrap();
+    db.store.job_log_append(a, &[]).await.unwrap();
+    let all = db.store.job_log_read(j.id, 0, 100).await.unwrap();
+    assert_eq!(
+        all.lines.iter().map(|l| l.line.clone()).collect::<Vec<_>>(),
+        lines
+    );
+    assert_eq!(
+        all.lines.iter().map(|l| l.seq).collect::<Vec<_>>(),
+        vec![0, 1, 2, 3, 4]
+    );
+    assert_eq!(all.next_offset, 5);
+    let tail = db.store.job_log_read(j.id, 3, 1).await.unwrap();
+    assert_eq!(tail.lines.len(), 1);
+    assert_eq!(tail.lines[0].line, "line 3");
+    assert_eq!(tail.next_offset, 4);
+    let none = db.store.job_log_read(j.id, 5, 10).await.unwrap();
+    assert!(none.lines.is_empty());
+    assert_eq!(none.next_offset, 5);
+    let long = "x".repeat(100_000);
+    db.store.job_log_append(a, &[long]).await.unwrap();
+    let cut = db.store.job_log_read(j.id, 5, 1).await.unwrap();
+    assert!(cut.lines[0].line.len() < 10_000);
+    assert_eq!(db.store.job_get(j.id, None).await.unwrap().log_lines, 6);
+
+    db.store
+        .job_progress(JobProgress {
+            attempt: a,
+            stage: "s".into(),
+            stage_fraction: 1.0,
+            overall_fraction: 0.9,
+        })
+        .await
+        .unwrap();
+    let before = db.store.job_get(j.id, None).await.unwrap();
+    db.store.job_complete(a, json!({})).await.unwrap();
+    let after = db.store.job_get(j.id, None).await.unwrap();
+    assert!(after.version > before.version);
+
+    let events = db.store.job_events(j.id, 0, 100).await.unwrap();
+    let kinds: Vec<_> = events.iter().map(|e| e.kind.as_str()).collect();
+    assert_eq!(kinds, vec!["created", "claimed", "progress", "succeeded"]);
+    assert!(events.windows(2).all(|w| w[0].seq < w[1].seq));
+    let later = db.store.job_events(j.id, events[1].seq, 100).await.unwrap();
+    assert_eq!(later.len(), 2);
+    assert_eq!(later[0].data["overall_fraction"], json!(0.9));
+}
+
+async fn artifacts_are_fenced_and_replaced_by_name(db: TestDb) {
+    let p = project(&db, "p").await;
+    queue(&db, &p, "k").await;
+    let j = db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    let put = |name: &str, size| ArtifactPut {
+        attempt: Attempt::of(&j),
+        name: name.into(),
+        size,
+        sha256: format!("{size:064x}"),
+        object_key: format!("jobs/{}/artifacts/{name}", j.id),
+        content_type: "application/json".into(),
+    };
+    db.store
+        .artifact_put(put("diagnostics.json", 10))
+        .await
+        .unwrap();
+    db.store.artifact_put(put("a.png", 5)).await.unwrap();
+    let replaced = db
+        .store
+        .artifact_put(put("diagnostics.json", 12))
+        .await
+        .unwrap();
+    assert_eq!(replaced.size, 12);
+    let list = db.store.artifact_list(j.id).await.unwrap();
+    assert_eq!(
+        list.iter()
+            .map(|a| (a.name.as_str(), a.size))
+            .collect::<Vec<_>>(),
+        vec![("a.png", 5), ("diagnostics.json", 12)]
+    );
+    assert_eq!(
+        db.store
+            .artifact_get(j.id, "diagnostics.json")
+            .await
+            .unwrap()
+            .sha256,
+        format!("{:064x}", 12)
+    );
+    assert!(matches!(
+        db.store.artifact_get(j.id, "nope").await,
+        Err(StoreError::NotFound { .. })
+    ));
+    db.store
+        .job_complete(Attempt::of(&j), json!({}))
+        .await
+        .unwrap();
+    assert!(fenced(db.store.artifact_put(put("late", 1)).await));
+}
+
+async fn uploads_move_offsets_by_compare_and_set_and_expire(db: TestDb) {
+    let p = project(&db, "p").await;
+    let expires = db.clock.now() + chrono::Duration::hours(1);
+    let mut meta = BTreeMap::new();
+    meta.insert("filename".to_string(), "scan.e57".to_string());
+    let u = db
+        .store
+        .upload_create(UploadCreate {
+            project_id: p.id,
+            length: 12 * 1024 * 1024,
+            metadata: meta.clone(),
+            object_key: "uploads/u1".into(),
+            multipart_id: Some("mp-1".into()),
+            capture_id: None,
+            file_path: Some("scan.e57".into()),
+            expires_at: expires,
+        })
+        .await
+        .unwrap();
+    assert_eq!(u.offset, 0);
+    assert_eq!(u.state, UploadState::Active);
+    assert_eq!(u.metadata, meta);
+    let five = 5 * 1024 * 1024;
+    let append = |from, to, part: Option<UploadPart>| UploadAppend {
+        id: u.id,
+        expected_offset: from,
+        new_offset: to,
+        part,
+        checksum_state: Some(vec![1, 2, 3]),
+        expires_at: expires,
+    };
+    let u1 = db
+        .store
+        .upload_append_progress(append(
+            0,
+            five,
+            Some(UploadPart {
+                number: 1,
+                etag: "\"e1\"".into(),
+                size: five,
+            }),
+        ))
+        .await
+        .unwrap();
+    assert_eq!(u1.offset, five);
+    assert_eq!(u1.parts.len(), 1);
+    assert_eq!(u1.checksum_state, Some(vec![1, 2, 3]));
+    // A second connection that still thinks the offset is 0 loses.
+    assert!(matches!(
+        db.store.upload_append_progress(append(0, 100, None)).await,
+        Err(StoreError::Conflict(_))
+    ));
+    // Past the length: invalid. Not complete yet: conflict.
+    assert!(matches!(
+        db.store
+            .upload_append_progress(append(five, 13 * 1024 * 1024, None))
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+    let complete = UploadComplete {
+        id: u.id,
+        sha256: "ab".repeat(32),
+    };
+    assert!(matches!(
+        db.store.upload_complete(complete.clone()).await,
+        Err(StoreError::Conflict(_))
+    ));
+    db.store
+        .upload_append_progress(append(
+            five,
+            12 * 1024 * 1024,
+            Some(UploadPart {
+                number: 2,
+                etag: "\"e2\"".into(),
+                size: 7 * 1024 * 1024,
+            }),
+        ))
+        .await
+        .unwrap();
+    let done = db.store.upload_complete(complete.clone()).await.unwrap();
+    assert_eq!(done.state, UploadState::Completed);
+    assert_eq!(
+        done.parts.iter().map(|p| p.number).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
+    assert_eq!(done.sha256.as_deref(), Some(complete.sha256.as_str()));
+    assert!(matches!(
+        db.store.upload_complete(complete).await,
+        Err(StoreError::Conflict(_))
+    ));
+
+    // Stale uploads expire; completed ones do not.
+    let stale = db
+        .store
+        .upload_create(UploadCreate {
+            project_id: p.id,
+            length: 10,
+            metadata: BTreeMap::new(),
+            object_key: "uploads/u2".into(),
+            multipart_id: None,
+            capture_id: None,
+            file_path: None,
+            expires_at: db.clock.now() + chrono::Duration::minutes(5),
+        })
+        .await
+        .unwrap();
+    assert!(db.store.upload_expire_stale(10).await.unwrap().is_empty());
+    db.clock.advance(Duration::from_secs(2 * 3600));
+    let expired = db.store.upload_expire_stale(10).await.unwrap();
+    assert_eq!(
+        expired.iter().map(|u| u.id).collect::<Vec<_>>(),
+        vec![stale.id]
+    );
+    assert!(db.store.upload_get(stale.id, None).await.is_err());
+    assert!(db.store.upload_get(u.id, Some(p.id)).await.is_ok());
+    db.store.upload_delete(u.id, Some(p.id)).await.unwrap();
+    assert!(matches!(
+        db.store.upload_get(u.id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+async fn captures_collect_files_and_validation_problems(db: TestDb) {
+    let p = project(&db, "p").await;
+    let c = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "tower-1".into(),
+            kind: "aerial".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(c.state, CaptureState::Open);
+    let add = |path: &str, size| CaptureFileAdd {
+        capture_id: c.id,
+        path: path.into(),
+        object_key: format!("captures/{}/{path}", c.id),
+        size,
+        sha256: "00".repeat(32),
+    };
+    db.store
+        .capture_file_add(add("rig.json", 10))
+        .await
+        .unwrap();
+    db.store
+        .capture_file_add(add("scan.e57", 99))
+        .await
+        .unwrap();
+    let c2 = db
+        .store
+        .capture_file_add(add("rig.json", 11))
+        .await
+        .unwrap();
+    assert_eq!(
+        c2.files
+            .iter()
+            .map(|f| (f.path.as_str(), f.size))
+            .collect::<Vec<_>>(),
+        vec![("rig.json", 11), ("scan.e57", 99)]
+    );
+    let mut problems = BTreeMap::new();
+    problems.insert("scan.e57".to_string(), vec!["NaN point at 3".to_string()]);
+    let v = db
+        .store
+        .capture_validation_set(CaptureValidation {
+            capture_id: c.id,
+            file_problems: problems,
+            problems: vec!["no frames.csv".into()],
+        })
+        .await
+        .unwrap();
+    assert_eq!(v.state, CaptureState::Invalid);
+    assert_eq!(v.problems, vec!["no frames.csv".to_string()]);
+    assert_eq!(v.files[1].problems, vec!["NaN point at 3".to_string()]);
+    assert!(v.files[0].problems.is_empty());
+    assert!(v.validated_at.is_some());
+    assert!(matches!(
+        db.store.capture_file_add(add("frames.csv", 1)).await,
+        Err(StoreError::Conflict(_))
+    ));
+
+    let ok = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "static-1".into(),
+            kind: "static".into(),
+        })
+        .await
+        .unwrap();
+    let ok = db
+        .store
+        .capture_validation_set(CaptureValidation {
+            capture_id: ok.id,
+            file_problems: BTreeMap::new(),
+            problems: vec![],
+        })
+        .await
+        .unwrap();
+    assert_eq!(ok.state, CaptureState::Valid);
+
+    let page = db
+        .store
+        .capture_list(CaptureList {
+            project_id: p.id,
+            limit: 1,
+            after: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(page.items[0].id, ok.id);
+    let page2 = db
+        .store
+        .capture_list(CaptureList {
+            project_id: p.id,
+            limit: 1,
+            after: page.next,
+        })
+        .await
+        .unwrap();
+    assert_eq!(page2.items[0].id, c.id);
+    assert_eq!(page2.next, None);
+}
+
+async fn queue_stats_count_by_kind_and_state(db: TestDb) {
+    let p = project(&db, "p").await;
+    for _ in 0..3 {
+        queue(&db, &p, "rectify").await;
+    }
+    queue(&db, &p, "align").await;
+    let mut later = JobCreate::new(p.id, "align", json!({}));
+    later.scheduled_at = Some(db.clock.now() + chrono::Duration::hours(1));
+    db.store.job_create(later).await.unwrap();
+    db.store.job_claim(claim("rectify")).await.unwrap().unwrap();
+    db.clock.advance(Duration::from_secs(7));
+    let s = db.store.queue_stats().await.unwrap();
+    assert_eq!(s.counts[&("rectify".to_string(), JobState::Queued)], 2);
+    assert_eq!(s.counts[&("rectify".to_string(), JobState::Running)], 1);
+    assert_eq!(s.counts[&("align".to_string(), JobState::Queued)], 2);
+    assert_eq!(s.in_state(JobState::Queued), 4);
+    assert_eq!(s.ready, 3);
+    assert_eq!(s.oldest_ready_age, Some(Duration::from_secs(7)));
+}
+
+async fn lease_loss_on_the_last_attempt_fails_the_job(db: TestDb) {
+    let p = project(&db, "p").await;
+    let mut one = JobCreate::new(p.id, "k", json!({}));
+    one.max_attempts = 1;
+    let job = db.store.job_create(one).await.unwrap().job;
+    db.store.job_claim(claim("k")).await.unwrap().unwrap();
+    db.clock.advance(LEASE + Duration::from_millis(1));
+    let counts = db
+        .store
+        .job_rescue_expired(JobRescue {
+            limit: 10,
+            backoff: Backoff::default(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(counts.failed, 1);
+    let j = db.store.job_get(job.id, None).await.unwrap();
+    assert_eq!(j.state, JobState::Failed);
+    assert_eq!(
+        j.last_error.map(|e| e.code),
+        Some("lease_expired".to_string())
+    );
+    let kinds: Vec<String> = db
+        .store
+        .job_events(job.id, 0, 10)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.kind)
+        .collect();
+    assert_eq!(kinds, vec!["created", "claimed", "failed"]);
+}
+
+async fn a_subscriber_hears_a_new_job_quickly(db: TestDb) {
+    let p = project(&db, "p").await;
+    let mut rx = db.store.subscribe();
+    let kind = format!("wake-{}", uuid_like());
+    let started = std::time::Instant::now();
+    queue(&db, &p, &kind).await;
+    loop {
+        let n = tokio::time::timeout(Duration::from_secs(2), rx.recv())
+            .await
+            .expect("no notice within 2 s")
+            .unwrap();
+        if n == (Notice::JobQueued { kind: kind.clone() }) {
+            break;
+        }
+    }
+    assert!(started.elapsed() < Duration::from_millis(500));
+}
+
+fn uuid_like() -> String {
+    JobId::new().to_string()
+}
+
+async fn records_of_another_project_are_not_found(db: TestDb) {
+    let p = project(&db, "p").await;
+    let q = project(&db, "q").await;
+    let j = queue(&db, &p, "k").await;
+    assert!(db.store.job_get(j.id, Some(p.id)).await.is_ok());
+    assert!(matches!(
+        db.store.job_get(j.id, Some(q.id)).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(matches!(
+        db.store
+            .job_cancel(JobCancel {
+                job_id: j.id,
+                project_id: Some(q.id),
+                reason: String::new(),
+            })
+            .await,
+        Err(StoreError::NotFound { .. })
+    ));
+    let c = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "c".into(),
+            kind: "aerial".into(),
+        })
+        .await
+        .unwrap();
+    assert!(db.store.capture_get(c.id, Some(q.id)).await.is_err());
+    let listed = db
+        .store
+        .job_list(JobList {
+            project_id: q.id,
+            state: None,
+            kind: None,
+            parent_id: None,
+            limit: 10,
+            before: None,
+        })
+        .await
+        .unwrap();
+    assert!(listed.items.is_empty());
+    let _unused: Arc<dyn Store> = db.store.clone();
+}
