@@ -763,6 +763,8 @@ pub enum E57ImageKind {
 /// [`read_image_bytes`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct E57ImageInfo {
+    /// Position among the file's images (what [`read_image_bytes`] takes).
+    pub index: usize,
     /// The image's name, or `image_N` when it has none.
     pub name: String,
     /// The projection model; a projected image that also has a visual reference reports the
@@ -786,37 +788,52 @@ pub struct E57ImageInfo {
 /// panorama and tests can check the files' facts.
 pub fn list_images(path: &Path) -> Result<Vec<E57ImageInfo>> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut reader = std::io::BufReader::new(file);
-    check_header(&mut reader, path)?;
-    let e57 = E57Reader::new(reader).map_err(|e| e57_error(path, "cannot open E57", e))?;
+    list_images_from_reader(std::io::BufReader::new(file), path)
+}
+
+/// Like [`list_images`] on any seekable byte source; `name` is used in messages only.
+pub fn list_images_from_reader<R: Read + Seek>(
+    mut reader: R,
+    name: &Path,
+) -> Result<Vec<E57ImageInfo>> {
+    check_header(&mut reader, name)?;
+    let e57 = E57Reader::new(reader).map_err(|e| e57_error(name, "cannot open E57", e))?;
     e57.images()
         .iter()
         .enumerate()
-        .filter_map(|(i, img)| image_info(img, i, path).transpose())
+        .filter_map(|(i, img)| image_info(img, i, name).transpose())
         .collect()
 }
 
-/// The encoded bytes (JPEG or PNG) of image `index` of [`list_images`]: the projected image
-/// where there is one, else the visual reference.
+/// The encoded bytes (JPEG or PNG) of the image at `index` (see [`E57ImageInfo::index`]): the
+/// projected image where there is one, else the visual reference.
 pub fn read_image_bytes(path: &Path, index: usize) -> Result<Vec<u8>> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut reader = std::io::BufReader::new(file);
-    let len = check_header(&mut reader, path)?;
-    let mut e57 = E57Reader::new(reader).map_err(|e| e57_error(path, "cannot open E57", e))?;
+    read_image_bytes_from_reader(std::io::BufReader::new(file), path, index)
+}
+
+/// Like [`read_image_bytes`] on any seekable byte source; `name` is used in messages only.
+pub fn read_image_bytes_from_reader<R: Read + Seek>(
+    mut reader: R,
+    name: &Path,
+    index: usize,
+) -> Result<Vec<u8>> {
+    let len = check_header(&mut reader, name)?;
+    let mut e57 = E57Reader::new(reader).map_err(|e| e57_error(name, "cannot open E57", e))?;
     let images = e57.images();
     let img = images.get(index).ok_or_else(|| {
         Error::invalid(
-            path,
+            name,
             format!("no image {index}: the file has {}", images.len()),
         )
     })?;
     let blob = image_blob(img)
-        .ok_or_else(|| Error::invalid(path, format!("image {index} has no picture")))?
+        .ok_or_else(|| Error::invalid(name, format!("image {index} has no picture")))?
         .data
         .clone();
     if blob.length > len || blob.offset >= len {
         return Err(Error::invalid(
-            path,
+            name,
             format!(
                 "image {index}: blob of {} bytes at offset {} lies beyond the file's {len} bytes",
                 blob.length, blob.offset
@@ -825,7 +842,7 @@ pub fn read_image_bytes(path: &Path, index: usize) -> Result<Vec<u8>> {
     }
     let mut out = Vec::with_capacity(usize::try_from(blob.length).unwrap_or(0));
     e57.blob(&blob, &mut out)
-        .map_err(|e| e57_error(path, &format!("image {index}"), e))?;
+        .map_err(|e| e57_error(name, &format!("image {index}"), e))?;
     Ok(out)
 }
 
@@ -884,6 +901,7 @@ fn image_info(img: &::e57::Image, index: usize, path: &Path) -> Result<Option<E5
         return Ok(None);
     };
     Ok(Some(E57ImageInfo {
+        index,
         name: img
             .name
             .clone()
@@ -1268,6 +1286,8 @@ mod tests {
             bad[at] ^= 1 << ((state >> 20) % 8);
             fix_page_crc(&mut bad, at / 1024);
             let _ = read_from_reader(Cursor::new(&bad[..]), name);
+            let _ = list_images_from_reader(Cursor::new(&bad[..]), name);
+            let _ = read_image_bytes_from_reader(Cursor::new(&bad[..]), name, 0);
         }
         let noise: Vec<u8> = (0..4096_u32)
             .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
@@ -1361,5 +1381,154 @@ mod tests {
         assert_eq!(g.len(), 38);
         assert!(g.starts_with('{') && g.ends_with('}'));
         assert_eq!(g.matches('-').count(), 4);
+    }
+
+    /// An E57 file written by the crate directly, for cases our own writer refuses to make.
+    fn craft(prototype: Vec<Record>, records: Vec<Vec<RecordValue>>) -> Vec<u8> {
+        let mut buf = Cursor::new(Vec::new());
+        {
+            let mut w = E57Writer::new(&mut buf, "{file}").expect("writer");
+            let mut pc = w.add_pointcloud("{scan}", prototype).expect("pc");
+            for r in records {
+                pc.add_point(r).expect("point");
+            }
+            pc.finalize().expect("finalize");
+            w.finalize().expect("finalize file");
+        }
+        buf.into_inner()
+    }
+
+    fn xyz_double() -> Vec<Record> {
+        write_prototype(&Scan::default())
+    }
+
+    fn double_record(name: RecordName) -> Record {
+        Record {
+            name,
+            data_type: RecordDataType::Double {
+                min: None,
+                max: None,
+            },
+        }
+    }
+
+    #[test]
+    fn non_finite_values_name_the_point() {
+        let d = RecordValue::Double;
+        let bytes = craft(
+            xyz_double(),
+            vec![
+                vec![d(0.0), d(0.0), d(0.0)],
+                vec![d(1.0), d(f64::INFINITY), d(0.0)],
+            ],
+        );
+        let err = read_from_reader(Cursor::new(bytes), Path::new("nan.e57"))
+            .expect_err("an infinite coordinate must be refused");
+        let text = err.to_string();
+        assert!(matches!(err, Error::Invalid { .. }), "{text}");
+        assert!(
+            text.contains("nan.e57") && text.contains("point 1"),
+            "{text}"
+        );
+
+        let mut proto = xyz_double();
+        proto.push(double_record(RecordName::TimeStamp));
+        let bytes = craft(
+            proto,
+            vec![
+                vec![d(0.0), d(0.0), d(0.0), d(1.0)],
+                vec![d(0.0), d(0.0), d(0.0), d(2.0)],
+                vec![d(0.0), d(0.0), d(0.0), d(f64::NAN)],
+            ],
+        );
+        let err = read_from_reader(Cursor::new(bytes), Path::new("t.e57"))
+            .expect_err("a NaN time must be refused");
+        assert!(err.to_string().contains("point 2"), "{err}");
+    }
+
+    #[test]
+    fn invalid_points_are_skipped_and_times_may_go_backwards() {
+        let d = RecordValue::Double;
+        let mut proto = xyz_double();
+        proto.push(double_record(RecordName::TimeStamp));
+        proto.push(Record {
+            name: RecordName::CartesianInvalidState,
+            data_type: RecordDataType::Integer { min: 0, max: 2 },
+        });
+        let state = RecordValue::Integer;
+        let bytes = craft(
+            proto,
+            vec![
+                vec![d(1.0), d(0.0), d(0.0), d(10.0), state(0)],
+                vec![d(f64::NAN), d(0.0), d(0.0), d(11.0), state(2)],
+                vec![d(0.0), d(0.0), d(1.0), d(12.0), state(1)],
+                vec![d(2.0), d(0.0), d(0.0), d(9.0), state(0)],
+            ],
+        );
+        let scans = read_from_reader(Cursor::new(bytes), Path::new("s.e57")).expect("read");
+        let s = &scans[0];
+        assert_eq!(s.points, vec![[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]);
+        assert_eq!(s.time_s, Some(vec![10.0, 9.0]));
+        assert_eq!(s.first_time_reversal(), Some(1));
+    }
+
+    /// Replaces `from` (same length as `to`) in the raw bytes of a file and fixes the CRCs.
+    fn patch(bytes: &mut [u8], from: &[u8], to: &[u8]) -> usize {
+        let mut count = 0;
+        while let Some(at) = bytes.windows(from.len()).position(|w| w == from) {
+            bytes[at..at + to.len()].copy_from_slice(to);
+            fix_page_crc(bytes, at / 1024);
+            fix_page_crc(bytes, (at + to.len()) / 1024);
+            count += 1;
+        }
+        count
+    }
+
+    #[test]
+    fn constant_only_prototypes_are_refused_not_looped_on() {
+        // The crate cannot write such a file (it divides by the record size), so write 1-bit
+        // integers and turn them into constants in the XML.
+        let bit = |name| Record {
+            name,
+            data_type: RecordDataType::Integer { min: 0, max: 1 },
+        };
+        let proto = vec![
+            bit(RecordName::CartesianX),
+            bit(RecordName::CartesianY),
+            bit(RecordName::CartesianZ),
+        ];
+        let mut bytes = craft(proto, vec![vec![RecordValue::Integer(0); 3]; 5]);
+        let patched = patch(&mut bytes, b"maximum=\"1\"", b"maximum=\"0\"");
+        assert_eq!(patched, 3);
+        let err = read_from_reader(Cursor::new(bytes), Path::new("c.e57"))
+            .expect_err("zero-bit records cannot be bounded");
+        assert!(err.to_string().contains("zero bits"), "{err}");
+    }
+
+    #[test]
+    fn record_counts_beyond_the_file_are_refused() {
+        let mut buf = Cursor::new(Vec::new());
+        write_to(&mut buf, &[sample_scan(1000)], Path::new("x")).expect("write");
+        let mut bytes = buf.into_inner();
+        let patched = patch(&mut bytes, b"recordCount=\"1000\"", b"recordCount=\"9999\"");
+        assert_eq!(patched, 1);
+        let err = read_from_reader(Cursor::new(bytes), Path::new("lie.e57"))
+            .expect_err("9999 records cannot fit");
+        assert!(err.to_string().contains("more than the file"), "{err}");
+    }
+
+    #[test]
+    fn progress_rises_to_one() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("p.e57");
+        write(&path, &[sample_scan(5000), sample_scan(3000)]).expect("write");
+        let seen = std::cell::RefCell::new(Vec::new());
+        let record = |f: f64| seen.borrow_mut().push(f);
+        let scans = read_with_progress(&path, Some(&record)).expect("read");
+        assert_eq!(scans.len(), 2);
+        let seen = seen.into_inner();
+        assert!(seen.len() > 10, "{} reports", seen.len());
+        assert!(seen.windows(2).all(|w| w[1] >= w[0]));
+        assert_eq!(seen.last(), Some(&1.0));
     }
 }
