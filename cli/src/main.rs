@@ -2,6 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod eval_cmd;
+mod progress;
+mod rectify_cmd;
 mod sim_cmd;
 
 /// flyscan: rectify motion-distorted aerial laser scans with panoramic video.
@@ -16,6 +19,10 @@ struct Cli {
 enum Command {
     /// Simulate a capture with ground truth.
     Sim(sim_cmd::SimArgs),
+    /// Rectify a capture: estimate the motion and move every point by its own pose.
+    Rectify(rectify_cmd::RectifyArgs),
+    /// Score a rectification against a simulated capture's truth.
+    Eval(eval_cmd::EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,5 +35,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Sim(args) => sim_cmd::run(args),
+        Command::Rectify(args) => rectify_cmd::run(args),
+        Command::Eval(args) => eval_cmd::run(args),
     }
 }

@@ -12,13 +12,18 @@
 //! - a 6-vector pose increment is `[ωx, ωy, ωz, vx, vy, vz]`: a rotation vector first, then a
 //!   translation; see [`geometry::apply_increment`].
 
+pub mod associate;
 pub mod capture;
 pub mod error;
+pub mod eval_run;
 pub mod evaluate;
 pub mod formats;
 pub mod frames;
 pub mod geometry;
+pub mod motion;
+pub mod outputs;
 pub mod rectify;
+pub mod rectify_capture;
 pub mod rig;
 pub mod rigid_fit;
 pub mod scan;

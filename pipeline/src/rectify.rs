@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 /// How far outside the trajectory's time span a point may lie and still be rectified with
 /// the nearest end pose; points beyond are dropped and counted, never guessed.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RectifyConfig {
     /// Seconds beyond the first/last pose a point may be clamped to the end pose.

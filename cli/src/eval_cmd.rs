@@ -1,0 +1,42 @@
+//! `flyscan eval`: scores a rectification against a simulated capture's truth (DESIGN §4 step 8).
+
+use clap::Args;
+use flyscan_pipeline::eval_run::{METRICS_FILE, evaluate_output};
+use std::path::PathBuf;
+
+/// Score a rectification output folder against the truth; writes OUT/metrics.json.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Output folder of `flyscan rectify`.
+    output: PathBuf,
+    /// The capture's truth folder (CAPTURE/truth).
+    #[arg(long)]
+    truth: PathBuf,
+    /// Evaluate at most this many evenly spaced points (0 = all).
+    #[arg(long, default_value_t = 0)]
+    max_points: usize,
+}
+
+/// Runs the command and prints a table.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let m = evaluate_output(&args.output, &args.truth, args.max_points)?;
+    println!(
+        "{:<20} {:>12} {:>12} {:>12} {:>10} {:>10}",
+        "trajectory", "median mm", "p95 mm", "rmse mm", "ATE mm", "rot deg"
+    );
+    let rows = std::iter::once(("method", &m.method))
+        .chain(m.baselines.iter().map(|(k, v)| (k.as_str(), v)));
+    for (name, v) in rows {
+        println!(
+            "{:<20} {:>12.1} {:>12.1} {:>12.1} {:>10.1} {:>10.3}",
+            name,
+            v.point_error_m.median * 1e3,
+            v.point_error_m.p95 * 1e3,
+            v.point_error_m.rmse * 1e3,
+            v.ate_m * 1e3,
+            v.rotation_rmse_deg
+        );
+    }
+    println!("wrote {}", args.output.join(METRICS_FILE).display());
+    Ok(())
+}

@@ -1,0 +1,129 @@
+//! The command line end to end on tiny simulated captures: `flyscan sim`, `flyscan rectify`,
+//! `flyscan eval`, and the failures a user meets with bad captures.
+
+use std::path::Path;
+use std::process::Command;
+
+fn flyscan(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_flyscan"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("the flyscan binary runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = flyscan(args);
+    assert!(
+        out.status.success(),
+        "flyscan {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn sim(dir: &Path, scene: &str, motion: &str, seed: u64) -> String {
+    let cap = dir.join(format!("{scene}-{motion}-{seed}"));
+    let cap_s = cap.to_string_lossy().into_owned();
+    let seed = seed.to_string();
+    ok(&[
+        "sim",
+        "--scene",
+        scene,
+        "--motion",
+        motion,
+        "--scale",
+        "tiny",
+        "--seed",
+        &seed,
+        "--give-extrinsic",
+        "-o",
+        &cap_s,
+    ]);
+    cap_s
+}
+
+fn metrics(out: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(Path::new(out).join("metrics.json")).expect("metrics.json");
+    serde_json::from_str(&text).expect("json")
+}
+
+fn median(m: &serde_json::Value, name: &str) -> f64 {
+    m[name]["point_error_m"]["median"]
+        .as_f64()
+        .expect("a median")
+}
+
+#[test]
+fn rectify_and_eval_a_balloon_capture() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cap = sim(dir.path(), "temple", "balloon", 3);
+    let out = dir.path().join("out").to_string_lossy().into_owned();
+    ok(&["rectify", &cap, "-o", &out]);
+    for f in [
+        "rectified.e57",
+        "trajectory.tum",
+        "calibration.json",
+        "diagnostics.json",
+        "run.json",
+    ] {
+        assert!(Path::new(&out).join(f).exists(), "{f} missing");
+    }
+    let truth = format!("{cap}/truth");
+    ok(&["eval", &out, "--truth", &truth]);
+    let m = metrics(&out);
+    let (method, raw) = (median(&m, "method"), median(&m, "raw"));
+    assert!(method < raw / 4.0, "method {method} m vs raw {raw} m");
+    // A second run into the same folder is refused without --overwrite.
+    let again = flyscan(&["rectify", &cap, "-o", &out]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("not empty"));
+}
+
+#[test]
+fn a_rig_without_extrinsic_is_refused_with_the_cause() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cap = dir.path().join("cap");
+    let cap_s = cap.to_string_lossy().into_owned();
+    ok(&[
+        "sim",
+        "--scene",
+        "hall",
+        "--motion",
+        "crane",
+        "--scale",
+        "tiny",
+        "--seed",
+        "2",
+        "--max-frames",
+        "4",
+        "-o",
+        &cap_s,
+    ]);
+    let out = dir.path().join("out").to_string_lossy().into_owned();
+    let r = flyscan(&["rectify", &cap_s, "-o", &out]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("no extrinsic"), "{err}");
+    assert!(
+        !Path::new(&out).exists(),
+        "nothing may be written on failure"
+    );
+}
+
+#[test]
+fn frames_that_stop_early_are_named() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cap = sim(dir.path(), "temple", "crane", 5);
+    // Keep only the first 20 of 80 frames: the video stops a quarter into the scan.
+    let csv = Path::new(&cap).join("frames.csv");
+    let text = std::fs::read_to_string(&csv).expect("frames.csv");
+    let short: Vec<&str> = text.lines().take(21).collect();
+    std::fs::write(&csv, short.join("\n") + "\n").expect("write");
+    let out = dir.path().join("out").to_string_lossy().into_owned();
+    let r = flyscan(&["rectify", &cap, "-o", &out]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("stop early"), "{err}");
+    assert!(!Path::new(&out).exists());
+}

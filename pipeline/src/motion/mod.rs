@@ -1,0 +1,421 @@
+//! Motion estimation (DESIGN §4 step 5, the paper's §3.3.2): the rig's pose `t_world_camera`
+//! at every frame from the 2D feature tracks and their 2D-3D pairs.
+//!
+//! Two steps, both minimising the bidirectional spherical reprojection error of Eq. 4/5 — a
+//! pair's scan point, placed in the world by the pose at its own time, seen as a bearing by
+//! every frame that tracked its feature:
+//! 1. [`sequential`]: Algorithm 1, frame by frame, each pose by robust LM against the frames
+//!    already solved;
+//! 2. [`refine`]: all frames together, as a continuous-time trajectory (a cubic B-spline of
+//!    rotation vector and position), so each pair uses its exact scan time.
+//!
+//! The world frame W is the camera frame at the first frame's exposure midpoint.
+
+pub mod refine;
+pub mod sequential;
+pub(crate) mod solver;
+pub mod spline;
+
+use crate::associate::{Associations, Obs2d, track_observations};
+use crate::error::{Error, Result};
+use crate::frames::FrameInfo;
+use crate::geometry::equirect_unproject;
+use crate::track::TrackSet;
+use crate::trajectory::Trajectory;
+use nalgebra::{Isometry3, Matrix2x3, Matrix2x6, Matrix3, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Settings of motion estimation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MotionConfig {
+    /// Huber threshold of the bearing error, in pixels (row spacing, π / height radians).
+    pub huber_px: f64,
+    /// After a first solve, residuals beyond this many pixels are dropped and the pose solved
+    /// again (the sequential step's outlier rejection).
+    pub outlier_px: f64,
+    /// A frame with fewer usable residuals than this is not solved.
+    pub min_residuals_per_frame: usize,
+    /// LM iterations per frame.
+    pub max_iterations: usize,
+    /// Per pair, at most this many of its track's observations enter one frame's solve or the
+    /// global problem (spread evenly over the track).
+    pub max_observations_per_pair: usize,
+    /// The estimate is refused when more than this fraction of frames cannot be solved.
+    pub max_failed_fraction: f64,
+    pub refine: refine::RefineConfig,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        MotionConfig {
+            huber_px: 1.0,
+            outlier_px: 5.0,
+            min_residuals_per_frame: 12,
+            max_iterations: 15,
+            max_observations_per_pair: 48,
+            max_failed_fraction: 0.25,
+            refine: refine::RefineConfig::default(),
+        }
+    }
+}
+
+/// Per-frame diagnostics of the sequential step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FrameDiagnostics {
+    pub index: u32,
+    pub time_s: f64,
+    /// 2D-3D pairs whose scan time lies nearest this frame.
+    pub pairs: u32,
+    /// Constraints shared with frames solved before it (Algorithm 1's selection count).
+    pub shared_features: u32,
+    /// Residuals used in its solve.
+    pub residuals: u32,
+    /// RMS bearing error in pixels at the initial guess and after the solve.
+    pub rms_before_px: f64,
+    pub rms_after_px: f64,
+    pub iterations: u32,
+    /// Position in Algorithm 1's order (0 = the start frame), if solved.
+    pub order: Option<u32>,
+    /// Why the frame was not solved.
+    pub failure: Option<String>,
+    /// RMS bearing error in pixels of the global problem's residuals observed in this frame,
+    /// with the refined trajectory.
+    pub refined_rms_px: f64,
+}
+
+/// What motion estimation did, for diagnostics.json.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MotionDiagnostics {
+    pub frames: Vec<FrameDiagnostics>,
+    /// Index of Algorithm 1's start frame.
+    pub start_frame: u32,
+    /// Indices of frames the sequential step could not solve.
+    pub failed_frames: Vec<u32>,
+    pub pairs: usize,
+    pub refine: refine::RefineDiagnostics,
+    /// RMS (pixels) of the global problem's residuals with the sequential trajectory and with
+    /// the refined one; the refined one is the output.
+    pub sequential_global_rms_px: f64,
+    pub refined_global_rms_px: f64,
+    pub seconds_sequential: f64,
+    pub seconds_refine: f64,
+}
+
+/// The output of motion estimation: `t_world_camera` at frame exposure midpoints.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MotionEstimate {
+    /// Algorithm 1's poses, at the frames it solved.
+    pub sequential: Trajectory,
+    /// The globally refined trajectory at every frame: the stage's result.
+    pub refined: Trajectory,
+    /// The refined continuous-time trajectory itself, for sampling at any time.
+    pub spline: spline::PoseSpline,
+    pub diagnostics: MotionDiagnostics,
+}
+
+/// One observation of a track: a unit bearing in C at frame `slot`, with a basis of its
+/// tangent plane for the 2-vector error.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Obs {
+    pub slot: u32,
+    pub b: Vector3<f64>,
+    pub e1: Vector3<f64>,
+    pub e2: Vector3<f64>,
+}
+
+impl Obs {
+    pub(crate) fn new(slot: u32, b: Vector3<f64>) -> Obs {
+        let b = b.normalize();
+        let a = if b.x.abs() < 0.6 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let e1 = b.cross(&a).normalize();
+        let e2 = b.cross(&e1);
+        Obs { slot, b, e1, e2 }
+    }
+}
+
+/// A 2D-3D pair as the solver sees it: the scan point in C at its own time, and the two frame
+/// slots around that time with the interpolation weight of the later one.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Anchor {
+    pub track: u32,
+    pub time_s: f64,
+    pub point: Vector3<f64>,
+    pub lo: u32,
+    pub hi: u32,
+    pub s: f64,
+}
+
+impl Anchor {
+    /// The frame slot nearest in time.
+    pub(crate) fn nearest(&self) -> u32 {
+        if self.s < 0.5 { self.lo } else { self.hi }
+    }
+}
+
+/// Everything the two steps share.
+pub(crate) struct Problem {
+    /// Frame exposure midpoints, per slot.
+    pub times: Vec<f64>,
+    pub tracks: Vec<Vec<Obs>>,
+    pub anchors: Vec<Anchor>,
+    pub anchors_of_track: Vec<Vec<u32>>,
+    pub rad_per_px: f64,
+}
+
+impl Problem {
+    pub(crate) fn new(
+        frames: &[FrameInfo],
+        obs: &[Vec<Obs2d>],
+        (width, height): (f64, f64),
+        associations: &Associations,
+    ) -> Result<Problem> {
+        let times: Vec<f64> = frames.iter().map(FrameInfo::t_mid_s).collect();
+        if times.len() < 2 {
+            return Err(Error::Stage(format!(
+                "motion: {} frame(s); at least 2 are needed",
+                times.len()
+            )));
+        }
+        if times.windows(2).any(|w| w[1] <= w[0]) {
+            return Err(Error::Stage(
+                "motion: frame times do not increase".into(),
+            ));
+        }
+        let tracks: Vec<Vec<Obs>> = obs
+            .iter()
+            .map(|o| {
+                o.iter()
+                    .map(|o| Obs::new(o.slot as u32, equirect_unproject(o.u, o.v, width, height)))
+                    .collect()
+            })
+            .collect();
+        let mut anchors = Vec::with_capacity(associations.pairs.len());
+        let mut anchors_of_track = vec![Vec::new(); tracks.len()];
+        let n = times.len();
+        for p in &associations.pairs {
+            let k = p.track as usize;
+            let x = Vector3::from(p.point_camera);
+            if k >= tracks.len() || !p.time_s.is_finite() || !x.iter().all(|c| c.is_finite()) {
+                return Err(Error::Stage(format!(
+                    "motion: a 2D-3D pair refers to track {} of {} or is not finite",
+                    p.track,
+                    tracks.len()
+                )));
+            }
+            let hi = times.partition_point(|&t| t <= p.time_s).clamp(1, n - 1);
+            let lo = hi - 1;
+            let s = ((p.time_s - times[lo]) / (times[hi] - times[lo])).clamp(0.0, 1.0);
+            anchors_of_track[k].push(anchors.len() as u32);
+            anchors.push(Anchor {
+                track: p.track,
+                time_s: p.time_s,
+                point: x,
+                lo: lo as u32,
+                hi: hi as u32,
+                s,
+            });
+        }
+        Ok(Problem {
+            times,
+            tracks,
+            anchors,
+            anchors_of_track,
+            rad_per_px: std::f64::consts::PI / height,
+        })
+    }
+
+    /// Observations of a pair's track that enter a solve: at most `max`, spread evenly, and
+    /// always those of the frames around the pair's own time.
+    pub(crate) fn observations_of(&self, a: &Anchor, max: usize) -> impl Iterator<Item = &Obs> {
+        let obs = &self.tracks[a.track as usize];
+        let stride = obs.len().div_ceil(max.max(1)).max(1);
+        obs.iter()
+            .enumerate()
+            .filter(move |(i, o)| i % stride == 0 || o.slot == a.lo || o.slot == a.hi)
+            .map(|(_, o)| o)
+    }
+}
+
+/// The skew-symmetric matrix of `v`.
+pub(crate) fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Bearing error of direction `q` (camera frame, any length) against observation `o`, and its
+/// derivative by `q`. `None` when `q` points away from the observation's hemisphere.
+pub(crate) fn bearing_error(o: &Obs, q: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+    let n = q.norm();
+    if !(n > 1e-9) {
+        return None;
+    }
+    let qh = q / n;
+    if qh.dot(&o.b) <= 0.0 {
+        return None;
+    }
+    let r = Vector2::new(o.e1.dot(&qh), o.e2.dot(&qh));
+    let proj = (Matrix3::identity() - qh * qh.transpose()) / n;
+    let e = Matrix2x3::from_rows(&[o.e1.transpose(), o.e2.transpose()]);
+    Some((r, e * proj))
+}
+
+/// Eq. 4/5's residual: the pair's point `x` (C at its time, pose `t_anchor`) seen from pose
+/// `t_obs` against observation `o`, with derivatives by both poses' increments.
+pub(crate) fn pair_residual(
+    t_obs: &Isometry3<f64>,
+    t_anchor: &Isometry3<f64>,
+    x: &Vector3<f64>,
+    o: &Obs,
+) -> Option<(Vector2<f64>, Matrix2x6<f64>, Matrix2x6<f64>)> {
+    let ri_t = t_obs.rotation.to_rotation_matrix().matrix().transpose();
+    let rdx = t_anchor.rotation * x;
+    let p = rdx + t_anchor.translation.vector;
+    let rel = p - t_obs.translation.vector;
+    let q = ri_t * rel;
+    let (r, dq) = bearing_error(o, &q)?;
+    let a = dq * ri_t;
+    let mut j_obs = Matrix2x6::zeros();
+    j_obs.fixed_view_mut::<2, 3>(0, 0).copy_from(&(a * skew(&rel)));
+    j_obs.fixed_view_mut::<2, 3>(0, 3).copy_from(&(-a));
+    let mut j_anchor = Matrix2x6::zeros();
+    j_anchor
+        .fixed_view_mut::<2, 3>(0, 0)
+        .copy_from(&(-a * skew(&rdx)));
+    j_anchor.fixed_view_mut::<2, 3>(0, 3).copy_from(&a);
+    Some((r, j_obs, j_anchor))
+}
+
+/// Bearing error of a world point `p` seen from `pose` against unit bearing `b`, with its
+/// derivative by the pose's increment (for tests and single-pose problems).
+pub(crate) fn bearing_residual_jacobians(
+    pose: &Isometry3<f64>,
+    p: &Vector3<f64>,
+    b: &Vector3<f64>,
+) -> (Vector2<f64>, Matrix2x6<f64>) {
+    let o = Obs::new(0, *b);
+    match pair_residual(pose, &Isometry3::identity(), p, &o) {
+        Some((r, j, _)) => (r, j),
+        None => (Vector2::new(1.0, 0.0), Matrix2x6::zeros()),
+    }
+}
+
+/// Estimates the rig's motion (Algorithm 1, then the global refinement). `progress` receives
+/// the completed fraction in [0, 1].
+pub fn estimate_motion(
+    frames: &[FrameInfo],
+    tracks: &TrackSet,
+    associations: &Associations,
+    config: &MotionConfig,
+    progress: &dyn Fn(f64),
+) -> Result<MotionEstimate> {
+    let obs = track_observations(frames, tracks);
+    estimate_motion_observations(
+        frames,
+        &obs,
+        (f64::from(tracks.width), f64::from(tracks.height)),
+        associations,
+        config,
+        progress,
+    )
+}
+
+/// [`estimate_motion`] on observations already mapped to frame slots.
+pub(crate) fn estimate_motion_observations(
+    frames: &[FrameInfo],
+    obs: &[Vec<Obs2d>],
+    size: (f64, f64),
+    associations: &Associations,
+    config: &MotionConfig,
+    progress: &dyn Fn(f64),
+) -> Result<MotionEstimate> {
+    check_config(config)?;
+    let problem = Problem::new(frames, obs, size, associations)?;
+    if problem.anchors.is_empty() {
+        return Err(Error::Stage(
+            "motion: no 2D-3D pairs (too few tracked features near scan points, or frames and scan do not overlap in time)".into(),
+        ));
+    }
+    let started = std::time::Instant::now();
+    let seq = sequential::run(&problem, config, &|f| progress(0.5 * f));
+    let seconds_sequential = started.elapsed().as_secs_f64();
+    let n = frames.len();
+    let failed: Vec<u32> = seq
+        .poses
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.is_none())
+        .map(|(i, _)| frames[i].index)
+        .collect();
+    let solved = n - failed.len();
+    if solved < 2 || (failed.len() as f64) > config.max_failed_fraction * n as f64 {
+        let first_failed = failed.first().copied().unwrap_or(0);
+        return Err(Error::Stage(format!(
+            "motion: only {solved} of {n} frames could be solved (first unsolved frame {first_failed}); \
+             too few tracked features with 2D-3D pairs, or frames that stop before the scan ends"
+        )));
+    }
+    let started = std::time::Instant::now();
+    let refined = refine::run(&problem, &seq.poses, config, &|f| progress(0.5 + 0.5 * f))?;
+    let seconds_refine = started.elapsed().as_secs_f64();
+
+    // W = C at the first frame: re-base both results on the refined pose there.
+    let base = refined.spline.pose(problem.times[0]).inverse();
+    let refined_poses: Vec<Isometry3<f64>> =
+        problem.times.iter().map(|&t| base * refined.spline.pose(t)).collect();
+    let refined_traj = Trajectory::new(problem.times.clone(), refined_poses)
+        .map_err(|m| Error::Stage(format!("motion: {m}")))?;
+    let seq_base = match seq.poses[0] {
+        Some(p) => p.inverse(),
+        None => base,
+    };
+    let (st, sp): (Vec<f64>, Vec<Isometry3<f64>>) = seq
+        .poses
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| p.map(|p| (problem.times[i], seq_base * p)))
+        .unzip();
+    let sequential_traj =
+        Trajectory::new(st, sp).map_err(|m| Error::Stage(format!("motion: {m}")))?;
+
+    let mut frames_diag = seq.frames;
+    for (d, rms) in frames_diag.iter_mut().zip(&refined.per_frame_rms_px) {
+        d.refined_rms_px = *rms;
+    }
+    progress(1.0);
+    Ok(MotionEstimate {
+        sequential: sequential_traj,
+        refined: refined_traj,
+        spline: refined.spline.rebased(&base),
+        diagnostics: MotionDiagnostics {
+            frames: frames_diag,
+            start_frame: frames[seq.start].index,
+            failed_frames: failed,
+            pairs: problem.anchors.len(),
+            sequential_global_rms_px: refined.diagnostics.rms_initial_px,
+            refined_global_rms_px: refined.diagnostics.rms_final_px,
+            refine: refined.diagnostics,
+            seconds_sequential,
+            seconds_refine,
+        },
+    })
+}
+
+fn check_config(c: &MotionConfig) -> Result<()> {
+    let ok = c.huber_px.is_finite()
+        && c.huber_px > 0.0
+        && c.outlier_px.is_finite()
+        && c.outlier_px > 0.0
+        && c.max_observations_per_pair >= 2
+        && (0.0..=1.0).contains(&c.max_failed_fraction)
+        && c.refine.knot_spacing_s.is_finite()
+        && c.refine.knot_spacing_s > 0.0;
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::Stage(format!("motion: invalid configuration {c:?}")))
+    }
+}

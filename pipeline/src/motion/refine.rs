@@ -1,0 +1,357 @@
+//! The global refinement: every pair against every frame that tracked its feature (Eq. 5 over
+//! all frames at once), on a continuous-time trajectory ([`PoseSpline`]) so each pair is placed
+//! by the pose at its exact scan time. Robust (Huber) LM on the spline's coefficients; the
+//! normal equations are dense over control points (6 per knot), which stays small because
+//! knots are spaced wider than frames, and are accumulated in parallel.
+
+use super::solver::huber;
+use super::spline::{PoseSpline, left_jacobian};
+use super::{MotionConfig, Problem, pair_residual};
+use crate::error::{Error, Result};
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Vector2};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Settings of the global refinement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RefineConfig {
+    /// Spacing of the spline's knots in seconds (2 frames at 16 fps by default: the crane's
+    /// 2 Hz shake is still followed).
+    pub knot_spacing_s: f64,
+    pub max_iterations: usize,
+    /// Weight of the second differences of control points against the bearing errors (rad²);
+    /// only keeps knots without data well defined.
+    pub smoothing: f64,
+    /// Residuals beyond this many pixels after the first pass are dropped.
+    pub outlier_px: f64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        RefineConfig {
+            knot_spacing_s: 0.125,
+            max_iterations: 12,
+            smoothing: 1e-6,
+            outlier_px: 4.0,
+        }
+    }
+}
+
+/// What the refinement did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RefineDiagnostics {
+    pub control_points: usize,
+    pub residuals: usize,
+    pub inliers: usize,
+    pub iterations: usize,
+    /// RMS bearing error (pixels) of the inliers with the sequential trajectory and after.
+    pub rms_initial_px: f64,
+    pub rms_final_px: f64,
+    pub converged: bool,
+}
+
+pub(crate) struct RefineResult {
+    pub spline: PoseSpline,
+    pub diagnostics: RefineDiagnostics,
+    pub per_frame_rms_px: Vec<f64>,
+}
+
+#[derive(Clone, Copy)]
+struct Res {
+    anchor: u32,
+    track: u32,
+    obs: u32,
+}
+
+/// Runs the refinement from the sequential poses.
+pub(crate) fn run(
+    problem: &Problem,
+    sequential: &[Option<Isometry3<f64>>],
+    config: &MotionConfig,
+    progress: &dyn Fn(f64),
+) -> Result<RefineResult> {
+    let rc = &config.refine;
+    let samples: Vec<(f64, Isometry3<f64>)> = sequential
+        .iter()
+        .enumerate()
+        .filter_map(|(i, p)| p.map(|p| (problem.times[i], p)))
+        .collect();
+    let t_lo = problem
+        .anchors
+        .iter()
+        .map(|a| a.time_s)
+        .fold(problem.times[0], f64::min);
+    let t_hi = problem
+        .anchors
+        .iter()
+        .map(|a| a.time_s)
+        .fold(problem.times[problem.times.len() - 1], f64::max);
+    let m = PoseSpline::control_count(t_lo, t_hi, rc.knot_spacing_s);
+    if m > 4000 {
+        return Err(Error::Stage(format!(
+            "motion: {m} spline control points ({:.1} s at {} s spacing); raise knot_spacing_s",
+            t_hi - t_lo,
+            rc.knot_spacing_s
+        )));
+    }
+    let mut spline = PoseSpline::fit(t_lo, t_hi, rc.knot_spacing_s, &samples, 1e-6);
+    let gauge_time = samples.first().map_or(problem.times[0], |s| s.0);
+    let gauge_value = spline.value(gauge_time).2;
+
+    // Residuals whose frames the sequential step solved (others come in through the spline).
+    let mut res: Vec<Res> = Vec::new();
+    for (ai, a) in problem.anchors.iter().enumerate() {
+        let obs = &problem.tracks[a.track as usize];
+        let stride = obs.len().div_ceil(config.max_observations_per_pair.max(1)).max(1);
+        for (j, o) in obs.iter().enumerate() {
+            if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
+                res.push(Res {
+                    anchor: ai as u32,
+                    track: a.track,
+                    obs: j as u32,
+                });
+            }
+        }
+    }
+    let p = 6 * m;
+    let huber_rad = config.huber_px * problem.rad_per_px;
+    let rad_per_px = problem.rad_per_px;
+
+    let eval_one = |s: &PoseSpline, r: &Res| -> Option<(Vector2<f64>, [(usize, Matrix2x6<f64>); 8])> {
+        let a = &problem.anchors[r.anchor as usize];
+        let o = &problem.tracks[r.track as usize][r.obs as usize];
+        let (so, wo, vo) = s.value(problem.times[o.slot as usize]);
+        let (sa, wa, va) = s.value(a.time_s);
+        let to = PoseSpline::pose_of_value(&vo);
+        let ta = PoseSpline::pose_of_value(&va);
+        let (e, jo, ja) = pair_residual(&to, &ta, &a.point, o)?;
+        let jlo = left_jacobian(&vo.fixed_rows::<3>(0).into_owned());
+        let jla = left_jacobian(&va.fixed_rows::<3>(0).into_owned());
+        let mut co = jo;
+        let rot = jo.fixed_view::<2, 3>(0, 0) * jlo;
+        co.fixed_view_mut::<2, 3>(0, 0).copy_from(&rot);
+        let mut ca = ja;
+        let rot = ja.fixed_view::<2, 3>(0, 0) * jla;
+        ca.fixed_view_mut::<2, 3>(0, 0).copy_from(&rot);
+        let blocks = [
+            (so, wo[0] * co),
+            (so + 1, wo[1] * co),
+            (so + 2, wo[2] * co),
+            (so + 3, wo[3] * co),
+            (sa, wa[0] * ca),
+            (sa + 1, wa[1] * ca),
+            (sa + 2, wa[2] * ca),
+            (sa + 3, wa[3] * ca),
+        ];
+        Some((e, blocks))
+    };
+    let residual_of = |s: &PoseSpline, r: &Res| -> Option<Vector2<f64>> {
+        let a = &problem.anchors[r.anchor as usize];
+        let o = &problem.tracks[r.track as usize][r.obs as usize];
+        let to = s.pose(problem.times[o.slot as usize]);
+        let ta = s.pose(a.time_s);
+        pair_residual(&to, &ta, &a.point, o).map(|x| x.0)
+    };
+    let regulariser_cost = |s: &PoseSpline| {
+        let mut c = 0.0;
+        for j in 1..s.coeffs.len().saturating_sub(1) {
+            c += rc.smoothing * (s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1]).norm_squared();
+        }
+        c += GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared();
+        0.5 * c
+    };
+    let cost = |s: &PoseSpline, res: &[Res]| -> f64 {
+        let data: f64 = res
+            .par_iter()
+            .map(|r| match residual_of(s, r) {
+                Some(e) => 0.5 * huber(e.norm(), huber_rad).1,
+                None => 0.5 * huber(1.0, huber_rad).1,
+            })
+            .sum();
+        data + regulariser_cost(s)
+    };
+    let rms_px = |s: &PoseSpline, res: &[Res]| -> f64 {
+        let (sum, n) = res
+            .par_iter()
+            .filter_map(|r| residual_of(s, r))
+            .map(|e| (e.norm_squared(), 1usize))
+            .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        (sum / n.max(1) as f64).sqrt() / rad_per_px
+    };
+
+    // Outliers by the sequential trajectory: residuals beyond outlier_px are not used.
+    let outlier_rad = rc.outlier_px * rad_per_px;
+    let total = res.len();
+    let keep = |s: &PoseSpline, res: Vec<Res>| -> Vec<Res> {
+        res.into_par_iter()
+            .filter(|r| residual_of(s, r).is_some_and(|e| e.norm() < outlier_rad))
+            .collect()
+    };
+    res = keep(&spline, res);
+    let rms_initial_px = rms_px(&spline, &res);
+    let threads = rayon::current_num_threads().max(1);
+    let mut lambda = 1e-4;
+    let mut current = cost(&spline, &res);
+    let mut iterations = 0;
+    let mut converged = false;
+    for pass in 0..2 {
+        while iterations < rc.max_iterations * (pass + 1) {
+            iterations += 1;
+            let chunk = res.len().div_ceil(threads).max(1);
+            let (h, g) = res
+                .par_chunks(chunk)
+                .map(|part| {
+                    let mut h = DMatrix::<f64>::zeros(p, p);
+                    let mut g = DVector::<f64>::zeros(p);
+                    for r in part {
+                        let Some((e, blocks)) = eval_one(&spline, r) else {
+                            continue;
+                        };
+                        let (w, _) = huber(e.norm(), huber_rad);
+                        for (bi, ji) in &blocks {
+                            let jt = ji.transpose();
+                            let gi = w * jt * e;
+                            let mut gv = g.fixed_rows_mut::<6>(6 * bi);
+                            gv += gi;
+                            for (bk, jk) in &blocks {
+                                let hb = w * jt * jk;
+                                let mut hv = h.fixed_view_mut::<6, 6>(6 * bi, 6 * bk);
+                                hv += hb;
+                            }
+                        }
+                    }
+                    (h, g)
+                })
+                .reduce(
+                    || (DMatrix::zeros(p, p), DVector::zeros(p)),
+                    |mut a, b| {
+                        a.0 += b.0;
+                        a.1 += b.1;
+                        a
+                    },
+                );
+            let (mut h, mut g) = (h, g);
+            add_regularisers(&spline, rc.smoothing, gauge_time, &gauge_value, &mut h, &mut g);
+            let mut accepted = false;
+            for _ in 0..8 {
+                let mut a = h.clone();
+                for d in 0..p {
+                    a[(d, d)] += lambda * h[(d, d)] + 1e-12;
+                }
+                let Some(chol) = a.cholesky() else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let delta = -chol.solve(&g);
+                let candidate = spline.add(&delta);
+                let c = cost(&candidate, &res);
+                if c.is_finite() && c <= current {
+                    let small = delta.amax() < 1e-9 || (current - c) < 1e-10 * current;
+                    spline = candidate;
+                    current = c;
+                    lambda = (lambda / 3.0).max(1e-10);
+                    accepted = true;
+                    converged = small;
+                    break;
+                }
+                lambda *= 4.0;
+            }
+            progress((iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0));
+            if !accepted {
+                converged = true;
+            }
+            if converged {
+                break;
+            }
+        }
+        if pass == 0 {
+            // Second pass: re-select the inliers by the refined trajectory.
+            let mut all = Vec::with_capacity(total);
+            for (ai, a) in problem.anchors.iter().enumerate() {
+                let obs = &problem.tracks[a.track as usize];
+                let stride = obs.len().div_ceil(config.max_observations_per_pair.max(1)).max(1);
+                for (j, o) in obs.iter().enumerate() {
+                    if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
+                        all.push(Res {
+                            anchor: ai as u32,
+                            track: a.track,
+                            obs: j as u32,
+                        });
+                    }
+                }
+            }
+            res = keep(&spline, all);
+            current = cost(&spline, &res);
+            converged = false;
+        }
+    }
+    let rms_final_px = rms_px(&spline, &res);
+    let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
+    for r in &res {
+        if let Some(e) = residual_of(&spline, r) {
+            let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
+            per_frame[slot].0 += e.norm_squared();
+            per_frame[slot].1 += 1;
+        }
+    }
+    let per_frame_rms_px = per_frame
+        .iter()
+        .map(|(s, n)| if *n > 0 { (s / *n as f64).sqrt() / rad_per_px } else { f64::NAN })
+        .collect();
+    tracing::info!(rms_initial_px, rms_final_px, iterations, inliers = res.len(), "refinement done");
+    Ok(RefineResult {
+        spline,
+        diagnostics: RefineDiagnostics {
+            control_points: m,
+            residuals: total,
+            inliers: res.len(),
+            iterations,
+            rms_initial_px,
+            rms_final_px,
+            converged,
+        },
+        per_frame_rms_px,
+    })
+}
+
+/// Fixes the gauge (the pose at the first solved frame stays) and adds the smoothing term.
+const GAUGE_WEIGHT: f64 = 1e4;
+
+fn add_regularisers(
+    s: &PoseSpline,
+    smoothing: f64,
+    gauge_time: f64,
+    gauge_value: &nalgebra::Vector6<f64>,
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+) {
+    let m = s.coeffs.len();
+    for j in 1..m.saturating_sub(1) {
+        let idx = [j - 1, j, j + 1];
+        let c = [1.0, -2.0, 1.0];
+        let r = s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1];
+        for (x, cx) in idx.iter().zip(c) {
+            for d in 0..6 {
+                g[6 * x + d] += smoothing * cx * r[d];
+            }
+            for (y, cy) in idx.iter().zip(c) {
+                for d in 0..6 {
+                    h[(6 * x + d, 6 * y + d)] += smoothing * cx * cy;
+                }
+            }
+        }
+    }
+    let (seg, w, v) = s.value(gauge_time);
+    let r = v - gauge_value;
+    for l in 0..4 {
+        for d in 0..6 {
+            g[6 * (seg + l) + d] += GAUGE_WEIGHT * w[l] * r[d];
+        }
+        for k in 0..4 {
+            for d in 0..6 {
+                h[(6 * (seg + l) + d, 6 * (seg + k) + d)] += GAUGE_WEIGHT * w[l] * w[k];
+            }
+        }
+    }
+}

@@ -1,0 +1,193 @@
+//! The files a rectification leaves in its output folder (DESIGN §3 "Outputs"), written the
+//! same way by the CLI and the worker: into a temporary sibling folder, renamed into place at
+//! the end, so a failed run never leaves a half-written result under the final name.
+
+use crate::capture::Capture;
+use crate::error::{Error, Result};
+use crate::formats::{ScanFormat, write_atomically, write_scan};
+use crate::rectify_capture::{PipelineConfig, RectifyOutput};
+use crate::rig::Extrinsic;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Names of the output files.
+pub const TRAJECTORY_FILE: &str = "trajectory.tum";
+/// The extrinsic used.
+pub const CALIBRATION_FILE: &str = "calibration.json";
+/// Per-stage counts, residuals, timings and warnings.
+pub const DIAGNOSTICS_FILE: &str = "diagnostics.json";
+/// What was run on what: lets `flyscan eval` find the raw scan again.
+pub const RUN_FILE: &str = "run.json";
+
+/// Where the extrinsic came from, recorded in calibration.json.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CalibrationRecord {
+    pub extrinsic: Extrinsic,
+    /// `rig.json`, a calibration file's path, or `calibrated from CAPTURE`.
+    pub source: String,
+}
+
+/// run.json: the inputs of a rectification.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunRecord {
+    pub flyscan_version: String,
+    /// Absolute path of the capture folder.
+    pub capture: PathBuf,
+    pub scan_file: String,
+    /// The trajectory file given instead of estimation, if any.
+    pub given_trajectory: Option<PathBuf>,
+    pub output_format: String,
+    pub config: PipelineConfig,
+}
+
+/// Reads run.json from an output folder.
+pub fn read_run_record(out_dir: &Path) -> Result<RunRecord> {
+    let path = out_dir.join(RUN_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::invalid(&path, format!("not a run record: {e}")))
+}
+
+/// File name of the rectified cloud in a format.
+pub fn rectified_file_name(format: ScanFormat) -> &'static str {
+    match format {
+        ScanFormat::Las => "rectified.las",
+        ScanFormat::Laz => "rectified.laz",
+        ScanFormat::Ply => "rectified.ply",
+        _ => "rectified.e57",
+    }
+}
+
+/// Everything needed to write one run's outputs.
+pub struct OutputRequest<'a> {
+    pub capture: &'a Capture,
+    pub output: &'a RectifyOutput,
+    pub config: &'a PipelineConfig,
+    pub format: ScanFormat,
+    pub calibration_source: String,
+    pub given_trajectory: Option<&'a Path>,
+    /// Extra files (relative name, bytes) to place in the folder, e.g. the report's pictures.
+    pub extra_files: Vec<(String, Vec<u8>)>,
+}
+
+/// Writes the outputs into `out_dir` (created; must not exist or be empty unless `overwrite`).
+/// Returns the paths written.
+pub fn write_outputs(
+    out_dir: &Path,
+    request: &OutputRequest<'_>,
+    overwrite: bool,
+) -> Result<Vec<PathBuf>> {
+    if !matches!(
+        request.format,
+        ScanFormat::E57 | ScanFormat::Las | ScanFormat::Laz | ScanFormat::Ply
+    ) {
+        return Err(Error::unsupported(
+            out_dir,
+            format!("cannot write {:?}: choose e57, las or ply", request.format),
+        ));
+    }
+    if out_dir.exists() {
+        let empty = std::fs::read_dir(out_dir)
+            .map_err(|e| Error::io(out_dir, e))?
+            .next()
+            .is_none();
+        if !empty && !overwrite {
+            return Err(Error::invalid(
+                out_dir,
+                "the output folder exists and is not empty (use --overwrite)",
+            ));
+        }
+    }
+    let staging = crate::formats::temporary_sibling(out_dir);
+    let names = match write_into(&staging, request) {
+        Ok(names) => names,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e);
+        }
+    };
+    if out_dir.exists() {
+        std::fs::remove_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
+    }
+    std::fs::rename(&staging, out_dir).map_err(|e| Error::io(out_dir, e))?;
+    Ok(names.into_iter().map(|n| out_dir.join(n)).collect())
+}
+
+fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut names = Vec::new();
+    let cloud = rectified_file_name(r.format);
+    write_scan(&dir.join(cloud), &r.output.rectified, r.format)?;
+    names.push(cloud.to_string());
+
+    r.output.trajectory.write_tum(&dir.join(TRAJECTORY_FILE))?;
+    names.push(TRAJECTORY_FILE.into());
+
+    let calibration = CalibrationRecord {
+        extrinsic: Extrinsic::from_isometry(&r.output.extrinsic_camera_scanner),
+        source: r.calibration_source.clone(),
+    };
+    write_json(&dir.join(CALIBRATION_FILE), &calibration)?;
+    names.push(CALIBRATION_FILE.into());
+
+    write_json(&dir.join(DIAGNOSTICS_FILE), &diagnostics_json(r.output))?;
+    names.push(DIAGNOSTICS_FILE.into());
+
+    let capture_abs =
+        std::fs::canonicalize(&r.capture.dir).unwrap_or_else(|_| r.capture.dir.clone());
+    let run = RunRecord {
+        flyscan_version: env!("CARGO_PKG_VERSION").into(),
+        capture: capture_abs,
+        scan_file: r
+            .capture
+            .scan_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        given_trajectory: r.given_trajectory.map(Path::to_path_buf),
+        output_format: cloud.rsplit('.').next().unwrap_or("e57").into(),
+        config: r.config.clone(),
+    };
+    write_json(&dir.join(RUN_FILE), &run)?;
+    names.push(RUN_FILE.into());
+
+    for (name, bytes) in &r.extra_files {
+        let path = dir.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        }
+        write_atomically(&path, bytes)?;
+        names.push(name.clone());
+    }
+    Ok(names)
+}
+
+/// diagnostics.json: per stage counts, residuals, timings and warnings.
+pub fn diagnostics_json(output: &RectifyOutput) -> serde_json::Value {
+    serde_json::json!({
+        "timings_s": output.timings,
+        "warnings": output.warnings,
+        "track": output.tracks.as_ref().map(|t| serde_json::json!({
+            "tracks": t.tracks.len(),
+            "summary": {
+                "tracks_started": t.diagnostics.tracks_started,
+                "tracks_kept": t.diagnostics.tracks_kept,
+                "mean_track_length": t.diagnostics.mean_track_length,
+                "max_track_length": t.diagnostics.max_track_length,
+            },
+            "frames": t.diagnostics.frames,
+        })),
+        "associate": output.associations.as_ref().map(|a| &a.diagnostics),
+        "motion": output.motion.as_ref().map(|m| &m.diagnostics),
+        "rectify": output.rectify,
+    })
+}
+
+/// Pretty JSON, written atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| Error::invalid(path, e.to_string()))?;
+    write_atomically(path, text.as_bytes())
+}
