@@ -518,7 +518,7 @@ impl Client {
         if let Some(parent) = dest.parent() {
             tokio::fs::create_dir_all(parent).await.map_err(io(parent))?;
         }
-        let path = format!("/v1/jobs/{job}/artifacts/{}", artifact.name);
+        let path = format!("/v1/jobs/{job}/artifacts/{}", encode_segment(&artifact.name));
         let mut failures = 0u32;
         loop {
             let have = match tokio::fs::metadata(&partial).await {
@@ -631,6 +631,19 @@ fn parse_offset(headers: &HeaderMap<HeaderValue>) -> Result<u64> {
     header_str(headers, tus::UPLOAD_OFFSET)
         .and_then(|value| value.parse().ok())
         .ok_or_else(|| ClientError::Protocol("answer has no valid Upload-Offset".into()))
+}
+
+/// Percent-encodes one path segment (an artifact name may contain `/`).
+fn encode_segment(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for byte in text.bytes() {
+        if byte.is_ascii_alphanumeric() || matches!(byte, b'-' | b'.' | b'_' | b'~') {
+            out.push(byte as char);
+        } else {
+            out.push_str(&format!("%{byte:02X}"));
+        }
+    }
+    out
 }
 
 /// Hex SHA-256 of a file, read in 1 MiB pieces.
