@@ -1,0 +1,364 @@
+//! What a job kind is to the runner: an ordered list of stages, each run with a context that
+//! gives it the job, the stores, a scratch folder, progress and log sinks, the cancel flag, the
+//! outputs of earlier stages (checkpoints) and artifact publishing. Pipeline stages plug in by
+//! implementing [`JobKind`] and registering in a [`Registry`].
+
+use bytes::Bytes;
+use flyscan_store::{Artifact, ArtifactPut, Attempt, BlobStore, Job, JobError, Store, StoreError};
+use sha2::Digest;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use tokio::sync::mpsc;
+
+/// Why a stage failed, and whether another attempt may succeed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{code}: {message}")]
+pub struct JobFailure {
+    /// Stable machine code (`invalid_input`, `io`, `store`, `unknown_kind`, `panic`, ...).
+    pub code: String,
+    pub message: String,
+    pub retryable: bool,
+}
+
+impl JobFailure {
+    /// A failure that another attempt will not fix (bad input, a bug).
+    pub fn permanent(code: &str, message: impl Into<String>) -> Self {
+        JobFailure {
+            code: code.into(),
+            message: message.into(),
+            retryable: false,
+        }
+    }
+
+    /// A failure of the infrastructure that may pass (I/O, a database hiccup).
+    pub fn retryable(code: &str, message: impl Into<String>) -> Self {
+        JobFailure {
+            code: code.into(),
+            message: message.into(),
+            retryable: true,
+        }
+    }
+
+    /// The form the store keeps.
+    pub fn to_job_error(&self) -> JobError {
+        JobError {
+            code: self.code.clone(),
+            message: self.message.clone(),
+            retryable: self.retryable,
+        }
+    }
+}
+
+impl From<StoreError> for JobFailure {
+    fn from(e: StoreError) -> Self {
+        let retryable = e.is_retryable();
+        JobFailure {
+            code: match e {
+                StoreError::NotFound { .. } => "not_found",
+                StoreError::Invalid(_) => "invalid_input",
+                StoreError::Blob(_) => "object_store",
+                StoreError::Io(_) => "io",
+                _ => "store",
+            }
+            .into(),
+            message: e.to_string(),
+            retryable,
+        }
+    }
+}
+
+impl From<flyscan_pipeline::Error> for JobFailure {
+    fn from(e: flyscan_pipeline::Error) -> Self {
+        use flyscan_pipeline::Error as E;
+        let (code, retryable) = match &e {
+            E::Io { .. } => ("io", true),
+            E::Invalid { .. } => ("invalid_input", false),
+            E::Unsupported { .. } => ("unsupported", false),
+            E::Stage(_) => ("stage", false),
+        };
+        JobFailure {
+            code: code.into(),
+            message: e.to_string(),
+            retryable,
+        }
+    }
+}
+
+impl From<std::io::Error> for JobFailure {
+    fn from(e: std::io::Error) -> Self {
+        JobFailure::retryable("io", e.to_string())
+    }
+}
+
+impl From<serde_json::Error> for JobFailure {
+    fn from(e: serde_json::Error) -> Self {
+        JobFailure::permanent("invalid_input", e.to_string())
+    }
+}
+
+/// A kind of job: its stages and how to run each.
+///
+/// Contract: stages are idempotent. A stage may be run again after a crash (at-least-once),
+/// so it writes its outputs under fixed keys (its checkpoint, `ctx.publish_*` artifacts) and
+/// replaces whatever a previous attempt left.
+#[async_trait::async_trait]
+pub trait JobKind: Send + Sync + 'static {
+    /// The kind's name in the queue (`validate`, `rectify`, ...).
+    fn name(&self) -> &'static str;
+
+    /// The stages this job runs, in order (may depend on the params, e.g. a survey's size).
+    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure>;
+
+    /// Runs one stage; the returned bytes are its checkpoint, stored in object storage and
+    /// handed to later stages (also on another worker after a crash) by
+    /// [`StageContext::checkpoint`].
+    async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure>;
+
+    /// After the last stage: the result summary stored with the job.
+    async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
+        let _ = ctx;
+        Ok(serde_json::json!({}))
+    }
+}
+
+/// The kinds a worker can run, by name.
+#[derive(Default, Clone)]
+pub struct Registry {
+    kinds: BTreeMap<&'static str, Arc<dyn JobKind>>,
+}
+
+impl std::fmt::Debug for Registry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.kinds.keys()).finish()
+    }
+}
+
+impl Registry {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds (or replaces) a kind.
+    pub fn register(&mut self, kind: impl JobKind) -> &mut Self {
+        self.kinds.insert(kind.name(), Arc::new(kind));
+        self
+    }
+
+    pub fn get(&self, name: &str) -> Option<Arc<dyn JobKind>> {
+        self.kinds.get(name).cloned()
+    }
+
+    /// Names to claim with.
+    pub fn names(&self) -> Vec<String> {
+        self.kinds.keys().map(|k| k.to_string()).collect()
+    }
+}
+
+/// A message from a stage to the runner's reporter (written to the store in batches).
+#[derive(Debug)]
+pub(crate) enum Report {
+    Progress { stage: String, fraction: f64 },
+    Log(String),
+}
+
+/// Object key of a job's stage checkpoint.
+pub fn checkpoint_key(job: &Job, stage: &str) -> String {
+    format!("jobs/{}/checkpoints/{stage}", job.id)
+}
+
+/// Object key of a job's artifact.
+pub fn artifact_key(job: &Job, name: &str) -> String {
+    format!("jobs/{}/artifacts/{name}", job.id)
+}
+
+/// What a stage sees of its job and the world.
+pub struct StageContext {
+    pub job: Job,
+    pub store: Arc<dyn Store>,
+    pub blob: BlobStore,
+    /// A scratch folder for this attempt, removed afterwards.
+    pub workdir: PathBuf,
+    pub(crate) stage: std::sync::Mutex<String>,
+    pub(crate) reports: mpsc::UnboundedSender<Report>,
+    pub(crate) cancelled: Arc<AtomicBool>,
+    /// Checkpoint keys of stages finished by this or an earlier attempt.
+    pub(crate) checkpoints: std::sync::Mutex<BTreeMap<String, String>>,
+}
+
+impl std::fmt::Debug for StageContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StageContext")
+            .field("job", &self.job.id)
+            .field("workdir", &self.workdir)
+            .finish()
+    }
+}
+
+impl StageContext {
+    /// The attempt this context writes as (every write is fenced by it).
+    pub fn attempt(&self) -> Attempt {
+        Attempt::of(&self.job)
+    }
+
+    /// The stage now running.
+    pub fn stage(&self) -> String {
+        self.stage
+            .lock()
+            .map(|s| s.clone())
+            .unwrap_or_else(|p| p.into_inner().clone())
+    }
+
+    /// Reports the current stage's fraction done (0–1); cheap, batched by the runner.
+    pub fn progress(&self, fraction: f64) {
+        let _ = self.reports.send(Report::Progress {
+            stage: self.stage(),
+            fraction: if fraction.is_finite() {
+                fraction.clamp(0.0, 1.0)
+            } else {
+                0.0
+            },
+        });
+    }
+
+    /// Appends a line to the job's log; cheap, batched by the runner.
+    pub fn log(&self, line: impl Into<String>) {
+        let _ = self.reports.send(Report::Log(line.into()));
+    }
+
+    /// Whether the job was cancelled or the attempt lost its lease: long loops check this and
+    /// return early (the runner drops their result anyway).
+    pub fn is_cancelled(&self) -> bool {
+        self.cancelled.load(Ordering::Relaxed)
+    }
+
+    /// The flag behind [`Self::is_cancelled`], for blocking code on other threads.
+    pub fn cancel_flag(&self) -> Arc<AtomicBool> {
+        self.cancelled.clone()
+    }
+
+    /// The output of an earlier finished stage of this job.
+    pub async fn checkpoint(&self, stage: &str) -> Result<Bytes, JobFailure> {
+        let key = self
+            .checkpoints
+            .lock()
+            .map(|c| c.get(stage).cloned())
+            .unwrap_or(None)
+            .ok_or_else(|| {
+                JobFailure::permanent(
+                    "internal",
+                    format!("stage {stage:?} has no checkpoint (not finished yet?)"),
+                )
+            })?;
+        Ok(self.blob.get(&key).await?)
+    }
+
+    /// Runs CPU-bound synchronous code (a pipeline stage) on the blocking pool, with a
+    /// progress callback for the current stage and the cancel flag.
+    pub async fn run_blocking<T, F>(&self, f: F) -> Result<T, JobFailure>
+    where
+        T: Send + 'static,
+        F: FnOnce(&(dyn Fn(f64) + Sync), &AtomicBool) -> T + Send + 'static,
+    {
+        let reports = self.reports.clone();
+        let stage = self.stage();
+        let cancelled = self.cancelled.clone();
+        tokio::task::spawn_blocking(move || {
+            let reports = std::sync::Mutex::new(reports);
+            let progress = |f: f64| {
+                if let Ok(r) = reports.lock() {
+                    let _ = r.send(Report::Progress {
+                        stage: stage.clone(),
+                        fraction: if f.is_finite() {
+                            f.clamp(0.0, 1.0)
+                        } else {
+                            0.0
+                        },
+                    });
+                }
+            };
+            f(&progress, &cancelled)
+        })
+        .await
+        .map_err(|e| {
+            if e.is_panic() {
+                JobFailure::permanent("panic", "the stage panicked (a bug)")
+            } else {
+                JobFailure::retryable("aborted", "the stage was aborted")
+            }
+        })
+    }
+
+    /// Publishes bytes as an artifact (SHA-256 recorded), replacing one of the same name.
+    pub async fn publish_bytes(
+        &self,
+        name: &str,
+        content_type: &str,
+        bytes: Bytes,
+    ) -> Result<Artifact, JobFailure> {
+        let sha256 = hex::encode(sha2::Sha256::digest(&bytes));
+        let key = artifact_key(&self.job, name);
+        let size = bytes.len() as u64;
+        self.blob.put(&key, bytes).await?;
+        self.record_artifact(name, content_type, size, sha256, key)
+            .await
+    }
+
+    /// Publishes a local file as an artifact, streaming it (any size).
+    pub async fn publish_file(
+        &self,
+        name: &str,
+        content_type: &str,
+        path: &Path,
+    ) -> Result<Artifact, JobFailure> {
+        let sha256 = sha256_file(path).await?;
+        let key = artifact_key(&self.job, name);
+        let size = self.blob.put_file(&key, path).await?;
+        self.record_artifact(name, content_type, size, sha256, key)
+            .await
+    }
+
+    async fn record_artifact(
+        &self,
+        name: &str,
+        content_type: &str,
+        size: u64,
+        sha256: String,
+        object_key: String,
+    ) -> Result<Artifact, JobFailure> {
+        Ok(self
+            .store
+            .artifact_put(ArtifactPut {
+                attempt: self.attempt(),
+                name: name.to_string(),
+                size,
+                sha256,
+                object_key,
+                content_type: content_type.to_string(),
+            })
+            .await?)
+    }
+}
+
+/// SHA-256 (hex) of a file, read in 1 MiB blocks on the blocking pool.
+pub async fn sha256_file(path: &Path) -> Result<String, JobFailure> {
+    let path = path.to_path_buf();
+    tokio::task::spawn_blocking(move || -> std::io::Result<String> {
+        use std::io::Read;
+        let mut f = std::fs::File::open(&path)?;
+        let mut h = sha2::Sha256::new();
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            let n = f.read(&mut buf)?;
+            if n == 0 {
+                break;
+            }
+            h.update(&buf[..n]);
+        }
+        Ok(hex::encode(h.finalize()))
+    })
+    .await
+    .map_err(|_| JobFailure::permanent("panic", "hashing panicked"))?
+    .map_err(JobFailure::from)
+}

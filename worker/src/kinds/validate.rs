@@ -1,0 +1,255 @@
+//! `validate`: checks an uploaded capture with the pipeline's readers (DESIGN §4 ingest).
+//! Params `{"capture_id": "<id>"}`. Stage `validate` downloads the capture's files into the
+//! scratch folder, opens it with `Capture::open`, records the outcome on the capture (problems
+//! per file) and checkpoints the diagnostics; stage `report` publishes `diagnostics.json`.
+//! The server queues one when a capture's upload completes (the server never runs the
+//! pipeline itself).
+
+use crate::{JobFailure, JobKind, StageContext};
+use bytes::Bytes;
+use flyscan_store::{CaptureId, CaptureValidation, Job};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Component, Path, PathBuf};
+
+/// The `validate` kind.
+#[derive(Debug, Clone, Copy)]
+pub struct Validate;
+
+#[derive(Debug, Deserialize)]
+struct Params {
+    capture_id: CaptureId,
+}
+
+/// What validation found: the contents of `diagnostics.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Diagnostics {
+    pub capture_id: CaptureId,
+    pub valid: bool,
+    /// Problems per file path inside the capture.
+    pub file_problems: BTreeMap<String, Vec<String>>,
+    /// Problems not tied to one uploaded file (a missing file, a disagreement between files).
+    pub problems: Vec<String>,
+    pub files: usize,
+    pub bytes: u64,
+    /// Present when the capture opened.
+    pub summary: Option<CaptureSummary>,
+    pub seconds: f64,
+}
+
+/// Counts of a capture that opened.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaptureSummary {
+    pub scan_file: String,
+    pub points: usize,
+    pub has_intensity: bool,
+    pub scan_time_s: Option<[f64; 2]>,
+    pub frames: usize,
+    pub has_extrinsic: bool,
+}
+
+fn params(job: &Job) -> Result<Params, JobFailure> {
+    serde_json::from_value(job.params.clone()).map_err(|e| {
+        JobFailure::permanent(
+            "invalid_params",
+            format!("validate takes {{\"capture_id\": ...}}: {e}"),
+        )
+    })
+}
+
+/// A capture file's path as a safe relative path (no `..`, not absolute).
+fn safe_relative(path: &str) -> Option<PathBuf> {
+    let p = Path::new(path);
+    let ok = !path.is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)));
+    ok.then(|| p.to_path_buf())
+}
+
+/// Splits a pipeline error into (file inside the capture, message).
+fn locate(err: &flyscan_pipeline::Error, root: &Path) -> (Option<String>, String) {
+    use flyscan_pipeline::Error as E;
+    let path = match err {
+        E::Io { path, .. } | E::Invalid { path, .. } | E::Unsupported { path, .. } => {
+            Some(path.as_path())
+        }
+        E::Stage(_) => None,
+    };
+    let rel = path
+        .and_then(|p| p.strip_prefix(root).ok())
+        .map(|p| p.to_string_lossy().replace('\\', "/"))
+        .filter(|p| !p.is_empty());
+    let message = err.to_string();
+    let message = message
+        .strip_prefix(&format!("{}: ", root.display()))
+        .map(str::to_string)
+        .unwrap_or_else(|| message.replace(&format!("{}/", root.display()), ""));
+    (rel, message)
+}
+
+#[async_trait::async_trait]
+impl JobKind for Validate {
+    fn name(&self) -> &'static str {
+        "validate"
+    }
+
+    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+        params(job)?;
+        Ok(vec!["validate".into(), "report".into()])
+    }
+
+    async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
+        match stage {
+            "validate" => validate(ctx).await,
+            "report" => {
+                let diagnostics = ctx.checkpoint("validate").await?;
+                let artifact = ctx
+                    .publish_bytes("diagnostics.json", "application/json", diagnostics)
+                    .await?;
+                ctx.progress(1.0);
+                Ok(Bytes::from(serde_json::to_vec(&artifact)?))
+            }
+            other => Err(JobFailure::permanent(
+                "internal",
+                format!("validate has no stage {other:?}"),
+            )),
+        }
+    }
+
+    async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
+        let d: Diagnostics = serde_json::from_slice(&ctx.checkpoint("validate").await?)?;
+        let problems = d.problems.len() + d.file_problems.values().map(Vec::len).sum::<usize>();
+        Ok(serde_json::json!({
+            "capture_id": d.capture_id,
+            "valid": d.valid,
+            "problems": problems,
+            "summary": d.summary,
+        }))
+    }
+}
+
+async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
+    let started = std::time::Instant::now();
+    let p = params(&ctx.job)?;
+    let capture = ctx
+        .store
+        .capture_get(p.capture_id, Some(ctx.job.project_id))
+        .await?;
+    let root = ctx.workdir.join("capture");
+    tokio::fs::create_dir_all(&root).await?;
+    let mut file_problems: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut problems = Vec::new();
+    let total: u64 = capture.files.iter().map(|f| f.size).sum::<u64>().max(1);
+    let mut done = 0u64;
+    for f in &capture.files {
+        if ctx.is_cancelled() {
+            return Err(JobFailure::retryable("cancelled", "cancelled"));
+        }
+        let Some(rel) = safe_relative(&f.path) else {
+            file_problems
+                .entry(f.path.clone())
+                .or_default()
+                .push("the path must be relative, without '..'".into());
+            continue;
+        };
+        let size = ctx
+            .blob
+            .get_to_file(&f.object_key, &root.join(&rel))
+            .await?;
+        if size != f.size {
+            file_problems
+                .entry(f.path.clone())
+                .or_default()
+                .push(format!(
+                    "stored object has {size} bytes, the upload recorded {}",
+                    f.size
+                ));
+        }
+        done += f.size;
+        // Downloading is the first half of the stage.
+        ctx.progress(0.5 * done as f64 / total as f64);
+    }
+    ctx.log(format!(
+        "downloaded {} files ({} bytes)",
+        capture.files.len(),
+        total
+    ));
+    let summary = if file_problems.is_empty() {
+        let dir = root.clone();
+        let opened = ctx
+            .run_blocking(move |_progress, _cancel| flyscan_pipeline::capture::Capture::open(&dir))
+            .await?;
+        match opened {
+            Ok(c) => Some(CaptureSummary {
+                scan_file: c
+                    .scan_path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                points: c.scan.len(),
+                has_intensity: c.scan.intensity.is_some(),
+                scan_time_s: c.scan.time_range().map(|(a, b)| [a, b]),
+                frames: c.frames.len(),
+                has_extrinsic: c.rig.extrinsic.is_some(),
+            }),
+            Err(e) => {
+                let (file, message) = locate(&e, &root);
+                ctx.log(format!("invalid capture: {message}"));
+                match file {
+                    Some(file) if capture.files.iter().any(|f| f.path == file) => {
+                        file_problems.entry(file).or_default().push(message)
+                    }
+                    _ => problems.push(message),
+                }
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let valid = summary.is_some() && problems.is_empty() && file_problems.is_empty();
+    ctx.store
+        .capture_validation_set(CaptureValidation {
+            capture_id: capture.id,
+            file_problems: file_problems.clone(),
+            problems: problems.clone(),
+        })
+        .await?;
+    let diagnostics = Diagnostics {
+        capture_id: capture.id,
+        valid,
+        file_problems,
+        problems,
+        files: capture.files.len(),
+        bytes: capture.files.iter().map(|f| f.size).sum(),
+        summary,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    ctx.progress(1.0);
+    Ok(Bytes::from(serde_json::to_vec_pretty(&diagnostics)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_plain_relative_paths_are_accepted() {
+        assert!(safe_relative("frames/000001.jpg").is_some());
+        assert!(safe_relative("rig.json").is_some());
+        for bad in ["", "/etc/passwd", "../x", "a/../../b", "./a"] {
+            assert!(safe_relative(bad).is_none(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn errors_are_located_relative_to_the_capture() {
+        let root = Path::new("/tmp/w/capture");
+        let e = flyscan_pipeline::Error::invalid(root.join("frames/000003.jpg"), "does not decode");
+        let (file, msg) = locate(&e, root);
+        assert_eq!(file.as_deref(), Some("frames/000003.jpg"));
+        assert_eq!(msg, "frames/000003.jpg: does not decode");
+        let e = flyscan_pipeline::Error::invalid(root, "no scan file");
+        let (file, msg) = locate(&e, root);
+        assert_eq!(file, None);
+        assert_eq!(msg, "no scan file");
+    }
+}
