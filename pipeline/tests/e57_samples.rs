@@ -542,3 +542,50 @@ fn written_scan_reads_back_exactly() {
     assert!(b.pose.rotation.angle_to(&scan.pose.rotation) < 1e-12);
     assert!(e57::list_images(&path).expect("no images").is_empty());
 }
+
+#[test]
+fn reference_library_edge_cases_have_their_content() {
+    let dir = "libE57Format-test-data/self";
+    let double = read_ok(&format!("{dir}/ColouredCubeDouble.e57")).remove(0);
+    let single = read_ok(&format!("{dir}/ColouredCubeFloat.e57")).remove(0);
+    for cube in [&double, &single] {
+        assert!(
+            cube.points
+                .iter()
+                .all(|p| p.iter().all(|c| (-0.5..=0.5).contains(c)))
+        );
+        assert_eq!(cube.color.as_ref().map(Vec::len), Some(7_680));
+    }
+    assert_eq!(double.color, single.color);
+    let worst = double
+        .points
+        .iter()
+        .zip(&single.points)
+        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+        .fold(0.0_f64, f64::max);
+    assert!(worst < 1e-7, "single vs double cube: {worst}");
+
+    // Three 1x1 pinhole JPEGs carrying the Leica distortion extension (which we ignore).
+    let images = e57::list_images(&sample(&format!(
+        "{dir}/PinholeImageWithDistortionParameters.e57"
+    )))
+    .expect("images");
+    let names: Vec<&str> = images.iter().map(|i| i.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "JPEG Image Test 1",
+            "JPEG Image Test 2",
+            "JPEG Image Test 3"
+        ]
+    );
+    assert!(
+        images.iter().all(
+            |i| matches!(i.kind, E57ImageKind::Pinhole { .. }) && (i.width, i.height) == (1, 1)
+        )
+    );
+    // Non-ASCII file names open like any other (both are valid files without scans).
+    for name in ["test filename äöü.e57", "测试点云.e57"] {
+        assert!(read_ok(&format!("{dir}/{name}")).is_empty());
+    }
+}

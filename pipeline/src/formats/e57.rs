@@ -617,7 +617,7 @@ impl Layout {
         scan.time_s = time;
         scan.row = row;
         scan.column = column;
-        // Colours stay in [0, 1] (or raw) as f32 until `finish` quantises them.
+        // Colours were kept in [0, 1] (or raw, without a known range) as f32 until here.
         self.store_color(scan, color);
         Ok(())
     }
