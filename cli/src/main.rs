@@ -6,6 +6,8 @@ mod eval_cmd;
 mod progress;
 mod rectify_cmd;
 mod sim_cmd;
+mod token_cmd;
+mod worker_cmd;
 
 /// flyscan: rectify motion-distorted aerial laser scans with panoramic video.
 #[derive(Debug, Parser)]
@@ -17,6 +19,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run jobs from the queue (the processing half of the service).
+    Worker(worker_cmd::WorkerArgs),
+    /// Manage API tokens (`token create` prints a new token once).
+    Token(token_cmd::TokenArgs),
     /// Simulate a capture with ground truth.
     Sim(sim_cmd::SimArgs),
     /// Rectify a capture: estimate the motion and move every point by its own pose.
@@ -34,6 +40,8 @@ fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     match cli.command {
+        Command::Worker(args) => worker_cmd::run(args),
+        Command::Token(args) => token_cmd::run(args),
         Command::Sim(args) => sim_cmd::run(args),
         Command::Rectify(args) => rectify_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),

@@ -371,8 +371,13 @@ async fn until_stopped<T>(
     stop: &mut watch::Receiver<Stop>,
 ) -> Result<T, StageEnd> {
     let stopped = async {
-        match stop.wait_for(|s| *s != Stop::Running).await {
-            Ok(s) => s.clone(),
+        // Clone out of the guard at once: it must not be held across an await.
+        let seen = stop
+            .wait_for(|s| *s != Stop::Running)
+            .await
+            .map(|s| s.clone());
+        match seen {
+            Ok(s) => s,
             Err(_) => std::future::pending().await,
         }
     };

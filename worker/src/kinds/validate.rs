@@ -1,5 +1,6 @@
 //! `validate`: checks an uploaded capture with the pipeline's readers (DESIGN §4 ingest).
-//! Params `{"capture_id": "<id>"}`. Stage `validate` downloads the capture's files into the
+//! Params `{"captures": ["<id>"]}` (the service's convention for every kind; `{"capture_id":
+//! "<id>"}` also works). Stage `validate` downloads the capture's files into the
 //! scratch folder, opens it with `Capture::open`, records the outcome on the capture (problems
 //! per file) and checkpoints the diagnostics; stage `report` publishes `diagnostics.json`.
 //! The server queues one when a capture's upload completes (the server never runs the
@@ -17,6 +18,14 @@ use std::path::{Component, Path, PathBuf};
 pub struct Validate;
 
 #[derive(Debug, Deserialize)]
+struct RawParams {
+    #[serde(default)]
+    captures: Vec<CaptureId>,
+    #[serde(default)]
+    capture_id: Option<CaptureId>,
+}
+
+#[derive(Debug)]
 struct Params {
     capture_id: CaptureId,
 }
@@ -49,12 +58,20 @@ pub struct CaptureSummary {
 }
 
 fn params(job: &Job) -> Result<Params, JobFailure> {
-    serde_json::from_value(job.params.clone()).map_err(|e| {
+    let bad = |why: String| {
         JobFailure::permanent(
             "invalid_params",
-            format!("validate takes {{\"capture_id\": ...}}: {e}"),
+            format!("validate takes {{\"captures\": [one capture id]}}: {why}"),
         )
-    })
+    };
+    let raw: RawParams =
+        serde_json::from_value(job.params.clone()).map_err(|e| bad(e.to_string()))?;
+    let mut ids = raw.captures;
+    ids.extend(raw.capture_id);
+    match ids.as_slice() {
+        [one] => Ok(Params { capture_id: *one }),
+        _ => Err(bad(format!("got {} capture ids", ids.len()))),
+    }
 }
 
 /// A capture file's path as a safe relative path (no `..`, not absolute).
