@@ -469,7 +469,10 @@ impl<'a> Context<'a> {
                 continue;
             }
             let (u, v) = equirect_project(b, w, h);
-            let key = (((u / cell).floor() as i64).rem_euclid(ncu), (v / cell).floor() as i64);
+            let key = (
+                ((u / cell).floor() as i64).rem_euclid(ncu),
+                (v / cell).floor() as i64,
+            );
             grid.entry(key).or_default().push(k as u32);
         }
         let pole = (90.0 - self.config.pole_margin_deg).to_radians();

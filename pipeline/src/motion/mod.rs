@@ -75,6 +75,8 @@ pub struct FrameDiagnostics {
     pub rms_before_px: f64,
     pub rms_after_px: f64,
     pub iterations: u32,
+    /// Whether its LM solve converged within the iteration limit.
+    pub converged: bool,
     /// Position in Algorithm 1's order (0 = the start frame), if solved.
     pub order: Option<u32>,
     /// Why the frame was not solved.
@@ -182,9 +184,7 @@ impl Problem {
             )));
         }
         if times.windows(2).any(|w| w[1] <= w[0]) {
-            return Err(Error::Stage(
-                "motion: frame times do not increase".into(),
-            ));
+            return Err(Error::Stage("motion: frame times do not increase".into()));
         }
         let tracks: Vec<Vec<Obs>> = obs
             .iter()
@@ -250,7 +250,7 @@ pub(crate) fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 /// derivative by `q`. `None` when `q` points away from the observation's hemisphere.
 pub(crate) fn bearing_error(o: &Obs, q: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
     let n = q.norm();
-    if !(n > 1e-9) {
+    if n.is_nan() || n <= 1e-9 {
         return None;
     }
     let qh = q / n;
@@ -279,7 +279,9 @@ pub(crate) fn pair_residual(
     let (r, dq) = bearing_error(o, &q)?;
     let a = dq * ri_t;
     let mut j_obs = Matrix2x6::zeros();
-    j_obs.fixed_view_mut::<2, 3>(0, 0).copy_from(&(a * skew(&rel)));
+    j_obs
+        .fixed_view_mut::<2, 3>(0, 0)
+        .copy_from(&(a * skew(&rel)));
     j_obs.fixed_view_mut::<2, 3>(0, 3).copy_from(&(-a));
     let mut j_anchor = Matrix2x6::zeros();
     j_anchor
@@ -290,7 +292,8 @@ pub(crate) fn pair_residual(
 }
 
 /// Bearing error of a world point `p` seen from `pose` against unit bearing `b`, with its
-/// derivative by the pose's increment (for tests and single-pose problems).
+/// derivative by the pose's increment (for tests of single-pose problems).
+#[cfg(test)]
 pub(crate) fn bearing_residual_jacobians(
     pose: &Isometry3<f64>,
     p: &Vector3<f64>,
@@ -364,8 +367,11 @@ pub(crate) fn estimate_motion_observations(
 
     // W = C at the first frame: re-base both results on the refined pose there.
     let base = refined.spline.pose(problem.times[0]).inverse();
-    let refined_poses: Vec<Isometry3<f64>> =
-        problem.times.iter().map(|&t| base * refined.spline.pose(t)).collect();
+    let refined_poses: Vec<Isometry3<f64>> = problem
+        .times
+        .iter()
+        .map(|&t| base * refined.spline.pose(t))
+        .collect();
     let refined_traj = Trajectory::new(problem.times.clone(), refined_poses)
         .map_err(|m| Error::Stage(format!("motion: {m}")))?;
     let seq_base = match seq.poses[0] {

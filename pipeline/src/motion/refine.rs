@@ -57,6 +57,10 @@ pub(crate) struct RefineResult {
     pub per_frame_rms_px: Vec<f64>,
 }
 
+/// A linearised residual: its value and its 2x6 Jacobian blocks by the 8 control points it
+/// touches (4 around the observing frame's time, 4 around the pair's time).
+type Linearised = (Vector2<f64>, [(usize, Matrix2x6<f64>); 8]);
+
 #[derive(Clone, Copy)]
 struct Res {
     anchor: u32,
@@ -103,7 +107,10 @@ pub(crate) fn run(
     let mut res: Vec<Res> = Vec::new();
     for (ai, a) in problem.anchors.iter().enumerate() {
         let obs = &problem.tracks[a.track as usize];
-        let stride = obs.len().div_ceil(config.max_observations_per_pair.max(1)).max(1);
+        let stride = obs
+            .len()
+            .div_ceil(config.max_observations_per_pair.max(1))
+            .max(1);
         for (j, o) in obs.iter().enumerate() {
             if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
                 res.push(Res {
@@ -118,7 +125,7 @@ pub(crate) fn run(
     let huber_rad = config.huber_px * problem.rad_per_px;
     let rad_per_px = problem.rad_per_px;
 
-    let eval_one = |s: &PoseSpline, r: &Res| -> Option<(Vector2<f64>, [(usize, Matrix2x6<f64>); 8])> {
+    let eval_one = |s: &PoseSpline, r: &Res| -> Option<Linearised> {
         let a = &problem.anchors[r.anchor as usize];
         let o = &problem.tracks[r.track as usize][r.obs as usize];
         let (so, wo, vo) = s.value(problem.times[o.slot as usize]);
@@ -156,7 +163,8 @@ pub(crate) fn run(
     let regulariser_cost = |s: &PoseSpline| {
         let mut c = 0.0;
         for j in 1..s.coeffs.len().saturating_sub(1) {
-            c += rc.smoothing * (s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1]).norm_squared();
+            c += rc.smoothing
+                * (s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1]).norm_squared();
         }
         c += GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared();
         0.5 * c
@@ -232,7 +240,14 @@ pub(crate) fn run(
                     },
                 );
             let (mut h, mut g) = (h, g);
-            add_regularisers(&spline, rc.smoothing, gauge_time, &gauge_value, &mut h, &mut g);
+            add_regularisers(
+                &spline,
+                rc.smoothing,
+                gauge_time,
+                &gauge_value,
+                &mut h,
+                &mut g,
+            );
             let mut accepted = false;
             for _ in 0..8 {
                 let mut a = h.clone();
@@ -270,7 +285,10 @@ pub(crate) fn run(
             let mut all = Vec::with_capacity(total);
             for (ai, a) in problem.anchors.iter().enumerate() {
                 let obs = &problem.tracks[a.track as usize];
-                let stride = obs.len().div_ceil(config.max_observations_per_pair.max(1)).max(1);
+                let stride = obs
+                    .len()
+                    .div_ceil(config.max_observations_per_pair.max(1))
+                    .max(1);
                 for (j, o) in obs.iter().enumerate() {
                     if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
                         all.push(Res {
@@ -297,9 +315,21 @@ pub(crate) fn run(
     }
     let per_frame_rms_px = per_frame
         .iter()
-        .map(|(s, n)| if *n > 0 { (s / *n as f64).sqrt() / rad_per_px } else { f64::NAN })
+        .map(|(s, n)| {
+            if *n > 0 {
+                (s / *n as f64).sqrt() / rad_per_px
+            } else {
+                f64::NAN
+            }
+        })
         .collect();
-    tracing::info!(rms_initial_px, rms_final_px, iterations, inliers = res.len(), "refinement done");
+    tracing::info!(
+        rms_initial_px,
+        rms_final_px,
+        iterations,
+        inliers = res.len(),
+        "refinement done"
+    );
     Ok(RefineResult {
         spline,
         diagnostics: RefineDiagnostics {

@@ -106,11 +106,11 @@ pub(crate) fn run(
     let max_obs = config.max_observations_per_pair;
 
     let add = |s: usize,
-                   pose: Isometry3<f64>,
-                   poses: &mut Vec<Option<Isometry3<f64>>>,
-                   solved: &mut Vec<bool>,
-                   closed: &mut Vec<bool>,
-                   shared: &mut Vec<u32>| {
+               pose: Isometry3<f64>,
+               poses: &mut Vec<Option<Isometry3<f64>>>,
+               solved: &mut Vec<bool>,
+               closed: &mut Vec<bool>,
+               shared: &mut Vec<u32>| {
         poses[s] = Some(pose);
         solved[s] = true;
         closed[s] = true;
@@ -142,13 +142,10 @@ pub(crate) fn run(
     );
     frames[start].order = Some(0);
     let mut order = 1u32;
-    loop {
-        let Some(n) = (0..n_frames)
-            .filter(|&i| !closed[i])
-            .max_by_key(|&i| (shared[i], std::cmp::Reverse(i)))
-        else {
-            break;
-        };
+    while let Some(n) = (0..n_frames)
+        .filter(|&i| !closed[i])
+        .max_by_key(|&i| (shared[i], std::cmp::Reverse(i)))
+    {
         frames[n].shared_features = shared[n];
         if (shared[n] as usize) < config.min_residuals_per_frame {
             // No unsolved frame shares enough: the rest cannot be solved.
@@ -197,7 +194,9 @@ pub(crate) fn run(
         }
         // Initial guess: the nearest solved frames (interpolated or extrapolated by one step).
         let init = initial_guess(&poses, &problem.times, n);
-        let eval = |terms: &[Term], pose: &Isometry3<f64>, sink: &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)| {
+        let eval = |terms: &[Term],
+                    pose: &Isometry3<f64>,
+                    sink: &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)| {
             for t in terms {
                 let obs_pose = if t.obs.slot as usize == n {
                     *pose
@@ -205,7 +204,8 @@ pub(crate) fn run(
                     poses[t.obs.slot as usize].unwrap_or(*pose)
                 };
                 let anchor_pose = pose_of(&t.terms, &poses, n, pose);
-                let Some((r, jo, ja)) = pair_residual(&obs_pose, &anchor_pose, &t.anchor.point, t.obs)
+                let Some((r, jo, ja)) =
+                    pair_residual(&obs_pose, &anchor_pose, &t.anchor.point, t.obs)
                 else {
                     continue;
                 };
@@ -227,7 +227,10 @@ pub(crate) fn run(
                 sum += r.norm_squared();
                 count += 1;
             });
-            ((sum / count.max(1) as f64).sqrt() / problem.rad_per_px, count)
+            (
+                (sum / count.max(1) as f64).sqrt() / problem.rad_per_px,
+                count,
+            )
         };
         frames[n].rms_before_px = rms(&terms, &init).0;
         let mut result = None;
@@ -239,7 +242,9 @@ pub(crate) fn run(
                     .iter()
                     .map(|t| {
                         let mut ok = false;
-                        eval(std::slice::from_ref(t), &pose, &mut |r, _| ok = r.norm() < outlier_rad);
+                        eval(std::slice::from_ref(t), &pose, &mut |r, _| {
+                            ok = r.norm() < outlier_rad
+                        });
                         ok
                     })
                     .collect();
@@ -263,6 +268,7 @@ pub(crate) fn run(
                 frames[n].rms_after_px = after;
                 frames[n].residuals = count as u32;
                 frames[n].iterations = report.iterations as u32;
+                frames[n].converged = report.converged;
                 frames[n].order = Some(order);
                 order += 1;
                 add(n, pose, &mut poses, &mut solved, &mut closed, &mut shared);
@@ -292,9 +298,11 @@ fn initial_guess(poses: &[Option<Isometry3<f64>>], times: &[f64], n: usize) -> I
     let after = (n + 1..poses.len()).find(|&i| poses[i].is_some());
     let get = |i: usize| poses[i].unwrap_or_else(Isometry3::identity);
     match (before, after) {
-        (Some(b), Some(a)) if a - b <= 8 => {
-            interpolate_pose(&get(b), &get(a), (times[n] - times[b]) / (times[a] - times[b]))
-        }
+        (Some(b), Some(a)) if a - b <= 8 => interpolate_pose(
+            &get(b),
+            &get(a),
+            (times[n] - times[b]) / (times[a] - times[b]),
+        ),
         (Some(b), a) if a.is_none_or(|a| a - n > n - b) => {
             if b >= 1 && poses[b - 1].is_some() && n - b == 1 {
                 let (p0, p1) = (get(b - 1), get(b));

@@ -15,6 +15,10 @@ pub(crate) fn huber(e: f64, delta: f64) -> (f64, f64) {
     }
 }
 
+/// Calls its sink with every residual and its Jacobian by the pose increment.
+pub(crate) type PoseResiduals<'a> =
+    dyn Fn(&Isometry3<f64>, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)) + 'a;
+
 /// Settings of one pose solve.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct LmOptions {
@@ -29,8 +33,6 @@ pub(crate) struct LmOptions {
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct LmReport {
     pub iterations: usize,
-    pub initial_cost: f64,
-    pub final_cost: f64,
     pub converged: bool,
 }
 
@@ -40,11 +42,13 @@ pub(crate) struct LmReport {
 pub(crate) fn solve_pose(
     initial: &Isometry3<f64>,
     options: &LmOptions,
-    eval: &dyn Fn(&Isometry3<f64>, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)),
+    eval: &PoseResiduals,
 ) -> Option<(Isometry3<f64>, LmReport)> {
     let cost_of = |pose: &Isometry3<f64>| {
         let mut c = 0.0;
-        eval(pose, &mut |r, _| c += 0.5 * huber(r.norm(), options.huber_rad).1);
+        eval(pose, &mut |r, _| {
+            c += 0.5 * huber(r.norm(), options.huber_rad).1
+        });
         c
     };
     let mut pose = *initial;
@@ -52,7 +56,6 @@ pub(crate) fn solve_pose(
     if !cost.is_finite() {
         return None;
     }
-    let initial_cost = cost;
     let mut lambda = 1e-4;
     let mut converged = false;
     let mut iterations = 0;
@@ -103,8 +106,6 @@ pub(crate) fn solve_pose(
         pose,
         LmReport {
             iterations,
-            initial_cost,
-            final_cost: cost,
             converged,
         },
     ))
@@ -141,7 +142,7 @@ mod tests {
             }
         })
         .expect("finite");
-        assert!(report.final_cost < 1e-16, "{report:?}");
+        assert!(report.converged, "{report:?}");
         assert!((pose.translation.vector - truth.translation.vector).norm() < 1e-7);
         assert!(pose.rotation.angle_to(&truth.rotation) < 1e-8);
     }

@@ -3,7 +3,9 @@
 //! smooth and linear in their coefficients; they are valid while rotations stay well below
 //! 180° of the reference, which holds for a swaying rig expressed in its own start frame.
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 
 /// Uniform cubic B-spline of poses.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,7 +40,9 @@ pub(crate) fn left_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
         return Matrix3::identity() + 0.5 * k + k * k / 6.0;
     }
     let t2 = theta * theta;
-    Matrix3::identity() + (1.0 - theta.cos()) / t2 * k + (theta - theta.sin()) / (t2 * theta) * k * k
+    Matrix3::identity()
+        + (1.0 - theta.cos()) / t2 * k
+        + (theta - theta.sin()) / (t2 * theta) * k * k
 }
 
 impl PoseSpline {
@@ -90,7 +94,13 @@ impl PoseSpline {
     /// Least-squares fit to timed poses, with a light penalty on second differences of the
     /// control points so that spans without samples stay smooth. Rotation vectors are taken
     /// continuous along the samples.
-    pub fn fit(t0: f64, t1: f64, dt: f64, samples: &[(f64, Isometry3<f64>)], smoothing: f64) -> PoseSpline {
+    pub fn fit(
+        t0: f64,
+        t1: f64,
+        dt: f64,
+        samples: &[(f64, Isometry3<f64>)],
+        smoothing: f64,
+    ) -> PoseSpline {
         let m = Self::control_count(t0, t1, dt);
         let mut spline = PoseSpline {
             t0,
@@ -103,7 +113,14 @@ impl PoseSpline {
         for (t, pose) in samples {
             let (s, w) = spline.locate(*t);
             let phi = pose.rotation.scaled_axis();
-            let y = [phi.x, phi.y, phi.z, pose.translation.x, pose.translation.y, pose.translation.z];
+            let y = [
+                phi.x,
+                phi.y,
+                phi.z,
+                pose.translation.x,
+                pose.translation.y,
+                pose.translation.z,
+            ];
             for l in 0..4 {
                 for k in 0..4 {
                     a[(s + l, s + k)] += w[l] * w[k];
@@ -130,11 +147,6 @@ impl PoseSpline {
             }
         }
         spline
-    }
-
-    /// Coefficients as one vector (control point j at rows 6j..6j+6).
-    pub(crate) fn to_vector(&self) -> DVector<f64> {
-        DVector::from_iterator(self.coeffs.len() * 6, self.coeffs.iter().flat_map(|c| c.iter().copied()))
     }
 
     /// Adds a coefficient increment.
@@ -182,7 +194,11 @@ mod tests {
                 let t = i as f64 / 16.0;
                 let pose = Isometry3::from_parts(
                     Translation3::new(0.3 * (0.8 * t).sin(), 0.1 * t, -0.05 * t * t),
-                    UnitQuaternion::from_scaled_axis(Vector3::new(0.02 * (1.1 * t).sin(), 0.01 * t, 0.05 * t)),
+                    UnitQuaternion::from_scaled_axis(Vector3::new(
+                        0.02 * (1.1 * t).sin(),
+                        0.01 * t,
+                        0.05 * t,
+                    )),
                 );
                 (t, pose)
             })
