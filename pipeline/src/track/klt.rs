@@ -255,7 +255,7 @@ fn track_one(
         let mut last_step = (0.0f32, 0.0f32);
         iterations = 0;
         for it in 0..params.max_iterations {
-            if !(q.1 > -1.0 && q.1 < ln.height as f64) || !q.0.is_finite() {
+            if !(q.1 > -1.0 && q.1 < ln.height as f64 && q.0.is_finite()) {
                 return lost(FlowStatus::OutOfImage);
             }
             let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
@@ -276,7 +276,7 @@ fn track_one(
         }
     }
     let l0 = &next.levels[0];
-    if !(q.1 > -1.0 && q.1 < l0.height as f64) || !q.0.is_finite() {
+    if !(q.1 > -1.0 && q.1 < l0.height as f64 && q.0.is_finite()) {
         return lost(FlowStatus::OutOfImage);
     }
     sample_patch(l0, q.0, q.1, r, &mut s.patch);

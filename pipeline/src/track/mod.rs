@@ -489,10 +489,10 @@ pub fn track_panoramas(
     } else {
         None
     };
-    for i in 1..n_frames {
+    for (i, st) in stats.iter_mut().enumerate().skip(1) {
         let Some(this) = cur.take() else { break };
-        stats[i].decode_ms = this.decode_ms;
-        stats[i].pyramid_ms = this.pyramid_ms;
+        st.decode_ms = this.decode_ms;
+        st.pyramid_ms = this.pyramid_ms;
         let step = |alive: &mut Vec<(usize, (f64, f64))>,
                     tracks: &mut Vec<FeatureTrack>,
                     barren_until: &mut Vec<u32>,
@@ -545,7 +545,6 @@ pub fn track_panoramas(
             st.detect_ms = ms_since(t);
             st.alive = alive.len() as u32;
         };
-        let st = &mut stats[i];
         let next = if config.parallel {
             let (next, ()) = rayon::join(
                 || (i + 1 < n_frames).then(|| load(i + 1, size)),
