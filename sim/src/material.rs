@@ -3,7 +3,7 @@
 //! the lighting) and the laser (times the incidence cosine), so the intensity panorama and the
 //! frames share their structure.
 
-use crate::texture::{blocks, fbm, filtered_checker, filtered_lines, glyphs, hash01};
+use crate::texture::{blocks, fbm, filtered_checker, filtered_lines, glyphs, hash01, value_noise};
 use nalgebra::Vector3;
 
 /// A surface's look. Every variant carries multi-scale noise so that no large area is blank.
@@ -64,6 +64,11 @@ pub fn surface_uv(p: &Vector3<f64>, n: &Vector3<f64>) -> (f64, f64) {
     }
 }
 
+/// Stretches a noise value of mean ½ into a factor of mean 1: `1 + k (n − ½)`, kept positive.
+fn contrast(n: f32, k: f32) -> f32 {
+    (1.0 + k * (n - 0.5)).clamp(0.2, 2.0)
+}
+
 fn mix(a: f32, b: f32, t: f32) -> f32 {
     a + (b - a) * t
 }
@@ -104,7 +109,7 @@ impl Material {
             Material::Ground { court_half_m } => {
                 let inside = p.x.abs() < court_half_m && p.y.abs() < court_half_m;
                 if inside {
-                    let r = stone(u, v, pa, fw, 0.9, 1.1, 0.03, 0.46, 0.35, 0.03, 77);
+                    let r = stone(u, v, pa, fw, 0.9, 1.1, 0.03, 0.42, 0.45, 0.03, 77);
                     Appearance {
                         reflectance: r,
                         tint: [1.08, 1.0, 0.9],
@@ -113,12 +118,12 @@ impl Material {
                     // Earth with grass patches at several scales, and scattered stones.
                     let g = fbm(pa, 9.0, 6, fw, 11);
                     let grass = ((g - 0.45) * 5.0).clamp(0.0, 1.0);
-                    let fine = fbm(pa, 0.6, 4, fw, 12);
+                    let fine = contrast(fbm(pa, 0.6, 4, fw, 12), 3.0) * 0.5;
                     let earth = [0.42, 0.34, 0.26];
                     let green = [0.2, 0.32, 0.12];
                     let mut c = [0.0f32; 3];
                     for k in 0..3 {
-                        c[k] = mix(earth[k], green[k], grass) * (0.6 + 0.8 * fine);
+                        c[k] = mix(earth[k], green[k], grass) * 2.0 * fine;
                     }
                     let (r, tint) = brightness_of(c);
                     Appearance {
@@ -175,7 +180,7 @@ impl Material {
                     0.012,
                     fw,
                 ));
-                let mut r = (0.28 + 0.3 * stains) * (0.85 + 0.3 * grain);
+                let mut r = 0.4 * contrast(stains, 4.0) * contrast(grain, 2.0);
                 r = mix(r, 0.1, joints);
                 // Painted lanes along x at y = ±3 m and a hazard band at y = ±4 m.
                 let lane = filtered_lines(p.y + 3.06, 6.0, 0.12, fw);
@@ -231,8 +236,11 @@ fn stone(
 ) -> f32 {
     let (mortar, (row, col), (fu, fv)) = blocks(u, v, course_m, block_m, mortar_m, fw, salt);
     let shade = 1.0 + variation * (2.0 * hash01(row, col, 3, salt) - 1.0);
-    let weather = 0.7 + 0.6 * fbm(pa, 5.0, 7, fw, salt + 1);
-    let mut r = albedo * shade * weather;
+    // Weathering at several scales, and patches of a darker or lighter stone (repairs).
+    let weather = contrast(fbm(pa, 6.0, 7, fw, salt + 1), 4.0);
+    let patch = value_noise([pa[0] / 3.0, pa[1] / 3.0, pa[2] / 3.0], salt + 2);
+    let zone = ((patch - 0.4) * 5.0).clamp(0.0, 1.0);
+    let mut r = albedo * shade * weather * mix(0.65, 1.3, zone);
     let h = hash01(row, col, 4, salt);
     if h < carve_prob {
         // A carved motif: dark grooves of rings or a lattice, inside a margin.
@@ -275,9 +283,9 @@ fn painted(
     let pv = (v / ph).floor() as i64;
     let fu = u / pw - pu as f64;
     let fv = v / ph - pv as f64;
-    let grime = fbm(pa, 3.0, 7, fw, salt);
+    let grime = contrast(fbm(pa, 3.0, 7, fw, salt), 3.0);
     let (base, tint) = brightness_of(color);
-    let mut r = base * (0.85 + 0.3 * grime) * (0.92 + 0.16 * hash01(pu, pv, 1, salt));
+    let mut r = base * grime * (0.8 + 0.4 * hash01(pu, pv, 1, salt));
     // Bolts near panel corners.
     let bu = (fu * pw).min((1.0 - fu) * pw);
     let bv = (fv * ph).min((1.0 - fv) * ph);

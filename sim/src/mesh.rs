@@ -146,6 +146,7 @@ impl MeshBuilder {
     }
 
     /// An axis-aligned box given by its centre (x, y), half sizes and vertical extent.
+    #[allow(clippy::too_many_arguments)]
     pub fn block(&mut self, cx: f64, cy: f64, hx: f64, hy: f64, z0: f64, z1: f64, m: MaterialId) {
         self.cuboid([cx - hx, cy - hy, z0], [cx + hx, cy + hy, z1], m);
     }

@@ -199,10 +199,10 @@ impl Motion {
                 let twist = deg(rng.random_range(0.5..2.0));
                 let w = TAU * rng.random_range(0.2..0.6);
                 waves[5].push(wave(&mut rng, twist, w));
-                for axis in 3..5 {
+                for tilt in &mut waves[3..5] {
                     let w = TAU * rng.random_range(0.5..2.0);
                     let a = deg(rng.random_range(0.1..0.5));
-                    waves[axis].push(wave(&mut rng, a, w));
+                    tilt.push(wave(&mut rng, a, w));
                 }
                 let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
                 yaw_rate = sign * deg(rng.random_range(0.02..0.1));

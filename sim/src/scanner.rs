@@ -95,7 +95,7 @@ pub fn scan(
                 angle,
             );
             let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if n % 8 == 0 || n == total {
+            if n.is_multiple_of(8) || n == total {
                 progress(n as f64 / total as f64);
             }
             col

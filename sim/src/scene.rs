@@ -264,7 +264,7 @@ fn stone(course: f64, block: f64, albedo: f32, carve: f32, tint: [f32; 3], salt:
         block_m: block,
         mortar_m: 0.025,
         albedo,
-        variation: 0.3,
+        variation: 0.45,
         carve_prob: carve,
         tint,
         salt,
