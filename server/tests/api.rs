@@ -64,13 +64,13 @@ fn rectify(capture: Uuid) -> JobCreate {
     }
 }
 
-/// Claims the next rectify job as a fake worker.
+/// Claims the next job of the app's private kind as a fake worker.
 async fn claim(app: &TestApp) -> flyscan_store::Job {
     app.state
         .store
         .job_claim(JobClaim {
             worker_id: "test-worker".into(),
-            kinds: vec!["rectify".into()],
+            kinds: vec![app.private_kind.clone()],
             lease: Duration::from_secs(60),
         })
         .await
@@ -370,7 +370,9 @@ async fn events_log_and_artifacts(db: Db) {
     let Some(app) = spawn(db).await else { return };
     let admin = app.admin();
     let cap = capture(&app, &admin).await;
-    let job = admin.create_job(&rectify(cap.id), None).await.unwrap();
+    let mut create = rectify(cap.id);
+    create.kind = app.private_kind.clone();
+    let job = admin.create_job(&create, None).await.unwrap();
     let mut events = Box::pin(admin.job_events(job.id).await.unwrap());
     let first = events.next().await.unwrap().unwrap();
     assert_eq!(first.state, JobState::Queued);

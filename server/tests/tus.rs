@@ -172,11 +172,15 @@ async fn dropped_connection_keeps_what_arrived_and_resumes() {
         .send()
         .await;
     assert!(result.is_err(), "the body error should fail the request");
-    // The server keeps what it received (it may take a moment to notice the break).
+    // The server keeps what it received; it may take a moment to notice the break, so wait
+    // until the offset has stopped moving.
     let mut offset = 0;
-    for _ in 0..50 {
-        offset = head_offset(&app, &url).await;
-        if offset > 0 {
+    let mut stable = 0;
+    for _ in 0..100 {
+        let now = head_offset(&app, &url).await;
+        stable = if now == offset && now > 0 { stable + 1 } else { 0 };
+        offset = now;
+        if stable >= 5 {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;

@@ -40,6 +40,9 @@ pub struct TestApp {
     pub project_id: ProjectId,
     pub dir: tempfile::TempDir,
     pub db_url: String,
+    /// A job kind only this app knows: a fake worker claims it without taking other tests'
+    /// jobs from a shared PostgreSQL database.
+    pub private_kind: String,
     running: Running,
 }
 
@@ -121,7 +124,8 @@ pub async fn spawn_in(db: Db, dir: tempfile::TempDir, limits: Limits, reuse: Opt
     let clock = ManualClock::starting_now();
     let store = flyscan_store::connect(&db_url, Arc::new(clock.clone()) as Arc<dyn Clock>).await.unwrap();
     let blobs = BlobStore::local(&dir.path().join("objects")).unwrap();
-    let state = AppState::new(store, blobs, limits, dir.path().to_path_buf(), Vec::<String>::new());
+    let private_kind = format!("test-{}", uuid::Uuid::new_v4().simple());
+    let state = AppState::new(store, blobs, limits, dir.path().to_path_buf(), [private_kind.clone()]);
     let (project_id, admin_token) = match reuse {
         Some((_, token, project)) => (project, token),
         None => {
@@ -144,6 +148,7 @@ pub async fn spawn_in(db: Db, dir: tempfile::TempDir, limits: Limits, reuse: Opt
         project_id,
         dir,
         db_url,
+        private_kind,
         running,
     })
 }
