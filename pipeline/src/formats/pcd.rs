@@ -228,7 +228,11 @@ fn read_header<B: BufRead>(
             "COUNT" => {
                 counts = Some(
                     rest.iter()
-                        .map(|s| s.parse::<usize>().ok().filter(|&n| n >= 1 && n <= 1 << 16))
+                        .map(|s| {
+                            s.parse::<usize>()
+                                .ok()
+                                .filter(|n| (1..=1 << 16).contains(n))
+                        })
                         .collect::<Option<_>>()
                         .ok_or_else(|| bad("COUNT"))?,
                 )
@@ -743,11 +747,16 @@ mod tests {
     fn bad_files_fail_cleanly() {
         let mut bin = header("binary", 1, 1).into_bytes();
         record(&mut bin, [f32::NAN, 0.0, 0.0], 0.0, 0, 0.0);
-        assert!(read_bytes(bin).unwrap_err().to_string().contains("point 0"));
+        assert!(
+            read_bytes(bin)
+                .expect_err("must fail")
+                .to_string()
+                .contains("point 0")
+        );
         let short = header("binary", 1000, 1).into_bytes();
         assert!(
             read_bytes(short)
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("truncated")
         );
@@ -760,7 +769,7 @@ mod tests {
         let mismatch = header("ascii", 2, 1).replace("POINTS 2", "POINTS 3");
         assert!(
             read_bytes(mismatch.into_bytes())
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("disagrees")
         );

@@ -513,7 +513,7 @@ mod tests {
         let no_z = format!("{head}end_header\n1 2\n");
         assert!(
             read_bytes(no_z.as_bytes())
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("no z")
         );
@@ -524,14 +524,14 @@ mod tests {
         for v in [1.0, 2.0, 3.0, 4.0, f64::NAN, 6.0] {
             nan.extend(v.to_le_bytes());
         }
-        let e = read_bytes(&nan).unwrap_err().to_string();
+        let e = read_bytes(&nan).expect_err("must fail").to_string();
         assert!(e.contains("point 1"), "{e}");
         let two_times = format!(
             "{head}property float z\nproperty double t\nproperty double time\nend_header\n1 2 3 4 5\n"
         );
         assert!(
             read_bytes(two_times.as_bytes())
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("both")
         );
@@ -539,7 +539,7 @@ mod tests {
                      property double x\nproperty double y\nproperty double z\nend_header\n";
         assert!(
             read_bytes(short.as_bytes())
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("truncated")
         );

@@ -356,7 +356,8 @@ fn read_pts_lines<R: Read>(lines: &mut Lines<R>) -> std::result::Result<Scan, St
     while let Some(first) = lines.next_nonempty()? {
         let count: u64 = first.parse().map_err(|_| {
             format!(
-                "line {}: expected a point count, found {first:?}",
+                "line {}: expected a point count, found {first:?} \
+                 (more points than the previous count declares?)",
                 lines.line_no
             )
         })?;
@@ -456,25 +457,30 @@ mod tests {
         let short = format!("{HEADER}{id}1 0 0 0.5\n");
         assert!(
             read_text(&short)
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("truncated")
         );
         let bright = format!("{HEADER}{id}{}", "1 0 0 1.5\n".repeat(6));
         assert!(
             read_text(&bright)
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("outside [0, 1]")
         );
         let huge = format!("99999999999\n99999999999\n{}{id}", &HEADER[4..]);
         assert!(
             read_text(&huge)
-                .unwrap_err()
+                .expect_err("must fail")
                 .to_string()
                 .contains("cannot fit")
         );
-        assert!(read_text("").unwrap_err().to_string().contains("empty"));
+        assert!(
+            read_text("")
+                .expect_err("must fail")
+                .to_string()
+                .contains("empty")
+        );
         assert!(read_text(&"9".repeat(10_000)).is_err());
     }
 
