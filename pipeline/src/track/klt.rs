@@ -53,10 +53,24 @@ pub struct Flow {
     pub iterations: u32,
 }
 
+/// Accumulator lanes of the hot loop: independent partial sums let the compiler vectorise
+/// it (a single f32 running sum would have to be added in order).
+const LANES: usize = 8;
+
+/// Row length of the padded template arrays: the window width rounded up to whole lanes.
+/// Padding entries have zero gradient, so they add nothing.
+fn padded(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
+
+/// Padding the pyramid needs beyond the window radius: the template's one-pixel ring, the
+/// bilinear neighbour, and the lanes the hot loop reads past the window.
+pub const MARGIN_BEYOND_RADIUS: usize = LANES + 3;
+
 /// Per-worker buffers, reused across points.
 struct Scratch {
     template: Vec<f32>,
-    /// The template's (2 r + 1)² interior, contiguous.
+    /// The template's (2 r + 1)² interior, rows padded to [`padded`] length; `gx`, `gy` alike.
     inner: Vec<f32>,
     gx: Vec<f32>,
     gy: Vec<f32>,
@@ -68,9 +82,9 @@ impl Scratch {
         let n = 2 * r + 1;
         Scratch {
             template: vec![0.0; (n + 2) * (n + 2)],
-            inner: vec![0.0; n * n],
-            gx: vec![0.0; n * n],
-            gy: vec![0.0; n * n],
+            inner: vec![0.0; n * padded(n)],
+            gx: vec![0.0; n * padded(n)],
+            gy: vec![0.0; n * padded(n)],
             patch: vec![0.0; n * n],
         }
     }
@@ -172,24 +186,33 @@ fn mismatch(
 ) -> (f32, f32) {
     let (x0, y0, [w00, w01, w10, w11]) = patch_origin(level, x, y, rad);
     let n = 2 * rad + 1;
-    let (mut bx, mut by) = (0.0f32, 0.0f32);
+    let np = padded(n);
+    let (mut ax, mut ay) = ([0.0f32; LANES], [0.0f32; LANES]);
     for b in 0..n {
         let o = level.index(x0, y0 + b as isize);
-        let top = level.slice(o, n + 1);
-        let bottom = level.slice(o + level.stride, n + 1);
-        let rows = tpl[b * n..(b + 1) * n]
-            .iter()
-            .zip(&gx[b * n..(b + 1) * n])
-            .zip(&gy[b * n..(b + 1) * n]);
-        for (a, ((&t, &gxa), &gya)) in rows.enumerate() {
-            let (p00, p01) = (f32::from(top[a]), f32::from(top[a + 1]));
-            let (p10, p11) = (f32::from(bottom[a]), f32::from(bottom[a + 1]));
-            let e = w00 * p00 + w01 * p01 + w10 * p10 + w11 * p11 - t;
-            bx += e * gxa;
-            by += e * gya;
+        let top = level.slice(o, np + 1);
+        let bottom = level.slice(o + level.stride, np + 1);
+        let chunks = top[..np]
+            .chunks_exact(LANES)
+            .zip(top[1..].chunks_exact(LANES))
+            .zip(bottom[..np].chunks_exact(LANES))
+            .zip(bottom[1..].chunks_exact(LANES))
+            .zip(tpl[b * np..(b + 1) * np].chunks_exact(LANES))
+            .zip(gx[b * np..(b + 1) * np].chunks_exact(LANES))
+            .zip(gy[b * np..(b + 1) * np].chunks_exact(LANES));
+        for ((((((t0, t1), b0), b1), t), gxc), gyc) in chunks {
+            for l in 0..LANES {
+                let v = w00 * f32::from(t0[l])
+                    + w01 * f32::from(t1[l])
+                    + w10 * f32::from(b0[l])
+                    + w11 * f32::from(b1[l]);
+                let e = v - t[l];
+                ax[l] += e * gxc[l];
+                ay[l] += e * gyc[l];
+            }
         }
     }
-    (bx, by)
+    (ax.iter().sum(), ay.iter().sum())
 }
 
 /// Tracks one point through the pyramid, coarse to fine.
@@ -203,6 +226,7 @@ fn track_one(
 ) -> Flow {
     let r = params.window_radius;
     let n = 2 * r + 1;
+    let np = padded(n);
     let area = (n * n) as f32;
     let lost = |status| Flow {
         u: f64::NAN,
@@ -235,9 +259,9 @@ fn track_one(
                 let c = (b + 1) * tn + a + 1;
                 let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
                 let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
-                s.inner[b * n + a] = s.template[c];
-                s.gx[b * n + a] = gx;
-                s.gy[b * n + a] = gy;
+                s.inner[b * np + a] = s.template[c];
+                s.gx[b * np + a] = gx;
+                s.gy[b * np + a] = gy;
                 hxx += gx * gx;
                 hxy += gx * gy;
                 hyy += gy * gy;
@@ -344,8 +368,8 @@ mod tests {
         let (w, h) = (256, 128);
         let a = texture(w, h, 0.0, 0.0);
         let b = texture(w, h, 3.4, -1.7);
-        let pa = Pyramid::build(&a, 3, 10, 8, false);
-        let pb = Pyramid::build(&b, 3, 10, 8, false);
+        let pa = Pyramid::build(&a, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+        let pb = Pyramid::build(&b, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
         let pts: Vec<(f64, f64)> = vec![(254.5, 60.0), (1.2, 70.3), (128.0, 64.0), (40.7, 30.2)];
         let flows = track_serial(&pa, &pb, &pts, None, &params());
         for (p, f) in pts.iter().zip(&flows) {
@@ -363,7 +387,7 @@ mod tests {
     #[test]
     fn flat_patch_is_low_texture() {
         let a = image::GrayImage::from_pixel(128, 64, image::Luma([90]));
-        let pa = Pyramid::build(&a, 3, 10, 8, false);
+        let pa = Pyramid::build(&a, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
         let f = track_serial(&pa, &pa, &[(60.0, 30.0)], None, &params());
         assert_eq!(f[0].status, FlowStatus::LowTexture);
     }
@@ -371,7 +395,7 @@ mod tests {
     #[test]
     fn non_finite_input_is_lost_not_a_panic() {
         let a = texture(128, 64, 0.0, 0.0);
-        let pa = Pyramid::build(&a, 3, 10, 8, false);
+        let pa = Pyramid::build(&a, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
         let f = track_serial(&pa, &pa, &[(f64::NAN, 3.0), (1e300, 3.0)], None, &params());
         assert_ne!(f[0].status, FlowStatus::Tracked);
         assert!(f[1].u.is_nan() || (0.0..128.0).contains(&f[1].u));
@@ -383,8 +407,8 @@ mod tests {
         fn parallel_twin_matches_serial(dx in -4.0f64..4.0, dy in -3.0f64..3.0, seed in 0u32..1000) {
             let a = texture(192, 96, 0.0, 0.0);
             let b = texture(192, 96, dx, dy);
-            let pa = Pyramid::build(&a, 3, 10, 8, false);
-            let pb = Pyramid::build(&b, 3, 10, 8, false);
+            let pa = Pyramid::build(&a, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+            let pb = Pyramid::build(&b, 3, 7 + MARGIN_BEYOND_RADIUS, 8, false);
             let pts: Vec<(f64, f64)> = (0..40u32)
                 .map(|k| {
                     let x = (k.wrapping_mul(2_654_435_761) ^ seed) % 19_200;

@@ -169,7 +169,7 @@ impl TrackConfig {
         Pyramid::build(
             image,
             self.pyramid_levels as usize,
-            r + 3,
+            r + klt::MARGIN_BEYOND_RADIUS,
             2 * r + 2,
             self.parallel,
         )
