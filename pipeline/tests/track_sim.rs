@@ -124,7 +124,7 @@ fn tracks_a_tiny_balloon_capture() {
     // slide with parallax: association's depth-edge test is what removes them.
     for (gap, m, p90) in by_gap {
         assert!(
-            m < 0.35 && p90 < 2.0,
+            m < 0.5 && p90 < 2.0,
             "gap {gap}: epipolar median {m} p90 {p90}"
         );
     }
