@@ -31,7 +31,7 @@ const RANGE_SLICE: u64 = 4 << 20;
 
 /// The artifacts of a job.
 #[utoipa::path(get, path = "/v1/jobs/{id}/artifacts", tag = "artifacts", params(("id" = Uuid, Path)),
-    responses((status = 200, body = ArtifactList), (status = 404, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = ArtifactList, description = "OK"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn list_artifacts(
     State(state): State<AppState>,
     caller: Caller,
@@ -51,8 +51,8 @@ pub async fn list_artifacts(
     responses(
         (status = 200, content_type = "application/octet-stream", description = "The whole file"),
         (status = 206, content_type = "application/octet-stream", description = "The requested range"),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
-        (status = 416, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
+        (status = 416, body = Problem, content_type = "application/problem+json", description = "Range not satisfiable"),
     ))]
 pub async fn download_artifact(
     State(state): State<AppState>,

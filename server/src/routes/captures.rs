@@ -39,8 +39,8 @@ struct Entry {
 /// structure (missing files, unsafe archive entries) are a 422 listing them per file.
 #[utoipa::path(post, path = "/v1/captures", tag = "captures", request_body = CaptureCreate,
     responses(
-        (status = 201, body = Capture),
-        (status = 403, body = Problem, content_type = "application/problem+json"),
+        (status = 201, body = Capture, description = "Created"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
         (status = 422, body = Problem, content_type = "application/problem+json", description = "Structure problems, per file in `errors`"),
     ))]
 pub async fn create_capture(
@@ -240,7 +240,7 @@ pub struct CaptureListQuery {
 
 /// Captures of the project, newest first.
 #[utoipa::path(get, path = "/v1/captures", tag = "captures", params(CaptureListQuery),
-    responses((status = 200, body = CaptureList), (status = 400, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = CaptureList, description = "OK"), (status = 400, body = Problem, content_type = "application/problem+json", description = "Bad request")))]
 pub async fn list_captures(
     State(state): State<AppState>,
     caller: Caller,
@@ -270,7 +270,7 @@ pub async fn list_captures(
 
 /// One capture with its files and validation state.
 #[utoipa::path(get, path = "/v1/captures/{id}", tag = "captures", params(("id" = Uuid, Path)),
-    responses((status = 200, body = Capture), (status = 404, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = Capture, description = "OK"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn get_capture(
     State(state): State<AppState>,
     caller: Caller,

@@ -43,8 +43,8 @@ const EVENT_POLL: Duration = Duration::from_millis(500);
     responses(
         (status = 201, body = Job, description = "Queued"),
         (status = 200, body = Job, description = "The job an earlier request with this Idempotency-Key created"),
-        (status = 403, body = Problem, content_type = "application/problem+json"),
-        (status = 422, body = Problem, content_type = "application/problem+json"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
+        (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content"),
     ))]
 pub async fn create_job(
     State(state): State<AppState>,
@@ -132,7 +132,7 @@ pub async fn create_job(
 /// Jobs of the project, newest first, filtered by state, kind or parent; `next_cursor`
 /// pages on.
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobListQuery),
-    responses((status = 200, body = JobList), (status = 400, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = JobList, description = "OK"), (status = 400, body = Problem, content_type = "application/problem+json", description = "Bad request")))]
 pub async fn list_jobs(
     State(state): State<AppState>,
     caller: Caller,
@@ -169,9 +169,9 @@ pub async fn list_jobs(
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = Uuid, Path), ("If-None-Match" = Option<String>, Header)),
     responses(
-        (status = 200, body = Job, headers(("ETag" = String))),
+        (status = 200, body = Job, description = "The status", headers(("ETag" = String))),
         (status = 304, description = "Unchanged since the ETag given"),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
     ))]
 pub async fn get_job(
     State(state): State<AppState>,
@@ -205,7 +205,7 @@ pub async fn get_job(
 
 /// Lines of a job's log from line `offset`; read on from `next_offset`.
 #[utoipa::path(get, path = "/v1/jobs/{id}/log", tag = "jobs", params(("id" = Uuid, Path), LogQuery),
-    responses((status = 200, body = JobLog), (status = 404, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = JobLog, description = "OK"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn job_log(
     State(state): State<AppState>,
     caller: Caller,
@@ -236,7 +236,7 @@ pub async fn job_log(
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs", params(("id" = Uuid, Path)),
     responses(
         (status = 200, content_type = "text/event-stream", description = "`event: job` with a Job as data, per change; `id` is the job's version"),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
     ))]
 pub async fn job_events(
     State(state): State<AppState>,
@@ -311,8 +311,8 @@ async fn next_event(mut s: EventState) -> Option<(Result<Event, Infallible>, Eve
 /// request (within seconds).
 #[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = Uuid, Path)),
     responses(
-        (status = 200, body = Job),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 200, body = Job, description = "OK"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
         (status = 409, body = Problem, content_type = "application/problem+json", description = "The job already ended"),
     ))]
 pub async fn cancel_job(
@@ -335,8 +335,8 @@ pub async fn cancel_job(
 /// Queues a failed or cancelled job again.
 #[utoipa::path(post, path = "/v1/jobs/{id}/retry", tag = "jobs", params(("id" = Uuid, Path)),
     responses(
-        (status = 200, body = Job),
-        (status = 404, body = Problem, content_type = "application/problem+json"),
+        (status = 200, body = Job, description = "OK"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
         (status = 409, body = Problem, content_type = "application/problem+json", description = "The job is not failed or cancelled"),
     ))]
 pub async fn retry_job(

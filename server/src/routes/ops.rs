@@ -21,7 +21,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 }
 
 /// The process is up.
-#[utoipa::path(get, path = "/healthz", tag = "ops", security(()), responses((status = 200, body = Health)))]
+#[utoipa::path(get, path = "/healthz", tag = "ops", security(()), responses((status = 200, body = Health, description = "OK")))]
 pub async fn healthz() -> Json<Health> {
     Json(Health {
         status: "ok".into(),
@@ -31,7 +31,7 @@ pub async fn healthz() -> Json<Health> {
 
 /// The database and the object store answer (503 otherwise).
 #[utoipa::path(get, path = "/readyz", tag = "ops", security(()),
-    responses((status = 200, body = Health), (status = 503, body = Health)))]
+    responses((status = 200, body = Health, description = "OK"), (status = 503, body = Health, description = "Unavailable")))]
 pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Health>) {
     let mut checks = std::collections::BTreeMap::new();
     let database = state.store.ping().await;

@@ -22,7 +22,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// The projects the token sees: its own.
 #[utoipa::path(get, path = "/v1/projects", tag = "projects",
-    responses((status = 200, body = ProjectList), (status = 401, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = ProjectList, description = "OK"), (status = 401, body = Problem, content_type = "application/problem+json", description = "No or unknown token")))]
 pub async fn list_projects(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<ProjectList>> {
     let project = state.store.project_get(caller.project_id).await?;
     Ok(Json(ProjectList {
@@ -33,10 +33,10 @@ pub async fn list_projects(State(state): State<AppState>, caller: Caller) -> Api
 /// Creates a project and its first admin token (admin).
 #[utoipa::path(post, path = "/v1/projects", tag = "projects", request_body = ProjectCreate,
     responses(
-        (status = 201, body = ProjectCreated),
-        (status = 403, body = Problem, content_type = "application/problem+json"),
+        (status = 201, body = ProjectCreated, description = "Created"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
         (status = 409, body = Problem, content_type = "application/problem+json", description = "The name is taken"),
-        (status = 422, body = Problem, content_type = "application/problem+json"),
+        (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content"),
     ))]
 pub async fn create_project(
     State(state): State<AppState>,
@@ -72,7 +72,7 @@ pub async fn create_project(
 
 /// One project (only the caller's own exists for it).
 #[utoipa::path(get, path = "/v1/projects/{id}", tag = "projects", params(("id" = Uuid, Path)),
-    responses((status = 200, body = Project), (status = 404, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = Project, description = "OK"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn get_project(
     State(state): State<AppState>,
     caller: Caller,

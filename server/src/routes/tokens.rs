@@ -22,7 +22,7 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// The project's live tokens (admin).
 #[utoipa::path(get, path = "/v1/tokens", tag = "tokens",
-    responses((status = 200, body = TokenList), (status = 403, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 200, body = TokenList, description = "OK"), (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this")))]
 pub async fn list_tokens(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<TokenList>> {
     caller.require(Role::Admin)?;
     let tokens = state.store.token_list(caller.project_id).await?;
@@ -37,7 +37,7 @@ pub async fn list_tokens(State(state): State<AppState>, caller: Caller) -> ApiRe
 
 /// Creates a token in the caller's project (admin); the secret is in this answer only.
 #[utoipa::path(post, path = "/v1/tokens", tag = "tokens", request_body = TokenCreate,
-    responses((status = 201, body = TokenCreated), (status = 403, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 201, body = TokenCreated, description = "Created"), (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this")))]
 pub async fn create_token(
     State(state): State<AppState>,
     caller: Caller,
@@ -67,7 +67,7 @@ pub async fn create_token(
 
 /// Revokes a token of the caller's project (admin).
 #[utoipa::path(delete, path = "/v1/tokens/{id}", tag = "tokens", params(("id" = Uuid, Path)),
-    responses((status = 204, description = "Revoked"), (status = 404, body = Problem, content_type = "application/problem+json")))]
+    responses((status = 204, description = "Revoked"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn revoke_token(
     State(state): State<AppState>,
     caller: Caller,

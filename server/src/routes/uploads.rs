@@ -117,9 +117,9 @@ pub async fn options_uploads(State(state): State<AppState>) -> Response {
     ),
     responses(
         (status = 201, description = "Created; Location names the upload, Upload-Offset and Upload-Expires are set"),
-        (status = 400, body = flyscan_api::Problem, content_type = "application/problem+json"),
-        (status = 413, body = flyscan_api::Problem, content_type = "application/problem+json"),
-        (status = 507, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 400, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Bad request"),
+        (status = 413, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Too large"),
+        (status = 507, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Not enough free space"),
     )
 )]
 pub async fn create_upload(
@@ -276,8 +276,8 @@ pub async fn head_upload(
     responses(
         (status = 204, description = "Stored; Upload-Offset is the new offset"),
         (status = 409, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Upload-Offset is not the server's offset"),
-        (status = 410, body = flyscan_api::Problem, content_type = "application/problem+json"),
-        (status = 415, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 410, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Expired"),
+        (status = 415, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Wrong content type"),
         (status = 460, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Checksum mismatch"),
     )
 )]
@@ -334,8 +334,8 @@ pub async fn patch_upload(
     params(("id" = Uuid, Path), ("Tus-Resumable" = String, Header, description = "1.0.0")),
     responses(
         (status = 204, description = "Terminated"),
-        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json"),
-        (status = 409, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
+        (status = 409, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Conflict with the resource's state"),
     )
 )]
 pub async fn delete_upload(
@@ -364,8 +364,8 @@ pub async fn delete_upload(
     get, path = "/v1/uploads/{id}", tag = "uploads",
     params(("id" = Uuid, Path)),
     responses(
-        (status = 200, body = UploadInfo),
-        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json"),
+        (status = 200, body = UploadInfo, description = "OK"),
+        (status = 404, body = flyscan_api::Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
     )
 )]
 pub async fn get_upload(
