@@ -245,24 +245,38 @@ impl Bvh {
         }
         let o = f32v(origin);
         let d = f32v(dir);
-        let inv = [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]];
+        // No exact zeros: keeps 1/d finite, so the slab test below never meets inf − inf and
+        // plain comparisons (one instruction each, unlike NaN-aware f32::min) suffice.
+        let nz = |x: f32| {
+            if x.abs() < 1e-20 {
+                1e-20f32.copysign(x)
+            } else {
+                x
+            }
+        };
+        let inv = [1.0 / nz(d[0]), 1.0 / nz(d[1]), 1.0 / nz(d[2])];
+        let oinv = [o[0] * inv[0], o[1] * inv[1], o[2] * inv[2]];
         let mut best_t = t_max as f32;
         let mut best = u32::MAX;
+        // Entry distance of the ray into a node's box, or infinity when it misses or enters
+        // beyond the best hit so far.
         let slab = |n: &Node, best_t: f32| -> f32 {
             let mut t0 = 0.0f32;
             let mut t1 = best_t;
             for k in 0..3 {
-                let a = (n.min[k] - o[k]) * inv[k];
-                let b = (n.max[k] - o[k]) * inv[k];
-                t0 = t0.max(a.min(b));
-                t1 = t1.min(a.max(b));
+                let a = n.min[k] * inv[k] - oinv[k];
+                let b = n.max[k] * inv[k] - oinv[k];
+                let (near, far) = if a < b { (a, b) } else { (b, a) };
+                t0 = if near > t0 { near } else { t0 };
+                t1 = if far < t1 { far } else { t1 };
             }
             if t0 <= t1 { t0 } else { f32::INFINITY }
         };
         if slab(&self.nodes[0], best_t) == f32::INFINITY {
             return None;
         }
-        let mut stack = [0u32; STACK];
+        // Far children still to visit, with their entry distances.
+        let mut stack = [(0u32, 0.0f32); STACK];
         let mut sp = 0usize;
         let mut node = 0usize;
         loop {
@@ -291,7 +305,7 @@ impl Bvh {
                 };
                 if tn != f32::INFINITY {
                     if tf != f32::INFINITY && sp < STACK {
-                        stack[sp] = far as u32;
+                        stack[sp] = (far as u32, tf);
                         sp += 1;
                     }
                     node = near;
@@ -304,9 +318,9 @@ impl Bvh {
                     return self.finish(best, origin, dir, best_t);
                 }
                 sp -= 1;
-                let cand = stack[sp] as usize;
-                if slab(&self.nodes[cand], best_t) != f32::INFINITY {
-                    node = cand;
+                let (cand, entry) = stack[sp];
+                if entry < best_t {
+                    node = cand as usize;
                     break;
                 }
             }

@@ -3,7 +3,9 @@
 //! the lighting) and the laser (times the incidence cosine), so the intensity panorama and the
 //! frames share their structure.
 
-use crate::texture::{blocks, fbm, filtered_checker, filtered_lines, glyphs, hash01, value_noise};
+use crate::texture::{
+    blocks, fbm, filtered_checker, filtered_lines, floor_i, glyphs, hash01, value_noise,
+};
 use nalgebra::Vector3;
 
 /// A surface's look. Every variant carries multi-scale noise so that no large area is blank.
@@ -172,7 +174,7 @@ impl Material {
                 }
             }
             Material::Concrete { joint_m, salt } => {
-                let stains = fbm(pa, 6.0, 7, fw, salt);
+                let stains = fbm(pa, 6.0, 6, fw, salt);
                 let grain = fbm(pa, 0.3, 3, fw, salt + 1);
                 let joints = filtered_lines(u + 0.005, joint_m, 0.012, fw).max(filtered_lines(
                     v + 0.005,
@@ -197,7 +199,7 @@ impl Material {
                     ];
                 }
                 // Stencilled floor text in a few joint cells.
-                let cell = ((u / joint_m).floor() as i64, (v / joint_m).floor() as i64);
+                let cell = (floor_i(u / joint_m), floor_i(v / joint_m));
                 if hash01(cell.0, cell.1, 3, salt) < 0.2 {
                     let ink = glyphs(u - 0.5, v - 0.5, 0.35, fw, salt ^ cell.0 as u32);
                     let fu = u / joint_m - cell.0 as f64;
@@ -237,7 +239,7 @@ fn stone(
     let (mortar, (row, col), (fu, fv)) = blocks(u, v, course_m, block_m, mortar_m, fw, salt);
     let shade = 1.0 + variation * (2.0 * hash01(row, col, 3, salt) - 1.0);
     // Weathering at several scales, and patches of a darker or lighter stone (repairs).
-    let weather = contrast(fbm(pa, 6.0, 7, fw, salt + 1), 4.0);
+    let weather = contrast(fbm(pa, 6.0, 6, fw, salt + 1), 4.0);
     let patch = value_noise([pa[0] / 3.0, pa[1] / 3.0, pa[2] / 3.0], salt + 2);
     let zone = ((patch - 0.4) * 5.0).clamp(0.0, 1.0);
     let mut r = albedo * shade * weather * mix(0.65, 1.3, zone);
@@ -279,11 +281,11 @@ fn painted(
     let (pw, ph) = (panel_m[0], panel_m[1]);
     let seams =
         filtered_lines(u + 0.006, pw, 0.012, fw).max(filtered_lines(v + 0.006, ph, 0.012, fw));
-    let pu = (u / pw).floor() as i64;
-    let pv = (v / ph).floor() as i64;
+    let pu = floor_i(u / pw);
+    let pv = floor_i(v / ph);
     let fu = u / pw - pu as f64;
     let fv = v / ph - pv as f64;
-    let grime = contrast(fbm(pa, 3.0, 7, fw, salt), 3.0);
+    let grime = contrast(fbm(pa, 3.0, 5, fw, salt), 3.0);
     let (base, tint) = brightness_of(color);
     let mut r = base * grime * (0.8 + 0.4 * hash01(pu, pv, 1, salt));
     // Bolts near panel corners.

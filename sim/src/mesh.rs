@@ -92,6 +92,9 @@ pub struct MeshBuilder {
     pub triangles: Vec<Triangle>,
 }
 
+/// Longest side of a box face tile.
+pub const MAX_EDGE_M: f64 = 4.0;
+
 fn v(x: f64, y: f64, z: f64) -> Vector3<f64> {
     Vector3::new(x, y, z)
 }
@@ -141,7 +144,37 @@ impl MeshBuilder {
             [3, 0, 4, 7],
         ];
         for f in faces {
-            self.quad(p[f[0]], p[f[1]], p[f[2]], p[f[3]], m);
+            self.quad_tiled(p[f[0]], p[f[1]], p[f[2]], p[f[3]], MAX_EDGE_M, m);
+        }
+    }
+
+    /// A planar parallelogram a-b-c-d cut into tiles no longer than `max_edge` a side, so long
+    /// walls and beams do not give the BVH huge overlapping boxes.
+    pub fn quad_tiled(
+        &mut self,
+        a: Vector3<f64>,
+        b: Vector3<f64>,
+        c: Vector3<f64>,
+        d: Vector3<f64>,
+        max_edge: f64,
+        m: MaterialId,
+    ) {
+        let nu = ((b - a).norm() / max_edge).ceil().max(1.0) as u32;
+        let nv = ((d - a).norm() / max_edge).ceil().max(1.0) as u32;
+        if nu == 1 && nv == 1 {
+            self.quad(a, b, c, d, m);
+            return;
+        }
+        // Bilinear corners keep the tiles exactly on the quad (which is planar).
+        let at = |i: u32, j: u32| {
+            let s = f64::from(i) / f64::from(nu);
+            let t = f64::from(j) / f64::from(nv);
+            a * ((1.0 - s) * (1.0 - t)) + b * (s * (1.0 - t)) + c * (s * t) + d * ((1.0 - s) * t)
+        };
+        for i in 0..nu {
+            for j in 0..nv {
+                self.quad(at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1), m);
+            }
         }
     }
 
@@ -299,6 +332,9 @@ mod tests {
         let mut b = MeshBuilder::default();
         b.cuboid([0.0; 3], [1.0, 2.0, 3.0], 0);
         assert_eq!(b.triangles.len(), 12);
+        let mut long = MeshBuilder::default();
+        long.cuboid([0.0; 3], [10.0, 1.0, 1.0], 0);
+        assert_eq!(long.triangles.len(), 2 * (2 + 4 * 3));
         let area: f64 = b
             .triangles
             .iter()

@@ -22,14 +22,21 @@ pub fn hash01(a: i64, b: i64, c: i64, salt: u32) -> f32 {
     hash(a, b, c, salt) as f32 * (1.0 / u32::MAX as f32)
 }
 
+/// `x.floor()` as an integer, without the libm call that baseline x86-64 makes for `floor`.
+#[inline]
+pub fn floor_i(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
+}
+
 fn fade(t: f64) -> f64 {
     t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
 }
 
 /// Value noise in [0, 1] with C2 (quintic) interpolation between lattice values.
 pub fn value_noise(p: [f64; 3], salt: u32) -> f32 {
-    let fl = [p[0].floor(), p[1].floor(), p[2].floor()];
-    let i = [fl[0] as i64, fl[1] as i64, fl[2] as i64];
+    let i = [floor_i(p[0]), floor_i(p[1]), floor_i(p[2])];
+    let fl = [i[0] as f64, i[1] as f64, i[2] as f64];
     let f = [
         fade(p[0] - fl[0]) as f32,
         fade(p[1] - fl[1]) as f32,
@@ -74,7 +81,7 @@ pub fn fbm(p: [f64; 3], base_m: f64, octaves: u32, fw: f64, salt: u32) -> f32 {
 /// every multiple of `period` (an exact box filter of the pulse train).
 pub fn filtered_lines(x: f64, period: f64, width: f64, w: f64) -> f32 {
     let g = |x: f64| {
-        let k = (x / period).floor();
+        let k = floor_i(x / period) as f64;
         k * width + (x - k * period).min(width)
     };
     let w = w.max(1e-6);
@@ -94,8 +101,8 @@ pub fn filtered_checker(x: f64, y: f64, w: f64) -> f32 {
 pub fn glyphs(u: f64, v: f64, char_m: f64, fw: f64, salt: u32) -> f32 {
     // A character cell is 6 x 9 strokes: 5 x 7 ink area plus spacing.
     let stroke = char_m / 7.0;
-    let su = (u / stroke).floor() as i64;
-    let sv = (v / stroke).floor() as i64;
+    let su = floor_i(u / stroke);
+    let sv = floor_i(v / stroke);
     let cu = su.div_euclid(6);
     let cv = sv.div_euclid(9);
     let (iu, iv) = (su.rem_euclid(6), sv.rem_euclid(9));
@@ -133,11 +140,11 @@ pub fn blocks(
     fw: f64,
     salt: u32,
 ) -> (f32, (i64, i64), (f64, f64)) {
-    let row = (v / course_m).floor() as i64;
+    let row = floor_i(v / course_m);
     let len = block_m * (0.75 + 0.5 * f64::from(hash01(row, 0, 1, salt)));
     let shift = len * f64::from(hash01(row, 0, 2, salt));
     let us = u + shift;
-    let col = (us / len).floor() as i64;
+    let col = floor_i(us / len);
     let horiz = filtered_lines(v + 0.5 * mortar_m, course_m, mortar_m, fw);
     let vert = filtered_lines(us + 0.5 * mortar_m, len, mortar_m, fw);
     let mortar = horiz + vert - horiz * vert;
@@ -152,6 +159,12 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        #[test]
+        fn fast_floor_matches_floor(x in -1e6f64..1e6) {
+            prop_assert_eq!(floor_i(x), x.floor() as i64);
+            prop_assert_eq!(floor_i(x.floor()), x.floor() as i64);
+        }
+
         #[test]
         fn filters_stay_in_range(x in -100.0f64..100.0, y in -100.0f64..100.0, w in 0.0f64..10.0) {
             let c = filtered_checker(x, y, w);
