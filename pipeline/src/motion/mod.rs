@@ -425,3 +425,47 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         Err(Error::Stage(format!("motion: invalid configuration {c:?}")))
     }
 }
+
+/// Residuals of the global problem (every pair against every observation of its track, as
+/// the refinement samples them) for a given `t_world_camera` trajectory, interpolated at each
+/// pair's time: (RMS in pixels of those within `inlier_px`, fraction within). Scores any
+/// trajectory — a baseline's, or the truth's — on the same constraints as the estimate.
+pub fn trajectory_residuals(
+    frames: &[FrameInfo],
+    tracks: &TrackSet,
+    associations: &Associations,
+    trajectory: &Trajectory,
+    config: &MotionConfig,
+    inlier_px: f64,
+) -> Result<(f64, f64)> {
+    let obs = track_observations(frames, tracks);
+    let problem = Problem::new(
+        frames,
+        &obs,
+        (f64::from(tracks.width), f64::from(tracks.height)),
+        associations,
+    )?;
+    let (mut sum, mut inliers, mut total) = (0.0, 0usize, 0usize);
+    for a in &problem.anchors {
+        let Some(ta) = trajectory.pose_at_clamped(a.time_s) else {
+            continue;
+        };
+        for o in problem.observations_of(a, config.max_observations_per_pair) {
+            let Some(to) = trajectory.pose_at_clamped(problem.times[o.slot as usize]) else {
+                continue;
+            };
+            total += 1;
+            if let Some((r, _, _)) = pair_residual(&to, &ta, &a.point, o) {
+                let px = r.norm() / problem.rad_per_px;
+                if px < inlier_px {
+                    sum += px * px;
+                    inliers += 1;
+                }
+            }
+        }
+    }
+    Ok((
+        (sum / inliers.max(1) as f64).sqrt(),
+        inliers as f64 / total.max(1) as f64,
+    ))
+}
