@@ -262,3 +262,39 @@ fn forward_backward_check_drops_an_occluded_patch() {
         "occluded {f1:?} vs clean {b1:?}"
     );
 }
+
+#[test]
+fn descriptors_match_under_a_large_yaw() {
+    // Scan-to-scan matching sees the same place from a rig turned by tens of degrees: the
+    // gnomonic, zenith-up descriptor of a feature must survive that (and a small tilt).
+    use flyscan_pipeline::track::{describe, hamming};
+    let src = source();
+    let a_rot = Rotation3::identity();
+    let b_rot = Rotation3::from_euler_angles(0.02, -0.015, 40f64.to_radians());
+    let (a, b) = (render(&src, &a_rot), render(&src, &b_rot));
+    let cfg = TrackConfig {
+        max_features: 600,
+        min_track_length: 1,
+        ..Default::default()
+    };
+    let set = track_panoramas(1, &|_| Ok(a.clone()), &cfg, &|_| {}).expect("detect");
+    let pb = cfg.build_pyramid(&b);
+    let (w, h) = (1960.0, 980.0);
+    let (mut same, mut other) = (Vec::new(), Vec::new());
+    for (k, t) in set.tracks.iter().enumerate() {
+        let o = &t.observations[0];
+        let da = t.descriptor.expect("descriptor");
+        let (tu, tv) = truth(o.u, o.v, &a_rot, &b_rot, w, h);
+        same.push(hamming(&da, &describe(&pb, tu, tv)));
+        // Another feature's true position: an unrelated patch.
+        let q = &set.tracks[(k + 97) % set.tracks.len()].observations[0];
+        let (qu, qv) = truth(q.u, q.v, &a_rot, &b_rot, w, h);
+        other.push(hamming(&da, &describe(&pb, qu, qv)));
+    }
+    same.sort_unstable();
+    other.sort_unstable();
+    let (sm, om) = (same[same.len() / 2], other[other.len() / 2]);
+    eprintln!("hamming median: same feature {sm}, other feature {om} (of 256 bits)");
+    assert!(sm < 40, "same-feature distance median {sm}");
+    assert!(om > 90, "other-feature distance median {om}");
+}
