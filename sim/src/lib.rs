@@ -222,8 +222,16 @@ impl Simulation {
             t0_s,
             spec.duration_s,
         );
+        let scene = Scene::build(config.scene);
+        if let Some(d) = scene.distance_to_surface(&origin.into(), 0.5) {
+            tracing::warn!(
+                ?origin,
+                distance_m = d,
+                "the rig's mean position is within 0.5 m of a surface; its sway may pass through it"
+            );
+        }
         Ok(Simulation {
-            scene: Scene::build(config.scene),
+            scene,
             extrinsic_camera_scanner: extrinsic_for_seed(config.seed),
             spec,
             motion,
