@@ -5,7 +5,9 @@ use clap::{Parser, Subcommand};
 mod eval_cmd;
 mod progress;
 mod rectify_cmd;
+mod serve_cmd;
 mod sim_cmd;
+mod submit_cmd;
 mod token_cmd;
 mod worker_cmd;
 
@@ -19,6 +21,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Serve the HTTP API, with in-process workers unless `--workers 0`.
+    Serve(serve_cmd::ServeArgs),
+    /// Upload captures to a server, run a job, optionally watch it and download the results.
+    Submit(submit_cmd::SubmitArgs),
     /// Run jobs from the queue (the processing half of the service).
     Worker(worker_cmd::WorkerArgs),
     /// Manage API tokens (`token create` prints a new token once).
@@ -40,6 +46,8 @@ fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     match cli.command {
+        Command::Serve(args) => serve_cmd::run(args),
+        Command::Submit(args) => submit_cmd::run(args),
         Command::Worker(args) => worker_cmd::run(args),
         Command::Token(args) => token_cmd::run(args),
         Command::Sim(args) => sim_cmd::run(args),
