@@ -163,14 +163,16 @@ pub(crate) enum Report {
     Log(String),
 }
 
-/// Object key of a job's stage checkpoint.
+/// Object key of a stage checkpoint written by the job's current attempt. Keys differ per
+/// attempt so that a stale attempt (its lease lost, still running somewhere) can never
+/// overwrite an object its successor recorded; the database says which key counts.
 pub fn checkpoint_key(job: &Job, stage: &str) -> String {
-    format!("jobs/{}/checkpoints/{stage}", job.id)
+    format!("jobs/{}/a{}/checkpoints/{stage}", job.id, job.attempt)
 }
 
-/// Object key of a job's artifact.
+/// Object key of an artifact written by the job's current attempt (per attempt, as above).
 pub fn artifact_key(job: &Job, name: &str) -> String {
-    format!("jobs/{}/artifacts/{name}", job.id)
+    format!("jobs/{}/a{}/artifacts/{name}", job.id, job.attempt)
 }
 
 /// What a stage sees of its job and the world.

@@ -268,10 +268,7 @@ impl Worker {
         report
     }
 
-    fn prepare(
-        &self,
-        job: &Job,
-    ) -> Result<(Arc<dyn JobKind>, Vec<String>, tempfile::TempDir), JobFailure> {
+    fn prepare(&self, job: &Job) -> Result<Prepared, JobFailure> {
         let kind = self.registry.get(&job.kind).ok_or_else(|| {
             JobFailure::permanent(
                 "unknown_kind",
@@ -358,6 +355,9 @@ impl Worker {
     }
 }
 
+/// A claimed job ready to run: its kind, its stages and a scratch folder.
+type Prepared = (Arc<dyn JobKind>, Vec<String>, tempfile::TempDir);
+
 /// How a stage sequence ended other than by success.
 enum StageEnd {
     Failed(JobFailure),
@@ -367,9 +367,12 @@ enum StageEnd {
 
 /// Awaits a stage task unless a cancel or a lost lease comes first (then aborts it).
 async fn until_stopped<T>(
-    mut task: tokio::task::JoinHandle<Result<T, JobFailure>>,
+    task: tokio::task::JoinHandle<Result<T, JobFailure>>,
     stop: &mut watch::Receiver<Stop>,
 ) -> Result<T, StageEnd> {
+    // If the runner itself is dropped (its process shutting down), the stage goes with it.
+    let mut task = AbortOnDrop(task);
+    let task = &mut task.0;
     let stopped = async {
         // Clone out of the guard at once: it must not be held across an await.
         let seen = stop
@@ -382,7 +385,7 @@ async fn until_stopped<T>(
         }
     };
     tokio::select! {
-        joined = &mut task => match joined {
+        joined = &mut *task => match joined {
             Ok(Ok(v)) => Ok(v),
             Ok(Err(f)) => Err(StageEnd::Failed(f)),
             Err(e) if e.is_panic() => Err(StageEnd::Failed(JobFailure::permanent(
@@ -398,6 +401,15 @@ async fn until_stopped<T>(
                 _ => StageEnd::Cancelled,
             })
         }
+    }
+}
+
+/// Aborts a spawned task when dropped.
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
     }
 }
 
