@@ -61,7 +61,7 @@ pub fn parse_frames_csv(
             Some(s) if !s.is_empty() => s.parse().map_err(|_| bad("exposure_s is not a number"))?,
             _ => default_exposure_s,
         };
-        if !t_start_s.is_finite() || !(exposure_s.is_finite() && exposure_s > 0.0) {
+        if !(t_start_s.is_finite() && exposure_s.is_finite() && exposure_s > 0.0) {
             return Err(bad("t_start must be finite and exposure_s positive"));
         }
         let file = get(cf);

@@ -15,7 +15,7 @@ pub fn umeyama_weighted(
     }
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
     let total: f64 = (0..src.len()).map(w).sum();
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return None;
     }
     let mu_s = src
