@@ -260,3 +260,26 @@ proptest! {
         prop_assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
     }
 }
+
+/// Regression (found by `fuzz/` in its first minute): three bytes changed in fullwave.laz made
+/// the laz decoder's `debug_assert!(sym < 1 << 16)` panic. The reader must report it instead.
+#[test]
+fn fullwave_with_three_changed_bytes_does_not_panic() {
+    let mut bytes = std::fs::read(data().join("las/laspy/fullwave.laz")).expect("sample");
+    for (offset, value) in [(10_811, 0o144), (56_591, 0o64), (112_287, 0o60)] {
+        bytes[offset] = value;
+    }
+    let result = las::read_from_reader(std::io::Cursor::new(bytes), Path::new("mutated.laz"));
+    if cfg!(debug_assertions) {
+        // Test builds keep the decoder's assertion: it fires, and the reader reports it.
+        let e = result.expect_err("corrupt");
+        assert!(matches!(e, Error::Invalid { .. }), "{e:?}");
+        assert!(
+            e.to_string().contains("decoder failed on corrupt data"),
+            "{e}"
+        );
+    } else if let Err(e) = result {
+        // Without debug assertions the decoder may run on and return (garbage) points.
+        assert!(matches!(e, Error::Invalid { .. }), "{e:?}");
+    }
+}

@@ -105,8 +105,7 @@ where
     check_header_sizes(&raw, &mut reader, file_len, name)?;
     reader.seek(SeekFrom::Start(0)).map_err(io)?;
 
-    let mut las_reader = las::Reader::new(reader)
-        .map_err(|e| Error::invalid(name, format!("not a readable LAS file: {e}")))?;
+    let mut las_reader = guarded(name, "not a readable LAS file", || las::Reader::new(reader))?;
     let header = las_reader.header().clone();
     let format = *header.point_format();
     let n_points = header.number_of_points();
@@ -130,17 +129,13 @@ where
     let mut rgb16: Option<Vec<[u16; 3]>> = format.has_color.then(|| Vec::with_capacity(capacity));
     let mut chunk = las::PointDataBuilder::new().for_header(&header).build();
     while points.len() < n {
-        let got = las_reader
-            .fill_points(CHUNK_POINTS, &mut chunk)
-            .map_err(|e| {
-                Error::invalid(
-                    name,
-                    format!(
-                        "point data truncated or corrupt after {} of {n} points: {e}",
-                        points.len()
-                    ),
-                )
-            })?;
+        let what = format!(
+            "point data truncated or corrupt after {} of {n} points",
+            points.len()
+        );
+        let got = guarded(name, &what, || {
+            las_reader.fill_points(CHUNK_POINTS, &mut chunk)
+        })?;
         if got == 0 {
             return Err(Error::invalid(
                 name,
@@ -225,6 +220,25 @@ where
         first_time_reversal,
     };
     Ok((scan, info))
+}
+
+/// Runs a call into the `las`/`laz` crates, turning a panic inside them into an error: the LAZ
+/// decoder (laz 0.13) has `debug_assert!`s that fire on corrupt input in builds with debug
+/// assertions (tests, dev builds, fuzzing) instead of returning an error. The panic hook still
+/// prints the message; with `panic = "abort"` this guard cannot help.
+fn guarded<T>(
+    name: &Path,
+    what: &str,
+    call: impl FnOnce() -> std::result::Result<T, las::Error>,
+) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(call)) {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(Error::invalid(name, format!("{what}: {e}"))),
+        Err(_) => Err(Error::invalid(
+            name,
+            format!("{what}: the LAS/LAZ decoder failed on corrupt data"),
+        )),
+    }
 }
 
 /// The scan name for a file: its stem.
