@@ -13,6 +13,7 @@
 //!   translation; see [`geometry::apply_increment`].
 
 pub mod associate;
+pub mod baselines;
 pub mod capture;
 pub mod error;
 pub mod eval_run;
