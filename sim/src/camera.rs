@@ -101,7 +101,8 @@ pub fn render(
             for k in 0..3 {
                 let noise: f32 = rng.sample(StandardNormal);
                 let v = srgb.encode(lin[k]) + SENSOR_NOISE_DN * noise;
-                row[3 * i + k] = v.round().clamp(0.0, 255.0) as u8;
+                // Round half up without libm's roundf (the value is clamped to [0, 255] first).
+                row[3 * i + k] = (v.clamp(0.0, 255.0) + 0.5) as u8;
             }
         }
     }

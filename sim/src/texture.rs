@@ -33,16 +33,42 @@ fn fade(t: f64) -> f64 {
     t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
 }
 
-/// Value noise in [0, 1] with C2 (quintic) interpolation between lattice values.
+/// The 32-bit finaliser of a lattice hash (a "lowbias32" mixer).
+#[inline]
+fn mix32(mut x: u32) -> u32 {
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^ (x >> 16)
+}
+
+/// Value noise in [0, 1] with C2 (quintic) interpolation between lattice values. The lattice
+/// hash xors per-axis products (computed once for both neighbours) before one mixing step:
+/// this is the hottest texture function.
 pub fn value_noise(p: [f64; 3], salt: u32) -> f32 {
     let i = [floor_i(p[0]), floor_i(p[1]), floor_i(p[2])];
-    let fl = [i[0] as f64, i[1] as f64, i[2] as f64];
     let f = [
-        fade(p[0] - fl[0]) as f32,
-        fade(p[1] - fl[1]) as f32,
-        fade(p[2] - fl[2]) as f32,
+        fade(p[0] - i[0] as f64) as f32,
+        fade(p[1] - i[1] as f64) as f32,
+        fade(p[2] - i[2] as f64) as f32,
     ];
-    let h = |dx: i64, dy: i64, dz: i64| hash01(i[0] + dx, i[1] + dy, i[2] + dz, salt);
+    let salt = salt.wrapping_mul(0x9E37_79B9);
+    let hx = [
+        (i[0] as u32).wrapping_mul(0x8DA6_B343) ^ salt,
+        (i[0] as u32).wrapping_add(1).wrapping_mul(0x8DA6_B343) ^ salt,
+    ];
+    let hy = [
+        (i[1] as u32).wrapping_mul(0xD816_3841),
+        (i[1] as u32).wrapping_add(1).wrapping_mul(0xD816_3841),
+    ];
+    let hz = [
+        (i[2] as u32).wrapping_mul(0xCB1A_B31F),
+        (i[2] as u32).wrapping_add(1).wrapping_mul(0xCB1A_B31F),
+    ];
+    let h = |x: usize, y: usize, z: usize| {
+        mix32(hx[x] ^ hy[y] ^ hz[z]) as f32 * (1.0 / u32::MAX as f32)
+    };
     let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
     let x00 = lerp(h(0, 0, 0), h(1, 0, 0), f[0]);
     let x10 = lerp(h(0, 1, 0), h(1, 1, 0), f[0]);
@@ -186,6 +212,26 @@ mod tests {
         assert_eq!(filtered_checker(1.5, 0.5, 1e-6), 1.0);
         assert_eq!(filtered_lines(0.05, 1.0, 0.1, 1e-6), 1.0);
         assert_eq!(filtered_lines(0.5, 1.0, 0.1, 1e-6), 0.0);
+    }
+
+    #[test]
+    fn noise_is_uniform_enough() {
+        // Lattice values spread over [0, 1] without a bias toward either end.
+        let vals: Vec<f32> = (0..4000)
+            .map(|k| {
+                value_noise(
+                    [
+                        f64::from(k % 20),
+                        f64::from(k / 20 % 20),
+                        f64::from(k / 400),
+                    ],
+                    9,
+                )
+            })
+            .collect();
+        let mean = vals.iter().sum::<f32>() / vals.len() as f32;
+        assert!((mean - 0.5).abs() < 0.03, "mean {mean}");
+        assert!(vals.iter().any(|&v| v < 0.05) && vals.iter().any(|&v| v > 0.95));
     }
 
     #[test]
