@@ -42,12 +42,18 @@ async fn check_exactly_once(url: &str, n: usize) -> (i64, i64) {
     let (done, bad): (i64, i64) = if url.starts_with("sqlite:") {
         let pool = sqlx::SqlitePool::connect(url).await.unwrap();
         let d: (i64,) = sqlx::query_as(DONE).fetch_one(&pool).await.unwrap();
-        let b: (i64,) = sqlx::query_as(CLAIMED_NOT_ONCE).fetch_one(&pool).await.unwrap();
+        let b: (i64,) = sqlx::query_as(CLAIMED_NOT_ONCE)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
         (d.0, b.0)
     } else {
         let pool = sqlx::PgPool::connect(url).await.unwrap();
         let d: (i64,) = sqlx::query_as(DONE).fetch_one(&pool).await.unwrap();
-        let b: (i64,) = sqlx::query_as(CLAIMED_NOT_ONCE).fetch_one(&pool).await.unwrap();
+        let b: (i64,) = sqlx::query_as(CLAIMED_NOT_ONCE)
+            .fetch_one(&pool)
+            .await
+            .unwrap();
         (d.0, b.0)
     };
     assert_eq!(done as usize, n, "jobs done exactly once");
