@@ -282,7 +282,9 @@ impl Client {
         };
         let length = tokio::fs::metadata(path).await.map_err(io)?.len();
         let sha256 = sha256_file(path).await?;
-        let filename = path.file_name().map(|name| name.to_string_lossy().into_owned());
+        let filename = path
+            .file_name()
+            .map(|name| name.to_string_lossy().into_owned());
         let id = match options.resume {
             Some(id) => id,
             None => {
@@ -299,7 +301,8 @@ impl Client {
         let chunk_size = options.chunk_size.max(1);
         let mut failures = 0u32;
         while offset < length {
-            let want = usize::try_from((length - offset).min(chunk_size as u64)).unwrap_or(chunk_size);
+            let want =
+                usize::try_from((length - offset).min(chunk_size as u64)).unwrap_or(chunk_size);
             let mut chunk = vec![0u8; want];
             file.seek(std::io::SeekFrom::Start(offset))
                 .await
@@ -451,7 +454,11 @@ impl Client {
 
     /// Follows a job until it ends, calling `on_change` with every new snapshot; reconnects
     /// the event stream when it drops. Answers the final job.
-    pub async fn watch_job(&self, id: Uuid, on_change: &(dyn Fn(&Job) + Send + Sync)) -> Result<Job> {
+    pub async fn watch_job(
+        &self,
+        id: Uuid,
+        on_change: &(dyn Fn(&Job) + Send + Sync),
+    ) -> Result<Job> {
         let mut failures = 0u32;
         loop {
             let job = self.job(id).await?;
@@ -516,16 +523,24 @@ impl Client {
             move |source| ClientError::Io { path, source }
         };
         if let Some(parent) = dest.parent() {
-            tokio::fs::create_dir_all(parent).await.map_err(io(parent))?;
+            tokio::fs::create_dir_all(parent)
+                .await
+                .map_err(io(parent))?;
         }
-        let path = format!("/v1/jobs/{job}/artifacts/{}", encode_segment(&artifact.name));
+        let path = format!(
+            "/v1/jobs/{job}/artifacts/{}",
+            encode_segment(&artifact.name)
+        );
         let mut failures = 0u32;
         loop {
             let have = match tokio::fs::metadata(&partial).await {
                 Ok(meta) if meta.len() <= artifact.size => meta.len(),
                 _ => 0,
             };
-            match self.fetch_range(&path, &partial, have, artifact.size, progress).await {
+            match self
+                .fetch_range(&path, &partial, have, artifact.size, progress)
+                .await
+            {
                 Ok(()) => break,
                 Err(error) if error.is_network() && failures < 5 => {
                     failures += 1;
@@ -602,7 +617,10 @@ impl Client {
 /// checksum mismatch of the chunk in transit).
 fn resumable(error: &ClientError) -> bool {
     error.is_network()
-        || matches!(error.code(), Some("offset_mismatch" | "checksum_mismatch" | "upload_locked"))
+        || matches!(
+            error.code(),
+            Some("offset_mismatch" | "checksum_mismatch" | "upload_locked")
+        )
 }
 
 /// Turns an error status into [`ClientError`], parsing a problem document when there is one.

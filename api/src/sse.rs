@@ -102,6 +102,7 @@ fn parse_event(raw: &[u8]) -> Option<Event> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -51,7 +51,11 @@ pub fn encode_metadata<'a>(pairs: impl IntoIterator<Item = (&'a str, &'a str)>) 
 /// unique and free of spaces and commas.
 pub fn decode_metadata(header: &str) -> Result<Vec<(String, String)>, String> {
     let mut pairs: Vec<(String, String)> = Vec::new();
-    for item in header.split(',').map(str::trim).filter(|item| !item.is_empty()) {
+    for item in header
+        .split(',')
+        .map(str::trim)
+        .filter(|item| !item.is_empty())
+    {
         let mut parts = item.split(' ').filter(|part| !part.is_empty());
         let key = parts.next().unwrap_or_default();
         let value = match parts.next() {
@@ -128,6 +132,7 @@ pub fn format_checksum(algorithm: ChecksumAlgorithm, digest: &[u8]) -> String {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -154,7 +159,10 @@ mod tests {
         let (algorithm, digest) = parse_checksum("sha1 2jmj7l5rSw0yVb/vlWAYkK/YBwk=").unwrap();
         assert_eq!(algorithm, ChecksumAlgorithm::Sha1);
         assert_eq!(digest[0], 0xda);
-        assert_eq!(format_checksum(algorithm, &digest), "sha1 2jmj7l5rSw0yVb/vlWAYkK/YBwk=");
+        assert_eq!(
+            format_checksum(algorithm, &digest),
+            "sha1 2jmj7l5rSw0yVb/vlWAYkK/YBwk="
+        );
         assert_eq!(parse_checksum("md5 AAAA"), Err(None));
         assert!(matches!(parse_checksum("sha1 AAAA"), Err(Some(_))));
         assert!(matches!(parse_checksum("sha1"), Err(Some(_))));

@@ -319,7 +319,14 @@ impl std::str::FromStr for JobState {
 }
 
 /// The job kinds of DESIGN §6; a server may accept more (those its workers register).
-pub const JOB_KINDS: [&str; 6] = ["rectify", "calibrate", "align", "evaluate", "survey", "validate"];
+pub const JOB_KINDS: [&str; 6] = [
+    "rectify",
+    "calibrate",
+    "align",
+    "evaluate",
+    "survey",
+    "validate",
+];
 
 /// Progress of one stage of a job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -495,6 +502,7 @@ pub struct Health {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use flyscan_server::ServerConfig;
-use flyscan_worker::{Maintenance, MaintenanceConfig, Worker, WorkerConfig, default_registry, default_worker_id};
+use flyscan_worker::{
+    Maintenance, MaintenanceConfig, Worker, WorkerConfig, default_registry, default_worker_id,
+};
 
 /// Flags of `flyscan serve` (every one also read from the environment).
 #[derive(Debug, clap::Args)]
@@ -35,7 +37,12 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             worker_id: format!("{}-{index}", default_worker_id()),
             ..WorkerConfig::default()
         };
-        let worker = Worker::new(state.store.clone(), state.blobs.clone(), registry.clone(), config);
+        let worker = Worker::new(
+            state.store.clone(),
+            state.blobs.clone(),
+            registry.clone(),
+            config,
+        );
         let rx = stop_rx.clone();
         tasks.spawn(async move { worker.run(rx).await });
     }

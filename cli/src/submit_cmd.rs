@@ -128,7 +128,12 @@ async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
     let mut capture_ids = Vec::new();
     for path in &args.captures {
         let capture = upload_capture(&client, &bars, path, capture_kind, args.chunk_size).await?;
-        eprintln!("capture {} ({} files) from {}", capture.id, capture.files.len(), path.display());
+        eprintln!(
+            "capture {} ({} files) from {}",
+            capture.id,
+            capture.files.len(),
+            path.display()
+        );
         capture_ids.push(capture.id);
     }
     // One Idempotency-Key per job of this run: a retried creation cannot queue it twice.
@@ -212,8 +217,10 @@ where
 fn byte_bar(bars: &MultiProgress, total: u64, message: String) -> ProgressBar {
     let bar = bars.add(ProgressBar::new(total));
     bar.set_style(
-        ProgressStyle::with_template("{msg:30!} [{elapsed_precise}] {wide_bar} {bytes}/{total_bytes} {bytes_per_sec}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "{msg:30!} [{elapsed_precise}] {wide_bar} {bytes}/{total_bytes} {bytes_per_sec}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_message(message);
     bar
@@ -261,7 +268,9 @@ async fn upload_capture(
     for (relative, size) in &files {
         let base = done;
         let upload = client
-            .upload_file(&path.join(relative), &options, &|sent, _| bar.set_position(base + sent))
+            .upload_file(&path.join(relative), &options, &|sent, _| {
+                bar.set_position(base + sent)
+            })
             .await?;
         done += size;
         refs.push(CaptureFileRef {
@@ -311,8 +320,17 @@ fn list_files(root: &Path) -> std::io::Result<Vec<(String, u64)>> {
 }
 
 /// Waits for a job to end, with a progress bar when `show` is set.
-async fn watch(client: &Client, bars: &MultiProgress, job: &Job, show: bool) -> Result<Job, Failure> {
-    let bar = bars.add(if show { ProgressBar::new(1000) } else { ProgressBar::hidden() });
+async fn watch(
+    client: &Client,
+    bars: &MultiProgress,
+    job: &Job,
+    show: bool,
+) -> Result<Job, Failure> {
+    let bar = bars.add(if show {
+        ProgressBar::new(1000)
+    } else {
+        ProgressBar::hidden()
+    });
     bar.set_style(
         ProgressStyle::with_template("{msg:40!} [{elapsed_precise}] {wide_bar} {percent:>3}%")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -320,7 +338,11 @@ async fn watch(client: &Client, bars: &MultiProgress, job: &Job, show: bool) -> 
     let update = |job: &Job| {
         bar.set_position((job.progress.clamp(0.0, 1.0) * 1000.0).round() as u64);
         let stage = job.stage.as_deref().unwrap_or("-");
-        bar.set_message(format!("{} {} {stage}", &job.id.to_string()[..8], job.state.as_str()));
+        bar.set_message(format!(
+            "{} {} {stage}",
+            &job.id.to_string()[..8],
+            job.state.as_str()
+        ));
     };
     let mut failures = 0;
     let done = loop {
@@ -339,20 +361,31 @@ async fn watch(client: &Client, bars: &MultiProgress, job: &Job, show: bool) -> 
 }
 
 /// Downloads every artifact of a job into `dir`, verifying each SHA-256.
-async fn download(client: &Client, bars: &MultiProgress, job: &Job, dir: &Path) -> Result<(), Failure> {
+async fn download(
+    client: &Client,
+    bars: &MultiProgress,
+    job: &Job,
+    dir: &Path,
+) -> Result<(), Failure> {
     let artifacts = with_retries(|| client.artifacts(job.id)).await?;
     let total: u64 = artifacts.iter().map(|a| a.size).sum();
-    let bar = byte_bar(bars, total, format!("artifacts of {}", &job.id.to_string()[..8]));
+    let bar = byte_bar(
+        bars,
+        total,
+        format!("artifacts of {}", &job.id.to_string()[..8]),
+    );
     let mut done = 0u64;
     for artifact in &artifacts {
-        let relative = flyscan_server::capture_check::check_path(&artifact.name)
-            .map_err(|e| Failure {
+        let relative =
+            flyscan_server::capture_check::check_path(&artifact.name).map_err(|e| Failure {
                 code: exit::REJECTED,
                 message: format!("artifact name {:?}: {e}", artifact.name),
             })?;
         let base = done;
         client
-            .download_artifact(job.id, artifact, &dir.join(&relative), &|got, _| bar.set_position(base + got))
+            .download_artifact(job.id, artifact, &dir.join(&relative), &|got, _| {
+                bar.set_position(base + got)
+            })
             .await?;
         done += artifact.size;
     }
@@ -362,6 +395,7 @@ async fn download(client: &Client, bars: &MultiProgress, job: &Job, dir: &Path) 
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -375,7 +409,10 @@ mod tests {
         let files = list_files(dir.path()).unwrap();
         assert_eq!(
             files,
-            vec![("frames/000000.jpg".to_string(), 3), ("rig.json".to_string(), 2)]
+            vec![
+                ("frames/000000.jpg".to_string(), 3),
+                ("rig.json".to_string(), 2)
+            ]
         );
     }
 

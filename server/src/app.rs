@@ -18,8 +18,8 @@ use flyscan_store::BlobStore;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 use utoipa::OpenApi as _;
-use utoipa_scalar::Servable as _;
 use utoipa_axum::router::OpenApiRouter;
+use utoipa_scalar::Servable as _;
 
 use crate::config::ServerConfig;
 use crate::error::ApiError;
@@ -30,7 +30,9 @@ use crate::state::AppState;
 pub fn documented_routes(state: &AppState) -> (Router<AppState>, utoipa::openapi::OpenApi) {
     let limits = &state.limits;
     let json_layers = tower::ServiceBuilder::new()
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(limits.max_body_bytes))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(
+            limits.max_body_bytes,
+        ))
         .layer(tower_http::timeout::TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,
             limits.request_timeout,
@@ -43,7 +45,8 @@ pub fn documented_routes(state: &AppState) -> (Router<AppState>, utoipa::openapi
         .merge(routes::ops::router())
         .layer(json_layers);
     // Streams: uploads (limited by Upload-Length and idle time), downloads, events.
-    let uploads = routes::uploads::router().layer(middleware::from_fn(routes::uploads::tus_headers));
+    let uploads =
+        routes::uploads::router().layer(middleware::from_fn(routes::uploads::tus_headers));
     let streams = routes::artifacts::router();
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(json)
@@ -58,7 +61,10 @@ pub fn router(state: AppState) -> Router {
     let doc = Arc::new(doc);
     let request_id = HeaderName::from_static(REQUEST_ID);
     routes
-        .merge(utoipa_scalar::Scalar::with_url("/docs", doc.as_ref().clone()))
+        .merge(utoipa_scalar::Scalar::with_url(
+            "/docs",
+            doc.as_ref().clone(),
+        ))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(Extension(doc))
@@ -111,7 +117,8 @@ async fn problem_documents(request: Request, next: Next) -> Response {
     let is_head = request.method() == axum::http::Method::HEAD;
     let response = next.run(request).await;
     let status = response.status();
-    metrics::counter!(crate::metrics::HTTP_REQUESTS, "status" => status.as_str().to_owned()).increment(1);
+    metrics::counter!(crate::metrics::HTTP_REQUESTS, "status" => status.as_str().to_owned())
+        .increment(1);
     if !(status.is_client_error() || status.is_server_error()) {
         return response;
     }
@@ -127,17 +134,24 @@ async fn problem_documents(request: Request, next: Next) -> Response {
             if is_problem {
                 return Response::from_parts(parts, body);
             }
-            let text = axum::body::to_bytes(body, MAX_PLAIN_ERROR).await.unwrap_or_default();
+            let text = axum::body::to_bytes(body, MAX_PLAIN_ERROR)
+                .await
+                .unwrap_or_default();
             crate::error::problem_for_status(status, &String::from_utf8_lossy(&text))
         }
     };
     problem.request_id = request_id;
     problem.instance = Some(path);
-    let bytes = if is_head { Vec::new() } else { serde_json::to_vec(&problem).unwrap_or_default() };
+    let bytes = if is_head {
+        Vec::new()
+    } else {
+        serde_json::to_vec(&problem).unwrap_or_default()
+    };
     parts.headers.remove(header::CONTENT_LENGTH);
-    parts
-        .headers
-        .insert(header::CONTENT_TYPE, header::HeaderValue::from_static(PROBLEM_JSON));
+    parts.headers.insert(
+        header::CONTENT_TYPE,
+        header::HeaderValue::from_static(PROBLEM_JSON),
+    );
     Response::from_parts(parts, Body::from(bytes))
 }
 
@@ -174,7 +188,13 @@ pub async fn open_state(
         objects = %blobs.describe(),
         "storage opened"
     );
-    Ok(AppState::new(store, blobs, config.limits(), config.data.clone(), job_kinds))
+    Ok(AppState::new(
+        store,
+        blobs,
+        config.limits(),
+        config.data.clone(),
+        job_kinds,
+    ))
 }
 
 /// A running server.
@@ -209,7 +229,10 @@ pub async fn start(
 ) -> std::io::Result<Running> {
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let addr = listener.local_addr()?;
-    let expiry = tokio::spawn(crate::upload_engine::expire_loop(state.clone(), Duration::from_secs(60)));
+    let expiry = tokio::spawn(crate::upload_engine::expire_loop(
+        state.clone(),
+        Duration::from_secs(60),
+    ));
     let app = router(state);
     let task = tokio::spawn(async move {
         axum::serve(listener, app)

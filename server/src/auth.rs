@@ -74,7 +74,9 @@ impl FromRequestParts<AppState> for Caller {
             .or_else(|| text.strip_prefix("bearer "))
             .map(str::trim)
             .filter(|secret| !secret.is_empty())
-            .ok_or_else(|| ApiError::Unauthorized("the Authorization scheme must be Bearer".into()))?;
+            .ok_or_else(|| {
+                ApiError::Unauthorized("the Authorization scheme must be Bearer".into())
+            })?;
         if secret.len() > 256 {
             return Err(ApiError::Unauthorized("unknown or revoked token".into()));
         }

@@ -25,13 +25,19 @@ pub fn check_path(path: &str) -> Result<String, String> {
     if path.is_empty() || path.len() > 512 {
         return Err("a path has 1–512 bytes".into());
     }
-    if path.chars().any(|c| c.is_control() || c == '\\' || c == ':') {
+    if path
+        .chars()
+        .any(|c| c.is_control() || c == '\\' || c == ':')
+    {
         return Err("a path may not hold control characters, `\\` or `:`".into());
     }
     if path.starts_with('/') {
         return Err("a path must be relative".into());
     }
-    let segments: Vec<&str> = path.split('/').filter(|s| !s.is_empty() && *s != ".").collect();
+    let segments: Vec<&str> = path
+        .split('/')
+        .filter(|s| !s.is_empty() && *s != ".")
+        .collect();
     if segments.is_empty() {
         return Err("a path must name a file".into());
     }
@@ -58,9 +64,15 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
         Some(&size) if size > MAX_RIG_BYTES => problem("rig.json", "larger than 1 MiB"),
         Some(_) => {}
     }
-    let scans: Vec<&&str> = SCAN_FILES.iter().filter(|name| files.contains_key(**name)).collect();
+    let scans: Vec<&&str> = SCAN_FILES
+        .iter()
+        .filter(|name| files.contains_key(**name))
+        .collect();
     match scans.len() {
-        0 => problem("scan.e57", "missing: a capture needs one of scan.e57, scan.las, scan.laz, scan.ply"),
+        0 => problem(
+            "scan.e57",
+            "missing: a capture needs one of scan.e57, scan.las, scan.laz, scan.ply",
+        ),
         1 => {
             if files.get(*scans[0]) == Some(&0) {
                 problem(scans[0], "empty");
@@ -68,10 +80,16 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
         }
         _ => problem(scans[1], "more than one scan file"),
     }
-    let frames: Vec<(&String, &u64)> = files.iter().filter(|(p, _)| p.starts_with("frames/")).collect();
+    let frames: Vec<(&String, &u64)> = files
+        .iter()
+        .filter(|(p, _)| p.starts_with("frames/"))
+        .collect();
     let has_csv = files.contains_key("frames.csv");
     if kind == CaptureKind::Aerial && !has_csv {
-        problem("frames.csv", "missing: an aerial capture needs its frame list");
+        problem(
+            "frames.csv",
+            "missing: an aerial capture needs its frame list",
+        );
     }
     if let Some(&size) = files.get("frames.csv") {
         if size == 0 {
@@ -81,7 +99,10 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
         }
     }
     if (kind == CaptureKind::Aerial || has_csv) && frames.is_empty() {
-        problem("frames/", "no frames: frames.csv needs the panoramas under frames/");
+        problem(
+            "frames/",
+            "no frames: frames.csv needs the panoramas under frames/",
+        );
     }
     for (path, size) in frames {
         if *size == 0 {
@@ -155,13 +176,20 @@ fn refuse(path: impl Into<String>, message: impl Into<String>) -> ArchiveRefusal
 /// Unpacks an archive into `out` (an empty folder) after checking every entry, answering the
 /// files with their sizes and SHA-256. One top-level folder shared by every entry (as `tar
 /// -c capture/` makes) is stripped. Blocking: call from `spawn_blocking`.
-pub fn unpack(archive: &Path, kind: ArchiveKind, out: &Path, limits: ArchiveLimits) -> Result<Vec<Unpacked>, ArchiveRefusal> {
+pub fn unpack(
+    archive: &Path,
+    kind: ArchiveKind,
+    out: &Path,
+    limits: ArchiveLimits,
+) -> Result<Vec<Unpacked>, ArchiveRefusal> {
     let mut files = match kind {
         ArchiveKind::Zip => unpack_zip(archive, out, limits)?,
         ArchiveKind::Tar => unpack_tar(archive, out, limits)?,
     };
     // Strip one shared top-level folder.
-    let prefix = files.first().and_then(|f| f.path.split_once('/').map(|(top, _)| format!("{top}/")));
+    let prefix = files
+        .first()
+        .and_then(|f| f.path.split_once('/').map(|(top, _)| format!("{top}/")));
     if let Some(prefix) = prefix
         && files.iter().all(|f| f.path.starts_with(&prefix))
         && !files.iter().any(|f| f.path == "rig.json")
@@ -181,17 +209,25 @@ pub fn unpack(archive: &Path, kind: ArchiveKind, out: &Path, limits: ArchiveLimi
 
 /// Copies at most `declared` bytes (one more is an error: a lying header) into `dest` while
 /// hashing them.
-fn copy_checked(reader: &mut dyn Read, dest: &Path, declared: u64, name: &str) -> Result<(u64, String), ArchiveRefusal> {
+fn copy_checked(
+    reader: &mut dyn Read,
+    dest: &Path,
+    declared: u64,
+    name: &str,
+) -> Result<(u64, String), ArchiveRefusal> {
     if let Some(parent) = dest.parent() {
         std::fs::create_dir_all(parent).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
     }
-    let mut file = std::fs::File::create(dest).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
+    let mut file =
+        std::fs::File::create(dest).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
     let mut hasher = sha2::Sha256::new();
     let mut limited = reader.take(declared + 1);
     let mut buffer = vec![0u8; 1 << 20];
     let mut total = 0u64;
     loop {
-        let n = limited.read(&mut buffer).map_err(|e| refuse(name, format!("corrupt entry: {e}")))?;
+        let n = limited
+            .read(&mut buffer)
+            .map_err(|e| refuse(name, format!("corrupt entry: {e}")))?;
         if n == 0 {
             break;
         }
@@ -200,17 +236,26 @@ fn copy_checked(reader: &mut dyn Read, dest: &Path, declared: u64, name: &str) -
             return Err(refuse(name, "holds more bytes than its header says"));
         }
         hasher.update(&buffer[..n]);
-        file.write_all(&buffer[..n]).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
+        file.write_all(&buffer[..n])
+            .map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
     }
     Ok((total, hex::encode(hasher.finalize())))
 }
 
-fn unpack_zip(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<Unpacked>, ArchiveRefusal> {
-    let file = std::fs::File::open(archive).map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
+fn unpack_zip(
+    archive: &Path,
+    out: &Path,
+    limits: ArchiveLimits,
+) -> Result<Vec<Unpacked>, ArchiveRefusal> {
+    let file = std::fs::File::open(archive)
+        .map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| refuse("", format!("not a readable zip: {e}")))?;
     if zip.len() > limits.max_entries {
-        return Err(refuse("", format!("more than {} entries", limits.max_entries)));
+        return Err(refuse(
+            "",
+            format!("more than {} entries", limits.max_entries),
+        ));
     }
     // Check every entry before writing anything.
     let mut total = 0u64;
@@ -227,17 +272,26 @@ fn unpack_zip(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<U
             continue;
         }
         if entry.is_symlink() {
-            return Err(refuse(raw_name, "links are not allowed in a capture archive"));
+            return Err(refuse(
+                raw_name,
+                "links are not allowed in a capture archive",
+            ));
         }
         let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m))?;
         let size = entry.size();
         let packed = entry.compressed_size().max(1);
         if size > 1 << 20 && size / packed > MAX_COMPRESSION_RATIO {
-            return Err(refuse(raw_name, "compressed suspiciously well (a zip bomb?)"));
+            return Err(refuse(
+                raw_name,
+                "compressed suspiciously well (a zip bomb?)",
+            ));
         }
         total = total.saturating_add(size);
         if total > limits.max_total_bytes {
-            return Err(refuse("", format!("unpacks to more than {} bytes", limits.max_total_bytes)));
+            return Err(refuse(
+                "",
+                format!("unpacks to more than {} bytes", limits.max_total_bytes),
+            ));
         }
         plan.push((index, path, size));
     }
@@ -258,10 +312,17 @@ fn unpack_zip(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<U
     Ok(files)
 }
 
-fn unpack_tar(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<Unpacked>, ArchiveRefusal> {
-    let file = std::fs::File::open(archive).map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
+fn unpack_tar(
+    archive: &Path,
+    out: &Path,
+    limits: ArchiveLimits,
+) -> Result<Vec<Unpacked>, ArchiveRefusal> {
+    let file = std::fs::File::open(archive)
+        .map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
     let mut tar = tar::Archive::new(std::io::BufReader::new(file));
-    let entries = tar.entries().map_err(|e| refuse("", format!("not a readable tar: {e}")))?;
+    let entries = tar
+        .entries()
+        .map_err(|e| refuse("", format!("not a readable tar: {e}")))?;
     let mut total = 0u64;
     let mut count = 0usize;
     let mut files = Vec::new();
@@ -273,17 +334,26 @@ fn unpack_tar(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<U
             continue;
         }
         if !kind.is_file() {
-            return Err(refuse(raw_name, "only regular files are allowed in a capture archive"));
+            return Err(refuse(
+                raw_name,
+                "only regular files are allowed in a capture archive",
+            ));
         }
         count += 1;
         if count > limits.max_entries {
-            return Err(refuse("", format!("more than {} entries", limits.max_entries)));
+            return Err(refuse(
+                "",
+                format!("more than {} entries", limits.max_entries),
+            ));
         }
         let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m))?;
         let size = entry.size();
         total = total.saturating_add(size);
         if total > limits.max_total_bytes {
-            return Err(refuse("", format!("unpacks to more than {} bytes", limits.max_total_bytes)));
+            return Err(refuse(
+                "",
+                format!("unpacks to more than {} bytes", limits.max_total_bytes),
+            ));
         }
         let dest = out.join(&path);
         let (written, sha256) = copy_checked(&mut entry, &dest, size, &path)?;
@@ -301,6 +371,7 @@ fn unpack_tar(archive: &Path, out: &Path, limits: ArchiveLimits) -> Result<Vec<U
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -310,16 +381,33 @@ mod tests {
 
     #[test]
     fn paths_are_normalised_or_refused() {
-        assert_eq!(check_path("frames//000001.jpg").unwrap(), "frames/000001.jpg");
+        assert_eq!(
+            check_path("frames//000001.jpg").unwrap(),
+            "frames/000001.jpg"
+        );
         assert_eq!(check_path("./rig.json").unwrap(), "rig.json");
-        for bad in ["", "/etc/passwd", "../x", "a/../../x", "a\\b", "c:x", "a\u{0}b", "./"] {
+        for bad in [
+            "",
+            "/etc/passwd",
+            "../x",
+            "a/../../x",
+            "a\\b",
+            "c:x",
+            "a\u{0}b",
+            "./",
+        ] {
             assert!(check_path(bad).is_err(), "{bad:?} accepted");
         }
     }
 
     #[test]
     fn aerial_capture_needs_rig_scan_and_frames() {
-        let ok = sizes(&[("rig.json", 10), ("scan.e57", 100), ("frames.csv", 20), ("frames/000000.jpg", 5)]);
+        let ok = sizes(&[
+            ("rig.json", 10),
+            ("scan.e57", 100),
+            ("frames.csv", 20),
+            ("frames/000000.jpg", 5),
+        ]);
         assert!(check_structure(CaptureKind::Aerial, &ok).is_empty());
         let missing = sizes(&[("scan.e57", 100)]);
         let problems = check_structure(CaptureKind::Aerial, &missing);
@@ -357,7 +445,10 @@ mod tests {
     #[test]
     fn tar_unpacks_and_strips_one_top_folder() {
         let archive = tar_with(&[("cap/rig.json", b"{}"), ("cap/frames/0.jpg", b"jpg")]);
-        assert_eq!(sniff_archive(archive.path()).unwrap(), Some(ArchiveKind::Tar));
+        assert_eq!(
+            sniff_archive(archive.path()).unwrap(),
+            Some(ArchiveKind::Tar)
+        );
         let out = tempfile::tempdir().unwrap();
         let files = unpack(archive.path(), ArchiveKind::Tar, out.path(), LIMITS).unwrap();
         let paths: Vec<&str> = files.iter().map(|f| f.path.as_str()).collect();
@@ -382,7 +473,10 @@ mod tests {
         let out = tempfile::tempdir().unwrap();
         let garbage = tempfile::NamedTempFile::new().unwrap();
         std::fs::write(garbage.path(), b"PK\x03\x04 not really").unwrap();
-        assert_eq!(sniff_archive(garbage.path()).unwrap(), Some(ArchiveKind::Zip));
+        assert_eq!(
+            sniff_archive(garbage.path()).unwrap(),
+            Some(ArchiveKind::Zip)
+        );
         assert!(unpack(garbage.path(), ArchiveKind::Zip, out.path(), LIMITS).is_err());
         let file = tempfile::NamedTempFile::new().unwrap();
         {
@@ -398,6 +492,9 @@ mod tests {
             max_entries: 10,
         };
         let refusal = unpack(file.path(), ArchiveKind::Zip, out.path(), limits).unwrap_err();
-        assert!(refusal.problems[0].message.contains("zip bomb"), "{refusal:?}");
+        assert!(
+            refusal.problems[0].message.contains("zip bomb"),
+            "{refusal:?}"
+        );
     }
 }

@@ -103,9 +103,7 @@ impl ApiError {
             ApiError::Conflict { code, .. } => (StatusCode::CONFLICT, code, false),
             ApiError::OffsetMismatch { .. } => (StatusCode::CONFLICT, "offset_mismatch", true),
             ApiError::ChecksumMismatch(_) => (checksum, "checksum_mismatch", true),
-            ApiError::TusVersion(_) => {
-                (StatusCode::PRECONDITION_FAILED, "tus_version", false)
-            }
+            ApiError::TusVersion(_) => (StatusCode::PRECONDITION_FAILED, "tus_version", false),
             ApiError::UnsupportedMediaType(_) => (
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_media_type",
@@ -145,7 +143,10 @@ impl ApiError {
         };
         Problem {
             type_uri: "about:blank".to_owned(),
-            title: status.canonical_reason().unwrap_or("Checksum Mismatch").to_owned(),
+            title: status
+                .canonical_reason()
+                .unwrap_or("Checksum Mismatch")
+                .to_owned(),
             status: status.as_u16(),
             detail,
             instance: None,
@@ -178,7 +179,8 @@ impl From<std::io::Error> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let problem = self.problem();
-        let status = StatusCode::from_u16(problem.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        let status =
+            StatusCode::from_u16(problem.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
         if status.is_server_error() {
             tracing::error!(error = %self, code = problem.code, "request failed");
         } else {
@@ -263,6 +265,7 @@ pub fn problem_for_status(status: StatusCode, text: &str) -> Problem {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -279,7 +282,10 @@ mod tests {
     #[test]
     fn client_errors_explain_themselves() {
         let problem = ApiError::OffsetMismatch { sent: 5, actual: 7 }.problem();
-        assert_eq!((problem.status, problem.code.as_str()), (409, "offset_mismatch"));
+        assert_eq!(
+            (problem.status, problem.code.as_str()),
+            (409, "offset_mismatch")
+        );
         assert!(problem.detail.unwrap_or_default().contains('7'));
         let problem = ApiError::ChecksumMismatch("chunk".into()).problem();
         assert_eq!(problem.status, 460);

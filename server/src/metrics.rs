@@ -34,12 +34,24 @@ pub fn handle() -> PrometheusHandle {
             if metrics::set_global_recorder(recorder).is_err() {
                 tracing::warn!("a metrics recorder was already installed; /metrics is partial");
             }
-            metrics::describe_counter!(UPLOAD_BYTES, metrics::Unit::Bytes, "Bytes received by uploads");
+            metrics::describe_counter!(
+                UPLOAD_BYTES,
+                metrics::Unit::Bytes,
+                "Bytes received by uploads"
+            );
             metrics::describe_counter!(UPLOADS_COMPLETED, "Uploads completed and verified");
             metrics::describe_gauge!(JOBS, "Jobs per kind and state");
             metrics::describe_gauge!(QUEUE_DEPTH, "Jobs claimable now");
-            metrics::describe_gauge!(QUEUE_OLDEST_AGE, metrics::Unit::Seconds, "Age of the oldest claimable job");
-            metrics::describe_histogram!(STAGE_DURATION, metrics::Unit::Seconds, "Duration of pipeline stages");
+            metrics::describe_gauge!(
+                QUEUE_OLDEST_AGE,
+                metrics::Unit::Seconds,
+                "Age of the oldest claimable job"
+            );
+            metrics::describe_histogram!(
+                STAGE_DURATION,
+                metrics::Unit::Seconds,
+                "Duration of pipeline stages"
+            );
             metrics::describe_counter!(HTTP_REQUESTS, "HTTP requests by method, route and status");
             handle
         })
@@ -52,7 +64,11 @@ pub fn record_queue(stats: &QueueStats) {
     let kinds: std::collections::BTreeSet<&String> = stats.counts.keys().map(|(k, _)| k).collect();
     for kind in kinds {
         for state in JobState::ALL {
-            let n = stats.counts.get(&(kind.clone(), state)).copied().unwrap_or(0);
+            let n = stats
+                .counts
+                .get(&(kind.clone(), state))
+                .copied()
+                .unwrap_or(0);
             metrics::gauge!(JOBS, "kind" => kind.clone(), "state" => state.as_str()).set(n as f64);
         }
     }

@@ -56,8 +56,10 @@ impl AppState {
         data_dir: PathBuf,
         job_kinds: impl IntoIterator<Item = String>,
     ) -> Self {
-        let mut kinds: BTreeSet<String> =
-            flyscan_api::JOB_KINDS.iter().map(|k| k.to_string()).collect();
+        let mut kinds: BTreeSet<String> = flyscan_api::JOB_KINDS
+            .iter()
+            .map(|k| k.to_string())
+            .collect();
         kinds.extend(job_kinds);
         AppState(Arc::new(Shared {
             store,

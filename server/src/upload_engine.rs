@@ -76,7 +76,8 @@ impl ResumeState {
                 upload.id, upload.offset
             )));
         };
-        let corrupt = || ApiError::Internal(format!("upload {} has a corrupt resume state", upload.id));
+        let corrupt =
+            || ApiError::Internal(format!("upload {} has a corrupt resume state", upload.id));
         if bytes.len() < 9 || bytes[0] != STATE_VERSION {
             return Err(corrupt());
         }
@@ -172,7 +173,9 @@ pub async fn append(
         buffer.extend_from_slice(&tail);
     }
     let mut hasher = resume.hasher;
-    let mut chunk_hasher = checksum.as_ref().map(|(algorithm, _)| ChunkHasher::new(*algorithm));
+    let mut chunk_hasher = checksum
+        .as_ref()
+        .map(|(algorithm, _)| ChunkHasher::new(*algorithm));
     let defer = checksum.is_some();
     let start_offset = upload.offset;
     let length = upload.length;
@@ -294,7 +297,10 @@ pub async fn append(
     }
     let tail = buffer.freeze();
     if !tail.is_empty() {
-        state.blobs.put(&tail_key(&prefix, parts_end), tail.clone()).await?;
+        state
+            .blobs
+            .put(&tail_key(&prefix, parts_end), tail.clone())
+            .await?;
     }
     let expected_offset = upload.offset;
     upload = store_append(
@@ -314,7 +320,11 @@ pub async fn append(
 }
 
 /// Acknowledges one finished part in the database.
-async fn commit_part(state: &AppState, upload: Upload, part: PendingPart) -> Result<Upload, ApiError> {
+async fn commit_part(
+    state: &AppState,
+    upload: Upload,
+    part: PendingPart,
+) -> Result<Upload, ApiError> {
     store_append(
         state,
         UploadAppend {
@@ -390,11 +400,14 @@ pub async fn finalize(state: &AppState, upload: Upload) -> Result<Upload, ApiErr
             state.blobs.multipart_abort(&key, id).await?;
         }
     } else {
-        let id = upload
-            .multipart_id
-            .clone()
-            .ok_or_else(|| ApiError::Internal(format!("upload {} has no multipart id", upload.id)))?;
-        if let Err(error) = state.blobs.multipart_complete(&key, &id, &upload.parts).await {
+        let id = upload.multipart_id.clone().ok_or_else(|| {
+            ApiError::Internal(format!("upload {} has no multipart id", upload.id))
+        })?;
+        if let Err(error) = state
+            .blobs
+            .multipart_complete(&key, &id, &upload.parts)
+            .await
+        {
             // Assembled before a crash? Then the object is there with the full length.
             match state.blobs.head(&key).await? {
                 Some(info) if info.size == upload.length => {}
@@ -420,7 +433,10 @@ pub async fn discard(state: &AppState, upload: &Upload) -> Result<(), ApiError> 
     {
         state.blobs.multipart_abort(&upload.object_key, id).await?;
     }
-    state.blobs.delete_prefix(prefix_of(&upload.object_key)).await?;
+    state
+        .blobs
+        .delete_prefix(prefix_of(&upload.object_key))
+        .await?;
     Ok(())
 }
 

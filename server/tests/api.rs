@@ -2,6 +2,7 @@
 //! captures (files and archives), job idempotency, ETag 304, SSE state changes, log,
 //! cancel/retry, Range downloads, metrics, and the OpenAPI document.
 
+#![allow(clippy::unwrap_used)]
 mod common;
 
 use std::time::Duration;
@@ -9,12 +10,15 @@ use std::time::Duration;
 use common::{Db, TestApp, bytes, sha256_hex, spawn};
 use flyscan_api::client::{Client, ClientError, Conditional, UploadOptions};
 use flyscan_api::{CaptureCreate, CaptureFileRef, CaptureKind, JobCreate, JobListQuery, JobState};
-use flyscan_store::{Attempt, ArtifactPut, JobClaim, JobProgress, Role};
+use flyscan_store::{ArtifactPut, Attempt, JobClaim, JobProgress, Role};
 use futures_util::StreamExt;
 use uuid::Uuid;
 
 async fn upload(app: &TestApp, client: &Client, name: &str, data: &[u8]) -> Uuid {
-    let path = app.dir.path().join(format!("up-{}-{name}", Uuid::new_v4().simple()));
+    let path = app
+        .dir
+        .path()
+        .join(format!("up-{}-{name}", Uuid::new_v4().simple()));
     std::fs::write(&path, data).unwrap();
     client
         .upload_file(&path, &UploadOptions::default(), &|_, _| {})
@@ -89,7 +93,10 @@ async fn auth_and_isolation(db: Db) {
     assert_eq!(response.status(), 401);
     assert_eq!(response.headers()["www-authenticate"], "Bearer");
     let bad = Client::new(&app.base, "fls_nonsense").unwrap();
-    assert_eq!(as_problem(bad.jobs(&JobListQuery::default()).await.unwrap_err()).status, 401);
+    assert_eq!(
+        as_problem(bad.jobs(&JobListQuery::default()).await.unwrap_err()).status,
+        401
+    );
 
     // A viewer reads but cannot write.
     let viewer = app.client_with(Role::Viewer).await;
@@ -98,7 +105,12 @@ async fn auth_and_isolation(db: Db) {
     assert_eq!((refused.status, refused.code.as_str()), (403, "forbidden"));
     let path = app.dir.path().join("v.bin");
     std::fs::write(&path, b"abc").unwrap();
-    assert!(viewer.upload_file(&path, &UploadOptions::default(), &|_, _| {}).await.is_err());
+    assert!(
+        viewer
+            .upload_file(&path, &UploadOptions::default(), &|_, _| {})
+            .await
+            .is_err()
+    );
     // An uploader cannot manage tokens.
     let uploader = app.client_with(Role::Uploader).await;
     assert_eq!(as_problem(uploader.tokens().await.unwrap_err()).status, 403);
@@ -106,11 +118,27 @@ async fn auth_and_isolation(db: Db) {
     // Another project sees none of it.
     let (_, other) = app.other_project().await;
     assert_eq!(as_problem(other.job(job.id).await.unwrap_err()).status, 404);
-    assert_eq!(as_problem(other.capture(cap.id).await.unwrap_err()).status, 404);
+    assert_eq!(
+        as_problem(other.capture(cap.id).await.unwrap_err()).status,
+        404
+    );
     let mine = upload(&app, &admin, "u.bin", b"x").await;
-    assert_eq!(as_problem(other.upload(mine).await.unwrap_err()).status, 404);
-    assert!(other.jobs(&JobListQuery::default()).await.unwrap().jobs.is_empty());
-    assert_eq!(as_problem(other.cancel_job(job.id).await.unwrap_err()).status, 404);
+    assert_eq!(
+        as_problem(other.upload(mine).await.unwrap_err()).status,
+        404
+    );
+    assert!(
+        other
+            .jobs(&JobListQuery::default())
+            .await
+            .unwrap()
+            .jobs
+            .is_empty()
+    );
+    assert_eq!(
+        as_problem(other.cancel_job(job.id).await.unwrap_err()).status,
+        404
+    );
     let refused = as_problem(other.create_job(&rectify(cap.id), None).await.unwrap_err());
     assert_eq!(refused.status, 422);
     assert_eq!(refused.errors[0].path, cap.id.to_string());
@@ -119,7 +147,10 @@ async fn auth_and_isolation(db: Db) {
     assert_ne!(projects[0].id, app.project_id.0);
 
     // Token management within the project; a revoked token stops working.
-    let created = admin.create_token(flyscan_api::Role::Viewer, "laptop").await.unwrap();
+    let created = admin
+        .create_token(flyscan_api::Role::Viewer, "laptop")
+        .await
+        .unwrap();
     let fresh = Client::new(&app.base, &created.token).unwrap();
     assert!(fresh.job(job.id).await.is_ok());
     admin.delete_token(created.info.id).await.unwrap();
@@ -141,23 +172,44 @@ async fn errors_are_problem_documents() {
     let app = spawn(Db::Sqlite).await.unwrap();
     let http = reqwest::Client::new();
     for (method, path, body, status, code) in [
-        ("GET", "/v1/jobs/00000000-0000-0000-0000-000000000000", None, 404, "not_found"),
+        (
+            "GET",
+            "/v1/jobs/00000000-0000-0000-0000-000000000000",
+            None,
+            404,
+            "not_found",
+        ),
         ("GET", "/v1/jobs/not-a-uuid", None, 400, "bad_request"),
         ("GET", "/v1/nothing-here", None, 404, "not_found"),
         ("DELETE", "/v1/projects", None, 405, "method_not_allowed"),
         ("POST", "/v1/jobs", Some("{not json"), 400, "bad_request"),
-        ("POST", "/v1/jobs", Some(r#"{"kind":"teleport","captures":[]}"#), 422, "invalid"),
+        (
+            "POST",
+            "/v1/jobs",
+            Some(r#"{"kind":"teleport","captures":[]}"#),
+            422,
+            "invalid",
+        ),
     ] {
         let mut request = http
             .request(method.parse().unwrap(), app.url(path))
             .bearer_auth(&app.admin_token);
         if let Some(body) = body {
-            request = request.header("content-type", "application/json").body(body);
+            request = request
+                .header("content-type", "application/json")
+                .body(body);
         }
         let response = request.send().await.unwrap();
         assert_eq!(response.status(), status, "{method} {path}");
-        assert_eq!(response.headers()["content-type"], "application/problem+json", "{method} {path}");
-        let request_id = response.headers()["x-request-id"].to_str().unwrap().to_owned();
+        assert_eq!(
+            response.headers()["content-type"],
+            "application/problem+json",
+            "{method} {path}"
+        );
+        let request_id = response.headers()["x-request-id"]
+            .to_str()
+            .unwrap()
+            .to_owned();
         let problem: flyscan_api::Problem = response.json().await.unwrap();
         assert_eq!(problem.status, status);
         assert_eq!(problem.code, code, "{method} {path}");
@@ -211,7 +263,10 @@ async fn captures_check_structure_per_file() {
     let problem = as_problem(error);
     assert_eq!(problem.status, 422);
     let paths: Vec<&str> = problem.errors.iter().map(|e| e.path.as_str()).collect();
-    assert!(paths.contains(&"scan.e57") && paths.contains(&"frames.csv"), "{paths:?}");
+    assert!(
+        paths.contains(&"scan.e57") && paths.contains(&"frames.csv"),
+        "{paths:?}"
+    );
     let error = admin
         .create_capture(&CaptureCreate {
             name: "evil".into(),
@@ -247,10 +302,7 @@ async fn archive_captures_are_unpacked_safely() {
     let app = spawn(Db::Sqlite).await.unwrap();
     let admin = app.admin();
     let scan = bytes(3000, 3);
-    let archive = tar_of(&[
-        ("site7/rig.json", b"{}"),
-        ("site7/scan.las", &scan),
-    ]);
+    let archive = tar_of(&[("site7/rig.json", b"{}"), ("site7/scan.las", &scan)]);
     let id = upload(&app, &admin, "site7.tar", &archive).await;
     let cap = admin
         .create_capture(&CaptureCreate {
@@ -261,7 +313,11 @@ async fn archive_captures_are_unpacked_safely() {
         })
         .await
         .unwrap();
-    let scan_file = cap.files.iter().find(|f| f.path == "scan.las").expect("scan.las");
+    let scan_file = cap
+        .files
+        .iter()
+        .find(|f| f.path == "scan.las")
+        .expect("scan.las");
     assert_eq!(scan_file.sha256, sha256_hex(&scan));
     assert_eq!(scan_file.size, 3000);
 
@@ -296,24 +352,43 @@ async fn idempotency_and_etag(db: Db) {
     let Some(app) = spawn(db).await else { return };
     let admin = app.admin();
     let cap = capture(&app, &admin).await;
-    let first = admin.create_job(&rectify(cap.id), Some("key-1")).await.unwrap();
-    let again = admin.create_job(&rectify(cap.id), Some("key-1")).await.unwrap();
+    let first = admin
+        .create_job(&rectify(cap.id), Some("key-1"))
+        .await
+        .unwrap();
+    let again = admin
+        .create_job(&rectify(cap.id), Some("key-1"))
+        .await
+        .unwrap();
     assert_eq!(first.id, again.id);
     let mut different = rectify(cap.id);
     different.params = serde_json::json!({"format": "las"});
-    let refused = as_problem(admin.create_job(&different, Some("key-1")).await.unwrap_err());
+    let refused = as_problem(
+        admin
+            .create_job(&different, Some("key-1"))
+            .await
+            .unwrap_err(),
+    );
     assert_eq!(refused.status, 422);
-    let other = admin.create_job(&rectify(cap.id), Some("key-2")).await.unwrap();
+    let other = admin
+        .create_job(&rectify(cap.id), Some("key-2"))
+        .await
+        .unwrap();
     assert_ne!(other.id, first.id);
     assert_eq!(first.captures, vec![cap.id]);
     assert_eq!(first.state, JobState::Queued);
 
     // ETag: unchanged → 304; after a change → the new status.
-    let Conditional::Modified(job, Some(etag)) = admin.job_if_changed(first.id, None).await.unwrap() else {
+    let Conditional::Modified(job, Some(etag)) =
+        admin.job_if_changed(first.id, None).await.unwrap()
+    else {
         panic!("expected a status with an ETag")
     };
     assert_eq!(job.id, first.id);
-    assert_eq!(admin.job_if_changed(first.id, Some(&etag)).await.unwrap(), Conditional::NotModified);
+    assert_eq!(
+        admin.job_if_changed(first.id, Some(&etag)).await.unwrap(),
+        Conditional::NotModified
+    );
     admin.cancel_job(first.id).await.unwrap();
     match admin.job_if_changed(first.id, Some(&etag)).await.unwrap() {
         Conditional::Modified(job, Some(new)) => {
@@ -323,7 +398,10 @@ async fn idempotency_and_etag(db: Db) {
         other => panic!("expected a change, got {other:?}"),
     }
     // Retry, list with filters and pagination.
-    assert_eq!(admin.retry_job(first.id).await.unwrap().state, JobState::Queued);
+    assert_eq!(
+        admin.retry_job(first.id).await.unwrap().state,
+        JobState::Queued
+    );
     let conflict = as_problem(admin.retry_job(first.id).await.unwrap_err());
     assert_eq!(conflict.status, 409);
     let page = admin
@@ -381,7 +459,11 @@ async fn events_log_and_artifacts(db: Db) {
     let claimed = claim(&app).await;
     assert_eq!(claimed.id.0, job.id);
     let attempt = Attempt::of(&claimed);
-    let running = tokio::time::timeout(Duration::from_secs(5), events.next()).await.unwrap().unwrap().unwrap();
+    let running = tokio::time::timeout(Duration::from_secs(5), events.next())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
     assert_eq!(running.state, JobState::Running);
     app.state
         .store
@@ -399,7 +481,11 @@ async fn events_log_and_artifacts(db: Db) {
         .await
         .unwrap();
     let content = bytes(1_234_567, 5);
-    app.state.blobs.put("artifacts/t/rectified.e57", content.clone().into()).await.unwrap();
+    app.state
+        .blobs
+        .put("artifacts/t/rectified.e57", content.clone().into())
+        .await
+        .unwrap();
     app.state
         .store
         .artifact_put(ArtifactPut {
@@ -412,16 +498,27 @@ async fn events_log_and_artifacts(db: Db) {
         })
         .await
         .unwrap();
-    app.state.store.job_complete(attempt, serde_json::json!({"points": 10})).await.unwrap();
+    app.state
+        .store
+        .job_complete(attempt, serde_json::json!({"points": 10}))
+        .await
+        .unwrap();
     let mut last = running;
     let mut saw_progress = false;
-    while let Some(event) = tokio::time::timeout(Duration::from_secs(5), events.next()).await.unwrap() {
+    while let Some(event) = tokio::time::timeout(Duration::from_secs(5), events.next())
+        .await
+        .unwrap()
+    {
         let event = event.unwrap();
         saw_progress |= event.stage.as_deref() == Some("track");
         last = event;
     }
     assert!(saw_progress || last.stages.iter().any(|s| s.name == "track"));
-    assert_eq!(last.state, JobState::Succeeded, "the stream ends after the terminal state");
+    assert_eq!(
+        last.state,
+        JobState::Succeeded,
+        "the stream ends after the terminal state"
+    );
     assert_eq!(last.result, Some(serde_json::json!({"points": 10})));
 
     // watch_job returns at once for a finished job.
@@ -439,9 +536,15 @@ async fn events_log_and_artifacts(db: Db) {
     assert_eq!(artifacts.len(), 1);
     assert_eq!(artifacts[0].size, 1_234_567);
     let dest = app.dir.path().join("out/rectified.e57");
-    admin.download_artifact(job.id, &artifacts[0], &dest, &|_, _| {}).await.unwrap();
+    admin
+        .download_artifact(job.id, &artifacts[0], &dest, &|_, _| {})
+        .await
+        .unwrap();
     assert_eq!(std::fs::read(&dest).unwrap(), content);
-    let url = app.url(&format!("/v1/jobs/{}/artifacts/report%2Frectified.e57", job.id));
+    let url = app.url(&format!(
+        "/v1/jobs/{}/artifacts/report%2Frectified.e57",
+        job.id
+    ));
     let http = reqwest::Client::new();
     let response = http
         .get(&url)
@@ -451,8 +554,14 @@ async fn events_log_and_artifacts(db: Db) {
         .await
         .unwrap();
     assert_eq!(response.status(), 206);
-    assert_eq!(response.headers()["content-range"], "bytes 1000-1999/1234567");
-    assert_eq!(response.bytes().await.unwrap().as_ref(), &content[1000..2000]);
+    assert_eq!(
+        response.headers()["content-range"],
+        "bytes 1000-1999/1234567"
+    );
+    assert_eq!(
+        response.bytes().await.unwrap().as_ref(),
+        &content[1000..2000]
+    );
     let response = http
         .get(&url)
         .bearer_auth(&app.admin_token)
@@ -460,7 +569,10 @@ async fn events_log_and_artifacts(db: Db) {
         .send()
         .await
         .unwrap();
-    assert_eq!(response.bytes().await.unwrap().as_ref(), &content[content.len() - 7..]);
+    assert_eq!(
+        response.bytes().await.unwrap().as_ref(),
+        &content[content.len() - 7..]
+    );
     let response = http
         .get(&url)
         .bearer_auth(&app.admin_token)
@@ -474,15 +586,26 @@ async fn events_log_and_artifacts(db: Db) {
     let partial = app.dir.path().join("out/resumed.e57.part");
     std::fs::write(&partial, &content[..500_000]).unwrap();
     let resumed = app.dir.path().join("out/resumed.e57");
-    admin.download_artifact(job.id, &artifacts[0], &resumed, &|_, _| {}).await.unwrap();
+    admin
+        .download_artifact(job.id, &artifacts[0], &resumed, &|_, _| {})
+        .await
+        .unwrap();
     assert_eq!(std::fs::read(&resumed).unwrap(), content);
     // A corrupt partial file is caught by the checksum.
     std::fs::write(&partial, vec![0u8; 500_000]).unwrap();
-    let error = admin.download_artifact(job.id, &artifacts[0], &resumed, &|_, _| {}).await.unwrap_err();
+    let error = admin
+        .download_artifact(job.id, &artifacts[0], &resumed, &|_, _| {})
+        .await
+        .unwrap_err();
     assert!(matches!(error, ClientError::Checksum { .. }), "{error:?}");
 
     // Metrics report the queue and the upload bytes.
-    let text = reqwest::get(app.url("/metrics")).await.unwrap().text().await.unwrap();
+    let text = reqwest::get(app.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     assert!(text.contains("flyscan_jobs{"), "{text}");
     assert!(text.contains("flyscan_queue_depth"));
     assert!(text.contains("flyscan_upload_bytes_total"));
@@ -501,7 +624,12 @@ async fn events_log_and_artifacts_postgres() {
 #[tokio::test]
 async fn health_and_readiness() {
     let app = spawn(Db::Sqlite).await.unwrap();
-    let health: flyscan_api::Health = reqwest::get(app.url("/healthz")).await.unwrap().json().await.unwrap();
+    let health: flyscan_api::Health = reqwest::get(app.url("/healthz"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(health.status, "ok");
     let ready = app.admin().ready().await.unwrap();
     assert_eq!(ready.checks["database"], "ok");
@@ -515,7 +643,13 @@ async fn projects_are_created_with_an_admin_token() {
     let client = Client::new(&app.base, &created.token.token).unwrap();
     let projects = client.projects().await.unwrap();
     assert_eq!(projects[0].name, "survey-2027");
-    assert_eq!(as_problem(app.admin().create_project("survey-2027").await.unwrap_err()).status, 409);
+    assert_eq!(
+        as_problem(app.admin().create_project("survey-2027").await.unwrap_err()).status,
+        409
+    );
     let viewer = app.client_with(Role::Viewer).await;
-    assert_eq!(as_problem(viewer.create_project("x").await.unwrap_err()).status, 403);
+    assert_eq!(
+        as_problem(viewer.create_project("x").await.unwrap_err()).status,
+        403
+    );
 }

@@ -3,6 +3,7 @@
 //! /proc/self/status: the server must stream, never hold the file. The 1 GB / 2 GB versions
 //! are benchmarks (bench/service/).
 
+#![allow(clippy::unwrap_used)]
 mod common;
 
 use std::sync::Arc;
@@ -82,7 +83,10 @@ async fn a_large_upload_streams_in_bounded_memory() {
                 }
                 piece.truncate(n);
                 hasher.lock().unwrap().update(&piece);
-                Some((Ok::<_, std::io::Error>(bytes::Bytes::from(piece)), (sent + n as u64, x)))
+                Some((
+                    Ok::<_, std::io::Error>(bytes::Bytes::from(piece)),
+                    (sent + n as u64, x),
+                ))
             }
         })
     };
@@ -126,5 +130,8 @@ async fn a_large_upload_streams_in_bounded_memory() {
     );
     // Client and server share this process: a 5 MiB part buffer, the object store's write
     // buffers and the client's pieces fit well inside 96 MiB; a buffered file would not.
-    assert!(growth < 96 << 20, "RSS grew by {growth} bytes during a {TOTAL}-byte upload");
+    assert!(
+        growth < 96 << 20,
+        "RSS grew by {growth} bytes during a {TOTAL}-byte upload"
+    );
 }

@@ -2,6 +2,7 @@
 //! server has (and every documented route exists), and passes openapi-spec-validator when
 //! that is installed (required under CI=true).
 
+#![allow(clippy::unwrap_used)]
 mod common;
 
 use common::{Db, spawn};
@@ -38,7 +39,9 @@ const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/jobs/{id}/artifacts/{name}"),
 ];
 
-const METHODS: [&str; 8] = ["get", "put", "post", "delete", "options", "head", "patch", "trace"];
+const METHODS: [&str; 8] = [
+    "get", "put", "post", "delete", "options", "head", "patch", "trace",
+];
 
 async fn document(app: &common::TestApp) -> serde_json::Value {
     let response = reqwest::get(app.url("/openapi.json")).await.unwrap();
@@ -56,8 +59,14 @@ async fn every_route_is_documented_and_every_documented_route_exists() {
     for (path, item) in paths {
         for method in METHODS {
             if let Some(operation) = item.get(method) {
-                assert!(operation.get("responses").is_some(), "{method} {path} has no responses");
-                assert!(operation.get("tags").is_some(), "{method} {path} has no tag");
+                assert!(
+                    operation.get("responses").is_some(),
+                    "{method} {path} has no responses"
+                );
+                assert!(
+                    operation.get("tags").is_some(),
+                    "{method} {path} has no tag"
+                );
                 documented.push((method.to_owned(), path.clone()));
             }
         }
@@ -71,7 +80,14 @@ async fn every_route_is_documented_and_every_documented_route_exists() {
     assert_eq!(documented.len(), ROUTES.len(), "documented: {documented:?}");
     // Schemas the bodies refer to are there.
     let schemas = doc["components"]["schemas"].as_object().unwrap();
-    for name in ["Problem", "Job", "Capture", "UploadInfo", "Artifact", "JobLog"] {
+    for name in [
+        "Problem",
+        "Job",
+        "Capture",
+        "UploadInfo",
+        "Artifact",
+        "JobLog",
+    ] {
         assert!(schemas.contains_key(name), "schema {name} missing");
     }
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
@@ -93,7 +109,11 @@ async fn every_route_is_documented_and_every_documented_route_exists() {
         assert_ne!(status, 405, "{method} {path}");
         if status == 404 && method != "head" {
             let problem: flyscan_api::Problem = response.json().await.unwrap();
-            assert_ne!(problem.detail.as_deref(), Some("no such route"), "{method} {path}");
+            assert_ne!(
+                problem.detail.as_deref(),
+                Some("no such route"),
+                "{method} {path}"
+            );
         }
     }
 }
@@ -108,7 +128,11 @@ async fn document_passes_openapi_spec_validator() {
 from openapi_spec_validator import validate\n\
 validate(json.load(open(sys.argv[1])))\n\
 print('valid')";
-    let output = std::process::Command::new("python3").arg("-c").arg(script).arg(&file).output();
+    let output = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .arg(&file)
+        .output();
     let ci = std::env::var("CI").as_deref() == Ok("true");
     match output {
         Ok(out) if out.status.success() => {

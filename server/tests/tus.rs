@@ -1,6 +1,7 @@
 //! tus 1.0 over HTTP: discovery, chunked upload, resume after a dropped connection and after
 //! a server restart, checksum mismatch (460), termination, expiration, version checks.
 
+#![allow(clippy::unwrap_used)]
 mod common;
 
 use base64::Engine as _;
@@ -30,12 +31,21 @@ async fn create(app: &common::TestApp, length: usize, sha: Option<&str>) -> Stri
     assert_eq!(response.status(), 201);
     assert_eq!(response.headers()["tus-resumable"], "1.0.0");
     // An empty file is complete at once and never expires.
-    assert_eq!(response.headers().contains_key("upload-expires"), length > 0);
+    assert_eq!(
+        response.headers().contains_key("upload-expires"),
+        length > 0
+    );
     let location = response.headers()["location"].to_str().unwrap().to_owned();
     app.url(&location)
 }
 
-async fn patch(app: &common::TestApp, url: &str, offset: usize, body: Vec<u8>, checksum: Option<String>) -> reqwest::Response {
+async fn patch(
+    app: &common::TestApp,
+    url: &str,
+    offset: usize,
+    body: Vec<u8>,
+    checksum: Option<String>,
+) -> reqwest::Response {
     let mut request = http()
         .patch(url)
         .bearer_auth(&app.admin_token)
@@ -58,7 +68,11 @@ async fn head_offset(app: &common::TestApp, url: &str) -> u64 {
         .unwrap();
     assert_eq!(response.status(), 200);
     assert_eq!(response.headers()["cache-control"], "no-store");
-    response.headers()["upload-offset"].to_str().unwrap().parse().unwrap()
+    response.headers()["upload-offset"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap()
 }
 
 async fn stored_object(app: &common::TestApp, url: &str) -> Vec<u8> {
@@ -69,22 +83,46 @@ async fn stored_object(app: &common::TestApp, url: &str) -> Vec<u8> {
         .upload_get(flyscan_store::UploadId(id), None)
         .await
         .unwrap();
-    app.state.blobs.get(&upload.object_key).await.unwrap().to_vec()
+    app.state
+        .blobs
+        .get(&upload.object_key)
+        .await
+        .unwrap()
+        .to_vec()
 }
 
 #[tokio::test]
 async fn options_advertises_the_protocol() {
     let app = spawn(Db::Sqlite).await.unwrap();
-    let response = http().request(reqwest::Method::OPTIONS, app.url("/v1/uploads")).send().await.unwrap();
+    let response = http()
+        .request(reqwest::Method::OPTIONS, app.url("/v1/uploads"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(response.status(), 204);
     let headers = response.headers();
     assert_eq!(headers["tus-version"], "1.0.0");
     let extensions = headers["tus-extension"].to_str().unwrap();
     for ext in ["creation", "checksum", "termination", "expiration"] {
-        assert!(extensions.split(',').any(|e| e == ext), "{ext} missing from {extensions}");
+        assert!(
+            extensions.split(',').any(|e| e == ext),
+            "{ext} missing from {extensions}"
+        );
     }
-    assert!(headers["tus-checksum-algorithm"].to_str().unwrap().contains("sha1"));
-    assert!(headers["tus-max-size"].to_str().unwrap().parse::<u64>().unwrap() > 0);
+    assert!(
+        headers["tus-checksum-algorithm"]
+            .to_str()
+            .unwrap()
+            .contains("sha1")
+    );
+    assert!(
+        headers["tus-max-size"]
+            .to_str()
+            .unwrap()
+            .parse::<u64>()
+            .unwrap()
+            > 0
+    );
 }
 
 async fn chunked_upload(db: Db) {
@@ -95,11 +133,17 @@ async fn chunked_upload(db: Db) {
     let mut offset = 0;
     for chunk in data.chunks(70_001) {
         let digest = sha1::Sha1::digest(chunk);
-        let checksum = format!("sha1 {}", base64::engine::general_purpose::STANDARD.encode(digest));
+        let checksum = format!(
+            "sha1 {}",
+            base64::engine::general_purpose::STANDARD.encode(digest)
+        );
         let response = patch(&app, &url, offset, chunk.to_vec(), Some(checksum)).await;
         assert_eq!(response.status(), 204, "{:?}", response.text().await);
         offset += chunk.len();
-        assert_eq!(response.headers()["upload-offset"].to_str().unwrap(), offset.to_string());
+        assert_eq!(
+            response.headers()["upload-offset"].to_str().unwrap(),
+            offset.to_string()
+        );
         assert_eq!(head_offset(&app, &url).await, offset as u64);
     }
     assert_eq!(stored_object(&app, &url).await, data);
@@ -178,7 +222,11 @@ async fn dropped_connection_keeps_what_arrived_and_resumes() {
     let mut stable = 0;
     for _ in 0..100 {
         let now = head_offset(&app, &url).await;
-        stable = if now == offset && now > 0 { stable + 1 } else { 0 };
+        stable = if now == offset && now > 0 {
+            stable + 1
+        } else {
+            0
+        };
         offset = now;
         if stable >= 5 {
             break;
@@ -186,7 +234,14 @@ async fn dropped_connection_keeps_what_arrived_and_resumes() {
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
     assert!(offset > 0 && offset <= 600_000, "offset {offset}");
-    let response = patch(&app, &url, offset as usize, data[offset as usize..].to_vec(), None).await;
+    let response = patch(
+        &app,
+        &url,
+        offset as usize,
+        data[offset as usize..].to_vec(),
+        None,
+    )
+    .await;
     assert_eq!(response.status(), 204);
     assert_eq!(stored_object(&app, &url).await, data);
 }
@@ -202,7 +257,10 @@ async fn checksum_mismatch_is_460_and_keeps_nothing() {
     );
     let response = patch(&app, &url, 0, data.clone(), Some(wrong)).await;
     assert_eq!(response.status(), 460);
-    assert_eq!(response.headers()["content-type"], "application/problem+json");
+    assert_eq!(
+        response.headers()["content-type"],
+        "application/problem+json"
+    );
     let problem: flyscan_api::Problem = response.json().await.unwrap();
     assert_eq!(problem.code, "checksum_mismatch");
     assert_eq!(head_offset(&app, &url).await, 0);
@@ -251,7 +309,12 @@ async fn offset_mismatch_and_protocol_errors() {
         .unwrap();
     assert_eq!(response.status(), 415);
     // No Tus-Resumable: 412 with Tus-Version.
-    let response = http().head(&url).bearer_auth(&app.admin_token).send().await.unwrap();
+    let response = http()
+        .head(&url)
+        .bearer_auth(&app.admin_token)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(response.status(), 412);
     assert_eq!(response.headers()["tus-version"], "1.0.0");
     // A body longer than Upload-Length.
@@ -273,7 +336,10 @@ async fn offset_mismatch_and_protocol_errors() {
 async fn termination_deletes_the_upload() {
     let app = spawn(Db::Sqlite).await.unwrap();
     let url = create(&app, 500_000, None).await;
-    assert_eq!(patch(&app, &url, 0, bytes(300_000, 6), None).await.status(), 204);
+    assert_eq!(
+        patch(&app, &url, 0, bytes(300_000, 6), None).await.status(),
+        204
+    );
     let response = http()
         .delete(&url)
         .bearer_auth(&app.admin_token)
@@ -298,11 +364,17 @@ async fn termination_deletes_the_upload() {
 async fn stale_uploads_expire() {
     let app = spawn(Db::Sqlite).await.unwrap();
     let url = create(&app, 500_000, None).await;
-    assert_eq!(patch(&app, &url, 0, bytes(1000, 7), None).await.status(), 204);
-    app.clock.advance(app.state.limits.upload_expiry + std::time::Duration::from_secs(1));
+    assert_eq!(
+        patch(&app, &url, 0, bytes(1000, 7), None).await.status(),
+        204
+    );
+    app.clock
+        .advance(app.state.limits.upload_expiry + std::time::Duration::from_secs(1));
     let response = patch(&app, &url, 1000, vec![0; 10], None).await;
     assert_eq!(response.status(), 410);
-    let removed = flyscan_server::upload_engine::expire_once(&app.state, 10).await.unwrap();
+    let removed = flyscan_server::upload_engine::expire_once(&app.state, 10)
+        .await
+        .unwrap();
     assert_eq!(removed, 1);
     let response = http()
         .head(&url)
@@ -320,16 +392,28 @@ async fn an_upload_survives_a_server_restart() {
     let app = spawn(Db::Sqlite).await.unwrap();
     let data = bytes(800_000, 8);
     let url = create(&app, data.len(), Some(&sha256_hex(&data))).await;
-    assert_eq!(patch(&app, &url, 0, data[..333_333].to_vec(), None).await.status(), 204);
+    assert_eq!(
+        patch(&app, &url, 0, data[..333_333].to_vec(), None)
+            .await
+            .status(),
+        204
+    );
     app.stop();
     let (db_url, token, project) = (app.db_url.clone(), app.admin_token.clone(), app.project_id);
     let dir = app.dir;
     let limits = test_limits(dir.path());
     let path = url.split_once("/v1/").unwrap().1.to_owned();
-    let again = spawn_in(Db::Sqlite, dir, limits, Some((db_url, token, project))).await.unwrap();
+    let again = spawn_in(Db::Sqlite, dir, limits, Some((db_url, token, project)))
+        .await
+        .unwrap();
     let url = again.url(&format!("/v1/{path}"));
     assert_eq!(head_offset(&again, &url).await, 333_333);
-    assert_eq!(patch(&again, &url, 333_333, data[333_333..].to_vec(), None).await.status(), 204);
+    assert_eq!(
+        patch(&again, &url, 333_333, data[333_333..].to_vec(), None)
+            .await
+            .status(),
+        204
+    );
     assert_eq!(stored_object(&again, &url).await, data);
 }
 

@@ -3,11 +3,11 @@
 
 use std::ops::Range;
 
+use axum::Json;
 use axum::body::Body;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use bytes::Bytes;
 use flyscan_api::{ArtifactList, Problem};
 use flyscan_store::{BlobStore, JobId};
@@ -81,7 +81,11 @@ pub async fn download_artifact(
         let (_, stream) = state.blobs.get_stream(&artifact.object_key).await?;
         Body::from_stream(stream.map(|chunk| chunk.map_err(std::io::Error::other)))
     } else {
-        Body::from_stream(range_stream(state.blobs.clone(), artifact.object_key.clone(), span.clone()))
+        Body::from_stream(range_stream(
+            state.blobs.clone(),
+            artifact.object_key.clone(),
+            span.clone(),
+        ))
     };
     let mut response = (status, body).into_response();
     let headers = response.headers_mut();
@@ -89,7 +93,11 @@ pub async fn download_artifact(
         .unwrap_or_else(|_| HeaderValue::from_static("application/octet-stream"));
     headers.insert(header::CONTENT_TYPE, content_type);
     headers.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
-    insert(headers, header::CONTENT_LENGTH, (span.end - span.start).to_string());
+    insert(
+        headers,
+        header::CONTENT_LENGTH,
+        (span.end - span.start).to_string(),
+    );
     insert(headers, header::ETAG, etag);
     if status == StatusCode::PARTIAL_CONTENT {
         insert(
@@ -178,6 +186,7 @@ pub fn parse_range(text: &str, size: u64) -> ApiResult<Option<Range<u64>>> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -5,9 +5,9 @@
 
 use std::collections::BTreeMap;
 
+use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
-use axum::Json;
 use flyscan_api::{Capture, CaptureCreate, CaptureList, ItemProblem, Problem, Role};
 use flyscan_store::{CaptureFileAdd, CaptureId, StoreError, Upload, UploadId, UploadState};
 use serde::Deserialize;
@@ -51,22 +51,32 @@ pub async fn create_capture(
     caller.require(Role::Uploader)?;
     let name = body.name.trim().to_owned();
     if name.is_empty() || name.chars().count() > 200 || name.chars().any(char::is_control) {
-        return Err(ApiError::invalid("a capture name has 1–200 printable characters"));
+        return Err(ApiError::invalid(
+            "a capture name has 1–200 printable characters",
+        ));
     }
     let capture_id_hint = Uuid::new_v4().simple().to_string();
     let (entries, from_archive_upload) = match (&body.archive, body.files.is_empty()) {
         (Some(_), false) => {
-            return Err(ApiError::invalid("send either files or an archive, not both"));
+            return Err(ApiError::invalid(
+                "send either files or an archive, not both",
+            ));
         }
         (None, true) => return Err(ApiError::invalid("a capture needs files or an archive")),
         (None, false) => (from_files(&state, &caller, &body).await?, false),
-        (Some(archive), true) => (from_archive(&state, &caller, *archive, &capture_id_hint).await?, true),
+        (Some(archive), true) => (
+            from_archive(&state, &caller, *archive, &capture_id_hint).await?,
+            true,
+        ),
     };
     let sizes: BTreeMap<String, u64> = entries.iter().map(|e| (e.path.clone(), e.size)).collect();
     let problems = capture_check::check_structure(body.kind, &sizes);
     if !problems.is_empty() {
         if from_archive_upload {
-            let _ = state.blobs.delete_prefix(&format!("captures/{capture_id_hint}")).await;
+            let _ = state
+                .blobs
+                .delete_prefix(&format!("captures/{capture_id_hint}"))
+                .await;
         }
         return Err(ApiError::Invalid {
             detail: "the files do not form a capture".into(),
@@ -103,11 +113,18 @@ pub async fn create_capture(
     };
     let capture = state.store.capture_get(capture.id, caller.scope()).await?;
     tracing::info!(capture = %capture.id, files = capture.files.len(), "capture created");
-    Ok((StatusCode::CREATED, Json(convert::capture(capture, validate_job))))
+    Ok((
+        StatusCode::CREATED,
+        Json(convert::capture(capture, validate_job)),
+    ))
 }
 
 /// Collects the uploads named by `files`: each complete and of the caller's project.
-async fn from_files(state: &AppState, caller: &Caller, body: &CaptureCreate) -> ApiResult<Vec<Entry>> {
+async fn from_files(
+    state: &AppState,
+    caller: &Caller,
+    body: &CaptureCreate,
+) -> ApiResult<Vec<Entry>> {
     if body.files.len() > state.limits.max_capture_files {
         return Err(ApiError::invalid(format!(
             "a capture has at most {} files",
@@ -171,14 +188,21 @@ async fn complete_upload(state: &AppState, caller: &Caller, id: Uuid) -> Result<
 
 /// Spools an archive upload to the data folder, checks and unpacks it, and stores each file
 /// under `captures/<hint>/files/`.
-async fn from_archive(state: &AppState, caller: &Caller, archive: Uuid, hint: &str) -> ApiResult<Vec<Entry>> {
-    let upload = complete_upload(state, caller, archive).await.map_err(|message| ApiError::Invalid {
-        detail: "the archive cannot be used".into(),
-        errors: vec![ItemProblem {
-            path: "archive".into(),
-            message,
-        }],
-    })?;
+async fn from_archive(
+    state: &AppState,
+    caller: &Caller,
+    archive: Uuid,
+    hint: &str,
+) -> ApiResult<Vec<Entry>> {
+    let upload = complete_upload(state, caller, archive)
+        .await
+        .map_err(|message| ApiError::Invalid {
+            detail: "the archive cannot be used".into(),
+            errors: vec![ItemProblem {
+                path: "archive".into(),
+                message,
+            }],
+        })?;
     let spool_root = state.data_dir.join("spool");
     tokio::fs::create_dir_all(&spool_root).await?;
     let available = fs4::available_space(&spool_root).unwrap_or(u64::MAX);
@@ -191,9 +215,14 @@ async fn from_archive(state: &AppState, caller: &Caller, archive: Uuid, hint: &s
             "not enough free space on the server to unpack the archive".into(),
         ));
     }
-    let spool = tempfile::Builder::new().prefix("archive-").tempdir_in(&spool_root)?;
+    let spool = tempfile::Builder::new()
+        .prefix("archive-")
+        .tempdir_in(&spool_root)?;
     let archive_file = spool.path().join("archive");
-    state.blobs.get_to_file(&upload.object_key, &archive_file).await?;
+    state
+        .blobs
+        .get_to_file(&upload.object_key, &archive_file)
+        .await?;
     let out = spool.path().join("files");
     let limits = ArchiveLimits {
         max_total_bytes: state.limits.max_archive_bytes,
@@ -206,9 +235,11 @@ async fn from_archive(state: &AppState, caller: &Caller, archive: Uuid, hint: &s
                 detail: "the archive is neither a zip nor a tar".into(),
                 errors: Vec::new(),
             })?;
-        capture_check::unpack(&archive_file, kind, &out, limits).map_err(|refusal| ApiError::Invalid {
-            detail: "the archive is not a safe capture archive".into(),
-            errors: refusal.problems,
+        capture_check::unpack(&archive_file, kind, &out, limits).map_err(|refusal| {
+            ApiError::Invalid {
+                detail: "the archive is not a safe capture archive".into(),
+                errors: refusal.problems,
+            }
         })
     })
     .await
@@ -248,11 +279,9 @@ pub async fn list_captures(
 ) -> ApiResult<Json<CaptureList>> {
     let after = match &query.cursor {
         None => None,
-        Some(cursor) => Some(
-            cursor
-                .parse::<CaptureId>()
-                .map_err(|_| ApiError::bad_request("bad_cursor", "cursor is not one this server gave"))?,
-        ),
+        Some(cursor) => Some(cursor.parse::<CaptureId>().map_err(|_| {
+            ApiError::bad_request("bad_cursor", "cursor is not one this server gave")
+        })?),
     };
     let page = state
         .store
@@ -263,7 +292,11 @@ pub async fn list_captures(
         })
         .await?;
     Ok(Json(CaptureList {
-        captures: page.items.into_iter().map(|c| convert::capture(c, None)).collect(),
+        captures: page
+            .items
+            .into_iter()
+            .map(|c| convert::capture(c, None))
+            .collect(),
         next_cursor: page.next.map(|id| id.to_string()),
     }))
 }
@@ -276,6 +309,9 @@ pub async fn get_capture(
     caller: Caller,
     Path(id): Path<Uuid>,
 ) -> ApiResult<Json<Capture>> {
-    let capture = state.store.capture_get(CaptureId(id), caller.scope()).await?;
+    let capture = state
+        .store
+        .capture_get(CaptureId(id), caller.scope())
+        .await?;
     Ok(Json(convert::capture(capture, None)))
 }

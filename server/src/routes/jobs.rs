@@ -5,12 +5,15 @@
 use std::convert::Infallible;
 use std::time::Duration;
 
+use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
-use flyscan_api::{IDEMPOTENCY_KEY, Job, JobCreate, JobList, JobListQuery, JobLog, LogLine, LogQuery, Problem, Role};
+use flyscan_api::{
+    IDEMPOTENCY_KEY, Job, JobCreate, JobList, JobListQuery, JobLog, LogLine, LogQuery, Problem,
+    Role,
+};
 use flyscan_store::{CaptureId, CaptureState, JobCancel, JobId, JobRetry, Notice, StoreError};
 use futures_util::Stream;
 use tokio::sync::broadcast::error::RecvError;
@@ -66,7 +69,9 @@ pub async fn create_job(
         Some(value) => {
             let key = value
                 .to_str()
-                .map_err(|_| ApiError::bad_request("bad_idempotency_key", "Idempotency-Key must be text"))?
+                .map_err(|_| {
+                    ApiError::bad_request("bad_idempotency_key", "Idempotency-Key must be text")
+                })?
                 .trim()
                 .trim_matches('"')
                 .to_owned();
@@ -85,15 +90,24 @@ pub async fn create_job(
         _ => return Err(ApiError::invalid("params must be a JSON object")),
     };
     if flyscan_api::JOB_KINDS.contains(&body.kind.as_str()) && body.captures.is_empty() {
-        return Err(ApiError::invalid(format!("a {} job needs at least one capture", body.kind)));
+        return Err(ApiError::invalid(format!(
+            "a {} job needs at least one capture",
+            body.kind
+        )));
     }
     let mut problems = Vec::new();
     for id in &body.captures {
-        match state.store.capture_get(CaptureId(*id), caller.scope()).await {
-            Ok(capture) if capture.state == CaptureState::Invalid => problems.push(flyscan_api::ItemProblem {
-                path: id.to_string(),
-                message: "the capture failed validation".into(),
-            }),
+        match state
+            .store
+            .capture_get(CaptureId(*id), caller.scope())
+            .await
+        {
+            Ok(capture) if capture.state == CaptureState::Invalid => {
+                problems.push(flyscan_api::ItemProblem {
+                    path: id.to_string(),
+                    message: "the capture failed validation".into(),
+                })
+            }
             Ok(_) => {}
             Err(StoreError::NotFound { .. }) => problems.push(flyscan_api::ItemProblem {
                 path: id.to_string(),
@@ -110,9 +124,15 @@ pub async fn create_job(
     }
     params.insert(
         CAPTURES_PARAM.to_owned(),
-        serde_json::Value::Array(body.captures.iter().map(|id| id.to_string().into()).collect()),
+        serde_json::Value::Array(
+            body.captures
+                .iter()
+                .map(|id| id.to_string().into())
+                .collect(),
+        ),
     );
-    let mut create = flyscan_store::JobCreate::new(caller.project_id, body.kind.clone(), params.into());
+    let mut create =
+        flyscan_store::JobCreate::new(caller.project_id, body.kind.clone(), params.into());
     create.idempotency_key = key;
     let created = state.store.job_create(create).await?;
     if !created.created && !created.same_request {
@@ -141,11 +161,9 @@ pub async fn list_jobs(
     let limit = query.limit.unwrap_or(50).clamp(1, 200);
     let before = match &query.cursor {
         None => None,
-        Some(cursor) => Some(
-            cursor
-                .parse::<JobId>()
-                .map_err(|_| ApiError::bad_request("bad_cursor", "cursor is not one this server gave"))?,
-        ),
+        Some(cursor) => Some(cursor.parse::<JobId>().map_err(|_| {
+            ApiError::bad_request("bad_cursor", "cursor is not one this server gave")
+        })?),
     };
     let page = state
         .store
@@ -190,7 +208,8 @@ pub async fn get_job(
                 .map(|tag| tag.trim().trim_start_matches("W/"))
                 .any(|tag| tag == etag || tag == "*")
         });
-    let etag_value = HeaderValue::from_str(&etag).map_err(|_| ApiError::Internal("bad etag".into()))?;
+    let etag_value =
+        HeaderValue::from_str(&etag).map_err(|_| ApiError::Internal("bad etag".into()))?;
     let mut response = if matches {
         StatusCode::NOT_MODIFIED.into_response()
     } else {
@@ -213,7 +232,8 @@ pub async fn job_log(
     Query(query): Query<LogQuery>,
 ) -> ApiResult<Json<JobLog>> {
     let job = state.store.job_get(JobId(id), caller.scope()).await?;
-    let offset = i64::try_from(query.offset).map_err(|_| ApiError::bad_request("bad_offset", "offset too large"))?;
+    let offset = i64::try_from(query.offset)
+        .map_err(|_| ApiError::bad_request("bad_offset", "offset too large"))?;
     let limit = query.limit.unwrap_or(1000).clamp(1, 5000);
     let chunk = state.store.job_log_read(job.id, offset, limit).await?;
     Ok(Json(JobLog {
@@ -278,7 +298,9 @@ async fn next_event(mut s: EventState) -> Option<(Result<Event, Infallible>, Eve
             Err(error) => {
                 tracing::warn!(job = %s.id, %error, "event stream cannot read the job");
                 s.done = true;
-                let event = Event::default().event("error").data("the job could not be read");
+                let event = Event::default()
+                    .event("error")
+                    .data("the job could not be read");
                 return Some((Ok(event), s));
             }
         };
@@ -287,7 +309,10 @@ async fn next_event(mut s: EventState) -> Option<(Result<Event, Infallible>, Eve
             s.done = job.state.is_terminal();
             let version = job.version;
             let body = serde_json::to_string(&convert::job(job)).unwrap_or_default();
-            let event = Event::default().event("job").id(version.to_string()).data(body);
+            let event = Event::default()
+                .event("job")
+                .id(version.to_string())
+                .data(body);
             return Some((Ok(event), s));
         }
         // Wait for a notice about this job, or poll.

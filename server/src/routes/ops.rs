@@ -53,7 +53,11 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Health>)
             checks.insert("objects".into(), "unavailable".into())
         }
     };
-    let status = if ok { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    let status = if ok {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
     let health = Health {
         status: if ok { "ok" } else { "unavailable" }.into(),
         checks,

@@ -1,10 +1,12 @@
 //! `/v1/projects`: the caller's project, and creating new ones (admin; the answer carries the
 //! new project's first admin token, since the caller's token cannot see it).
 
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::Json;
-use flyscan_api::{Problem, Project, ProjectCreate, ProjectCreated, ProjectList, Role, TokenCreated};
+use flyscan_api::{
+    Problem, Project, ProjectCreate, ProjectCreated, ProjectList, Role, TokenCreated,
+};
 use flyscan_store::{ProjectId, TokenCreate};
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
@@ -23,7 +25,10 @@ pub fn router() -> OpenApiRouter<AppState> {
 /// The projects the token sees: its own.
 #[utoipa::path(get, path = "/v1/projects", tag = "projects",
     responses((status = 200, body = ProjectList, description = "OK"), (status = 401, body = Problem, content_type = "application/problem+json", description = "No or unknown token")))]
-pub async fn list_projects(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<ProjectList>> {
+pub async fn list_projects(
+    State(state): State<AppState>,
+    caller: Caller,
+) -> ApiResult<Json<ProjectList>> {
     let project = state.store.project_get(caller.project_id).await?;
     Ok(Json(ProjectList {
         projects: vec![convert::project(project)],
@@ -46,7 +51,9 @@ pub async fn create_project(
     caller.require(Role::Admin)?;
     let name = body.name.trim();
     if name.is_empty() || name.chars().count() > 100 || name.chars().any(char::is_control) {
-        return Err(ApiError::invalid("a project name has 1–100 printable characters"));
+        return Err(ApiError::invalid(
+            "a project name has 1–100 printable characters",
+        ));
     }
     let project = state.store.project_create(name).await?;
     let token = state
@@ -81,5 +88,7 @@ pub async fn get_project(
     if ProjectId(id) != caller.project_id {
         return Err(ApiError::NotFound(format!("project {id} not found")));
     }
-    Ok(Json(convert::project(state.store.project_get(caller.project_id).await?)))
+    Ok(Json(convert::project(
+        state.store.project_get(caller.project_id).await?,
+    )))
 }

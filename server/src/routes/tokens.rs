@@ -1,9 +1,9 @@
 //! `/v1/tokens`: API tokens of the caller's project (admin only). Secrets are shown once, in
 //! the creation answer; the store keeps only their hashes.
 
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::Json;
 use flyscan_api::{Problem, Role, TokenCreate, TokenCreated, TokenList};
 use flyscan_store::TokenId;
 use utoipa_axum::{router::OpenApiRouter, routes};
@@ -23,7 +23,10 @@ pub fn router() -> OpenApiRouter<AppState> {
 /// The project's live tokens (admin).
 #[utoipa::path(get, path = "/v1/tokens", tag = "tokens",
     responses((status = 200, body = TokenList, description = "OK"), (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this")))]
-pub async fn list_tokens(State(state): State<AppState>, caller: Caller) -> ApiResult<Json<TokenList>> {
+pub async fn list_tokens(
+    State(state): State<AppState>,
+    caller: Caller,
+) -> ApiResult<Json<TokenList>> {
     caller.require(Role::Admin)?;
     let tokens = state.store.token_list(caller.project_id).await?;
     Ok(Json(TokenList {
@@ -74,6 +77,9 @@ pub async fn revoke_token(
     Path(id): Path<Uuid>,
 ) -> ApiResult<StatusCode> {
     caller.require(Role::Admin)?;
-    state.store.token_revoke(TokenId(id), caller.scope()).await?;
+    state
+        .store
+        .token_revoke(TokenId(id), caller.scope())
+        .await?;
     Ok(StatusCode::NO_CONTENT)
 }

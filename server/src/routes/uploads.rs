@@ -1,12 +1,12 @@
 //! `/v1/uploads`: the tus 1.0 protocol (core, creation, creation-with-upload, checksum,
 //! termination, expiration) over the upload engine, plus a JSON view of an upload.
 
+use axum::Json;
 use axum::body::Body;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderName, HeaderValue, Method, Request, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use flyscan_api::{Role, UploadInfo, tus};
 use flyscan_store::{Upload, UploadCreate, UploadId, UploadState};
 use utoipa_axum::{router::OpenApiRouter, routes};
@@ -22,7 +22,12 @@ use crate::upload_engine;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(options_uploads, create_upload))
-        .routes(routes!(head_upload, patch_upload, delete_upload, get_upload))
+        .routes(routes!(
+            head_upload,
+            patch_upload,
+            delete_upload,
+            get_upload
+        ))
 }
 
 /// Checks `Tus-Resumable` on tus requests (412 otherwise) and adds it to every answer.
@@ -100,8 +105,16 @@ pub async fn options_uploads(State(state): State<AppState>) -> Response {
     let mut response = StatusCode::NO_CONTENT.into_response();
     set(&mut response, tus::TUS_VERSION, tus::VERSION);
     set(&mut response, tus::TUS_EXTENSION, tus::EXTENSIONS);
-    set(&mut response, tus::TUS_MAX_SIZE, state.limits.max_upload_bytes);
-    set(&mut response, tus::TUS_CHECKSUM_ALGORITHM, tus::CHECKSUM_ALGORITHMS);
+    set(
+        &mut response,
+        tus::TUS_MAX_SIZE,
+        state.limits.max_upload_bytes,
+    );
+    set(
+        &mut response,
+        tus::TUS_CHECKSUM_ALGORITHM,
+        tus::CHECKSUM_ALGORITHMS,
+    );
     response
 }
 
@@ -139,7 +152,9 @@ pub async fn create_upload(
         .ok_or_else(|| ApiError::bad_request("missing_length", "Upload-Length is required"))?
         .trim()
         .parse()
-        .map_err(|_| ApiError::bad_request("bad_length", "Upload-Length must be a non-negative integer"))?;
+        .map_err(|_| {
+            ApiError::bad_request("bad_length", "Upload-Length must be a non-negative integer")
+        })?;
     if length > state.limits.max_upload_bytes {
         return Err(ApiError::TooLarge(format!(
             "Upload-Length {length} is over the limit of {} bytes",
@@ -147,7 +162,9 @@ pub async fn create_upload(
         )));
     }
     let metadata = match header_str(&headers, tus::UPLOAD_METADATA) {
-        Some(text) => tus::decode_metadata(text).map_err(|e| ApiError::bad_request("bad_metadata", e))?,
+        Some(text) => {
+            tus::decode_metadata(text).map_err(|e| ApiError::bad_request("bad_metadata", e))?
+        }
         None => Vec::new(),
     };
     let metadata: std::collections::BTreeMap<String, String> = metadata.into_iter().collect();
@@ -183,14 +200,19 @@ pub async fn create_upload(
     tracing::info!(upload = %upload.id, length, "upload created");
     if length == 0 {
         upload = upload_engine::finalize(&state, upload).await?;
-    } else if header_str(&headers, header::CONTENT_TYPE.as_str()) == Some(tus::OFFSET_OCTET_STREAM) {
+    } else if header_str(&headers, header::CONTENT_TYPE.as_str()) == Some(tus::OFFSET_OCTET_STREAM)
+    {
         let checksum = parse_checksum(&headers)?;
         let lock = state.upload_lock(upload.id);
         let _held = lock.lock().await;
         upload = upload_engine::append(&state, upload, body, checksum).await?;
     }
     let mut response = StatusCode::CREATED.into_response();
-    set(&mut response, "location", format!("/v1/uploads/{}", upload.id));
+    set(
+        &mut response,
+        "location",
+        format!("/v1/uploads/{}", upload.id),
+    );
     upload_headers(&mut response, &upload);
     Ok(response)
 }
@@ -200,7 +222,11 @@ fn check_free_space(state: &AppState, length: u64) -> ApiResult<()> {
     let Some(root) = state.blobs.local_root() else {
         return Ok(());
     };
-    let probe = if root.exists() { root } else { state.data_dir.clone() };
+    let probe = if root.exists() {
+        root
+    } else {
+        state.data_dir.clone()
+    };
     let available = match fs4::available_space(&probe) {
         Ok(bytes) => bytes,
         Err(error) => {
@@ -225,7 +251,10 @@ fn parse_checksum(headers: &HeaderMap) -> ApiResult<Option<(tus::ChecksumAlgorit
             Ok(parsed) => Ok(Some(parsed)),
             Err(None) => Err(ApiError::bad_request(
                 "unsupported_checksum",
-                format!("Upload-Checksum algorithm not supported (use {})", tus::CHECKSUM_ALGORITHMS),
+                format!(
+                    "Upload-Checksum algorithm not supported (use {})",
+                    tus::CHECKSUM_ALGORITHMS
+                ),
             )),
             Err(Some(detail)) => Err(ApiError::bad_request("bad_checksum", detail)),
         },
@@ -255,7 +284,12 @@ pub async fn head_upload(
     }
     let mut response = StatusCode::OK.into_response();
     upload_headers(&mut response, &upload);
-    let meta = tus::encode_metadata(upload.metadata.iter().map(|(k, v)| (k.as_str(), v.as_str())));
+    let meta = tus::encode_metadata(
+        upload
+            .metadata
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_str())),
+    );
     if !meta.is_empty() {
         set(&mut response, tus::UPLOAD_METADATA, meta);
     }
@@ -299,7 +333,9 @@ pub async fn patch_upload(
         .ok_or_else(|| ApiError::bad_request("missing_offset", "Upload-Offset is required"))?
         .trim()
         .parse()
-        .map_err(|_| ApiError::bad_request("bad_offset", "Upload-Offset must be a non-negative integer"))?;
+        .map_err(|_| {
+            ApiError::bad_request("bad_offset", "Upload-Offset must be a non-negative integer")
+        })?;
     let checksum = parse_checksum(&headers)?;
     let lock = state.upload_lock(UploadId(id));
     let _held = match lock.try_lock() {
@@ -319,7 +355,10 @@ pub async fn patch_upload(
         });
     }
     if upload.state == UploadState::Completed {
-        return Err(ApiError::conflict("upload_complete", "the upload is already complete"));
+        return Err(ApiError::conflict(
+            "upload_complete",
+            "the upload is already complete",
+        ));
     }
     let upload = upload_engine::append(&state, upload, body, checksum).await?;
     let mut response = StatusCode::NO_CONTENT.into_response();
@@ -383,6 +422,7 @@ pub async fn get_upload(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

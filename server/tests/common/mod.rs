@@ -115,17 +115,30 @@ pub async fn spawn(db: Db) -> Option<TestApp> {
 
 /// Spawns the app with given limits, in `dir`, on `db_url` (re-opening an existing database
 /// when given, to test restarts).
-pub async fn spawn_in(db: Db, dir: tempfile::TempDir, limits: Limits, reuse: Option<(String, String, ProjectId)>) -> Option<TestApp> {
+pub async fn spawn_in(
+    db: Db,
+    dir: tempfile::TempDir,
+    limits: Limits,
+    reuse: Option<(String, String, ProjectId)>,
+) -> Option<TestApp> {
     let db_url = match (&reuse, db) {
         (Some((url, _, _)), _) => url.clone(),
         (None, Db::Sqlite) => format!("sqlite://{}", dir.path().join("test.db").display()),
         (None, Db::Postgres) => postgres_url()?,
     };
     let clock = ManualClock::starting_now();
-    let store = flyscan_store::connect(&db_url, Arc::new(clock.clone()) as Arc<dyn Clock>).await.unwrap();
+    let store = flyscan_store::connect(&db_url, Arc::new(clock.clone()) as Arc<dyn Clock>)
+        .await
+        .unwrap();
     let blobs = BlobStore::local(&dir.path().join("objects")).unwrap();
     let private_kind = format!("test-{}", uuid::Uuid::new_v4().simple());
-    let state = AppState::new(store, blobs, limits, dir.path().to_path_buf(), [private_kind.clone()]);
+    let state = AppState::new(
+        store,
+        blobs,
+        limits,
+        dir.path().to_path_buf(),
+        [private_kind.clone()],
+    );
     let (project_id, admin_token) = match reuse {
         Some((_, token, project)) => (project, token),
         None => {
