@@ -14,6 +14,7 @@
 
 pub mod associate;
 pub mod baselines;
+pub mod calibrate;
 pub mod capture;
 pub mod error;
 pub mod eval_run;

@@ -1,0 +1,657 @@
+//! Target-free calibration of the rig (DESIGN §4 step 2, the paper's §3.2): the extrinsic
+//! (R, T) with `p_C = R p_L + T` from a static capture, by matching the laser's reflectance
+//! image against the camera's image.
+//!
+//! 1. The laser intensity is drawn as a panorama in L (z-buffered, pixel → point, [`reflectance`]).
+//! 2. Both images are warped into perspective views in several directions ([`views`]), corners
+//!    with normalised-patch descriptors are found on them and matched across the modalities
+//!    ([`features`]); RANSAC on the rotation, then Huber LM on Eq. 2 over the 6 parameters
+//!    ([`solve`]), then guided matching and LM again.
+//! 3. Direct refinement ([`dense`]): the laser drawn as the camera sees it under the estimate,
+//!    patches aligned to the image, Eq. 2 again, coarse to fine, until it stops moving.
+//!
+//! Works for an equirectangular panorama and for a pinhole camera with distortion
+//! ([`pinhole`]). "No solution" (too few matches, ill-conditioned) is an `Error::Stage` that
+//! names the cause, never a wrong answer.
+
+pub mod dense;
+pub mod features;
+pub mod pictures;
+pub mod pinhole;
+pub mod reflectance;
+pub mod solve;
+pub mod views;
+pub mod yaw;
+
+use crate::capture::Capture;
+use crate::error::{Error, Result};
+use crate::rig::{CameraModel, Extrinsic};
+use crate::scan::Scan;
+use dense::{AlignOptions, align_patches, downsample};
+use features::{DetectOptions, Feature, detect_on_views, match_global, match_guided};
+use nalgebra::{Isometry3, Point3, Vector3};
+use pinhole::Camera;
+use reflectance::ReflectanceImage;
+use serde::{Deserialize, Serialize};
+use solve::{Correspondence, LmOptions, Solution, angular_error, ransac_rotation, solve_lm};
+use std::path::Path;
+use std::time::Instant;
+use views::{Plane, View, view_set};
+
+/// Settings of the calibration stage; every field has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CalibrateConfig {
+    /// Frames averaged into the camera image (a static rig sees the same view in all).
+    pub frames_to_average: usize,
+    /// Pixel size of the feature views, degrees; None: the coarser of the camera's pixel and
+    /// the scanner's sample spacing.
+    pub feature_pixel_deg: Option<f64>,
+    /// Field of view of each perspective view, degrees.
+    pub view_fov_deg: f64,
+    /// Smallest NCC of a putative cross-modal match.
+    pub min_match_ncc: f32,
+    /// RANSAC threshold on the rotation-only bearing error, degrees (it must absorb the
+    /// parallax of the unknown translation).
+    pub ransac_threshold_deg: f64,
+    pub ransac_iterations: usize,
+    /// How far from the yaw search's prediction a match may lie, degrees (it must cover the
+    /// tilt between the sensors and the parallax of their baseline); 180 matches globally.
+    pub prior_radius_deg: f64,
+    /// Fewest RANSAC inliers accepted.
+    pub min_matches: usize,
+    /// Fewest aligned patches accepted in the refinement.
+    pub min_refine_patches: usize,
+    /// Re-draw and re-align rounds per refinement level.
+    pub refine_rounds: usize,
+    /// Largest accepted 1σ of the rotation, degrees.
+    pub max_sigma_rotation_deg: f64,
+    /// Largest accepted 1σ of the translation, metres.
+    pub max_sigma_translation_m: f64,
+    /// The prior: the sensors' centres are at most this far apart, metres.
+    pub max_baseline_m: f64,
+}
+
+impl Default for CalibrateConfig {
+    fn default() -> Self {
+        CalibrateConfig {
+            frames_to_average: 8,
+            feature_pixel_deg: None,
+            view_fov_deg: 60.0,
+            min_match_ncc: 0.5,
+            ransac_threshold_deg: 3.0,
+            ransac_iterations: 3000,
+            prior_radius_deg: 10.0,
+            min_matches: 12,
+            min_refine_patches: 30,
+            refine_rounds: 4,
+            max_sigma_rotation_deg: 0.5,
+            max_sigma_translation_m: 0.05,
+            max_baseline_m: 1.5,
+        }
+    }
+}
+
+impl CalibrateConfig {
+    /// Checks the settings; the message names the bad one.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Stage(format!("calibrate config: {m}")));
+        if self.frames_to_average == 0 {
+            return bad("frames_to_average must be at least 1");
+        }
+        if self.feature_pixel_deg.is_some_and(|p| !(p.is_finite() && p > 0.0 && p < 10.0)) {
+            return bad("feature_pixel_deg must be in (0, 10)");
+        }
+        if !(self.view_fov_deg > 10.0 && self.view_fov_deg < 120.0) {
+            return bad("view_fov_deg must be in (10, 120)");
+        }
+        if !(self.ransac_threshold_deg > 0.0 && self.ransac_threshold_deg < 30.0) {
+            return bad("ransac_threshold_deg must be in (0, 30)");
+        }
+        if self.min_matches < 6 || self.min_refine_patches < 6 {
+            return bad("min_matches and min_refine_patches must be at least 6");
+        }
+        if !(self.max_sigma_rotation_deg > 0.0 && self.max_sigma_translation_m > 0.0 && self.max_baseline_m > 0.0) {
+            return bad("the sigma limits and max_baseline_m must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// A match drawn in the pictures: positions on the laser panorama (in L) and the camera image.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MatchPicture {
+    pub laser_uv: [f64; 2],
+    pub camera_uv: [f64; 2],
+    pub inlier: bool,
+}
+
+/// What the calibration did, for diagnostics.json.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct CalibrationDiagnostics {
+    pub camera_model: String,
+    pub frames_averaged: usize,
+    pub started_from_init: bool,
+    pub feature_pixel_deg: f64,
+    /// Yaw between the sensors found by panorama correlation, and its correlation.
+    pub yaw_deg: f64,
+    pub yaw_score: f64,
+    pub laser_features: usize,
+    pub camera_features: usize,
+    /// Mutual-best cross-modal matches before RANSAC.
+    pub matches_before_ransac: usize,
+    /// RANSAC (rotation) inliers.
+    pub matches_after_ransac: usize,
+    /// Inliers of the 6-DoF feature solution after guided matching.
+    pub matches_final: usize,
+    /// Aligned patches in the last refinement round.
+    pub refine_patches: usize,
+    pub refine_rounds: usize,
+    pub residual_rms_deg: f64,
+    pub residual_median_deg: f64,
+    /// 1σ of the rotation (largest axis), degrees.
+    pub sigma_rotation_deg: f64,
+    /// 1σ of the translation (largest axis), metres.
+    pub sigma_translation_m: f64,
+    /// Condition number of the information matrix (translation scaled by the median range).
+    pub condition: f64,
+    pub warnings: Vec<String>,
+    pub seconds: f64,
+}
+
+/// The calibration's result: the extrinsic, its diagnostics and the images to draw.
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    /// `p_C = R p_L + T`.
+    pub extrinsic_camera_scanner: Isometry3<f64>,
+    /// 6x6 covariance of `[ω, v]` (rad², m²).
+    pub covariance: nalgebra::Matrix6<f64>,
+    pub diagnostics: CalibrationDiagnostics,
+    pub matches: Vec<MatchPicture>,
+    /// The laser's reflectance panorama in L (intensity in [0, 1]).
+    pub reflectance_panorama: Plane,
+    /// The (averaged) camera image, grey in [0, 1].
+    pub camera_image: Plane,
+    pub camera: Camera,
+}
+
+/// Calibrates the rig from a static capture: `init` refines a given extrinsic; without it, the
+/// only prior is that the sensors are within about a metre and roughly upright.
+pub fn calibrate(
+    capture: &Capture,
+    init: Option<&Isometry3<f64>>,
+    config: &CalibrateConfig,
+    progress: &dyn Fn(f64),
+) -> Result<Calibration> {
+    config.validate()?;
+    if capture.frames.is_empty() {
+        return Err(Error::Stage(format!(
+            "{}: calibration needs camera frames, and the capture has none",
+            capture.dir.display()
+        )));
+    }
+    let camera = Camera::from_model(&capture.rig.camera);
+    let n = config.frames_to_average.min(capture.frames.len());
+    let paths: Vec<_> = capture.frames[..n].iter().map(|f| capture.frame_path(f)).collect();
+    let image = average_frames(&paths, camera.size())?;
+    progress(0.05);
+    let s = &capture.rig.scanner;
+    let spacing = (2.0 * s.mirror_limit_deg / f64::from(s.points_per_profile))
+        .max(s.head_sweep_deg / f64::from(s.profiles));
+    let mut cal = calibrate_scan_image(&capture.scan, &image, &camera, Some(spacing), init, config, progress)?;
+    cal.diagnostics.frames_averaged = n;
+    Ok(cal)
+}
+
+/// [`calibrate`] on its parts: a scan in L, a grey camera image in [0, 1] and its camera.
+/// `laser_spacing_deg` is the scanner's sample spacing (estimated from the scan when None).
+pub fn calibrate_scan_image(
+    scan: &Scan,
+    image: &Plane,
+    camera: &Camera,
+    laser_spacing_deg: Option<f64>,
+    init: Option<&Isometry3<f64>>,
+    config: &CalibrateConfig,
+    progress: &dyn Fn(f64),
+) -> Result<Calibration> {
+    config.validate()?;
+    let start = Instant::now();
+    if scan.len() < 100 {
+        return Err(Error::Stage(format!("calibration needs a scan, this one has {} points", scan.len())));
+    }
+    let (cw, ch) = camera.size();
+    if (image.width, image.height) != (cw as usize, ch as usize) {
+        return Err(Error::Stage(format!(
+            "camera image is {}x{}, the camera model says {cw}x{ch}",
+            image.width, image.height
+        )));
+    }
+    let mut diag = CalibrationDiagnostics {
+        camera_model: match camera {
+            Camera::Equirect { .. } => "equirectangular".into(),
+            Camera::Pinhole(_) => "pinhole".into(),
+        },
+        frames_averaged: 1,
+        started_from_init: init.is_some(),
+        ..Default::default()
+    };
+    let spacing_rad = laser_spacing_deg
+        .map(f64::to_radians)
+        .unwrap_or_else(|| estimate_spacing_rad(scan));
+    let feature_pixel = config
+        .feature_pixel_deg
+        .map(f64::to_radians)
+        .unwrap_or_else(|| spacing_rad.max(camera.pixel_rad()));
+    diag.feature_pixel_deg = feature_pixel.to_degrees();
+    // The reflectance panorama in L, drawn at twice the feature resolution.
+    let pano_w = ((std::f64::consts::TAU / (0.5 * feature_pixel)).round() as u32 / 4 * 4).clamp(64, 8192);
+    let pano_cam = Camera::Equirect { width: pano_w, height: pano_w / 2 };
+    let splat = (0.6 * spacing_rad / (0.5 * feature_pixel)).max(0.7);
+    let mut pano = ReflectanceImage::render(scan, &pano_cam, &Isometry3::identity(), splat)?;
+    fill_holes(&mut pano, 2);
+    if pano.coverage() < 1000 {
+        return Err(Error::Stage(format!(
+            "the reflectance panorama covers only {} pixels: too few laser returns",
+            pano.coverage()
+        )));
+    }
+    progress(0.15);
+    let nadir_l = -Vector3::z();
+    let nadir_c = match camera {
+        Camera::Equirect { .. } => -Vector3::z(),
+        Camera::Pinhole(_) => Vector3::y(),
+    };
+    let mut matches_pic = Vec::new();
+    let mut estimate = match init {
+        Some(t) => *t,
+        None => {
+            let (t, pics) = feature_solution(
+                &pano, image, camera, feature_pixel, &nadir_l, &nadir_c, config, &mut diag,
+            )?;
+            matches_pic = pics;
+            t
+        }
+    };
+    progress(0.5);
+    // Direct refinement, coarse to fine: the first level is the one at or above the feature
+    // pixel (two levels coarser when starting from a given estimate).
+    let mut levels = vec![(image.clone(), *camera)];
+    while levels.len() < 6 {
+        let (img, cam) = levels.last().map(|(i, c)| downsample(i, c)).unwrap_or_else(|| (image.clone(), *camera));
+        // Views of 100° must still be 80 pixels wide.
+        if img.width < 128 || img.height < 64 || cam.pixel_rad() > 1.25f64.to_radians() * 1.01 {
+            break;
+        }
+        levels.push((img, cam));
+    }
+    let mut first = levels
+        .iter()
+        .position(|(_, c)| c.pixel_rad() >= 0.99 * feature_pixel)
+        .unwrap_or(levels.len() - 1);
+    if init.is_some() {
+        first = (first + 1).min(levels.len() - 1);
+    }
+    let mut last_solution: Option<(Solution, Vec<Correspondence>)> = None;
+    let total_levels = first + 1;
+    for (step, level) in (0..=first).rev().enumerate() {
+        let (img, cam) = &levels[level];
+        for _ in 0..config.refine_rounds {
+            diag.refine_rounds += 1;
+            let pixel = cam.pixel_rad();
+            let splat_px = (0.6 * spacing_rad / pixel).max(0.7);
+            let mut laser = ReflectanceImage::render(scan, cam, &estimate, splat_px)?;
+            fill_holes(&mut laser, 2);
+            let opts = AlignOptions {
+                pixel_rad: pixel,
+                cell_px: 6,
+                max_shift_px: 4.0,
+                min_ncc: 0.8,
+                relative_score: 0.01,
+            };
+            let corr = align_patches(&laser, img, cam, &nadir_c, &opts);
+            if corr.len() < config.min_refine_patches {
+                return Err(Error::Stage(format!(
+                    "refinement aligned only {} patches (need {}): the laser and camera images do not agree under the estimate",
+                    corr.len(),
+                    config.min_refine_patches
+                )));
+            }
+            let lm = LmOptions { max_iterations: 30, huber_rad: pixel };
+            let (sol, keep) = solve_robust(&estimate, &corr, &lm, 3.0 * pixel)
+                .ok_or_else(|| Error::Stage("refinement: the normal equations are singular".into()))?;
+            let next = sol.extrinsic_camera_scanner;
+            let moved = next.rotation.angle_to(&estimate.rotation)
+                + (next.translation.vector - estimate.translation.vector).norm() / 10.0;
+            estimate = next;
+            diag.refine_patches = keep.len();
+            last_solution = Some((sol, keep));
+            if moved < 0.05 * pixel {
+                break;
+            }
+        }
+        progress(0.5 + 0.5 * (step + 1) as f64 / total_levels as f64);
+    }
+    let Some((sol, inliers)) = last_solution else {
+        return Err(Error::Stage("refinement did not run".into()));
+    };
+    if matches_pic.is_empty() {
+        matches_pic = inliers
+            .iter()
+            .filter_map(|c| {
+                let l = pano_cam.project(&c.point_l)?;
+                let m = camera.project(&c.bearing_c)?;
+                Some(MatchPicture { laser_uv: [l.0, l.1], camera_uv: [m.0, m.1], inlier: true })
+            })
+            .collect();
+    }
+    let mut res: Vec<f64> = sol.residuals_rad.iter().map(|r| r.to_degrees()).collect();
+    res.sort_by(f64::total_cmp);
+    diag.residual_rms_deg = (res.iter().map(|r| r * r).sum::<f64>() / res.len().max(1) as f64).sqrt();
+    diag.residual_median_deg = res.get(res.len() / 2).copied().unwrap_or(0.0);
+    diag.sigma_rotation_deg = sol.sigma_rotation_deg();
+    diag.sigma_translation_m = sol.sigma_translation_m();
+    diag.condition = sol.condition;
+    diag.seconds = start.elapsed().as_secs_f64();
+    let t = sol.extrinsic_camera_scanner;
+    if !(diag.sigma_rotation_deg <= config.max_sigma_rotation_deg)
+        || !(diag.sigma_translation_m <= config.max_sigma_translation_m)
+    {
+        return Err(Error::Stage(format!(
+            "the solution is ill-conditioned: 1σ rotation {:.3}° (limit {}), translation {:.3} m (limit {}), condition {:.3e}",
+            diag.sigma_rotation_deg,
+            config.max_sigma_rotation_deg,
+            diag.sigma_translation_m,
+            config.max_sigma_translation_m,
+            diag.condition
+        )));
+    }
+    let baseline = t.translation.vector.norm();
+    if baseline > config.max_baseline_m {
+        return Err(Error::Stage(format!(
+            "the solution puts the sensors {baseline:.2} m apart, beyond the {} m prior: no trustworthy solution",
+            config.max_baseline_m
+        )));
+    }
+    tracing::info!(
+        rotation_sigma_deg = diag.sigma_rotation_deg,
+        translation_sigma_m = diag.sigma_translation_m,
+        patches = diag.refine_patches,
+        "calibrated"
+    );
+    progress(1.0);
+    Ok(Calibration {
+        extrinsic_camera_scanner: t,
+        covariance: sol.covariance,
+        diagnostics: diag,
+        matches: matches_pic,
+        reflectance_panorama: pano.intensity,
+        camera_image: image.clone(),
+        camera: *camera,
+    })
+}
+
+/// Solves, drops pairs whose error exceeds `gate_rad`, and solves again on the rest.
+fn solve_robust(
+    init: &Isometry3<f64>,
+    corr: &[Correspondence],
+    lm: &LmOptions,
+    gate_rad: f64,
+) -> Option<(Solution, Vec<Correspondence>)> {
+    let first = solve_lm(init, corr, lm)?;
+    let keep: Vec<Correspondence> = corr
+        .iter()
+        .zip(&first.residuals_rad)
+        .filter(|(_, r)| **r <= gate_rad)
+        .map(|(c, _)| *c)
+        .collect();
+    let second = solve_lm(&first.extrinsic_camera_scanner, &keep, lm)?;
+    Some((second, keep))
+}
+
+/// Step 2: features on views of both images, global matching, RANSAC on the rotation, LM,
+/// guided matching and LM again. Returns the estimate and the matches to draw.
+#[allow(clippy::too_many_arguments)]
+fn feature_solution(
+    pano: &ReflectanceImage,
+    image: &Plane,
+    camera: &Camera,
+    pixel: f64,
+    nadir_l: &Vector3<f64>,
+    nadir_c: &Vector3<f64>,
+    config: &CalibrateConfig,
+    diag: &mut CalibrationDiagnostics,
+) -> Result<(Isometry3<f64>, Vec<MatchPicture>)> {
+    let fov = config.view_fov_deg.to_radians();
+    let opts = DetectOptions { cell_px: 8, relative_score: 0.01, max_per_view: 200 };
+    // The camera image at about the feature resolution (box-downsampled, no aliasing).
+    let (mut img, mut cam) = (image.clone(), *camera);
+    while cam.pixel_rad() * 2.0 <= pixel * 1.01 && img.width >= 128 {
+        (img, cam) = downsample(&img, &cam);
+    }
+    let laser_views = match camera {
+        Camera::Equirect { .. } => view_set(&pano.camera, nadir_l, pixel, fov),
+        // A pinhole sees one direction: look for it all around the scanner.
+        Camera::Pinhole(_) => views::sphere_views(nadir_l, 1.0 / pixel.tan(), ((2.0 / pixel.tan()) * (0.5 * fov).tan()) as usize, fov),
+    };
+    let camera_views = view_set(&cam, nadir_c, pixel, fov);
+    let laser = detect_on_views(&laser_views, &|v: &View| v.render(&pano.intensity, &pano.camera), &opts);
+    let laser: Vec<Feature> = laser
+        .into_iter()
+        .filter(|f| pano.camera.project(&f.bearing).and_then(|(u, v)| pano.point_at(u, v)).is_some())
+        .collect();
+    let camf = detect_on_views(&camera_views, &|v: &View| v.render(&img, &cam), &opts);
+    diag.laser_features = laser.len();
+    diag.camera_features = camf.len();
+    let points: Vec<Vector3<f64>> = laser
+        .iter()
+        .map(|f| {
+            pano.camera
+                .project(&f.bearing)
+                .and_then(|(u, v)| pano.point_at(u, v))
+                .unwrap_or_else(|| f.bearing * 10.0)
+        })
+        .collect();
+    // The yaw by correlating upright panoramas, then matches near where it predicts.
+    let wf = pano.intensity.width / 2;
+    let (laser_small, _) = downsample(&pano.intensity, &pano.camera);
+    let cam_up = yaw::upright_panorama(&img, &cam, wf);
+    let lat = 60f64.to_radians();
+    let (yaw_rad, yaw_score) = yaw::best_yaw(
+        &yaw::locally_normalised(&laser_small, 3, lat),
+        &yaw::locally_normalised(&cam_up, 3, lat),
+    )
+    .ok_or_else(|| Error::Stage("the laser and camera panoramas do not overlap".into()))?;
+    diag.yaw_deg = yaw_rad.to_degrees();
+    diag.yaw_score = yaw_score;
+    let r0 = yaw::rotation_of_yaw(camera, yaw_rad);
+    let predicted: Vec<Option<Vector3<f64>>> = points.iter().map(|p| Some(r0 * p.normalize())).collect();
+    let putative = if config.prior_radius_deg >= 180.0 {
+        match_global(&laser, &camf, config.min_match_ncc, 0.02)
+    } else {
+        match_guided(&laser, &predicted, &camf, config.prior_radius_deg.to_radians(), config.min_match_ncc)
+    };
+    diag.matches_before_ransac = putative.len();
+    let corr: Vec<Correspondence> = putative
+        .iter()
+        .map(|m| Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing })
+        .collect();
+    let Some((rotation, inliers)) =
+        ransac_rotation(&corr, config.ransac_threshold_deg.to_radians(), config.ransac_iterations)
+    else {
+        return Err(Error::Stage(format!(
+            "too few cross-modal matches to calibrate: {} putative of {} laser and {} camera features",
+            putative.len(),
+            laser.len(),
+            camf.len()
+        )));
+    };
+    diag.matches_after_ransac = inliers.len();
+    if inliers.len() < config.min_matches {
+        return Err(Error::Stage(format!(
+            "too few consistent matches to calibrate: {} RANSAC inliers of {} putative (need {})",
+            inliers.len(),
+            putative.len(),
+            config.min_matches
+        )));
+    }
+    let mut estimate = Isometry3::from_parts(Default::default(), rotation);
+    let mut current: Vec<Correspondence> = inliers.iter().map(|&k| corr[k]).collect();
+    let mut final_matches = putative.clone();
+    for round in 0..3 {
+        let lm = LmOptions { max_iterations: 50, huber_rad: pixel };
+        let sol = solve_lm(&estimate, &current, &lm)
+            .ok_or_else(|| Error::Stage("feature solve: singular normal equations".into()))?;
+        estimate = sol.extrinsic_camera_scanner;
+        if round == 2 {
+            break;
+        }
+        let predicted: Vec<Option<Vector3<f64>>> = points
+            .iter()
+            .map(|p| Some((estimate * Point3::from(*p)).coords.normalize()))
+            .collect();
+        let guided = match_guided(&laser, &predicted, &camf, 3.0 * pixel, config.min_match_ncc);
+        let gate = 2.0 * pixel;
+        let next: Vec<_> = guided
+            .into_iter()
+            .filter(|m| {
+                let c = Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing };
+                angular_error(&estimate, &c) <= gate
+            })
+            .collect();
+        if next.len() < config.min_matches {
+            break;
+        }
+        current = next
+            .iter()
+            .map(|m| Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing })
+            .collect();
+        final_matches = next;
+    }
+    diag.matches_final = current.len();
+    let pics = final_matches
+        .iter()
+        .filter_map(|m| {
+            let c = Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing };
+            let l = pano.camera.project(&laser[m.laser].bearing)?;
+            let r = camera.project(&camf[m.camera].bearing)?;
+            Some(MatchPicture {
+                laser_uv: [l.0, l.1],
+                camera_uv: [r.0, r.1],
+                inlier: angular_error(&estimate, &c) <= 2.0 * pixel,
+            })
+        })
+        .collect();
+    Ok((estimate, pics))
+}
+
+/// Fills empty pixels from their nearest drawn neighbour (the nearer surface wins), up to
+/// `passes` pixels out: closes the gaps between sparse laser samples.
+fn fill_holes(img: &mut ReflectanceImage, passes: usize) {
+    let (w, h) = (img.intensity.width as isize, img.intensity.height as isize);
+    let wraps = img.camera.wraps();
+    for _ in 0..passes {
+        let src = img.clone();
+        for j in 0..h {
+            for i in 0..w {
+                let k = (j * w + i) as usize;
+                if src.index[k] != u32::MAX {
+                    continue;
+                }
+                let mut best: Option<usize> = None;
+                for (di, dj) in [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (1, 1), (-1, 1), (1, -1)] {
+                    let (mut x, y) = (i + di, j + dj);
+                    if wraps {
+                        x = x.rem_euclid(w);
+                    }
+                    if x < 0 || y < 0 || x >= w || y >= h {
+                        continue;
+                    }
+                    let n = (y * w + x) as usize;
+                    if src.index[n] != u32::MAX && best.is_none_or(|b| src.depth[n] < src.depth[b]) {
+                        best = Some(n);
+                    }
+                }
+                if let Some(n) = best {
+                    img.index[k] = src.index[n];
+                    img.depth[k] = src.depth[n];
+                    img.point_l[k] = src.point_l[n];
+                    img.intensity.data[k] = src.intensity.data[n];
+                }
+            }
+        }
+    }
+}
+
+/// Median angle between each of a sample of points and its nearest neighbour in bearing.
+fn estimate_spacing_rad(scan: &Scan) -> f64 {
+    let dirs: Vec<Vector3<f64>> = scan
+        .points
+        .iter()
+        .filter_map(|p| {
+            let v = Vector3::new(p[0], p[1], p[2]);
+            (v.norm() > 1e-6).then(|| v.normalize())
+        })
+        .collect();
+    if dirs.len() < 2 {
+        return 0.01;
+    }
+    let step = (dirs.len() / 500).max(1);
+    let mut nn: Vec<f64> = dirs
+        .iter()
+        .step_by(step)
+        .map(|a| {
+            dirs.iter()
+                .map(|b| a.dot(b))
+                .filter(|d| *d < 1.0 - 1e-12)
+                .fold(-1.0f64, f64::max)
+                .clamp(-1.0, 1.0)
+                .acos()
+        })
+        .collect();
+    nn.sort_by(f64::total_cmp);
+    nn[nn.len() / 2].max(1e-4)
+}
+
+/// The mean of the first frames as a grey image in [0, 1] (Rec. 601 luma of 8-bit values).
+pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<Plane> {
+    let (w, h) = (size.0 as usize, size.1 as usize);
+    let mut acc = Plane::filled(w, h, 0.0);
+    for path in paths {
+        let img = image::ImageReader::open(path)
+            .map_err(|e| Error::io(path, e))?
+            .with_guessed_format()
+            .map_err(|e| Error::io(path, e))?
+            .decode()
+            .map_err(|e| Error::invalid(path, format!("image does not decode: {e}")))?
+            .into_luma8();
+        if (img.width() as usize, img.height() as usize) != (w, h) {
+            return Err(Error::invalid(
+                path,
+                format!("frame is {}x{}, the camera is {w}x{h}", img.width(), img.height()),
+            ));
+        }
+        for (a, p) in acc.data.iter_mut().zip(img.as_raw()) {
+            *a += f32::from(*p) / 255.0;
+        }
+    }
+    let n = paths.len().max(1) as f32;
+    acc.data.iter_mut().for_each(|v| *v /= n);
+    Ok(acc)
+}
+
+/// Calibrates from a static capture folder with default settings: what
+/// `flyscan rectify --calibration-capture DIR` runs first.
+pub fn calibrate_capture_dir(dir: &Path) -> Result<Extrinsic> {
+    let capture = Capture::open(dir)?;
+    let init = capture.rig.extrinsic.map(|e| e.camera_from_scanner());
+    let cal = calibrate(&capture, init.as_ref(), &CalibrateConfig::default(), &|_| {})?;
+    Ok(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner))
+}
+
+/// The camera model's name for messages.
+pub fn model_name(model: &CameraModel) -> &'static str {
+    match model {
+        CameraModel::Equirectangular { .. } => "equirectangular",
+        CameraModel::Pinhole { .. } => "pinhole",
+    }
+}
