@@ -60,7 +60,11 @@ impl Sampler {
                 std::thread::sleep(Duration::from_millis(10));
             }
         });
-        Sampler { peak, running, thread }
+        Sampler {
+            peak,
+            running,
+            thread,
+        }
     }
     fn stop(self) -> u64 {
         self.running.store(false, Ordering::Relaxed);
@@ -106,14 +110,17 @@ async fn create(http: &reqwest::Client, base: &str, token: &str, total: u64) -> 
 
 /// One PATCH streaming `total` bytes.
 async fn upload_one_stream(http: &reqwest::Client, url: &str, token: &str, total: u64) {
-    let stream = futures_util::stream::unfold((0u64, 0x2545_F491_4F6C_DD1Du64), move |(sent, mut x)| async move {
-        if sent >= total {
-            return None;
-        }
-        let n = PIECE.min((total - sent) as usize);
-        let bytes = bytes::Bytes::from(piece(&mut x, n));
-        Some((Ok::<_, std::io::Error>(bytes), (sent + n as u64, x)))
-    });
+    let stream = futures_util::stream::unfold(
+        (0u64, 0x2545_F491_4F6C_DD1Du64),
+        move |(sent, mut x)| async move {
+            if sent >= total {
+                return None;
+            }
+            let n = PIECE.min((total - sent) as usize);
+            let bytes = bytes::Bytes::from(piece(&mut x, n));
+            Some((Ok::<_, std::io::Error>(bytes), (sent + n as u64, x)))
+        },
+    );
     let response = http
         .patch(url)
         .bearer_auth(token)
@@ -157,12 +164,20 @@ async fn main() {
         .skip(1)
         .map(|a| a.parse::<u64>().expect("sizes in MiB") << 20)
         .collect();
-    let sizes = if sizes.is_empty() { vec![1024 << 20] } else { sizes };
-    let dir = tempfile::tempdir_in(std::env::var("FLYSCAN_BENCH_DIR").unwrap_or_else(|_| ".".into())).unwrap();
+    let sizes = if sizes.is_empty() {
+        vec![1024 << 20]
+    } else {
+        sizes
+    };
+    let dir =
+        tempfile::tempdir_in(std::env::var("FLYSCAN_BENCH_DIR").unwrap_or_else(|_| ".".into()))
+            .unwrap();
     let mut limits = ServerConfig::for_data(dir.path()).limits();
     limits.min_free_bytes = 0;
     let url = format!("sqlite://{}", dir.path().join("bench.db").display());
-    let store = flyscan_store::connect(&url, Arc::new(SystemClock)).await.unwrap();
+    let store = flyscan_store::connect(&url, Arc::new(SystemClock))
+        .await
+        .unwrap();
     let blobs = BlobStore::local(&dir.path().join("objects")).unwrap();
     let project = store.project_create("bench").await.unwrap();
     let token = store
@@ -174,12 +189,26 @@ async fn main() {
         .await
         .unwrap()
         .secret;
-    let state = AppState::new(store, blobs.clone(), limits, dir.path().to_path_buf(), Vec::<String>::new());
-    let running = flyscan_server::start("127.0.0.1:0".parse().unwrap(), state, std::future::pending()).await.unwrap();
+    let state = AppState::new(
+        store,
+        blobs.clone(),
+        limits,
+        dir.path().to_path_buf(),
+        Vec::<String>::new(),
+    );
+    let running = flyscan_server::start(
+        "127.0.0.1:0".parse().unwrap(),
+        state,
+        std::future::pending(),
+    )
+    .await
+    .unwrap();
     let base = format!("http://{}", running.addr);
     let http = reqwest::Client::new();
 
-    println!("| size | how | upload MiB/s | disk write MiB/s | upload / disk | RSS before | peak RSS | growth |");
+    println!(
+        "| size | how | upload MiB/s | disk write MiB/s | upload / disk | RSS before | peak RSS | growth |"
+    );
     println!("|---|---|---|---|---|---|---|---|");
     for &total in &sizes {
         let disk = disk_baseline(dir.path(), total);
