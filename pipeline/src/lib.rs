@@ -26,6 +26,7 @@ pub mod motion;
 pub mod outputs;
 pub mod rectify;
 pub mod rectify_capture;
+pub mod report;
 pub mod rig;
 pub mod rigid_fit;
 pub mod scan;

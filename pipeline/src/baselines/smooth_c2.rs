@@ -19,7 +19,8 @@ pub struct SmoothC2Config {
     /// Knot spacing of the spline, seconds: coarse on purpose (the method's is 0.125 s).
     pub knot_spacing_s: f64,
     /// The acceleration prior: an angular acceleration of this size, at one knot, costs as
-    /// much as one bearing residual of 1 pixel.
+    /// much as one bearing residual of 1 pixel. Loose (a swaying rig accelerates by tenths of
+    /// m/s²): the coarse knots, not the prior, are what limit this baseline.
     pub acceleration_sigma_rad_s2: f64,
     /// The same for linear acceleration.
     pub acceleration_sigma_m_s2: f64,
@@ -29,8 +30,8 @@ impl Default for SmoothC2Config {
     fn default() -> Self {
         SmoothC2Config {
             knot_spacing_s: 1.0,
-            acceleration_sigma_rad_s2: 0.05,
-            acceleration_sigma_m_s2: 0.05,
+            acceleration_sigma_rad_s2: 0.5,
+            acceleration_sigma_m_s2: 1.0,
         }
     }
 }
