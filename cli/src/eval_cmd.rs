@@ -12,6 +12,10 @@ pub struct EvalArgs {
     /// The capture's truth folder (CAPTURE/truth).
     #[arg(long)]
     truth: PathBuf,
+    /// The capture folder, when it is no longer where the rectification ran (e.g. results
+    /// downloaded from the service).
+    #[arg(long)]
+    capture: Option<PathBuf>,
     /// Evaluate at most this many evenly spaced points (0 = all).
     #[arg(long, default_value_t = 0)]
     max_points: usize,
@@ -19,7 +23,12 @@ pub struct EvalArgs {
 
 /// Runs the command and prints a table.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let m = evaluate_output(&args.output, &args.truth, args.max_points)?;
+    let m = evaluate_output(
+        &args.output,
+        &args.truth,
+        args.capture.as_deref(),
+        args.max_points,
+    )?;
     println!(
         "{:<20} {:>12} {:>12} {:>12} {:>10} {:>10}",
         "trajectory", "median mm", "p95 mm", "rmse mm", "ATE mm", "rot deg"
@@ -36,6 +45,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             v.ate_m * 1e3,
             v.rotation_rmse_deg
         );
+    }
+    for (name, why) in &m.baseline_failures {
+        println!("{name:<20} no solution: {why}");
     }
     println!("wrote {}", args.output.join(METRICS_FILE).display());
     Ok(())

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod demo_cmd;
 mod eval_cmd;
 mod progress;
 mod rectify_cmd;
@@ -31,6 +32,8 @@ enum Command {
     Token(token_cmd::TokenArgs),
     /// Simulate a capture with ground truth.
     Sim(sim_cmd::SimArgs),
+    /// Run the whole product once: simulate, serve, submit, wait, download.
+    Demo(demo_cmd::DemoArgs),
     /// Rectify a capture: estimate the motion and move every point by its own pose.
     Rectify(rectify_cmd::RectifyArgs),
     /// Score a rectification against a simulated capture's truth.
@@ -51,6 +54,7 @@ fn main() -> anyhow::Result<()> {
         Command::Worker(args) => worker_cmd::run(args),
         Command::Token(args) => token_cmd::run(args),
         Command::Sim(args) => sim_cmd::run(args),
+        Command::Demo(args) => demo_cmd::run(args),
         Command::Rectify(args) => rectify_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
     }

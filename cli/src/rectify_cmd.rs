@@ -6,8 +6,9 @@ use anyhow::{Context as _, bail};
 use clap::Args;
 use clap::builder::PossibleValuesParser;
 use flyscan_pipeline::capture::Capture;
+use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
-use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
 use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture};
 use flyscan_pipeline::rig::Rig;
 use flyscan_pipeline::trajectory::Trajectory;
@@ -24,6 +25,9 @@ pub struct RectifyArgs {
     /// A rig.json whose extrinsic replaces the capture's (e.g. from `flyscan calibrate`).
     #[arg(long)]
     calibration: Option<PathBuf>,
+    /// A static capture to calibrate from first (`flyscan calibrate` with defaults).
+    #[arg(long, conflicts_with = "calibration")]
+    calibration_capture: Option<PathBuf>,
     /// A TUM trajectory of the camera (`t_world_camera`): skip motion estimation and rectify
     /// with it; frames are then optional.
     #[arg(long)]
@@ -37,6 +41,10 @@ pub struct RectifyArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     overwrite: bool,
+    /// Also fit the baselines (constant velocity, smooth C2, visual odometry) on the same
+    /// inputs and save their trajectories in OUT/baselines for `flyscan eval`.
+    #[arg(long)]
+    baselines: bool,
 }
 
 /// Runs the command.
@@ -54,6 +62,14 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         .context("unknown format")?;
     let capture = Capture::open(&args.capture)?;
     let (extrinsic, source) = match &args.calibration {
+        None if args.calibration_capture.is_some() => {
+            let dir = args
+                .calibration_capture
+                .as_deref()
+                .unwrap_or(std::path::Path::new(""));
+            let ex = flyscan_pipeline::calibrate::calibrate_capture_dir(dir)?;
+            (ex, format!("calibrated from {}", dir.display()))
+        }
         Some(path) => {
             let rig = Rig::read(path)?;
             let Some(ex) = rig.extrinsic else {
@@ -82,6 +98,20 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         &|stage, f| bars.stage(stage, f),
     )?;
     bars.clear();
+    let mut extra_files = Vec::new();
+    if args.baselines
+        && let (Some(tracks), Some(associations)) = (&output.tracks, &output.associations)
+    {
+        for (kind, result) in run_fitted_baselines(&capture, tracks, associations) {
+            match result {
+                Ok(t) => extra_files.push((
+                    format!("{BASELINES_DIR}/{kind}.tum"),
+                    t.to_tum().into_bytes(),
+                )),
+                Err(e) => tracing::warn!("baseline {kind} found no solution: {e}"),
+            }
+        }
+    }
     let written = write_outputs(
         &args.output,
         &OutputRequest {
@@ -91,7 +121,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
             format,
             calibration_source: source,
             given_trajectory: args.trajectory.as_deref(),
-            extra_files: Vec::new(),
+            extra_files,
         },
         args.overwrite,
     )?;

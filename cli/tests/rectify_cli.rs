@@ -74,6 +74,10 @@ fn rectify_and_eval_a_balloon_capture() {
     let m = metrics(&out);
     let (method, raw) = (median(&m, "method"), median(&m, "raw"));
     assert!(method < raw / 4.0, "method {method} m vs raw {raw} m");
+    for baseline in ["constant_velocity", "smooth_c2", "visual_odometry"] {
+        let listed = m.get(baseline).is_some() || m["baseline_failures"].get(baseline).is_some();
+        assert!(listed, "{baseline} is neither scored nor explained: {m}");
+    }
     // A second run into the same folder is refused without --overwrite.
     let again = flyscan(&["rectify", &cap, "-o", &out]);
     assert!(!again.status.success());

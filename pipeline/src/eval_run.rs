@@ -1,13 +1,20 @@
 //! `flyscan eval` as a library call: scores a rectification's output folder against a simulated
-//! capture's truth (method and baselines side by side) and writes metrics.json.
+//! capture's truth — the method and every baseline of DESIGN §4 side by side — and writes
+//! metrics.json. Baselines run on the same tracks and 2D-3D pairs as the method; when the
+//! rectification did not save their trajectories, they are computed here (tracking and
+//! association are deterministic, so they see exactly the method's inputs).
 
+use crate::baselines::{BaselineConfig, BaselineKind, run_baseline};
 use crate::capture::Capture;
 use crate::error::{Error, Result};
 use crate::evaluate::{TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory};
 use crate::outputs::{
-    CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record, write_json,
+    BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
+    write_json,
 };
+use crate::rectify_capture::{StageTimings, track_and_associate};
 use crate::trajectory::Trajectory;
+use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -15,19 +22,36 @@ use std::path::Path;
 /// The metrics file name.
 pub const METRICS_FILE: &str = "metrics.json";
 
-/// metrics.json: the method and each baseline under its own name.
+/// The baselines every evaluation reports, after `raw`.
+pub const FITTED_BASELINES: [BaselineKind; 3] = [
+    BaselineKind::ConstantVelocity,
+    BaselineKind::SmoothC2,
+    BaselineKind::VisualOdometry,
+];
+
+/// metrics.json: the method and each baseline under its own name; a baseline that found no
+/// solution is listed in `baseline_failures` with its cause instead.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Metrics {
     pub method: TrajectoryMetrics,
     #[serde(flatten)]
     pub baselines: BTreeMap<String, TrajectoryMetrics>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub baseline_failures: BTreeMap<String, String>,
 }
 
 /// Scores `out_dir` (written by `flyscan rectify`) against `truth_dir`; writes and returns the
-/// metrics. `max_points` subsamples the scan evenly (0 = every point).
-pub fn evaluate_output(out_dir: &Path, truth_dir: &Path, max_points: usize) -> Result<Metrics> {
+/// metrics. `capture_dir` overrides the capture folder recorded in run.json (a rectification
+/// run by a worker recorded its scratch folder). `max_points` subsamples the scan evenly
+/// (0 = every point).
+pub fn evaluate_output(
+    out_dir: &Path,
+    truth_dir: &Path,
+    capture_dir: Option<&Path>,
+    max_points: usize,
+) -> Result<Metrics> {
     let run = read_run_record(out_dir)?;
-    let capture = Capture::open(&run.capture)?;
+    let capture = Capture::open(capture_dir.unwrap_or(&run.capture))?;
     let truth = Truth::read(truth_dir)?;
     let estimated = Trajectory::read_tum(&out_dir.join(TRAJECTORY_FILE))?;
     let calibration_path = out_dir.join(CALIBRATION_FILE);
@@ -36,14 +60,79 @@ pub fn evaluate_output(out_dir: &Path, truth_dir: &Path, max_points: usize) -> R
     let calibration: CalibrationRecord = serde_json::from_str(&text)
         .map_err(|e| Error::invalid(&calibration_path, format!("not a calibration record: {e}")))?;
     let extrinsic = calibration.extrinsic.camera_from_scanner();
-    let method = evaluate_trajectory(&capture.scan, &estimated, &extrinsic, &truth, max_points)?;
+    let score =
+        |t: &Trajectory| evaluate_trajectory(&capture.scan, t, &extrinsic, &truth, max_points);
+    let method = score(&estimated)?;
     let mut baselines = BTreeMap::new();
-    let raw = constant_pose_trajectory(&estimated);
     baselines.insert(
         "raw".to_string(),
-        evaluate_trajectory(&capture.scan, &raw, &extrinsic, &truth, max_points)?,
+        score(&constant_pose_trajectory(&estimated))?,
     );
-    let metrics = Metrics { method, baselines };
+    let mut baseline_failures = BTreeMap::new();
+    if run.given_trajectory.is_none() {
+        for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, &run.config)?
+        {
+            match trajectory.and_then(|t| score(&t)) {
+                Ok(m) => {
+                    baselines.insert(kind.name().to_string(), m);
+                }
+                Err(e) => {
+                    baseline_failures.insert(kind.name().to_string(), e.to_string());
+                }
+            }
+        }
+    }
+    let metrics = Metrics {
+        method,
+        baselines,
+        baseline_failures,
+    };
     write_json(&out_dir.join(METRICS_FILE), &metrics)?;
     Ok(metrics)
+}
+
+/// The fitted baselines' trajectories: read from `OUT/baselines/NAME.tum` when the
+/// rectification saved them, computed (and saved there) otherwise.
+fn baseline_trajectories(
+    out_dir: &Path,
+    capture: &Capture,
+    extrinsic: &Isometry3<f64>,
+    config: &crate::rectify_capture::PipelineConfig,
+) -> Result<Vec<(BaselineKind, Result<Trajectory>)>> {
+    let dir = out_dir.join(BASELINES_DIR);
+    let path = |k: BaselineKind| dir.join(format!("{}.tum", k.name()));
+    if FITTED_BASELINES.iter().all(|&k| path(k).exists()) {
+        return Ok(FITTED_BASELINES
+            .iter()
+            .map(|&k| (k, Trajectory::read_tum(&path(k))))
+            .collect());
+    }
+    let mut timings = StageTimings::default();
+    let (tracks, associations) =
+        track_and_associate(capture, extrinsic, config, &mut timings, &|_, _| {})?;
+    let results = run_fitted_baselines(capture, &tracks, &associations);
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    for (kind, r) in &results {
+        if let Ok(t) = r {
+            t.write_tum(&path(*kind))?;
+        }
+    }
+    Ok(results)
+}
+
+/// Runs every fitted baseline on the method's inputs; each may fail on its own.
+pub fn run_fitted_baselines(
+    capture: &Capture,
+    tracks: &crate::track::TrackSet,
+    associations: &crate::associate::Associations,
+) -> Vec<(BaselineKind, Result<Trajectory>)> {
+    let config = BaselineConfig::default();
+    FITTED_BASELINES
+        .iter()
+        .map(|&k| {
+            let r = run_baseline(k, &capture.frames, tracks, associations, &config)
+                .map(|b| b.trajectory);
+            (k, r)
+        })
+        .collect()
 }

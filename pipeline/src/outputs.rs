@@ -16,6 +16,8 @@ pub const TRAJECTORY_FILE: &str = "trajectory.tum";
 pub const CALIBRATION_FILE: &str = "calibration.json";
 /// Per-stage counts, residuals, timings and warnings.
 pub const DIAGNOSTICS_FILE: &str = "diagnostics.json";
+/// Folder of the baselines' trajectories (`NAME.tum`), when saved.
+pub const BASELINES_DIR: &str = "baselines";
 /// What was run on what: lets `flyscan eval` find the raw scan again.
 pub const RUN_FILE: &str = "run.json";
 

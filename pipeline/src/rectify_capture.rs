@@ -104,37 +104,13 @@ pub fn rectify_capture(
             (t.clone(), t.clone(), None, None, None)
         }
         None => {
-            if frames.len() < 3 {
-                return Err(Error::Stage(format!(
-                    "the capture has {} frames: motion estimation needs the panoramic video \
-                     (at least 3 frames), or give a trajectory",
-                    frames.len()
-                )));
-            }
-            check_video_covers_scan(capture)?;
-            let started = Instant::now();
-            let load = |k: usize| read_panorama_luma(&capture.frame_path(&frames[k]));
-            let tracks = track_panoramas(frames.len(), &load, &config.track, &|f| {
-                progress(Stage::Track, f)
-            })?;
-            timings.track_s = started.elapsed().as_secs_f64();
-            if tracks.tracks.is_empty() {
-                return Err(Error::Stage(
-                    "no feature could be tracked through the frames (too little texture?)".into(),
-                ));
-            }
-
-            let started = Instant::now();
-            progress(Stage::Associate, 0.0);
-            let associations = associate(
-                &capture.scan,
-                frames,
-                &tracks,
+            let (tracks, associations) = track_and_associate(
+                capture,
                 extrinsic_camera_scanner,
-                &config.associate,
+                config,
+                &mut timings,
+                progress,
             )?;
-            progress(Stage::Associate, 1.0);
-            timings.associate_s = started.elapsed().as_secs_f64();
 
             let started = Instant::now();
             let motion = estimate_motion(frames, &tracks, &associations, &config.motion, &|f| {
@@ -198,6 +174,49 @@ pub fn rectify_capture(
         timings,
         warnings,
     })
+}
+
+/// Steps 3 and 4: KLT tracks over the panoramas, then Eq. 3 anchors them to scan points.
+/// Shared by the pipeline and by evaluation (the baselines take the same inputs).
+pub fn track_and_associate(
+    capture: &Capture,
+    extrinsic_camera_scanner: &Isometry3<f64>,
+    config: &PipelineConfig,
+    timings: &mut StageTimings,
+    progress: &(dyn Fn(Stage, f64) + Sync),
+) -> Result<(TrackSet, Associations)> {
+    let frames = &capture.frames;
+    if frames.len() < 3 {
+        return Err(Error::Stage(format!(
+            "the capture has {} frames: motion estimation needs the panoramic video \
+             (at least 3 frames), or give a trajectory",
+            frames.len()
+        )));
+    }
+    check_video_covers_scan(capture)?;
+    let started = Instant::now();
+    let load = |k: usize| read_panorama_luma(&capture.frame_path(&frames[k]));
+    let tracks = track_panoramas(frames.len(), &load, &config.track, &|f| {
+        progress(Stage::Track, f)
+    })?;
+    timings.track_s = started.elapsed().as_secs_f64();
+    if tracks.tracks.is_empty() {
+        return Err(Error::Stage(
+            "no feature could be tracked through the frames (too little texture?)".into(),
+        ));
+    }
+    let started = Instant::now();
+    progress(Stage::Associate, 0.0);
+    let associations = associate(
+        &capture.scan,
+        frames,
+        &tracks,
+        extrinsic_camera_scanner,
+        &config.associate,
+    )?;
+    progress(Stage::Associate, 1.0);
+    timings.associate_s = started.elapsed().as_secs_f64();
+    Ok((tracks, associations))
 }
 
 /// Refuses a capture whose video does not span its scan (frames that stop early or start

@@ -2,6 +2,7 @@
 //! evaluate, survey) join here as they land, each a [`crate::JobKind`].
 
 pub mod noop;
+pub mod rectify;
 pub mod validate;
 
 use crate::Registry;
@@ -11,5 +12,6 @@ pub fn default_registry() -> Registry {
     let mut r = Registry::new();
     r.register(validate::Validate);
     r.register(noop::Noop);
+    r.register(rectify::Rectify);
     r
 }

@@ -75,7 +75,7 @@ fn params(job: &Job) -> Result<Params, JobFailure> {
 }
 
 /// A capture file's path as a safe relative path (no `..`, not absolute).
-fn safe_relative(path: &str) -> Option<PathBuf> {
+pub(crate) fn safe_relative(path: &str) -> Option<PathBuf> {
     let p = Path::new(path);
     let ok = !path.is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)));
     ok.then(|| p.to_path_buf())

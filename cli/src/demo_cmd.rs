@@ -1,0 +1,192 @@
+//! `flyscan demo`: the whole product on one machine with nothing to install. It simulates a
+//! tiny aerial capture, starts the embedded default service (`flyscan serve`: SQLite and a
+//! local folder, one in-process worker), creates a token, submits the capture through the API
+//! (`flyscan submit`), waits for the rectification, downloads the results and says where they
+//! and the service are. Each step is the real command run as a child process, so the demo
+//! exercises exactly what a user runs.
+
+use anyhow::{Context as _, bail};
+use clap::Args;
+use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig, simulate};
+use std::io::{Read as _, Write as _};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Run the demo: simulate, serve, submit, wait, download.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Folder for everything the demo makes (capture, database, objects, results).
+    #[arg(long, default_value = "./flyscan-demo")]
+    data: PathBuf,
+    /// Address for the service; default a free port on 127.0.0.1.
+    #[arg(long)]
+    listen: Option<SocketAddr>,
+    /// Simulation seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Stop the service when the results are in, instead of serving until Ctrl-C.
+    #[arg(long)]
+    exit_when_done: bool,
+}
+
+/// Stops the child service when the demo ends, however it ends.
+struct ServiceGuard(Child);
+
+impl Drop for ServiceGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Runs the demo.
+pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let exe = std::env::current_exe().context("find the flyscan binary")?;
+    std::fs::create_dir_all(&args.data)
+        .with_context(|| format!("create {}", args.data.display()))?;
+    let data = std::fs::canonicalize(&args.data)?;
+    let capture = data.join("capture");
+    if !capture.join("scan.e57").exists() {
+        eprintln!(
+            "1/4 simulating a tiny balloon capture of the temple into {}",
+            capture.display()
+        );
+        let config = SimConfig {
+            give_extrinsic: true,
+            ..SimConfig::new(
+                SceneKind::Temple,
+                MotionKind::Balloon,
+                Scale::Tiny,
+                args.seed,
+            )
+        };
+        simulate(&config, &capture, &|_| {}).context("simulate the capture")?;
+    } else {
+        eprintln!(
+            "1/4 using the capture simulated earlier in {}",
+            capture.display()
+        );
+    }
+    let service_data = data.join("service");
+    let token = create_token(&exe, &service_data)?;
+
+    let listen = match args.listen {
+        Some(a) => a,
+        None => free_local_port()?,
+    };
+    eprintln!("2/4 starting the embedded service on http://{listen} (SQLite + local folder)");
+    let child = Command::new(&exe)
+        .args([
+            "serve",
+            "--workers",
+            "1",
+            "--listen",
+            &listen.to_string(),
+            "--data",
+        ])
+        .arg(&service_data)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .spawn()
+        .context("start flyscan serve")?;
+    let mut guard = ServiceGuard(child);
+    wait_healthy(listen, &mut guard.0)?;
+
+    eprintln!("3/4 uploading the capture and rectifying it through the API");
+    let results = data.join("results");
+    if results.exists() {
+        std::fs::remove_dir_all(&results)?;
+    }
+    let url = format!("http://{listen}");
+    let status = Command::new(&exe)
+        .args([
+            "submit", "--server", &url, "--token", &token, "--watch", "-o",
+        ])
+        .arg(&results)
+        .arg(&capture)
+        .status()
+        .context("run flyscan submit")?;
+    if !status.success() {
+        bail!("the rectification did not succeed (flyscan submit exited with {status})");
+    }
+    eprintln!("4/4 done");
+    println!("results:  {}", results.display());
+    println!("capture:  {} (truth in truth/)", capture.display());
+    println!("service:  {url} (API docs {url}/docs, OpenAPI {url}/openapi.json)");
+    println!("token:    {token}");
+    println!(
+        "score it: flyscan eval {} --truth {} --capture {}",
+        results.display(),
+        capture.join("truth").display(),
+        capture.display()
+    );
+    if args.exit_when_done {
+        return Ok(());
+    }
+    eprintln!("serving until Ctrl-C");
+    let status = guard.0.wait()?;
+    if !status.success() {
+        bail!("the service stopped: {status}");
+    }
+    Ok(())
+}
+
+/// An admin token for the demo project, made with `flyscan token create`.
+fn create_token(exe: &Path, service_data: &Path) -> anyhow::Result<String> {
+    let out = Command::new(exe)
+        .args([
+            "token",
+            "create",
+            "--project",
+            "demo",
+            "--role",
+            "admin",
+            "--data",
+        ])
+        .arg(service_data)
+        .env("RUST_LOG", "warn")
+        .stderr(Stdio::inherit())
+        .output()
+        .context("run flyscan token create")?;
+    if !out.status.success() {
+        bail!("flyscan token create failed");
+    }
+    let token = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    if token.is_empty() {
+        bail!("flyscan token create printed no token");
+    }
+    Ok(token)
+}
+
+fn free_local_port() -> anyhow::Result<SocketAddr> {
+    let listener = TcpListener::bind("127.0.0.1:0").context("find a free port")?;
+    Ok(listener.local_addr()?)
+}
+
+/// Polls `/healthz` until the service answers 200, failing if it exits or takes over 60 s.
+fn wait_healthy(addr: SocketAddr, child: &mut Child) -> anyhow::Result<()> {
+    let started = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait()? {
+            bail!("flyscan serve exited before it was ready: {status}");
+        }
+        if let Ok(mut stream) = TcpStream::connect_timeout(&addr, Duration::from_millis(200)) {
+            let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
+            let request =
+                format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
+            if stream.write_all(request.as_bytes()).is_ok() {
+                let mut response = String::new();
+                let _ = stream.read_to_string(&mut response);
+                if response.starts_with("HTTP/1.1 200") {
+                    return Ok(());
+                }
+            }
+        }
+        if started.elapsed() > Duration::from_secs(60) {
+            bail!("flyscan serve did not become healthy within 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -1,0 +1,222 @@
+//! The service end to end, across processes, as a survey company runs it: `flyscan demo` on
+//! the embedded default (SQLite + local folder), and the scale-out shape — `flyscan serve
+//! --workers 0`, two `flyscan worker` processes, PostgreSQL and S3 (moto) — each compared
+//! with `flyscan rectify` run locally on the same capture: the same metrics.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn exe() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_flyscan"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+fn ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("flyscan runs");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// `flyscan eval` of a results folder; returns the method's and raw's median point errors.
+fn medians(results: &Path, capture: &Path) -> (f64, f64) {
+    ok(exe()
+        .arg("eval")
+        .arg(results)
+        .arg("--truth")
+        .arg(capture.join("truth"))
+        .arg("--capture")
+        .arg(capture));
+    let text = std::fs::read_to_string(results.join("metrics.json")).expect("metrics.json");
+    let m: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let get = |k: &str| m[k]["point_error_m"]["median"].as_f64().expect("a median");
+    (get("method"), get("raw"))
+}
+
+fn rectify_locally(capture: &Path, out: &Path) -> (f64, f64) {
+    ok(exe().arg("rectify").arg(capture).arg("-o").arg(out));
+    medians(out, capture)
+}
+
+fn assert_same(service: (f64, f64), local: (f64, f64)) {
+    assert!(
+        service.0 < service.1 / 4.0,
+        "service rectification {service:?}"
+    );
+    assert!(
+        (service.0 - local.0).abs() <= 1e-6 + 1e-3 * local.0,
+        "service {service:?} vs local {local:?}"
+    );
+}
+
+#[test]
+fn demo_on_the_embedded_default_matches_a_local_run() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("demo");
+    let stdout =
+        ok(exe()
+            .arg("demo")
+            .arg("--data")
+            .arg(&data)
+            .args(["--seed", "2", "--exit-when-done"]));
+    assert!(stdout.contains("results:"), "{stdout}");
+    let capture = data.join("capture");
+    let service = medians(&data.join("results"), &capture);
+    let local = rectify_locally(&capture, &dir.path().join("local"));
+    assert_same(service, local);
+}
+
+struct Kill(Vec<Child>);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn service_var(var: &str) -> Option<String> {
+    match std::env::var(var) {
+        Ok(v) if !v.is_empty() => Some(v),
+        _ => {
+            let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+            assert!(
+                !ci,
+                "{var} is not set under CI=true: scripts/services.sh starts it"
+            );
+            eprintln!("SKIPPED: {var} is not set (source scripts/services.sh to run it)");
+            None
+        }
+    }
+}
+
+#[test]
+fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
+    let (Some(db_base), Some(endpoint)) = (
+        service_var("FLYSCAN_TEST_DATABASE_URL"),
+        service_var("FLYSCAN_TEST_S3_ENDPOINT"),
+    ) else {
+        return;
+    };
+    let bucket = std::env::var("FLYSCAN_TEST_S3_BUCKET").unwrap_or_else(|_| "flyscan-test".into());
+    let tag = format!("e2e{}", std::process::id());
+    let psql = Command::new("psql")
+        .arg(&db_base)
+        .args([
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-qc",
+            &format!("CREATE SCHEMA {tag}"),
+        ])
+        .status()
+        .expect("psql runs");
+    assert!(psql.success(), "create the test schema");
+    let sep = if db_base.contains('?') { '&' } else { '?' };
+    let database_url = format!("{db_base}{sep}options[search_path]={tag}");
+    let store_url = format!("s3://{bucket}/{tag}");
+    let env = |c: &mut Command| {
+        c.env("DATABASE_URL", &database_url)
+            .env("FLYSCAN_STORE_URL", &store_url)
+            .env("AWS_ENDPOINT", &endpoint)
+            .env("AWS_ALLOW_HTTP", "true")
+            .env_remove("FLYSCAN_WORKERS");
+    };
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let capture = dir.path().join("capture");
+    ok(exe()
+        .args([
+            "sim",
+            "--scene",
+            "hall",
+            "--motion",
+            "crane",
+            "--scale",
+            "tiny",
+            "--seed",
+            "4",
+            "--give-extrinsic",
+            "-o",
+        ])
+        .arg(&capture));
+
+    let data = dir.path().join("service");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+    let addr = listener.local_addr().expect("addr");
+    drop(listener);
+    let mut serve = exe();
+    env(&mut serve);
+    serve
+        .args([
+            "serve",
+            "--workers",
+            "0",
+            "--listen",
+            &addr.to_string(),
+            "--data",
+        ])
+        .arg(&data)
+        .stdin(Stdio::null());
+    let mut children = Kill(vec![serve.spawn().expect("start serve")]);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::net::TcpStream::connect(addr).is_err() {
+        assert!(Instant::now() < deadline, "serve did not listen");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    for i in 0..2 {
+        let mut worker = exe();
+        env(&mut worker);
+        worker
+            .arg("worker")
+            .arg("--data")
+            .arg(data.join(format!("worker{i}")))
+            .stdin(Stdio::null());
+        children.0.push(worker.spawn().expect("start a worker"));
+    }
+    let mut token = exe();
+    env(&mut token);
+    token
+        .args([
+            "token",
+            "create",
+            "--project",
+            "e2e",
+            "--role",
+            "admin",
+            "--data",
+        ])
+        .arg(&data);
+    let token = ok(&mut token).trim().to_string();
+
+    let results = dir.path().join("results");
+    ok(exe()
+        .args([
+            "submit",
+            "--server",
+            &format!("http://{addr}"),
+            "--token",
+            &token,
+            "--watch",
+            "-o",
+        ])
+        .arg(&results)
+        .arg(&capture));
+    for f in [
+        "rectified.e57",
+        "trajectory.tum",
+        "diagnostics.json",
+        "calibration.json",
+    ] {
+        assert!(results.join(f).exists(), "{f} was not downloaded");
+    }
+    let service = medians(&results, &capture);
+    let local = rectify_locally(&capture, &dir.path().join("local"));
+    assert_same(service, local);
+}
