@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod demo_cmd;
+mod align_cmd;
 mod eval_cmd;
 mod progress;
 mod rectify_cmd;
@@ -36,6 +37,8 @@ enum Command {
     Demo(demo_cmd::DemoArgs),
     /// Rectify a capture: estimate the motion and move every point by its own pose.
     Rectify(rectify_cmd::RectifyArgs),
+    /// Align scans (rectified, static captures, scan files) into the first one's frame.
+    Align(align_cmd::AlignArgs),
     /// Score a rectification against a simulated capture's truth.
     Eval(eval_cmd::EvalArgs),
 }
@@ -56,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(args) => sim_cmd::run(args),
         Command::Demo(args) => demo_cmd::run(args),
         Command::Rectify(args) => rectify_cmd::run(args),
+        Command::Align(args) => align_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
     }
 }

@@ -12,6 +12,7 @@
 //! - a 6-vector pose increment is `[ωx, ωy, ωz, vx, vy, vz]`: a rotation vector first, then a
 //!   translation; see [`geometry::apply_increment`].
 
+pub mod align;
 pub mod associate;
 pub mod baselines;
 pub mod calibrate;
@@ -22,6 +23,7 @@ pub mod evaluate;
 pub mod formats;
 pub mod frames;
 pub mod geometry;
+pub mod landmarks;
 pub mod motion;
 pub mod outputs;
 pub mod rectify;

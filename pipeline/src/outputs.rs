@@ -137,6 +137,13 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
     write_json(&dir.join(DIAGNOSTICS_FILE), &diagnostics_json(r.output))?;
     names.push(DIAGNOSTICS_FILE.into());
 
+    // The tracks anchored in W with their descriptors, for `flyscan align`.
+    if let Some(landmarks) = crate::landmarks::landmarks_of_output(r.output) {
+        let path = dir.join(crate::landmarks::LANDMARKS_FILE);
+        crate::landmarks::write_landmarks(&path, &landmarks)?;
+        names.push(crate::landmarks::LANDMARKS_FILE.into());
+    }
+
     let capture_abs =
         std::fs::canonicalize(&r.capture.dir).unwrap_or_else(|_| r.capture.dir.clone());
     let run = RunRecord {

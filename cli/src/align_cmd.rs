@@ -1,0 +1,164 @@
+//! `flyscan align`: brings rectified scans, static captures and plain scan files into the
+//! first one's frame (DESIGN §4 step 7) and writes the merged cloud, the transforms, the
+//! diagnostics and a top view.
+
+use crate::progress::StageBars;
+use anyhow::{Context as _, bail};
+use clap::Args;
+use clap::builder::PossibleValuesParser;
+use flyscan_pipeline::align::inputs::{LoadOptions, LoadedScan, load_input};
+use flyscan_pipeline::align::output::{TransformsFile, diagnostics_json, write_alignment};
+use flyscan_pipeline::align::{AlignCloud, AlignConfig, RouteChoice, align_scans};
+use flyscan_pipeline::geometry::isometry_to_wxyz;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Align scans into the first one's frame, with no initial guess needed.
+#[derive(Debug, Args)]
+pub struct AlignArgs {
+    /// Rectify output folders, static capture folders or scan files (the first is the frame).
+    #[arg(required = true, num_args = 2..)]
+    scans: Vec<PathBuf>,
+    /// Output folder.
+    #[arg(short = 'o', long = "output")]
+    output: PathBuf,
+    /// Thin the merged cloud to one point per voxel of this edge, metres.
+    #[arg(long)]
+    voxel: Option<f64>,
+    /// A transforms.json with an initial transform per scan (into the first one's frame):
+    /// ICP alone refines them.
+    #[arg(long)]
+    guess: Option<PathBuf>,
+    /// Global registration: landmarks first with the geometric fallback, or one of them.
+    #[arg(long, default_value = "auto", value_parser = PossibleValuesParser::new(["auto", "landmarks", "geometric"]))]
+    route: String,
+    /// A JSON file of alignment settings (the `config` of a diagnostics.json); missing keys
+    /// take defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Replace the output folder if it exists.
+    #[arg(long)]
+    overwrite: bool,
+}
+
+/// Runs the command.
+pub fn run(args: AlignArgs) -> anyhow::Result<()> {
+    let mut config: AlignConfig = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{} is not an alignment config", path.display()))?
+        }
+        None => AlignConfig::default(),
+    };
+    config.route = match args.route.as_str() {
+        "landmarks" => RouteChoice::Landmarks,
+        "geometric" => RouteChoice::Geometric,
+        _ => RouteChoice::Auto,
+    };
+    if let Some(v) = args.voxel
+        && !(v.is_finite() && v > 0.0)
+    {
+        bail!("--voxel must be a positive length in metres, got {v}");
+    }
+    let guesses = match &args.guess {
+        Some(path) => {
+            let file = TransformsFile::read(path)?;
+            if file.scans.len() != args.scans.len() {
+                bail!(
+                    "{}: {} transforms for {} scans",
+                    path.display(),
+                    file.scans.len(),
+                    args.scans.len()
+                );
+            }
+            Some(file.isometries())
+        }
+        None => None,
+    };
+    let started = Instant::now();
+    let options = LoadOptions::default();
+    let mut inputs: Vec<LoadedScan> = Vec::new();
+    for path in &args.scans {
+        let loaded =
+            load_input(path, &options).with_context(|| format!("loading {}", path.display()))?;
+        tracing::info!(
+            scan = %loaded.cloud.name, kind = ?loaded.kind, points = loaded.scan.points.len(),
+            landmarks = loaded.cloud.landmarks.as_ref().map_or(0, Vec::len), "loaded"
+        );
+        inputs.push(loaded);
+    }
+    let load_s = started.elapsed().as_secs_f64();
+    let clouds: Vec<AlignCloud> = inputs.iter().map(|i| i.cloud.clone()).collect();
+    let bars = StageBars::new();
+    let started = Instant::now();
+    let alignment = align_scans(&clouds, guesses.as_deref(), &config, &|f| {
+        bars.update("align", f)
+    })?;
+    bars.clear();
+    let align_s = started.elapsed().as_secs_f64();
+    let mut diagnostics = diagnostics_json(&inputs, &alignment);
+    if let Some(obj) = diagnostics.as_object_mut() {
+        obj.insert(
+            "timings_s".into(),
+            serde_json::json!({ "load": load_s, "align": align_s }),
+        );
+    }
+    write_alignment(
+        &args.output,
+        &inputs,
+        &alignment,
+        &config,
+        args.voxel,
+        &diagnostics,
+        args.overwrite,
+    )?;
+    println!(
+        "{:<24} {:>10} {:>8} {:>8} {:>10} {:>10}  translation m / rotation wxyz",
+        "scan", "route", "matches", "inliers", "overlap", "rmse mm"
+    );
+    for (k, input) in inputs.iter().enumerate() {
+        let (q, t) = isometry_to_wxyz(&alignment.transforms[k]);
+        let (route, matches, inliers, overlap, rmse) = match alignment.pairs[k].as_ref() {
+            Some((_, r)) => {
+                let (m, i) = match (&r.geometric, &r.landmarks) {
+                    (Some(g), _) if r.route == flyscan_pipeline::align::Route::Geometric => {
+                        (g.matches, g.inliers)
+                    }
+                    (_, Some(l)) => (l.matches, l.inliers),
+                    _ => (0, 0),
+                };
+                (
+                    format!("{:?}", r.route).to_lowercase(),
+                    m,
+                    i,
+                    r.icp.overlap,
+                    r.icp.rmse_m * 1e3,
+                )
+            }
+            None => ("frame".into(), 0, 0, 1.0, 0.0),
+        };
+        println!(
+            "{:<24} {:>10} {:>8} {:>8} {:>10.3} {:>10.2}  [{:.4}, {:.4}, {:.4}] / [{:.6}, {:.6}, {:.6}, {:.6}]",
+            input.cloud.name,
+            route,
+            matches,
+            inliers,
+            overlap,
+            rmse,
+            t[0],
+            t[1],
+            t[2],
+            q[0],
+            q[1],
+            q[2],
+            q[3]
+        );
+    }
+    println!(
+        "wrote {} (load {load_s:.1} s, align {align_s:.1} s)",
+        args.output.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,399 @@
+//! Point-to-plane ICP with a robust (Geman–McClure) kernel, coarse to fine: each stage pairs
+//! every source point with its nearest target point within the stage's distance, and takes
+//! Gauss–Newton steps on `Σ ρ(nᵀ(T p − x))` until the step is negligible; then the distance
+//! halves, down to the finest. The update is the workspace's one convention
+//! (`R ← exp(ω) R, t ← t + v`, see [`crate::geometry::apply_increment`]), so with `a = R p` the
+//! residual's Jacobian is `[(a × n)ᵀ, nᵀ]`.
+//!
+//! The hot kernel (pairing and accumulating the normal equations) has a serial reference and
+//! a rayon twin with the same signature; both sum fixed chunks and add the chunk sums in
+//! order, so they return bit-identical results and the whole ICP is deterministic.
+
+use super::knn::PointIndex;
+use super::normals::{NormalParams, estimate_normals};
+use crate::geometry::apply_increment;
+use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Settings of ICP.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct IcpConfig {
+    /// Pairing distance of the first (coarsest) stage.
+    pub max_correspondence_m: f64,
+    /// Pairing distance of the last stage; stages halve the distance down to this.
+    pub min_correspondence_m: f64,
+    /// Geman–McClure scale as a fraction of the stage's pairing distance.
+    pub kernel_fraction: f64,
+    /// Gauss–Newton iterations per stage at most.
+    pub max_iterations_per_stage: u32,
+    /// A stage ends when a step rotates less than this…
+    pub converged_rotation_rad: f64,
+    /// …and moves less than this.
+    pub converged_translation_m: f64,
+    /// Use rayon (results are identical either way).
+    pub parallel: bool,
+}
+
+impl Default for IcpConfig {
+    fn default() -> Self {
+        IcpConfig {
+            max_correspondence_m: 1.0,
+            min_correspondence_m: 0.1,
+            kernel_fraction: 0.5,
+            max_iterations_per_stage: 30,
+            converged_rotation_rad: 1e-6,
+            converged_translation_m: 1e-5,
+            parallel: true,
+        }
+    }
+}
+
+/// The fixed cloud of ICP: points that have a normal, with their index.
+pub struct IcpTarget {
+    pub points: Vec<[f64; 3]>,
+    pub normals: Vec<[f64; 3]>,
+    index: PointIndex,
+}
+
+impl IcpTarget {
+    /// Estimates normals on `points` (in the target's frame, scanner near `viewpoint`) and
+    /// keeps the points that have one.
+    pub fn new(points: &[[f64; 3]], normal_params: &NormalParams, viewpoint: &[f64; 3]) -> Self {
+        let index = PointIndex::new(points);
+        let normals = estimate_normals(points, &index, normal_params, viewpoint);
+        let (points, normals): (Vec<_>, Vec<_>) = points
+            .iter()
+            .zip(normals)
+            .filter_map(|(p, n)| n.map(|n| (*p, n)))
+            .unzip();
+        IcpTarget::from_parts(points, normals)
+    }
+
+    /// A target from points and their unit normals (same length).
+    pub fn from_parts(points: Vec<[f64; 3]>, normals: Vec<[f64; 3]>) -> Self {
+        let index = PointIndex::new(&points);
+        IcpTarget {
+            points,
+            normals,
+            index,
+        }
+    }
+
+    /// Number of points with a normal.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether no point has a normal.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The nearest target point (index, squared distance).
+    pub fn nearest(&self, q: &[f64; 3]) -> Option<(usize, f64)> {
+        self.index.nearest(q)
+    }
+}
+
+/// The normal equations of one linearisation, with what they were built from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormalEquations {
+    pub hessian: Matrix6<f64>,
+    pub gradient: Vector6<f64>,
+    /// Σ ρ(r) of the paired points.
+    pub cost: f64,
+    /// Σ r² (unweighted) of the paired points.
+    pub squared_residuals: f64,
+    pub pairs: usize,
+}
+
+impl NormalEquations {
+    fn zero() -> Self {
+        NormalEquations {
+            hessian: Matrix6::zeros(),
+            gradient: Vector6::zeros(),
+            cost: 0.0,
+            squared_residuals: 0.0,
+            pairs: 0,
+        }
+    }
+
+    fn add(&mut self, o: &NormalEquations) {
+        self.hessian += o.hessian;
+        self.gradient += o.gradient;
+        self.cost += o.cost;
+        self.squared_residuals += o.squared_residuals;
+        self.pairs += o.pairs;
+    }
+}
+
+/// Points summed together before chunk sums are added (fixed: it sets the summation order).
+const CHUNK: usize = 512;
+
+fn accumulate_chunk(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    t_target_source: &Isometry3<f64>,
+    max_distance_m: f64,
+    kernel_m: f64,
+) -> NormalEquations {
+    let mut eq = NormalEquations::zero();
+    let max_d2 = max_distance_m * max_distance_m;
+    let s2 = kernel_m * kernel_m;
+    for p in source {
+        let a = t_target_source.rotation * Vector3::from(*p);
+        let q = a + t_target_source.translation.vector;
+        let Some((k, d2)) = target.nearest(&[q.x, q.y, q.z]) else {
+            continue;
+        };
+        if d2 > max_d2 {
+            continue;
+        }
+        let n = Vector3::from(target.normals[k]);
+        let r = n.dot(&(q - Vector3::from(target.points[k])));
+        // Geman–McClure: ρ(r) = r² s² / (s² + r²) / 2, IRLS weight (s² / (s² + r²))².
+        let denom = s2 + r * r;
+        let w = (s2 / denom).powi(2);
+        let an = a.cross(&n);
+        let j = Vector6::new(an.x, an.y, an.z, n.x, n.y, n.z);
+        eq.hessian += w * j * j.transpose();
+        eq.gradient += w * r * j;
+        eq.cost += 0.5 * r * r * s2 / denom;
+        eq.squared_residuals += r * r;
+        eq.pairs += 1;
+    }
+    eq
+}
+
+/// Pairs and linearises every source point, one chunk after another (the reference).
+pub fn accumulate_serial(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    t_target_source: &Isometry3<f64>,
+    max_distance_m: f64,
+    kernel_m: f64,
+) -> NormalEquations {
+    let mut total = NormalEquations::zero();
+    for chunk in source.chunks(CHUNK) {
+        total.add(&accumulate_chunk(
+            chunk,
+            target,
+            t_target_source,
+            max_distance_m,
+            kernel_m,
+        ));
+    }
+    total
+}
+
+/// [`accumulate_serial`]'s rayon twin: chunks in parallel, chunk sums added in order.
+pub fn accumulate_parallel(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    t_target_source: &Isometry3<f64>,
+    max_distance_m: f64,
+    kernel_m: f64,
+) -> NormalEquations {
+    let parts: Vec<NormalEquations> = source
+        .par_chunks(CHUNK)
+        .map(|c| accumulate_chunk(c, target, t_target_source, max_distance_m, kernel_m))
+        .collect();
+    let mut total = NormalEquations::zero();
+    for p in &parts {
+        total.add(p);
+    }
+    total
+}
+
+/// What ICP did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IcpResult {
+    /// Maps source coordinates into the target's frame.
+    pub t_target_source: Isometry3<f64>,
+    pub iterations: u32,
+    /// Every stage ended by a negligible step rather than the iteration cap.
+    pub converged: bool,
+    /// Source points paired at the finest distance.
+    pub pairs: usize,
+    /// `pairs` over the source points: the share of the source the target covers.
+    pub overlap: f64,
+    /// RMS point-to-plane residual of the final pairs.
+    pub rmse_m: f64,
+}
+
+/// Registers `source` onto `target` from `init` (`t_target_source`). Never fails: a source
+/// that finds no pair keeps `init`, with `pairs` 0.
+pub fn icp_point_to_plane(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    init: &Isometry3<f64>,
+    config: &IcpConfig,
+) -> IcpResult {
+    let accumulate = if config.parallel {
+        accumulate_parallel
+    } else {
+        accumulate_serial
+    };
+    let mut pose = *init;
+    let mut iterations = 0;
+    let mut converged = true;
+    let finest = config.min_correspondence_m.max(1e-6);
+    let mut distance = config.max_correspondence_m.max(finest);
+    loop {
+        let kernel = (config.kernel_fraction * distance).max(1e-9);
+        let mut stage_converged = false;
+        for _ in 0..config.max_iterations_per_stage {
+            let eq = accumulate(source, target, &pose, distance, kernel);
+            if eq.pairs < 6 {
+                break;
+            }
+            iterations += 1;
+            let damping = 1e-9 * eq.hessian.trace().max(1e-12);
+            let h = eq.hessian + Matrix6::identity() * damping;
+            let Some(chol) = h.cholesky() else { break };
+            let delta = -chol.solve(&eq.gradient);
+            pose = apply_increment(
+                &pose,
+                &[delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]],
+            );
+            let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
+            let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
+            if !(rot.is_finite() && trans.is_finite()) {
+                pose = *init;
+                break;
+            }
+            if rot < config.converged_rotation_rad && trans < config.converged_translation_m {
+                stage_converged = true;
+                break;
+            }
+        }
+        converged &= stage_converged;
+        if distance <= finest * (1.0 + 1e-9) {
+            break;
+        }
+        distance = (distance * 0.5).max(finest);
+    }
+    let eq = accumulate(
+        source,
+        target,
+        &pose,
+        finest,
+        config.kernel_fraction * finest,
+    );
+    IcpResult {
+        t_target_source: pose,
+        iterations,
+        converged,
+        pairs: eq.pairs,
+        overlap: eq.pairs as f64 / source.len().max(1) as f64,
+        rmse_m: if eq.pairs > 0 {
+            (eq.squared_residuals / eq.pairs as f64).sqrt()
+        } else {
+            f64::NAN
+        },
+    }
+}
+
+/// Applies a transform to every point.
+pub fn transform_points(points: &[[f64; 3]], t: &Isometry3<f64>) -> Vec<[f64; 3]> {
+    points
+        .iter()
+        .map(|p| {
+            let q = t * Point3::from(*p);
+            [q.x, q.y, q.z]
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A room-like cloud: floor, two walls and a box, sampled on a grid with a little noise.
+    fn room(noise_seed: u64) -> Vec<[f64; 3]> {
+        let mut s = noise_seed;
+        let mut noise = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.004
+        };
+        let mut pts = Vec::new();
+        for i in 0..60 {
+            for j in 0..60 {
+                let (a, b) = (f64::from(i) * 0.2 - 6.0, f64::from(j) * 0.2 - 6.0);
+                pts.push([a, b, noise()]);
+                pts.push([a, 6.0 + noise(), b * 0.5 + 3.0]);
+                pts.push([-6.0 + noise(), a, b * 0.5 + 3.0]);
+            }
+        }
+        for i in 0..20 {
+            for j in 0..20 {
+                let (a, b) = (f64::from(i) * 0.1, f64::from(j) * 0.1);
+                pts.push([1.0 + a, 1.0 + b, 2.0 + noise()]);
+                pts.push([1.0 + a, 1.0 + noise(), b]);
+                pts.push([1.0 + noise(), 1.0 + a, b]);
+            }
+        }
+        pts
+    }
+
+    fn target_of(points: &[[f64; 3]]) -> IcpTarget {
+        IcpTarget::new(
+            points,
+            &NormalParams {
+                radius_m: 0.6,
+                max_neighbours: 16,
+                min_neighbours: 5,
+            },
+            &[0.0, 0.0, 1.5],
+        )
+    }
+
+    #[test]
+    fn serial_and_parallel_accumulation_are_identical() {
+        let target = target_of(&room(1));
+        let source = room(2);
+        let pose = apply_increment(
+            &Isometry3::identity(),
+            &[0.01, -0.02, 0.03, 0.1, 0.05, -0.1],
+        );
+        let a = accumulate_serial(&source, &target, &pose, 0.5, 0.25);
+        let b = accumulate_parallel(&source, &target, &pose, 0.5, 0.25);
+        assert!(a.pairs > 1000);
+        assert_eq!(a, b);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(12))]
+        #[test]
+        fn recovers_a_small_offset(wx in -0.05f64..0.05, wy in -0.05f64..0.05, wz in -0.1f64..0.1,
+                                   tx in -0.4f64..0.4, ty in -0.4f64..0.4, tz in -0.2f64..0.2) {
+            let truth = apply_increment(&Isometry3::identity(), &[wx, wy, wz, tx, ty, tz]);
+            let target = target_of(&room(3));
+            // The source is the room seen from another frame: p_source = truth⁻¹ p_target.
+            let source = transform_points(&room(4), &truth.inverse());
+            let serial = IcpConfig { parallel: false, min_correspondence_m: 0.05, ..IcpConfig::default() };
+            let r = icp_point_to_plane(&source, &target, &Isometry3::identity(), &serial);
+            let p = icp_point_to_plane(&source, &target, &Isometry3::identity(),
+                                       &IcpConfig { parallel: true, ..serial.clone() });
+            prop_assert_eq!(&r, &p);
+            prop_assert!(r.t_target_source.rotation.angle_to(&truth.rotation) < 2e-4,
+                         "rotation off by {}", r.t_target_source.rotation.angle_to(&truth.rotation));
+            prop_assert!((r.t_target_source.translation.vector - truth.translation.vector).norm() < 2e-3);
+            prop_assert!(r.overlap > 0.9 && r.rmse_m < 0.01);
+        }
+    }
+
+    #[test]
+    fn an_empty_source_keeps_the_guess() {
+        let target = target_of(&room(5));
+        let init = apply_increment(&Isometry3::identity(), &[0.0, 0.0, 0.1, 1.0, 0.0, 0.0]);
+        let r = icp_point_to_plane(&[], &target, &init, &IcpConfig::default());
+        assert_eq!(r.pairs, 0);
+        assert_eq!(r.t_target_source, init);
+    }
+}

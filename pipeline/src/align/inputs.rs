@@ -1,0 +1,224 @@
+//! What `align` accepts, loaded into one shape: a rectify output folder (the rectified cloud in
+//! its W, landmarks from `landmarks.bin` or re-tracked with its trajectory), a static capture
+//! folder (the scan moved into C by the extrinsic, landmarks from a few tracked frames), or a
+//! plain scan file (every scan in it moved by its own pose into the file's frame; no images,
+//! so only the geometric route applies).
+
+use super::AlignCloud;
+use crate::associate::AssociateConfig;
+use crate::capture::{Capture, RIG_FILE};
+use crate::error::{Error, Result};
+use crate::formats::{ScanFormat, read_scans, read_single_scan};
+use crate::geometry::transform_point;
+use crate::landmarks::{
+    LANDMARKS_FILE, landmarks_of_static_capture, landmarks_with_trajectory, read_landmarks,
+};
+use crate::outputs::{
+    CALIBRATION_FILE, CalibrationRecord, RUN_FILE, TRAJECTORY_FILE, read_run_record,
+    rectified_file_name,
+};
+use crate::scan::Scan;
+use crate::track::TrackConfig;
+use crate::trajectory::Trajectory;
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// What an input turned out to be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputKind {
+    RectifyOutput,
+    StaticCapture,
+    ScanFile,
+}
+
+/// How landmarks are found where a folder has none stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LoadOptions {
+    pub track: TrackConfig,
+    pub associate: AssociateConfig,
+    /// Frames tracked in a static capture.
+    pub static_tracked_frames: usize,
+    /// Track a rectify output's capture again when it has no landmarks.bin (e.g. it was
+    /// rectified with a given trajectory).
+    pub retrack_missing: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions {
+            track: TrackConfig::default(),
+            associate: AssociateConfig::default(),
+            static_tracked_frames: 4,
+            retrack_missing: true,
+        }
+    }
+}
+
+/// One loaded input: the cloud to register and the full scan (attributes kept) to merge.
+#[derive(Debug, Clone)]
+pub struct LoadedScan {
+    pub kind: InputKind,
+    pub cloud: AlignCloud,
+    /// Points in the same frame as `cloud.points`, with colour, intensity and time.
+    pub scan: Scan,
+    /// Where the landmarks came from (or why there are none).
+    pub landmark_source: String,
+}
+
+fn name_of(path: &Path) -> String {
+    path.file_name()
+        .or_else(|| path.file_stem())
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
+}
+
+/// Loads one input (see the module comment for the kinds).
+pub fn load_input(path: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+    if path.is_dir() {
+        if path.join(RUN_FILE).exists() {
+            return load_rectify_output(path, options);
+        }
+        if path.join(RIG_FILE).exists() {
+            return load_static_capture(path, options);
+        }
+        return Err(Error::invalid(
+            path,
+            "neither a rectify output folder (run.json) nor a capture folder (rig.json)",
+        ));
+    }
+    if !path.exists() {
+        return Err(Error::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or folder"),
+        ));
+    }
+    load_scan_file(path)
+}
+
+fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+    let run = read_run_record(dir)?;
+    let format = ScanFormat::from_extension(Path::new(&format!("x.{}", run.output_format)))
+        .unwrap_or(ScanFormat::E57);
+    let scan = read_single_scan(&dir.join(rectified_file_name(format)))?;
+    let lm_path = dir.join(LANDMARKS_FILE);
+    let (landmarks, landmark_source) = if lm_path.exists() {
+        (Some(read_landmarks(&lm_path)?), LANDMARKS_FILE.to_string())
+    } else if options.retrack_missing {
+        let capture = Capture::open(&run.capture)?;
+        if capture.frames.len() < 2 {
+            (None, "none: the capture has no frames".to_string())
+        } else {
+            let cal_path = dir.join(CALIBRATION_FILE);
+            let text = std::fs::read_to_string(&cal_path).map_err(|e| Error::io(&cal_path, e))?;
+            let cal: CalibrationRecord = serde_json::from_str(&text)
+                .map_err(|e| Error::invalid(&cal_path, format!("not a calibration record: {e}")))?;
+            let trajectory = Trajectory::read_tum(&dir.join(TRAJECTORY_FILE))?;
+            let lm = landmarks_with_trajectory(
+                &capture,
+                &cal.extrinsic.camera_from_scanner(),
+                &trajectory,
+                &options.track,
+                &options.associate,
+            )?;
+            (Some(lm), "tracked again with trajectory.tum".to_string())
+        }
+    } else {
+        (None, "none: no landmarks.bin".to_string())
+    };
+    Ok(LoadedScan {
+        kind: InputKind::RectifyOutput,
+        cloud: AlignCloud {
+            name: name_of(dir),
+            points: scan.points.clone(),
+            landmarks,
+            viewpoint: [0.0; 3],
+        },
+        scan,
+        landmark_source,
+    })
+}
+
+fn load_static_capture(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+    let capture = Capture::open(dir)?;
+    let extrinsic = capture
+        .rig
+        .extrinsic
+        .ok_or_else(|| {
+            Error::invalid(
+                dir.join(RIG_FILE),
+                "a static capture needs its extrinsic in rig.json (see `flyscan calibrate`)",
+            )
+        })?
+        .camera_from_scanner();
+    let mut scan = capture.scan.clone();
+    scan.points = scan
+        .points
+        .iter()
+        .map(|p| transform_point(&extrinsic, p))
+        .collect();
+    scan.pose = Isometry3::identity();
+    let (landmarks, landmark_source) = if capture.frames.is_empty() {
+        (None, "none: the capture has no frames".to_string())
+    } else {
+        let lm = landmarks_of_static_capture(
+            &capture,
+            &extrinsic,
+            options.static_tracked_frames,
+            &options.track,
+            &options.associate,
+        )?;
+        (
+            Some(lm),
+            format!("{} tracked frames", options.static_tracked_frames),
+        )
+    };
+    Ok(LoadedScan {
+        kind: InputKind::StaticCapture,
+        cloud: AlignCloud {
+            name: name_of(dir),
+            points: scan.points.clone(),
+            landmarks,
+            viewpoint: [0.0; 3],
+        },
+        scan,
+        landmark_source,
+    })
+}
+
+fn load_scan_file(path: &Path) -> Result<LoadedScan> {
+    let scans = read_scans(path)?;
+    if scans.is_empty() {
+        return Err(Error::invalid(path, "the file holds no scan"));
+    }
+    let viewpoint = scans[0].pose.translation.vector;
+    let moved: Vec<Scan> = scans
+        .into_iter()
+        .map(|mut s| {
+            s.points = s
+                .points
+                .iter()
+                .map(|p| transform_point(&s.pose, p))
+                .collect();
+            s.pose = Isometry3::identity();
+            s
+        })
+        .collect();
+    let scan = super::output::concat_scans(&moved, &name_of(path));
+    if scan.is_empty() {
+        return Err(Error::invalid(path, "the file's scans hold no point"));
+    }
+    Ok(LoadedScan {
+        kind: InputKind::ScanFile,
+        cloud: AlignCloud {
+            name: name_of(path),
+            points: scan.points.clone(),
+            landmarks: None,
+            viewpoint: [viewpoint.x, viewpoint.y, viewpoint.z],
+        },
+        scan,
+        landmark_source: "none: a plain scan file has no images".to_string(),
+    })
+}

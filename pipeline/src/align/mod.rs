@@ -1,0 +1,555 @@
+//! Scan alignment (DESIGN §4 step 7, the paper's §3.4): brings rectified aerial scans and
+//! static ground scans into the first scan's frame with no initial guess.
+//!
+//! Owns: descriptor matching of landmarks between captures ([`matching`]), RANSAC over 3D–3D
+//! pairs with Umeyama's fit ([`ransac`]), the geometric fallback for scans whose images do not
+//! match (FPFH + RANSAC, [`fpfh`]), point-to-plane ICP with a robust kernel ([`icp`]), normals,
+//! voxel thinning, nearest neighbours, cloud-to-cloud distance ([`c2c`]), loading inputs
+//! ([`inputs`]) and writing the merged result ([`output`]).
+//!
+//! [`register_pair`] is the method, in the paper's order:
+//! 1. match the two captures' landmarks (feature tracks with 3D points) by descriptor;
+//! 2. estimate the rigid transform from the matched 3D points (RANSAC + Umeyama);
+//! 3. refine with point-to-plane ICP on the clouds.
+//!
+//! When step 1–2 find nothing trustworthy (no landmarks, images that do not match), FPFH
+//! features on the thinned clouds replace the landmarks; with a guess, ICP alone runs. The
+//! result says which route it took and how well the scans then overlap.
+
+pub mod c2c;
+pub mod fpfh;
+pub mod icp;
+pub mod inputs;
+pub mod knn;
+pub mod matching;
+pub mod normals;
+pub mod output;
+pub mod picture;
+pub mod ransac;
+pub mod voxel;
+
+use crate::landmarks::Landmark;
+use icp::{IcpConfig, IcpResult, IcpTarget, icp_point_to_plane};
+use knn::PointIndex;
+use matching::{MatchConfig, match_descriptors};
+use nalgebra::{Isometry3, Vector3};
+use normals::{NormalParams, estimate_normals};
+use ransac::{RansacConfig, ransac_rigid};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Which global registration to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RouteChoice {
+    /// Landmarks first; the geometric fallback when they do not give a good overlap.
+    #[default]
+    Auto,
+    /// Landmarks only (the paper).
+    Landmarks,
+    /// FPFH + RANSAC only.
+    Geometric,
+}
+
+/// The route a registration took.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Route {
+    Landmarks,
+    Geometric,
+    /// ICP from a given initial transform.
+    Guess,
+}
+
+/// Settings of the geometric fallback (the lengths follow Open3D's global-registration
+/// recipe: normals at 2, features at 5, inliers at 1.5 voxels).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GeometricConfig {
+    /// Voxel of the clouds features are computed on.
+    pub voxel_m: f64,
+    pub normal_radius_voxels: f64,
+    pub feature_radius_voxels: f64,
+    pub max_feature_neighbours: usize,
+    pub ransac: RansacConfig,
+}
+
+impl Default for GeometricConfig {
+    fn default() -> Self {
+        GeometricConfig {
+            voxel_m: 0.5,
+            normal_radius_voxels: 2.0,
+            feature_radius_voxels: 5.0,
+            max_feature_neighbours: 100,
+            ransac: RansacConfig {
+                inlier_m: 0.75,
+                min_edge_m: 1.0,
+                min_inliers: 10,
+                max_iterations: 100_000,
+                confidence: 0.999,
+                ..RansacConfig::default()
+            },
+        }
+    }
+}
+
+/// Settings of alignment, stored with every result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AlignConfig {
+    pub route: RouteChoice,
+    /// Voxel the clouds are thinned to for ICP (0 = every point).
+    pub icp_voxel_m: f64,
+    /// Normals of the ICP target: at most this many neighbours…
+    pub normal_neighbours: usize,
+    /// …within this radius; and never fewer than `normal_spacings` target point spacings.
+    pub normal_radius_m: f64,
+    pub normal_spacings: f64,
+    /// The finest ICP pairing distance is at least this many target point spacings (a sparse
+    /// cloud's nearest neighbour on the same plane lies that far).
+    pub icp_spacings: f64,
+    /// Landmarks whose pairs disagree by more than this are not used.
+    pub max_landmark_spread_m: f64,
+    pub matching: MatchConfig,
+    pub landmark_ransac: RansacConfig,
+    pub geometric: GeometricConfig,
+    pub icp: IcpConfig,
+    /// Share of the thinned source ICP must pair for a result to count as found.
+    pub min_overlap: f64,
+}
+
+impl Default for AlignConfig {
+    fn default() -> Self {
+        AlignConfig {
+            route: RouteChoice::Auto,
+            icp_voxel_m: 0.05,
+            normal_neighbours: 20,
+            normal_radius_m: 1.0,
+            normal_spacings: 4.0,
+            icp_spacings: 2.0,
+            max_landmark_spread_m: 0.5,
+            matching: MatchConfig::default(),
+            landmark_ransac: RansacConfig::default(),
+            geometric: GeometricConfig::default(),
+            icp: IcpConfig::default(),
+            min_overlap: 0.15,
+        }
+    }
+}
+
+/// One scan to align: points in its own frame (W of a rectified capture, C of a static one,
+/// the file's frame of a plain scan), landmarks when it has images.
+#[derive(Debug, Clone, Default)]
+pub struct AlignCloud {
+    pub name: String,
+    pub points: Vec<[f64; 3]>,
+    pub landmarks: Option<Vec<Landmark>>,
+    /// Where the scanner was, in the same frame (orients normals).
+    pub viewpoint: [f64; 3],
+}
+
+/// How the landmark route went.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LandmarkRouteDiagnostics {
+    pub source_landmarks: usize,
+    pub target_landmarks: usize,
+    pub matches: usize,
+    pub inliers: usize,
+    pub rmse_m: f64,
+    pub iterations: u32,
+}
+
+/// How the geometric route went.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct GeometricRouteDiagnostics {
+    pub source_points: usize,
+    pub target_points: usize,
+    pub source_features: usize,
+    pub target_features: usize,
+    pub matches: usize,
+    pub inliers: usize,
+    pub rmse_m: f64,
+    pub iterations: u32,
+}
+
+/// One pairwise registration and everything that explains it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairRegistration {
+    /// Maps the source's frame into the target's.
+    pub t_target_source: Isometry3<f64>,
+    pub route: Route,
+    pub landmarks: Option<LandmarkRouteDiagnostics>,
+    pub geometric: Option<GeometricRouteDiagnostics>,
+    pub icp: IcpResult,
+    /// The ICP pairing distance of the last stage, as resolved for these clouds.
+    pub finest_pairing_m: f64,
+    pub global_s: f64,
+    pub icp_s: f64,
+    pub notes: Vec<String>,
+}
+
+/// A target prepared once and registered against many times.
+pub struct PreparedTarget {
+    pub thinned: Vec<[f64; 3]>,
+    pub icp: IcpTarget,
+    /// Median distance between neighbouring thinned points.
+    pub spacing_m: f64,
+    pub landmarks: Option<Vec<Landmark>>,
+    pub viewpoint: [f64; 3],
+    geometric: Option<GeometricCloud>,
+}
+
+struct GeometricCloud {
+    points: Vec<[f64; 3]>,
+    features: Vec<fpfh::Fpfh>,
+}
+
+/// Median nearest-neighbour distance over up to 2000 evenly spread points.
+pub fn median_spacing(points: &[[f64; 3]], index: &PointIndex) -> f64 {
+    let step = (points.len() / 2000).max(1);
+    let mut d: Vec<f64> = points
+        .iter()
+        .step_by(step)
+        .filter_map(|p| index.nearest_k(p, 2).get(1).map(|r| r.1.sqrt()))
+        .collect();
+    if d.is_empty() {
+        return 0.0;
+    }
+    d.sort_by(f64::total_cmp);
+    d[d.len() / 2]
+}
+
+/// Thins, measures and gives normals to a cloud for use as a target.
+pub fn prepare_target(cloud: &AlignCloud, config: &AlignConfig) -> PreparedTarget {
+    let thinned = voxel::voxel_centroids(&cloud.points, config.icp_voxel_m);
+    let index = PointIndex::new(&thinned);
+    let spacing_m = median_spacing(&thinned, &index);
+    let params = NormalParams {
+        radius_m: config
+            .normal_radius_m
+            .max(config.normal_spacings * spacing_m),
+        max_neighbours: config.normal_neighbours,
+        min_neighbours: 5,
+    };
+    let icp = IcpTarget::new(&thinned, &params, &cloud.viewpoint);
+    PreparedTarget {
+        thinned,
+        icp,
+        spacing_m,
+        landmarks: cloud.landmarks.clone(),
+        viewpoint: cloud.viewpoint,
+        geometric: None,
+    }
+}
+
+fn geometric_cloud(
+    points: &[[f64; 3]],
+    viewpoint: &[f64; 3],
+    g: &GeometricConfig,
+) -> GeometricCloud {
+    let thinned = voxel::voxel_centroids(points, g.voxel_m);
+    let index = PointIndex::new(&thinned);
+    let normals = estimate_normals(
+        &thinned,
+        &index,
+        &NormalParams {
+            radius_m: g.normal_radius_voxels * g.voxel_m,
+            max_neighbours: 30,
+            min_neighbours: 5,
+        },
+        viewpoint,
+    );
+    let features = fpfh::compute_fpfh(
+        &thinned,
+        &normals,
+        &index,
+        g.feature_radius_voxels * g.voxel_m,
+        g.max_feature_neighbours,
+    );
+    let (points, features) = thinned
+        .into_iter()
+        .zip(features)
+        .filter_map(|(p, f)| f.map(|f| (p, f)))
+        .unzip();
+    GeometricCloud { points, features }
+}
+
+fn usable_landmarks<'a>(l: &'a [Landmark], config: &AlignConfig) -> Vec<&'a Landmark> {
+    l.iter()
+        .filter(|l| f64::from(l.spread_m) <= config.max_landmark_spread_m)
+        .collect()
+}
+
+/// Steps 1–2: descriptor matches between the landmarks, RANSAC + Umeyama on their points.
+fn landmark_route(
+    source: &[Landmark],
+    target: &[Landmark],
+    config: &AlignConfig,
+) -> (Option<Isometry3<f64>>, LandmarkRouteDiagnostics) {
+    let s = usable_landmarks(source, config);
+    let t = usable_landmarks(target, config);
+    let sd: Vec<[u8; 32]> = s.iter().map(|l| l.descriptor).collect();
+    let td: Vec<[u8; 32]> = t.iter().map(|l| l.descriptor).collect();
+    let matches = match_descriptors(&sd, &td, &config.matching);
+    let src: Vec<Vector3<f64>> = matches
+        .iter()
+        .map(|m| Vector3::from(s[m.0].point_world))
+        .collect();
+    let dst: Vec<Vector3<f64>> = matches
+        .iter()
+        .map(|m| Vector3::from(t[m.1].point_world))
+        .collect();
+    let mut diag = LandmarkRouteDiagnostics {
+        source_landmarks: s.len(),
+        target_landmarks: t.len(),
+        matches: matches.len(),
+        ..Default::default()
+    };
+    let found = ransac_rigid(&src, &dst, &config.landmark_ransac);
+    if let Some(r) = &found {
+        diag.inliers = r.inliers.len();
+        diag.rmse_m = r.rmse_m;
+        diag.iterations = r.iterations;
+    }
+    (found.map(|r| r.t_dst_src), diag)
+}
+
+/// The geometric fallback: FPFH on thinned clouds, mutual matches, RANSAC + Umeyama.
+fn geometric_route(
+    source: &AlignCloud,
+    target: &mut PreparedTarget,
+    target_points: &[[f64; 3]],
+    config: &AlignConfig,
+) -> (Option<Isometry3<f64>>, GeometricRouteDiagnostics) {
+    let g = &config.geometric;
+    if target.geometric.is_none() {
+        target.geometric = Some(geometric_cloud(target_points, &target.viewpoint, g));
+    }
+    let Some(t) = target.geometric.as_ref() else {
+        return (None, GeometricRouteDiagnostics::default());
+    };
+    let s = geometric_cloud(&source.points, &source.viewpoint, g);
+    let matches = fpfh::match_features(&s.features, &t.features);
+    let src: Vec<Vector3<f64>> = matches
+        .iter()
+        .map(|m| Vector3::from(s.points[m.0]))
+        .collect();
+    let dst: Vec<Vector3<f64>> = matches
+        .iter()
+        .map(|m| Vector3::from(t.points[m.1]))
+        .collect();
+    let mut diag = GeometricRouteDiagnostics {
+        source_points: s.points.len(),
+        target_points: t.points.len(),
+        source_features: s.features.len(),
+        target_features: t.features.len(),
+        matches: matches.len(),
+        ..Default::default()
+    };
+    let found = ransac_rigid(&src, &dst, &g.ransac);
+    if let Some(r) = &found {
+        diag.inliers = r.inliers.len();
+        diag.rmse_m = r.rmse_m;
+        diag.iterations = r.iterations;
+    }
+    (found.map(|r| r.t_dst_src), diag)
+}
+
+fn resolved_icp(target: &PreparedTarget, config: &AlignConfig) -> IcpConfig {
+    let finest = config
+        .icp
+        .min_correspondence_m
+        .max(config.icp_spacings * target.spacing_m);
+    IcpConfig {
+        min_correspondence_m: finest,
+        max_correspondence_m: config.icp.max_correspondence_m.max(finest),
+        ..config.icp.clone()
+    }
+}
+
+/// Registers `source` onto a prepared target (`target_points` are the target's full points,
+/// for the geometric route's features). With `guess`, ICP alone runs from it. `None` when no
+/// route gives an overlap of at least `min_overlap`.
+pub fn register_pair(
+    source: &AlignCloud,
+    target: &mut PreparedTarget,
+    target_points: &[[f64; 3]],
+    guess: Option<&Isometry3<f64>>,
+    config: &AlignConfig,
+) -> Option<PairRegistration> {
+    let thinned = voxel::voxel_centroids(&source.points, config.icp_voxel_m);
+    let icp_config = resolved_icp(target, config);
+    let finest = icp_config.min_correspondence_m;
+    let run_icp = |icp_target: &IcpTarget, init: &Isometry3<f64>| {
+        let started = Instant::now();
+        let r = icp_point_to_plane(&thinned, icp_target, init, &icp_config);
+        (r, started.elapsed().as_secs_f64())
+    };
+    if let Some(g) = guess {
+        let (icp, icp_s) = run_icp(&target.icp, g);
+        return Some(PairRegistration {
+            t_target_source: icp.t_target_source,
+            route: Route::Guess,
+            landmarks: None,
+            geometric: None,
+            icp,
+            finest_pairing_m: finest,
+            global_s: 0.0,
+            icp_s,
+            notes: Vec::new(),
+        });
+    }
+    let mut notes = Vec::new();
+    let mut best: Option<PairRegistration> = None;
+    let mut landmark_diag = None;
+    let try_landmarks = config.route != RouteChoice::Geometric;
+    if try_landmarks {
+        match (&source.landmarks, &target.landmarks) {
+            (Some(s), Some(t)) => {
+                let started = Instant::now();
+                let (found, diag) = landmark_route(s, t, config);
+                let global_s = started.elapsed().as_secs_f64();
+                landmark_diag = Some(diag.clone());
+                match found {
+                    Some(init) => {
+                        let (icp, icp_s) = run_icp(&target.icp, &init);
+                        best = Some(PairRegistration {
+                            t_target_source: icp.t_target_source,
+                            route: Route::Landmarks,
+                            landmarks: Some(diag),
+                            geometric: None,
+                            icp,
+                            finest_pairing_m: finest,
+                            global_s,
+                            icp_s,
+                            notes: Vec::new(),
+                        });
+                    }
+                    None => notes.push(format!(
+                        "landmarks: {} descriptor matches gave no consistent transform",
+                        diag.matches
+                    )),
+                }
+            }
+            _ => notes.push("landmarks: a scan has none (no images)".into()),
+        }
+    }
+    let good = |r: &Option<PairRegistration>| {
+        r.as_ref()
+            .is_some_and(|r| r.icp.overlap >= config.min_overlap)
+    };
+    if config.route == RouteChoice::Geometric || (config.route == RouteChoice::Auto && !good(&best))
+    {
+        let started = Instant::now();
+        let (found, diag) = geometric_route(source, target, target_points, config);
+        let global_s = started.elapsed().as_secs_f64();
+        match found {
+            Some(init) => {
+                let (icp, icp_s) = run_icp(&target.icp, &init);
+                let candidate = PairRegistration {
+                    t_target_source: icp.t_target_source,
+                    route: Route::Geometric,
+                    landmarks: landmark_diag.clone(),
+                    geometric: Some(diag),
+                    icp,
+                    finest_pairing_m: finest,
+                    global_s,
+                    icp_s,
+                    notes: Vec::new(),
+                };
+                let better = best
+                    .as_ref()
+                    .is_none_or(|b| candidate.icp.overlap > b.icp.overlap);
+                if better {
+                    best = Some(candidate);
+                }
+            }
+            None => notes.push(format!(
+                "geometric: {} feature matches gave no consistent transform",
+                diag.matches
+            )),
+        }
+    }
+    let mut best = best?;
+    if best.icp.overlap < config.min_overlap {
+        return None;
+    }
+    best.notes = notes;
+    Some(best)
+}
+
+/// The result of aligning several scans.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Alignment {
+    /// `t_first_scan`: maps scan k's frame into the first scan's frame (identity for k = 0).
+    pub transforms: Vec<Isometry3<f64>>,
+    /// The registration of scan k (k ≥ 1) and the scan it was registered to.
+    pub pairs: Vec<Option<(usize, PairRegistration)>>,
+}
+
+/// Aligns every scan into the first one's frame. Each scan is registered to the first; one
+/// that does not overlap it is tried against the scans already placed. `guesses[k]`, when
+/// given, is an initial `t_first_scan` for scan k (ICP alone). Scans that no route places are
+/// an error naming them.
+pub fn align_scans(
+    clouds: &[AlignCloud],
+    guesses: Option<&[Isometry3<f64>]>,
+    config: &AlignConfig,
+    progress: &dyn Fn(f64),
+) -> crate::Result<Alignment> {
+    if clouds.is_empty() {
+        return Err(crate::Error::Stage("align: no scans given".into()));
+    }
+    let mut transforms = vec![Isometry3::identity(); clouds.len()];
+    let mut pairs: Vec<Option<(usize, PairRegistration)>> = vec![None; clouds.len()];
+    let mut placed = vec![false; clouds.len()];
+    placed[0] = true;
+    let mut prepared: Vec<Option<PreparedTarget>> = (0..clouds.len()).map(|_| None).collect();
+    prepared[0] = Some(prepare_target(&clouds[0], config));
+    let mut failed = Vec::new();
+    for k in 1..clouds.len() {
+        progress((k - 1) as f64 / (clouds.len() - 1) as f64);
+        let guess = guesses.and_then(|g| g.get(k)).copied();
+        let mut done = false;
+        let order: Vec<usize> = (0..k).filter(|&j| placed[j]).collect();
+        for j in order {
+            if prepared[j].is_none() {
+                prepared[j] = Some(prepare_target(&clouds[j], config));
+            }
+            let Some(target) = prepared[j].as_mut() else {
+                continue;
+            };
+            // A guess is into the first frame; into scan j's it is T_j⁻¹ · guess.
+            let local_guess = guess.map(|g| transforms[j].inverse() * g);
+            if let Some(r) = register_pair(
+                &clouds[k],
+                target,
+                &clouds[j].points,
+                local_guess.as_ref(),
+                config,
+            ) {
+                tracing::info!(
+                    scan = %clouds[k].name, onto = %clouds[j].name, route = ?r.route,
+                    overlap = r.icp.overlap, rmse_m = r.icp.rmse_m, "registered"
+                );
+                transforms[k] = transforms[j] * r.t_target_source;
+                pairs[k] = Some((j, r));
+                placed[k] = true;
+                done = true;
+                break;
+            }
+        }
+        if !done {
+            failed.push(clouds[k].name.clone());
+        }
+    }
+    progress(1.0);
+    if !failed.is_empty() {
+        return Err(crate::Error::Stage(format!(
+            "align: no route registered {} (too little overlap, or nothing to match: give \
+             --guess or check that the scans show the same site)",
+            failed.join(", ")
+        )));
+    }
+    Ok(Alignment { transforms, pairs })
+}
