@@ -261,7 +261,7 @@ fn relative_pose(
 }
 
 /// Extra starting directions of the relative-pose refinement.
-const TRANSLATION_STARTS: usize = 16;
+const TRANSLATION_STARTS: usize = 6;
 
 /// `n` directions spread evenly over the unit sphere (a Fibonacci lattice).
 fn sphere_directions(n: usize) -> impl Iterator<Item = Vector3<f64>> {
@@ -336,7 +336,7 @@ fn refine_relative_pose(
     }
     let mut lambda = 1e-3;
     let h_step = 1e-7;
-    for _ in 0..50 {
+    for _ in 0..30 {
         let mut h = SMatrix::<f64, 5, 5>::zeros();
         let mut g = V5::zeros();
         for (bi, bj) in pairs {
