@@ -48,6 +48,10 @@ pub struct AssociateConfig {
     /// across to the next profiles (the paper's `∂‖X(t)‖/∂t > T_o`, scaled by the constant beam
     /// rate): beyond it the point sits on a depth edge or in foliage. 3.7 = tan 75°.
     pub max_range_slope: f64,
+    /// How many points either side along the profile (and rows across to the neighbouring
+    /// profiles) the range-slope and gap tests look at: a feature's tracking window spans
+    /// several pixels, so a depth step a few points away already moves it.
+    pub edge_window: u32,
     /// Points closer than this are the rig itself or noise.
     pub min_range_m: f64,
     /// Interpolate the 3D point along the profile to the feature's exact direction.
@@ -64,6 +68,7 @@ impl Default for AssociateConfig {
             max_distance_px: 1.5,
             min_intensity: 0.03,
             max_range_slope: 3.7,
+            edge_window: 3,
             min_range_m: 0.3,
             subpixel: true,
             pole_margin_deg: 5.0,
@@ -410,24 +415,35 @@ impl<'a> Context<'a> {
             c.edge += 1;
             return false;
         }
-        // Temporal neighbours along the profile: both must exist (a dropped ray is an edge).
-        if j == 0 || j + 1 >= n || !self.same_profile_neighbour(j, j - 1) {
+        // Temporal neighbours along the profile, `edge_window` either side: all must exist (a
+        // dropped ray is an edge) and lie on a surface without a depth step.
+        let k = self.config.edge_window.max(1) as usize;
+        if j < k || j + k >= n {
             c.edge += 1;
             return false;
         }
-        if !self.same_profile_neighbour(j, j + 1) {
-            c.edge += 1;
-            return false;
+        let mut slope: f64 = 0.0;
+        for d in 1..=k {
+            for i in [j - d, j + d] {
+                if !self.same_profile_neighbour(i, if i < j { i + 1 } else { i - 1 }) {
+                    c.edge += 1;
+                    return false;
+                }
+                slope = slope.max(self.slope(j, i, r));
+            }
         }
-        let mut slope = self.slope(j - 1, j + 1, r);
-        // Across profiles: the same row in the neighbouring columns, where they exist.
+        // Across profiles: the same rows in the neighbouring columns, where they exist.
         if let (Some(rows), Some(cols)) = (&self.scan.row, &self.scan.column) {
             for dc in [-1i64, 1] {
                 let col = i64::from(cols[j]) + dc;
-                if col >= 0
-                    && let Some(k) = self.point_in_column(col as u32, rows[j])
-                {
-                    slope = slope.max(self.slope(j, k, r));
+                for dr in -(k as i64)..=(k as i64) {
+                    let row = i64::from(rows[j]) + dr;
+                    if col >= 0
+                        && row >= 0
+                        && let Some(i) = self.point_in_column(col as u32, row as u32)
+                    {
+                        slope = slope.max(self.slope(j, i, r));
+                    }
                 }
             }
         }

@@ -71,9 +71,9 @@ fn truth_reprojection(
                 continue;
             };
             let q = po.inverse() * world;
-            e.push(
-                q.coords.angle(&equirect_unproject(o.u, o.v, w, h)) / (std::f64::consts::PI / h),
-            );
+            let err =
+                q.coords.angle(&equirect_unproject(o.u, o.v, w, h)) / (std::f64::consts::PI / h);
+            e.push(err);
         }
     }
     e.sort_by(f64::total_cmp);
@@ -100,14 +100,11 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
     .expect("associate");
     let truth_reprojection_px = truth_reprojection(&capture, &tracks, &assoc, &truth);
     let started = std::time::Instant::now();
-    let est = estimate_motion(
-        &capture.frames,
-        &tracks,
-        &assoc,
-        &MotionConfig::default(),
-        &|_| {},
-    )
-    .expect("motion");
+    let config: MotionConfig = std::env::var("FLYSCAN_MOTION_CONFIG")
+        .ok()
+        .and_then(|c| serde_json::from_str(&c).ok())
+        .unwrap_or_default();
+    let est = estimate_motion(&capture.frames, &tracks, &assoc, &config, &|_| {}).expect("motion");
     let motion_s = started.elapsed().as_secs_f64();
     // The truth on the estimate's constraints, in W = C at the first frame.
     let t0 = capture.frames[0].t_mid_s();
@@ -126,7 +123,6 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
             .collect(),
     )
     .expect("truth");
-    let config = MotionConfig::default();
     for (name, t) in [
         ("truth", &truth_w),
         ("sequential", &est.sequential),
@@ -169,7 +165,13 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
         m.truth_reprojection_px[1],
         est.diagnostics.sequential_global_rms_px,
         est.diagnostics.refined_global_rms_px,
-        est.diagnostics.failed_frames.len(),
+        format!(
+            "{} (seq {:.1} s, refine {:.1} s, {} iterations)",
+            est.diagnostics.failed_frames.len(),
+            est.diagnostics.seconds_sequential,
+            est.diagnostics.seconds_refine,
+            est.diagnostics.refine.iterations
+        ),
         m.method[0],
         m.method[1],
         m.sequential[0],

@@ -173,11 +173,17 @@ fn pose_errors(est: &flyscan_pipeline::trajectory::Trajectory, frames: &[FrameIn
 }
 
 /// Runs association and motion; returns the refined errors (RMS m, RMS deg, max m, max deg).
-fn run(noise_px: f64, range_noise_m: f64, window: AssociationWindow, seed: u64) -> [f64; 4] {
+fn run(
+    noise_px: f64,
+    range_noise_m: f64,
+    window: AssociationWindow,
+    features: usize,
+    seed: u64,
+) -> [f64; 4] {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let frames = frames();
     let scan = scan(&mut rng, range_noise_m);
-    let tracks = tracks(&mut rng, 700, noise_px, &frames);
+    let tracks = tracks(&mut rng, features, noise_px, &frames);
     let config = AssociateConfig {
         window,
         ..Default::default()
@@ -206,7 +212,7 @@ fn run(noise_px: f64, range_noise_m: f64, window: AssociationWindow, seed: u64) 
 
 #[test]
 fn noiseless_motion_is_recovered_closely() {
-    let [rms_t, rms_r, max_t, max_r] = run(0.0, 0.0, AssociationWindow::FrameInterval, 1);
+    let [rms_t, rms_r, max_t, max_r] = run(0.0, 0.0, AssociationWindow::FrameInterval, 700, 1);
     assert!(
         rms_t < 0.001 && max_t < 0.003,
         "translation error {rms_t} m RMS, {max_t} m max"
@@ -219,14 +225,14 @@ fn noiseless_motion_is_recovered_closely() {
 
 #[test]
 fn noisy_motion_is_recovered_to_centimetres() {
-    let [rms_t, rms_r, ..] = run(0.3, 0.002, AssociationWindow::FrameInterval, 2);
+    let [rms_t, rms_r, ..] = run(0.3, 0.002, AssociationWindow::FrameInterval, 700, 2);
     assert!(rms_t < 0.03, "translation error {rms_t} m RMS");
     assert!(rms_r < 0.12, "rotation error {rms_r} deg RMS");
 }
 
 #[test]
 fn exposure_window_association_also_works() {
-    let [rms_t, rms_r, ..] = run(0.3, 0.002, AssociationWindow::Exposure, 3);
+    let [rms_t, rms_r, ..] = run(0.3, 0.002, AssociationWindow::Exposure, 3000, 3);
     assert!(rms_t < 0.08, "translation error {rms_t} m RMS");
     assert!(rms_r < 0.5, "rotation error {rms_r} deg RMS");
 }

@@ -41,6 +41,11 @@ pub struct MotionConfig {
     /// Per pair, at most this many of its track's observations enter one frame's solve or the
     /// global problem (spread evenly over the track).
     pub max_observations_per_pair: usize,
+    /// Tracking noise of one observation in pixels, and how fast a track's error grows with
+    /// time away from its pair (KLT drifts like a random walk: variance grows linearly): a
+    /// residual `Δt` seconds from its pair is weighted by `1 / (1 + drift · Δt / noise²)`.
+    pub track_noise_px: f64,
+    pub track_drift_px2_per_s: f64,
     /// The estimate is refused when more than this fraction of frames cannot be solved.
     pub max_failed_fraction: f64,
     pub refine: refine::RefineConfig,
@@ -55,6 +60,8 @@ impl Default for MotionConfig {
             max_iterations: 15,
             max_observations_per_pair: 48,
             max_failed_fraction: 0.25,
+            track_noise_px: 0.3,
+            track_drift_px2_per_s: 0.1,
             refine: refine::RefineConfig::default(),
         }
     }
@@ -167,6 +174,8 @@ pub(crate) struct Problem {
     pub anchors: Vec<Anchor>,
     pub anchors_of_track: Vec<Vec<u32>>,
     pub rad_per_px: f64,
+    /// `drift / noise²` of [`MotionConfig`], per second.
+    pub drift_rel_per_s: f64,
 }
 
 impl Problem {
@@ -226,7 +235,15 @@ impl Problem {
             anchors,
             anchors_of_track,
             rad_per_px: std::f64::consts::PI / height,
+            drift_rel_per_s: 0.0,
         })
+    }
+
+    /// Factor on the residual of pair `a` seen in observation `o` (see
+    /// [`MotionConfig::track_drift_px2_per_s`]).
+    pub(crate) fn scale(&self, a: &Anchor, o: &Obs) -> f64 {
+        let dt = (self.times[o.slot as usize] - a.time_s).abs();
+        1.0 / (1.0 + self.drift_rel_per_s * dt).sqrt()
     }
 
     /// Observations of a pair's track that enter a solve: at most `max`, spread evenly, and
@@ -336,7 +353,8 @@ pub(crate) fn estimate_motion_observations(
     progress: &dyn Fn(f64),
 ) -> Result<MotionEstimate> {
     check_config(config)?;
-    let problem = Problem::new(frames, obs, size, associations)?;
+    let mut problem = Problem::new(frames, obs, size, associations)?;
+    problem.drift_rel_per_s = config.track_drift_px2_per_s / config.track_noise_px.powi(2);
     if problem.anchors.is_empty() {
         return Err(Error::Stage(
             "motion: no 2D-3D pairs (too few tracked features near scan points, or frames and scan do not overlap in time)".into(),
@@ -416,6 +434,10 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.outlier_px.is_finite()
         && c.outlier_px > 0.0
         && c.max_observations_per_pair >= 2
+        && c.track_noise_px.is_finite()
+        && c.track_noise_px > 0.0
+        && c.track_drift_px2_per_s.is_finite()
+        && c.track_drift_px2_per_s >= 0.0
         && (0.0..=1.0).contains(&c.max_failed_fraction)
         && c.refine.knot_spacing_s.is_finite()
         && c.refine.knot_spacing_s > 0.0;

@@ -33,7 +33,7 @@ impl Default for RefineConfig {
             knot_spacing_s: 0.125,
             max_iterations: 12,
             smoothing: 1e-6,
-            outlier_px: 4.0,
+            outlier_px: 2.0,
         }
     }
 }
@@ -133,6 +133,8 @@ pub(crate) fn run(
         let to = PoseSpline::pose_of_value(&vo);
         let ta = PoseSpline::pose_of_value(&va);
         let (e, jo, ja) = pair_residual(&to, &ta, &a.point, o)?;
+        let scale = problem.scale(a, o);
+        let (e, jo, ja) = (scale * e, scale * jo, scale * ja);
         let jlo = left_jacobian(&vo.fixed_rows::<3>(0).into_owned());
         let jla = left_jacobian(&va.fixed_rows::<3>(0).into_owned());
         let mut co = jo;
@@ -173,7 +175,11 @@ pub(crate) fn run(
         let data: f64 = res
             .par_iter()
             .map(|r| match residual_of(s, r) {
-                Some(e) => 0.5 * huber(e.norm(), huber_rad).1,
+                Some(e) => {
+                    let a = &problem.anchors[r.anchor as usize];
+                    let o = &problem.tracks[r.track as usize][r.obs as usize];
+                    0.5 * huber(problem.scale(a, o) * e.norm(), huber_rad).1
+                }
                 None => 0.5 * huber(1.0, huber_rad).1,
             })
             .sum();

@@ -209,6 +209,8 @@ pub(crate) fn run(
                 else {
                     continue;
                 };
+                let w = problem.scale(t.anchor, t.obs);
+                let r = w * r;
                 let mut j = Matrix2x6::zeros();
                 if t.obs.slot as usize == n {
                     j += jo;
@@ -218,7 +220,7 @@ pub(crate) fn run(
                         j += w * ja;
                     }
                 }
-                sink(&r, &j);
+                sink(&r, &(w * j));
             }
         };
         let rms = |terms: &[Term], pose: &Isometry3<f64>| {
