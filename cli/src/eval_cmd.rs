@@ -1,7 +1,7 @@
 //! `flyscan eval`: scores a rectification against a simulated capture's truth (DESIGN §4 step 8).
 
 use clap::Args;
-use flyscan_pipeline::eval_run::{METRICS_FILE, evaluate_output};
+use flyscan_pipeline::eval_run::{METRICS_FILE, evaluate_output_with_reference};
 use std::path::PathBuf;
 
 /// Score a rectification output folder against the truth; writes OUT/metrics.json.
@@ -19,16 +19,27 @@ pub struct EvalArgs {
     /// Evaluate at most this many evenly spaced points (0 = all).
     #[arg(long, default_value_t = 0)]
     max_points: usize,
+    /// A static capture of the same scene: register the rectified cloud (and each baseline's)
+    /// to it and report the closest-point distance (C2C).
+    #[arg(long)]
+    reference: Option<PathBuf>,
 }
 
 /// Runs the command and prints a table.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let m = evaluate_output(
+    let m = evaluate_output_with_reference(
         &args.output,
         &args.truth,
         args.capture.as_deref(),
         args.max_points,
+        args.reference.as_deref(),
     )?;
+    if let Some(c2c) = &m.c2c_to_reference_m {
+        println!("{:<20} {:>14} {:>14}", "C2C to reference", "median mm", "p95 mm");
+        for (name, s) in c2c {
+            println!("{:<20} {:>14.1} {:>14.1}", name, s.median * 1e3, s.p95 * 1e3);
+        }
+    }
     println!(
         "{:<20} {:>12} {:>12} {:>12} {:>10} {:>10}",
         "trajectory", "median mm", "p95 mm", "rmse mm", "ATE mm", "rot deg"

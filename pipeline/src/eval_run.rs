@@ -38,6 +38,10 @@ pub struct Metrics {
     pub baselines: BTreeMap<String, TrajectoryMetrics>,
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub baseline_failures: BTreeMap<String, String>,
+    /// With `--reference`: closest-point distance to the ground scan after alignment, for the
+    /// method and each baseline.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub c2c_to_reference_m: Option<BTreeMap<String, crate::align::reference::C2cSummary>>,
 }
 
 /// Scores `out_dir` (written by `flyscan rectify`) against `truth_dir`; writes and returns the
@@ -49,6 +53,17 @@ pub fn evaluate_output(
     truth_dir: &Path,
     capture_dir: Option<&Path>,
     max_points: usize,
+) -> Result<Metrics> {
+    evaluate_output_with_reference(out_dir, truth_dir, capture_dir, max_points, None)
+}
+
+/// [`evaluate_output`], plus C2C to a static reference capture when `reference` is given.
+pub fn evaluate_output_with_reference(
+    out_dir: &Path,
+    truth_dir: &Path,
+    capture_dir: Option<&Path>,
+    max_points: usize,
+    reference: Option<&Path>,
 ) -> Result<Metrics> {
     let run = read_run_record(out_dir)?;
     let capture = Capture::open(capture_dir.unwrap_or(&run.capture))?;
@@ -64,17 +79,17 @@ pub fn evaluate_output(
         |t: &Trajectory| evaluate_trajectory(&capture.scan, t, &extrinsic, &truth, max_points);
     let method = score(&estimated)?;
     let mut baselines = BTreeMap::new();
-    baselines.insert(
-        "raw".to_string(),
-        score(&constant_pose_trajectory(&estimated))?,
-    );
+    let raw = constant_pose_trajectory(&estimated);
+    baselines.insert("raw".to_string(), score(&raw)?);
+    let mut scored = vec![("raw".to_string(), raw)];
     let mut baseline_failures = BTreeMap::new();
     if run.given_trajectory.is_none() {
         for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, &run.config)?
         {
-            match trajectory.and_then(|t| score(&t)) {
-                Ok(m) => {
+            match trajectory.and_then(|t| score(&t).map(|m| (t, m))) {
+                Ok((t, m)) => {
                     baselines.insert(kind.name().to_string(), m);
+                    scored.push((kind.name().to_string(), t));
                 }
                 Err(e) => {
                     baseline_failures.insert(kind.name().to_string(), e.to_string());
@@ -82,10 +97,22 @@ pub fn evaluate_output(
             }
         }
     }
+    let c2c_to_reference_m = match reference {
+        Some(r) => Some(crate::align::reference::c2c_to_reference(
+            r,
+            out_dir,
+            &capture.scan,
+            &extrinsic,
+            &scored,
+            &crate::align::AlignConfig::default(),
+        )?),
+        None => None,
+    };
     let metrics = Metrics {
         method,
         baselines,
         baseline_failures,
+        c2c_to_reference_m,
     };
     write_json(&out_dir.join(METRICS_FILE), &metrics)?;
     Ok(metrics)

@@ -296,6 +296,36 @@ pub fn icp_point_to_plane(
     }
 }
 
+/// Share of `source` whose nearest target point lies within `max_distance_m` and whose
+/// point-to-plane residual is below `tight_m`: how well two scans agree under a pose, the
+/// score that tells a right registration from a symmetric wrong one.
+pub fn tight_share(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    t_target_source: &Isometry3<f64>,
+    max_distance_m: f64,
+    tight_m: f64,
+) -> f64 {
+    if source.is_empty() {
+        return 0.0;
+    }
+    let max_d2 = max_distance_m * max_distance_m;
+    let count: usize = source
+        .par_iter()
+        .filter(|p| {
+            let q = t_target_source * Point3::from(**p);
+            target.nearest(&[q.x, q.y, q.z]).is_some_and(|(k, d2)| {
+                d2 <= max_d2
+                    && Vector3::from(target.normals[k])
+                        .dot(&(q.coords - Vector3::from(target.points[k])))
+                        .abs()
+                        < tight_m
+            })
+        })
+        .count();
+    count as f64 / source.len() as f64
+}
+
 /// Applies a transform to every point.
 pub fn transform_points(points: &[[f64; 3]], t: &Isometry3<f64>) -> Vec<[f64; 3]> {
     points

@@ -26,15 +26,16 @@ pub mod normals;
 pub mod output;
 pub mod picture;
 pub mod ransac;
+pub mod reference;
 pub mod voxel;
 
 use crate::landmarks::Landmark;
-use icp::{IcpConfig, IcpResult, IcpTarget, icp_point_to_plane};
+use icp::{IcpConfig, IcpResult, IcpTarget, icp_point_to_plane, tight_share};
 use knn::PointIndex;
 use matching::{MatchConfig, match_descriptors};
 use nalgebra::{Isometry3, Vector3};
 use normals::{NormalParams, estimate_normals};
-use ransac::{RansacConfig, ransac_rigid};
+use ransac::{RansacConfig, RansacResult, ransac_rigid_several};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -114,8 +115,14 @@ pub struct AlignConfig {
     pub landmark_ransac: RansacConfig,
     pub geometric: GeometricConfig,
     pub icp: IcpConfig,
-    /// Share of the thinned source ICP must pair for a result to count as found.
-    pub min_overlap: f64,
+    /// A point agrees with the target when its point-to-plane residual is below this.
+    pub score_residual_m: f64,
+    /// Smallest agreement (share of the thinned source) for a result to count as found.
+    pub min_score: f64,
+    /// Distinct hypotheses each global route hands to ICP (sequential RANSAC).
+    pub hypotheses: usize,
+    /// Clouds of at most this many points skip features: every pair is a putative match.
+    pub all_pairs_max_points: usize,
 }
 
 impl Default for AlignConfig {
@@ -132,7 +139,10 @@ impl Default for AlignConfig {
             landmark_ransac: RansacConfig::default(),
             geometric: GeometricConfig::default(),
             icp: IcpConfig::default(),
-            min_overlap: 0.15,
+            score_residual_m: 0.05,
+            min_score: 0.2,
+            hypotheses: 4,
+            all_pairs_max_points: 64,
         }
     }
 }
@@ -170,6 +180,8 @@ pub struct GeometricRouteDiagnostics {
     pub inliers: usize,
     pub rmse_m: f64,
     pub iterations: u32,
+    /// Every pair of points was a putative match (clouds too small for features).
+    pub all_pairs: bool,
 }
 
 /// One pairwise registration and everything that explains it.
@@ -181,6 +193,9 @@ pub struct PairRegistration {
     pub landmarks: Option<LandmarkRouteDiagnostics>,
     pub geometric: Option<GeometricRouteDiagnostics>,
     pub icp: IcpResult,
+    /// Share of the thinned source within the finest pairing distance whose point-to-plane
+    /// residual is below `score_residual_m`: the agreement the route was chosen by.
+    pub score: f64,
     /// The ICP pairing distance of the last stage, as resolved for these clouds.
     pub finest_pairing_m: f64,
     pub global_s: f64,
@@ -285,7 +300,7 @@ fn landmark_route(
     source: &[Landmark],
     target: &[Landmark],
     config: &AlignConfig,
-) -> (Option<Isometry3<f64>>, LandmarkRouteDiagnostics) {
+) -> (Vec<Isometry3<f64>>, LandmarkRouteDiagnostics) {
     let s = usable_landmarks(source, config);
     let t = usable_landmarks(target, config);
     let sd: Vec<[u8; 32]> = s.iter().map(|l| l.descriptor).collect();
@@ -305,28 +320,77 @@ fn landmark_route(
         matches: matches.len(),
         ..Default::default()
     };
-    let found = ransac_rigid(&src, &dst, &config.landmark_ransac);
-    if let Some(r) = &found {
+    let found = ransac_rigid_several(&src, &dst, &config.landmark_ransac, config.hypotheses);
+    if let Some(r) = found.first() {
         diag.inliers = r.inliers.len();
         diag.rmse_m = r.rmse_m;
         diag.iterations = r.iterations;
     }
-    (found.map(|r| r.t_dst_src), diag)
+    (found.into_iter().map(|r| r.t_dst_src).collect(), diag)
 }
 
-/// The geometric fallback: FPFH on thinned clouds, mutual matches, RANSAC + Umeyama.
+/// Largest side of a cloud's bounding box.
+fn extent(points: &[[f64; 3]]) -> f64 {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max)
+}
+
+/// The geometric fallback: FPFH on thinned clouds, mutual matches, RANSAC + Umeyama. Clouds
+/// too small for features (a handful of surveyed points) put every pair up as a putative
+/// match instead, and RANSAC finds the motion most of them share.
 fn geometric_route(
     source: &AlignCloud,
     target: &mut PreparedTarget,
     target_points: &[[f64; 3]],
     config: &AlignConfig,
-) -> (Option<Isometry3<f64>>, GeometricRouteDiagnostics) {
+) -> (Vec<RansacResult>, GeometricRouteDiagnostics) {
     let g = &config.geometric;
+    let small = source.points.len().max(target_points.len()) <= config.all_pairs_max_points;
+    if small {
+        let src_all: Vec<Vector3<f64>> = source.points.iter().map(|p| Vector3::from(*p)).collect();
+        let dst_all: Vec<Vector3<f64>> = target_points.iter().map(|p| Vector3::from(*p)).collect();
+        let mut src = Vec::new();
+        let mut dst = Vec::new();
+        for s in &src_all {
+            for d in &dst_all {
+                src.push(*s);
+                dst.push(*d);
+            }
+        }
+        let size = extent(source.points.as_slice()).max(extent(target_points));
+        let ransac = RansacConfig {
+            inlier_m: (1e-3 * size).max(1e-3),
+            min_edge_m: 1e-3 * size,
+            min_inliers: 3,
+            max_iterations: 20_000,
+            confidence: 1.0,
+            ..g.ransac.clone()
+        };
+        let found = ransac_rigid_several(&src, &dst, &ransac, config.hypotheses);
+        let diag = GeometricRouteDiagnostics {
+            source_points: src_all.len(),
+            target_points: dst_all.len(),
+            matches: src.len(),
+            inliers: found.first().map_or(0, |r| r.inliers.len()),
+            rmse_m: found.first().map_or(0.0, |r| r.rmse_m),
+            iterations: found.first().map_or(0, |r| r.iterations),
+            all_pairs: true,
+            ..Default::default()
+        };
+        return (found, diag);
+    }
     if target.geometric.is_none() {
         target.geometric = Some(geometric_cloud(target_points, &target.viewpoint, g));
     }
     let Some(t) = target.geometric.as_ref() else {
-        return (None, GeometricRouteDiagnostics::default());
+        return (Vec::new(), GeometricRouteDiagnostics::default());
     };
     let s = geometric_cloud(&source.points, &source.viewpoint, g);
     let matches = fpfh::match_features(&s.features, &t.features);
@@ -346,13 +410,13 @@ fn geometric_route(
         matches: matches.len(),
         ..Default::default()
     };
-    let found = ransac_rigid(&src, &dst, &g.ransac);
-    if let Some(r) = &found {
+    let found = ransac_rigid_several(&src, &dst, &g.ransac, config.hypotheses);
+    if let Some(r) = found.first() {
         diag.inliers = r.inliers.len();
         diag.rmse_m = r.rmse_m;
         diag.iterations = r.iterations;
     }
-    (found.map(|r| r.t_dst_src), diag)
+    (found, diag)
 }
 
 fn resolved_icp(target: &PreparedTarget, config: &AlignConfig) -> IcpConfig {
@@ -367,9 +431,45 @@ fn resolved_icp(target: &PreparedTarget, config: &AlignConfig) -> IcpConfig {
     }
 }
 
+/// Refines every hypothesis with ICP and keeps the one under which the most source points
+/// agree tightly with the target (`score`).
+#[allow(clippy::too_many_arguments)]
+fn refine_best(
+    hypotheses: &[Isometry3<f64>],
+    thinned: &[[f64; 3]],
+    target: &PreparedTarget,
+    icp_config: &IcpConfig,
+    tight_m: f64,
+) -> Option<(IcpResult, f64, f64)> {
+    let mut best: Option<(IcpResult, f64, f64)> = None;
+    for h in hypotheses {
+        let started = Instant::now();
+        let r = icp_point_to_plane(thinned, &target.icp, h, icp_config);
+        let score = tight_share(
+            thinned,
+            &target.icp,
+            &r.t_target_source,
+            icp_config.min_correspondence_m,
+            tight_m,
+        );
+        let secs = started.elapsed().as_secs_f64();
+        tracing::debug!(
+            score, overlap = r.overlap, rmse_m = r.rmse_m,
+            translation = ?r.t_target_source.translation.vector.as_slice(), "hypothesis refined"
+        );
+        let total = best.as_ref().map_or(0.0, |b| b.2) + secs;
+        if best.as_ref().is_none_or(|b| score > b.1) {
+            best = Some((r, score, total));
+        } else if let Some(b) = best.as_mut() {
+            b.2 = total;
+        }
+    }
+    best
+}
+
 /// Registers `source` onto a prepared target (`target_points` are the target's full points,
 /// for the geometric route's features). With `guess`, ICP alone runs from it. `None` when no
-/// route gives an overlap of at least `min_overlap`.
+/// route gives an agreement (`score`) of at least `min_score`.
 pub fn register_pair(
     source: &AlignCloud,
     target: &mut PreparedTarget,
@@ -380,101 +480,109 @@ pub fn register_pair(
     let thinned = voxel::voxel_centroids(&source.points, config.icp_voxel_m);
     let icp_config = resolved_icp(target, config);
     let finest = icp_config.min_correspondence_m;
-    let run_icp = |icp_target: &IcpTarget, init: &Isometry3<f64>| {
-        let started = Instant::now();
-        let r = icp_point_to_plane(&thinned, icp_target, init, &icp_config);
-        (r, started.elapsed().as_secs_f64())
-    };
-    if let Some(g) = guess {
-        let (icp, icp_s) = run_icp(&target.icp, g);
-        return Some(PairRegistration {
+    let tight = config.score_residual_m;
+    let can_icp = target.icp.len() >= 6 && thinned.len() >= 6;
+    let registration = |route, hypotheses: &[Isometry3<f64>], target: &PreparedTarget| {
+        let (icp, score, icp_s) = refine_best(hypotheses, &thinned, target, &icp_config, tight)?;
+        Some(PairRegistration {
             t_target_source: icp.t_target_source,
-            route: Route::Guess,
+            route,
             landmarks: None,
             geometric: None,
             icp,
+            score,
             finest_pairing_m: finest,
             global_s: 0.0,
             icp_s,
             notes: Vec::new(),
-        });
+        })
+    };
+    if let Some(g) = guess {
+        if !can_icp {
+            return None;
+        }
+        return registration(Route::Guess, std::slice::from_ref(g), target);
     }
     let mut notes = Vec::new();
     let mut best: Option<PairRegistration> = None;
     let mut landmark_diag = None;
-    let try_landmarks = config.route != RouteChoice::Geometric;
-    if try_landmarks {
+    if config.route != RouteChoice::Geometric && can_icp {
         match (&source.landmarks, &target.landmarks) {
             (Some(s), Some(t)) => {
                 let started = Instant::now();
                 let (found, diag) = landmark_route(s, t, config);
                 let global_s = started.elapsed().as_secs_f64();
                 landmark_diag = Some(diag.clone());
-                match found {
-                    Some(init) => {
-                        let (icp, icp_s) = run_icp(&target.icp, &init);
-                        best = Some(PairRegistration {
-                            t_target_source: icp.t_target_source,
-                            route: Route::Landmarks,
-                            landmarks: Some(diag),
-                            geometric: None,
-                            icp,
-                            finest_pairing_m: finest,
-                            global_s,
-                            icp_s,
-                            notes: Vec::new(),
-                        });
-                    }
-                    None => notes.push(format!(
+                if found.is_empty() {
+                    notes.push(format!(
                         "landmarks: {} descriptor matches gave no consistent transform",
                         diag.matches
-                    )),
+                    ));
+                }
+                if let Some(mut r) = registration(Route::Landmarks, &found, target) {
+                    r.landmarks = Some(diag);
+                    r.global_s = global_s;
+                    best = Some(r);
                 }
             }
             _ => notes.push("landmarks: a scan has none (no images)".into()),
         }
     }
-    let good = |r: &Option<PairRegistration>| {
-        r.as_ref()
-            .is_some_and(|r| r.icp.overlap >= config.min_overlap)
-    };
+    let good =
+        |r: &Option<PairRegistration>| r.as_ref().is_some_and(|r| r.score >= config.min_score);
     if config.route == RouteChoice::Geometric || (config.route == RouteChoice::Auto && !good(&best))
     {
         let started = Instant::now();
         let (found, diag) = geometric_route(source, target, target_points, config);
         let global_s = started.elapsed().as_secs_f64();
-        match found {
-            Some(init) => {
-                let (icp, icp_s) = run_icp(&target.icp, &init);
-                let candidate = PairRegistration {
-                    t_target_source: icp.t_target_source,
-                    route: Route::Geometric,
-                    landmarks: landmark_diag.clone(),
-                    geometric: Some(diag),
-                    icp,
-                    finest_pairing_m: finest,
-                    global_s,
-                    icp_s,
-                    notes: Vec::new(),
-                };
-                let better = best
-                    .as_ref()
-                    .is_none_or(|b| candidate.icp.overlap > b.icp.overlap);
-                if better {
-                    best = Some(candidate);
-                }
-            }
-            None => notes.push(format!(
+        if found.is_empty() {
+            notes.push(format!(
                 "geometric: {} feature matches gave no consistent transform",
                 diag.matches
-            )),
+            ));
+        }
+        let hypotheses: Vec<Isometry3<f64>> = found.iter().map(|r| r.t_dst_src).collect();
+        let candidate = if can_icp {
+            registration(Route::Geometric, &hypotheses, target)
+        } else {
+            // Too few points for normals: the RANSAC fit on its inliers is the answer.
+            found.first().map(|r| {
+                let n = source.points.len().max(1) as f64;
+                PairRegistration {
+                    t_target_source: r.t_dst_src,
+                    route: Route::Geometric,
+                    landmarks: None,
+                    geometric: None,
+                    icp: IcpResult {
+                        t_target_source: r.t_dst_src,
+                        iterations: 0,
+                        converged: false,
+                        pairs: r.inliers.len(),
+                        overlap: r.inliers.len() as f64 / n,
+                        rmse_m: r.rmse_m,
+                    },
+                    score: r.inliers.len() as f64 / n,
+                    finest_pairing_m: 0.0,
+                    global_s: 0.0,
+                    icp_s: 0.0,
+                    notes: vec!["too few points for normals: no ICP, the RANSAC fit stands".into()],
+                }
+            })
+        };
+        if let Some(mut c) = candidate {
+            c.global_s = global_s;
+            c.landmarks = landmark_diag.clone();
+            c.geometric = Some(diag);
+            if best.as_ref().is_none_or(|b| c.score > b.score) {
+                best = Some(c);
+            }
         }
     }
     let mut best = best?;
-    if best.icp.overlap < config.min_overlap {
+    if best.score < config.min_score {
         return None;
     }
-    best.notes = notes;
+    best.notes.extend(notes);
     Some(best)
 }
 
@@ -530,7 +638,7 @@ pub fn align_scans(
             ) {
                 tracing::info!(
                     scan = %clouds[k].name, onto = %clouds[j].name, route = ?r.route,
-                    overlap = r.icp.overlap, rmse_m = r.icp.rmse_m, "registered"
+                    score = r.score, overlap = r.icp.overlap, rmse_m = r.icp.rmse_m, "registered"
                 );
                 transforms[k] = transforms[j] * r.t_target_source;
                 pairs[k] = Some((j, r));

@@ -178,6 +178,36 @@ pub fn ransac_rigid(
     })
 }
 
+/// Up to `count` distinct hypotheses, best first: after each solution its inliers are taken
+/// out of the putative pairs and RANSAC runs again (sequential RANSAC), so a symmetric scene's
+/// rival poses all get a hearing. Inlier indices refer to the full input.
+pub fn ransac_rigid_several(
+    src: &[Vector3<f64>],
+    dst: &[Vector3<f64>],
+    config: &RansacConfig,
+    count: usize,
+) -> Vec<RansacResult> {
+    let mut left: Vec<usize> = (0..src.len().min(dst.len())).collect();
+    let mut out = Vec::new();
+    while out.len() < count {
+        let s: Vec<_> = left.iter().map(|&i| src[i]).collect();
+        let d: Vec<_> = left.iter().map(|&i| dst[i]).collect();
+        let Some(mut r) = ransac_rigid(&s, &d, config) else {
+            break;
+        };
+        let taken: std::collections::HashSet<usize> = r.inliers.iter().copied().collect();
+        r.inliers = r.inliers.iter().map(|&k| left[k]).collect();
+        left = left
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| !taken.contains(k))
+            .map(|(_, &i)| i)
+            .collect();
+        out.push(r);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
