@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod calibrate_cmd;
 mod demo_cmd;
 mod align_cmd;
 mod eval_cmd;
@@ -33,6 +34,8 @@ enum Command {
     Token(token_cmd::TokenArgs),
     /// Simulate a capture with ground truth.
     Sim(sim_cmd::SimArgs),
+    /// Calibrate the rig's extrinsic from a static capture, without targets.
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Run the whole product once: simulate, serve, submit, wait, download.
     Demo(demo_cmd::DemoArgs),
     /// Rectify a capture: estimate the motion and move every point by its own pose.
@@ -57,6 +60,7 @@ fn main() -> anyhow::Result<()> {
         Command::Worker(args) => worker_cmd::run(args),
         Command::Token(args) => token_cmd::run(args),
         Command::Sim(args) => sim_cmd::run(args),
+        Command::Calibrate(args) => calibrate_cmd::run(args),
         Command::Demo(args) => demo_cmd::run(args),
         Command::Rectify(args) => rectify_cmd::run(args),
         Command::Align(args) => align_cmd::run(args),

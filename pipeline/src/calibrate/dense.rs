@@ -40,11 +40,15 @@ pub fn downsample(img: &Plane, camera: &Camera) -> (Plane, Camera) {
     for j in 0..h {
         for i in 0..w {
             let (a, b) = ((2 * i) as isize, (2 * j) as isize);
-            out.data[j * w + i] = 0.25 * (img.at(a, b) + img.at(a + 1, b) + img.at(a, b + 1) + img.at(a + 1, b + 1));
+            out.data[j * w + i] =
+                0.25 * (img.at(a, b) + img.at(a + 1, b) + img.at(a, b + 1) + img.at(a + 1, b + 1));
         }
     }
     let cam = match *camera {
-        Camera::Equirect { width, height } => Camera::Equirect { width: width / 2, height: height / 2 },
+        Camera::Equirect { width, height } => Camera::Equirect {
+            width: width / 2,
+            height: height / 2,
+        },
         Camera::Pinhole(mut p) => {
             p.width /= 2;
             p.height /= 2;
@@ -59,22 +63,25 @@ pub fn downsample(img: &Plane, camera: &Camera) -> (Plane, Camera) {
 }
 
 /// Aligns the laser drawing `laser` (in the camera frame, with its camera) to the camera image
-/// `image` seen by `camera`; returns the correspondences of every patch that aligned.
+/// `image` seen by `camera`; returns the correspondences of every patch that aligned, and the
+/// number of patches tried.
 pub fn align_patches(
     laser: &ReflectanceImage,
     image: &Plane,
     camera: &Camera,
     nadir: &nalgebra::Vector3<f64>,
     options: &AlignOptions,
-) -> Vec<Correspondence> {
+) -> (Vec<Correspondence>, usize) {
     // Wide enough views that a view holds patches plus their search margin.
     let fov = (80.0 * options.pixel_rad).clamp(60f64.to_radians(), 100f64.to_radians());
     let views = view_set(camera, nadir, options.pixel_rad, fov);
-    views
+    let per_view: Vec<(Vec<Correspondence>, usize)> = views
         .par_iter()
         .enumerate()
-        .flat_map_iter(|(vi, view)| align_in_view(laser, image, camera, &views, vi, view, options))
-        .collect()
+        .map(|(vi, view)| align_in_view(laser, image, camera, &views, vi, view, options))
+        .collect();
+    let tried = per_view.iter().map(|v| v.1).sum();
+    (per_view.into_iter().flat_map(|v| v.0).collect(), tried)
 }
 
 fn align_in_view(
@@ -85,15 +92,21 @@ fn align_in_view(
     vi: usize,
     view: &View,
     o: &AlignOptions,
-) -> Vec<Correspondence> {
+) -> (Vec<Correspondence>, usize) {
     let lv = view.render(&laser.intensity, &laser.camera).blurred();
     let cv = view.render(image, camera).blurred();
     let score = shi_tomasi(&lv);
-    let best = score.data.iter().copied().filter(|s| s.is_finite()).fold(0.0f32, f32::max);
+    let best = score
+        .data
+        .iter()
+        .copied()
+        .filter(|s| s.is_finite())
+        .fold(0.0f32, f32::max);
     if best <= 0.0 {
-        return Vec::new();
+        return (Vec::new(), 0);
     }
     let min = best * o.relative_score;
+    let mut tried = 0;
     let (w, h) = (lv.width as isize, lv.height as isize);
     let margin = RADIUS + o.max_shift_px.ceil() as isize + 2;
     let cell = o.cell_px.max(4) as isize;
@@ -126,20 +139,33 @@ fn align_in_view(
             if owner != Some(vi) {
                 continue;
             }
-            let Some((dx, dy)) = lucas_kanade(&lv, &cv, i, j, o) else { continue };
-            let Some((u, v)) = laser.camera.project(&centre) else { continue };
-            let Some(point_l) = laser.point_at(u, v) else { continue };
+            tried += 1;
+            let Some((dx, dy)) = lucas_kanade(&lv, &cv, i, j, o) else {
+                continue;
+            };
+            let Some((u, v)) = laser.camera.project(&centre) else {
+                continue;
+            };
+            let Some(point_l) = laser.point_at(u, v) else {
+                continue;
+            };
             let bearing_c = view.bearing(i as f64 + 0.5 + dx, j as f64 + 0.5 + dy);
             out.push(Correspondence { point_l, bearing_c });
         }
         cj += cell;
     }
-    out
+    (out, tried)
 }
 
 /// The shift (dx, dy) that best maps the laser patch at integer pixel (i, j) onto the camera
 /// view, with gain and offset; None if it does not converge, moves too far, or fits badly.
-fn lucas_kanade(lv: &Plane, cv: &Plane, i: isize, j: isize, o: &AlignOptions) -> Option<(f64, f64)> {
+fn lucas_kanade(
+    lv: &Plane,
+    cv: &Plane,
+    i: isize,
+    j: isize,
+    o: &AlignOptions,
+) -> Option<(f64, f64)> {
     let n = (2 * RADIUS + 1) as usize;
     let mut tpl = Vec::with_capacity(n * n);
     for dj in -RADIUS..=RADIUS {
@@ -164,8 +190,10 @@ fn lucas_kanade(lv: &Plane, cv: &Plane, i: isize, j: isize, o: &AlignOptions) ->
                 let x = (i + di) as f64 + 0.5 + dx;
                 let y = (j + dj) as f64 + 0.5 + dy;
                 let c = f64::from(cv.sample(x, y, false));
-                let gx = 0.5 * f64::from(cv.sample(x + 1.0, y, false) - cv.sample(x - 1.0, y, false));
-                let gy = 0.5 * f64::from(cv.sample(x, y + 1.0, false) - cv.sample(x, y - 1.0, false));
+                let gx =
+                    0.5 * f64::from(cv.sample(x + 1.0, y, false) - cv.sample(x - 1.0, y, false));
+                let gy =
+                    0.5 * f64::from(cv.sample(x, y + 1.0, false) - cv.sample(x, y - 1.0, false));
                 if !(c.is_finite() && gx.is_finite() && gy.is_finite()) {
                     return None;
                 }
@@ -216,7 +244,11 @@ fn lucas_kanade(lv: &Plane, cv: &Plane, i: isize, j: isize, o: &AlignOptions) ->
     let mut k = 0;
     for dj in -RADIUS..=RADIUS {
         for di in -RADIUS..=RADIUS {
-            samples[k] = f64::from(cv.sample((i + di) as f64 + 0.5 + dx, (j + dj) as f64 + 0.5 + dy, false));
+            samples[k] = f64::from(cv.sample(
+                (i + di) as f64 + 0.5 + dx,
+                (j + dj) as f64 + 0.5 + dy,
+                false,
+            ));
             k += 1;
         }
     }
@@ -235,7 +267,11 @@ fn ncc64(a: &[f64], b: &[f64]) -> f64 {
         saa += (x - ma) * (x - ma);
         sbb += (y - mb) * (y - mb);
     }
-    if saa <= 0.0 || sbb <= 0.0 { 0.0 } else { sab / (saa * sbb).sqrt() }
+    if saa <= 0.0 || sbb <= 0.0 {
+        0.0
+    } else {
+        sab / (saa * sbb).sqrt()
+    }
 }
 
 #[cfg(test)]
@@ -244,7 +280,9 @@ mod tests {
 
     #[test]
     fn lucas_kanade_finds_a_subpixel_shift_under_gain() {
-        let f = |x: f64, y: f64| ((x * 0.37).sin() * (y * 0.23).cos() + 0.3 * (x * 0.11 + y * 0.19).sin()) as f32;
+        let f = |x: f64, y: f64| {
+            ((x * 0.37).sin() * (y * 0.23).cos() + 0.3 * (x * 0.11 + y * 0.19).sin()) as f32
+        };
         let mut a = Plane::filled(64, 64, 0.0);
         let mut b = Plane::filled(64, 64, 0.0);
         for j in 0..64 {
@@ -254,10 +292,25 @@ mod tests {
                 b.data[j * 64 + i] = 3.0 * f(x - 1.3, y + 0.6) + 0.5;
             }
         }
-        let o = AlignOptions { pixel_rad: 0.01, cell_px: 8, max_shift_px: 4.0, min_ncc: 0.9, relative_score: 0.1 };
+        let o = AlignOptions {
+            pixel_rad: 0.01,
+            cell_px: 8,
+            max_shift_px: 4.0,
+            min_ncc: 0.9,
+            relative_score: 0.1,
+        };
         let (dx, dy) = lucas_kanade(&a, &b, 32, 32, &o).expect("aligned");
-        assert!((dx - 1.3).abs() < 0.05 && (dy + 0.6).abs() < 0.05, "{dx} {dy}");
-        let (small, cam) = downsample(&a, &Camera::Equirect { width: 64, height: 32 });
+        assert!(
+            (dx - 1.3).abs() < 0.05 && (dy + 0.6).abs() < 0.05,
+            "{dx} {dy}"
+        );
+        let (small, cam) = downsample(
+            &a,
+            &Camera::Equirect {
+                width: 64,
+                height: 32,
+            },
+        );
         assert_eq!((small.width, cam.size().0), (32, 32));
     }
 }

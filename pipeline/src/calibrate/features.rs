@@ -123,7 +123,12 @@ pub fn detect_on_views(
         .map(|(vi, view)| {
             let img = render(view).blurred();
             let score = shi_tomasi(&img);
-            let best = score.data.iter().copied().filter(|s| s.is_finite()).fold(0.0f32, f32::max);
+            let best = score
+                .data
+                .iter()
+                .copied()
+                .filter(|s| s.is_finite())
+                .fold(0.0f32, f32::max);
             if best <= 0.0 {
                 return Vec::new();
             }
@@ -162,7 +167,14 @@ pub fn detect_on_views(
                         if owner == Some(vi)
                             && let Some(descriptor) = patch_descriptor(&img, i, j)
                         {
-                            out.push(Feature { bearing, view: vi, x, y, score: s, descriptor });
+                            out.push(Feature {
+                                bearing,
+                                view: vi,
+                                x,
+                                y,
+                                score: s,
+                                descriptor,
+                            });
                         }
                     }
                     ci += cell;
@@ -179,7 +191,13 @@ pub fn detect_on_views(
 
 fn is_local_max(score: &Plane, i: isize, j: isize) -> bool {
     let s = score.at(i, j);
-    (-1..=1).all(|dj| (-1..=1).all(|di| (di == 0 && dj == 0) || !(score.at(i + di, j + dj) > s)))
+    (-1..=1).all(|dj| {
+        (-1..=1).all(|di| {
+            (di == 0 && dj == 0)
+                || score.at(i + di, j + dj) <= s
+                || score.at(i + di, j + dj).is_nan()
+        })
+    })
 }
 
 /// Sub-pixel peak by a parabola through the neighbours on each axis; pixel centres at +0.5.
@@ -213,7 +231,12 @@ pub struct Match {
 
 /// Mutual best matches over all pairs whose NCC is at least `min_ncc` and beats the
 /// second best by `margin` (no geometric prior: works under any yaw between the sensors).
-pub fn match_global(laser: &[Feature], camera: &[Feature], min_ncc: f32, margin: f32) -> Vec<Match> {
+pub fn match_global(
+    laser: &[Feature],
+    camera: &[Feature],
+    min_ncc: f32,
+    margin: f32,
+) -> Vec<Match> {
     if laser.is_empty() || camera.is_empty() {
         return Vec::new();
     }
@@ -253,7 +276,11 @@ pub fn match_global(laser: &[Feature], camera: &[Feature], min_ncc: f32, margin:
         .filter(|(li, (ci, s, s2))| {
             *s >= min_ncc && *s - *s2 >= margin && best_for_camera[*ci] == *li
         })
-        .map(|(li, &(ci, s, _))| Match { laser: li, camera: ci, ncc: s })
+        .map(|(li, &(ci, s, _))| Match {
+            laser: li,
+            camera: ci,
+            ncc: s,
+        })
         .collect()
 }
 
@@ -279,7 +306,11 @@ pub fn match_guided(
                 }
                 let s = ncc(&l.descriptor, &c.descriptor);
                 if s >= min_ncc && best.is_none_or(|m| s > m.ncc) {
-                    best = Some(Match { laser: li, camera: ci, ncc: s });
+                    best = Some(Match {
+                        laser: li,
+                        camera: ci,
+                        ncc: s,
+                    });
                 }
             }
             best
@@ -313,9 +344,21 @@ mod tests {
     #[test]
     fn corners_found_and_descriptors_match_across_gain() {
         let view = View::looking(&Vector3::x(), &-Vector3::z(), 100.0, 128);
-        let opts = DetectOptions { cell_px: 12, relative_score: 0.05, max_per_view: 50 };
-        let a = detect_on_views(std::slice::from_ref(&view), &|_| checker(128, 1.0, 0.0, 0.0), &opts);
-        let b = detect_on_views(std::slice::from_ref(&view), &|_| checker(128, 180.0, 20.0, 0.0), &opts);
+        let opts = DetectOptions {
+            cell_px: 12,
+            relative_score: 0.05,
+            max_per_view: 50,
+        };
+        let a = detect_on_views(
+            std::slice::from_ref(&view),
+            &|_| checker(128, 1.0, 0.0, 0.0),
+            &opts,
+        );
+        let b = detect_on_views(
+            std::slice::from_ref(&view),
+            &|_| checker(128, 180.0, 20.0, 0.0),
+            &opts,
+        );
         assert!(a.len() >= 4, "{}", a.len());
         assert_eq!(a.len(), b.len());
         let m = match_global(&a, &b, 0.9, 0.0);

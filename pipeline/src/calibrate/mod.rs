@@ -29,7 +29,7 @@ use crate::rig::{CameraModel, Extrinsic};
 use crate::scan::Scan;
 use dense::{AlignOptions, align_patches, downsample};
 use features::{DetectOptions, Feature, detect_on_views, match_global, match_guided};
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use pinhole::Camera;
 use reflectance::ReflectanceImage;
 use serde::{Deserialize, Serialize};
@@ -62,6 +62,9 @@ pub struct CalibrateConfig {
     pub min_matches: usize,
     /// Fewest aligned patches accepted in the refinement.
     pub min_refine_patches: usize,
+    /// Smallest fraction of the tried patches that must align in the refinement: under a wrong
+    /// estimate few do, so this rejects wrong answers.
+    pub min_aligned_fraction: f64,
     /// Re-draw and re-align rounds per refinement level.
     pub refine_rounds: usize,
     /// Largest accepted 1σ of the rotation, degrees.
@@ -84,6 +87,7 @@ impl Default for CalibrateConfig {
             prior_radius_deg: 10.0,
             min_matches: 12,
             min_refine_patches: 30,
+            min_aligned_fraction: 0.2,
             refine_rounds: 4,
             max_sigma_rotation_deg: 0.5,
             max_sigma_translation_m: 0.05,
@@ -99,7 +103,10 @@ impl CalibrateConfig {
         if self.frames_to_average == 0 {
             return bad("frames_to_average must be at least 1");
         }
-        if self.feature_pixel_deg.is_some_and(|p| !(p.is_finite() && p > 0.0 && p < 10.0)) {
+        if self
+            .feature_pixel_deg
+            .is_some_and(|p| !(p.is_finite() && p > 0.0 && p < 10.0))
+        {
             return bad("feature_pixel_deg must be in (0, 10)");
         }
         if !(self.view_fov_deg > 10.0 && self.view_fov_deg < 120.0) {
@@ -111,7 +118,10 @@ impl CalibrateConfig {
         if self.min_matches < 6 || self.min_refine_patches < 6 {
             return bad("min_matches and min_refine_patches must be at least 6");
         }
-        if !(self.max_sigma_rotation_deg > 0.0 && self.max_sigma_translation_m > 0.0 && self.max_baseline_m > 0.0) {
+        if !(self.max_sigma_rotation_deg > 0.0
+            && self.max_sigma_translation_m > 0.0
+            && self.max_baseline_m > 0.0)
+        {
             return bad("the sigma limits and max_baseline_m must be positive");
         }
         Ok(())
@@ -147,6 +157,8 @@ pub struct CalibrationDiagnostics {
     /// Aligned patches in the last refinement round.
     pub refine_patches: usize,
     pub refine_rounds: usize,
+    /// Fraction of the tried patches that aligned in the last round.
+    pub refine_aligned_fraction: f64,
     pub residual_rms_deg: f64,
     pub residual_median_deg: f64,
     /// 1σ of the rotation (largest axis), degrees.
@@ -192,13 +204,24 @@ pub fn calibrate(
     }
     let camera = Camera::from_model(&capture.rig.camera);
     let n = config.frames_to_average.min(capture.frames.len());
-    let paths: Vec<_> = capture.frames[..n].iter().map(|f| capture.frame_path(f)).collect();
+    let paths: Vec<_> = capture.frames[..n]
+        .iter()
+        .map(|f| capture.frame_path(f))
+        .collect();
     let image = average_frames(&paths, camera.size())?;
     progress(0.05);
     let s = &capture.rig.scanner;
     let spacing = (2.0 * s.mirror_limit_deg / f64::from(s.points_per_profile))
         .max(s.head_sweep_deg / f64::from(s.profiles));
-    let mut cal = calibrate_scan_image(&capture.scan, &image, &camera, Some(spacing), init, config, progress)?;
+    let mut cal = calibrate_scan_image(
+        &capture.scan,
+        &image,
+        &camera,
+        Some(spacing),
+        init,
+        config,
+        progress,
+    )?;
     cal.diagnostics.frames_averaged = n;
     Ok(cal)
 }
@@ -217,7 +240,10 @@ pub fn calibrate_scan_image(
     config.validate()?;
     let start = Instant::now();
     if scan.len() < 100 {
-        return Err(Error::Stage(format!("calibration needs a scan, this one has {} points", scan.len())));
+        return Err(Error::Stage(format!(
+            "calibration needs a scan, this one has {} points",
+            scan.len()
+        )));
     }
     let (cw, ch) = camera.size();
     if (image.width, image.height) != (cw as usize, ch as usize) {
@@ -241,11 +267,15 @@ pub fn calibrate_scan_image(
     let feature_pixel = config
         .feature_pixel_deg
         .map(f64::to_radians)
-        .unwrap_or_else(|| spacing_rad.max(camera.pixel_rad()));
+        .unwrap_or_else(|| (0.5 * spacing_rad).max(camera.pixel_rad()));
     diag.feature_pixel_deg = feature_pixel.to_degrees();
     // The reflectance panorama in L, drawn at twice the feature resolution.
-    let pano_w = ((std::f64::consts::TAU / (0.5 * feature_pixel)).round() as u32 / 4 * 4).clamp(64, 8192);
-    let pano_cam = Camera::Equirect { width: pano_w, height: pano_w / 2 };
+    let pano_w =
+        ((std::f64::consts::TAU / (0.5 * feature_pixel)).round() as u32 / 4 * 4).clamp(64, 8192);
+    let pano_cam = Camera::Equirect {
+        width: pano_w,
+        height: pano_w / 2,
+    };
     let splat = (0.6 * spacing_rad / (0.5 * feature_pixel)).max(0.7);
     let mut pano = ReflectanceImage::render(scan, &pano_cam, &Isometry3::identity(), splat)?;
     fill_holes(&mut pano, 2);
@@ -266,7 +296,14 @@ pub fn calibrate_scan_image(
         Some(t) => *t,
         None => {
             let (t, pics) = feature_solution(
-                &pano, image, camera, feature_pixel, &nadir_l, &nadir_c, config, &mut diag,
+                &pano,
+                image,
+                camera,
+                feature_pixel,
+                &nadir_l,
+                &nadir_c,
+                config,
+                &mut diag,
             )?;
             matches_pic = pics;
             t
@@ -277,7 +314,10 @@ pub fn calibrate_scan_image(
     // pixel (two levels coarser when starting from a given estimate).
     let mut levels = vec![(image.clone(), *camera)];
     while levels.len() < 6 {
-        let (img, cam) = levels.last().map(|(i, c)| downsample(i, c)).unwrap_or_else(|| (image.clone(), *camera));
+        let (img, cam) = levels
+            .last()
+            .map(|(i, c)| downsample(i, c))
+            .unwrap_or_else(|| (image.clone(), *camera));
         // Views of 100° must still be 80 pixels wide.
         if img.width < 128 || img.height < 64 || cam.pixel_rad() > 1.25f64.to_radians() * 1.01 {
             break;
@@ -308,17 +348,26 @@ pub fn calibrate_scan_image(
                 min_ncc: 0.8,
                 relative_score: 0.01,
             };
-            let corr = align_patches(&laser, img, cam, &nadir_c, &opts);
-            if corr.len() < config.min_refine_patches {
+            let (corr, tried) = align_patches(&laser, img, cam, &nadir_c, &opts);
+            let fraction = corr.len() as f64 / tried.max(1) as f64;
+            diag.refine_aligned_fraction = fraction;
+            if corr.len() < config.min_refine_patches || fraction < config.min_aligned_fraction {
                 return Err(Error::Stage(format!(
-                    "refinement aligned only {} patches (need {}): the laser and camera images do not agree under the estimate",
+                    "refinement aligned only {} of {} patches (need {} and {:.0}%): the laser and camera images do not agree under the estimate",
                     corr.len(),
-                    config.min_refine_patches
+                    tried,
+                    config.min_refine_patches,
+                    100.0 * config.min_aligned_fraction
                 )));
             }
-            let lm = LmOptions { max_iterations: 30, huber_rad: pixel };
-            let (sol, keep) = solve_robust(&estimate, &corr, &lm, 3.0 * pixel)
-                .ok_or_else(|| Error::Stage("refinement: the normal equations are singular".into()))?;
+            let lm = LmOptions {
+                max_iterations: 30,
+                huber_rad: pixel,
+            };
+            let (sol, keep) =
+                solve_robust(&estimate, &corr, &lm, 3.0 * pixel).ok_or_else(|| {
+                    Error::Stage("refinement: the normal equations are singular".into())
+                })?;
             let next = sol.extrinsic_camera_scanner;
             let moved = next.rotation.angle_to(&estimate.rotation)
                 + (next.translation.vector - estimate.translation.vector).norm() / 10.0;
@@ -340,21 +389,28 @@ pub fn calibrate_scan_image(
             .filter_map(|c| {
                 let l = pano_cam.project(&c.point_l)?;
                 let m = camera.project(&c.bearing_c)?;
-                Some(MatchPicture { laser_uv: [l.0, l.1], camera_uv: [m.0, m.1], inlier: true })
+                Some(MatchPicture {
+                    laser_uv: [l.0, l.1],
+                    camera_uv: [m.0, m.1],
+                    inlier: true,
+                })
             })
             .collect();
     }
     let mut res: Vec<f64> = sol.residuals_rad.iter().map(|r| r.to_degrees()).collect();
     res.sort_by(f64::total_cmp);
-    diag.residual_rms_deg = (res.iter().map(|r| r * r).sum::<f64>() / res.len().max(1) as f64).sqrt();
+    diag.residual_rms_deg =
+        (res.iter().map(|r| r * r).sum::<f64>() / res.len().max(1) as f64).sqrt();
     diag.residual_median_deg = res.get(res.len() / 2).copied().unwrap_or(0.0);
     diag.sigma_rotation_deg = sol.sigma_rotation_deg();
     diag.sigma_translation_m = sol.sigma_translation_m();
     diag.condition = sol.condition;
     diag.seconds = start.elapsed().as_secs_f64();
     let t = sol.extrinsic_camera_scanner;
-    if !(diag.sigma_rotation_deg <= config.max_sigma_rotation_deg)
-        || !(diag.sigma_translation_m <= config.max_sigma_translation_m)
+    if diag.sigma_rotation_deg.is_nan()
+        || diag.sigma_translation_m.is_nan()
+        || diag.sigma_rotation_deg > config.max_sigma_rotation_deg
+        || diag.sigma_translation_m > config.max_sigma_translation_m
     {
         return Err(Error::Stage(format!(
             "the solution is ill-conditioned: 1σ rotation {:.3}° (limit {}), translation {:.3} m (limit {}), condition {:.3e}",
@@ -422,7 +478,11 @@ fn feature_solution(
     diag: &mut CalibrationDiagnostics,
 ) -> Result<(Isometry3<f64>, Vec<MatchPicture>)> {
     let fov = config.view_fov_deg.to_radians();
-    let opts = DetectOptions { cell_px: 8, relative_score: 0.01, max_per_view: 200 };
+    let opts = DetectOptions {
+        cell_px: 8,
+        relative_score: 0.01,
+        max_per_view: 200,
+    };
     // The camera image at about the feature resolution (box-downsampled, no aliasing).
     let (mut img, mut cam) = (image.clone(), *camera);
     while cam.pixel_rad() * 2.0 <= pixel * 1.01 && img.width >= 128 {
@@ -431,13 +491,27 @@ fn feature_solution(
     let laser_views = match camera {
         Camera::Equirect { .. } => view_set(&pano.camera, nadir_l, pixel, fov),
         // A pinhole sees one direction: look for it all around the scanner.
-        Camera::Pinhole(_) => views::sphere_views(nadir_l, 1.0 / pixel.tan(), ((2.0 / pixel.tan()) * (0.5 * fov).tan()) as usize, fov),
+        Camera::Pinhole(_) => views::sphere_views(
+            nadir_l,
+            1.0 / pixel.tan(),
+            ((2.0 / pixel.tan()) * (0.5 * fov).tan()) as usize,
+            fov,
+        ),
     };
     let camera_views = view_set(&cam, nadir_c, pixel, fov);
-    let laser = detect_on_views(&laser_views, &|v: &View| v.render(&pano.intensity, &pano.camera), &opts);
+    let laser = detect_on_views(
+        &laser_views,
+        &|v: &View| v.render(&pano.intensity, &pano.camera),
+        &opts,
+    );
     let laser: Vec<Feature> = laser
         .into_iter()
-        .filter(|f| pano.camera.project(&f.bearing).and_then(|(u, v)| pano.point_at(u, v)).is_some())
+        .filter(|f| {
+            pano.camera
+                .project(&f.bearing)
+                .and_then(|(u, v)| pano.point_at(u, v))
+                .is_some()
+        })
         .collect();
     let camf = detect_on_views(&camera_views, &|v: &View| v.render(&img, &cam), &opts);
     diag.laser_features = laser.len();
@@ -451,40 +525,80 @@ fn feature_solution(
                 .unwrap_or_else(|| f.bearing * 10.0)
         })
         .collect();
-    // The yaw by correlating upright panoramas, then matches near where it predicts.
-    let wf = pano.intensity.width / 2;
-    let (laser_small, _) = downsample(&pano.intensity, &pano.camera);
-    let cam_up = yaw::upright_panorama(&img, &cam, wf);
+    // Yaw candidates by correlating upright panoramas (at most 512 columns), then for each
+    // the matches near where it predicts and RANSAC; the candidate with most inliers wins.
+    let (mut laser_small, mut small_cam) = (pano.intensity.clone(), pano.camera);
+    while laser_small.width > 512 {
+        (laser_small, small_cam) = downsample(&laser_small, &small_cam);
+    }
+    let _ = small_cam;
+    let cam_up = yaw::upright_panorama(&img, &cam, laser_small.width);
     let lat = 60f64.to_radians();
-    let (yaw_rad, yaw_score) = yaw::best_yaw(
+    let yaws = yaw::best_yaws(
         &yaw::locally_normalised(&laser_small, 3, lat),
         &yaw::locally_normalised(&cam_up, 3, lat),
-    )
-    .ok_or_else(|| Error::Stage("the laser and camera panoramas do not overlap".into()))?;
-    diag.yaw_deg = yaw_rad.to_degrees();
-    diag.yaw_score = yaw_score;
-    let r0 = yaw::rotation_of_yaw(camera, yaw_rad);
-    let predicted: Vec<Option<Vector3<f64>>> = points.iter().map(|p| Some(r0 * p.normalize())).collect();
-    let putative = if config.prior_radius_deg >= 180.0 {
-        match_global(&laser, &camf, config.min_match_ncc, 0.02)
-    } else {
-        match_guided(&laser, &predicted, &camf, config.prior_radius_deg.to_radians(), config.min_match_ncc)
-    };
-    diag.matches_before_ransac = putative.len();
-    let corr: Vec<Correspondence> = putative
-        .iter()
-        .map(|m| Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing })
-        .collect();
-    let Some((rotation, inliers)) =
-        ransac_rotation(&corr, config.ransac_threshold_deg.to_radians(), config.ransac_iterations)
-    else {
+        4,
+        20f64.to_radians(),
+    );
+    if yaws.is_empty() {
+        return Err(Error::Stage(
+            "the laser and camera panoramas do not overlap".into(),
+        ));
+    }
+    let mut best: Option<YawCandidate> = None;
+    for &(yaw_rad, yaw_score) in &yaws {
+        let r0 = yaw::rotation_of_yaw(camera, yaw_rad);
+        let predicted: Vec<Option<Vector3<f64>>> =
+            points.iter().map(|p| Some(r0 * p.normalize())).collect();
+        let putative = if config.prior_radius_deg >= 180.0 {
+            match_global(&laser, &camf, config.min_match_ncc, 0.02)
+        } else {
+            match_guided(
+                &laser,
+                &predicted,
+                &camf,
+                config.prior_radius_deg.to_radians(),
+                config.min_match_ncc,
+            )
+        };
+        let corr: Vec<Correspondence> = putative
+            .iter()
+            .map(|m| Correspondence {
+                point_l: points[m.laser],
+                bearing_c: camf[m.camera].bearing,
+            })
+            .collect();
+        let Some((rotation, inliers)) = ransac_rotation(
+            &corr,
+            config.ransac_threshold_deg.to_radians(),
+            config.ransac_iterations,
+        ) else {
+            continue;
+        };
+        tracing::debug!(
+            yaw_deg = yaw_rad.to_degrees(),
+            yaw_score,
+            putative = putative.len(),
+            inliers = inliers.len(),
+            "yaw candidate"
+        );
+        if best.as_ref().is_none_or(|b| inliers.len() > b.5.len()) {
+            best = Some((yaw_rad, yaw_score, putative, corr, rotation, inliers));
+        }
+        if config.prior_radius_deg >= 180.0 {
+            break;
+        }
+    }
+    let Some((yaw_rad, yaw_score, putative, corr, rotation, inliers)) = best else {
         return Err(Error::Stage(format!(
-            "too few cross-modal matches to calibrate: {} putative of {} laser and {} camera features",
-            putative.len(),
+            "too few cross-modal matches to calibrate: {} laser and {} camera features gave no consistent rotation",
             laser.len(),
             camf.len()
         )));
     };
+    diag.yaw_deg = yaw_rad.to_degrees();
+    diag.yaw_score = yaw_score;
+    diag.matches_before_ransac = putative.len();
     diag.matches_after_ransac = inliers.len();
     if inliers.len() < config.min_matches {
         return Err(Error::Stage(format!(
@@ -498,7 +612,10 @@ fn feature_solution(
     let mut current: Vec<Correspondence> = inliers.iter().map(|&k| corr[k]).collect();
     let mut final_matches = putative.clone();
     for round in 0..3 {
-        let lm = LmOptions { max_iterations: 50, huber_rad: pixel };
+        let lm = LmOptions {
+            max_iterations: 50,
+            huber_rad: pixel,
+        };
         let sol = solve_lm(&estimate, &current, &lm)
             .ok_or_else(|| Error::Stage("feature solve: singular normal equations".into()))?;
         estimate = sol.extrinsic_camera_scanner;
@@ -514,7 +631,10 @@ fn feature_solution(
         let next: Vec<_> = guided
             .into_iter()
             .filter(|m| {
-                let c = Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing };
+                let c = Correspondence {
+                    point_l: points[m.laser],
+                    bearing_c: camf[m.camera].bearing,
+                };
                 angular_error(&estimate, &c) <= gate
             })
             .collect();
@@ -523,7 +643,10 @@ fn feature_solution(
         }
         current = next
             .iter()
-            .map(|m| Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing })
+            .map(|m| Correspondence {
+                point_l: points[m.laser],
+                bearing_c: camf[m.camera].bearing,
+            })
             .collect();
         final_matches = next;
     }
@@ -531,7 +654,10 @@ fn feature_solution(
     let pics = final_matches
         .iter()
         .filter_map(|m| {
-            let c = Correspondence { point_l: points[m.laser], bearing_c: camf[m.camera].bearing };
+            let c = Correspondence {
+                point_l: points[m.laser],
+                bearing_c: camf[m.camera].bearing,
+            };
             let l = pano.camera.project(&laser[m.laser].bearing)?;
             let r = camera.project(&camf[m.camera].bearing)?;
             Some(MatchPicture {
@@ -543,6 +669,17 @@ fn feature_solution(
         .collect();
     Ok((estimate, pics))
 }
+
+/// One yaw hypothesis of the feature stage: yaw, its correlation, the matches it predicts,
+/// their pairs, and the RANSAC rotation with its inliers.
+type YawCandidate = (
+    f64,
+    f64,
+    Vec<features::Match>,
+    Vec<Correspondence>,
+    UnitQuaternion<f64>,
+    Vec<usize>,
+);
 
 /// Fills empty pixels from their nearest drawn neighbour (the nearer surface wins), up to
 /// `passes` pixels out: closes the gaps between sparse laser samples.
@@ -558,7 +695,16 @@ fn fill_holes(img: &mut ReflectanceImage, passes: usize) {
                     continue;
                 }
                 let mut best: Option<usize> = None;
-                for (di, dj) in [(-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (1, 1), (-1, 1), (1, -1)] {
+                for (di, dj) in [
+                    (-1, 0),
+                    (1, 0),
+                    (0, -1),
+                    (0, 1),
+                    (-1, -1),
+                    (1, 1),
+                    (-1, 1),
+                    (1, -1),
+                ] {
                     let (mut x, y) = (i + di, j + dj);
                     if wraps {
                         x = x.rem_euclid(w);
@@ -567,7 +713,8 @@ fn fill_holes(img: &mut ReflectanceImage, passes: usize) {
                         continue;
                     }
                     let n = (y * w + x) as usize;
-                    if src.index[n] != u32::MAX && best.is_none_or(|b| src.depth[n] < src.depth[b]) {
+                    if src.index[n] != u32::MAX && best.is_none_or(|b| src.depth[n] < src.depth[b])
+                    {
                         best = Some(n);
                     }
                 }
@@ -627,7 +774,11 @@ pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<
         if (img.width() as usize, img.height() as usize) != (w, h) {
             return Err(Error::invalid(
                 path,
-                format!("frame is {}x{}, the camera is {w}x{h}", img.width(), img.height()),
+                format!(
+                    "frame is {}x{}, the camera is {w}x{h}",
+                    img.width(),
+                    img.height()
+                ),
             ));
         }
         for (a, p) in acc.data.iter_mut().zip(img.as_raw()) {
@@ -644,7 +795,12 @@ pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<
 pub fn calibrate_capture_dir(dir: &Path) -> Result<Extrinsic> {
     let capture = Capture::open(dir)?;
     let init = capture.rig.extrinsic.map(|e| e.camera_from_scanner());
-    let cal = calibrate(&capture, init.as_ref(), &CalibrateConfig::default(), &|_| {})?;
+    let cal = calibrate(
+        &capture,
+        init.as_ref(),
+        &CalibrateConfig::default(),
+        &|_| {},
+    )?;
     Ok(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner))
 }
 
@@ -654,4 +810,47 @@ pub fn model_name(model: &CameraModel) -> &'static str {
         CameraModel::Equirectangular { .. } => "equirectangular",
         CameraModel::Pinhole { .. } => "pinhole",
     }
+}
+
+/// The folder beside an output rig file that holds its calibration's diagnostics and pictures:
+/// `rig.json` → `rig.calibration/`.
+pub fn diagnostics_dir(rig_path: &Path) -> std::path::PathBuf {
+    let stem = rig_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "rig".into());
+    rig_path.with_file_name(format!("{stem}.calibration"))
+}
+
+/// Writes the capture's rig with the estimated extrinsic to `rig_path` (atomically), and
+/// beside it diagnostics.json (with the config and the extrinsic's covariance), matches.png
+/// and overlay.png. Returns the diagnostics folder.
+pub fn write_calibration(
+    rig_path: &Path,
+    capture_rig: &crate::rig::Rig,
+    cal: &Calibration,
+    scan: &Scan,
+    config: &CalibrateConfig,
+) -> Result<std::path::PathBuf> {
+    let mut rig = capture_rig.clone();
+    rig.extrinsic = Some(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner));
+    let dir = diagnostics_dir(rig_path);
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    let cov: Vec<Vec<f64>> = (0..6)
+        .map(|i| (0..6).map(|j| cal.covariance[(i, j)]).collect())
+        .collect();
+    let doc = serde_json::json!({
+        "stage": "calibrate",
+        "extrinsic": rig.extrinsic,
+        "covariance_omega_v": cov,
+        "diagnostics": cal.diagnostics,
+        "config": config,
+    });
+    let path = dir.join("diagnostics.json");
+    let text =
+        serde_json::to_string_pretty(&doc).map_err(|e| Error::invalid(&path, e.to_string()))?;
+    crate::formats::write_atomically(&path, text.as_bytes())?;
+    pictures::write_pictures(&dir, cal, scan)?;
+    rig.write(rig_path)?;
+    Ok(dir)
 }

@@ -21,7 +21,10 @@ fn gray_rgb(p: &Plane) -> RgbImage {
 fn resize_to_width(img: &RgbImage, width: u32) -> (RgbImage, f64) {
     let s = f64::from(width) / f64::from(img.width().max(1));
     let h = ((f64::from(img.height()) * s).round() as u32).max(1);
-    (image::imageops::resize(img, width, h, image::imageops::FilterType::Triangle), s)
+    (
+        image::imageops::resize(img, width, h, image::imageops::FilterType::Triangle),
+        s,
+    )
 }
 
 fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
@@ -48,8 +51,14 @@ fn dot(img: &mut RgbImage, x: f64, y: f64, r: i64, c: Rgb<u8>) {
 
 /// The reflectance panorama above the camera image, each match a line between them (green
 /// inliers, red rejected).
-pub fn matches_picture(reflectance: &Plane, camera_image: &Plane, matches: &[MatchPicture]) -> RgbImage {
-    let width = 1024u32.min(reflectance.width.max(camera_image.width) as u32).max(256);
+pub fn matches_picture(
+    reflectance: &Plane,
+    camera_image: &Plane,
+    matches: &[MatchPicture],
+) -> RgbImage {
+    let width = 1024u32
+        .min(reflectance.width.max(camera_image.width) as u32)
+        .max(256);
     let (top, st) = resize_to_width(&gray_rgb(reflectance), width);
     let (bottom, sb) = resize_to_width(&gray_rgb(camera_image), width);
     let mut out = RgbImage::new(width, top.height() + bottom.height());
@@ -59,7 +68,11 @@ pub fn matches_picture(reflectance: &Plane, camera_image: &Plane, matches: &[Mat
     for m in matches {
         let a = (m.laser_uv[0] * st, m.laser_uv[1] * st);
         let b = (m.camera_uv[0] * sb, m.camera_uv[1] * sb + off);
-        let c = if m.inlier { Rgb([40, 220, 60]) } else { Rgb([230, 40, 40]) };
+        let c = if m.inlier {
+            Rgb([40, 220, 60])
+        } else {
+            Rgb([230, 40, 40])
+        };
         if m.inlier || matches.len() < 400 {
             line(&mut out, a, b, c);
         }
@@ -71,17 +84,33 @@ pub fn matches_picture(reflectance: &Plane, camera_image: &Plane, matches: &[Mat
 
 /// The camera image in grey with every (sampled) laser point drawn where the extrinsic puts
 /// it, coloured by range (near red → far blue).
-pub fn overlay_picture(scan: &Scan, camera: &Camera, camera_image: &Plane, t_cs: &Isometry3<f64>) -> RgbImage {
+pub fn overlay_picture(
+    scan: &Scan,
+    camera: &Camera,
+    camera_image: &Plane,
+    t_cs: &Isometry3<f64>,
+) -> RgbImage {
     let mut img = gray_rgb(camera_image);
     let step = (scan.len() / 300_000).max(1);
-    let mut ranges: Vec<f64> = scan.points.iter().step_by(step).map(|p| (t_cs * Point3::new(p[0], p[1], p[2])).coords.norm()).collect();
+    let mut ranges: Vec<f64> = scan
+        .points
+        .iter()
+        .step_by(step)
+        .map(|p| (t_cs * Point3::new(p[0], p[1], p[2])).coords.norm())
+        .collect();
     ranges.sort_by(f64::total_cmp);
     let lo = ranges.get(ranges.len() / 50).copied().unwrap_or(0.0);
-    let hi = ranges.get(ranges.len() * 49 / 50).copied().unwrap_or(1.0).max(lo + 1e-3);
+    let hi = ranges
+        .get(ranges.len() * 49 / 50)
+        .copied()
+        .unwrap_or(1.0)
+        .max(lo + 1e-3);
     let r = if img.width() > 1500 { 1 } else { 0 };
     for p in scan.points.iter().step_by(step) {
         let q = t_cs * Point3::new(p[0], p[1], p[2]);
-        let Some((u, v)) = camera.project(&q.coords) else { continue };
+        let Some((u, v)) = camera.project(&q.coords) else {
+            continue;
+        };
         let t = ((q.coords.norm() - lo) / (hi - lo)).clamp(0.0, 1.0);
         let c = Rgb([
             (255.0 * (1.0 - t)) as u8,
@@ -98,14 +127,22 @@ pub fn write_pictures(dir: &Path, cal: &Calibration, scan: &Scan) -> Result<()> 
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let m = matches_picture(&cal.reflectance_panorama, &cal.camera_image, &cal.matches);
     save_png(&dir.join("matches.png"), &m)?;
-    let o = overlay_picture(scan, &cal.camera, &cal.camera_image, &cal.extrinsic_camera_scanner);
+    let o = overlay_picture(
+        scan,
+        &cal.camera,
+        &cal.camera_image,
+        &cal.extrinsic_camera_scanner,
+    );
     save_png(&dir.join("overlay.png"), &o)
 }
 
 /// Saves an RGB image as PNG atomically.
 pub fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| Error::invalid(path, format!("cannot encode PNG: {e}")))?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| Error::invalid(path, format!("cannot encode PNG: {e}")))?;
     crate::formats::write_atomically(path, &bytes)
 }

@@ -94,7 +94,10 @@ impl Pinhole {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Camera {
     /// Equirectangular panorama (DESIGN §2), `width x height`.
-    Equirect { width: u32, height: u32 },
+    Equirect {
+        width: u32,
+        height: u32,
+    },
     Pinhole(Pinhole),
 }
 

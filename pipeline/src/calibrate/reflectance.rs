@@ -48,7 +48,9 @@ impl ReflectanceImage {
             ));
         };
         if intensity.len() != scan.points.len() {
-            return Err(Error::Stage("scan intensity and points differ in count".into()));
+            return Err(Error::Stage(
+                "scan intensity and points differ in count".into(),
+            ));
         }
         let (w, h) = camera.size();
         let (w, h) = (w as usize, h as usize);
@@ -68,7 +70,10 @@ impl ReflectanceImage {
 
     /// Scanner-frame point at a continuous pixel position (nearest pixel), if drawn.
     pub fn point_at(&self, u: f64, v: f64) -> Option<Vector3<f64>> {
-        let (w, h) = (self.intensity.width as isize, self.intensity.height as isize);
+        let (w, h) = (
+            self.intensity.width as isize,
+            self.intensity.height as isize,
+        );
         let mut i = u.floor() as isize;
         let j = v.floor() as isize;
         if self.camera.wraps() {
@@ -87,13 +92,7 @@ impl ReflectanceImage {
         self.index.iter().filter(|&&k| k != u32::MAX).count()
     }
 
-    fn draw_mesh(
-        &mut self,
-        scan: &Scan,
-        intensity: &[f32],
-        grid: &Grid,
-        t: &Isometry3<f64>,
-    ) {
+    fn draw_mesh(&mut self, scan: &Scan, intensity: &[f32], grid: &Grid, t: &Isometry3<f64>) {
         let q: Vec<Vector3<f64>> = scan
             .points
             .iter()
@@ -152,8 +151,14 @@ impl ReflectanceImage {
                 }
             }
         }
-        let (umin, umax) = (us.iter().copied().fold(f64::MAX, f64::min), us.iter().copied().fold(f64::MIN, f64::max));
-        let (vmin, vmax) = (vs.iter().copied().fold(f64::MAX, f64::min), vs.iter().copied().fold(f64::MIN, f64::max));
+        let (umin, umax) = (
+            us.iter().copied().fold(f64::MAX, f64::min),
+            us.iter().copied().fold(f64::MIN, f64::max),
+        );
+        let (vmin, vmax) = (
+            vs.iter().copied().fold(f64::MAX, f64::min),
+            vs.iter().copied().fold(f64::MIN, f64::max),
+        );
         if umax - umin > 0.25 * w as f64 || vmax - vmin > 0.25 * h as f64 {
             return;
         }
@@ -191,22 +196,29 @@ impl ReflectanceImage {
                 }
                 self.depth[k] = depth;
                 let lam = [l0, l1, l2];
-                self.intensity.data[k] = (0..3)
-                    .map(|m| lam[m] as f32 * intensity[tri[m]])
-                    .sum();
+                self.intensity.data[k] = (0..3).map(|m| lam[m] as f32 * intensity[tri[m]]).sum();
                 let mut p = [0.0f32; 3];
                 for (c, pc) in p.iter_mut().enumerate() {
                     *pc = (0..3).map(|m| lam[m] * pts[m][c]).sum::<f64>() as f32;
                 }
                 self.point_l[k] = p;
-                let best = if l0 >= l1 && l0 >= l2 { 0 } else if l1 >= l2 { 1 } else { 2 };
+                let best = if l0 >= l1 && l0 >= l2 {
+                    0
+                } else if l1 >= l2 {
+                    1
+                } else {
+                    2
+                };
                 self.index[k] = tri[best] as u32;
             }
         }
     }
 
     fn draw_discs(&mut self, scan: &Scan, intensity: &[f32], t: &Isometry3<f64>, radius_px: f64) {
-        let (w, h) = (self.intensity.width as isize, self.intensity.height as isize);
+        let (w, h) = (
+            self.intensity.width as isize,
+            self.intensity.height as isize,
+        );
         let r = radius_px.max(0.5);
         let ri = r.ceil() as isize;
         for (k, p) in scan.points.iter().enumerate() {
@@ -280,7 +292,11 @@ mod tests {
             for r in 0..60u32 {
                 let (y, z) = (-1.5 + f64::from(c) * 0.05, -1.5 + f64::from(r) * 0.05);
                 s.points.push([5.0, y, z]);
-                int.push(if y.abs() < 0.5 && z.abs() < 0.5 { 0.9 } else { 0.2 });
+                int.push(if y.abs() < 0.5 && z.abs() < 0.5 {
+                    0.9
+                } else {
+                    0.2
+                });
                 row.push(r);
                 col.push(c);
             }
@@ -293,9 +309,13 @@ mod tests {
 
     #[test]
     fn mesh_and_discs_draw_the_wall_where_it_is() {
-        let cam = Camera::Equirect { width: 512, height: 256 };
+        let cam = Camera::Equirect {
+            width: 512,
+            height: 256,
+        };
         let scan = wall();
-        let img = ReflectanceImage::render(&scan, &cam, &Isometry3::identity(), 1.0).expect("render");
+        let img =
+            ReflectanceImage::render(&scan, &cam, &Isometry3::identity(), 1.0).expect("render");
         // Straight ahead (x axis) is the centre column, equator: the bright square.
         let p = img.point_at(256.0, 128.0).expect("drawn");
         assert!((p.x - 5.0).abs() < 1e-4 && p.y.abs() < 0.05 && p.z.abs() < 0.05);
@@ -305,7 +325,8 @@ mod tests {
         // Unstructured: same place, via discs.
         let mut loose = scan.clone();
         loose.row = None;
-        let img2 = ReflectanceImage::render(&loose, &cam, &Isometry3::identity(), 1.5).expect("render");
+        let img2 =
+            ReflectanceImage::render(&loose, &cam, &Isometry3::identity(), 1.5).expect("render");
         assert!(img2.point_at(256.0, 128.0).is_some());
         // A pose moves the image: the wall seen from 1 m to the left (+y) shifts right.
         let t = Isometry3::translation(0.0, -1.0, 0.0);

@@ -6,7 +6,9 @@
 //! those pin an older nalgebra (CRATES.md) and we need the covariance too.
 
 use crate::geometry::apply_increment;
-use nalgebra::{Isometry3, Matrix2x6, Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector2, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix2x6, Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector2, Vector3, Vector6,
+};
 
 /// One 2D–3D pair: a laser point in L and the unit bearing in C where the camera sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,7 +40,9 @@ impl Rng {
 }
 
 /// The rotation best aligning bearing pairs `a_k → b_k` (Kabsch on unit vectors).
-pub fn rotation_from_bearings(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<UnitQuaternion<f64>> {
+pub fn rotation_from_bearings(
+    pairs: &[(Vector3<f64>, Vector3<f64>)],
+) -> Option<UnitQuaternion<f64>> {
     let mut h = Matrix3::zeros();
     for (a, b) in pairs {
         h += b * a.transpose();
@@ -50,7 +54,9 @@ pub fn rotation_from_bearings(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<
         d[(2, 2)] = -1.0;
     }
     let r = u * d * vt;
-    Some(UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)))
+    Some(UnitQuaternion::from_rotation_matrix(
+        &Rotation3::from_matrix_unchecked(r),
+    ))
 }
 
 /// The best rotation by 2-point RANSAC over the laser bearings `p/|p|` against the camera's,
@@ -63,8 +69,10 @@ pub fn ransac_rotation(
     if corr.len() < 3 {
         return None;
     }
-    let dirs: Vec<(Vector3<f64>, Vector3<f64>)> =
-        corr.iter().map(|c| (c.point_l.normalize(), c.bearing_c)).collect();
+    let dirs: Vec<(Vector3<f64>, Vector3<f64>)> = corr
+        .iter()
+        .map(|c| (c.point_l.normalize(), c.bearing_c))
+        .collect();
     let cos_t = threshold_rad.cos();
     let inliers_of = |r: &UnitQuaternion<f64>| -> Vec<usize> {
         dirs.iter()
@@ -82,7 +90,9 @@ pub fn ransac_rotation(
         if i == j || dirs[i].0.dot(&dirs[j].0) > 0.98 {
             continue;
         }
-        let Some(r) = rotation_from_bearings(&[dirs[i], dirs[j]]) else { continue };
+        let Some(r) = rotation_from_bearings(&[dirs[i], dirs[j]]) else {
+            continue;
+        };
         let inl = inliers_of(&r);
         if best.as_ref().is_none_or(|b| inl.len() > b.1.len()) {
             best = Some((r, inl));
@@ -146,7 +156,11 @@ fn residual(t: &Isometry3<f64>, c: &Correspondence) -> Option<(Vector2<f64>, Mat
     }
     let b = q / n;
     let obs = c.bearing_c;
-    let helper = if obs.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let helper = if obs.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
     let e1 = obs.cross(&helper).normalize();
     let e2 = obs.cross(&e1);
     let r = Vector2::new(e1.dot(&b), e2.dot(&b));
@@ -174,7 +188,11 @@ fn cost(t: &Isometry3<f64>, corr: &[Correspondence], delta: f64) -> f64 {
         .map(|c| match residual(t, c) {
             Some((r, _)) => {
                 let e = r.norm();
-                if e <= delta { e * e } else { 2.0 * delta * e - delta * delta }
+                if e <= delta {
+                    e * e
+                } else {
+                    2.0 * delta * e - delta * delta
+                }
             }
             None => 2.0 * delta * std::f64::consts::PI,
         })
@@ -183,7 +201,11 @@ fn cost(t: &Isometry3<f64>, corr: &[Correspondence], delta: f64) -> f64 {
 
 /// Minimises Eq. 2 with Huber ρ from `initial`. None if there are fewer than 4 pairs or the
 /// normal equations are singular.
-pub fn solve_lm(initial: &Isometry3<f64>, corr: &[Correspondence], options: &LmOptions) -> Option<Solution> {
+pub fn solve_lm(
+    initial: &Isometry3<f64>,
+    corr: &[Correspondence],
+    options: &LmOptions,
+) -> Option<Solution> {
     if corr.len() < 4 {
         return None;
     }
@@ -249,12 +271,24 @@ pub fn solve_lm(initial: &Isometry3<f64>, corr: &[Correspondence], options: &LmO
         }
     }
     let e = hs.symmetric_eigenvalues();
-    let (lo, hi) = e.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let (lo, hi) = e.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &v| {
+        (lo.min(v), hi.max(v))
+    });
     let condition = if lo > 0.0 { hi / lo } else { f64::INFINITY };
-    Some(Solution { extrinsic_camera_scanner: t, covariance, residuals_rad, condition, iterations })
+    Some(Solution {
+        extrinsic_camera_scanner: t,
+        covariance,
+        residuals_rad,
+        condition,
+        iterations,
+    })
 }
 
-fn normal_equations(t: &Isometry3<f64>, corr: &[Correspondence], delta: f64) -> (Matrix6<f64>, Vector6<f64>) {
+fn normal_equations(
+    t: &Isometry3<f64>,
+    corr: &[Correspondence],
+    delta: f64,
+) -> (Matrix6<f64>, Vector6<f64>) {
     let mut h = Matrix6::zeros();
     let mut g = Vector6::zeros();
     for c in corr {
@@ -273,7 +307,10 @@ mod tests {
     use proptest::prelude::*;
 
     fn truth() -> Isometry3<f64> {
-        apply_increment(&Isometry3::identity(), &[0.02, -0.03, 0.08, 0.1, -0.3, 0.05])
+        apply_increment(
+            &Isometry3::identity(),
+            &[0.02, -0.03, 0.08, 0.1, -0.3, 0.05],
+        )
     }
 
     fn synthetic(n: usize, outliers: usize) -> Vec<Correspondence> {
@@ -289,7 +326,10 @@ mod tests {
                 if k < outliers {
                     b = (b + Vector3::new(0.3, -0.2, 0.1)).normalize();
                 }
-                Correspondence { point_l: p, bearing_c: b }
+                Correspondence {
+                    point_l: p,
+                    bearing_c: b,
+                }
             })
             .collect()
     }
@@ -301,7 +341,29 @@ mod tests {
         assert!(inl.len() >= 200, "{}", inl.len());
         assert!(r.angle_to(&truth().rotation) < 3f64.to_radians());
         let init = Isometry3::from_parts(Default::default(), r);
-        let sol = solve_lm(&init, &corr, &LmOptions { max_iterations: 50, huber_rad: 0.002 }).expect("lm");
+        // The rotation's inliers, then Huber LM.
+        let inliers: Vec<Correspondence> = inl.iter().map(|&k| corr[k]).collect();
+        let sol = solve_lm(
+            &init,
+            &inliers,
+            &LmOptions {
+                max_iterations: 50,
+                huber_rad: 0.002,
+            },
+        )
+        .expect("lm");
+        // Gate what the first solve leaves far off, solve again: exact on the true pairs.
+        let kept: Vec<Correspondence> = inliers
+            .iter()
+            .zip(&sol.residuals_rad)
+            .filter(|(_, r)| **r < 0.01)
+            .map(|(c, _)| *c)
+            .collect();
+        let opts = LmOptions {
+            max_iterations: 50,
+            huber_rad: 0.002,
+        };
+        let sol = solve_lm(&sol.extrinsic_camera_scanner, &kept, &opts).expect("lm");
         let e = sol.extrinsic_camera_scanner;
         assert!(e.rotation.angle_to(&truth().rotation) < 1e-6);
         assert!((e.translation.vector - truth().translation.vector).norm() < 1e-5);

@@ -67,14 +67,18 @@ impl Plane {
         let mut tmp = Plane::filled(self.width, self.height, f32::NAN);
         for j in 0..h {
             for i in 0..w {
-                let s: f32 = (0..5).map(|k| K[k] * self.at((i + k as isize - 2).clamp(0, w - 1), j)).sum();
+                let s: f32 = (0..5)
+                    .map(|k| K[k] * self.at((i + k as isize - 2).clamp(0, w - 1), j))
+                    .sum();
                 tmp.data[(j * w + i) as usize] = s;
             }
         }
         let mut out = Plane::filled(self.width, self.height, f32::NAN);
         for j in 0..h {
             for i in 0..w {
-                let s: f32 = (0..5).map(|k| K[k] * tmp.at(i, (j + k as isize - 2).clamp(0, h - 1))).sum();
+                let s: f32 = (0..5)
+                    .map(|k| K[k] * tmp.at(i, (j + k as isize - 2).clamp(0, h - 1)))
+                    .sum();
                 out.data[(j * w + i) as usize] = s;
             }
         }
@@ -107,7 +111,12 @@ pub struct View {
 
 impl View {
     /// A view looking along `forward`, its "down" as close to `nadir` as the geometry allows.
-    pub fn looking(forward: &Vector3<f64>, nadir: &Vector3<f64>, focal_px: f64, size: usize) -> View {
+    pub fn looking(
+        forward: &Vector3<f64>,
+        nadir: &Vector3<f64>,
+        focal_px: f64,
+        size: usize,
+    ) -> View {
         let f = forward.normalize();
         let mut down = nadir - f * nadir.dot(&f);
         if down.norm() < 1e-6 {
@@ -119,7 +128,11 @@ impl View {
         let down = down.normalize();
         let right = down.cross(&f);
         View {
-            rot_view_sensor: Matrix3::from_rows(&[right.transpose(), down.transpose(), f.transpose()]),
+            rot_view_sensor: Matrix3::from_rows(&[
+                right.transpose(),
+                down.transpose(),
+                f.transpose(),
+            ]),
             focal_px,
             size,
         }
