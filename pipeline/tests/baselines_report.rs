@@ -99,7 +99,7 @@ fn every_picture_renders_as_png_and_svg() {
         .iter()
         .map(|t| {
             let s = t - times[0];
-            [2.0 * s.sin(), -1.0 * s.cos(), 5.0 * s]
+            [2.0 * s.sin(), -s.cos(), 5.0 * s]
         })
         .collect();
     let truth_pos: Vec<[f64; 3]> = pos

@@ -326,8 +326,10 @@ mod tests {
         assert_eq!(c.huber_px, 2.0);
         assert_eq!(c.smooth_c2.knot_spacing_s, 2.0);
         assert_eq!(c.outlier_px, BaselineConfig::default().outlier_px);
-        let mut bad = BaselineConfig::default();
-        bad.huber_px = f64::NAN;
+        let bad = BaselineConfig {
+            huber_px: f64::NAN,
+            ..BaselineConfig::default()
+        };
         assert!(bad.check().is_err());
     }
 }

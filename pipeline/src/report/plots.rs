@@ -292,11 +292,7 @@ impl Draw for TrajectoryPlot<'_> {
             } else {
                 ["rx", "ry", "rz"]
             };
-            for (series, (s, light)) in all()
-                .zip([false, true])
-                .map(|(s, truth)| (s, truth))
-                .enumerate()
-            {
+            for (series, (s, light)) in all().zip([false, true]).enumerate() {
                 let values = get(&s);
                 for (k, axis) in axes.iter().enumerate() {
                     let c = colour(k);
