@@ -137,6 +137,8 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
     write_json(&dir.join(DIAGNOSTICS_FILE), &diagnostics_json(r.output))?;
     names.push(DIAGNOSTICS_FILE.into());
 
+    names.extend(write_report(dir, r)?);
+
     // The tracks anchored in W with their descriptors, for `flyscan align`.
     if let Some(landmarks) = crate::landmarks::landmarks_of_output(r.output) {
         let path = dir.join(crate::landmarks::LANDMARKS_FILE);
@@ -170,6 +172,88 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
         write_atomically(&path, bytes)?;
         names.push(name.clone());
     }
+    Ok(names)
+}
+
+/// Name of the report page.
+pub const REPORT_FILE: &str = "report.html";
+
+/// report.html and its pictures: raw (the rig held still) vs rectified, the trajectory over
+/// time, and per-frame 2D-3D pairs and residuals. Returns the file names written.
+fn write_report(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
+    use crate::report::{
+        ReportSection, TrajectorySeries, plot_per_frame, plot_top_and_side_views, plot_trajectory,
+        write_report_html,
+    };
+    let out = r.output;
+    let raw: Vec<[f64; 3]> = r
+        .capture
+        .scan
+        .points
+        .iter()
+        .map(|p| crate::geometry::transform_point(&out.extrinsic_camera_scanner, p))
+        .collect();
+    let mut figures = vec![plot_top_and_side_views(
+        &raw,
+        &out.rectified.points,
+        &dir.join("views"),
+    )?];
+    let traj = &out.trajectory;
+    let positions: Vec<[f64; 3]> = traj
+        .poses
+        .iter()
+        .map(|p| p.translation.vector.into())
+        .collect();
+    let rotations: Vec<[f64; 3]> = traj
+        .poses
+        .iter()
+        .map(|p| (p.rotation.scaled_axis() * (180.0 / std::f64::consts::PI)).into())
+        .collect();
+    let series = TrajectorySeries {
+        times_s: &traj.times_s,
+        positions_m: &positions,
+        rotations_deg: &rotations,
+    };
+    figures.push(plot_trajectory(series, None, &dir.join("trajectory"))?);
+    if let Some(m) = &out.motion {
+        let pairs: Vec<u32> = m.diagnostics.frames.iter().map(|f| f.pairs).collect();
+        let residuals: Vec<f64> = m
+            .diagnostics
+            .frames
+            .iter()
+            .map(|f| f.refined_rms_px)
+            .collect();
+        figures.push(plot_per_frame(&pairs, &residuals, &dir.join("per_frame"))?);
+    }
+    let mut names = Vec::new();
+    let mut images = Vec::new();
+    for f in &figures {
+        for p in [&f.png, &f.svg] {
+            if let Some(n) = p.file_name() {
+                names.push(n.to_string_lossy().into_owned());
+            }
+        }
+        images.push(f.png.file_name().map(PathBuf::from).unwrap_or_default());
+    }
+    let sections = vec![
+        ReportSection {
+            title: "Raw and rectified".into(),
+            text: Some(format!(
+                "{} of {} points rectified; raw shows the rig held at its first pose.",
+                out.rectify.points_out, out.rectify.points_in
+            )),
+            images: images[..1].to_vec(),
+            table: None,
+        },
+        ReportSection {
+            title: "Motion".into(),
+            text: Some("The estimated pose of the camera at every frame, and per frame the 2D-3D pairs and the refined RMS residual (pixels).".into()),
+            images: images[1..].to_vec(),
+            table: Some(diagnostics_json(out)["timings_s"].clone()),
+        },
+    ];
+    write_report_html(dir, "flyscan rectification", &sections)?;
+    names.push(REPORT_FILE.into());
     Ok(names)
 }
 
