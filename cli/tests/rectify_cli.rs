@@ -66,6 +66,8 @@ fn rectify_and_eval_a_balloon_capture() {
         "calibration.json",
         "diagnostics.json",
         "run.json",
+        "report.html",
+        "views.png",
     ] {
         assert!(Path::new(&out).join(f).exists(), "{f} missing");
     }
