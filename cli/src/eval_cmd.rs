@@ -35,9 +35,17 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         args.reference.as_deref(),
     )?;
     if let Some(c2c) = &m.c2c_to_reference_m {
-        println!("{:<20} {:>14} {:>14}", "C2C to reference", "median mm", "p95 mm");
+        println!(
+            "{:<20} {:>14} {:>14}",
+            "C2C to reference", "median mm", "p95 mm"
+        );
         for (name, s) in c2c {
-            println!("{:<20} {:>14.1} {:>14.1}", name, s.median * 1e3, s.p95 * 1e3);
+            println!(
+                "{:<20} {:>14.1} {:>14.1}",
+                name,
+                s.median * 1e3,
+                s.p95 * 1e3
+            );
         }
     }
     println!(

@@ -2,9 +2,9 @@
 
 use clap::{Parser, Subcommand};
 
+mod align_cmd;
 mod calibrate_cmd;
 mod demo_cmd;
-mod align_cmd;
 mod eval_cmd;
 mod progress;
 mod rectify_cmd;

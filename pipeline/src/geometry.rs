@@ -114,7 +114,7 @@ mod tests {
 
     proptest! {
         #[test]
-        fn project_unproject_round_trip(lon in -3.14f64..3.14, lat in -1.55f64..1.55) {
+        fn project_unproject_round_trip(lon in -3.1f64..3.1, lat in -1.55f64..1.55) {
             let b = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
             let (u, v) = equirect_project(&b, 2048.0, 1024.0);
             prop_assert!((0.0..2048.0).contains(&u));

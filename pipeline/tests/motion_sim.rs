@@ -157,7 +157,7 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
     };
     eprintln!(
         "{}: {} tracks, {} pairs (truth reprojection median {:.3} px, p95 {:.3} px); motion {motion_s:.1} s, \
-         rms {:.3} -> {:.3} px, failed {}; point error median/p95 m: refined {:.4}/{:.4}, sequential {:.4}/{:.4}, raw {:.4}/{:.4}",
+         rms {:.3} -> {:.3} px, failed {} (seq {:.1} s, refine {:.1} s, {} iterations); point error median/p95 m: refined {:.4}/{:.4}, sequential {:.4}/{:.4}, raw {:.4}/{:.4}",
         dir.display(),
         tracks.tracks.len(),
         m.pairs,
@@ -165,13 +165,10 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
         m.truth_reprojection_px[1],
         est.diagnostics.sequential_global_rms_px,
         est.diagnostics.refined_global_rms_px,
-        format!(
-            "{} (seq {:.1} s, refine {:.1} s, {} iterations)",
-            est.diagnostics.failed_frames.len(),
-            est.diagnostics.seconds_sequential,
-            est.diagnostics.seconds_refine,
-            est.diagnostics.refine.iterations
-        ),
+        est.diagnostics.failed_frames.len(),
+        est.diagnostics.seconds_sequential,
+        est.diagnostics.seconds_refine,
+        est.diagnostics.refine.iterations,
         m.method[0],
         m.method[1],
         m.sequential[0],
