@@ -88,3 +88,8 @@ fi
 if [ -z "${FLYSCAN_TEST_S3_ENDPOINT:-}" ]; then
     _fs_start_moto || _fs_log "moto unavailable: the S3 tests will fail under CI"
 fi
+# The OpenAPI test validates the document with openapi-spec-validator (Python).
+if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1; then
+    _fs_log "installing openapi-spec-validator (pip)"
+    pip install -q openapi-spec-validator >/dev/null 2>&1 || _fs_log "could not install openapi-spec-validator: the OpenAPI test will fail under CI"
+fi
