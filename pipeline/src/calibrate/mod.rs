@@ -537,8 +537,8 @@ fn feature_solution(
     let yaws = yaw::best_yaws(
         &yaw::locally_normalised(&laser_small, 3, lat),
         &yaw::locally_normalised(&cam_up, 3, lat),
-        4,
-        20f64.to_radians(),
+        6,
+        15f64.to_radians(),
     );
     if yaws.is_empty() {
         return Err(Error::Stage(
@@ -546,21 +546,28 @@ fn feature_solution(
         ));
     }
     let mut best: Option<YawCandidate> = None;
-    for &(yaw_rad, yaw_score) in &yaws {
-        let r0 = yaw::rotation_of_yaw(camera, yaw_rad);
-        let predicted: Vec<Option<Vector3<f64>>> =
-            points.iter().map(|p| Some(r0 * p.normalize())).collect();
-        let putative = if config.prior_radius_deg >= 180.0 {
-            match_global(&laser, &camf, config.min_match_ncc, 0.02)
-        } else {
-            match_guided(
-                &laser,
-                &predicted,
-                &camf,
-                config.prior_radius_deg.to_radians(),
-                config.min_match_ncc,
-            )
+    // Each yaw candidate, and global matching without any yaw prior (for scenes whose
+    // panoramas correlate weakly or repeat under a turn).
+    let candidates: Vec<Option<(f64, f64)>> =
+        yaws.iter().copied().map(Some).chain([None]).collect();
+    for candidate in candidates {
+        let putative = match candidate {
+            Some((yaw_rad, _)) if config.prior_radius_deg < 180.0 => {
+                let r0 = yaw::rotation_of_yaw(camera, yaw_rad);
+                let predicted: Vec<Option<Vector3<f64>>> =
+                    points.iter().map(|p| Some(r0 * p.normalize())).collect();
+                match_guided(
+                    &laser,
+                    &predicted,
+                    &camf,
+                    config.prior_radius_deg.to_radians(),
+                    config.min_match_ncc,
+                )
+            }
+            Some(_) => continue,
+            None => match_global(&laser, &camf, config.min_match_ncc, 0.02),
         };
+        let (yaw_rad, yaw_score) = candidate.unwrap_or((f64::NAN, f64::NAN));
         let corr: Vec<Correspondence> = putative
             .iter()
             .map(|m| Correspondence {
@@ -584,9 +591,6 @@ fn feature_solution(
         );
         if best.as_ref().is_none_or(|b| inliers.len() > b.5.len()) {
             best = Some((yaw_rad, yaw_score, putative, corr, rotation, inliers));
-        }
-        if config.prior_radius_deg >= 180.0 {
-            break;
         }
     }
     let Some((yaw_rad, yaw_score, putative, corr, rotation, inliers)) = best else {
