@@ -19,17 +19,22 @@ def rot_to_quat(R):
     return x, y, z, w
 
 
-cap, out = sys.argv[1], sys.argv[2]
-w_inv = np.linalg.inv(world_of(cap))
-with open(out, "w") as f:
-    f.write("# timestamp tx ty tz qx qy qz qw\n")
-    for line in open(f"{cap}/truth/trajectory.tum"):
-        if not line.strip() or line.startswith("#"):
-            continue
-        r = line.split()
-        T = np.eye(4)
-        T[:3, :3] = quat_to_rot(*map(float, r[4:8]))
-        T[:3, 3] = list(map(float, r[1:4]))
-        W = w_inv @ T
-        x, y, z, w = rot_to_quat(W[:3, :3])
-        f.write(f"{r[0]} {W[0,3]:.9f} {W[1,3]:.9f} {W[2,3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+def main():
+    cap, out = sys.argv[1], sys.argv[2]
+    w_inv = np.linalg.inv(world_of(cap))
+    with open(out, "w") as f:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for line in open(f"{cap}/truth/trajectory.tum"):
+            if not line.strip() or line.startswith("#"):
+                continue
+            r = line.split()
+            T = np.eye(4)
+            T[:3, :3] = quat_to_rot(*map(float, r[4:8]))
+            T[:3, 3] = list(map(float, r[1:4]))
+            W = w_inv @ T
+            x, y, z, w = rot_to_quat(W[:3, :3])
+            f.write(f"{r[0]} {W[0,3]:.9f} {W[1,3]:.9f} {W[2,3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+
+
+if __name__ == "__main__":
+    main()

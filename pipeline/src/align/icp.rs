@@ -131,6 +131,8 @@ impl NormalEquations {
 
 /// Points summed together before chunk sums are added (fixed: it sets the summation order).
 const CHUNK: usize = 512;
+/// Stride of the subset each ICP stage converges on first.
+const SUBSET_STRIDE: usize = 4;
 
 fn accumulate_chunk(
     source: &[[f64; 3]],
@@ -241,32 +243,42 @@ pub fn icp_point_to_plane(
     let mut converged = true;
     let finest = config.min_correspondence_m.max(1e-6);
     let mut distance = config.max_correspondence_m.max(finest);
+    // Every stage first converges on a quarter of the source (a fixed stride), then on all of
+    // it: most steps are taken while the pose is still far, where the subset steers as well.
+    let subset: Vec<[f64; 3]> = source.iter().step_by(SUBSET_STRIDE).copied().collect();
+    let passes: [&[[f64; 3]]; 2] = if source.len() >= 4 * CHUNK {
+        [&subset, source]
+    } else {
+        [source, &[]]
+    };
     loop {
         let kernel = (config.kernel_fraction * distance).max(1e-9);
         let mut stage_converged = false;
-        for _ in 0..config.max_iterations_per_stage {
-            let eq = accumulate(source, target, &pose, distance, kernel);
-            if eq.pairs < 6 {
-                break;
-            }
-            iterations += 1;
-            let damping = 1e-9 * eq.hessian.trace().max(1e-12);
-            let h = eq.hessian + Matrix6::identity() * damping;
-            let Some(chol) = h.cholesky() else { break };
-            let delta = -chol.solve(&eq.gradient);
-            pose = apply_increment(
-                &pose,
-                &[delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]],
-            );
-            let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
-            let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
-            if !(rot.is_finite() && trans.is_finite()) {
-                pose = *init;
-                break;
-            }
-            if rot < config.converged_rotation_rad && trans < config.converged_translation_m {
-                stage_converged = true;
-                break;
+        for points in passes.iter().filter(|p| !p.is_empty()) {
+            stage_converged = false;
+            for _ in 0..config.max_iterations_per_stage {
+                let eq = accumulate(points, target, &pose, distance, kernel);
+                if eq.pairs < 6 {
+                    break;
+                }
+                iterations += 1;
+                let damping = 1e-9 * eq.hessian.trace().max(1e-12);
+                let h = eq.hessian + Matrix6::identity() * damping;
+                let Some(chol) = h.cholesky() else { break };
+                let delta = -chol.solve(&eq.gradient);
+                let rot = Vector3::new(delta[0], delta[1], delta[2]).norm();
+                let trans = Vector3::new(delta[3], delta[4], delta[5]).norm();
+                if !(rot.is_finite() && trans.is_finite()) {
+                    break;
+                }
+                pose = apply_increment(
+                    &pose,
+                    &[delta[0], delta[1], delta[2], delta[3], delta[4], delta[5]],
+                );
+                if rot < config.converged_rotation_rad && trans < config.converged_translation_m {
+                    stage_converged = true;
+                    break;
+                }
             }
         }
         converged &= stage_converged;

@@ -593,6 +593,8 @@ pub struct Alignment {
     pub transforms: Vec<Isometry3<f64>>,
     /// The registration of scan k (k ≥ 1) and the scan it was registered to.
     pub pairs: Vec<Option<(usize, PairRegistration)>>,
+    /// Seconds spent preparing each scan as a target (thinning, normals); 0 if never one.
+    pub prepare_s: Vec<f64>,
 }
 
 /// Aligns every scan into the first one's frame. Each scan is registered to the first; one
@@ -613,7 +615,10 @@ pub fn align_scans(
     let mut placed = vec![false; clouds.len()];
     placed[0] = true;
     let mut prepared: Vec<Option<PreparedTarget>> = (0..clouds.len()).map(|_| None).collect();
+    let mut prepare_s = vec![0.0; clouds.len()];
+    let started = Instant::now();
     prepared[0] = Some(prepare_target(&clouds[0], config));
+    prepare_s[0] = started.elapsed().as_secs_f64();
     let mut failed = Vec::new();
     for k in 1..clouds.len() {
         progress((k - 1) as f64 / (clouds.len() - 1) as f64);
@@ -622,7 +627,9 @@ pub fn align_scans(
         let order: Vec<usize> = (0..k).filter(|&j| placed[j]).collect();
         for j in order {
             if prepared[j].is_none() {
+                let started = Instant::now();
                 prepared[j] = Some(prepare_target(&clouds[j], config));
+                prepare_s[j] = started.elapsed().as_secs_f64();
             }
             let Some(target) = prepared[j].as_mut() else {
                 continue;
@@ -659,5 +666,9 @@ pub fn align_scans(
             failed.join(", ")
         )));
     }
-    Ok(Alignment { transforms, pairs })
+    Ok(Alignment {
+        transforms,
+        pairs,
+        prepare_s,
+    })
 }
