@@ -3,6 +3,8 @@
 #   PostgreSQL: a fresh database on 127.0.0.1:5432  -> FLYSCAN_TEST_DATABASE_URL
 #   moto S3:    a server on a free loopback port     -> FLYSCAN_TEST_S3_ENDPOINT, _BUCKET,
 #               plus AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_REGION for the clients
+#   tus clients: tuspy (pip) and tus-js-client (npm, into the cargo target folder, never the
+#               repository)                            -> FLYSCAN_TEST_TUS_JS
 # Anything that cannot be started is reported; the tests that need it then fail under CI=true.
 # Services already given (the variables set beforehand) are used as they are.
 
@@ -92,4 +94,30 @@ fi
 if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1; then
     _fs_log "installing openapi-spec-validator (pip)"
     pip install -q openapi-spec-validator >/dev/null 2>&1 || _fs_log "could not install openapi-spec-validator: the OpenAPI test will fail under CI"
+fi
+
+# Real tus clients for server/tests/tus_clients.rs: tuspy (Python) and tus-js-client, run with
+# the machine's node (installed with apt if missing).
+if ! python3 -c 'import tusclient' >/dev/null 2>&1; then
+    _fs_log "installing tuspy (pip)"
+    pip install -q tuspy >/dev/null 2>&1 || _fs_log "could not install tuspy: its test will fail under CI"
+fi
+_fs_install_tus_js() {
+    local dir="$1"
+    if ! command -v node >/dev/null 2>&1 || ! command -v npm >/dev/null 2>&1; then
+        _fs_log "installing Node.js (apt)"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm) \
+            >/dev/null 2>&1 || { _fs_log "could not install Node.js"; return 1; }
+    fi
+    _fs_log "installing tus-js-client (npm) into $dir"
+    mkdir -p "$dir" &&
+        (cd "$dir" && npm install --silent --no-audit --no-fund --no-save 'tus-js-client@^4') >/dev/null 2>&1
+}
+if [ -z "${FLYSCAN_TEST_TUS_JS:-}" ]; then
+    _fs_tus_js="${CARGO_TARGET_DIR:-$PWD/target}/test-clients/tus-js"
+    if [ -f "$_fs_tus_js/node_modules/tus-js-client/package.json" ] || _fs_install_tus_js "$_fs_tus_js"; then
+        export FLYSCAN_TEST_TUS_JS="$_fs_tus_js"
+    else
+        _fs_log "tus-js-client unavailable: its test will fail under CI"
+    fi
 fi

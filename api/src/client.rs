@@ -363,6 +363,20 @@ impl Client {
             .await
     }
 
+    /// The capture once its archive is unpacked (at once for a capture that is not
+    /// `unpacking`): polls with a growing delay, up to 2 s between looks.
+    pub async fn capture_unpacked(&self, id: Uuid) -> Result<Capture> {
+        let mut delay = std::time::Duration::from_millis(100);
+        loop {
+            let capture = self.capture(id).await?;
+            if capture.state != crate::CaptureState::Unpacking {
+                return Ok(capture);
+            }
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(std::time::Duration::from_secs(2));
+        }
+    }
+
     /// The captures of the project, newest first.
     pub async fn captures(&self) -> Result<CaptureList> {
         self.json(self.request(Method::GET, "/v1/captures")).await

@@ -198,6 +198,10 @@ impl CaptureKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CaptureState {
+    /// An archive capture whose archive the server is still unpacking (after the request
+    /// that created it): no files yet. It becomes `open`, or `invalid` if the archive is
+    /// refused.
+    Unpacking,
     /// Structure checked by the server; the worker's `validate` job reads the content.
     Open,
     /// Content validated: usable by jobs.
@@ -216,7 +220,8 @@ pub struct CaptureFileRef {
 }
 
 /// Body of `POST /v1/captures`: either `files` (one upload per file) or `archive` (one
-/// upload of a .zip or .tar of the capture folder, unpacked by the server).
+/// upload of a .zip or .tar of the capture folder, unpacked by the server after the request:
+/// the capture is `unpacking` until then).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct CaptureCreate {
     pub name: String,

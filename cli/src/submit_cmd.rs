@@ -255,7 +255,9 @@ async fn upload_capture(
             files: Vec::new(),
             archive: Some(upload.id),
         };
-        return Ok(with_retries(|| client.create_capture(&body)).await?);
+        let capture = with_retries(|| client.create_capture(&body)).await?;
+        // The server unpacks the archive after answering: wait for the files.
+        return Ok(with_retries(|| client.capture_unpacked(capture.id)).await?);
     }
     let files = list_files(path).map_err(|e| usage(format!("{}: {e}", path.display())))?;
     if files.is_empty() {

@@ -216,7 +216,42 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
     ] {
         assert!(results.join(f).exists(), "{f} was not downloaded");
     }
+    // The stages ran in the worker processes; the server reports their durations.
+    let metrics = http_get(addr, "/metrics");
+    let finished = |kind: &str| {
+        metrics
+            .lines()
+            .filter(|l| {
+                l.starts_with(&format!(
+                    "flyscan_stage_duration_seconds_count{{kind=\"{kind}\","
+                ))
+            })
+            .count()
+    };
+    assert!(
+        finished("rectify") > 0,
+        "no rectify stage durations in\n{metrics}"
+    );
+    assert!(
+        finished("validate") > 0,
+        "no validate stage durations in\n{metrics}"
+    );
     let service = medians(&results, &capture);
     let local = rectify_locally(&capture, &dir.path().join("local"));
     assert_same(service, local);
+}
+
+/// The body of a plain HTTP/1.0 GET (no client library needed for one scrape).
+fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).expect("connect");
+    write!(stream, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").expect("send");
+    let mut text = String::new();
+    stream.read_to_string(&mut text).expect("read");
+    let (head, body) = text.split_once("\r\n\r\n").expect("an HTTP answer");
+    assert!(
+        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
+        "{head}"
+    );
+    body.to_owned()
 }

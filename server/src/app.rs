@@ -86,6 +86,10 @@ pub fn router(state: AppState) -> Router {
         )
         .layer(PropagateRequestIdLayer::new(request_id.clone()))
         .layer(SetRequestIdLayer::new(request_id, MakeRequestUuid))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::cors::cors,
+        ))
         .with_state(state)
 }
 
@@ -204,6 +208,7 @@ pub struct Running {
     pub addr: SocketAddr,
     task: tokio::task::JoinHandle<std::io::Result<()>>,
     expiry: tokio::task::JoinHandle<()>,
+    unpacker: tokio::task::JoinHandle<()>,
 }
 
 impl Running {
@@ -211,6 +216,7 @@ impl Running {
     pub async fn wait(self) -> std::io::Result<()> {
         let result = self.task.await.map_err(std::io::Error::other)?;
         self.expiry.abort();
+        self.unpacker.abort();
         result
     }
 
@@ -218,10 +224,12 @@ impl Running {
     pub fn abort(&self) {
         self.task.abort();
         self.expiry.abort();
+        self.unpacker.abort();
     }
 }
 
-/// Binds `addr` and serves `state` until `shutdown` resolves, running upload expiry beside.
+/// Binds `addr` and serves `state` until `shutdown` resolves, running upload expiry and the
+/// archive unpacker beside.
 pub async fn start(
     addr: SocketAddr,
     state: AppState,
@@ -233,12 +241,22 @@ pub async fn start(
         state.clone(),
         Duration::from_secs(60),
     ));
-    let app = router(state);
+    let unpacker = tokio::spawn(crate::unpacker::unpack_loop(state.clone()));
+    // Before routing: a method override changes which route a request takes.
+    let app = tower::Layer::layer(
+        &tower::util::MapRequestLayer::new(crate::cors::method_override),
+        router(state),
+    );
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
+        axum::serve(listener, axum::ServiceExt::into_make_service(app))
             .with_graceful_shutdown(shutdown)
             .await
     });
     tracing::info!(%addr, "listening");
-    Ok(Running { addr, task, expiry })
+    Ok(Running {
+        addr,
+        task,
+        expiry,
+        unpacker,
+    })
 }

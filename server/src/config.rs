@@ -46,6 +46,11 @@ pub struct ServerConfig {
     /// Most entries in a capture archive (or files in a capture).
     #[arg(long, env = "FLYSCAN_MAX_CAPTURE_FILES", default_value_t = 100_000)]
     pub max_capture_files: usize,
+    /// Origins browsers may call the API from (CORS, for web uploaders such as Uppy or
+    /// tus-js-client): `*` for any (the API takes bearer tokens, never cookies), a
+    /// comma-separated list, or empty for none.
+    #[arg(long, env = "FLYSCAN_CORS_ORIGINS", default_value = "*")]
+    pub cors_origins: String,
 }
 
 impl ServerConfig {
@@ -65,6 +70,7 @@ impl ServerConfig {
             min_free_bytes: 1 << 30,
             max_archive_bytes: 64 << 30,
             max_capture_files: 100_000,
+            cors_origins: "*".into(),
         }
     }
 
@@ -80,6 +86,13 @@ impl ServerConfig {
             max_archive_bytes: self.max_archive_bytes,
             max_capture_files: self.max_capture_files.max(1),
             part_size: PART_SIZE,
+            cors_origins: self
+                .cors_origins
+                .split(',')
+                .map(str::trim)
+                .filter(|o| !o.is_empty())
+                .map(str::to_owned)
+                .collect(),
         }
     }
 }
@@ -100,6 +113,8 @@ pub struct Limits {
     pub max_capture_files: usize,
     /// Bytes per multipart part (the last part may be smaller).
     pub part_size: usize,
+    /// Origins allowed by CORS (`*` is any; empty turns CORS off).
+    pub cors_origins: Vec<String>,
 }
 
 #[cfg(test)]
@@ -130,6 +145,14 @@ mod tests {
         let limits = parsed.config.limits();
         assert_eq!(limits.upload_expiry, Duration::from_secs(7200));
         assert_eq!(limits.part_size, 5 << 20);
+        assert_eq!(limits.cors_origins, ["*"]);
+        let listed = Wrapper::try_parse_from([
+            "x",
+            "--cors-origins",
+            "https://a.example, https://b.example",
+        ])
+        .unwrap();
+        assert_eq!(listed.config.limits().cors_origins.len(), 2);
         assert!(Wrapper::try_parse_from(["x", "--listen", "nonsense"]).is_err());
     }
 }

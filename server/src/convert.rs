@@ -51,13 +51,14 @@ pub fn capture_kind(kind: &str) -> api::CaptureKind {
     }
 }
 
-pub fn capture(c: store::Capture, validate_job: Option<uuid::Uuid>) -> api::Capture {
+pub fn capture(c: store::Capture) -> api::Capture {
     api::Capture {
         id: c.id.0,
         project_id: c.project_id.0,
         name: c.name,
         kind: capture_kind(&c.kind),
         state: match c.state {
+            store::CaptureState::Unpacking => api::CaptureState::Unpacking,
             store::CaptureState::Open => api::CaptureState::Open,
             store::CaptureState::Valid => api::CaptureState::Valid,
             store::CaptureState::Invalid => api::CaptureState::Invalid,
@@ -73,7 +74,7 @@ pub fn capture(c: store::Capture, validate_job: Option<uuid::Uuid>) -> api::Capt
             })
             .collect(),
         problems: c.problems,
-        validate_job,
+        validate_job: c.validate_job.map(|j| j.0),
         created_at: c.created_at,
         validated_at: c.validated_at,
     }

@@ -161,6 +161,9 @@ impl ApiError {
 impl From<StoreError> for ApiError {
     fn from(error: StoreError) -> Self {
         match error {
+            StoreError::Io(e) if e.kind() == std::io::ErrorKind::StorageFull => {
+                ApiError::InsufficientStorage(format!("the server's disk is full: {e}"))
+            }
             StoreError::NotFound { what } => ApiError::NotFound(format!("{what} not found")),
             StoreError::Conflict(detail) => ApiError::conflict("conflict", detail),
             StoreError::Invalid(detail) => ApiError::invalid(detail),
@@ -172,6 +175,9 @@ impl From<StoreError> for ApiError {
 
 impl From<std::io::Error> for ApiError {
     fn from(error: std::io::Error) -> Self {
+        if error.kind() == std::io::ErrorKind::StorageFull {
+            return ApiError::InsufficientStorage(format!("the server's disk is full: {error}"));
+        }
         ApiError::Internal(format!("i/o: {error}"))
     }
 }

@@ -8,10 +8,12 @@ pub mod auth;
 pub mod capture_check;
 pub mod config;
 pub mod convert;
+pub mod cors;
 pub mod error;
 pub mod metrics;
 pub mod routes;
 pub mod state;
+pub mod unpacker;
 pub mod upload_engine;
 
 pub use app::{Running, StartError, open_state, router, start};

@@ -25,6 +25,8 @@ pub struct Shared {
     /// Job kinds `POST /v1/jobs` accepts (DESIGN's kinds plus the workers' registry).
     pub job_kinds: BTreeSet<String>,
     pub metrics: PrometheusHandle,
+    /// Wakes the archive unpacker when a capture starts `unpacking`.
+    pub unpack_wakeup: tokio::sync::Notify,
     /// One lock per upload being written, so two PATCHes of one upload never interleave in
     /// this process (the store's compare-and-set guards across processes).
     upload_locks: Mutex<HashMap<UploadId, Arc<tokio::sync::Mutex<()>>>>,
@@ -68,6 +70,7 @@ impl AppState {
             data_dir,
             job_kinds: kinds,
             metrics: crate::metrics::handle(),
+            unpack_wakeup: tokio::sync::Notify::new(),
             upload_locks: Mutex::new(HashMap::new()),
         }))
     }

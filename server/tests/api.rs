@@ -9,8 +9,10 @@ use std::time::Duration;
 
 use common::{Db, TestApp, bytes, sha256_hex, spawn};
 use flyscan_api::client::{Client, ClientError, Conditional, UploadOptions};
-use flyscan_api::{CaptureCreate, CaptureFileRef, CaptureKind, JobCreate, JobListQuery, JobState};
-use flyscan_store::{ArtifactPut, Attempt, JobClaim, JobProgress, Role};
+use flyscan_api::{
+    CaptureCreate, CaptureFileRef, CaptureKind, CaptureState, JobCreate, JobListQuery, JobState,
+};
+use flyscan_store::{ArtifactPut, Attempt, JobCheckpoint, JobClaim, JobProgress, Role};
 use futures_util::StreamExt;
 use uuid::Uuid;
 
@@ -297,6 +299,29 @@ fn tar_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
     builder.into_inner().unwrap()
 }
 
+/// Creates a capture of one archive upload: answered at once, `unpacking`.
+async fn archive_capture(admin: &Client, name: &str, archive: Uuid) -> flyscan_api::Capture {
+    let cap = admin
+        .create_capture(&CaptureCreate {
+            name: name.into(),
+            kind: CaptureKind::Static,
+            files: vec![],
+            archive: Some(archive),
+        })
+        .await
+        .unwrap();
+    assert_eq!(cap.state, CaptureState::Unpacking);
+    assert!(cap.files.is_empty() && cap.validate_job.is_none());
+    cap
+}
+
+async fn unpacked(admin: &Client, id: Uuid) -> flyscan_api::Capture {
+    tokio::time::timeout(Duration::from_secs(60), admin.capture_unpacked(id))
+        .await
+        .expect("the archive is unpacked within a minute")
+        .unwrap()
+}
+
 #[tokio::test]
 async fn archive_captures_are_unpacked_safely() {
     let app = spawn(Db::Sqlite).await.unwrap();
@@ -304,15 +329,9 @@ async fn archive_captures_are_unpacked_safely() {
     let scan = bytes(3000, 3);
     let archive = tar_of(&[("site7/rig.json", b"{}"), ("site7/scan.las", &scan)]);
     let id = upload(&app, &admin, "site7.tar", &archive).await;
-    let cap = admin
-        .create_capture(&CaptureCreate {
-            name: "site7".into(),
-            kind: CaptureKind::Static,
-            files: vec![],
-            archive: Some(id),
-        })
-        .await
-        .unwrap();
+    let cap = archive_capture(&admin, "site7", id).await;
+    let cap = unpacked(&admin, cap.id).await;
+    assert_eq!(cap.state, CaptureState::Open);
     let scan_file = cap
         .files
         .iter()
@@ -320,32 +339,131 @@ async fn archive_captures_are_unpacked_safely() {
         .expect("scan.las");
     assert_eq!(scan_file.sha256, sha256_hex(&scan));
     assert_eq!(scan_file.size, 3000);
+    let validate = admin
+        .job(cap.validate_job.expect("validate job"))
+        .await
+        .unwrap();
+    assert_eq!(validate.captures, vec![cap.id]);
 
+    // Refused archives end `invalid`, saying why; nothing of them is left in storage.
     let evil = tar_of(&[("rig.json", b"{}"), ("../outside", b"x")]);
     let id = upload(&app, &admin, "evil.tar", &evil).await;
-    let error = admin
-        .create_capture(&CaptureCreate {
-            name: "evil".into(),
-            kind: CaptureKind::Static,
-            files: vec![],
-            archive: Some(id),
-        })
-        .await
-        .unwrap_err();
-    let problem = as_problem(error);
-    assert_eq!(problem.status, 422);
-    assert_eq!(problem.errors[0].path, "../outside");
+    let cap = archive_capture(&admin, "evil", id).await;
+    let cap = unpacked(&admin, cap.id).await;
+    assert_eq!(cap.state, CaptureState::Invalid);
+    assert!(
+        cap.problems[0].starts_with("../outside:"),
+        "{:?}",
+        cap.problems
+    );
+    assert!(cap.files.is_empty() && cap.validate_job.is_none());
     let garbage = upload(&app, &admin, "junk.zip", &bytes(1000, 4)).await;
+    let cap = unpacked(&admin, archive_capture(&admin, "junk", garbage).await.id).await;
+    assert_eq!(cap.state, CaptureState::Invalid);
+    assert!(cap.problems[0].contains("zip"), "{:?}", cap.problems);
+    let no_scan = upload(&app, &admin, "noscan.tar", &tar_of(&[("rig.json", b"{}")])).await;
+    let cap = unpacked(&admin, archive_capture(&admin, "noscan", no_scan).await.id).await;
+    assert_eq!(cap.state, CaptureState::Invalid);
+    assert!(
+        cap.problems[0].starts_with("scan.e57: missing"),
+        "{:?}",
+        cap.problems
+    );
+    let leftover = app
+        .dir
+        .path()
+        .join(format!("objects/captures/{}", cap.id.simple()));
+    assert!(!leftover.join("files/rig.json").exists());
+    // An archive that is not a complete upload is refused in the request.
     let error = admin
         .create_capture(&CaptureCreate {
-            name: "junk".into(),
+            name: "nothing".into(),
             kind: CaptureKind::Static,
             files: vec![],
-            archive: Some(garbage),
+            archive: Some(Uuid::new_v4()),
         })
         .await
         .unwrap_err();
     assert_eq!(as_problem(error).status, 422);
+}
+
+#[tokio::test]
+async fn a_large_archive_is_unpacked_after_the_request() {
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let admin = app.admin();
+    // 48 MiB of scan and 200 frames: well past what a request should spend unpacking.
+    let scan = bytes(48 << 20, 11);
+    let frames: Vec<(String, Vec<u8>)> = (0..200)
+        .map(|i| (format!("big/frames/{i:06}.jpg"), bytes(20_000, 100 + i)))
+        .collect();
+    let mut entries: Vec<(&str, &[u8])> = vec![
+        ("big/rig.json", b"{}".as_slice()),
+        ("big/scan.las", &scan),
+        ("big/frames.csv", b"index,file,t_start,exposure_s\n".as_slice()),
+    ];
+    entries.extend(frames.iter().map(|(p, d)| (p.as_str(), d.as_slice())));
+    let archive = tar_of(&entries);
+    let id = upload(&app, &admin, "big.tar", &archive).await;
+    let asked = std::time::Instant::now();
+    let cap = archive_capture(&admin, "big", id).await;
+    let answered = asked.elapsed();
+    let cap = unpacked(&admin, cap.id).await;
+    let ready = asked.elapsed();
+    eprintln!("answered in {answered:?}, unpacked in {ready:?}");
+    assert_eq!(cap.state, CaptureState::Open, "{:?}", cap.problems);
+    assert_eq!(cap.files.len(), 203);
+    let scan_file = cap.files.iter().find(|f| f.path == "scan.las").unwrap();
+    assert_eq!(scan_file.sha256, sha256_hex(&scan));
+    assert!(cap.validate_job.is_some());
+}
+
+#[tokio::test]
+async fn a_dead_unpacker_hands_the_archive_on_after_its_lease() {
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let admin = app.admin();
+    let archive = tar_of(&[("rig.json", b"{}"), ("scan.ply", b"ply")]);
+    let id = upload(&app, &admin, "a.tar", &archive).await;
+    let store = &app.state.store;
+    let cap = store
+        .capture_create(flyscan_store::CaptureCreate {
+            project_id: app.project_id,
+            name: "handover".into(),
+            kind: "static".into(),
+            archive: Some(flyscan_store::UploadId(id)),
+        })
+        .await
+        .unwrap();
+    // Another server claims it and dies (the claim is never renewed).
+    let Some(claimed) = store
+        .capture_unpack_claim(flyscan_server::unpacker::LEASE)
+        .await
+        .unwrap()
+    else {
+        panic!("the running server took the capture between its creation and the claim");
+    };
+    assert_eq!(claimed.id, cap.id);
+    app.state.unpack_wakeup.notify_one();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let held = admin.capture(cap.id.0).await.unwrap();
+    assert_eq!(
+        held.state,
+        CaptureState::Unpacking,
+        "the lease keeps others off"
+    );
+    // No job may use it before its files are there.
+    let error = admin.create_job(&rectify(held.id), None).await.unwrap_err();
+    let problem = as_problem(error);
+    assert_eq!(problem.status, 422);
+    assert!(
+        problem.errors[0].message.contains("unpacked"),
+        "{problem:?}"
+    );
+    app.clock
+        .advance(flyscan_server::unpacker::LEASE + Duration::from_secs(1));
+    app.state.unpack_wakeup.notify_one();
+    let cap = unpacked(&admin, cap.id.0).await;
+    assert_eq!(cap.state, CaptureState::Open);
+    assert_eq!(cap.files.len(), 2);
 }
 
 async fn idempotency_and_etag(db: Db) {
@@ -472,6 +590,17 @@ async fn events_log_and_artifacts(db: Db) {
             stage: "track".into(),
             stage_fraction: 0.5,
             overall_fraction: 0.25,
+        })
+        .await
+        .unwrap();
+    // The worker measures each finished stage; /metrics reads it from the database.
+    app.state
+        .store
+        .job_checkpoint_stage(JobCheckpoint {
+            attempt,
+            stage: "track".into(),
+            checkpoint_key: format!("jobs/{}/checkpoints/track", job.id),
+            duration: Duration::from_millis(1200),
         })
         .await
         .unwrap();
@@ -609,6 +738,16 @@ async fn events_log_and_artifacts(db: Db) {
     assert!(text.contains("flyscan_jobs{"), "{text}");
     assert!(text.contains("flyscan_queue_depth"));
     assert!(text.contains("flyscan_upload_bytes_total"));
+    assert!(text.contains("# TYPE flyscan_stage_duration_seconds histogram"));
+    let labels = format!("kind=\"{}\",stage=\"track\"", app.private_kind);
+    for line in [
+        format!("flyscan_stage_duration_seconds_bucket{{{labels},le=\"1\"}} 0"),
+        format!("flyscan_stage_duration_seconds_bucket{{{labels},le=\"2.5\"}} 1"),
+        format!("flyscan_stage_duration_seconds_count{{{labels}}} 1"),
+        format!("flyscan_stage_duration_seconds_sum{{{labels}}} 1.2"),
+    ] {
+        assert!(text.lines().any(|l| l == line), "no {line:?} in\n{text}");
+    }
 }
 
 #[tokio::test]

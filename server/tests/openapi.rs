@@ -21,6 +21,7 @@ const ROUTES: &[(&str, &str)] = &[
     ("delete", "/v1/tokens/{id}"),
     ("options", "/v1/uploads"),
     ("post", "/v1/uploads"),
+    ("options", "/v1/uploads/{id}"),
     ("head", "/v1/uploads/{id}"),
     ("patch", "/v1/uploads/{id}"),
     ("delete", "/v1/uploads/{id}"),

@@ -123,6 +123,105 @@ async fn options_advertises_the_protocol() {
             .unwrap()
             > 0
     );
+    // An upload's URL answers OPTIONS too (tus lets clients ask either).
+    let url = create(&app, 10, None).await;
+    let response = http()
+        .request(reqwest::Method::OPTIONS, &url)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 204);
+    assert_eq!(response.headers()["tus-version"], "1.0.0");
+}
+
+#[tokio::test]
+async fn browsers_on_other_origins_get_cors_answers() {
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let url = create(&app, 100, None).await;
+    let origin = "https://uploader.example";
+    // A preflight is answered before authentication, naming what may be sent.
+    let preflight = http()
+        .request(reqwest::Method::OPTIONS, &url)
+        .header("Origin", origin)
+        .header("Access-Control-Request-Method", "PATCH")
+        .header(
+            "Access-Control-Request-Headers",
+            "authorization, tus-resumable, upload-offset, content-type, upload-checksum",
+        )
+        .send()
+        .await
+        .unwrap();
+    assert!(preflight.status().is_success(), "{}", preflight.status());
+    let headers = preflight.headers();
+    assert_eq!(headers["access-control-allow-origin"], "*");
+    let methods = headers["access-control-allow-methods"].to_str().unwrap();
+    assert!(
+        methods.contains("PATCH") && methods.contains("DELETE"),
+        "{methods}"
+    );
+    let allowed = headers["access-control-allow-headers"].to_str().unwrap();
+    for name in [
+        "authorization",
+        "tus-resumable",
+        "upload-offset",
+        "upload-checksum",
+        "upload-metadata",
+    ] {
+        assert!(allowed.contains(name), "{name} not in {allowed}");
+    }
+    // Actual answers (errors too) let the page read the tus headers.
+    let response = patch(&app, &url, 0, vec![1; 40], None).await;
+    assert_eq!(response.status(), 204);
+    let head = http()
+        .head(&url)
+        .bearer_auth(&app.admin_token)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Origin", origin)
+        .send()
+        .await
+        .unwrap();
+    let exposed = head.headers()["access-control-expose-headers"]
+        .to_str()
+        .unwrap();
+    for name in [
+        "upload-offset",
+        "upload-length",
+        "location",
+        "tus-resumable",
+        "upload-expires",
+    ] {
+        assert!(exposed.contains(name), "{name} not in {exposed}");
+    }
+    let refused = http()
+        .post(app.url("/v1/uploads"))
+        .header("Origin", origin)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Upload-Length", "5")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(refused.status(), 401);
+    assert_eq!(refused.headers()["access-control-allow-origin"], "*");
+}
+
+#[tokio::test]
+async fn x_http_method_override_turns_a_post_into_a_patch() {
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let url = create(&app, 6, None).await;
+    let response = http()
+        .post(&url)
+        .bearer_auth(&app.admin_token)
+        .header("X-HTTP-Method-Override", "PATCH")
+        .header("Tus-Resumable", "1.0.0")
+        .header("Content-Type", "application/offset+octet-stream")
+        .header("Upload-Offset", "0")
+        .body(b"abcdef".to_vec())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 204);
+    assert_eq!(response.headers()["upload-offset"], "6");
+    assert_eq!(stored_object(&app, &url).await, b"abcdef");
 }
 
 async fn chunked_upload(db: Db) {

@@ -69,6 +69,15 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn capture_file_add(&self, params: CaptureFileAdd) -> Result<Capture>;
     /// Stores the validation outcome: `valid` if there are no problems, else `invalid`.
     async fn capture_validation_set(&self, params: CaptureValidation) -> Result<Capture>;
+    /// Takes one capture waiting to be unpacked whose lease is free or ran out, leasing it
+    /// for `lease` (another server takes it over if this one dies).
+    async fn capture_unpack_claim(&self, lease: std::time::Duration) -> Result<Option<Capture>>;
+    /// Extends the unpacking lease of a capture still unpacking; false if it is not.
+    async fn capture_unpack_renew(&self, id: CaptureId, lease: std::time::Duration)
+    -> Result<bool>;
+    /// Ends unpacking (if it was) and records the validate job, or the problems that make the
+    /// capture `invalid`.
+    async fn capture_ready(&self, params: CaptureReady) -> Result<Capture>;
 
     // --- jobs: creating and reading ----------------------------------------------------------
 
@@ -127,6 +136,6 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn job_events(&self, id: JobId, after_seq: i64, limit: u32) -> Result<Vec<JobEvent>>;
     async fn artifact_list(&self, job_id: JobId) -> Result<Vec<Artifact>>;
     async fn artifact_get(&self, job_id: JobId, name: &str) -> Result<Artifact>;
-    /// Jobs per kind and state, claimable count and age (for `/metrics`).
+    /// Jobs per kind and state, claimable count and age, stage durations (for `/metrics`).
     async fn queue_stats(&self) -> Result<QueueStats>;
 }

@@ -260,12 +260,18 @@ pub struct CaptureCreate {
     pub name: String,
     /// `aerial` or `static` (DESIGN §3); free text for the store.
     pub kind: String,
+    /// A complete upload holding a .zip/.tar of the capture: the capture starts
+    /// [`CaptureState::Unpacking`] and the server's unpacker adds its files later, so a large
+    /// archive never holds up the request that created the capture.
+    pub archive: Option<UploadId>,
 }
 
 /// State of a capture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CaptureState {
+    /// Its archive is waiting to be (or being) unpacked; no files yet.
+    Unpacking,
     /// Files are being added.
     Open,
     /// Validated without problems; jobs may use it.
@@ -277,6 +283,7 @@ pub enum CaptureState {
 impl CaptureState {
     pub fn as_str(self) -> &'static str {
         match self {
+            CaptureState::Unpacking => "unpacking",
             CaptureState::Open => "open",
             CaptureState::Valid => "valid",
             CaptureState::Invalid => "invalid",
@@ -307,6 +314,10 @@ pub struct Capture {
     pub files: Vec<CaptureFile>,
     /// Problems not tied to one file (e.g. "no scan file").
     pub problems: Vec<String>,
+    /// The archive upload it is unpacked from, while [`CaptureState::Unpacking`].
+    pub archive_upload: Option<UploadId>,
+    /// The `validate` job queued for it, once there is one.
+    pub validate_job: Option<JobId>,
     pub created_at: Timestamp,
     pub updated_at: Timestamp,
     pub validated_at: Option<Timestamp>,
@@ -328,6 +339,17 @@ pub struct CaptureValidation {
     pub capture_id: CaptureId,
     /// Problems per file path; paths not named have none.
     pub file_problems: BTreeMap<String, Vec<String>>,
+    pub problems: Vec<String>,
+}
+
+/// Parameters of [`crate::Store::capture_ready`]: how unpacking (if any) ended and which
+/// job validates the content.
+#[derive(Debug, Clone)]
+pub struct CaptureReady {
+    pub capture_id: CaptureId,
+    /// The queued `validate` job, when the files form a capture.
+    pub validate_job: Option<JobId>,
+    /// Why the files do not form a capture: non-empty makes it `invalid` at once.
     pub problems: Vec<String>,
 }
 
@@ -427,6 +449,9 @@ pub struct StageProgress {
     pub checkpoint_key: Option<String>,
     pub started_at: Timestamp,
     pub finished_at: Option<Timestamp>,
+    /// The run time of the attempt that finished it.
+    #[serde(default)]
+    pub duration: Option<Duration>,
 }
 
 /// A job as stored.
@@ -591,6 +616,8 @@ pub struct JobCheckpoint {
     pub attempt: Attempt,
     pub stage: String,
     pub checkpoint_key: String,
+    /// How long the stage ran in this attempt (measured by the worker; `/metrics` reads it).
+    pub duration: Duration,
 }
 
 /// Retry delays: attempt n waits a random time in `[d/2, d]`, `d = min(max, base · 2^(n-1))`
@@ -723,6 +750,22 @@ pub struct ArtifactPut {
     pub content_type: String,
 }
 
+/// Upper bounds (seconds) of the stage-duration histogram buckets in `/metrics`.
+pub const STAGE_DURATION_BUCKETS: [f64; 12] = [
+    0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0,
+];
+
+/// The finished stages of one (job kind, stage): a Prometheus histogram.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageDurations {
+    pub kind: String,
+    pub stage: String,
+    pub count: u64,
+    pub sum_seconds: f64,
+    /// Cumulative counts per bound of [`STAGE_DURATION_BUCKETS`].
+    pub buckets: Vec<u64>,
+}
+
 /// Counts for metrics and `/readyz`.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct QueueStats {
@@ -732,6 +775,8 @@ pub struct QueueStats {
     pub ready: u64,
     /// Age of the oldest claimable job.
     pub oldest_ready_age: Option<Duration>,
+    /// Durations of finished stages per kind and stage.
+    pub stage_durations: Vec<StageDurations>,
 }
 
 impl QueueStats {

@@ -49,6 +49,8 @@ conformance!(
     uploads_move_offsets_by_compare_and_set_and_expire,
     captures_collect_files_and_validation_problems,
     queue_stats_count_by_kind_and_state,
+    stage_durations_feed_a_histogram,
+    archive_captures_are_unpacked_under_a_lease,
     lease_loss_on_the_last_attempt_fails_the_job,
     a_subscriber_hears_a_new_job_quickly,
     records_of_another_project_are_not_found,
@@ -379,6 +381,7 @@ async fn a_stale_attempt_is_fenced_after_rescue(db: TestDb) {
                 attempt: a1,
                 stage: "s".into(),
                 checkpoint_key: "x".into(),
+                duration: Duration::from_millis(5),
             })
             .await
     ));
@@ -621,6 +624,7 @@ async fn progress_is_monotonic_and_checkpoints_survive_a_requeue(db: TestDb) {
             attempt: a,
             stage: "rectify".into(),
             checkpoint_key: "jobs/x/checkpoints/rectify".into(),
+            duration: Duration::from_millis(1500),
         })
         .await
         .unwrap();
@@ -890,6 +894,7 @@ async fn captures_collect_files_and_validation_problems(db: TestDb) {
             project_id: p.id,
             name: "tower-1".into(),
             kind: "aerial".into(),
+            archive: None,
         })
         .await
         .unwrap();
@@ -948,6 +953,7 @@ async fn captures_collect_files_and_validation_problems(db: TestDb) {
             project_id: p.id,
             name: "static-1".into(),
             kind: "static".into(),
+            archive: None,
         })
         .await
         .unwrap();
@@ -1085,6 +1091,7 @@ async fn records_of_another_project_are_not_found(db: TestDb) {
             project_id: p.id,
             name: "c".into(),
             kind: "aerial".into(),
+            archive: None,
         })
         .await
         .unwrap();
@@ -1103,4 +1110,176 @@ async fn records_of_another_project_are_not_found(db: TestDb) {
         .unwrap();
     assert!(listed.items.is_empty());
     let _unused: Arc<dyn Store> = db.store.clone();
+}
+
+async fn stage_durations_feed_a_histogram(db: TestDb) {
+    let p = project(&db, "p").await;
+    for (stage_ms, kind) in [
+        (300, "rectify"),
+        (1500, "rectify"),
+        (40_000, "rectify"),
+        (2, "align"),
+    ] {
+        queue(&db, &p, kind).await;
+        let job = db.store.job_claim(claim(kind)).await.unwrap().unwrap();
+        let attempt = Attempt::of(&job);
+        db.store
+            .job_checkpoint_stage(JobCheckpoint {
+                attempt,
+                stage: "estimate".into(),
+                checkpoint_key: format!("jobs/{}/estimate", job.id),
+                duration: Duration::from_millis(stage_ms),
+            })
+            .await
+            .unwrap();
+        let done = db.store.job_get(job.id, None).await.unwrap();
+        assert_eq!(
+            done.stages[0].duration,
+            Some(Duration::from_millis(stage_ms))
+        );
+        db.store.job_complete(attempt, json!({})).await.unwrap();
+    }
+    // A stage only reported, never finished, has no duration yet.
+    queue(&db, &p, "rectify").await;
+    let job = db.store.job_claim(claim("rectify")).await.unwrap().unwrap();
+    db.store
+        .job_progress(JobProgress {
+            attempt: Attempt::of(&job),
+            stage: "track".into(),
+            stage_fraction: 0.5,
+            overall_fraction: 0.1,
+        })
+        .await
+        .unwrap();
+
+    let s = db.store.queue_stats().await.unwrap();
+    assert_eq!(s.stage_durations.len(), 2, "{:?}", s.stage_durations);
+    let align = &s.stage_durations[0];
+    assert_eq!(
+        (align.kind.as_str(), align.stage.as_str()),
+        ("align", "estimate")
+    );
+    assert_eq!(align.count, 1);
+    assert!(align.buckets.iter().all(|&n| n == 1));
+    let rectify = &s.stage_durations[1];
+    assert_eq!((rectify.kind.as_str(), rectify.count), ("rectify", 3));
+    assert!((rectify.sum_seconds - 41.8).abs() < 1e-9);
+    let at = |bound: f64| {
+        let i = STAGE_DURATION_BUCKETS
+            .iter()
+            .position(|&b| b == bound)
+            .unwrap();
+        rectify.buckets[i]
+    };
+    assert_eq!(
+        (at(0.25), at(0.5), at(2.5), at(30.0), at(60.0)),
+        (0, 1, 2, 2, 3)
+    );
+}
+
+async fn archive_captures_are_unpacked_under_a_lease(db: TestDb) {
+    let p = project(&db, "p").await;
+    let archive = UploadId::new();
+    let c = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "site".into(),
+            kind: "static".into(),
+            archive: Some(archive),
+        })
+        .await
+        .unwrap();
+    assert_eq!(c.state, CaptureState::Unpacking);
+    assert_eq!(c.archive_upload, Some(archive));
+    let lease = Duration::from_secs(60);
+    let claimed = db.store.capture_unpack_claim(lease).await.unwrap().unwrap();
+    assert_eq!(claimed.id, c.id);
+    // Held: nobody else gets it, until the lease runs out.
+    assert!(
+        db.store
+            .capture_unpack_claim(lease)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    db.clock.advance(Duration::from_secs(61));
+    let again = db.store.capture_unpack_claim(lease).await.unwrap().unwrap();
+    assert_eq!(again.id, c.id);
+    assert!(db.store.capture_unpack_renew(c.id, lease).await.unwrap());
+    db.clock.advance(Duration::from_secs(59));
+    assert!(
+        db.store
+            .capture_unpack_claim(lease)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    // The unpacker adds the files while unpacking, then hands over to validation.
+    db.store
+        .capture_file_add(CaptureFileAdd {
+            capture_id: c.id,
+            path: "rig.json".into(),
+            object_key: format!("captures/{}/files/rig.json", c.id),
+            size: 2,
+            sha256: "00".repeat(32),
+        })
+        .await
+        .unwrap();
+    let job = queue(&db, &p, "validate").await;
+    let ready = db
+        .store
+        .capture_ready(CaptureReady {
+            capture_id: c.id,
+            validate_job: Some(job.id),
+            problems: Vec::new(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(ready.state, CaptureState::Open);
+    assert_eq!(ready.archive_upload, None);
+    assert_eq!(ready.validate_job, Some(job.id));
+    assert_eq!(ready.files.len(), 1);
+    db.clock.advance(Duration::from_secs(3600));
+    assert!(
+        db.store
+            .capture_unpack_claim(lease)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    assert!(!db.store.capture_unpack_renew(c.id, lease).await.unwrap());
+
+    // An archive that does not form a capture: invalid at once, with the reasons.
+    let bad = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "bad".into(),
+            kind: "static".into(),
+            archive: Some(UploadId::new()),
+        })
+        .await
+        .unwrap();
+    let refused = db
+        .store
+        .capture_ready(CaptureReady {
+            capture_id: bad.id,
+            validate_job: None,
+            problems: vec!["../x: a path may not contain `..`".into()],
+        })
+        .await
+        .unwrap();
+    assert_eq!(refused.state, CaptureState::Invalid);
+    assert_eq!(refused.problems.len(), 1);
+    assert!(refused.validated_at.is_some());
+    let missing = db
+        .store
+        .capture_ready(CaptureReady {
+            capture_id: CaptureId::new(),
+            validate_job: None,
+            problems: Vec::new(),
+        })
+        .await;
+    assert!(matches!(missing, Err(StoreError::NotFound { .. })));
 }

@@ -319,11 +319,13 @@ impl Worker {
             ctx.log(format!("attempt {}: {stage} started", ctx.job.attempt));
             ctx.progress(0.0);
             report.stages_run.push(stage.clone());
+            let started = std::time::Instant::now();
             let task = {
                 let (kind, ctx, stage) = (kind.clone(), ctx.clone(), stage.clone());
                 tokio::spawn(async move { kind.run_stage(&stage, &ctx).await })
             };
             let bytes = until_stopped(task, stop).await?;
+            let duration = started.elapsed();
             let key = checkpoint_key(&ctx.job, stage);
             self.blob
                 .put(&key, bytes)
@@ -335,6 +337,7 @@ impl Worker {
                     attempt: ctx.attempt(),
                     stage: stage.clone(),
                     checkpoint_key: key.clone(),
+                    duration,
                 })
                 .await
             {

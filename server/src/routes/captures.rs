@@ -1,25 +1,29 @@
-//! `/v1/captures`: a set of complete uploads (one per file, or one .zip/.tar unpacked here)
-//! forming one capture folder. The server checks the structure and archive safety; the
-//! content is validated by a `validate` job that a worker runs (the server never runs the
-//! pipeline).
+//! `/v1/captures`: a set of complete uploads (one per file, or one .zip/.tar) forming one
+//! capture folder. The server checks the structure; an archive is unpacked after the request,
+//! by the [`crate::unpacker`] (the capture is `unpacking` until then); the content is
+//! validated by a `validate` job that a worker runs (the server never runs the pipeline).
 
 use std::collections::BTreeMap;
 
 use axum::Json;
 use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use flyscan_api::{Capture, CaptureCreate, CaptureList, ItemProblem, Problem, Role};
-use flyscan_store::{CaptureFileAdd, CaptureId, StoreError, Upload, UploadId, UploadState};
+use flyscan_store::{
+    CaptureFileAdd, CaptureId, CaptureReady, StoreError, Upload, UploadId, UploadState,
+};
 use serde::Deserialize;
 use utoipa::IntoParams;
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
 use crate::auth::Caller;
-use crate::capture_check::{self, ArchiveLimits};
-use crate::convert::{self, CAPTURES_PARAM};
+use crate::capture_check;
+use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
+use crate::unpacker;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -36,18 +40,23 @@ struct Entry {
 }
 
 /// Creates a capture from complete uploads and queues its `validate` job. Problems with the
-/// structure (missing files, unsafe archive entries) are a 422 listing them per file.
+/// structure (missing files, unsafe paths) are a 422 listing them per file. With an
+/// `archive`, the answer is 202 at once with the capture `unpacking`: poll it (its
+/// `Location`) until it is `open` (files listed, `validate_job` queued) or `invalid`
+/// (`problems` say why the archive was refused).
 #[utoipa::path(post, path = "/v1/captures", tag = "captures", request_body = CaptureCreate,
     responses(
-        (status = 201, body = Capture, description = "Created"),
+        (status = 201, body = Capture, description = "Created from files"),
+        (status = 202, body = Capture, description = "Created from an archive, which is being unpacked (state `unpacking`); Location names the capture", headers(("Location" = String))),
         (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
         (status = 422, body = Problem, content_type = "application/problem+json", description = "Structure problems, per file in `errors`"),
+        (status = 507, body = Problem, content_type = "application/problem+json", description = "Not enough free space to unpack the archive"),
     ))]
 pub async fn create_capture(
     State(state): State<AppState>,
     caller: Caller,
     Json(body): Json<CaptureCreate>,
-) -> ApiResult<(StatusCode, Json<Capture>)> {
+) -> ApiResult<Response> {
     caller.require(Role::Uploader)?;
     let name = body.name.trim().to_owned();
     if name.is_empty() || name.chars().count() > 200 || name.chars().any(char::is_control) {
@@ -55,76 +64,23 @@ pub async fn create_capture(
             "a capture name has 1–200 printable characters",
         ));
     }
-    let capture_id_hint = Uuid::new_v4().simple().to_string();
-    let (entries, from_archive_upload) = match (&body.archive, body.files.is_empty()) {
-        (Some(_), false) => {
-            return Err(ApiError::invalid(
-                "send either files or an archive, not both",
-            ));
-        }
-        (None, true) => return Err(ApiError::invalid("a capture needs files or an archive")),
-        (None, false) => (from_files(&state, &caller, &body).await?, false),
-        (Some(archive), true) => (
-            from_archive(&state, &caller, *archive, &capture_id_hint).await?,
-            true,
-        ),
-    };
-    let sizes: BTreeMap<String, u64> = entries.iter().map(|e| (e.path.clone(), e.size)).collect();
-    let problems = capture_check::check_structure(body.kind, &sizes);
-    if !problems.is_empty() {
-        if from_archive_upload {
-            let _ = state
-                .blobs
-                .delete_prefix(&format!("captures/{capture_id_hint}"))
-                .await;
-        }
-        return Err(ApiError::Invalid {
-            detail: "the files do not form a capture".into(),
-            errors: problems,
-        });
+    match (&body.archive, body.files.is_empty()) {
+        (Some(_), false) => Err(ApiError::invalid(
+            "send either files or an archive, not both",
+        )),
+        (None, true) => Err(ApiError::invalid("a capture needs files or an archive")),
+        (None, false) => from_files(&state, &caller, &body, name).await,
+        (Some(archive), true) => from_archive(&state, &caller, &body, *archive, name).await,
     }
-    let capture = state
-        .store
-        .capture_create(flyscan_store::CaptureCreate {
-            project_id: caller.project_id,
-            name,
-            kind: body.kind.as_str().to_owned(),
-        })
-        .await?;
-    for entry in entries {
-        state
-            .store
-            .capture_file_add(CaptureFileAdd {
-                capture_id: capture.id,
-                path: entry.path,
-                object_key: entry.object_key,
-                size: entry.size,
-                sha256: entry.sha256,
-            })
-            .await?;
-    }
-    let validate_job = if state.job_kinds.contains("validate") {
-        let params = serde_json::json!({ CAPTURES_PARAM: [capture.id.to_string()] });
-        let mut create = flyscan_store::JobCreate::new(caller.project_id, "validate", params);
-        create.idempotency_key = Some(format!("validate:{}", capture.id));
-        Some(state.store.job_create(create).await?.job.id.0)
-    } else {
-        None
-    };
-    let capture = state.store.capture_get(capture.id, caller.scope()).await?;
-    tracing::info!(capture = %capture.id, files = capture.files.len(), "capture created");
-    Ok((
-        StatusCode::CREATED,
-        Json(convert::capture(capture, validate_job)),
-    ))
 }
 
-/// Collects the uploads named by `files`: each complete and of the caller's project.
+/// A capture of uploads named by `files`: each complete and of the caller's project.
 async fn from_files(
     state: &AppState,
     caller: &Caller,
     body: &CaptureCreate,
-) -> ApiResult<Vec<Entry>> {
+    name: String,
+) -> ApiResult<Response> {
     if body.files.len() > state.limits.max_capture_files {
         return Err(ApiError::invalid(format!(
             "a capture has at most {} files",
@@ -168,7 +124,46 @@ async fn from_files(
             errors: problems,
         });
     }
-    Ok(entries)
+    let sizes: BTreeMap<String, u64> = entries.iter().map(|e| (e.path.clone(), e.size)).collect();
+    let problems = capture_check::check_structure(body.kind, &sizes);
+    if !problems.is_empty() {
+        return Err(ApiError::Invalid {
+            detail: "the files do not form a capture".into(),
+            errors: problems,
+        });
+    }
+    let capture = state
+        .store
+        .capture_create(flyscan_store::CaptureCreate {
+            project_id: caller.project_id,
+            name,
+            kind: body.kind.as_str().to_owned(),
+            archive: None,
+        })
+        .await?;
+    for entry in entries {
+        state
+            .store
+            .capture_file_add(CaptureFileAdd {
+                capture_id: capture.id,
+                path: entry.path,
+                object_key: entry.object_key,
+                size: entry.size,
+                sha256: entry.sha256,
+            })
+            .await?;
+    }
+    let validate_job = unpacker::queue_validation(state, &capture).await?;
+    let capture = state
+        .store
+        .capture_ready(CaptureReady {
+            capture_id: capture.id,
+            validate_job,
+            problems: Vec::new(),
+        })
+        .await?;
+    tracing::info!(capture = %capture.id, files = capture.files.len(), "capture created");
+    Ok((StatusCode::CREATED, Json(convert::capture(capture))).into_response())
 }
 
 async fn complete_upload(state: &AppState, caller: &Caller, id: Uuid) -> Result<Upload, String> {
@@ -186,14 +181,15 @@ async fn complete_upload(state: &AppState, caller: &Caller, id: Uuid) -> Result<
     }
 }
 
-/// Spools an archive upload to the data folder, checks and unpacks it, and stores each file
-/// under `captures/<hint>/files/`.
+/// A capture of one archive upload: recorded `unpacking` and handed to the unpacker, which
+/// checks and unpacks it after this request.
 async fn from_archive(
     state: &AppState,
     caller: &Caller,
+    body: &CaptureCreate,
     archive: Uuid,
-    hint: &str,
-) -> ApiResult<Vec<Entry>> {
+    name: String,
+) -> ApiResult<Response> {
     let upload = complete_upload(state, caller, archive)
         .await
         .map_err(|message| ApiError::Invalid {
@@ -203,6 +199,7 @@ async fn from_archive(
                 message,
             }],
         })?;
+    // Refuse at once what could not be unpacked here anyway.
     let spool_root = state.data_dir.join("spool");
     tokio::fs::create_dir_all(&spool_root).await?;
     let available = fs4::available_space(&spool_root).unwrap_or(u64::MAX);
@@ -215,48 +212,24 @@ async fn from_archive(
             "not enough free space on the server to unpack the archive".into(),
         ));
     }
-    let spool = tempfile::Builder::new()
-        .prefix("archive-")
-        .tempdir_in(&spool_root)?;
-    let archive_file = spool.path().join("archive");
-    state
-        .blobs
-        .get_to_file(&upload.object_key, &archive_file)
-        .await?;
-    let out = spool.path().join("files");
-    let limits = ArchiveLimits {
-        max_total_bytes: state.limits.max_archive_bytes,
-        max_entries: state.limits.max_capture_files,
-    };
-    let unpacked = tokio::task::spawn_blocking(move || {
-        let kind = capture_check::sniff_archive(&archive_file)
-            .map_err(|e| ApiError::Internal(format!("reading the spooled archive: {e}")))?
-            .ok_or_else(|| ApiError::Invalid {
-                detail: "the archive is neither a zip nor a tar".into(),
-                errors: Vec::new(),
-            })?;
-        capture_check::unpack(&archive_file, kind, &out, limits).map_err(|refusal| {
-            ApiError::Invalid {
-                detail: "the archive is not a safe capture archive".into(),
-                errors: refusal.problems,
-            }
+    let capture = state
+        .store
+        .capture_create(flyscan_store::CaptureCreate {
+            project_id: caller.project_id,
+            name,
+            kind: body.kind.as_str().to_owned(),
+            archive: Some(upload.id),
         })
-    })
-    .await
-    .map_err(|e| ApiError::Internal(format!("unpacking task: {e}")))??;
-    let mut entries = Vec::with_capacity(unpacked.len());
-    for file in unpacked {
-        let object_key = format!("captures/{hint}/files/{}", file.path);
-        state.blobs.put_file(&object_key, &file.file).await?;
-        entries.push(Entry {
-            path: file.path,
-            object_key,
-            size: file.size,
-            sha256: file.sha256,
-        });
-    }
-    drop(spool);
-    Ok(entries)
+        .await?;
+    state.unpack_wakeup.notify_one();
+    tracing::info!(capture = %capture.id, archive = %upload.id, bytes = upload.length, "capture created; unpacking");
+    let location = format!("/v1/captures/{}", capture.id);
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(convert::capture(capture)),
+    )
+        .into_response())
 }
 
 /// Query of `GET /v1/captures`.
@@ -292,11 +265,7 @@ pub async fn list_captures(
         })
         .await?;
     Ok(Json(CaptureList {
-        captures: page
-            .items
-            .into_iter()
-            .map(|c| convert::capture(c, None))
-            .collect(),
+        captures: page.items.into_iter().map(convert::capture).collect(),
         next_cursor: page.next.map(|id| id.to_string()),
     }))
 }
@@ -313,5 +282,5 @@ pub async fn get_capture(
         .store
         .capture_get(CaptureId(id), caller.scope())
         .await?;
-    Ok(Json(convert::capture(capture, None)))
+    Ok(Json(convert::capture(capture)))
 }

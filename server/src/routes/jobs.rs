@@ -108,6 +108,12 @@ pub async fn create_job(
                     message: "the capture failed validation".into(),
                 })
             }
+            Ok(capture) if capture.state == CaptureState::Unpacking => {
+                problems.push(flyscan_api::ItemProblem {
+                    path: id.to_string(),
+                    message: "the capture's archive is still being unpacked: wait until the capture is open".into(),
+                })
+            }
             Ok(_) => {}
             Err(StoreError::NotFound { .. }) => problems.push(flyscan_api::ItemProblem {
                 path: id.to_string(),

@@ -70,11 +70,19 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Health>)
 #[utoipa::path(get, path = "/metrics", tag = "ops", security(()),
     responses((status = 200, content_type = "text/plain", description = "Prometheus text format")))]
 pub async fn metrics(State(state): State<AppState>) -> Response {
-    match state.store.queue_stats().await {
-        Ok(stats) => crate::metrics::record_queue(&stats),
-        Err(error) => tracing::warn!(%error, "metrics: queue stats unavailable"),
-    }
-    let mut response = state.metrics.render().into_response();
+    let stages = match state.store.queue_stats().await {
+        Ok(stats) => {
+            crate::metrics::record_queue(&stats);
+            crate::metrics::render_stage_durations(&stats.stage_durations)
+        }
+        Err(error) => {
+            tracing::warn!(%error, "metrics: queue stats unavailable");
+            String::new()
+        }
+    };
+    let mut text = state.metrics.render();
+    text.push_str(&stages);
+    let mut response = text.into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("text/plain; version=0.0.4"),

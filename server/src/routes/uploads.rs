@@ -23,6 +23,7 @@ pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(options_uploads, create_upload))
         .routes(routes!(
+            options_upload,
             head_upload,
             patch_upload,
             delete_upload,
@@ -116,6 +117,16 @@ pub async fn options_uploads(State(state): State<AppState>) -> Response {
         tus::CHECKSUM_ALGORITHMS,
     );
     response
+}
+
+/// Server capabilities, asked of an upload's URL (tus allows either). Needs no token.
+#[utoipa::path(
+    options, path = "/v1/uploads/{id}", tag = "uploads", security(()),
+    params(("id" = Uuid, Path)),
+    responses((status = 204, description = "Tus-Version, Tus-Extension, Tus-Max-Size, Tus-Checksum-Algorithm headers"))
+)]
+pub async fn options_upload(State(state): State<AppState>, Path(_id): Path<Uuid>) -> Response {
+    options_uploads(State(state)).await
 }
 
 /// Creates an upload (tus creation). `Upload-Length` is required; `Upload-Metadata` may

@@ -44,6 +44,25 @@ pub(crate) fn check_name(what: &str, s: &str, max: usize) -> crate::Result<()> {
     }
 }
 
+/// The query of per-(kind, stage) duration histograms: count, sum and one cumulative count
+/// per bucket bound of [`crate::types::STAGE_DURATION_BUCKETS`] (our constants, written into
+/// the SQL as integers of milliseconds). Casts keep every column BIGINT on PostgreSQL.
+pub(crate) fn stage_durations_sql() -> String {
+    let buckets: Vec<String> = crate::types::STAGE_DURATION_BUCKETS
+        .iter()
+        .map(|bound| {
+            let ms = (bound * 1000.0).round() as i64;
+            format!("CAST(SUM(CASE WHEN s.duration_ms <= {ms} THEN 1 ELSE 0 END) AS BIGINT)")
+        })
+        .collect();
+    format!(
+        "SELECT j.kind, s.name, CAST(COUNT(*) AS BIGINT), CAST(SUM(s.duration_ms) AS BIGINT), {} \
+         FROM job_stages s JOIN jobs j ON j.id = s.job_id \
+         WHERE s.duration_ms IS NOT NULL GROUP BY j.kind, s.name ORDER BY j.kind, s.name",
+        buckets.join(", ")
+    )
+}
+
 /// SHA-256 (hex) of a token secret: the only form stored.
 pub(crate) fn token_hash(secret: &str) -> String {
     use sha2::Digest;
@@ -117,7 +136,7 @@ macro_rules! impl_store {
 
             async fn finish_job(conn: &mut $conn, row: JobRow) -> Result<Job> {
                 let stages: Vec<StageRow> = sqlx::query_as(
-                    "SELECT name, fraction, checkpoint_key, started_at, finished_at \
+                    "SELECT name, fraction, checkpoint_key, started_at, finished_at, duration_ms \
                      FROM job_stages WHERE job_id = $1 ORDER BY ord",
                 )
                 .bind(&row.id)
@@ -561,13 +580,15 @@ macro_rules! impl_store {
                 let mut tx: Tx = self.begin_write().await?;
                 let res = sqlx::query(
                     "INSERT INTO captures (id, project_id, name, kind, state, problems, \
-                       created_at, updated_at) VALUES ($1, $2, $3, $4, 'open', '[]', $5, $5)",
+                       created_at, updated_at, archive_upload_id) \
+                     VALUES ($1, $2, $3, $4, 'open', '[]', $5, $5, $6)",
                 )
                 .bind(&id)
                 .bind(params.project_id.to_string())
                 .bind(&params.name)
                 .bind(&params.kind)
                 .bind(now)
+                .bind(opt_id(params.archive))
                 .execute(&mut *tx)
                 .await;
                 match res {
@@ -686,6 +707,101 @@ macro_rules! impl_store {
                     .bind(to_json(problems))
                     .execute(&mut *tx)
                     .await?;
+                }
+                let capture = Self::load_capture(&mut tx, &id, None).await?;
+                tx.commit().await?;
+                Ok(capture)
+            }
+
+            async fn capture_unpack_claim(
+                &self,
+                lease: std::time::Duration,
+            ) -> Result<Option<Capture>> {
+                let now = self.now_ms();
+                let until = now.saturating_add(duration_ms(lease));
+                let mut tx: Tx = self.begin_write().await?;
+                // A compare-and-set on the lease: of two servers reading the same candidate,
+                // one updates it and the other finds nothing changed.
+                let candidate: Option<(String,)> = sqlx::query_as(
+                    "SELECT id FROM captures WHERE archive_upload_id IS NOT NULL \
+                       AND state = 'open' \
+                       AND (unpack_lease_until IS NULL OR unpack_lease_until < $1) \
+                     ORDER BY created_at, id LIMIT 1",
+                )
+                .bind(now)
+                .fetch_optional(&mut *tx)
+                .await?;
+                let Some((id,)) = candidate else {
+                    tx.rollback().await?;
+                    return Ok(None);
+                };
+                let done = sqlx::query(
+                    "UPDATE captures SET unpack_lease_until = $2, updated_at = $3 \
+                     WHERE id = $1 AND archive_upload_id IS NOT NULL AND state = 'open' \
+                       AND (unpack_lease_until IS NULL OR unpack_lease_until < $3)",
+                )
+                .bind(&id)
+                .bind(until)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+                if done.rows_affected() == 0 {
+                    tx.rollback().await?;
+                    return Ok(None);
+                }
+                let capture = Self::load_capture(&mut tx, &id, None).await?;
+                tx.commit().await?;
+                Ok(Some(capture))
+            }
+
+            async fn capture_unpack_renew(
+                &self,
+                id: CaptureId,
+                lease: std::time::Duration,
+            ) -> Result<bool> {
+                let now = self.now_ms();
+                let mut tx: Tx = self.begin_write().await?;
+                let done = sqlx::query(
+                    "UPDATE captures SET unpack_lease_until = $2 \
+                     WHERE id = $1 AND archive_upload_id IS NOT NULL AND state = 'open'",
+                )
+                .bind(id.to_string())
+                .bind(now.saturating_add(duration_ms(lease)))
+                .execute(&mut *tx)
+                .await?;
+                tx.commit().await?;
+                Ok(done.rows_affected() > 0)
+            }
+
+            async fn capture_ready(&self, params: CaptureReady) -> Result<Capture> {
+                let id = params.capture_id.to_string();
+                let now = self.now_ms();
+                let mut tx: Tx = self.begin_write().await?;
+                let done = if params.problems.is_empty() {
+                    sqlx::query(
+                        "UPDATE captures SET archive_upload_id = NULL, unpack_lease_until = NULL, \
+                           validate_job_id = COALESCE($2, validate_job_id), updated_at = $3 \
+                         WHERE id = $1",
+                    )
+                    .bind(&id)
+                    .bind(opt_id(params.validate_job))
+                    .bind(now)
+                    .execute(&mut *tx)
+                    .await?
+                } else {
+                    sqlx::query(
+                        "UPDATE captures SET archive_upload_id = NULL, unpack_lease_until = NULL, \
+                           state = 'invalid', problems = $2, updated_at = $3, validated_at = $3 \
+                         WHERE id = $1",
+                    )
+                    .bind(&id)
+                    .bind(to_json(&params.problems))
+                    .bind(now)
+                    .execute(&mut *tx)
+                    .await?
+                };
+                if done.rows_affected() == 0 {
+                    return Err(StoreError::not_found(format!("capture {id}")));
                 }
                 let capture = Self::load_capture(&mut tx, &id, None).await?;
                 tx.commit().await?;
@@ -918,16 +1034,18 @@ macro_rules! impl_store {
                 Self::fence(&mut tx, params.attempt, now).await?;
                 sqlx::query(
                     "INSERT INTO job_stages (job_id, name, ord, fraction, checkpoint_key, \
-                       started_at, finished_at) \
+                       started_at, finished_at, duration_ms) \
                      VALUES ($1, $2, (SELECT COUNT(*) FROM job_stages WHERE job_id = $1), 1, $3, \
-                       $4, $4) \
+                       $4, $4, $5) \
                      ON CONFLICT (job_id, name) DO UPDATE SET fraction = 1, \
-                       checkpoint_key = excluded.checkpoint_key, finished_at = excluded.finished_at",
+                       checkpoint_key = excluded.checkpoint_key, finished_at = excluded.finished_at, \
+                       duration_ms = excluded.duration_ms",
                 )
                 .bind(&id)
                 .bind(&params.stage)
                 .bind(&params.checkpoint_key)
                 .bind(now)
+                .bind(duration_ms(params.duration))
                 .execute(&mut *tx)
                 .await?;
                 Self::insert_event(
@@ -1333,6 +1451,26 @@ macro_rules! impl_store {
                 stats.ready = ready.max(0) as u64;
                 stats.oldest_ready_age =
                     oldest.map(|t| std::time::Duration::from_millis((now - t).max(0) as u64));
+                let rows = sqlx::query(sqlx::AssertSqlSafe(stage_durations_sql()))
+                    .fetch_all(&self.pool)
+                    .await?;
+                for row in rows {
+                    use sqlx::Row as _;
+                    let count: i64 = row.try_get(2)?;
+                    let sum_ms: i64 = row.try_get(3)?;
+                    let mut buckets = Vec::with_capacity(STAGE_DURATION_BUCKETS.len());
+                    for i in 0..STAGE_DURATION_BUCKETS.len() {
+                        let n: i64 = row.try_get(4 + i)?;
+                        buckets.push(n.max(0) as u64);
+                    }
+                    stats.stage_durations.push(StageDurations {
+                        kind: row.try_get(0)?,
+                        stage: row.try_get(1)?,
+                        count: count.max(0) as u64,
+                        sum_seconds: sum_ms as f64 / 1000.0,
+                        buckets,
+                    });
+                }
                 Ok(stats)
             }
         }

@@ -168,6 +168,8 @@ pub(crate) struct CaptureRow {
     created_at: i64,
     updated_at: i64,
     validated_at: Option<i64>,
+    archive_upload_id: Option<String>,
+    validate_job_id: Option<String>,
 }
 
 #[derive(sqlx::FromRow)]
@@ -187,6 +189,7 @@ impl CaptureRow {
             name: self.name,
             kind: self.kind,
             state: match self.state.as_str() {
+                "open" if self.archive_upload_id.is_some() => CaptureState::Unpacking,
                 "open" => CaptureState::Open,
                 "valid" => CaptureState::Valid,
                 "invalid" => CaptureState::Invalid,
@@ -205,6 +208,14 @@ impl CaptureRow {
                 })
                 .collect::<Result<_>>()?,
             problems: json("capture problems", &self.problems)?,
+            archive_upload: self
+                .archive_upload_id
+                .map(|u| parse("archive upload id", &u))
+                .transpose()?,
+            validate_job: self
+                .validate_job_id
+                .map(|j| parse("validate job id", &j))
+                .transpose()?,
             created_at: from_ms(self.created_at),
             updated_at: from_ms(self.updated_at),
             validated_at: self.validated_at.map(from_ms),
@@ -248,6 +259,7 @@ pub(crate) struct StageRow {
     checkpoint_key: Option<String>,
     started_at: i64,
     finished_at: Option<i64>,
+    duration_ms: Option<i64>,
 }
 
 impl JobRow {
@@ -275,6 +287,9 @@ impl JobRow {
                     checkpoint_key: s.checkpoint_key,
                     started_at: from_ms(s.started_at),
                     finished_at: s.finished_at.map(from_ms),
+                    duration: s
+                        .duration_ms
+                        .map(|ms| std::time::Duration::from_millis(ms.max(0) as u64)),
                 })
                 .collect(),
             last_error: self.last_error.map(|e| json("job error", &e)).transpose()?,
