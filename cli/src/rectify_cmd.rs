@@ -99,6 +99,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
     )?;
     bars.clear();
     let mut extra_files = Vec::new();
+    let baselines_started = std::time::Instant::now();
     if args.baselines
         && let (Some(tracks), Some(associations)) = (&output.tracks, &output.associations)
     {
@@ -112,6 +113,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
             }
         }
     }
+    let baselines_s = baselines_started.elapsed().as_secs_f64();
     let written = write_outputs(
         &args.output,
         &OutputRequest {
@@ -129,6 +131,9 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         tracing::warn!("{w}");
     }
     let t = &output.timings;
+    if args.baselines {
+        println!("baselines {baselines_s:.1} s");
+    }
     println!(
         "rectified {} of {} points into {} ({} files); track {:.1} s, associate {:.1} s, motion {:.1} s, rectify {:.1} s, colour {:.1} s",
         output.rectify.points_out,

@@ -2,7 +2,8 @@
 //! a tempdir), scored against the truth: the 2D-3D pairs must agree with the true motion, and
 //! the rectified points must beat the raw ones by far. `FLYSCAN_CAPTURE=DIR` runs the same
 //! measurement on an existing capture instead (for larger scales; tracks are cached in
-//! `DIR/../<name>.tracks.json`), printing the numbers.
+//! `DIR/../<name>$FLYSCAN_TRACKS_TAG.tracks.json`), printing the numbers; `FLYSCAN_TRACK_CONFIG`
+//! and `FLYSCAN_MOTION_CONFIG` (JSON) override the stages' settings.
 
 use flyscan_pipeline::associate::{AssociateConfig, Associations, associate};
 use flyscan_pipeline::capture::Capture;
@@ -33,7 +34,11 @@ fn tracks_for(capture: &Capture, cache: Option<PathBuf>) -> TrackSet {
     }
     let frames = &capture.frames;
     let load = |k: usize| read_panorama_luma(&capture.frame_path(&frames[k]));
-    let t = track_panoramas(frames.len(), &load, &TrackConfig::default(), &|_| {}).expect("track");
+    let config: TrackConfig = std::env::var("FLYSCAN_TRACK_CONFIG")
+        .ok()
+        .and_then(|c| serde_json::from_str(&c).ok())
+        .unwrap_or_default();
+    let t = track_panoramas(frames.len(), &load, &config, &|_| {}).expect("track");
     if let Some(c) = cache
         && let Ok(text) = serde_json::to_string(&t)
     {
@@ -58,6 +63,9 @@ fn truth_reprojection(
         .map(|(i, f)| (f.index, i))
         .collect();
     let mut e = Vec::new();
+    // By the observation's distance in frames from the pair's own frame (tracking drift).
+    let buckets = [0usize, 1, 5, 17, 65, usize::MAX];
+    let mut by_age: Vec<Vec<f64>> = vec![Vec::new(); buckets.len() - 1];
     for p in &assoc.pairs {
         let Some(pose) = truth.t_scene_camera.pose_at(p.time_s) else {
             continue;
@@ -74,6 +82,24 @@ fn truth_reprojection(
             let err =
                 q.coords.angle(&equirect_unproject(o.u, o.v, w, h)) / (std::f64::consts::PI / h);
             e.push(err);
+            let age = s.abs_diff(p.frame_slot as usize);
+            let b = buckets.windows(2).position(|w| age >= w[0] && age < w[1]);
+            if let Some(b) = b {
+                by_age[b].push(err);
+            }
+        }
+    }
+    for (k, v) in by_age.iter_mut().enumerate() {
+        v.sort_by(f64::total_cmp);
+        if !v.is_empty() {
+            eprintln!(
+                "  truth reprojection, observations {}..{} frames from the pair: n {}, median {:.3} px, p95 {:.3} px",
+                buckets[k],
+                buckets[k + 1],
+                v.len(),
+                v[v.len() / 2],
+                v[(v.len() - 1) * 95 / 100]
+            );
         }
     }
     e.sort_by(f64::total_cmp);
@@ -197,7 +223,10 @@ fn existing_capture_if_given() {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let cache = dir.parent().map(|p| p.join(format!("{name}.tracks.json")));
+    let tag = std::env::var("FLYSCAN_TRACKS_TAG").unwrap_or_default();
+    let cache = dir
+        .parent()
+        .map(|p| p.join(format!("{name}{tag}.tracks.json")));
     measure(&dir, cache);
 }
 

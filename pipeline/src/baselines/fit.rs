@@ -47,16 +47,12 @@ pub(crate) struct Res {
 pub(crate) fn all_residuals(problem: &Problem, max_obs: usize) -> Vec<Res> {
     let mut out = Vec::new();
     for (ai, a) in problem.anchors.iter().enumerate() {
-        let obs = &problem.tracks[a.track as usize];
-        let stride = obs.len().div_ceil(max_obs.max(1)).max(1);
-        for (j, o) in obs.iter().enumerate() {
-            if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
-                out.push(Res {
-                    anchor: ai as u32,
-                    track: a.track,
-                    obs: j as u32,
-                });
-            }
+        for (j, _) in problem.observations_of(a, max_obs) {
+            out.push(Res {
+                anchor: ai as u32,
+                track: a.track,
+                obs: j as u32,
+            });
         }
     }
     out

@@ -11,6 +11,7 @@
 //!
 //! The world frame W is the camera frame at the first frame's exposure midpoint.
 
+pub(crate) mod banded;
 pub mod refine;
 pub mod sequential;
 pub(crate) mod solver;
@@ -48,6 +49,10 @@ pub struct MotionConfig {
     pub track_drift_px2_per_s: f64,
     /// The estimate is refused when more than this fraction of frames cannot be solved.
     pub max_failed_fraction: f64,
+    /// A pair meets only the observations of its track within this many seconds of its own
+    /// time: it bounds the band of the refinement's normal equations (and so its cost), and
+    /// longer spans add little once neighbouring spans overlap.
+    pub max_observation_span_s: f64,
     pub refine: refine::RefineConfig,
 }
 
@@ -60,6 +65,7 @@ impl Default for MotionConfig {
             max_iterations: 15,
             max_observations_per_pair: 48,
             max_failed_fraction: 0.25,
+            max_observation_span_s: 1e6,
             track_noise_px: 0.3,
             track_drift_px2_per_s: 0.1,
             refine: refine::RefineConfig::default(),
@@ -176,6 +182,9 @@ pub(crate) struct Problem {
     pub rad_per_px: f64,
     /// `drift / noise²` of [`MotionConfig`], per second.
     pub drift_rel_per_s: f64,
+    /// Observations farther than this in time from their pair do not enter a solve
+    /// ([`MotionConfig::max_observation_span_s`]).
+    pub max_span_s: f64,
 }
 
 impl Problem {
@@ -236,6 +245,7 @@ impl Problem {
             anchors_of_track,
             rad_per_px: std::f64::consts::PI / height,
             drift_rel_per_s: 0.0,
+            max_span_s: f64::INFINITY,
         })
     }
 
@@ -246,15 +256,24 @@ impl Problem {
         1.0 / (1.0 + self.drift_rel_per_s * dt).sqrt()
     }
 
-    /// Observations of a pair's track that enter a solve: at most `max`, spread evenly, and
-    /// always those of the frames around the pair's own time.
-    pub(crate) fn observations_of(&self, a: &Anchor, max: usize) -> impl Iterator<Item = &Obs> {
+    /// Observations of a pair's track that enter a solve, with their index in the track: at
+    /// most `max` of those within `max_span_s` of the pair, spread evenly, and always those of
+    /// the frames around the pair's own time.
+    pub(crate) fn observations_of(
+        &self,
+        a: &Anchor,
+        max: usize,
+    ) -> impl Iterator<Item = (usize, &Obs)> {
         let obs = &self.tracks[a.track as usize];
-        let stride = obs.len().div_ceil(max.max(1)).max(1);
-        obs.iter()
+        let near = |o: &Obs| (self.times[o.slot as usize] - a.time_s).abs() <= self.max_span_s;
+        let first = obs.iter().position(near).unwrap_or(obs.len());
+        let last = obs.iter().rposition(near).map_or(first, |l| l + 1);
+        let stride = (last - first).div_ceil(max.max(1)).max(1);
+        obs[first..last]
+            .iter()
             .enumerate()
             .filter(move |(i, o)| i % stride == 0 || o.slot == a.lo || o.slot == a.hi)
-            .map(|(_, o)| o)
+            .map(move |(i, o)| (first + i, o))
     }
 }
 
@@ -355,6 +374,7 @@ pub(crate) fn estimate_motion_observations(
     check_config(config)?;
     let mut problem = Problem::new(frames, obs, size, associations)?;
     problem.drift_rel_per_s = config.track_drift_px2_per_s / config.track_noise_px.powi(2);
+    problem.max_span_s = config.max_observation_span_s;
     if problem.anchors.is_empty() {
         return Err(Error::Stage(
             "motion: no 2D-3D pairs (too few tracked features near scan points, or frames and scan do not overlap in time)".into(),
@@ -439,6 +459,7 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.track_drift_px2_per_s.is_finite()
         && c.track_drift_px2_per_s >= 0.0
         && (0.0..=1.0).contains(&c.max_failed_fraction)
+        && c.max_observation_span_s > 0.0
         && c.refine.knot_spacing_s.is_finite()
         && c.refine.knot_spacing_s > 0.0;
     if ok {
@@ -472,7 +493,7 @@ pub fn trajectory_residuals(
         let Some(ta) = trajectory.pose_at_clamped(a.time_s) else {
             continue;
         };
-        for o in problem.observations_of(a, config.max_observations_per_pair) {
+        for (_, o) in problem.observations_of(a, config.max_observations_per_pair) {
             let Some(to) = trajectory.pose_at_clamped(problem.times[o.slot as usize]) else {
                 continue;
             };

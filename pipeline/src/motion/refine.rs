@@ -1,14 +1,17 @@
 //! The global refinement: every pair against every frame that tracked its feature (Eq. 5 over
 //! all frames at once), on a continuous-time trajectory ([`PoseSpline`]) so each pair is placed
 //! by the pose at its exact scan time. Robust (Huber) LM on the spline's coefficients; the
-//! normal equations are dense over control points (6 per knot), which stays small because
-//! knots are spaced wider than frames, and are accumulated in parallel.
+//! normal equations (6 per control point) are banded — a residual touches the 4 control points
+//! around its observation's time and the 4 around its pair's — so they are accumulated in
+//! parallel into a [`Banded`] matrix as wide as the longest span a residual bridges, and
+//! solved by banded Cholesky.
 
+use super::banded::Banded;
 use super::solver::huber;
 use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Vector2};
+use nalgebra::{DVector, Isometry3, Matrix2x6, Matrix6, Vector2};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -57,9 +60,59 @@ pub(crate) struct RefineResult {
     pub per_frame_rms_px: Vec<f64>,
 }
 
-/// A linearised residual: its value and its 2x6 Jacobian blocks by the 8 control points it
-/// touches (4 around the observing frame's time, 4 around the pair's time).
-type Linearised = (Vector2<f64>, [(usize, Matrix2x6<f64>); 8]);
+/// A linearised residual: its value, and its Jacobian by the 8 control points it touches —
+/// 4 from segment `so` around the observing frame's time with basis weights `wo`, times the
+/// 2x6 block `co`, and 4 from segment `sa` around the pair's time (`wa`, `ca`).
+struct Linearised {
+    e: Vector2<f64>,
+    so: usize,
+    wo: [f64; 4],
+    co: Matrix2x6<f64>,
+    sa: usize,
+    wa: [f64; 4],
+    ca: Matrix2x6<f64>,
+}
+
+impl Linearised {
+    /// Adds `w Jᵀ J` and `w Jᵀ e` into the normal equations. `Jᵀ J`'s 6x6 blocks are the
+    /// basis weights' products times one of three matrices (`coᵀco`, `caᵀca`, `coᵀca`).
+    fn accumulate(&self, w: f64, h: &mut Banded, g: &mut [f64]) {
+        let moo = self.co.transpose() * self.co;
+        let maa = self.ca.transpose() * self.ca;
+        let moa = self.co.transpose() * self.ca;
+        let mao = moa.transpose();
+        let go = self.co.transpose() * self.e;
+        let ga = self.ca.transpose() * self.e;
+        let entries: [(usize, f64, bool); 8] = [
+            (self.so, self.wo[0], false),
+            (self.so + 1, self.wo[1], false),
+            (self.so + 2, self.wo[2], false),
+            (self.so + 3, self.wo[3], false),
+            (self.sa, self.wa[0], true),
+            (self.sa + 1, self.wa[1], true),
+            (self.sa + 2, self.wa[2], true),
+            (self.sa + 3, self.wa[3], true),
+        ];
+        for &(i, wi, ai) in &entries {
+            let gi = if ai { &ga } else { &go };
+            for d in 0..6 {
+                g[6 * i + d] += w * wi * gi[d];
+            }
+            for &(k, wk, ak) in &entries {
+                if i < k {
+                    continue;
+                }
+                let m: &Matrix6<f64> = match (ai, ak) {
+                    (false, false) => &moo,
+                    (true, true) => &maa,
+                    (false, true) => &moa,
+                    (true, false) => &mao,
+                };
+                h.add_block6(i, k, w * wi * wk, m);
+            }
+        }
+    }
+}
 
 #[derive(Clone, Copy)]
 struct Res {
@@ -104,15 +157,10 @@ pub(crate) fn run(
     let gauge_value = spline.value(gauge_time).2;
 
     // Residuals whose frames the sequential step solved (others come in through the spline).
-    let mut res: Vec<Res> = Vec::new();
-    for (ai, a) in problem.anchors.iter().enumerate() {
-        let obs = &problem.tracks[a.track as usize];
-        let stride = obs
-            .len()
-            .div_ceil(config.max_observations_per_pair.max(1))
-            .max(1);
-        for (j, o) in obs.iter().enumerate() {
-            if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
+    let all_residuals = || -> Vec<Res> {
+        let mut res = Vec::new();
+        for (ai, a) in problem.anchors.iter().enumerate() {
+            for (j, _) in problem.observations_of(a, config.max_observations_per_pair) {
                 res.push(Res {
                     anchor: ai as u32,
                     track: a.track,
@@ -120,7 +168,9 @@ pub(crate) fn run(
                 });
             }
         }
-    }
+        res
+    };
+    let mut res = all_residuals();
     let p = 6 * m;
     let huber_rad = config.huber_px * problem.rad_per_px;
     let rad_per_px = problem.rad_per_px;
@@ -143,17 +193,32 @@ pub(crate) fn run(
         let mut ca = ja;
         let rot = ja.fixed_view::<2, 3>(0, 0) * jla;
         ca.fixed_view_mut::<2, 3>(0, 0).copy_from(&rot);
-        let blocks = [
-            (so, wo[0] * co),
-            (so + 1, wo[1] * co),
-            (so + 2, wo[2] * co),
-            (so + 3, wo[3] * co),
-            (sa, wa[0] * ca),
-            (sa + 1, wa[1] * ca),
-            (sa + 2, wa[2] * ca),
-            (sa + 3, wa[3] * ca),
-        ];
-        Some((e, blocks))
+        Some(Linearised {
+            e,
+            so,
+            wo,
+            co,
+            sa,
+            wa,
+            ca,
+        })
+    };
+    // Half bandwidth of the normal equations for a residual set: the widest gap between the
+    // segments a residual touches (and the smoothing term's three neighbours).
+    let bandwidth_of = |s: &PoseSpline, res: &[Res]| -> usize {
+        let blocks = res
+            .par_iter()
+            .map(|r| {
+                let a = &problem.anchors[r.anchor as usize];
+                let o = &problem.tracks[r.track as usize][r.obs as usize];
+                let so = s.locate(problem.times[o.slot as usize]).0;
+                let sa = s.locate(a.time_s).0;
+                so.abs_diff(sa) + 3
+            })
+            .max()
+            .unwrap_or(0)
+            .max(2);
+        6 * (blocks + 1) - 1
     };
     let residual_of = |s: &PoseSpline, r: &Res| -> Option<Vector2<f64>> {
         let a = &problem.anchors[r.anchor as usize];
@@ -203,6 +268,7 @@ pub(crate) fn run(
             .collect()
     };
     res = keep(&spline, res);
+    let mut bw = bandwidth_of(&spline, &res);
     let rms_initial_px = rms_px(&spline, &res);
     let threads = rayon::current_num_threads().max(1);
     let mut lambda = 1e-4;
@@ -216,32 +282,24 @@ pub(crate) fn run(
             let (h, g) = res
                 .par_chunks(chunk)
                 .map(|part| {
-                    let mut h = DMatrix::<f64>::zeros(p, p);
-                    let mut g = DVector::<f64>::zeros(p);
+                    let mut h = Banded::zeros(p, bw);
+                    let mut g = vec![0.0; p];
                     for r in part {
-                        let Some((e, blocks)) = eval_one(&spline, r) else {
+                        let Some(lin) = eval_one(&spline, r) else {
                             continue;
                         };
-                        let (w, _) = huber(e.norm(), huber_rad);
-                        for (bi, ji) in &blocks {
-                            let jt = ji.transpose();
-                            let gi = w * jt * e;
-                            let mut gv = g.fixed_rows_mut::<6>(6 * bi);
-                            gv += gi;
-                            for (bk, jk) in &blocks {
-                                let hb = w * jt * jk;
-                                let mut hv = h.fixed_view_mut::<6, 6>(6 * bi, 6 * bk);
-                                hv += hb;
-                            }
-                        }
+                        let (w, _) = huber(lin.e.norm(), huber_rad);
+                        lin.accumulate(w, &mut h, &mut g);
                     }
                     (h, g)
                 })
                 .reduce(
-                    || (DMatrix::zeros(p, p), DVector::zeros(p)),
+                    || (Banded::zeros(p, bw), vec![0.0; p]),
                     |mut a, b| {
-                        a.0 += b.0;
-                        a.1 += b.1;
+                        a.0.add_assign(&b.0);
+                        for (x, y) in a.1.iter_mut().zip(&b.1) {
+                            *x += y;
+                        }
                         a
                     },
                 );
@@ -258,13 +316,13 @@ pub(crate) fn run(
             for _ in 0..8 {
                 let mut a = h.clone();
                 for d in 0..p {
-                    a[(d, d)] += lambda * h[(d, d)] + 1e-12;
+                    a.add(d, d, lambda * h.get(d, d) + 1e-12);
                 }
                 let Some(chol) = a.cholesky() else {
                     lambda *= 10.0;
                     continue;
                 };
-                let delta = -chol.solve(&g);
+                let delta = -DVector::from_vec(chol.cholesky_solve(&g));
                 let candidate = spline.add(&delta);
                 let c = cost(&candidate, &res);
                 if c.is_finite() && c <= current {
@@ -288,24 +346,8 @@ pub(crate) fn run(
         }
         if pass == 0 {
             // Second pass: re-select the inliers by the refined trajectory.
-            let mut all = Vec::with_capacity(total);
-            for (ai, a) in problem.anchors.iter().enumerate() {
-                let obs = &problem.tracks[a.track as usize];
-                let stride = obs
-                    .len()
-                    .div_ceil(config.max_observations_per_pair.max(1))
-                    .max(1);
-                for (j, o) in obs.iter().enumerate() {
-                    if j % stride == 0 || o.slot == a.lo || o.slot == a.hi {
-                        all.push(Res {
-                            anchor: ai as u32,
-                            track: a.track,
-                            obs: j as u32,
-                        });
-                    }
-                }
-            }
-            res = keep(&spline, all);
+            res = keep(&spline, all_residuals());
+            bw = bandwidth_of(&spline, &res);
             current = cost(&spline, &res);
             converged = false;
         }
@@ -359,8 +401,8 @@ fn add_regularisers(
     smoothing: f64,
     gauge_time: f64,
     gauge_value: &nalgebra::Vector6<f64>,
-    h: &mut DMatrix<f64>,
-    g: &mut DVector<f64>,
+    h: &mut Banded,
+    g: &mut [f64],
 ) {
     let m = s.coeffs.len();
     for j in 1..m.saturating_sub(1) {
@@ -373,7 +415,9 @@ fn add_regularisers(
             }
             for (y, cy) in idx.iter().zip(c) {
                 for d in 0..6 {
-                    h[(6 * x + d, 6 * y + d)] += smoothing * cx * cy;
+                    if x >= y {
+                        h.add(6 * x + d, 6 * y + d, smoothing * cx * cy);
+                    }
                 }
             }
         }
@@ -384,9 +428,13 @@ fn add_regularisers(
         for d in 0..6 {
             g[6 * (seg + l) + d] += GAUGE_WEIGHT * w[l] * r[d];
         }
-        for k in 0..4 {
+        for k in 0..=l {
             for d in 0..6 {
-                h[(6 * (seg + l) + d, 6 * (seg + k) + d)] += GAUGE_WEIGHT * w[l] * w[k];
+                h.add(
+                    6 * (seg + l) + d,
+                    6 * (seg + k) + d,
+                    GAUGE_WEIGHT * w[l] * w[k],
+                );
             }
         }
     }

@@ -117,7 +117,7 @@ pub(crate) fn run(
         // Algorithm 1's count: constraints each unsolved frame now shares with solved ones.
         for &ai in &anchors_at[s] {
             let a = &problem.anchors[ai as usize];
-            for o in problem.observations_of(a, max_obs) {
+            for (_, o) in problem.observations_of(a, max_obs) {
                 if !solved[o.slot as usize] {
                     shared[o.slot as usize] += 1;
                 }
@@ -182,7 +182,7 @@ pub(crate) fn run(
             if t.iter().all(|&(s, w)| s != n || w == 0.0) {
                 continue;
             }
-            for o in problem.observations_of(a, max_obs) {
+            for (_, o) in problem.observations_of(a, max_obs) {
                 if o.slot as usize != n && solved[o.slot as usize] {
                     terms.push(Term {
                         anchor: a,

@@ -215,6 +215,117 @@ fn mismatch(
     (ax.iter().sum(), ay.iter().sum())
 }
 
+/// Fills the scratch's template interior and gradients from `s.template` (the (2 r + 3)²
+/// samples around the point) and returns the structure tensor `(hxx, hxy, hyy)`, or None
+/// when the patch has too little texture to track.
+fn prepare_template(s: &mut Scratch, r: usize, min_eigenvalue: f32) -> Option<(f32, f32, f32)> {
+    let n = 2 * r + 1;
+    let np = padded(n);
+    let area = (n * n) as f32;
+    let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
+    let tn = n + 2;
+    for b in 0..n {
+        for a in 0..n {
+            let c = (b + 1) * tn + a + 1;
+            let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
+            let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
+            s.inner[b * np + a] = s.template[c];
+            s.gx[b * np + a] = gx;
+            s.gy[b * np + a] = gy;
+            hxx += gx * gx;
+            hxy += gx * gy;
+            hyy += gy * gy;
+        }
+    }
+    let det = hxx * hyy - hxy * hxy;
+    let min_eig = 0.5 * (hxx + hyy - ((hxx - hyy).powi(2) + 4.0 * hxy * hxy).sqrt()) / area;
+    (min_eig >= min_eigenvalue && det > f32::EPSILON * area * area).then_some((hxx, hxy, hyy))
+}
+
+/// Gauss–Newton iterations of one level from index position `q`, against the template the
+/// scratch holds; returns the position and the iterations used.
+fn iterate_level(
+    ln: &Level,
+    mut q: (f64, f64),
+    r: usize,
+    (hxx, hxy, hyy): (f32, f32, f32),
+    params: &KltParams,
+    s: &Scratch,
+) -> Result<((f64, f64), u32), FlowStatus> {
+    let inv = 1.0 / (hxx * hyy - hxy * hxy);
+    let mut last_step = (0.0f32, 0.0f32);
+    let mut iterations = 0;
+    for it in 0..params.max_iterations {
+        if !(q.1 > -1.0 && q.1 < ln.height as f64 && q.0.is_finite()) {
+            return Err(FlowStatus::OutOfImage);
+        }
+        let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
+        let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
+        q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
+        iterations = it + 1;
+        let eps2 = params.epsilon_px * params.epsilon_px;
+        if step.0 * step.0 + step.1 * step.1 < eps2 {
+            break;
+        }
+        // Oscillating between two positions: settle in the middle (as OpenCV does).
+        let (ox, oy) = (step.0 + last_step.0, step.1 + last_step.1);
+        if it > 0 && ox * ox + oy * oy < eps2 {
+            q = (q.0 + 0.5 * f64::from(step.0), q.1 + 0.5 * f64::from(step.1));
+            break;
+        }
+        last_step = step;
+    }
+    Ok((q, iterations))
+}
+
+/// The flow at level-0 index position `q`: its residual against the template the scratch
+/// holds, and the status that residual earns.
+fn finish(
+    l0: &Level,
+    q: (f64, f64),
+    r: usize,
+    iterations: u32,
+    params: &KltParams,
+    s: &mut Scratch,
+) -> Flow {
+    let n = 2 * r + 1;
+    if !(q.1 > -1.0 && q.1 < l0.height as f64 && q.0.is_finite()) {
+        return lost(FlowStatus::OutOfImage);
+    }
+    sample_patch(l0, q.0, q.1, r, &mut s.patch);
+    let tn = n + 2;
+    let mut sum = 0.0f32;
+    for b in 0..n {
+        for a in 0..n {
+            sum += (s.patch[b * n + a] - s.template[(b + 1) * tn + a + 1]).abs();
+        }
+    }
+    let residual = sum / (n * n) as f32;
+    let u = (q.0 + 0.5).rem_euclid(l0.width as f64);
+    let v = q.1 + 0.5;
+    Flow {
+        u,
+        v,
+        status: if residual <= params.max_residual {
+            FlowStatus::Tracked
+        } else {
+            FlowStatus::HighResidual
+        },
+        residual,
+        iterations,
+    }
+}
+
+fn lost(status: FlowStatus) -> Flow {
+    Flow {
+        u: f64::NAN,
+        v: f64::NAN,
+        status,
+        residual: f32::NAN,
+        iterations: 0,
+    }
+}
+
 /// Tracks one point through the pyramid, coarse to fine.
 fn track_one(
     prev: &Pyramid,
@@ -225,16 +336,6 @@ fn track_one(
     s: &mut Scratch,
 ) -> Flow {
     let r = params.window_radius;
-    let n = 2 * r + 1;
-    let np = padded(n);
-    let area = (n * n) as f32;
-    let lost = |status| Flow {
-        u: f64::NAN,
-        v: f64::NAN,
-        status,
-        residual: f32::NAN,
-        iterations: 0,
-    };
     if !(p.0.is_finite() && p.1.is_finite() && guess.0.is_finite() && guess.1.is_finite()) {
         return lost(FlowStatus::OutOfImage);
     }
@@ -251,80 +352,76 @@ fn track_one(
         let (lp, ln) = (&prev.levels[l], &next.levels[l]);
         let px = (p.0 * scale - 0.5, p.1 * scale - 0.5);
         sample_patch(lp, px.0, px.1, r + 1, &mut s.template);
-        // Template gradients by central differences, and the 2x2 Hessian.
-        let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
-        let tn = n + 2;
-        for b in 0..n {
-            for a in 0..n {
-                let c = (b + 1) * tn + a + 1;
-                let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
-                let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
-                s.inner[b * np + a] = s.template[c];
-                s.gx[b * np + a] = gx;
-                s.gy[b * np + a] = gy;
-                hxx += gx * gx;
-                hxy += gx * gy;
-                hyy += gy * gy;
-            }
-        }
-        let det = hxx * hyy - hxy * hxy;
-        let min_eig = 0.5 * (hxx + hyy - ((hxx - hyy).powi(2) + 4.0 * hxy * hxy).sqrt()) / area;
-        if min_eig < params.min_eigenvalue || det <= f32::EPSILON * area * area {
+        let Some(hess) = prepare_template(s, r, params.min_eigenvalue) else {
             if l == 0 {
                 return lost(FlowStatus::LowTexture);
             }
             continue;
-        }
-        let inv = 1.0 / det;
-        let mut last_step = (0.0f32, 0.0f32);
-        iterations = 0;
-        for it in 0..params.max_iterations {
-            if !(q.1 > -1.0 && q.1 < ln.height as f64 && q.0.is_finite()) {
-                return lost(FlowStatus::OutOfImage);
-            }
-            let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
-            let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
-            q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
-            iterations = it + 1;
-            let eps2 = params.epsilon_px * params.epsilon_px;
-            if step.0 * step.0 + step.1 * step.1 < eps2 {
-                break;
-            }
-            // Oscillating between two positions: settle in the middle (as OpenCV does).
-            let (ox, oy) = (step.0 + last_step.0, step.1 + last_step.1);
-            if it > 0 && ox * ox + oy * oy < eps2 {
-                q = (q.0 + 0.5 * f64::from(step.0), q.1 + 0.5 * f64::from(step.1));
-                break;
-            }
-            last_step = step;
+        };
+        match iterate_level(ln, q, r, hess, params, s) {
+            Ok((qn, it)) => (q, iterations) = (qn, it),
+            Err(status) => return lost(status),
         }
     }
-    let l0 = &next.levels[0];
-    if !(q.1 > -1.0 && q.1 < l0.height as f64 && q.0.is_finite()) {
-        return lost(FlowStatus::OutOfImage);
+    finish(&next.levels[0], q, r, iterations, params, s)
+}
+
+/// A feature's appearance where it was first seen: the level-0 patch (with its one-pixel
+/// ring for gradients) that later frames are matched against, so that a long track's
+/// position does not drift as frame-to-frame errors add up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Template {
+    samples: Vec<f32>,
+}
+
+impl Template {
+    /// Samples the patch of radius `window_radius` around DESIGN §2 pixel `p` of `pyr`.
+    pub fn sample(pyr: &Pyramid, p: (f64, f64), window_radius: usize) -> Template {
+        let n = 2 * window_radius + 3;
+        let mut samples = vec![0.0; n * n];
+        sample_patch(
+            &pyr.levels[0],
+            p.0 - 0.5,
+            p.1 - 0.5,
+            window_radius + 1,
+            &mut samples,
+        );
+        Template { samples }
     }
-    sample_patch(l0, q.0, q.1, r, &mut s.patch);
-    let tn = n + 2;
-    let mut sum = 0.0f32;
-    for b in 0..n {
-        for a in 0..n {
-            sum += (s.patch[b * n + a] - s.template[(b + 1) * tn + a + 1]).abs();
-        }
-    }
-    let residual = sum / area;
-    let u = (q.0 + 0.5).rem_euclid(l0.width as f64);
-    let v = q.1 + 0.5;
-    Flow {
-        u,
-        v,
-        status: if residual <= params.max_residual {
-            FlowStatus::Tracked
-        } else {
-            FlowStatus::HighResidual
-        },
-        residual,
-        iterations,
-    }
+}
+
+/// Refines positions in `next` (DESIGN §2 pixels, e.g. frame-to-frame KLT results) against
+/// each point's [`Template`] on the full-resolution level only; `templates[k]` belongs to
+/// `starts[k]`. The result's residual is against the template.
+pub fn refine_to_templates(
+    next: &Pyramid,
+    templates: &[&Template],
+    starts: &[(f64, f64)],
+    params: &KltParams,
+) -> Vec<Flow> {
+    let r = params.window_radius;
+    templates
+        .par_iter()
+        .zip(starts.par_iter())
+        .with_min_len(16)
+        .map_init(
+            || Scratch::new(r),
+            |s, (tpl, &p)| {
+                if !(p.0.is_finite() && p.1.is_finite()) || tpl.samples.len() != s.template.len() {
+                    return lost(FlowStatus::OutOfImage);
+                }
+                s.template.copy_from_slice(&tpl.samples);
+                let Some(hess) = prepare_template(s, r, params.min_eigenvalue) else {
+                    return lost(FlowStatus::LowTexture);
+                };
+                let l0 = &next.levels[0];
+                match iterate_level(l0, (p.0 - 0.5, p.1 - 0.5), r, hess, params, s) {
+                    Ok((q, it)) => finish(l0, q, r, it, params, s),
+                    Err(status) => lost(status),
+                }
+            },
+        )
+        .collect()
 }
 
 #[cfg(test)]

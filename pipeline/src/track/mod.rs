@@ -25,7 +25,9 @@ use crate::error::{Error, Result};
 use crate::geometry::equirect_unproject;
 use descriptor::DESCRIPTOR_BYTES;
 use detect::{CellGrid, detect_in_empty_cells};
-use klt::{Flow, FlowStatus, KltParams, track_parallel, track_serial};
+use klt::{
+    Flow, FlowStatus, KltParams, Template, refine_to_templates, track_parallel, track_serial,
+};
 use pyramid::Pyramid;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -69,6 +71,13 @@ pub struct TrackConfig {
     pub barren_cell_cooldown_frames: u32,
     /// Tracks with fewer observations are left out of the result.
     pub min_track_length: u32,
+    /// After each frame-to-frame step, refine the position against the feature's patch as
+    /// first seen (its anchor template), so that a long track does not drift like a random
+    /// walk. A refinement that moves more than `anchor_max_shift_px` from the frame-to-frame
+    /// result, or does not match, means the appearance changed: the frame-to-frame position
+    /// is kept and the template is taken anew there.
+    pub anchor_template: bool,
+    pub anchor_max_shift_px: f64,
     /// Compute a descriptor for every track at its first detection.
     pub descriptors: bool,
     /// Use rayon (results are identical either way).
@@ -91,6 +100,8 @@ impl Default for TrackConfig {
             lat_limit_deg: 70.0,
             barren_cell_cooldown_frames: 5,
             min_track_length: 2,
+            anchor_template: true,
+            anchor_max_shift_px: 1.0,
             descriptors: true,
             parallel: true,
         }
@@ -128,6 +139,7 @@ impl TrackConfig {
         for (name, value) in [
             ("epsilon_px", self.epsilon_px),
             ("fb_threshold_px", self.fb_threshold_px),
+            ("anchor_max_shift_px", self.anchor_max_shift_px),
         ] {
             if !(value.is_finite() && value > 0.0) {
                 return bad(format!("{name} {value} must be positive"));
@@ -209,6 +221,10 @@ pub struct FrameTrackStats {
     pub dropped_fb: u32,
     /// Tracks ended here for other reasons: low texture, high residual, left the latitude band.
     pub dropped_other: u32,
+    /// Tracks whose anchor template was taken anew here (see [`TrackConfig::anchor_template`]).
+    pub reanchored: u32,
+    /// Median shift in pixels the anchor refinement applied to the frame-to-frame positions.
+    pub anchor_shift_median_px: f64,
     /// Median forward–backward error of the tracks kept, pixels (0 on frame 0).
     pub fb_error_median_px: f64,
     pub decode_ms: f64,
@@ -394,6 +410,8 @@ pub fn track_panoramas(
     let in_band = |v: f64| ((0.5 - v / hf) * std::f64::consts::PI).abs() <= lat_limit;
 
     let mut tracks: Vec<FeatureTrack> = Vec::new();
+    // Anchor templates of the live tracks, by index into `tracks`.
+    let mut templates: HashMap<usize, Template> = HashMap::new();
     // Live tracks: index into `tracks` and current position.
     let mut alive: Vec<(usize, (f64, f64))> = Vec::new();
     let mut stats: Vec<FrameTrackStats> = (0..n_frames_u32)
@@ -410,6 +428,7 @@ pub fn track_panoramas(
                     frame: u32,
                     alive: &mut Vec<(usize, (f64, f64))>,
                     tracks: &mut Vec<FeatureTrack>,
+                    templates: &mut HashMap<usize, Template>,
                     barren_until: &mut Vec<u32>|
      -> u32 {
         let budget = (config.max_features as usize).saturating_sub(alive.len());
@@ -467,6 +486,9 @@ pub fn track_panoramas(
             chosen.iter().map(|p| Some(describe_one(p))).collect()
         };
         for (&(u, v), descriptor) in chosen.iter().zip(descriptors) {
+            if config.anchor_template {
+                templates.insert(tracks.len(), Template::sample(pyr, (u, v), r));
+            }
             alive.push((tracks.len(), (u, v)));
             tracks.push(FeatureTrack {
                 id: tracks.len() as u32,
@@ -479,7 +501,14 @@ pub fn track_panoramas(
 
     let mut barren_until = vec![0u32; grid.len()];
     let t = Instant::now();
-    stats[0].new = redetect(&prev.pyramid, 0, &mut alive, &mut tracks, &mut barren_until);
+    stats[0].new = redetect(
+        &prev.pyramid,
+        0,
+        &mut alive,
+        &mut tracks,
+        &mut templates,
+        &mut barren_until,
+    );
     stats[0].detect_ms = ms_since(t);
     stats[0].alive = alive.len() as u32;
     progress(if n_frames == 1 { 1.0 } else { 0.0 });
@@ -495,6 +524,7 @@ pub fn track_panoramas(
         st.pyramid_ms = this.pyramid_ms;
         let step = |alive: &mut Vec<(usize, (f64, f64))>,
                     tracks: &mut Vec<FeatureTrack>,
+                    templates: &mut HashMap<usize, Template>,
                     barren_until: &mut Vec<u32>,
                     st: &mut FrameTrackStats| {
             let t = Instant::now();
@@ -512,8 +542,14 @@ pub fn track_panoramas(
                 })
                 .collect();
             let bwd = run_klt(&this.pyramid, &prev.pyramid, &fwd_pts);
+            // Anchor refinement of every forward result against its track's first patch.
+            let anchored: Option<Vec<Flow>> = config.anchor_template.then(|| {
+                let tpls: Vec<&Template> = alive.iter().map(|(ti, _)| &templates[ti]).collect();
+                refine_to_templates(&this.pyramid, &tpls, &fwd_pts, &params)
+            });
             let mut kept = Vec::with_capacity(alive.len());
             let mut fb_errors = Vec::with_capacity(alive.len());
+            let mut shifts = Vec::with_capacity(alive.len());
             for (k, &(ti, p)) in alive.iter().enumerate() {
                 let (f, b) = (&fwd[k], &bwd[k]);
                 if f.status != FlowStatus::Tracked || !in_band(f.v) {
@@ -530,29 +566,71 @@ pub fn track_panoramas(
                     continue;
                 }
                 fb_errors.push(fb);
+                let mut pos = (f.u, f.v);
+                if let Some(anchored) = &anchored {
+                    let g = &anchored[k];
+                    let shift = wrapped_distance((g.u, g.v), pos, wf);
+                    if g.status == FlowStatus::Tracked
+                        && shift <= config.anchor_max_shift_px
+                        && in_band(g.v)
+                    {
+                        shifts.push(shift);
+                        pos = (g.u, g.v);
+                    } else {
+                        st.reanchored += 1;
+                        templates.insert(ti, Template::sample(&this.pyramid, pos, r));
+                    }
+                }
                 tracks[ti].observations.push(TrackObservation {
                     frame: st.frame,
-                    u: f.u,
-                    v: f.v,
+                    u: pos.0,
+                    v: pos.1,
                 });
-                kept.push((ti, (f.u, f.v)));
+                kept.push((ti, pos));
             }
+            if config.anchor_template {
+                let live: std::collections::HashSet<usize> =
+                    kept.iter().map(|&(ti, _)| ti).collect();
+                templates.retain(|ti, _| live.contains(ti));
+            }
+            st.anchor_shift_median_px = median(&mut shifts);
             *alive = kept;
             st.fb_error_median_px = median(&mut fb_errors);
             st.track_ms = ms_since(t);
             let t = Instant::now();
-            st.new = redetect(&this.pyramid, st.frame, alive, tracks, barren_until);
+            st.new = redetect(
+                &this.pyramid,
+                st.frame,
+                alive,
+                tracks,
+                templates,
+                barren_until,
+            );
             st.detect_ms = ms_since(t);
             st.alive = alive.len() as u32;
         };
         let next = if config.parallel {
             let (next, ()) = rayon::join(
                 || (i + 1 < n_frames).then(|| load(i + 1, size)),
-                || step(&mut alive, &mut tracks, &mut barren_until, st),
+                || {
+                    step(
+                        &mut alive,
+                        &mut tracks,
+                        &mut templates,
+                        &mut barren_until,
+                        st,
+                    )
+                },
             );
             next
         } else {
-            step(&mut alive, &mut tracks, &mut barren_until, st);
+            step(
+                &mut alive,
+                &mut tracks,
+                &mut templates,
+                &mut barren_until,
+                st,
+            );
             (i + 1 < n_frames).then(|| load(i + 1, size))
         };
         cur = next.transpose()?;

@@ -1,0 +1,193 @@
+//! A symmetric banded matrix and its Cholesky solve, for the global refinement's normal
+//! equations: spline control points have local support, so a residual couples only control
+//! points near its two times and the matrix is banded (nalgebra has no banded solver, and no
+//! sparse crate is in the workspace; the band keeps the solve at `n b²` instead of `n³`).
+
+/// The lower band of a symmetric `n x n` matrix: entries `(i, j)` with `i - bw <= j <= i`.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Banded {
+    n: usize,
+    bw: usize,
+    /// Row `i` holds columns `i - bw ..= i` at `i * (bw + 1) + (j + bw - i)`.
+    data: Vec<f64>,
+}
+
+impl Banded {
+    /// A zero matrix of size `n` with half bandwidth `bw` (clamped to `n - 1`).
+    pub(crate) fn zeros(n: usize, bw: usize) -> Banded {
+        let bw = bw.min(n.saturating_sub(1));
+        Banded {
+            n,
+            bw,
+            data: vec![0.0; n * (bw + 1)],
+        }
+    }
+
+    #[cfg(test)]
+    fn bandwidth(&self) -> usize {
+        self.bw
+    }
+
+    #[inline]
+    fn at(&self, i: usize, j: usize) -> usize {
+        i * (self.bw + 1) + (j + self.bw - i)
+    }
+
+    /// Entry `(i, j)` of the symmetric matrix (zero outside the band).
+    pub(crate) fn get(&self, i: usize, j: usize) -> f64 {
+        let (i, j) = if j > i { (j, i) } else { (i, j) };
+        if i - j > self.bw {
+            0.0
+        } else {
+            self.data[self.at(i, j)]
+        }
+    }
+
+    /// Adds `v` to entry `(i, j)` (and so to `(j, i)`). Panics outside the band: the caller
+    /// sized the band from the same coupling it adds.
+    #[inline]
+    pub(crate) fn add(&mut self, i: usize, j: usize, v: f64) {
+        let (i, j) = if j > i { (j, i) } else { (i, j) };
+        assert!(
+            i - j <= self.bw,
+            "({i}, {j}) outside half bandwidth {}",
+            self.bw
+        );
+        let k = self.at(i, j);
+        self.data[k] += v;
+    }
+
+    /// Adds `c` times the 6x6 block `b` at rows `6 bi..`, columns `6 bk..`, for `bi >= bk`
+    /// (only the lower triangle of `b` when `bi == bk`).
+    #[inline]
+    pub(crate) fn add_block6(&mut self, bi: usize, bk: usize, c: f64, b: &nalgebra::Matrix6<f64>) {
+        debug_assert!(bi >= bk);
+        assert!(
+            6 * (bi - bk) + 5 <= self.bw || bi == bk,
+            "block ({bi}, {bk}) outside the band"
+        );
+        for r in 0..6 {
+            let i = 6 * bi + r;
+            let cols = if bi == bk { r + 1 } else { 6 };
+            for col in 0..cols {
+                let k = self.at(i, 6 * bk + col);
+                self.data[k] += c * b[(r, col)];
+            }
+        }
+    }
+
+    /// Element-wise sum of two matrices of the same shape.
+    pub(crate) fn add_assign(&mut self, other: &Banded) {
+        assert_eq!((self.n, self.bw), (other.n, other.bw));
+        for (a, b) in self.data.iter_mut().zip(&other.data) {
+            *a += b;
+        }
+    }
+
+    /// The Cholesky factor `L` (lower, in the same band), or None when the matrix is not
+    /// positive definite.
+    pub(crate) fn cholesky(&self) -> Option<Banded> {
+        let mut l = self.clone();
+        let bw = self.bw;
+        let w = bw + 1;
+        for i in 0..self.n {
+            let j0 = i.saturating_sub(bw);
+            for j in j0..=i {
+                // Columns both rows i and j hold: max(i - bw, j - bw) ..< j.
+                let k0 = j0.max(j.saturating_sub(bw));
+                let ri = i * w + bw - i;
+                let rj = j * w + bw - j;
+                let mut s = l.data[ri + j];
+                for k in k0..j {
+                    s -= l.data[ri + k] * l.data[rj + k];
+                }
+                if i == j {
+                    if !(s > 0.0 && s.is_finite()) {
+                        return None;
+                    }
+                    l.data[ri + i] = s.sqrt();
+                } else {
+                    l.data[ri + j] = s / l.data[rj + j];
+                }
+            }
+        }
+        Some(l)
+    }
+
+    /// Solves `L Lᵀ x = b` with `self` a factor from [`Banded::cholesky`].
+    pub(crate) fn cholesky_solve(&self, b: &[f64]) -> Vec<f64> {
+        let (n, bw, w) = (self.n, self.bw, self.bw + 1);
+        let mut y = b.to_vec();
+        for i in 0..n {
+            let ri = i * w + bw - i;
+            let mut s = y[i];
+            for k in i.saturating_sub(bw)..i {
+                s -= self.data[ri + k] * y[k];
+            }
+            y[i] = s / self.data[ri + i];
+        }
+        for i in (0..n).rev() {
+            let mut s = y[i];
+            for k in (i + 1)..(i + bw + 1).min(n) {
+                s -= self.data[k * w + bw - k + i] * y[k];
+            }
+            y[i] = s / self.data[i * w + bw - i + i];
+        }
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector};
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        #[test]
+        fn solve_matches_dense_cholesky(n in 1usize..40, bw in 0usize..12, seed in 0u64..1000) {
+            // A random banded SPD matrix: B Bᵀ of a banded B, plus the identity.
+            let mut rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut next = || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+            };
+            let half = bw / 2;
+            let mut b = DMatrix::<f64>::zeros(n, n);
+            for i in 0..n {
+                for j in i.saturating_sub(half)..=i {
+                    b[(i, j)] = next();
+                }
+            }
+            let a = &b * b.transpose() + DMatrix::<f64>::identity(n, n);
+            let mut band = Banded::zeros(n, bw);
+            for i in 0..n {
+                for j in i.saturating_sub(band.bandwidth())..=i {
+                    band.add(i, j, a[(i, j)]);
+                }
+            }
+            for i in 0..n {
+                for j in 0..n {
+                    prop_assert!((band.get(i, j) - if i.abs_diff(j) <= band.bandwidth() { a[(i, j)] } else { 0.0 }).abs() < 1e-12);
+                }
+            }
+            let rhs: Vec<f64> = (0..n).map(|_| next()).collect();
+            let x = band.cholesky().expect("spd").cholesky_solve(&rhs);
+            let dense = a.cholesky().expect("spd").solve(&DVector::from_vec(rhs.clone()));
+            for i in 0..n {
+                prop_assert!((x[i] - dense[i]).abs() < 1e-9, "{} vs {}", x[i], dense[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn indefinite_is_none() {
+        let mut a = Banded::zeros(3, 1);
+        a.add(0, 0, 1.0);
+        a.add(1, 0, 2.0);
+        a.add(1, 1, 1.0);
+        a.add(2, 2, 1.0);
+        assert!(a.cholesky().is_none());
+    }
+}
