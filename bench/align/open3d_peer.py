@@ -1,10 +1,12 @@
 #!/usr/bin/env python3
 """Open3D on the same clouds and settings as flyscan's alignment benchmark (bench/align/run.sh).
 
-usage: open3d_peer.py TARGET.ply SOURCE.ply TRUTH.json OUT.json
+usage: open3d_peer.py TARGET.ply SOURCE.ply TRUTH.json OUT.json [--icp-only]
 TRUTH.json: {"t_target_source": 4x4, "icp_init": 4x4}. Prints and writes timings and errors.
+Threads: OpenMP's (OMP_NUM_THREADS), all cores by default.
 """
 import json, sys, time
+from time import process_time as cpu
 import numpy as np
 import open3d as o3d
 
@@ -29,26 +31,32 @@ def main():
 
     # ICP: point-to-plane, Geman-McClure, one pairing distance, from a perturbed truth.
     icp_voxel, d = 0.05, 0.5
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu()
     tv = target.voxel_down_sample(icp_voxel)
     sv = source.voxel_down_sample(icp_voxel)
     tv.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=20))
     tv.orient_normals_towards_camera_location(np.zeros(3))
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), cpu()
     r = reg.registration_icp(
         sv, tv, d, init,
         reg.TransformationEstimationPointToPlane(reg.GMLoss(k=0.5 * d)),
         reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=30),
     )
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), cpu()
     dt, dr = errors(r.transformation, truth)
-    out["icp"] = {"prepare_s": t1 - t0, "icp_s": t2 - t1, "translation_error_m": dt,
+    out["icp"] = {"prepare_s": t1 - t0, "icp_s": t2 - t1,
+                  "prepare_cpu_s": c1 - c0, "icp_cpu_s": c2 - c1, "translation_error_m": dt,
                   "rotation_error_deg": dr, "fitness": r.fitness, "rmse_m": r.inlier_rmse,
                   "points": [len(tv.points), len(sv.points)]}
 
+    if "--icp-only" in sys.argv[5:]:
+        json.dump(out, open(out_path, "w"), indent=1)
+        print(json.dumps(out, indent=1))
+        return
+
     # Global: FPFH + RANSAC (Open3D's recipe), then the same ICP refinement.
     v = 0.5
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu()
     feats = []
     for pc in (source, target):
         down = pc.voxel_down_sample(v)
@@ -63,16 +71,17 @@ def main():
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
         reg.RANSACConvergenceCriteria(100000, 0.999),
     )
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), cpu()
     gt, gr = errors(g.transformation, truth)
     r = reg.registration_icp(
         sv, tv, d, g.transformation,
         reg.TransformationEstimationPointToPlane(reg.GMLoss(k=0.5 * d)),
         reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=30),
     )
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), cpu()
     ft, fr = errors(r.transformation, truth)
     out["global"] = {"global_s": t1 - t0, "icp_s": t2 - t1,
+                     "global_cpu_s": c1 - c0, "icp_cpu_s": c2 - c1,
                      "global_translation_error_m": gt, "global_rotation_error_deg": gr,
                      "translation_error_m": ft, "rotation_error_deg": fr, "fitness": r.fitness}
     json.dump(out, open(out_path, "w"), indent=1)

@@ -7,7 +7,9 @@
 //!
 //! The hot kernel (pairing and accumulating the normal equations) has a serial reference and
 //! a rayon twin with the same signature; both sum fixed chunks and add the chunk sums in
-//! order, so they return bit-identical results and the whole ICP is deterministic.
+//! order, so they return bit-identical results and the whole ICP is deterministic. Each
+//! source point remembers its pair between iterations: the search starts bounded by that
+//! pair's distance, which after the first steps is almost always still the nearest.
 
 use super::knn::PointIndex;
 use super::normals::{NormalParams, estimate_normals};
@@ -95,7 +97,20 @@ impl IcpTarget {
     pub fn nearest(&self, q: &[f64; 3]) -> Option<(usize, f64)> {
         self.index.nearest(q)
     }
+
+    /// The nearest target point closer than `sqrt(max_d2)`, the search bounded from the
+    /// start by `hint`'s pair when it is one ([`NO_PAIR`] otherwise).
+    fn pair(&self, q: &[f64; 3], max_d2: f64, hint: u32) -> Option<(usize, f64)> {
+        let hint = self.points.get(hint as usize).map(|t| {
+            let (x, y, z) = (q[0] - t[0], q[1] - t[1], q[2] - t[2]);
+            (hint as usize, x * x + y * y + z * z)
+        });
+        self.index.nearest_within(q, max_d2, hint)
+    }
 }
+
+/// A source point's remembered pair when it has none.
+pub const NO_PAIR: u32 = u32::MAX;
 
 /// The normal equations of one linearisation, with what they were built from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -120,6 +135,15 @@ impl NormalEquations {
         }
     }
 
+    /// Copies the accumulated upper triangle of the Hessian to the lower one.
+    fn mirror(&mut self) {
+        for c in 0..6 {
+            for r in c + 1..6 {
+                self.hessian[(r, c)] = self.hessian[(c, r)];
+            }
+        }
+    }
+
     fn add(&mut self, o: &NormalEquations) {
         self.hessian += o.hessian;
         self.gradient += o.gradient;
@@ -136,6 +160,7 @@ const SUBSET_STRIDE: usize = 4;
 
 fn accumulate_chunk(
     source: &[[f64; 3]],
+    pairs: &mut [u32],
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
@@ -144,15 +169,13 @@ fn accumulate_chunk(
     let mut eq = NormalEquations::zero();
     let max_d2 = max_distance_m * max_distance_m;
     let s2 = kernel_m * kernel_m;
-    for p in source {
+    for (p, pair) in source.iter().zip(pairs.iter_mut()) {
         let a = t_target_source.rotation * Vector3::from(*p);
         let q = a + t_target_source.translation.vector;
-        let Some((k, d2)) = target.nearest(&[q.x, q.y, q.z]) else {
+        let Some((k, _)) = target.pair(&[q.x, q.y, q.z], max_d2, *pair) else {
             continue;
         };
-        if d2 > max_d2 {
-            continue;
-        }
+        *pair = k as u32;
         let n = Vector3::from(target.normals[k]);
         let r = n.dot(&(q - Vector3::from(target.points[k])));
         // Geman–McClure: ρ(r) = r² s² / (s² + r²) / 2, IRLS weight (s² / (s² + r²))².
@@ -160,8 +183,14 @@ fn accumulate_chunk(
         let w = (s2 / denom).powi(2);
         let an = a.cross(&n);
         let j = Vector6::new(an.x, an.y, an.z, n.x, n.y, n.z);
-        eq.hessian += w * j * j.transpose();
-        eq.gradient += w * r * j;
+        // Only the upper triangle: the caller mirrors it.
+        let wj = w * j;
+        for c in 0..6 {
+            for i in 0..=c {
+                eq.hessian[(i, c)] += wj[i] * j[c];
+            }
+        }
+        eq.gradient += r * wj;
         eq.cost += 0.5 * r * r * s2 / denom;
         eq.squared_residuals += r * r;
         eq.pairs += 1;
@@ -170,29 +199,34 @@ fn accumulate_chunk(
 }
 
 /// Pairs and linearises every source point, one chunk after another (the reference).
+/// `pairs` (one per source point, [`NO_PAIR`] at first) carries pairs between calls.
 pub fn accumulate_serial(
     source: &[[f64; 3]],
+    pairs: &mut [u32],
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
     kernel_m: f64,
 ) -> NormalEquations {
     let mut total = NormalEquations::zero();
-    for chunk in source.chunks(CHUNK) {
+    for (chunk, p) in source.chunks(CHUNK).zip(pairs.chunks_mut(CHUNK)) {
         total.add(&accumulate_chunk(
             chunk,
+            p,
             target,
             t_target_source,
             max_distance_m,
             kernel_m,
         ));
     }
+    total.mirror();
     total
 }
 
 /// [`accumulate_serial`]'s rayon twin: chunks in parallel, chunk sums added in order.
 pub fn accumulate_parallel(
     source: &[[f64; 3]],
+    pairs: &mut [u32],
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
@@ -200,12 +234,14 @@ pub fn accumulate_parallel(
 ) -> NormalEquations {
     let parts: Vec<NormalEquations> = source
         .par_chunks(CHUNK)
-        .map(|c| accumulate_chunk(c, target, t_target_source, max_distance_m, kernel_m))
+        .zip(pairs.par_chunks_mut(CHUNK))
+        .map(|(c, p)| accumulate_chunk(c, p, target, t_target_source, max_distance_m, kernel_m))
         .collect();
     let mut total = NormalEquations::zero();
     for p in &parts {
         total.add(p);
     }
+    total.mirror();
     total
 }
 
@@ -238,7 +274,21 @@ pub fn icp_point_to_plane(
     } else {
         accumulate_serial
     };
-    let mut pose = *init;
+    // Work on the source centred on its mean: the rotation's Jacobian `a × n` then has the
+    // size of the cloud rather than of its coordinates (georeferenced clouds sit hundreds of
+    // kilometres from the origin, which would make the normal equations singular).
+    let n = source.len().max(1) as f64;
+    let centre = source
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + Vector3::from(*p))
+        / n;
+    let centred: Vec<[f64; 3]> = source
+        .iter()
+        .map(|p| [p[0] - centre.x, p[1] - centre.y, p[2] - centre.z])
+        .collect();
+    let source = centred.as_slice();
+    let shift = Isometry3::translation(centre.x, centre.y, centre.z);
+    let mut pose = init * shift;
     let mut iterations = 0;
     let mut converged = true;
     let finest = config.min_correspondence_m.max(1e-6);
@@ -251,13 +301,20 @@ pub fn icp_point_to_plane(
     } else {
         [source, &[]]
     };
+    let mut pairs = [
+        vec![NO_PAIR; passes[0].len()],
+        vec![NO_PAIR; passes[1].len()],
+    ];
     loop {
         let kernel = (config.kernel_fraction * distance).max(1e-9);
         let mut stage_converged = false;
-        for points in passes.iter().filter(|p| !p.is_empty()) {
+        for (points, pairs) in passes.iter().zip(pairs.iter_mut()) {
+            if points.is_empty() {
+                continue;
+            }
             stage_converged = false;
             for _ in 0..config.max_iterations_per_stage {
-                let eq = accumulate(points, target, &pose, distance, kernel);
+                let eq = accumulate(points, pairs, target, &pose, distance, kernel);
                 if eq.pairs < 6 {
                     break;
                 }
@@ -287,15 +344,17 @@ pub fn icp_point_to_plane(
         }
         distance = (distance * 0.5).max(finest);
     }
+    let last = if passes[1].is_empty() { 0 } else { 1 };
     let eq = accumulate(
         source,
+        &mut pairs[last],
         target,
         &pose,
         finest,
         config.kernel_fraction * finest,
     );
     IcpResult {
-        t_target_source: pose,
+        t_target_source: pose * shift.inverse(),
         iterations,
         converged,
         pairs: eq.pairs,
@@ -326,13 +385,14 @@ pub fn tight_share(
         .par_iter()
         .filter(|p| {
             let q = t_target_source * Point3::from(**p);
-            target.nearest(&[q.x, q.y, q.z]).is_some_and(|(k, d2)| {
-                d2 <= max_d2
-                    && Vector3::from(target.normals[k])
+            target
+                .pair(&[q.x, q.y, q.z], max_d2, NO_PAIR)
+                .is_some_and(|(k, _)| {
+                    Vector3::from(target.normals[k])
                         .dot(&(q.coords - Vector3::from(target.points[k])))
                         .abs()
                         < tight_m
-            })
+                })
         })
         .count();
     count as f64 / source.len() as f64
@@ -403,10 +463,17 @@ mod tests {
             &Isometry3::identity(),
             &[0.01, -0.02, 0.03, 0.1, 0.05, -0.1],
         );
-        let a = accumulate_serial(&source, &target, &pose, 0.5, 0.25);
-        let b = accumulate_parallel(&source, &target, &pose, 0.5, 0.25);
+        let mut pairs = vec![NO_PAIR; source.len()];
+        let a = accumulate_serial(&source, &mut pairs, &target, &pose, 0.5, 0.25);
+        let mut again = vec![NO_PAIR; source.len()];
+        let b = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, 0.25);
         assert!(a.pairs > 1000);
         assert_eq!(a, b);
+        assert_eq!(pairs, again);
+        // Remembered pairs only bound the search: the same pose pairs the same way.
+        let c = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, 0.25);
+        assert_eq!(a, c);
+        assert_eq!(a.hessian, a.hessian.transpose());
     }
 
     proptest! {
@@ -428,6 +495,25 @@ mod tests {
             prop_assert!((r.t_target_source.translation.vector - truth.translation.vector).norm() < 2e-3);
             prop_assert!(r.overlap > 0.9 && r.rmse_m < 0.01);
         }
+    }
+
+    #[test]
+    fn georeferenced_coordinates_do_not_spoil_the_fit() {
+        // The room 400 km from the origin, as projected map coordinates put a site.
+        let far = Isometry3::translation(636_000.0, 849_000.0, 430.0);
+        let truth = apply_increment(&Isometry3::identity(), &[0.01, -0.02, 0.04, 0.3, -0.2, 0.1]);
+        let target = target_of(&transform_points(&room(6), &far));
+        // Both scans in map coordinates, the source off by `truth` about the site.
+        let source = transform_points(&room(7), &(far * truth.inverse()));
+        let r = icp_point_to_plane(
+            &source,
+            &target,
+            &Isometry3::identity(),
+            &IcpConfig::default(),
+        );
+        let found = far.inverse() * r.t_target_source * far;
+        assert!(found.rotation.angle_to(&truth.rotation) < 2e-4);
+        assert!((found.translation.vector - truth.translation.vector).norm() < 2e-3);
     }
 
     #[test]

@@ -39,6 +39,41 @@ use ransac::{RansacConfig, RansacResult, ransac_rigid_several};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
+/// Wall and process CPU time since a start. CPU seconds say what a stage costs when the
+/// machine is shared (wall time then mostly measures waiting for a core).
+#[derive(Debug, Clone, Copy)]
+struct Stopwatch {
+    wall: Instant,
+    cpu: Option<f64>,
+}
+
+impl Stopwatch {
+    fn start() -> Stopwatch {
+        Stopwatch {
+            wall: Instant::now(),
+            cpu: process_cpu_s(),
+        }
+    }
+
+    fn wall_s(&self) -> f64 {
+        self.wall.elapsed().as_secs_f64()
+    }
+
+    fn cpu_s(&self) -> Option<f64> {
+        Some(process_cpu_s()? - self.cpu?)
+    }
+}
+
+/// CPU seconds of this process, all threads (Linux's /proc/self/stat, in USER_HZ = 100 ticks
+/// a second; None elsewhere).
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = stat.get(stat.rfind(')')? + 1..)?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
 /// Which global registration to use.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -72,6 +107,10 @@ pub struct GeometricConfig {
     pub normal_radius_voxels: f64,
     pub feature_radius_voxels: f64,
     pub max_feature_neighbours: usize,
+    /// The voxel is at least this many target point spacings (sparse clouds, e.g. airborne
+    /// lidar at a metre, need coarser features); lengths in voxels and the RANSAC distances
+    /// scale with it.
+    pub voxel_spacings: f64,
     pub ransac: RansacConfig,
 }
 
@@ -82,6 +121,7 @@ impl Default for GeometricConfig {
             normal_radius_voxels: 2.0,
             feature_radius_voxels: 5.0,
             max_feature_neighbours: 100,
+            voxel_spacings: 1.0,
             ransac: RansacConfig {
                 inlier_m: 0.75,
                 min_edge_m: 1.0,
@@ -158,8 +198,10 @@ pub struct AlignCloud {
     pub viewpoint: [f64; 3],
 }
 
-/// How the landmark route went.
+/// How the landmark route went, and (judged under the final transform, whatever route gave
+/// it) why: whether the scans share landmarks at all, and whether their descriptors agree.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct LandmarkRouteDiagnostics {
     pub source_landmarks: usize,
     pub target_landmarks: usize,
@@ -167,6 +209,19 @@ pub struct LandmarkRouteDiagnostics {
     pub inliers: usize,
     pub rmse_m: f64,
     pub iterations: u32,
+    /// Descriptor matches whose points lie within the landmark RANSAC's inlier distance of
+    /// each other under the final transform.
+    pub matches_agreeing: usize,
+    /// Landmark pairs that are mutual nearest neighbours within that distance under the
+    /// final transform: the same place seen by both scans, whatever their descriptors say.
+    pub covisible: usize,
+    /// Of those, pairs whose descriptors are also a match.
+    pub covisible_matched: usize,
+    /// Median Hamming distance (bits of 256) of the covisible pairs' descriptors.
+    pub covisible_median_hamming: Option<u32>,
+    /// Median over the covisible pairs of farther / nearer viewing distance: descriptors are
+    /// sampled at a fixed angular size, so a ratio far from 1 changes what they see.
+    pub covisible_median_distance_ratio: Option<f64>,
 }
 
 /// How the geometric route went.
@@ -198,8 +253,18 @@ pub struct PairRegistration {
     pub score: f64,
     /// The ICP pairing distance of the last stage, as resolved for these clouds.
     pub finest_pairing_m: f64,
+    /// Seconds thinning the source for ICP (the target's share is in `prepare_s`).
+    #[serde(default)]
+    pub thin_s: f64,
     pub global_s: f64,
     pub icp_s: f64,
+    /// The same three as process CPU seconds (None where the platform does not say).
+    #[serde(default)]
+    pub thin_cpu_s: Option<f64>,
+    #[serde(default)]
+    pub global_cpu_s: Option<f64>,
+    #[serde(default)]
+    pub icp_cpu_s: Option<f64>,
     pub notes: Vec<String>,
 }
 
@@ -215,8 +280,29 @@ pub struct PreparedTarget {
 }
 
 struct GeometricCloud {
+    voxel_m: f64,
     points: Vec<[f64; 3]>,
     features: Vec<fpfh::Fpfh>,
+}
+
+/// The geometric settings for a target: the voxel grown to the cloud's spacing, and the
+/// RANSAC distances with it.
+fn scaled_geometric(g: &GeometricConfig, spacing_m: f64) -> GeometricConfig {
+    let voxel_m = g.voxel_m.max(g.voxel_spacings * spacing_m);
+    let k = if g.voxel_m > 0.0 {
+        voxel_m / g.voxel_m
+    } else {
+        1.0
+    };
+    GeometricConfig {
+        voxel_m,
+        ransac: RansacConfig {
+            inlier_m: g.ransac.inlier_m * k,
+            min_edge_m: g.ransac.min_edge_m * k,
+            ..g.ransac.clone()
+        },
+        ..g.clone()
+    }
 }
 
 /// Median nearest-neighbour distance over up to 2000 evenly spread points.
@@ -286,7 +372,11 @@ fn geometric_cloud(
         .zip(features)
         .filter_map(|(p, f)| f.map(|f| (p, f)))
         .unzip();
-    GeometricCloud { points, features }
+    GeometricCloud {
+        voxel_m: g.voxel_m,
+        points,
+        features,
+    }
 }
 
 fn usable_landmarks<'a>(l: &'a [Landmark], config: &AlignConfig) -> Vec<&'a Landmark> {
@@ -329,6 +419,88 @@ fn landmark_route(
     (found.into_iter().map(|r| r.t_dst_src).collect(), diag)
 }
 
+/// Fills the landmark diagnostics that need the answer: which landmarks coincide under
+/// `t_target_source`, and how their descriptors compare.
+fn judge_landmarks(
+    diag: &mut LandmarkRouteDiagnostics,
+    source: &AlignCloud,
+    target: &PreparedTarget,
+    t_target_source: &Isometry3<f64>,
+    config: &AlignConfig,
+) {
+    let (Some(sl), Some(tl)) = (&source.landmarks, &target.landmarks) else {
+        return;
+    };
+    let s = usable_landmarks(sl, config);
+    let t = usable_landmarks(tl, config);
+    let radius = config.landmark_ransac.inlier_m;
+    let moved: Vec<[f64; 3]> = s
+        .iter()
+        .map(|l| {
+            let q = t_target_source * nalgebra::Point3::from(l.point_world);
+            [q.x, q.y, q.z]
+        })
+        .collect();
+    let target_points: Vec<[f64; 3]> = t.iter().map(|l| l.point_world).collect();
+    let sd: Vec<[u8; 32]> = s.iter().map(|l| l.descriptor).collect();
+    let td: Vec<[u8; 32]> = t.iter().map(|l| l.descriptor).collect();
+    let matches = match_descriptors(&sd, &td, &config.matching);
+    let close = |i: usize, j: usize| {
+        let d = Vector3::from(moved[i]) - Vector3::from(target_points[j]);
+        d.norm() <= radius
+    };
+    diag.matches_agreeing = matches.iter().filter(|m| close(m.0, m.1)).count();
+    let (ti, si) = (PointIndex::new(&target_points), PointIndex::new(&moved));
+    let r2 = radius * radius;
+    let mut hamming = Vec::new();
+    let mut ratios = Vec::new();
+    let mut matched = 0;
+    for (i, q) in moved.iter().enumerate() {
+        let Some((j, _)) = ti.nearest_within(q, r2 * (1.0 + 1e-12), None) else {
+            continue;
+        };
+        if si.nearest(&target_points[j]).map(|r| r.0) != Some(i) {
+            continue;
+        }
+        hamming.push(crate::track::hamming(&sd[i], &td[j]));
+        let ds = (Vector3::from(s[i].point_world) - Vector3::from(source.viewpoint)).norm();
+        let dt = (Vector3::from(target_points[j]) - Vector3::from(target.viewpoint)).norm();
+        if ds > 0.0 && dt > 0.0 {
+            ratios.push(ds.max(dt) / ds.min(dt));
+        }
+        if matches.iter().any(|m| m.0 == i && m.1 == j) {
+            matched += 1;
+        }
+    }
+    diag.covisible = hamming.len();
+    diag.covisible_matched = matched;
+    hamming.sort_unstable();
+    diag.covisible_median_hamming = hamming.get(hamming.len() / 2).copied();
+    ratios.sort_by(f64::total_cmp);
+    diag.covisible_median_distance_ratio = ratios.get(ratios.len() / 2).copied();
+}
+
+/// A note saying why the landmark route did not give the answer, from its diagnostics.
+fn landmark_failure_note(d: &LandmarkRouteDiagnostics, config: &AlignConfig) -> String {
+    let mut note = format!(
+        "landmarks: {} of {} descriptor matches agree with the final transform; {} landmark \
+         pairs coincide under it ({} of them matched)",
+        d.matches_agreeing, d.matches, d.covisible, d.covisible_matched
+    );
+    if let Some(h) = d.covisible_median_hamming {
+        note.push_str(&format!(
+            ", their descriptors differ by {h} bits in the median (a match needs at most {})",
+            config.matching.max_hamming
+        ));
+    }
+    if let Some(r) = d.covisible_median_distance_ratio {
+        note.push_str(&format!(
+            ", seen from distances {r:.1}x apart in the median"
+        ));
+    }
+    note
+}
+
 /// Largest side of a cloud's bounding box.
 fn extent(points: &[[f64; 3]]) -> f64 {
     let mut lo = [f64::INFINITY; 3];
@@ -351,7 +523,8 @@ fn geometric_route(
     target_points: &[[f64; 3]],
     config: &AlignConfig,
 ) -> (Vec<RansacResult>, GeometricRouteDiagnostics) {
-    let g = &config.geometric;
+    let scaled = scaled_geometric(&config.geometric, target.spacing_m);
+    let g = &scaled;
     let small = source.points.len().max(target_points.len()) <= config.all_pairs_max_points;
     if small {
         let src_all: Vec<Vector3<f64>> = source.points.iter().map(|p| Vector3::from(*p)).collect();
@@ -386,7 +559,11 @@ fn geometric_route(
         };
         return (found, diag);
     }
-    if target.geometric.is_none() {
+    if target
+        .geometric
+        .as_ref()
+        .is_none_or(|c| c.voxel_m != g.voxel_m)
+    {
         target.geometric = Some(geometric_cloud(target_points, &target.viewpoint, g));
     }
     let Some(t) = target.geometric.as_ref() else {
@@ -440,10 +617,10 @@ fn refine_best(
     target: &PreparedTarget,
     icp_config: &IcpConfig,
     tight_m: f64,
-) -> Option<(IcpResult, f64, f64)> {
-    let mut best: Option<(IcpResult, f64, f64)> = None;
+) -> Option<(IcpResult, f64, f64, Option<f64>)> {
+    let mut best: Option<(IcpResult, f64)> = None;
+    let clock = Stopwatch::start();
     for h in hypotheses {
-        let started = Instant::now();
         let r = icp_point_to_plane(thinned, &target.icp, h, icp_config);
         let score = tight_share(
             thinned,
@@ -452,19 +629,15 @@ fn refine_best(
             icp_config.min_correspondence_m,
             tight_m,
         );
-        let secs = started.elapsed().as_secs_f64();
         tracing::debug!(
             score, overlap = r.overlap, rmse_m = r.rmse_m,
             translation = ?r.t_target_source.translation.vector.as_slice(), "hypothesis refined"
         );
-        let total = best.as_ref().map_or(0.0, |b| b.2) + secs;
         if best.as_ref().is_none_or(|b| score > b.1) {
-            best = Some((r, score, total));
-        } else if let Some(b) = best.as_mut() {
-            b.2 = total;
+            best = Some((r, score));
         }
     }
-    best
+    best.map(|(r, score)| (r, score, clock.wall_s(), clock.cpu_s()))
 }
 
 /// Registers `source` onto a prepared target (`target_points` are the target's full points,
@@ -477,13 +650,16 @@ pub fn register_pair(
     guess: Option<&Isometry3<f64>>,
     config: &AlignConfig,
 ) -> Option<PairRegistration> {
+    let clock = Stopwatch::start();
     let thinned = voxel::voxel_centroids(&source.points, config.icp_voxel_m);
+    let (thin_s, thin_cpu_s) = (clock.wall_s(), clock.cpu_s());
     let icp_config = resolved_icp(target, config);
     let finest = icp_config.min_correspondence_m;
     let tight = config.score_residual_m;
     let can_icp = target.icp.len() >= 6 && thinned.len() >= 6;
     let registration = |route, hypotheses: &[Isometry3<f64>], target: &PreparedTarget| {
-        let (icp, score, icp_s) = refine_best(hypotheses, &thinned, target, &icp_config, tight)?;
+        let (icp, score, icp_s, icp_cpu_s) =
+            refine_best(hypotheses, &thinned, target, &icp_config, tight)?;
         Some(PairRegistration {
             t_target_source: icp.t_target_source,
             route,
@@ -492,8 +668,12 @@ pub fn register_pair(
             icp,
             score,
             finest_pairing_m: finest,
+            thin_s,
             global_s: 0.0,
             icp_s,
+            thin_cpu_s,
+            global_cpu_s: None,
+            icp_cpu_s,
             notes: Vec::new(),
         })
     };
@@ -509,9 +689,9 @@ pub fn register_pair(
     if config.route != RouteChoice::Geometric && can_icp {
         match (&source.landmarks, &target.landmarks) {
             (Some(s), Some(t)) => {
-                let started = Instant::now();
+                let clock = Stopwatch::start();
                 let (found, diag) = landmark_route(s, t, config);
-                let global_s = started.elapsed().as_secs_f64();
+                let (global_s, global_cpu_s) = (clock.wall_s(), clock.cpu_s());
                 landmark_diag = Some(diag.clone());
                 if found.is_empty() {
                     notes.push(format!(
@@ -522,6 +702,7 @@ pub fn register_pair(
                 if let Some(mut r) = registration(Route::Landmarks, &found, target) {
                     r.landmarks = Some(diag);
                     r.global_s = global_s;
+                    r.global_cpu_s = global_cpu_s;
                     best = Some(r);
                 }
             }
@@ -532,9 +713,9 @@ pub fn register_pair(
         |r: &Option<PairRegistration>| r.as_ref().is_some_and(|r| r.score >= config.min_score);
     if config.route == RouteChoice::Geometric || (config.route == RouteChoice::Auto && !good(&best))
     {
-        let started = Instant::now();
+        let clock = Stopwatch::start();
         let (found, diag) = geometric_route(source, target, target_points, config);
-        let global_s = started.elapsed().as_secs_f64();
+        let (global_s, global_cpu_s) = (clock.wall_s(), clock.cpu_s());
         if found.is_empty() {
             notes.push(format!(
                 "geometric: {} feature matches gave no consistent transform",
@@ -563,14 +744,19 @@ pub fn register_pair(
                     },
                     score: r.inliers.len() as f64 / n,
                     finest_pairing_m: 0.0,
+                    thin_s,
                     global_s: 0.0,
                     icp_s: 0.0,
+                    thin_cpu_s,
+                    global_cpu_s: None,
+                    icp_cpu_s: None,
                     notes: vec!["too few points for normals: no ICP, the RANSAC fit stands".into()],
                 }
             })
         };
         if let Some(mut c) = candidate {
             c.global_s = global_s;
+            c.global_cpu_s = global_cpu_s;
             c.landmarks = landmark_diag.clone();
             c.geometric = Some(diag);
             if best.as_ref().is_none_or(|b| c.score > b.score) {
@@ -581,6 +767,12 @@ pub fn register_pair(
     let mut best = best?;
     if best.score < config.min_score {
         return None;
+    }
+    if let Some(d) = best.landmarks.as_mut() {
+        judge_landmarks(d, source, target, &best.t_target_source, config);
+        if best.route != Route::Landmarks {
+            notes.push(landmark_failure_note(d, config));
+        }
     }
     best.notes.extend(notes);
     Some(best)
@@ -595,6 +787,9 @@ pub struct Alignment {
     pub pairs: Vec<Option<(usize, PairRegistration)>>,
     /// Seconds spent preparing each scan as a target (thinning, normals); 0 if never one.
     pub prepare_s: Vec<f64>,
+    /// The same as process CPU seconds.
+    #[serde(default)]
+    pub prepare_cpu_s: Vec<Option<f64>>,
 }
 
 /// Aligns every scan into the first one's frame. Each scan is registered to the first; one
@@ -616,9 +811,10 @@ pub fn align_scans(
     placed[0] = true;
     let mut prepared: Vec<Option<PreparedTarget>> = (0..clouds.len()).map(|_| None).collect();
     let mut prepare_s = vec![0.0; clouds.len()];
-    let started = Instant::now();
+    let mut prepare_cpu_s = vec![None; clouds.len()];
+    let clock = Stopwatch::start();
     prepared[0] = Some(prepare_target(&clouds[0], config));
-    prepare_s[0] = started.elapsed().as_secs_f64();
+    (prepare_s[0], prepare_cpu_s[0]) = (clock.wall_s(), clock.cpu_s());
     let mut failed = Vec::new();
     for k in 1..clouds.len() {
         progress((k - 1) as f64 / (clouds.len() - 1) as f64);
@@ -627,9 +823,9 @@ pub fn align_scans(
         let order: Vec<usize> = (0..k).filter(|&j| placed[j]).collect();
         for j in order {
             if prepared[j].is_none() {
-                let started = Instant::now();
+                let clock = Stopwatch::start();
                 prepared[j] = Some(prepare_target(&clouds[j], config));
-                prepare_s[j] = started.elapsed().as_secs_f64();
+                (prepare_s[j], prepare_cpu_s[j]) = (clock.wall_s(), clock.cpu_s());
             }
             let Some(target) = prepared[j].as_mut() else {
                 continue;
@@ -670,5 +866,6 @@ pub fn align_scans(
         transforms,
         pairs,
         prepare_s,
+        prepare_cpu_s,
     })
 }

@@ -25,7 +25,9 @@ pub fn estimate_normals(
 ) -> Vec<Option<[f64; 3]>> {
     points
         .par_iter()
-        .map(|p| normal_at(points, index, p, params, viewpoint))
+        .map_init(Vec::new, |near, p| {
+            normal_at(points, index, p, params, viewpoint, near)
+        })
         .collect()
 }
 
@@ -35,27 +37,24 @@ fn normal_at(
     p: &[f64; 3],
     params: &NormalParams,
     viewpoint: &[f64; 3],
+    near: &mut Vec<(usize, f64)>,
 ) -> Option<[f64; 3]> {
-    let r2 = params.radius_m * params.radius_m;
-    let near: Vec<usize> = index
-        .nearest_k(p, params.max_neighbours)
-        .into_iter()
-        .filter(|&(_, d2)| d2 <= r2)
-        .map(|(i, _)| i)
-        .collect();
+    index.nearest_k_within(p, params.max_neighbours, params.radius_m, near);
     if near.len() < params.min_neighbours.max(3) {
         return None;
     }
     let n = near.len() as f64;
-    let mean = near
-        .iter()
-        .fold(Vector3::zeros(), |a, &i| a + Vector3::from(points[i]))
-        / n;
-    let mut cov = Matrix3::zeros();
-    for &i in &near {
-        let d = Vector3::from(points[i]) - mean;
-        cov += d * d.transpose();
+    // Moments about the query point (near the neighbours' mean, so no cancellation).
+    let origin = Vector3::from(*p);
+    let mut sum = Vector3::zeros();
+    let mut outer = Matrix3::zeros();
+    for &(i, _) in near.iter() {
+        let d = Vector3::from(points[i]) - origin;
+        sum += d;
+        outer += d * d.transpose();
     }
+    let mean = sum / n;
+    let cov = outer - mean * mean.transpose() * n;
     let eig = SymmetricEigen::new(cov / n);
     let (mut k_min, mut k_mid) = (0, 1);
     for k in 0..3 {

@@ -244,6 +244,7 @@ pub fn diagnostics_json(inputs: &[LoadedScan], alignment: &Alignment) -> serde_j
                 "landmark_source": input.landmark_source,
                 "registered_onto": pair.map(|(j, _)| inputs[*j].cloud.name.clone()),
                 "prepare_s": alignment.prepare_s.get(k),
+                "prepare_cpu_s": alignment.prepare_cpu_s.get(k),
                 "registration": pair.map(|(_, r)| r),
             })
         })
