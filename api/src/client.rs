@@ -406,6 +406,26 @@ impl Client {
             .await
     }
 
+    /// Every child of a job (a survey's rectify jobs), newest first, over all pages.
+    pub async fn job_children(&self, parent: Uuid) -> Result<Vec<Job>> {
+        let mut children = Vec::new();
+        let mut cursor = None;
+        loop {
+            let query = JobListQuery {
+                parent: Some(parent),
+                cursor: cursor.take(),
+                limit: Some(200),
+                ..Default::default()
+            };
+            let page = self.jobs(&query).await?;
+            children.extend(page.jobs);
+            match page.next_cursor {
+                Some(next) => cursor = Some(next),
+                None => return Ok(children),
+            }
+        }
+    }
+
     /// A job's log from a byte offset.
     pub async fn job_log(&self, id: Uuid, offset: u64) -> Result<JobLog> {
         let query = LogQuery {

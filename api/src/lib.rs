@@ -3,6 +3,7 @@
 //! its routes to it), the tus vocabulary, and, with the `client` feature, a typed async HTTP
 //! client that the CLI and the tests use.
 
+pub mod params;
 pub mod tus;
 pub mod types;
 
@@ -11,6 +12,7 @@ pub mod client;
 #[cfg(feature = "client")]
 pub mod sse;
 
+pub use params::*;
 pub use types::*;
 
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
@@ -36,7 +38,8 @@ pub const REQUEST_ID: &str = "x-request-id";
         Role, Problem, ItemProblem, Project, ProjectCreate, ProjectCreated, ProjectList,
         TokenInfo, TokenCreate, TokenCreated, TokenList, UploadInfo, CaptureKind, CaptureState,
         CaptureFileRef, CaptureCreate, CaptureFile, Capture, CaptureList, JobState,
-        StageProgress, JobError, Job, JobCreate, JobList, LogLine, JobLog, Artifact, ArtifactList, Health
+        StageProgress, JobError, Job, JobCreate, JobList, LogLine, JobLog, Artifact, ArtifactList, Health,
+        RectifyParams, CalibrateParams, AlignRoute, AlignSettings, AlignParams, EvaluateParams, SurveyParams
     )),
     tags(
         (name = "projects", description = "Projects: every resource belongs to one"),

@@ -403,6 +403,8 @@ pub struct Job {
 pub struct JobCreate {
     pub kind: String,
     pub captures: Vec<Uuid>,
+    /// Per kind: `RectifyParams`, `CalibrateParams`, `AlignParams`, `EvaluateParams`,
+    /// `SurveyParams` (without `captures`, which the server fills in).
     #[serde(default = "empty_object")]
     #[schema(value_type = Object)]
     pub params: serde_json::Value,

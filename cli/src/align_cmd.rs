@@ -6,12 +6,11 @@ use crate::progress::StageBars;
 use anyhow::{Context as _, bail};
 use clap::Args;
 use clap::builder::PossibleValuesParser;
-use flyscan_pipeline::align::inputs::{LoadOptions, LoadedScan, load_input};
-use flyscan_pipeline::align::output::{TransformsFile, diagnostics_json, write_alignment};
-use flyscan_pipeline::align::{AlignCloud, AlignConfig, RouteChoice, align_scans};
+use flyscan_pipeline::align::output::TransformsFile;
+use flyscan_pipeline::align::run::{AlignRequest, AlignRun, align_inputs};
+use flyscan_pipeline::align::{AlignConfig, RouteChoice};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use std::path::PathBuf;
-use std::time::Instant;
 
 /// Align scans into the first one's frame, with no initial guess needed.
 #[derive(Debug, Args)]
@@ -77,43 +76,26 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let started = Instant::now();
-    let options = LoadOptions::default();
-    let mut inputs: Vec<LoadedScan> = Vec::new();
-    for path in &args.scans {
-        let loaded =
-            load_input(path, &options).with_context(|| format!("loading {}", path.display()))?;
-        tracing::info!(
-            scan = %loaded.cloud.name, kind = ?loaded.kind, points = loaded.scan.points.len(),
-            landmarks = loaded.cloud.landmarks.as_ref().map_or(0, Vec::len), "loaded"
-        );
-        inputs.push(loaded);
-    }
-    let load_s = started.elapsed().as_secs_f64();
-    let clouds: Vec<AlignCloud> = inputs.iter().map(|i| i.cloud.clone()).collect();
     let bars = StageBars::new();
-    let started = Instant::now();
-    let alignment = align_scans(&clouds, guesses.as_deref(), &config, &|f| {
-        bars.update("align", f)
-    })?;
-    bars.clear();
-    let align_s = started.elapsed().as_secs_f64();
-    let mut diagnostics = diagnostics_json(&inputs, &alignment);
-    if let Some(obj) = diagnostics.as_object_mut() {
-        obj.insert(
-            "timings_s".into(),
-            serde_json::json!({ "load": load_s, "align": align_s }),
-        );
-    }
-    write_alignment(
-        &args.output,
-        &inputs,
-        &alignment,
-        &config,
-        args.voxel,
-        &diagnostics,
-        args.overwrite,
+    let run = align_inputs(
+        &AlignRequest {
+            inputs: &args.scans,
+            guesses: guesses.as_deref(),
+            config: &config,
+            voxel_m: args.voxel,
+            output: &args.output,
+            overwrite: args.overwrite,
+        },
+        &|phase, f| bars.update(if phase == "load" { "load" } else { "align" }, f),
     )?;
+    bars.clear();
+    let AlignRun {
+        inputs,
+        alignment,
+        load_s,
+        align_s,
+        ..
+    } = run;
     println!(
         "{:<24} {:>10} {:>8} {:>8} {:>10} {:>10}  translation m / rotation wxyz",
         "scan", "route", "matches", "inliers", "overlap", "rmse mm"

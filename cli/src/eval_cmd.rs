@@ -1,10 +1,12 @@
-//! `flyscan eval`: scores a rectification against a simulated capture's truth (DESIGN §4 step 8).
+//! `flyscan eval`: scores a rectification against a simulated capture's truth (DESIGN §4 step 8)
+//! and draws the point-error histograms beside metrics.json.
 
 use clap::Args;
-use flyscan_pipeline::eval_run::{METRICS_FILE, evaluate_output_with_reference};
+use flyscan_pipeline::eval_run::evaluate_and_plot;
 use std::path::PathBuf;
 
-/// Score a rectification output folder against the truth; writes OUT/metrics.json.
+/// Score a rectification output folder against the truth; writes OUT/metrics.json and
+/// OUT/point_error_histogram.{png,svg}.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Output folder of `flyscan rectify`.
@@ -27,13 +29,14 @@ pub struct EvalArgs {
 
 /// Runs the command and prints a table.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let m = evaluate_output_with_reference(
+    let evaluation = evaluate_and_plot(
         &args.output,
         &args.truth,
         args.capture.as_deref(),
         args.max_points,
         args.reference.as_deref(),
     )?;
+    let m = &evaluation.metrics;
     if let Some(c2c) = &m.c2c_to_reference_m {
         println!(
             "{:<20} {:>14} {:>14}",
@@ -68,6 +71,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     for (name, why) in &m.baseline_failures {
         println!("{name:<20} no solution: {why}");
     }
-    println!("wrote {}", args.output.join(METRICS_FILE).display());
+    let written: Vec<String> = evaluation
+        .files
+        .iter()
+        .map(|f| args.output.join(f).display().to_string())
+        .collect();
+    println!("wrote {}", written.join(", "));
     Ok(())
 }

@@ -126,6 +126,7 @@ async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
         CaptureKind::Aerial
     };
     let mut capture_ids = Vec::new();
+    let mut capture_names = std::collections::BTreeMap::new();
     for path in &args.captures {
         let capture = upload_capture(&client, &bars, path, capture_kind, args.chunk_size).await?;
         eprintln!(
@@ -135,6 +136,7 @@ async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
             path.display()
         );
         capture_ids.push(capture.id);
+        capture_names.insert(capture.id, capture.name.clone());
     }
     // One Idempotency-Key per job of this run: a retried creation cannot queue it twice.
     let run_key = uuid::Uuid::new_v4();
@@ -175,6 +177,9 @@ async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
                 dir.join(job.id.to_string())
             };
             download(&client, &bars, job, &target).await?;
+            if job.kind == "survey" {
+                download_children(&client, &bars, job, &target, &capture_names).await?;
+            }
         }
     }
     let code = if finished.iter().any(|j| j.state == JobState::Failed) {
@@ -358,6 +363,34 @@ async fn watch(
     };
     bar.finish();
     Ok(done)
+}
+
+/// A survey's rectifications go beside its alignment: `DIR/rectified/<capture name>/`.
+async fn download_children(
+    client: &Client,
+    bars: &MultiProgress,
+    survey: &Job,
+    dir: &Path,
+    names: &std::collections::BTreeMap<uuid::Uuid, String>,
+) -> Result<(), Failure> {
+    let children = with_retries(|| client.job_children(survey.id)).await?;
+    let mut used = std::collections::BTreeSet::new();
+    for child in children.iter().filter(|j| j.state == JobState::Succeeded) {
+        let base = child
+            .captures
+            .first()
+            .and_then(|c| names.get(c))
+            .filter(|n| flyscan_server::capture_check::check_path(n).is_ok() && !n.contains('/'))
+            .cloned()
+            .unwrap_or_else(|| child.id.to_string());
+        let name = if used.insert(base.clone()) {
+            base
+        } else {
+            format!("{base}-{}", &child.id.to_string()[..8])
+        };
+        download(client, bars, child, &dir.join("rectified").join(name)).await?;
+    }
+    Ok(())
 }
 
 /// Downloads every artifact of a job into `dir`, verifying each SHA-256.

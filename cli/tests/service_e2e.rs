@@ -220,3 +220,124 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
     let local = rectify_locally(&capture, &dir.path().join("local"));
     assert_same(service, local);
 }
+
+/// `T_W1_W2` from the truth: W = the camera at a capture's first frame exposure midpoint.
+fn truth_between(first: &Path, second: &Path) -> nalgebra::Isometry3<f64> {
+    let world = |dir: &Path| {
+        let c = flyscan_pipeline::capture::Capture::open(dir).expect("capture");
+        flyscan_pipeline::evaluate::Truth::read(&dir.join("truth"))
+            .expect("truth")
+            .t_scene_camera
+            .pose_at(c.frames[0].t_mid_s())
+            .expect("truth covers the first frame")
+    };
+    world(first).inverse() * world(second)
+}
+
+#[test]
+fn a_survey_of_two_captures_on_the_embedded_default_aligns_them() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Two balloon flights over the temple, 10 m and 90° apart.
+    let flights = [
+        ("north", "1", None),
+        ("east", "2", Some(("-26,-16,17", "90"))),
+    ];
+    for (name, seed, place) in flights {
+        let mut sim = exe();
+        sim.args([
+            "sim",
+            "--scene",
+            "temple",
+            "--motion",
+            "balloon",
+            "--scale",
+            "tiny",
+            "--seed",
+            seed,
+            "--give-extrinsic",
+        ]);
+        if let Some((origin, heading)) = place {
+            sim.args(["--origin", origin, "--heading", heading]);
+        }
+        ok(sim.arg("-o").arg(dir.path().join(name)));
+    }
+    let data = dir.path().join("service");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+    let addr = listener.local_addr().expect("addr");
+    drop(listener);
+    let token = ok(exe()
+        .args([
+            "token",
+            "create",
+            "--project",
+            "survey",
+            "--role",
+            "admin",
+            "--data",
+        ])
+        .arg(&data))
+    .trim()
+    .to_string();
+    let mut serve = exe();
+    serve
+        .args([
+            "serve",
+            "--workers",
+            "2",
+            "--listen",
+            &addr.to_string(),
+            "--data",
+        ])
+        .arg(&data)
+        .env_remove("DATABASE_URL")
+        .env_remove("FLYSCAN_STORE_URL")
+        .env_remove("FLYSCAN_WORKERS")
+        .stdin(Stdio::null());
+    let _service = Kill(vec![serve.spawn().expect("start serve")]);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::net::TcpStream::connect(addr).is_err() {
+        assert!(Instant::now() < deadline, "serve did not listen");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
+    let results = dir.path().join("results");
+    let stdout = ok(exe()
+        .args([
+            "submit",
+            "--server",
+            &format!("http://{addr}"),
+            "--token",
+            &token,
+            "--kind",
+            "survey",
+            "--watch",
+            "-o",
+        ])
+        .arg(&results)
+        .arg(dir.path().join("north"))
+        .arg(dir.path().join("east")));
+    assert_eq!(stdout.matches("(survey) queued").count(), 1, "{stdout}");
+    for f in [
+        "merged.e57",
+        "transforms.json",
+        "diagnostics.json",
+        "top_view.png",
+        "survey.json",
+        "rectified/north/rectified.e57",
+        "rectified/east/trajectory.tum",
+    ] {
+        assert!(results.join(f).exists(), "{f} was not downloaded");
+    }
+    let transforms =
+        flyscan_pipeline::align::output::TransformsFile::read(&results.join("transforms.json"))
+            .expect("transforms.json");
+    let found = transforms.isometries();
+    assert_eq!(found.len(), 2);
+    let truth = truth_between(&dir.path().join("north"), &dir.path().join("east"));
+    let dt = (found[1].translation.vector - truth.translation.vector).norm();
+    let dr = found[1].rotation.angle_to(&truth.rotation).to_degrees();
+    assert!(
+        dt < 0.15 && dr < 0.6,
+        "east in north's frame is {dt:.3} m / {dr:.3}° off the truth"
+    );
+}

@@ -7,7 +7,9 @@
 use crate::baselines::{BaselineConfig, BaselineKind, run_baseline};
 use crate::capture::Capture;
 use crate::error::{Error, Result};
-use crate::evaluate::{TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory};
+use crate::evaluate::{
+    TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory_with_errors,
+};
 use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
@@ -65,6 +67,53 @@ pub fn evaluate_output_with_reference(
     max_points: usize,
     reference: Option<&Path>,
 ) -> Result<Metrics> {
+    evaluate(
+        out_dir,
+        truth_dir,
+        capture_dir,
+        max_points,
+        reference,
+        false,
+    )
+    .map(|e| e.metrics)
+}
+
+/// Stem of the point-error histograms `flyscan eval` draws beside metrics.json (`.png` and
+/// `.svg`): the method and every baseline on the same bins (the paper's Fig. 8).
+pub const HISTOGRAM_STEM: &str = "point_error_histogram";
+
+/// Most errors per series drawn in a histogram (an even subsample beyond).
+const HISTOGRAM_MAX_VALUES: usize = 200_000;
+
+/// What [`evaluate_and_plot`] produced.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    pub metrics: Metrics,
+    /// Files written into the output folder (metrics.json first), relative to it.
+    pub files: Vec<String>,
+}
+
+/// `flyscan eval`: [`evaluate_output_with_reference`], and the point-error histograms of the
+/// method and the baselines beside metrics.json. Shared by the command and the service's
+/// `evaluate` job.
+pub fn evaluate_and_plot(
+    out_dir: &Path,
+    truth_dir: &Path,
+    capture_dir: Option<&Path>,
+    max_points: usize,
+    reference: Option<&Path>,
+) -> Result<Evaluation> {
+    evaluate(out_dir, truth_dir, capture_dir, max_points, reference, true)
+}
+
+fn evaluate(
+    out_dir: &Path,
+    truth_dir: &Path,
+    capture_dir: Option<&Path>,
+    max_points: usize,
+    reference: Option<&Path>,
+    plot: bool,
+) -> Result<Evaluation> {
     let run = read_run_record(out_dir)?;
     let capture = Capture::open(capture_dir.unwrap_or(&run.capture))?;
     let truth = Truth::read(truth_dir)?;
@@ -75,18 +124,26 @@ pub fn evaluate_output_with_reference(
     let calibration: CalibrationRecord = serde_json::from_str(&text)
         .map_err(|e| Error::invalid(&calibration_path, format!("not a calibration record: {e}")))?;
     let extrinsic = calibration.extrinsic.camera_from_scanner();
-    let score =
-        |t: &Trajectory| evaluate_trajectory(&capture.scan, t, &extrinsic, &truth, max_points);
-    let method = score(&estimated)?;
+    let series = std::sync::Mutex::new(Vec::<(String, Vec<f64>)>::new());
+    let score_named = |name: &str, t: &Trajectory| -> Result<TrajectoryMetrics> {
+        let (m, errors) =
+            evaluate_trajectory_with_errors(&capture.scan, t, &extrinsic, &truth, max_points)?;
+        if plot && let Ok(mut s) = series.lock() {
+            let step = errors.len().div_ceil(HISTOGRAM_MAX_VALUES).max(1);
+            s.push((name.to_string(), errors.into_iter().step_by(step).collect()));
+        }
+        Ok(m)
+    };
+    let method = score_named("method", &estimated)?;
     let mut baselines = BTreeMap::new();
     let raw = constant_pose_trajectory(&estimated);
-    baselines.insert("raw".to_string(), score(&raw)?);
+    baselines.insert("raw".to_string(), score_named("raw", &raw)?);
     let mut scored = vec![("raw".to_string(), raw)];
     let mut baseline_failures = BTreeMap::new();
     if run.given_trajectory.is_none() {
         for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, &run.config)?
         {
-            match trajectory.and_then(|t| score(&t).map(|m| (t, m))) {
+            match trajectory.and_then(|t| score_named(kind.name(), &t).map(|m| (t, m))) {
                 Ok((t, m)) => {
                     baselines.insert(kind.name().to_string(), m);
                     scored.push((kind.name().to_string(), t));
@@ -115,7 +172,21 @@ pub fn evaluate_output_with_reference(
         c2c_to_reference_m,
     };
     write_json(&out_dir.join(METRICS_FILE), &metrics)?;
-    Ok(metrics)
+    let mut files = vec![METRICS_FILE.to_string()];
+    let series = series.into_inner().unwrap_or_default();
+    if plot && !series.is_empty() {
+        let figure = crate::report::plot_error_histograms(
+            &series,
+            &out_dir.join(HISTOGRAM_STEM),
+            "point error (m)",
+        )?;
+        for path in [figure.png, figure.svg] {
+            if let Ok(rel) = path.strip_prefix(out_dir) {
+                files.push(rel.to_string_lossy().replace('\\', "/"));
+            }
+        }
+    }
+    Ok(Evaluation { metrics, files })
 }
 
 /// The fitted baselines' trajectories: read from `OUT/baselines/NAME.tum` when the

@@ -126,6 +126,25 @@ pub fn evaluate_trajectory(
     truth: &Truth,
     max_points: usize,
 ) -> Result<TrajectoryMetrics> {
+    evaluate_trajectory_with_errors(
+        raw,
+        t_world_camera,
+        extrinsic_camera_scanner,
+        truth,
+        max_points,
+    )
+    .map(|(metrics, _)| metrics)
+}
+
+/// [`evaluate_trajectory`], also returning every evaluated point's error (metres, in scan
+/// order) for histograms.
+pub fn evaluate_trajectory_with_errors(
+    raw: &Scan,
+    t_world_camera: &Trajectory,
+    extrinsic_camera_scanner: &Isometry3<f64>,
+    truth: &Truth,
+    max_points: usize,
+) -> Result<(TrajectoryMetrics, Vec<f64>)> {
     let times = raw
         .time_s
         .as_ref()
@@ -168,12 +187,13 @@ pub fn evaluate_trajectory(
         n += 1;
     }
     let n_f = n.max(1) as f64;
-    Ok(TrajectoryMetrics {
+    let metrics = TrajectoryMetrics {
         points: errors.len(),
-        point_error_m: ErrorStats::of(errors),
+        point_error_m: ErrorStats::of(errors.clone()),
         ate_m: (sq_pos / n_f).sqrt(),
         rotation_rmse_deg: (sq_rot / n_f).sqrt().to_degrees(),
-    })
+    };
+    Ok((metrics, errors))
 }
 
 /// The "raw" baseline as a trajectory: the rig held at its first pose for the whole scan.

@@ -28,6 +28,12 @@ pub enum ApiError {
         detail: String,
         errors: Vec<ItemProblem>,
     },
+    /// A job's params do not fit its kind (code `invalid_params`), with per-field problems.
+    #[error("{detail}")]
+    InvalidParams {
+        detail: String,
+        errors: Vec<ItemProblem>,
+    },
     /// The request conflicts with the resource's state.
     #[error("{detail}")]
     Conflict { code: &'static str, detail: String },
@@ -100,6 +106,9 @@ impl ApiError {
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found", false),
             ApiError::BadRequest { code, .. } => (StatusCode::BAD_REQUEST, code, false),
             ApiError::Invalid { .. } => (StatusCode::UNPROCESSABLE_ENTITY, "invalid", false),
+            ApiError::InvalidParams { .. } => {
+                (StatusCode::UNPROCESSABLE_ENTITY, "invalid_params", false)
+            }
             ApiError::Conflict { code, .. } => (StatusCode::CONFLICT, code, false),
             ApiError::OffsetMismatch { .. } => (StatusCode::CONFLICT, "offset_mismatch", true),
             ApiError::ChecksumMismatch(_) => (checksum, "checksum_mismatch", true),
@@ -138,7 +147,9 @@ impl ApiError {
             Some(self.to_string())
         };
         let errors = match self {
-            ApiError::Invalid { errors, .. } => errors.clone(),
+            ApiError::Invalid { errors, .. } | ApiError::InvalidParams { errors, .. } => {
+                errors.clone()
+            }
             _ => Vec::new(),
         };
         Problem {

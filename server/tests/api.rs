@@ -64,7 +64,7 @@ fn rectify(capture: Uuid) -> JobCreate {
     JobCreate {
         kind: "rectify".into(),
         captures: vec![capture],
-        params: serde_json::json!({"format": "e57"}),
+        params: serde_json::json!({}),
     }
 }
 
@@ -362,7 +362,7 @@ async fn idempotency_and_etag(db: Db) {
         .unwrap();
     assert_eq!(first.id, again.id);
     let mut different = rectify(cap.id);
-    different.params = serde_json::json!({"format": "las"});
+    different.params = serde_json::json!({"baselines": true});
     let refused = as_problem(
         admin
             .create_job(&different, Some("key-1"))
@@ -432,6 +432,104 @@ async fn idempotency_and_etag(db: Db) {
         .await
         .unwrap();
     assert!(validates.jobs.iter().all(|j| j.kind == "validate"));
+}
+
+#[tokio::test]
+async fn job_params_are_checked_per_kind() {
+    let Some(app) = spawn(Db::Sqlite).await else {
+        return;
+    };
+    let admin = app.admin();
+    let a = capture(&app, &admin).await.id;
+    let b = capture(&app, &admin).await.id;
+    let refused = |kind: &str, captures: Vec<Uuid>, params: serde_json::Value| JobCreate {
+        kind: kind.into(),
+        captures,
+        params,
+    };
+    for (request, path) in [
+        (
+            refused("rectify", vec![a, b], serde_json::json!({})),
+            "captures",
+        ),
+        (
+            refused("rectify", vec![a], serde_json::json!({"formt": "e57"})),
+            "params",
+        ),
+        (
+            refused("survey", vec![a], serde_json::json!({})),
+            "captures",
+        ),
+        (
+            refused(
+                "survey",
+                vec![a, b],
+                serde_json::json!({"align": {"voxel": 0}}),
+            ),
+            "params.align.voxel",
+        ),
+        (refused("align", vec![a], serde_json::json!({})), "captures"),
+        (
+            refused(
+                "align",
+                vec![a],
+                serde_json::json!({"jobs": [Uuid::new_v4()]}),
+            ),
+            "params.jobs",
+        ),
+        (refused("evaluate", vec![], serde_json::json!({})), "params"),
+        (
+            refused("calibrate", vec![], serde_json::json!({})),
+            "captures",
+        ),
+        (refused("rectify", vec![a], serde_json::json!([1, 2])), ""),
+    ] {
+        let problem = as_problem(admin.create_job(&request, None).await.unwrap_err());
+        assert_eq!(problem.status, 422, "{request:?}");
+        assert_eq!(problem.code, "invalid_params", "{request:?}");
+        assert!(!problem.retryable);
+        if !path.is_empty() {
+            assert!(
+                problem.errors.iter().any(|e| e.path == path),
+                "{request:?}: {problem:?}"
+            );
+        }
+    }
+    // A queued rectify job has no results to align or evaluate yet.
+    let r = admin.create_job(&rectify(a), None).await.unwrap();
+    let problem = as_problem(
+        admin
+            .create_job(
+                &refused("evaluate", vec![], serde_json::json!({"job": r.id})),
+                None,
+            )
+            .await
+            .unwrap_err(),
+    );
+    assert_eq!(problem.code, "invalid_params");
+    assert!(problem.errors[0].message.contains("queued"), "{problem:?}");
+    // Well-formed jobs are queued with their captures in the params.
+    let survey = admin
+        .create_job(
+            &refused(
+                "survey",
+                vec![a, b],
+                serde_json::json!({"align": {"route": "geometric"}}),
+            ),
+            None,
+        )
+        .await
+        .unwrap();
+    assert_eq!(survey.captures, vec![a, b]);
+    assert_eq!(survey.params["align"]["route"], "geometric");
+    let calibrate = admin
+        .create_job(
+            &refused("calibrate", vec![a], serde_json::json!({"refine": true})),
+            None,
+        )
+        .await
+        .unwrap();
+    assert_eq!(calibrate.state, JobState::Queued);
 }
 
 #[tokio::test]

@@ -100,6 +100,11 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn job_fail(&self, params: JobFail) -> Result<Job>;
     /// The worker stopped after a cancel request: `cancelled`.
     async fn job_cancel_confirm(&self, attempt: Attempt) -> Result<Job>;
+    /// The attempt parks the job until `until` (a survey waiting for its children): back to
+    /// `queued` with `scheduled_at = until`, and `max_attempts` raised by one so a wait never
+    /// uses up an attempt. A child reaching a final state makes its queued parent claimable at
+    /// once (see store/README.md, "Parents and children").
+    async fn job_wait(&self, params: JobWait) -> Result<Job>;
     /// Appends log lines to the job's log.
     async fn job_log_append(&self, attempt: Attempt, lines: &[String]) -> Result<()>;
     /// Records an artifact (replacing one of the same name).
@@ -108,9 +113,11 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     // --- jobs: the user's side ---------------------------------------------------------------
 
     /// Cancels: a queued job at once; a running one is asked to stop (the worker confirms, or
-    /// the rescuer cancels it if the worker is gone). Conflict on finished jobs.
+    /// the rescuer cancels it if the worker is gone). Conflict on finished jobs. The job's
+    /// unfinished children are cancelled with it, in the same transaction.
     async fn job_cancel(&self, params: JobCancel) -> Result<Job>;
-    /// Queues a failed or cancelled job again with more attempts; Conflict otherwise.
+    /// Queues a failed or cancelled job again with more attempts, and with it its failed or
+    /// cancelled children; Conflict otherwise.
     async fn job_retry(&self, params: JobRetry) -> Result<Job>;
 
     // --- jobs: maintenance -------------------------------------------------------------------

@@ -635,6 +635,18 @@ pub struct JobFail {
     pub backoff: Backoff,
 }
 
+/// Parameters of [`crate::Store::job_wait`]: the attempt ends without counting against the
+/// job's attempts, and the job is queued again for `until` (or sooner, when one of its
+/// children reaches a final state).
+#[derive(Debug, Clone)]
+pub struct JobWait {
+    pub attempt: Attempt,
+    /// Claimable again from this instant at the latest.
+    pub until: Timestamp,
+    /// What the job waits for (recorded in its events).
+    pub reason: String,
+}
+
 /// Parameters of [`crate::Store::job_cancel`] (a user's request).
 #[derive(Debug, Clone)]
 pub struct JobCancel {

@@ -52,6 +52,7 @@ conformance!(
     lease_loss_on_the_last_attempt_fails_the_job,
     a_subscriber_hears_a_new_job_quickly,
     records_of_another_project_are_not_found,
+    a_parent_waits_for_its_children_and_cancels_and_retries_with_them,
 );
 
 const LEASE: Duration = Duration::from_secs(30);
@@ -1103,4 +1104,192 @@ async fn records_of_another_project_are_not_found(db: TestDb) {
         .unwrap();
     assert!(listed.items.is_empty());
     let _unused: Arc<dyn Store> = db.store.clone();
+}
+
+async fn child(db: &TestDb, p: &Project, parent: JobId, n: i32) -> Job {
+    let mut c = JobCreate::new(p.id, "child", json!({"n": n}));
+    c.parent_id = Some(parent);
+    db.store.job_create(c).await.unwrap().job
+}
+
+async fn a_parent_waits_for_its_children_and_cancels_and_retries_with_them(db: TestDb) {
+    let p = project(&db, "p").await;
+    let hour = chrono::Duration::hours(1);
+    let parent = queue(&db, &p, "parent").await;
+    let a = child(&db, &p, parent.id, 1).await;
+    let b = child(&db, &p, parent.id, 2).await;
+    let page = db
+        .store
+        .job_list(JobList {
+            project_id: p.id,
+            state: None,
+            kind: None,
+            parent_id: Some(parent.id),
+            limit: 10,
+            before: None,
+        })
+        .await
+        .unwrap();
+    let mut ids: Vec<JobId> = page.items.iter().map(|j| j.id).collect();
+    ids.sort();
+    let mut want = vec![a.id, b.id];
+    want.sort();
+    assert_eq!(ids, want);
+
+    // The parent parks: queued again, not claimable before `until`, no attempt used up.
+    let run1 = db.store.job_claim(claim("parent")).await.unwrap().unwrap();
+    let parked = db
+        .store
+        .job_wait(JobWait {
+            attempt: Attempt::of(&run1),
+            until: db.store.now() + hour,
+            reason: "2 children running".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(parked.state, JobState::Queued);
+    assert_eq!(parked.max_attempts, run1.max_attempts + 1);
+    assert!(parked.scheduled_at > db.store.now());
+    assert!(db.store.job_claim(claim("parent")).await.unwrap().is_none());
+    // The parked attempt is over: its writes are fenced.
+    assert!(fenced(
+        db.store.job_heartbeat(Attempt::of(&run1), LEASE).await
+    ));
+    assert!(fenced(
+        db.store
+            .job_wait(JobWait {
+                attempt: Attempt::of(&run1),
+                until: db.store.now(),
+                reason: "again".into(),
+            })
+            .await
+    ));
+
+    // A child finishing wakes its parked parent at once.
+    db.clock.advance(Duration::from_secs(1));
+    let ca = db.store.job_claim(claim("child")).await.unwrap().unwrap();
+    db.store
+        .job_complete(Attempt::of(&ca), json!({}))
+        .await
+        .unwrap();
+    let run2 = db.store.job_claim(claim("parent")).await.unwrap().unwrap();
+    assert_eq!(run2.id, parent.id);
+    assert_eq!(run2.attempt, run1.attempt + 1);
+    let events = db.store.job_events(parent.id, 0, 100).await.unwrap();
+    assert!(events.iter().any(|e| e.kind == "waiting"));
+    assert!(events.iter().any(|e| e.kind == "woken"));
+
+    // A child finishing while the parent runs (no wake-up possible) is not missed: the next
+    // wait leaves the parent claimable at once.
+    db.clock.advance(Duration::from_secs(1));
+    let cb = db.store.job_claim(claim("child")).await.unwrap().unwrap();
+    db.store
+        .job_fail(JobFail {
+            attempt: Attempt::of(&cb),
+            error: JobError {
+                code: "bad".into(),
+                message: "broken".into(),
+                retryable: false,
+            },
+            backoff: Backoff::default(),
+        })
+        .await
+        .unwrap();
+    let parked = db
+        .store
+        .job_wait(JobWait {
+            attempt: Attempt::of(&run2),
+            until: db.store.now() + hour,
+            reason: "1 child running".into(),
+        })
+        .await
+        .unwrap();
+    assert!(parked.scheduled_at <= db.store.now(), "{parked:?}");
+    let run3 = db.store.job_claim(claim("parent")).await.unwrap().unwrap();
+    assert_eq!(run3.id, parent.id);
+    // Nothing finished since this claim: the parent stays parked.
+    db.clock.advance(Duration::from_secs(1));
+    let parked = db
+        .store
+        .job_wait(JobWait {
+            attempt: Attempt::of(&run3),
+            until: db.store.now() + hour,
+            reason: "nothing new".into(),
+        })
+        .await
+        .unwrap();
+    assert!(parked.scheduled_at > db.store.now(), "{parked:?}");
+
+    // Cancelling a parent cancels its unfinished children: queued ones at once, running
+    // ones by request. A parked parent with a cancel request is cancelled, not requeued.
+    let q = queue(&db, &p, "parent").await;
+    let running = child(&db, &p, q.id, 3).await;
+    let cr = db.store.job_claim(claim("child")).await.unwrap().unwrap();
+    assert_eq!(cr.id, running.id);
+    let waiting = child(&db, &p, q.id, 4).await;
+    let cancelled = db
+        .store
+        .job_cancel(JobCancel {
+            job_id: q.id,
+            project_id: Some(p.id),
+            reason: "user".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(cancelled.state, JobState::Cancelled);
+    assert_eq!(
+        db.store.job_get(waiting.id, None).await.unwrap().state,
+        JobState::Cancelled
+    );
+    let r = db.store.job_get(running.id, None).await.unwrap();
+    assert_eq!(r.state, JobState::Running);
+    assert!(r.cancel_requested);
+    assert!(
+        db.store
+            .job_heartbeat(Attempt::of(&cr), LEASE)
+            .await
+            .unwrap()
+            .cancel_requested
+    );
+    db.store.job_cancel_confirm(Attempt::of(&cr)).await.unwrap();
+
+    // Retrying the parent retries its failed and cancelled children.
+    let again = db
+        .store
+        .job_retry(JobRetry {
+            job_id: q.id,
+            project_id: Some(p.id),
+            extra_attempts: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(again.state, JobState::Queued);
+    for id in [running.id, waiting.id] {
+        let j = db.store.job_get(id, None).await.unwrap();
+        assert_eq!(j.state, JobState::Queued, "{j:?}");
+        assert!(!j.cancel_requested);
+    }
+
+    // A running parent asked to cancel and then parking ends cancelled.
+    let run = db.store.job_claim(claim("parent")).await.unwrap().unwrap();
+    assert_eq!(run.id, q.id);
+    db.store
+        .job_cancel(JobCancel {
+            job_id: q.id,
+            project_id: None,
+            reason: "user".into(),
+        })
+        .await
+        .unwrap();
+    let end = db
+        .store
+        .job_wait(JobWait {
+            attempt: Attempt::of(&run),
+            until: db.store.now() + hour,
+            reason: "children".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(end.state, JobState::Cancelled);
+    assert!(end.finished_at.is_some());
 }

@@ -12,6 +12,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use tokio::sync::mpsc;
 
+/// The code of [`JobFailure::waiting`].
+pub const WAITING: &str = "waiting";
+
 /// Why a stage failed, and whether another attempt may succeed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{code}: {message}")]
@@ -39,6 +42,22 @@ impl JobFailure {
             message: message.into(),
             retryable: true,
         }
+    }
+
+    /// Not a failure: the stage waits for other jobs (a survey's children). The runner parks
+    /// the job (`Store::job_wait`) until one of them ends or [`JobKind::recheck`] passes, then
+    /// the stage runs again on whichever worker claims it; no attempt is used up.
+    pub fn waiting(message: impl Into<String>) -> Self {
+        JobFailure {
+            code: WAITING.into(),
+            message: message.into(),
+            retryable: true,
+        }
+    }
+
+    /// Whether this is [`JobFailure::waiting`].
+    pub fn is_waiting(&self) -> bool {
+        self.code == WAITING
     }
 
     /// The form the store keeps.
@@ -115,6 +134,12 @@ pub trait JobKind: Send + Sync + 'static {
     /// handed to later stages (also on another worker after a crash) by
     /// [`StageContext::checkpoint`].
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure>;
+
+    /// Longest a job parked by a [`JobFailure::waiting`] stage stays parked before the stage
+    /// looks again (the end of a child job wakes it sooner).
+    fn recheck(&self) -> std::time::Duration {
+        std::time::Duration::from_secs(30)
+    }
 
     /// After the last stage: the result summary stored with the job.
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {

@@ -9,7 +9,9 @@ pub mod kinds;
 pub mod maintenance;
 pub mod runner;
 
-pub use kind::{JobFailure, JobKind, Registry, StageContext, artifact_key, checkpoint_key};
+pub use kind::{
+    JobFailure, JobKind, Registry, StageContext, WAITING, artifact_key, checkpoint_key,
+};
 pub use kinds::default_registry;
 pub use maintenance::{ExpiryCounts, Maintenance, MaintenanceConfig};
 pub use runner::{Outcome, RunReport, Worker, WorkerConfig, default_worker_id};

@@ -5,8 +5,8 @@
 
 use crate::kind::{JobFailure, JobKind, Registry, Report, StageContext, checkpoint_key};
 use flyscan_store::{
-    Attempt, Backoff, BlobStore, Job, JobClaim, JobFail, JobId, JobProgress, JobState, Notice,
-    Store, StoreError,
+    Attempt, Backoff, BlobStore, Job, JobClaim, JobFail, JobId, JobProgress, JobState, JobWait,
+    Notice, Store, StoreError,
 };
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -75,6 +75,9 @@ pub enum Outcome {
     Failed(JobFailure),
     /// Stopped after a cancel request.
     Cancelled,
+    /// A stage waits for other jobs: the job is parked (queued for later) without using up
+    /// an attempt.
+    Waiting(String),
     /// The attempt lost its lease (or the store refused its writes): another attempt owns
     /// the job now, or will after the rescuer requeues it. Nothing more was written.
     Lost(String),
@@ -259,6 +262,24 @@ impl Worker {
                 Ok(_) => Outcome::Succeeded,
                 Err(e) => Outcome::Lost(e.to_string()),
             },
+            (Err(StageEnd::Failed(failure)), Stop::Running) if failure.is_waiting() => {
+                let until = self.store.now()
+                    + chrono::Duration::from_std(kind.recheck())
+                        .unwrap_or(chrono::Duration::seconds(30));
+                match self
+                    .store
+                    .job_wait(JobWait {
+                        attempt,
+                        until,
+                        reason: failure.message.clone(),
+                    })
+                    .await
+                {
+                    Ok(job) if job.state == JobState::Cancelled => Outcome::Cancelled,
+                    Ok(_) => Outcome::Waiting(failure.message),
+                    Err(e) => Outcome::Lost(e.to_string()),
+                }
+            }
             (Err(StageEnd::Failed(failure)), Stop::Running) => self.fail(attempt, failure).await,
         };
         drop(ctx);

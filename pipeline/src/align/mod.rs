@@ -5,7 +5,8 @@
 //! pairs with Umeyama's fit ([`ransac`]), the geometric fallback for scans whose images do not
 //! match (FPFH + RANSAC, [`fpfh`]), point-to-plane ICP with a robust kernel ([`icp`]), normals,
 //! voxel thinning, nearest neighbours, cloud-to-cloud distance ([`c2c`]), loading inputs
-//! ([`inputs`]) and writing the merged result ([`output`]).
+//! ([`inputs`]), writing the merged result ([`output`]) and the whole `flyscan align` as one
+//! call ([`run`], shared by the command and the service's jobs).
 //!
 //! [`register_pair`] is the method, in the paper's order:
 //! 1. match the two captures' landmarks (feature tracks with 3D points) by descriptor;
@@ -27,6 +28,7 @@ pub mod output;
 pub mod picture;
 pub mod ransac;
 pub mod reference;
+pub mod run;
 pub mod voxel;
 
 use crate::landmarks::Landmark;

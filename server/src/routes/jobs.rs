@@ -41,13 +41,16 @@ const EVENT_POLL: Duration = Duration::from_millis(500);
 
 /// Queues a job. With an `Idempotency-Key` header, repeating the request answers the job the
 /// first one created (200 instead of 201); the same key with a different body is a 422.
+/// The params are checked against the kind's shape (`flyscan_api::check_job_params`) and
+/// the jobs they name (an `align`'s results, an `evaluate`'s rectification) must be
+/// succeeded rectify jobs of the project; pipeline settings are the worker's to check.
 #[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = JobCreate,
     params(("Idempotency-Key" = Option<String>, Header, description = "Makes the request safe to repeat (1–200 characters)")),
     responses(
         (status = 201, body = Job, description = "Queued"),
         (status = 200, body = Job, description = "The job an earlier request with this Idempotency-Key created"),
         (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
-        (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content"),
+        (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content: code `invalid_params` when the params do not fit the kind (see the `*Params` schemas), `invalid` for unknown kinds and unusable captures"),
     ))]
 pub async fn create_job(
     State(state): State<AppState>,
@@ -87,16 +90,38 @@ pub async fn create_job(
     let mut params = match body.params {
         serde_json::Value::Object(map) => map,
         serde_json::Value::Null => serde_json::Map::new(),
-        _ => return Err(ApiError::invalid("params must be a JSON object")),
+        _ => {
+            return Err(ApiError::InvalidParams {
+                detail: "params must be a JSON object".into(),
+                errors: Vec::new(),
+            });
+        }
     };
-    if flyscan_api::JOB_KINDS.contains(&body.kind.as_str()) && body.captures.is_empty() {
-        return Err(ApiError::invalid(format!(
-            "a {} job needs at least one capture",
-            body.kind
-        )));
+    // The request's captures are the params' `captures`; the kind's shape is checked on both.
+    params.remove(CAPTURES_PARAM);
+    let mut captures = body.captures.clone();
+    let shape = serde_json::Value::Object(params.clone());
+    if let Err(errors) = flyscan_api::check_job_params(&body.kind, &captures, &shape) {
+        return Err(ApiError::InvalidParams {
+            detail: format!("the params do not fit a {} job", body.kind),
+            errors,
+        });
+    }
+    let referenced = referenced_jobs(&state, &caller, &body.kind, &shape).await?;
+    if body.kind == "evaluate" && captures.is_empty() {
+        // The truth is in the scored rectification's capture unless another one is named.
+        if let Some(job) = referenced.first() {
+            captures = job_captures(job);
+        }
     }
     let mut problems = Vec::new();
-    for id in &body.captures {
+    let mut extra_captures = Vec::new();
+    if body.kind == "evaluate"
+        && let Ok(p) = serde_json::from_value::<flyscan_api::EvaluateParams>(shape.clone())
+    {
+        extra_captures.extend(p.reference);
+    }
+    for id in captures.iter().chain(&extra_captures) {
         match state
             .store
             .capture_get(CaptureId(*id), caller.scope())
@@ -124,12 +149,7 @@ pub async fn create_job(
     }
     params.insert(
         CAPTURES_PARAM.to_owned(),
-        serde_json::Value::Array(
-            body.captures
-                .iter()
-                .map(|id| id.to_string().into())
-                .collect(),
-        ),
+        serde_json::Value::Array(captures.iter().map(|id| id.to_string().into()).collect()),
     );
     let mut create =
         flyscan_store::JobCreate::new(caller.project_id, body.kind.clone(), params.into());
@@ -147,6 +167,68 @@ pub async fn create_job(
         StatusCode::OK
     };
     Ok((status, Json(convert::job(created.job))))
+}
+
+/// The jobs a new job reads (`align`'s `jobs`, `evaluate`'s `job`): each must be a succeeded
+/// rectify job of the caller's project, else a 422 `invalid_params` naming it.
+async fn referenced_jobs(
+    state: &AppState,
+    caller: &Caller,
+    kind: &str,
+    params: &serde_json::Value,
+) -> ApiResult<Vec<flyscan_store::Job>> {
+    let (ids, field): (Vec<Uuid>, &str) = match kind {
+        "align" => match serde_json::from_value::<flyscan_api::AlignParams>(params.clone()) {
+            Ok(p) => (p.jobs, "params.jobs"),
+            Err(_) => return Ok(Vec::new()),
+        },
+        "evaluate" => match serde_json::from_value::<flyscan_api::EvaluateParams>(params.clone()) {
+            Ok(p) => (vec![p.job], "params.job"),
+            Err(_) => return Ok(Vec::new()),
+        },
+        _ => return Ok(Vec::new()),
+    };
+    let mut jobs = Vec::new();
+    let mut errors = Vec::new();
+    for id in ids {
+        let problem = match state.store.job_get(JobId(id), caller.scope()).await {
+            Ok(job) if job.kind != "rectify" => {
+                Some(format!("job {id} is a {} job, not rectify", job.kind))
+            }
+            Ok(job) if job.state != flyscan_store::JobState::Succeeded => Some(format!(
+                "job {id} is {}; only a succeeded rectify job has results",
+                job.state
+            )),
+            Ok(job) => {
+                jobs.push(job);
+                None
+            }
+            Err(StoreError::NotFound { .. }) => Some(format!("no job {id} in this project")),
+            Err(other) => return Err(other.into()),
+        };
+        if let Some(message) = problem {
+            errors.push(flyscan_api::ItemProblem {
+                path: field.to_owned(),
+                message,
+            });
+        }
+    }
+    if errors.is_empty() {
+        Ok(jobs)
+    } else {
+        Err(ApiError::InvalidParams {
+            detail: "some referenced jobs cannot be used".into(),
+            errors,
+        })
+    }
+}
+
+/// The captures a stored job reads.
+fn job_captures(job: &flyscan_store::Job) -> Vec<Uuid> {
+    job.params
+        .get(CAPTURES_PARAM)
+        .and_then(|c| serde_json::from_value(c.clone()).ok())
+        .unwrap_or_default()
 }
 
 /// Jobs of the project, newest first, filtered by state, kind or parent; `next_cursor`

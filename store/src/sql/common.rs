@@ -192,6 +192,30 @@ macro_rules! impl_store {
                 row.into_capture(files)
             }
 
+            /// A child reached a final state: its parent, if queued (parked by `job_wait`, or
+            /// in a backoff), becomes claimable now. Returns the notices to publish.
+            async fn wake_parent(tx: &mut $conn, child_id: &str, now: i64) -> Result<Vec<Notice>> {
+                let woke: Option<(String, String)> = sqlx::query_as(
+                    "UPDATE jobs SET scheduled_at = $2, updated_at = $2, version = version + 1 \
+                     WHERE id = (SELECT parent_id FROM jobs WHERE id = $1) \
+                       AND state = 'queued' AND scheduled_at > $2 \
+                     RETURNING id, kind",
+                )
+                .bind(child_id)
+                .bind(now)
+                .fetch_optional(&mut *tx)
+                .await?;
+                let Some((parent, kind)) = woke else {
+                    return Ok(Vec::new());
+                };
+                Self::insert_event(tx, &parent, now, "woken", json!({"child": child_id})).await?;
+                let mut notices = vec![Notice::JobQueued { kind }];
+                if let Ok(job_id) = parent.parse() {
+                    notices.push(Notice::JobChanged { job_id });
+                }
+                Ok(notices)
+            }
+
             /// Requeues, fails or cancels one running job whose lease ran out, if it still is
             /// that job on that attempt (a heartbeat may have renewed it meanwhile).
             async fn rescue_one(
@@ -254,7 +278,13 @@ macro_rules! impl_store {
                     json!({"attempt": attempt, "reason": "lease_expired"}),
                 )
                 .await?;
+                let woken = if state == JobState::Queued {
+                    Vec::new()
+                } else {
+                    Self::wake_parent(&mut tx, id, now).await?
+                };
                 tx.commit().await?;
+                self.publish(woken).await;
                 Ok(Some((state, row.kind)))
             }
         }
@@ -968,9 +998,11 @@ macro_rules! impl_store {
                 })?;
                 Self::insert_event(&mut tx, &id, now, "succeeded", json!({"attempt": attempt.attempt}))
                     .await?;
+                let mut notices = Self::wake_parent(&mut tx, &id, now).await?;
                 let job = Self::finish_job(&mut tx, row).await?;
                 tx.commit().await?;
-                self.publish(vec![Notice::JobChanged { job_id: job.id }]).await;
+                notices.push(Notice::JobChanged { job_id: job.id });
+                self.publish(notices).await;
                 Ok(job)
             }
 
@@ -1017,9 +1049,14 @@ macro_rules! impl_store {
                     json!({"attempt": attempt.attempt, "error": params.error}),
                 )
                 .await?;
+                let mut notices = if requeued {
+                    Vec::new()
+                } else {
+                    Self::wake_parent(&mut tx, &id, now).await?
+                };
                 let job = Self::finish_job(&mut tx, row).await?;
                 tx.commit().await?;
-                let mut notices = vec![Notice::JobChanged { job_id: job.id }];
+                notices.push(Notice::JobChanged { job_id: job.id });
                 if requeued {
                     notices.push(Notice::JobQueued {
                         kind: job.kind.clone(),
@@ -1049,9 +1086,66 @@ macro_rules! impl_store {
                 })?;
                 Self::insert_event(&mut tx, &id, now, "cancelled", json!({"attempt": attempt.attempt}))
                     .await?;
+                let mut notices = Self::wake_parent(&mut tx, &id, now).await?;
                 let job = Self::finish_job(&mut tx, row).await?;
                 tx.commit().await?;
-                self.publish(vec![Notice::JobChanged { job_id: job.id }]).await;
+                notices.push(Notice::JobChanged { job_id: job.id });
+                self.publish(notices).await;
+                Ok(job)
+            }
+
+            async fn job_wait(&self, params: JobWait) -> Result<Job> {
+                check_name("wait reason", &params.reason, 500)?;
+                let now = self.now_ms();
+                let attempt = params.attempt;
+                let id = attempt.job_id.to_string();
+                let until = to_ms(params.until).max(now);
+                let mut tx: Tx = self.begin_write().await?;
+                // A child that finished after this attempt was claimed may have found the job
+                // running (no wake-up): then the job is claimable at once instead of at `until`.
+                let row: Option<JobRow> = sqlx::query_as(
+                    "UPDATE jobs SET \
+                       state = CASE WHEN cancel_requested THEN 'cancelled' ELSE 'queued' END, \
+                       scheduled_at = CASE WHEN cancel_requested THEN scheduled_at \
+                         WHEN EXISTS (SELECT 1 FROM jobs c WHERE c.parent_id = jobs.id \
+                           AND c.finished_at >= jobs.attempted_at) THEN $4 \
+                         ELSE $3 END, \
+                       finished_at = CASE WHEN cancel_requested THEN $4 ELSE NULL END, \
+                       max_attempts = CASE WHEN cancel_requested THEN max_attempts \
+                         ELSE max_attempts + 1 END, \
+                       worker_id = NULL, lease_expires_at = NULL, \
+                       updated_at = $4, version = version + 1 \
+                     WHERE id = $1 AND attempt = $2 AND state = 'running' RETURNING *",
+                )
+                .bind(&id)
+                .bind(attempt.attempt)
+                .bind(until)
+                .bind(now)
+                .fetch_optional(&mut *tx)
+                .await?;
+                let row = row.ok_or(StoreError::Fenced {
+                    job_id: attempt.job_id,
+                    attempt: attempt.attempt,
+                })?;
+                let cancelled = row.state == "cancelled";
+                let job = Self::finish_job(&mut tx, row).await?;
+                Self::insert_event(
+                    &mut tx,
+                    &id,
+                    now,
+                    if cancelled { "cancelled" } else { "waiting" },
+                    json!({"attempt": attempt.attempt, "reason": params.reason,
+                           "until": to_ms(job.scheduled_at)}),
+                )
+                .await?;
+                tx.commit().await?;
+                let mut notices = vec![Notice::JobChanged { job_id: job.id }];
+                if !cancelled && to_ms(job.scheduled_at) <= now {
+                    notices.push(Notice::JobQueued {
+                        kind: job.kind.clone(),
+                    });
+                }
+                self.publish(notices).await;
                 Ok(job)
             }
 
@@ -1175,9 +1269,47 @@ macro_rules! impl_store {
                 };
                 Self::insert_event(&mut tx, &id, now, kind, json!({"reason": params.reason}))
                     .await?;
+                let mut notices = if row.state == "cancelled" {
+                    Self::wake_parent(&mut tx, &id, now).await?
+                } else {
+                    Vec::new()
+                };
+                // The children go with their parent (a survey's rectify jobs).
+                let children: Vec<(String, String)> = sqlx::query_as(
+                    "UPDATE jobs SET \
+                       state = CASE WHEN state = 'queued' THEN 'cancelled' ELSE state END, \
+                       cancel_requested = TRUE, \
+                       finished_at = CASE WHEN state = 'queued' THEN $2 ELSE finished_at END, \
+                       updated_at = $2, version = version + 1 \
+                     WHERE parent_id = $1 AND state IN ('queued', 'running') \
+                     RETURNING id, state",
+                )
+                .bind(&id)
+                .bind(now)
+                .fetch_all(&mut *tx)
+                .await?;
+                for (child, state) in &children {
+                    let kind = if state == "cancelled" {
+                        "cancelled"
+                    } else {
+                        "cancel_requested"
+                    };
+                    Self::insert_event(
+                        &mut tx,
+                        child,
+                        now,
+                        kind,
+                        json!({"reason": format!("parent {id} cancelled: {}", params.reason)}),
+                    )
+                    .await?;
+                    if let Ok(job_id) = child.parse() {
+                        notices.push(Notice::JobChanged { job_id });
+                    }
+                }
                 let job = Self::finish_job(&mut tx, row).await?;
                 tx.commit().await?;
-                self.publish(vec![Notice::JobChanged { job_id: job.id }]).await;
+                notices.push(Notice::JobChanged { job_id: job.id });
+                self.publish(notices).await;
                 Ok(job)
             }
 
@@ -1213,15 +1345,41 @@ macro_rules! impl_store {
                 };
                 Self::insert_event(&mut tx, &id, now, "retried", json!({"extra_attempts": extra}))
                     .await?;
+                // Failed or cancelled children are retried with their parent.
+                let children: Vec<(String, String)> = sqlx::query_as(
+                    "UPDATE jobs SET state = 'queued', max_attempts = attempt + $2, \
+                       cancel_requested = FALSE, scheduled_at = $3, finished_at = NULL, \
+                       updated_at = $3, version = version + 1 \
+                     WHERE parent_id = $1 AND state IN ('failed', 'cancelled') \
+                     RETURNING id, kind",
+                )
+                .bind(&id)
+                .bind(extra)
+                .bind(now)
+                .fetch_all(&mut *tx)
+                .await?;
+                let mut notices = Vec::new();
+                for (child, kind) in children {
+                    Self::insert_event(
+                        &mut tx,
+                        &child,
+                        now,
+                        "retried",
+                        json!({"extra_attempts": extra, "with_parent": id}),
+                    )
+                    .await?;
+                    if let Ok(job_id) = child.parse() {
+                        notices.push(Notice::JobChanged { job_id });
+                    }
+                    notices.push(Notice::JobQueued { kind });
+                }
                 let job = Self::finish_job(&mut tx, row).await?;
                 tx.commit().await?;
-                self.publish(vec![
-                    Notice::JobChanged { job_id: job.id },
-                    Notice::JobQueued {
-                        kind: job.kind.clone(),
-                    },
-                ])
-                .await;
+                notices.push(Notice::JobChanged { job_id: job.id });
+                notices.push(Notice::JobQueued {
+                    kind: job.kind.clone(),
+                });
+                self.publish(notices).await;
                 Ok(job)
             }
 

@@ -1,11 +1,27 @@
-//! The job kinds this worker runs today. Pipeline stages (rectify, calibrate, align,
-//! evaluate, survey) join here as they land, each a [`crate::JobKind`].
+//! The job kinds this worker runs, each a [`crate::JobKind`] over the pipeline's public API
+//! (the same calls as the matching `flyscan` command), and what they share: reading typed
+//! params (`flyscan_api::*Params`), downloading a capture's files or a finished job's
+//! artifacts into the scratch folder, and publishing an output folder as artifacts.
+//!
+//! Every pipeline kind has a compute stage (download, run on the blocking pool, write the
+//! output folder in the scratch folder; its checkpoint is a JSON summary) and a `publish`
+//! stage (every output file becomes an artifact). The scratch folder lives for one attempt,
+//! so a `publish` resumed on another worker runs the compute stage again first.
 
+pub mod align;
+pub mod calibrate;
+pub mod evaluate;
 pub mod noop;
 pub mod rectify;
+pub mod survey;
 pub mod validate;
 
-use crate::Registry;
+use crate::{JobFailure, Registry, StageContext};
+use bytes::Bytes;
+use flyscan_store::{Capture, CaptureId, JobId, JobState};
+use serde::de::DeserializeOwned;
+use std::collections::BTreeMap;
+use std::path::{Component, Path, PathBuf};
 
 /// Every kind the `flyscan worker` runs.
 pub fn default_registry() -> Registry {
@@ -13,5 +29,275 @@ pub fn default_registry() -> Registry {
     r.register(validate::Validate);
     r.register(noop::Noop);
     r.register(rectify::Rectify);
+    r.register(calibrate::Calibrate);
+    r.register(align::Align);
+    r.register(evaluate::Evaluate);
+    r.register(survey::Survey::default());
     r
+}
+
+/// The job's params as `T` (the kind's `flyscan_api` params type); a permanent
+/// `invalid_params` failure naming the kind otherwise.
+pub(crate) fn params<T: DeserializeOwned>(ctx_job: &flyscan_store::Job) -> Result<T, JobFailure> {
+    serde_json::from_value(ctx_job.params.clone()).map_err(|e| {
+        JobFailure::permanent(
+            "invalid_params",
+            format!("{} params do not fit: {e}", ctx_job.kind),
+        )
+    })
+}
+
+/// An opaque pipeline settings object (`config`) as the pipeline type, defaults when absent.
+pub(crate) fn config<T: DeserializeOwned + Default>(
+    value: &Option<serde_json::Value>,
+    what: &str,
+) -> Result<T, JobFailure> {
+    match value {
+        None => Ok(T::default()),
+        Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
+            JobFailure::permanent("invalid_params", format!("{what} config does not fit: {e}"))
+        }),
+    }
+}
+
+/// Exactly one id in a list, or an `invalid_params` failure.
+pub(crate) fn one<T: Copy>(ids: &[T], kind: &str, what: &str) -> Result<T, JobFailure> {
+    match ids {
+        [one] => Ok(*one),
+        other => Err(JobFailure::permanent(
+            "invalid_params",
+            format!("{kind} takes one {what}, got {}", other.len()),
+        )),
+    }
+}
+
+/// The failure a stage returns when it notices a cancel (the runner confirms the cancel).
+pub(crate) fn cancelled() -> JobFailure {
+    JobFailure::retryable("cancelled", "cancelled")
+}
+
+/// A capture's path as a safe relative path (no `..`, not absolute).
+pub(crate) fn safe_relative(path: &str) -> Option<PathBuf> {
+    let p = Path::new(path);
+    let ok = !path.is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)));
+    ok.then(|| p.to_path_buf())
+}
+
+/// A capture downloaded into a folder, with what was wrong with its files.
+#[derive(Debug)]
+pub(crate) struct Downloaded {
+    pub capture: Capture,
+    /// Problems per file path (unsafe path, size other than the upload recorded).
+    pub file_problems: BTreeMap<String, Vec<String>>,
+}
+
+impl Downloaded {
+    /// The capture, or a permanent `invalid_input` failure listing the files' problems.
+    pub fn require_clean(self) -> Result<Capture, JobFailure> {
+        if self.file_problems.is_empty() {
+            return Ok(self.capture);
+        }
+        let list: Vec<String> = self
+            .file_problems
+            .iter()
+            .map(|(f, p)| format!("{f}: {}", p.join("; ")))
+            .collect();
+        Err(JobFailure::permanent(
+            "invalid_input",
+            format!("capture {}: {}", self.capture.id, list.join(", ")),
+        ))
+    }
+}
+
+/// Downloads every file of a capture of the job's project into `root`, reporting the stage's
+/// progress from `span.0` to `span.1` by bytes. Unsafe paths are skipped and reported.
+pub(crate) async fn download_capture(
+    ctx: &StageContext,
+    id: CaptureId,
+    root: &Path,
+    span: (f64, f64),
+) -> Result<Downloaded, JobFailure> {
+    let capture = ctx.store.capture_get(id, Some(ctx.job.project_id)).await?;
+    tokio::fs::create_dir_all(root).await?;
+    let mut file_problems: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let total: u64 = capture.files.iter().map(|f| f.size).sum::<u64>().max(1);
+    let mut done = 0u64;
+    for f in &capture.files {
+        if ctx.is_cancelled() {
+            return Err(cancelled());
+        }
+        let Some(rel) = safe_relative(&f.path) else {
+            file_problems
+                .entry(f.path.clone())
+                .or_default()
+                .push("the path must be relative, without '..'".into());
+            continue;
+        };
+        let size = ctx
+            .blob
+            .get_to_file(&f.object_key, &root.join(&rel))
+            .await?;
+        if size != f.size {
+            file_problems
+                .entry(f.path.clone())
+                .or_default()
+                .push(format!(
+                    "stored object has {size} bytes, the upload recorded {}",
+                    f.size
+                ));
+        }
+        done += f.size;
+        ctx.progress(span.0 + (span.1 - span.0) * done as f64 / total as f64);
+    }
+    ctx.log(format!(
+        "downloaded capture {} ({} files, {} bytes)",
+        capture.id,
+        capture.files.len(),
+        total
+    ));
+    Ok(Downloaded {
+        capture,
+        file_problems,
+    })
+}
+
+/// Downloads the artifacts of a succeeded job of the job's project into `root` (a rectify
+/// job's: a rectify output folder `align` and `eval` read). Progress as above.
+pub(crate) async fn download_results(
+    ctx: &StageContext,
+    job_id: JobId,
+    root: &Path,
+    span: (f64, f64),
+) -> Result<flyscan_store::Job, JobFailure> {
+    let job = ctx.store.job_get(job_id, Some(ctx.job.project_id)).await?;
+    if job.state != JobState::Succeeded {
+        return Err(JobFailure::permanent(
+            "invalid_input",
+            format!(
+                "job {job_id} is {}: only a succeeded job has results",
+                job.state
+            ),
+        ));
+    }
+    let artifacts = ctx.store.artifact_list(job_id).await?;
+    tokio::fs::create_dir_all(root).await?;
+    let total: u64 = artifacts.iter().map(|a| a.size).sum::<u64>().max(1);
+    let mut done = 0u64;
+    for a in &artifacts {
+        if ctx.is_cancelled() {
+            return Err(cancelled());
+        }
+        let rel = safe_relative(&a.name).ok_or_else(|| {
+            JobFailure::permanent(
+                "invalid_input",
+                format!(
+                    "job {job_id}: artifact name {:?} is not a relative path",
+                    a.name
+                ),
+            )
+        })?;
+        ctx.blob.get_to_file(&a.object_key, &root.join(rel)).await?;
+        done += a.size;
+        ctx.progress(span.0 + (span.1 - span.0) * done as f64 / total as f64);
+    }
+    ctx.log(format!(
+        "downloaded the results of job {job_id} ({} files)",
+        artifacts.len()
+    ));
+    Ok(job)
+}
+
+/// The media type of an output file, by extension.
+pub(crate) fn content_type(name: &str) -> &'static str {
+    match name.rsplit('.').next() {
+        Some("json") => "application/json",
+        Some("html") => "text/html",
+        Some("png") => "image/png",
+        Some("svg") => "image/svg+xml",
+        Some("tum") => "text/plain",
+        _ => "application/octet-stream",
+    }
+}
+
+/// Relative `/`-separated paths of the files under `dir`, sorted.
+pub(crate) fn list_files(dir: &Path) -> Result<Vec<String>, JobFailure> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<String>) -> std::io::Result<()> {
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            if path.is_dir() {
+                walk(root, &path, out)?;
+            } else if let Ok(rel) = path.strip_prefix(root) {
+                out.push(rel.to_string_lossy().replace('\\', "/"));
+            }
+        }
+        Ok(())
+    }
+    let mut files = Vec::new();
+    walk(dir, dir, &mut files)?;
+    files.sort();
+    Ok(files)
+}
+
+/// Publishes the given files of `dir` (relative paths) as artifacts under the same names;
+/// the checkpoint is the list of artifacts.
+pub(crate) async fn publish_files(
+    ctx: &StageContext,
+    dir: &Path,
+    files: &[String],
+) -> Result<Bytes, JobFailure> {
+    let total = files.len().max(1);
+    let mut published = Vec::new();
+    for (i, rel) in files.iter().enumerate() {
+        if ctx.is_cancelled() {
+            return Err(cancelled());
+        }
+        let artifact = ctx
+            .publish_file(rel, content_type(rel), &dir.join(rel))
+            .await?;
+        published.push(artifact);
+        ctx.progress((i + 1) as f64 / total as f64);
+    }
+    ctx.log(format!("published {} artifacts", published.len()));
+    Ok(Bytes::from(serde_json::to_vec(&published)?))
+}
+
+/// Publishes every file under `dir`.
+pub(crate) async fn publish_dir(ctx: &StageContext, dir: &Path) -> Result<Bytes, JobFailure> {
+    let files = list_files(dir)?;
+    publish_files(ctx, dir, &files).await
+}
+
+/// A stage's checkpoint read back as JSON.
+pub(crate) async fn checkpoint_json<T: DeserializeOwned>(
+    ctx: &StageContext,
+    stage: &str,
+) -> Result<T, JobFailure> {
+    let bytes = ctx.checkpoint(stage).await?;
+    serde_json::from_slice(&bytes).map_err(|e| {
+        JobFailure::permanent(
+            "internal",
+            format!("the checkpoint of {stage:?} does not read back: {e}"),
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_plain_relative_paths_are_accepted() {
+        assert!(safe_relative("frames/000001.jpg").is_some());
+        assert!(safe_relative("rig.json").is_some());
+        for bad in ["", "/etc/passwd", "../x", "a/../../b", "./a"] {
+            assert!(safe_relative(bad).is_none(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn output_files_have_media_types() {
+        assert_eq!(content_type("a/b.json"), "application/json");
+        assert_eq!(content_type("merged.e57"), "application/octet-stream");
+        assert_eq!(content_type("top_view.png"), "image/png");
+    }
 }

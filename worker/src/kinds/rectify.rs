@@ -5,77 +5,28 @@
 //! output folder exactly as `flyscan rectify` does; stage `publish` uploads every output file as
 //! an artifact. Both are idempotent: a rerun replaces what an earlier attempt left.
 
-use crate::kinds::validate::safe_relative;
+use crate::kinds;
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
+use flyscan_api::RectifyParams;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
 use flyscan_pipeline::rectify_capture::{PipelineConfig, Stage, rectify_capture};
 use flyscan_store::{CaptureId, Job};
-use serde::Deserialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
 /// The `rectify` kind.
 #[derive(Debug, Clone, Copy)]
 pub struct Rectify;
 
-#[derive(Debug, Deserialize)]
-struct Params {
-    captures: Vec<CaptureId>,
-    #[serde(default)]
-    config: Option<PipelineConfig>,
-    #[serde(default)]
-    baselines: bool,
-}
-
 fn params(job: &Job) -> Result<(CaptureId, PipelineConfig, bool), JobFailure> {
-    let bad = |why: String| {
-        JobFailure::permanent(
-            "invalid_params",
-            format!(
-                "rectify takes {{\"captures\": [one capture id], \"config\"?: {{...}}}}: {why}"
-            ),
-        )
-    };
-    let p: Params = serde_json::from_value(job.params.clone()).map_err(|e| bad(e.to_string()))?;
-    match p.captures.as_slice() {
-        [one] => Ok((*one, p.config.unwrap_or_default(), p.baselines)),
-        other => Err(bad(format!("got {} capture ids", other.len()))),
-    }
-}
-
-/// Downloads a capture's files into `root`, refusing unsafe paths.
-async fn download_capture(
-    ctx: &StageContext,
-    id: CaptureId,
-    root: &Path,
-) -> Result<(), JobFailure> {
-    let capture = ctx.store.capture_get(id, Some(ctx.job.project_id)).await?;
-    tokio::fs::create_dir_all(root).await?;
-    let total: u64 = capture.files.iter().map(|f| f.size).sum::<u64>().max(1);
-    let mut done = 0u64;
-    for f in &capture.files {
-        if ctx.is_cancelled() {
-            return Err(JobFailure::retryable("cancelled", "cancelled"));
-        }
-        let rel = safe_relative(&f.path).ok_or_else(|| {
-            JobFailure::permanent(
-                "invalid_input",
-                format!("{}: the path must be relative, without '..'", f.path),
-            )
-        })?;
-        ctx.blob.get_to_file(&f.object_key, &root.join(rel)).await?;
-        done += f.size;
-        ctx.progress(0.1 * done as f64 / total as f64);
-    }
-    ctx.log(format!(
-        "downloaded {} files ({total} bytes)",
-        capture.files.len()
-    ));
-    Ok(())
+    let p: RectifyParams = kinds::params(job)?;
+    let capture = kinds::one(&p.captures, "rectify", "capture")?;
+    let config = kinds::config(&p.config, "rectify")?;
+    Ok((CaptureId(capture), config, p.baselines))
 }
 
 /// The share of the job stage each pipeline stage takes (downloading is the first 10%), so
@@ -97,7 +48,9 @@ fn out_dir(ctx: &StageContext) -> PathBuf {
 async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let (capture_id, config, baselines) = params(&ctx.job)?;
     let root = ctx.workdir.join("capture");
-    download_capture(ctx, capture_id, &root).await?;
+    kinds::download_capture(ctx, capture_id, &root, (0.0, 0.1))
+        .await?
+        .require_clean()?;
     let out = out_dir(ctx);
     let summary = ctx
         .run_blocking(move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
@@ -119,7 +72,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                 },
             )?;
             if cancelled.load(Ordering::Relaxed) {
-                return Err(JobFailure::retryable("cancelled", "cancelled"));
+                return Err(kinds::cancelled());
             }
             let mut extra_files = Vec::new();
             if baselines
@@ -156,48 +109,13 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
 }
 
-fn content_type(name: &str) -> &'static str {
-    match name.rsplit('.').next() {
-        Some("json") => "application/json",
-        Some("html") => "text/html",
-        Some("png") => "image/png",
-        Some("svg") => "image/svg+xml",
-        Some("tum") => "text/plain",
-        _ => "application/octet-stream",
-    }
-}
-
 async fn publish(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let out = out_dir(ctx);
     if !out.exists() {
         // Another worker ran `rectify` (its scratch folder is gone): run it again here.
         rectify(ctx).await?;
     }
-    let mut files = Vec::new();
-    collect_files(&out, &out, &mut files)?;
-    files.sort();
-    let total = files.len().max(1);
-    let mut published = Vec::new();
-    for (i, rel) in files.iter().enumerate() {
-        let artifact = ctx
-            .publish_file(rel, content_type(rel), &out.join(rel))
-            .await?;
-        published.push(artifact);
-        ctx.progress((i + 1) as f64 / total as f64);
-    }
-    Ok(Bytes::from(serde_json::to_vec(&published)?))
-}
-
-fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<(), JobFailure> {
-    for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        if path.is_dir() {
-            collect_files(root, &path, out)?;
-        } else if let Ok(rel) = path.strip_prefix(root) {
-            out.push(rel.to_string_lossy().replace('\\', "/"));
-        }
-    }
-    Ok(())
+    kinds::publish_dir(ctx, &out).await
 }
 
 #[async_trait::async_trait]

@@ -6,12 +6,13 @@
 //! The server queues one when a capture's upload completes (the server never runs the
 //! pipeline itself).
 
+use crate::kinds::{Downloaded, download_capture};
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_store::{CaptureId, CaptureValidation, Job};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::{Component, Path, PathBuf};
+use std::path::Path;
 
 /// The `validate` kind.
 #[derive(Debug, Clone, Copy)]
@@ -72,13 +73,6 @@ fn params(job: &Job) -> Result<Params, JobFailure> {
         [one] => Ok(Params { capture_id: *one }),
         _ => Err(bad(format!("got {} capture ids", ids.len()))),
     }
-}
-
-/// A capture file's path as a safe relative path (no `..`, not absolute).
-pub(crate) fn safe_relative(path: &str) -> Option<PathBuf> {
-    let p = Path::new(path);
-    let ok = !path.is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)));
-    ok.then(|| p.to_path_buf())
 }
 
 /// Splits a pipeline error into (file inside the capture, message).
@@ -146,49 +140,13 @@ impl JobKind for Validate {
 async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let started = std::time::Instant::now();
     let p = params(&ctx.job)?;
-    let capture = ctx
-        .store
-        .capture_get(p.capture_id, Some(ctx.job.project_id))
-        .await?;
     let root = ctx.workdir.join("capture");
-    tokio::fs::create_dir_all(&root).await?;
-    let mut file_problems: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    // Downloading is the first half of the stage.
+    let Downloaded {
+        capture,
+        mut file_problems,
+    } = download_capture(ctx, p.capture_id, &root, (0.0, 0.5)).await?;
     let mut problems = Vec::new();
-    let total: u64 = capture.files.iter().map(|f| f.size).sum::<u64>().max(1);
-    let mut done = 0u64;
-    for f in &capture.files {
-        if ctx.is_cancelled() {
-            return Err(JobFailure::retryable("cancelled", "cancelled"));
-        }
-        let Some(rel) = safe_relative(&f.path) else {
-            file_problems
-                .entry(f.path.clone())
-                .or_default()
-                .push("the path must be relative, without '..'".into());
-            continue;
-        };
-        let size = ctx
-            .blob
-            .get_to_file(&f.object_key, &root.join(&rel))
-            .await?;
-        if size != f.size {
-            file_problems
-                .entry(f.path.clone())
-                .or_default()
-                .push(format!(
-                    "stored object has {size} bytes, the upload recorded {}",
-                    f.size
-                ));
-        }
-        done += f.size;
-        // Downloading is the first half of the stage.
-        ctx.progress(0.5 * done as f64 / total as f64);
-    }
-    ctx.log(format!(
-        "downloaded {} files ({} bytes)",
-        capture.files.len(),
-        total
-    ));
     let summary = if file_problems.is_empty() {
         let dir = root.clone();
         let opened = ctx
@@ -247,15 +205,6 @@ async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn only_plain_relative_paths_are_accepted() {
-        assert!(safe_relative("frames/000001.jpg").is_some());
-        assert!(safe_relative("rig.json").is_some());
-        for bad in ["", "/etc/passwd", "../x", "a/../../b", "./a"] {
-            assert!(safe_relative(bad).is_none(), "{bad:?}");
-        }
-    }
 
     #[test]
     fn errors_are_located_relative_to_the_capture() {

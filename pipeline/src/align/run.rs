@@ -1,0 +1,108 @@
+//! `flyscan align` as one library call, shared by the command and the service's `align` and
+//! `survey` jobs: load every input, align them into the first one's frame, and write the
+//! output folder (merged cloud, transforms, diagnostics with timings, top view).
+
+use super::inputs::{LoadOptions, LoadedScan, load_input};
+use super::output::{diagnostics_json, write_alignment};
+use super::{AlignConfig, Alignment, align_scans};
+use crate::error::{Error, Result};
+use nalgebra::Isometry3;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What to align and where the result goes.
+#[derive(Debug, Clone)]
+pub struct AlignRequest<'a> {
+    /// Rectify output folders, static capture folders or scan files; the first is the frame.
+    pub inputs: &'a [PathBuf],
+    /// An initial transform per input (into the first one's frame): ICP alone refines them.
+    pub guesses: Option<&'a [Isometry3<f64>]>,
+    pub config: &'a AlignConfig,
+    /// Thin the merged cloud to one point per voxel of this edge, metres.
+    pub voxel_m: Option<f64>,
+    pub output: &'a Path,
+    /// Replace a non-empty output folder.
+    pub overwrite: bool,
+}
+
+/// The loaded inputs, their alignment and how long each part took.
+#[derive(Debug, Clone)]
+pub struct AlignRun {
+    pub inputs: Vec<LoadedScan>,
+    pub alignment: Alignment,
+    pub load_s: f64,
+    pub align_s: f64,
+    /// The files written.
+    pub files: Vec<PathBuf>,
+}
+
+/// Loads, aligns and writes. `progress(phase, fraction)` reports `load` then `align`.
+pub fn align_inputs(
+    request: &AlignRequest<'_>,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<AlignRun> {
+    if request.inputs.len() < 2 {
+        return Err(Error::Stage(format!(
+            "align needs at least two inputs, got {}",
+            request.inputs.len()
+        )));
+    }
+    if let Some(v) = request.voxel_m
+        && !(v.is_finite() && v > 0.0)
+    {
+        return Err(Error::Stage(format!(
+            "the voxel must be a positive length in metres, got {v}"
+        )));
+    }
+    if let Some(g) = request.guesses
+        && g.len() != request.inputs.len()
+    {
+        return Err(Error::Stage(format!(
+            "{} initial transforms for {} inputs",
+            g.len(),
+            request.inputs.len()
+        )));
+    }
+    let started = Instant::now();
+    let options = LoadOptions::default();
+    let mut inputs = Vec::with_capacity(request.inputs.len());
+    for (i, path) in request.inputs.iter().enumerate() {
+        let loaded = load_input(path, &options)?;
+        tracing::info!(
+            scan = %loaded.cloud.name, kind = ?loaded.kind, points = loaded.scan.points.len(),
+            landmarks = loaded.cloud.landmarks.as_ref().map_or(0, Vec::len), "loaded"
+        );
+        inputs.push(loaded);
+        progress("load", (i + 1) as f64 / request.inputs.len() as f64);
+    }
+    let load_s = started.elapsed().as_secs_f64();
+    let clouds: Vec<_> = inputs.iter().map(|i| i.cloud.clone()).collect();
+    let started = Instant::now();
+    let alignment = align_scans(&clouds, request.guesses, request.config, &|f| {
+        progress("align", f)
+    })?;
+    let align_s = started.elapsed().as_secs_f64();
+    let mut diagnostics = diagnostics_json(&inputs, &alignment);
+    if let Some(obj) = diagnostics.as_object_mut() {
+        obj.insert(
+            "timings_s".into(),
+            serde_json::json!({ "load": load_s, "align": align_s }),
+        );
+    }
+    let files = write_alignment(
+        request.output,
+        &inputs,
+        &alignment,
+        request.config,
+        request.voxel_m,
+        &diagnostics,
+        request.overwrite,
+    )?;
+    Ok(AlignRun {
+        inputs,
+        alignment,
+        load_s,
+        align_s,
+        files,
+    })
+}

@@ -1,0 +1,126 @@
+//! `calibrate`: the rig's extrinsic from one static capture (DESIGN §4 step 2), as
+//! `flyscan calibrate CAPTURE -o rig.json` does. Params [`flyscan_api::CalibrateParams`]:
+//! `{"captures": ["<id>"], "config"?: {...}, "refine"?: bool}` (`refine`: start from the
+//! extrinsic in the capture's rig.json, `flyscan calibrate --init`). Stage `calibrate`
+//! downloads the capture, runs [`flyscan_pipeline::calibrate::calibrate`] and writes `rig.json`
+//! with `rig.calibration/` (diagnostics.json, matches.png, overlay.png) beside it through
+//! [`flyscan_pipeline::calibrate::write_calibration`]; stage `publish` makes them artifacts.
+//! The rig.json is what a later upload of aerial captures carries.
+
+use crate::kinds;
+use crate::{JobFailure, JobKind, StageContext};
+use bytes::Bytes;
+use flyscan_api::CalibrateParams;
+use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate, write_calibration};
+use flyscan_pipeline::capture::Capture;
+use flyscan_pipeline::geometry::isometry_to_wxyz;
+use flyscan_store::{CaptureId, Job};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+
+/// The `calibrate` kind.
+#[derive(Debug, Clone, Copy)]
+pub struct Calibrate;
+
+/// The rig file written (and published) by the kind.
+pub const RIG_OUTPUT: &str = "rig.json";
+
+fn params(job: &Job) -> Result<(CaptureId, CalibrateConfig, bool), JobFailure> {
+    let p: CalibrateParams = kinds::params(job)?;
+    let capture = kinds::one(&p.captures, "calibrate", "static capture")?;
+    let config = kinds::config(&p.config, "calibrate")?;
+    Ok((CaptureId(capture), config, p.refine))
+}
+
+fn out_dir(ctx: &StageContext) -> PathBuf {
+    ctx.workdir.join("out")
+}
+
+async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
+    let (capture_id, config, refine) = params(&ctx.job)?;
+    let root = ctx.workdir.join("capture");
+    kinds::download_capture(ctx, capture_id, &root, (0.0, 0.1))
+        .await?
+        .require_clean()?;
+    let out = out_dir(ctx);
+    let summary = ctx
+        .run_blocking(
+            move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
+                let capture = Capture::open(&root)?;
+                let init = match (refine, capture.rig.extrinsic) {
+                    (false, _) => None,
+                    (true, Some(e)) => Some(e.camera_from_scanner()),
+                    (true, None) => {
+                        return Err(JobFailure::permanent(
+                            "invalid_input",
+                            "refine was asked for but the capture's rig.json has no extrinsic",
+                        ));
+                    }
+                };
+                let cal = calibrate(&capture, init.as_ref(), &config, &|f| {
+                    progress(0.1 + 0.85 * f.clamp(0.0, 1.0))
+                })?;
+                if cancelled.load(Ordering::Relaxed) {
+                    return Err(kinds::cancelled());
+                }
+                if out.exists() {
+                    std::fs::remove_dir_all(&out)?;
+                }
+                std::fs::create_dir_all(&out)?;
+                write_calibration(
+                    &out.join(RIG_OUTPUT),
+                    &capture.rig,
+                    &cal,
+                    &capture.scan,
+                    &config,
+                )?;
+                let (q, t) = isometry_to_wxyz(&cal.extrinsic_camera_scanner);
+                let d = &cal.diagnostics;
+                Ok(serde_json::json!({
+                    "rotation_wxyz": q,
+                    "translation_m": t,
+                    "sigma_rotation_deg": d.sigma_rotation_deg,
+                    "sigma_translation_m": d.sigma_translation_m,
+                    "matches_after_ransac": d.matches_after_ransac,
+                    "residual_rms_deg": d.residual_rms_deg,
+                    "warnings": d.warnings,
+                }))
+            },
+        )
+        .await??;
+    ctx.progress(1.0);
+    Ok(Bytes::from(serde_json::to_vec(&summary)?))
+}
+
+#[async_trait::async_trait]
+impl JobKind for Calibrate {
+    fn name(&self) -> &'static str {
+        "calibrate"
+    }
+
+    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+        params(job)?;
+        Ok(vec!["calibrate".into(), "publish".into()])
+    }
+
+    async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
+        match stage {
+            "calibrate" => run(ctx).await,
+            "publish" => {
+                let out = out_dir(ctx);
+                if !out.exists() {
+                    run(ctx).await?;
+                }
+                kinds::publish_dir(ctx, &out).await
+            }
+            other => Err(JobFailure::permanent(
+                "internal",
+                format!("calibrate has no stage {other:?}"),
+            )),
+        }
+    }
+
+    async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
+        kinds::checkpoint_json(ctx, "calibrate").await
+    }
+}

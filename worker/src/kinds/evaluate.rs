@@ -1,0 +1,142 @@
+//! `evaluate`: scores a succeeded rectify job against the truth of a simulated capture
+//! (DESIGN §4 step 8), as `flyscan eval RESULTS --truth CAPTURE/truth --capture CAPTURE
+//! [--reference STATIC]` does, through [`flyscan_pipeline::eval_run::evaluate_and_plot`].
+//! Params [`flyscan_api::EvaluateParams`]: `{"job": "<rectify job>", "captures"?: [the capture
+//! with `truth/`, by default the job's own], "reference"?: "<static capture>",
+//! "max_points"?: n}`. Stage `evaluate` downloads the results, the capture and the reference
+//! and writes metrics.json and the point-error histograms; stage `publish` makes those
+//! artifacts (the rectify job's own files stay with that job).
+
+use crate::kinds;
+use crate::{JobFailure, JobKind, StageContext};
+use bytes::Bytes;
+use flyscan_api::EvaluateParams;
+use flyscan_pipeline::eval_run::evaluate_and_plot;
+use flyscan_store::{CaptureId, Job, JobId};
+use std::path::PathBuf;
+
+/// The `evaluate` kind.
+#[derive(Debug, Clone, Copy)]
+pub struct Evaluate;
+
+fn params(job: &Job) -> Result<EvaluateParams, JobFailure> {
+    let p: EvaluateParams = kinds::params(job)?;
+    if p.captures.len() > 1 {
+        return Err(JobFailure::permanent(
+            "invalid_params",
+            format!(
+                "evaluate takes at most one capture, got {}",
+                p.captures.len()
+            ),
+        ));
+    }
+    Ok(p)
+}
+
+fn results_dir(ctx: &StageContext) -> PathBuf {
+    ctx.workdir.join("results")
+}
+
+/// The checkpoint of stage `evaluate`: the metrics and the files to publish.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct Done {
+    metrics: serde_json::Value,
+    files: Vec<String>,
+}
+
+async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
+    let p = params(&ctx.job)?;
+    let results = results_dir(ctx);
+    let rectified = kinds::download_results(ctx, JobId(p.job), &results, (0.0, 0.3)).await?;
+    if rectified.kind != "rectify" {
+        return Err(JobFailure::permanent(
+            "invalid_params",
+            format!("job {} is a {} job, not rectify", p.job, rectified.kind),
+        ));
+    }
+    let capture_id = match p.captures.first() {
+        Some(id) => *id,
+        None => {
+            let theirs: flyscan_api::RectifyParams = kinds::params(&rectified)?;
+            kinds::one(&theirs.captures, "rectify", "capture")?
+        }
+    };
+    let capture = ctx.workdir.join("capture");
+    kinds::download_capture(ctx, CaptureId(capture_id), &capture, (0.3, 0.6))
+        .await?
+        .require_clean()?;
+    if !capture.join("truth").is_dir() {
+        return Err(JobFailure::permanent(
+            "no_truth",
+            format!(
+                "capture {capture_id} has no truth/ folder: only simulated captures uploaded \
+                 with their truth can be evaluated"
+            ),
+        ));
+    }
+    let reference = match p.reference {
+        Some(id) => {
+            let dir = ctx.workdir.join("reference");
+            kinds::download_capture(ctx, CaptureId(id), &dir, (0.6, 0.7))
+                .await?
+                .require_clean()?;
+            Some(dir)
+        }
+        None => None,
+    };
+    let max_points = p.max_points;
+    let out = results.clone();
+    let done = ctx
+        .run_blocking(move |progress, _cancelled| -> Result<Done, JobFailure> {
+            progress(0.7);
+            let e = evaluate_and_plot(
+                &out,
+                &capture.join("truth"),
+                Some(&capture),
+                max_points,
+                reference.as_deref(),
+            )?;
+            Ok(Done {
+                metrics: serde_json::to_value(&e.metrics)?,
+                files: e.files,
+            })
+        })
+        .await??;
+    ctx.progress(1.0);
+    Ok(Bytes::from(serde_json::to_vec(&done)?))
+}
+
+#[async_trait::async_trait]
+impl JobKind for Evaluate {
+    fn name(&self) -> &'static str {
+        "evaluate"
+    }
+
+    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+        params(job)?;
+        Ok(vec!["evaluate".into(), "publish".into()])
+    }
+
+    async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
+        match stage {
+            "evaluate" => run(ctx).await,
+            "publish" => {
+                let dir = results_dir(ctx);
+                if !dir.exists() {
+                    run(ctx).await?;
+                }
+                let done: Done = kinds::checkpoint_json(ctx, "evaluate").await?;
+                kinds::publish_files(ctx, &dir, &done.files).await
+            }
+            other => Err(JobFailure::permanent(
+                "internal",
+                format!("evaluate has no stage {other:?}"),
+            )),
+        }
+    }
+
+    async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
+        let done: Done = kinds::checkpoint_json(ctx, "evaluate").await?;
+        Ok(done.metrics)
+    }
+}

@@ -1,0 +1,533 @@
+//! The pipeline job kinds on tiny simulated captures (generated once for this file):
+//! `calibrate` finds the static rig's extrinsic; a `survey` of two aerial captures of one scene
+//! rectifies each in a child job and aligns them with the true relative pose; `align` of the
+//! same two results agrees; `evaluate` scores a rectification against the capture's truth; a
+//! failed child fails its survey with the child's reason, and cancelling a survey cancels its
+//! children.
+#![allow(clippy::unwrap_used)]
+
+use flyscan_pipeline::capture::Capture as PipelineCapture;
+use flyscan_pipeline::evaluate::Truth;
+use flyscan_store::testkit::{BlobBackend, TestBlob, test_blob};
+use flyscan_store::*;
+use flyscan_worker::*;
+use nalgebra::Isometry3;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+struct Sims {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+/// Two aerial captures of the temple 10 m and 90° apart (extrinsic given), and a static one
+/// without its extrinsic (for calibration), simulated once in parallel.
+fn sims() -> &'static Sims {
+    static SIMS: OnceLock<Sims> = OnceLock::new();
+    SIMS.get_or_init(|| {
+        use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().to_path_buf();
+        let runs = [
+            (
+                "a1",
+                SimConfig {
+                    give_extrinsic: true,
+                    ..SimConfig::new(SceneKind::Temple, MotionKind::Balloon, Scale::Tiny, 1)
+                },
+            ),
+            (
+                "a2",
+                SimConfig {
+                    give_extrinsic: true,
+                    origin_s: Some([-26.0, -16.0, 17.0]),
+                    heading_deg: 90.0,
+                    ..SimConfig::new(SceneKind::Temple, MotionKind::Balloon, Scale::Tiny, 2)
+                },
+            ),
+            (
+                "g",
+                SimConfig {
+                    max_frames: Some(4),
+                    ..SimConfig::new(SceneKind::Temple, MotionKind::Static, Scale::Tiny, 1)
+                },
+            ),
+        ];
+        std::thread::scope(|s| {
+            for (name, config) in &runs {
+                let out = root.join(name);
+                s.spawn(move || flyscan_sim::simulate(config, &out, &|_| {}).unwrap());
+            }
+        });
+        Sims { _dir: dir, root }
+    })
+}
+
+/// A store on SQLite with the system clock (parked jobs wake by real time here), a local
+/// blob store, and a project.
+struct Env {
+    db: Db,
+    blob: TestBlob,
+    project: Project,
+}
+
+struct Db {
+    store: Arc<dyn Store>,
+    _dir: tempfile::TempDir,
+}
+
+async fn env(name: &str) -> Env {
+    let dir = tempfile::tempdir().unwrap();
+    let url = format!("sqlite://{}", dir.path().join("test.db").display());
+    let store = flyscan_store::connect(&url, Arc::new(SystemClock)).await.unwrap();
+    let db = Db { store, _dir: dir };
+    let blob = test_blob(BlobBackend::Local, name).unwrap();
+    let project = db.store.project_create("p").await.unwrap();
+    // The simulations are shared by the tests of this file (whichever asks first makes them).
+    tokio::task::spawn_blocking(sims).await.unwrap();
+    Env { db, blob, project }
+}
+
+fn config(id: &str) -> WorkerConfig {
+    WorkerConfig {
+        worker_id: id.into(),
+        heartbeat: Duration::from_millis(100),
+        poll: Duration::from_millis(100),
+        report_interval: Duration::from_millis(20),
+        ..WorkerConfig::default()
+    }
+}
+
+fn worker(env: &Env, registry: Registry, id: &str) -> Worker {
+    Worker::new(
+        env.db.store.clone(),
+        env.blob.blob.clone(),
+        Arc::new(registry),
+        config(id),
+    )
+}
+
+/// Uploads every file of a simulated capture folder (truth/ included) as a capture.
+async fn upload(env: &Env, name: &str) -> Capture {
+    let dir = sims().root.join(name);
+    let capture = env
+        .db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: env.project.id,
+            name: name.into(),
+            kind: "aerial".into(),
+        })
+        .await
+        .unwrap();
+    let mut stack = vec![dir.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let rel = path
+                .strip_prefix(&dir)
+                .unwrap()
+                .to_string_lossy()
+                .replace('\\', "/");
+            let key = format!("captures/{}/{rel}", capture.id);
+            let size = env.blob.blob.put_file(&key, &path).await.unwrap();
+            let sha256 = flyscan_worker::kind::sha256_file(&path).await.unwrap();
+            env.db
+                .store
+                .capture_file_add(CaptureFileAdd {
+                    capture_id: capture.id,
+                    path: rel,
+                    object_key: key,
+                    size,
+                    sha256,
+                })
+                .await
+                .unwrap();
+        }
+    }
+    env.db.store.capture_get(capture.id, None).await.unwrap()
+}
+
+async fn create(env: &Env, kind: &str, params: serde_json::Value) -> Job {
+    env.db
+        .store
+        .job_create(JobCreate::new(env.project.id, kind, params))
+        .await
+        .unwrap()
+        .job
+}
+
+/// Runs claimable jobs on this task until `id` ends (at most 5 minutes).
+async fn run_until_done(env: &Env, w: &Worker, id: JobId) -> Job {
+    let start = Instant::now();
+    loop {
+        let job = env.db.store.job_get(id, None).await.unwrap();
+        if job.state.is_terminal() {
+            return job;
+        }
+        assert!(start.elapsed() < Duration::from_secs(300), "{job:?}");
+        if w.run_once().await.unwrap().is_none() {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+}
+
+async fn artifact_bytes(env: &Env, job: JobId, name: &str) -> Vec<u8> {
+    let a = env.db.store.artifact_get(job, name).await.unwrap();
+    let bytes = env.blob.blob.get(&a.object_key).await.unwrap();
+    use sha2::Digest;
+    assert_eq!(a.sha256, hex::encode(sha2::Sha256::digest(&bytes)));
+    bytes.to_vec()
+}
+
+fn artifact_names(artifacts: &[Artifact]) -> Vec<&str> {
+    artifacts.iter().map(|a| a.name.as_str()).collect()
+}
+
+/// `T_W1_W2` from the truth: W = the camera at a capture's first frame exposure midpoint.
+fn truth_between(first: &Path, second: &Path) -> Isometry3<f64> {
+    let world = |dir: &Path| {
+        let c = PipelineCapture::open(dir).unwrap();
+        Truth::read(&dir.join("truth"))
+            .unwrap()
+            .t_scene_camera
+            .pose_at(c.frames[0].t_mid_s())
+            .unwrap()
+    };
+    world(first).inverse() * world(second)
+}
+
+/// The second scan's transform in a transforms.json.
+fn second_transform(bytes: &[u8]) -> Isometry3<f64> {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("transforms.json");
+    std::fs::write(&path, bytes).unwrap();
+    let file = flyscan_pipeline::align::output::TransformsFile::read(&path).unwrap();
+    assert_eq!(file.scans.len(), 2);
+    file.isometries()[1]
+}
+
+fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    (
+        (estimate.translation.vector - truth.translation.vector).norm(),
+        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+    )
+}
+
+fn all_stages_checkpointed(job: &Job, names: &[&str]) {
+    let got: Vec<&str> = job.stages.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(got, names, "{job:?}");
+    assert!(job.stages.iter().all(|s| s.checkpoint_key.is_some()));
+    assert!((job.progress - 1.0).abs() < 1e-9);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrate_finds_the_extrinsic_of_a_static_capture() {
+    let env = env("calibrate").await;
+    let w = worker(&env, default_registry(), "w");
+    let capture = upload(&env, "g").await;
+    let job = create(&env, "calibrate", json!({"captures": [capture.id]})).await;
+    let done = run_until_done(&env, &w, job.id).await;
+    assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
+    all_stages_checkpointed(&done, &["calibrate", "publish"]);
+    let artifacts = env.db.store.artifact_list(job.id).await.unwrap();
+    let names = artifact_names(&artifacts);
+    for f in [
+        "rig.json",
+        "rig.calibration/diagnostics.json",
+        "rig.calibration/matches.png",
+        "rig.calibration/overlay.png",
+    ] {
+        assert!(names.contains(&f), "{f} missing from {names:?}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rig_path = dir.path().join("rig.json");
+    std::fs::write(&rig_path, artifact_bytes(&env, job.id, "rig.json").await).unwrap();
+    let estimated = flyscan_pipeline::rig::Rig::read(&rig_path)
+        .unwrap()
+        .extrinsic
+        .unwrap()
+        .camera_from_scanner();
+    let truth = flyscan_pipeline::rig::Rig::read(&sims().root.join("g/truth/rig.json"))
+        .unwrap()
+        .extrinsic
+        .unwrap()
+        .camera_from_scanner();
+    let (dt, dr) = errors(&estimated, &truth);
+    assert!(dr < 0.3 && dt < 0.025, "{dr} deg, {dt} m");
+    let result = done.result.unwrap();
+    assert!(
+        result["sigma_rotation_deg"].as_f64().unwrap() > 0.0,
+        "{result}"
+    );
+
+    // Refining needs an extrinsic in the capture: a permanent failure naming the cause.
+    let job = create(
+        &env,
+        "calibrate",
+        json!({"captures": [capture.id], "refine": true}),
+    )
+    .await;
+    let failed = run_until_done(&env, &w, job.id).await;
+    assert_eq!(failed.state, JobState::Failed);
+    let error = failed.last_error.unwrap();
+    assert!(error.message.contains("no extrinsic"), "{error:?}");
+    assert_eq!(failed.attempt, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_one() {
+    let env = env("survey").await;
+    let a1 = upload(&env, "a1").await;
+    let a2 = upload(&env, "a2").await;
+    let survey = create(
+        &env,
+        "survey",
+        json!({"captures": [a1.id, a2.id], "align": {"voxel": 0.2}}),
+    )
+    .await;
+    // Two workers in the background, as a deployment runs them.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mut handles = Vec::new();
+    for i in 0..2 {
+        let w = worker(&env, default_registry(), &format!("w{i}"));
+        let rx = stop_rx.clone();
+        handles.push(tokio::spawn(async move { w.run(rx).await }));
+    }
+    let start = Instant::now();
+    let done = loop {
+        let j = env.db.store.job_get(survey.id, None).await.unwrap();
+        if j.state.is_terminal() {
+            break j;
+        }
+        assert!(start.elapsed() < Duration::from_secs(300), "{j:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
+    all_stages_checkpointed(&done, &["fanout", "wait", "align", "publish"]);
+    let events = env.db.store.job_events(survey.id, 0, 500).await.unwrap();
+    assert!(
+        events.iter().any(|e| e.kind == "waiting"),
+        "the survey waited parked, not on a worker"
+    );
+
+    let children = env
+        .db
+        .store
+        .job_list(JobList {
+            project_id: env.project.id,
+            state: None,
+            kind: None,
+            parent_id: Some(survey.id),
+            limit: 10,
+            before: None,
+        })
+        .await
+        .unwrap()
+        .items;
+    assert_eq!(children.len(), 2);
+    assert!(
+        children
+            .iter()
+            .all(|c| c.kind == "rectify" && c.state == JobState::Succeeded)
+    );
+    let artifacts = env.db.store.artifact_list(survey.id).await.unwrap();
+    let names = artifact_names(&artifacts);
+    for f in [
+        "merged.e57",
+        "transforms.json",
+        "diagnostics.json",
+        "top_view.png",
+        "survey.json",
+    ] {
+        assert!(names.contains(&f), "{f} missing from {names:?}");
+    }
+    let truth = truth_between(&sims().root.join("a1"), &sims().root.join("a2"));
+    let found = second_transform(&artifact_bytes(&env, survey.id, "transforms.json").await);
+    let (dt, dr) = errors(&found, &truth);
+    assert!(dt < 0.15 && dr < 0.6, "{dt} m, {dr} deg");
+
+    // `align` of the same two results (in capture order) finds the same transform.
+    let by_capture = |id: CaptureId| {
+        children
+            .iter()
+            .find(|c| c.params["captures"][0] == json!(id))
+            .unwrap()
+            .id
+    };
+    let (r1, r2) = (by_capture(a1.id), by_capture(a2.id));
+    let align = create(&env, "align", json!({"jobs": [r1, r2]})).await;
+    // `evaluate` of the first rectification against its capture's truth.
+    let eval = create(&env, "evaluate", json!({"job": r1, "max_points": 5000})).await;
+    let start = Instant::now();
+    for id in [align.id, eval.id] {
+        loop {
+            let j = env.db.store.job_get(id, None).await.unwrap();
+            if j.state.is_terminal() {
+                assert_eq!(j.state, JobState::Succeeded, "{:?}", j.last_error);
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(300), "{j:?}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    stop_tx.send(true).unwrap();
+    for h in handles {
+        h.await.unwrap();
+    }
+    let again = second_transform(&artifact_bytes(&env, align.id, "transforms.json").await);
+    let (dt, dr) = errors(&again, &found);
+    assert!(dt < 1e-6 && dr < 1e-6, "align vs survey: {dt} m, {dr} deg");
+
+    let eval_done = env.db.store.job_get(eval.id, None).await.unwrap();
+    all_stages_checkpointed(&eval_done, &["evaluate", "publish"]);
+    let metrics: serde_json::Value =
+        serde_json::from_slice(&artifact_bytes(&env, eval.id, "metrics.json").await).unwrap();
+    let median = |k: &str| metrics[k]["point_error_m"]["median"].as_f64().unwrap();
+    assert!(median("method") < median("raw") / 4.0, "{metrics}");
+    assert_eq!(eval_done.result.unwrap()["method"], metrics["method"]);
+    let png = artifact_bytes(&env, eval.id, "point_error_histogram.png").await;
+    assert!(png.starts_with(b"\x89PNG"));
+    let names: Vec<String> = env
+        .db
+        .store
+        .artifact_list(eval.id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|a| a.name)
+        .collect();
+    assert!(!names.iter().any(|n| n == "rectified.e57"), "{names:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
+    let env = env("survey_failures").await;
+    let a1 = upload(&env, "a1").await;
+    // The static capture has no extrinsic: its rectification fails for good at once.
+    let g = upload(&env, "g").await;
+
+    // Parked while the children run, without a worker: a worker of the survey kind alone
+    // parks it and has nothing more to claim.
+    let mut only_survey = Registry::new();
+    only_survey.register(flyscan_worker::kinds::survey::Survey::default());
+    let ws = worker(&env, only_survey, "ws");
+    let survey = create(&env, "survey", json!({"captures": [a1.id, g.id]})).await;
+    let r = ws.run_once().await.unwrap().unwrap();
+    assert!(matches!(r.outcome, Outcome::Waiting(_)), "{r:?}");
+    assert_eq!(r.stages_run, ["fanout", "wait"]);
+    assert!(ws.run_once().await.unwrap().is_none());
+    let parked = env.db.store.job_get(survey.id, None).await.unwrap();
+    assert_eq!(parked.state, JobState::Queued);
+
+    // The rectify worker fails the static capture's child; its end wakes the survey, which
+    // fails with the child's reason and cancels the other child.
+    let mut only_rectify = Registry::new();
+    only_rectify.register(flyscan_worker::kinds::rectify::Rectify);
+    let wr = worker(&env, only_rectify, "wr");
+    let children = |parent: JobId| {
+        let store = env.db.store.clone();
+        let project = env.project.id;
+        async move {
+            store
+                .job_list(JobList {
+                    project_id: project,
+                    state: None,
+                    kind: None,
+                    parent_id: Some(parent),
+                    limit: 10,
+                    before: None,
+                })
+                .await
+                .unwrap()
+                .items
+        }
+    };
+    let kids = children(survey.id).await;
+    let bad = kids
+        .iter()
+        .find(|c| c.params["captures"][0] == json!(g.id))
+        .unwrap()
+        .id;
+    // Run just the failing child (the other stays queued).
+    env.db
+        .store
+        .job_cancel(JobCancel {
+            job_id: kids.iter().find(|c| c.id != bad).unwrap().id,
+            project_id: None,
+            reason: "keep this test short".into(),
+        })
+        .await
+        .unwrap();
+    let r = wr.run_once().await.unwrap().unwrap();
+    assert_eq!(r.job_id, bad);
+    assert!(matches!(r.outcome, Outcome::Failed(_)), "{r:?}");
+    let r = ws.run_once().await.unwrap().unwrap();
+    assert_eq!(r.job_id, survey.id);
+    let failed = env.db.store.job_get(survey.id, None).await.unwrap();
+    assert_eq!(failed.state, JobState::Failed);
+    let error = failed.last_error.unwrap();
+    assert!(
+        error.code == "child_failed" || error.code == "child_cancelled",
+        "{error:?}"
+    );
+
+    // A failed child is named with its reason.
+    let survey = create(&env, "survey", json!({"captures": [g.id, a1.id]})).await;
+    assert!(matches!(
+        ws.run_once().await.unwrap().unwrap().outcome,
+        Outcome::Waiting(_)
+    ));
+    let kids = children(survey.id).await;
+    let bad = kids
+        .iter()
+        .find(|c| c.params["captures"][0] == json!(g.id))
+        .unwrap()
+        .id;
+    let r = wr.run_once().await.unwrap().unwrap();
+    let first_rectify = r.job_id;
+    if first_rectify != bad {
+        // The aerial child went first: stop it here, the failing one is next.
+        assert!(matches!(r.outcome, Outcome::Succeeded), "{r:?}");
+        wr.run_once().await.unwrap().unwrap();
+    }
+    let r = ws.run_once().await.unwrap().unwrap();
+    assert_eq!(r.job_id, survey.id);
+    let failed = env.db.store.job_get(survey.id, None).await.unwrap();
+    assert_eq!(failed.state, JobState::Failed);
+    let error = failed.last_error.unwrap();
+    assert_eq!(error.code, "child_failed");
+    assert!(
+        error.message.contains(&bad.to_string()) && error.message.contains("extrinsic"),
+        "{error:?}"
+    );
+
+    // Cancelling a parked survey cancels its queued children.
+    let survey = create(&env, "survey", json!({"captures": [a1.id, g.id]})).await;
+    assert!(matches!(
+        ws.run_once().await.unwrap().unwrap().outcome,
+        Outcome::Waiting(_)
+    ));
+    env.db
+        .store
+        .job_cancel(JobCancel {
+            job_id: survey.id,
+            project_id: Some(env.project.id),
+            reason: "user".into(),
+        })
+        .await
+        .unwrap();
+    let kids = children(survey.id).await;
+    assert_eq!(kids.len(), 2);
+    assert!(
+        kids.iter().all(|c| c.state == JobState::Cancelled),
+        "{kids:?}"
+    );
+    assert!(wr.run_once().await.unwrap().is_none());
+}
