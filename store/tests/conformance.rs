@@ -1205,6 +1205,7 @@ async fn a_parent_waits_for_its_children_and_cancels_and_retries_with_them(db: T
         .await
         .unwrap();
     assert!(parked.scheduled_at <= db.store.now(), "{parked:?}");
+    db.clock.advance(Duration::from_secs(1));
     let run3 = db.store.job_claim(claim("parent")).await.unwrap().unwrap();
     assert_eq!(run3.id, parent.id);
     // Nothing finished since this claim: the parent stays parked.
