@@ -81,7 +81,9 @@ struct Db {
 async fn env(name: &str) -> Env {
     let dir = tempfile::tempdir().unwrap();
     let url = format!("sqlite://{}", dir.path().join("test.db").display());
-    let store = flyscan_store::connect(&url, Arc::new(SystemClock)).await.unwrap();
+    let store = flyscan_store::connect(&url, Arc::new(SystemClock))
+        .await
+        .unwrap();
     let db = Db { store, _dir: dir };
     let blob = test_blob(BlobBackend::Local, name).unwrap();
     let project = db.store.project_create("p").await.unwrap();
