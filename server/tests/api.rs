@@ -399,7 +399,10 @@ async fn a_large_archive_is_unpacked_after_the_request() {
     let mut entries: Vec<(&str, &[u8])> = vec![
         ("big/rig.json", b"{}".as_slice()),
         ("big/scan.las", &scan),
-        ("big/frames.csv", b"index,file,t_start,exposure_s\n".as_slice()),
+        (
+            "big/frames.csv",
+            b"index,file,t_start,exposure_s\n".as_slice(),
+        ),
     ];
     entries.extend(frames.iter().map(|(p, d)| (p.as_str(), d.as_slice())));
     let archive = tar_of(&entries);

@@ -120,6 +120,7 @@ async fn upload(env: &Env, name: &str) -> Capture {
         .capture_create(CaptureCreate {
             project_id: env.project.id,
             name: name.into(),
+            archive: None,
             kind: "aerial".into(),
         })
         .await

@@ -3,6 +3,9 @@
 //! points near its two times and the matrix is banded (nalgebra has no banded solver, and no
 //! sparse crate is in the workspace; the band keeps the solve at `n b²` instead of `n³`).
 
+// Band entries are indexed by row and column throughout; index loops read like the maths.
+#![allow(clippy::needless_range_loop)]
+
 /// The lower band of a symmetric `n x n` matrix: entries `(i, j)` with `i - bw <= j <= i`.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Banded {
@@ -169,7 +172,8 @@ mod tests {
             }
             for i in 0..n {
                 for j in 0..n {
-                    prop_assert!((band.get(i, j) - if i.abs_diff(j) <= band.bandwidth() { a[(i, j)] } else { 0.0 }).abs() < 1e-12);
+                    let want = if i.abs_diff(j) <= band.bandwidth() { a[(i, j)] } else { 0.0 };
+                    prop_assert!((band.get(i, j) - want).abs() < 1e-12);
                 }
             }
             let rhs: Vec<f64> = (0..n).map(|_| next()).collect();
