@@ -106,13 +106,7 @@ impl JobKind for Calibrate {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "calibrate" => run(ctx).await,
-            "publish" => {
-                let out = out_dir(ctx);
-                if !out.exists() {
-                    run(ctx).await?;
-                }
-                kinds::publish_dir(ctx, &out).await
-            }
+            "publish" => kinds::publish_output(ctx, &out_dir(ctx), run(ctx)).await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("calibrate has no stage {other:?}"),

@@ -261,6 +261,20 @@ pub(crate) async fn publish_files(
     Ok(Bytes::from(serde_json::to_vec(&published)?))
 }
 
+/// The `publish` stage of a kind whose compute stage writes the folder `out`: `compute` (a
+/// future, so it runs only when awaited) rebuilds the folder when this worker lacks it, as
+/// after a resume on another worker; then every file in it is published.
+pub(crate) async fn publish_output(
+    ctx: &StageContext,
+    out: &Path,
+    compute: impl Future<Output = Result<Bytes, JobFailure>>,
+) -> Result<Bytes, JobFailure> {
+    if !out.exists() {
+        compute.await?;
+    }
+    publish_dir(ctx, out).await
+}
+
 /// Publishes every file under `dir`.
 pub(crate) async fn publish_dir(ctx: &StageContext, dir: &Path) -> Result<Bytes, JobFailure> {
     let files = list_files(dir)?;
