@@ -113,9 +113,39 @@ pub fn frames_csv(frames: &[FrameInfo]) -> String {
 
 /// Decodes a panorama and checks that it is 2:1; the error names the file.
 pub fn read_panorama_luma(path: &Path) -> Result<image::GrayImage> {
-    let img = read_image(path)?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let img = if bytes.starts_with(&[0xFF, 0xD8]) {
+        decode_jpeg_luma(path, &bytes)?
+    } else {
+        image::load_from_memory(&bytes)
+            .map_err(|e| Error::invalid(path, format!("image does not decode: {e}")))?
+            .into_luma8()
+    };
     check_panorama_shape(path, img.width(), img.height())?;
-    Ok(img.into_luma8())
+    Ok(img)
+}
+
+/// A JPEG decoded straight to its luma plane: skips the chroma upsampling and the colour
+/// conversion (and back to grey) that a decode to RGB would do on every tracked frame.
+fn decode_jpeg_luma(path: &Path, bytes: &[u8]) -> Result<image::GrayImage> {
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
+    let bad =
+        |e: &dyn std::fmt::Display| Error::invalid(path, format!("image does not decode: {e}"));
+    let options = DecoderOptions::default()
+        .jpeg_set_out_colorspace(ColorSpace::Luma)
+        .set_strict_mode(false);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    let pixels = decoder.decode().map_err(|e| bad(&e))?;
+    let (w, h) = decoder
+        .dimensions()
+        .ok_or_else(|| bad(&"no frame header"))?;
+    let (w, h) = (
+        u32::try_from(w).map_err(|e| bad(&e))?,
+        u32::try_from(h).map_err(|e| bad(&e))?,
+    );
+    image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| bad(&"fewer pixels than its size"))
 }
 
 /// Decodes a colour panorama and checks that it is 2:1.

@@ -3,7 +3,7 @@
 //! casting through the BVH. Geometry depends only on the scene kind, never on the seed, so
 //! every capture of one scene shares the frame S.
 
-use crate::bvh::Bvh;
+use crate::bvh::{Bvh, Hit};
 use crate::material::{Appearance, Material};
 use crate::mesh::{MaterialId, MeshBuilder};
 use nalgebra::Vector3;
@@ -116,17 +116,32 @@ impl Scene {
         t_max: f64,
     ) -> Option<SurfaceHit> {
         let hit = self.bvh.intersect(origin, dir, t_max)?;
-        let tri = &self.bvh.triangles()[hit.triangle as usize];
-        let mut n = tri.normal();
+        Some(self.surface_hit(origin, dir, hit))
+    }
+
+    /// [`Scene::cast`] for camera rays: the distance stays at the f32 traversal's precision
+    /// (micrometres), which texturing a pixel does not notice.
+    pub fn cast_view(
+        &self,
+        origin: &Vector3<f64>,
+        dir: &Vector3<f64>,
+        t_max: f64,
+    ) -> Option<SurfaceHit> {
+        let hit = self.bvh.intersect_coarse(origin, dir, t_max)?;
+        Some(self.surface_hit(origin, dir, hit))
+    }
+
+    fn surface_hit(&self, origin: &Vector3<f64>, dir: &Vector3<f64>, hit: Hit) -> SurfaceHit {
+        let mut n = self.bvh.normal(hit.triangle);
         if n.dot(dir) > 0.0 {
             n = -n;
         }
-        Some(SurfaceHit {
+        SurfaceHit {
             t: hit.t,
             point: origin + dir * hit.t,
             normal: n,
-            material: tri.material,
-        })
+            material: self.bvh.triangles()[hit.triangle as usize].material,
+        }
     }
 
     /// Reflectance and tint of a hit for a sample covering `fw` metres.

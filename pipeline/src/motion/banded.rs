@@ -100,10 +100,7 @@ impl Banded {
                 let k0 = j0.max(j.saturating_sub(bw));
                 let ri = i * w + bw - i;
                 let rj = j * w + bw - j;
-                let mut s = l.data[ri + j];
-                for k in k0..j {
-                    s -= l.data[ri + k] * l.data[rj + k];
-                }
+                let s = l.data[ri + j] - dot(&l.data[ri + k0..ri + j], &l.data[rj + k0..rj + j]);
                 if i == j {
                     if !(s > 0.0 && s.is_finite()) {
                         return None;
@@ -123,10 +120,8 @@ impl Banded {
         let mut y = b.to_vec();
         for i in 0..n {
             let ri = i * w + bw - i;
-            let mut s = y[i];
-            for k in i.saturating_sub(bw)..i {
-                s -= self.data[ri + k] * y[k];
-            }
+            let k0 = i.saturating_sub(bw);
+            let s = y[i] - dot(&self.data[ri + k0..ri + i], &y[k0..i]);
             y[i] = s / self.data[ri + i];
         }
         for i in (0..n).rev() {
@@ -138,6 +133,27 @@ impl Banded {
         }
         y
     }
+}
+
+/// Dot product with eight independent partial sums: a single running sum is one long chain of
+/// dependent additions, which the compiler may not reorder, and it held the factorisation of a
+/// full band (thousands of unknowns) to one addition per four cycles.
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0.0f64; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut tail = 0.0;
+    for (x, y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 #[cfg(test)]

@@ -461,7 +461,8 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && (0.0..=1.0).contains(&c.max_failed_fraction)
         && c.max_observation_span_s > 0.0
         && c.refine.knot_spacing_s.is_finite()
-        && c.refine.knot_spacing_s > 0.0;
+        && c.refine.knot_spacing_s > 0.0
+        && (0.0..1.0).contains(&c.refine.cost_tolerance);
     if ok {
         Ok(())
     } else {

@@ -28,6 +28,10 @@ pub struct RefineConfig {
     pub smoothing: f64,
     /// Residuals beyond this many pixels after the first pass are dropped.
     pub outlier_px: f64,
+    /// A pass stops when an accepted step lowers the cost by less than this fraction of it
+    /// (Ceres' default function tolerance); each iteration at the standard scale factors a
+    /// matrix of thousands of unknowns, and steps below this move points by micrometres.
+    pub cost_tolerance: f64,
 }
 
 impl Default for RefineConfig {
@@ -37,6 +41,7 @@ impl Default for RefineConfig {
             max_iterations: 12,
             smoothing: 1e-6,
             outlier_px: 2.0,
+            cost_tolerance: 1e-6,
         }
     }
 }
@@ -326,7 +331,7 @@ pub(crate) fn run(
                 let candidate = spline.add(&delta);
                 let c = cost(&candidate, &res);
                 if c.is_finite() && c <= current {
-                    let small = delta.amax() < 1e-9 || (current - c) < 1e-10 * current;
+                    let small = delta.amax() < 1e-9 || (current - c) < rc.cost_tolerance * current;
                     spline = candidate;
                     current = c;
                     lambda = (lambda / 3.0).max(1e-10);

@@ -69,6 +69,9 @@ pub struct TrackConfig {
     /// A grid cell where detection found no corner is not searched again for this many
     /// frames (sky and blank walls would otherwise be re-scanned on every frame).
     pub barren_cell_cooldown_frames: u32,
+    /// Re-detect only once at least this fraction of `max_features` is missing: a search
+    /// scans every empty cell of the frame however few tracks it is to replace.
+    pub redetect_min_fraction: f64,
     /// Tracks with fewer observations are left out of the result.
     pub min_track_length: u32,
     /// After each frame-to-frame step, refine the position against the feature's patch as
@@ -99,6 +102,7 @@ impl Default for TrackConfig {
             fb_threshold_px: 0.5,
             lat_limit_deg: 70.0,
             barren_cell_cooldown_frames: 5,
+            redetect_min_fraction: 0.02,
             min_track_length: 2,
             anchor_template: true,
             anchor_max_shift_px: 1.0,
@@ -154,6 +158,12 @@ impl TrackConfig {
             if !(value.is_finite() && value >= 0.0) {
                 return bad(format!("{name} {value} must be finite and not negative"));
             }
+        }
+        if !(0.0..=1.0).contains(&self.redetect_min_fraction) {
+            return bad(format!(
+                "redetect_min_fraction {} not in [0, 1]",
+                self.redetect_min_fraction
+            ));
         }
         if !(self.lat_limit_deg > 0.0 && self.lat_limit_deg <= 89.0) {
             return bad(format!(
@@ -432,7 +442,8 @@ pub fn track_panoramas(
                     barren_until: &mut Vec<u32>|
      -> u32 {
         let budget = (config.max_features as usize).saturating_sub(alive.len());
-        if budget == 0 {
+        let min_batch = (config.redetect_min_fraction * f64::from(config.max_features)).ceil();
+        if budget == 0 || (budget as f64) < min_batch {
             return 0;
         }
         // Cells cooling down after a barren search count as occupied for this search.
