@@ -1,7 +1,7 @@
 //! The rectification issue's accuracy bar, at the tiny scale: for several seeds, scenes and
 //! motions, the whole pipeline (as `flyscan rectify` runs it) against the truth and against
 //! every baseline (as `flyscan eval` scores them). The small-scale bar is median ≤ 2 cm,
-//! p95 ≤ 6 cm, ≥ 10x below raw; tiny captures have 16x fewer pixels, a quarter of the frames
+//! p95 ≤ 6 cm, ≥ 10x below raw; tiny captures have a quarter of the pixels and of the frames
 //! and a 5 s scan, so the thresholds here are wider (measured figures in bench/RESULTS.md).
 
 use flyscan_pipeline::capture::Capture;
