@@ -109,15 +109,6 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
 }
 
-async fn publish(ctx: &StageContext) -> Result<Bytes, JobFailure> {
-    let out = out_dir(ctx);
-    if !out.exists() {
-        // Another worker ran `rectify` (its scratch folder is gone): run it again here.
-        rectify(ctx).await?;
-    }
-    kinds::publish_dir(ctx, &out).await
-}
-
 #[async_trait::async_trait]
 impl JobKind for Rectify {
     fn name(&self) -> &'static str {
@@ -132,7 +123,8 @@ impl JobKind for Rectify {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "rectify" => rectify(ctx).await,
-            "publish" => publish(ctx).await,
+            // Another worker may have run `rectify` (its scratch folder is gone): run it again.
+            "publish" => kinds::publish_output(ctx, &out_dir(ctx), rectify(ctx)).await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("rectify has no stage {other:?}"),
