@@ -113,6 +113,9 @@ pub struct GeometricConfig {
     /// lidar at a metre, need coarser features); lengths in voxels and the RANSAC distances
     /// scale with it.
     pub voxel_spacings: f64,
+    /// The voxel is at most this fraction of the smaller cloud's largest side (a scan of a
+    /// room needs finer features than one of a building), unless `voxel_spacings` wants more.
+    pub max_voxel_fraction: f64,
     pub ransac: RansacConfig,
 }
 
@@ -124,6 +127,7 @@ impl Default for GeometricConfig {
             feature_radius_voxels: 5.0,
             max_feature_neighbours: 100,
             voxel_spacings: 1.0,
+            max_voxel_fraction: 0.025,
             ransac: RansacConfig {
                 inlier_m: 0.75,
                 min_edge_m: 1.0,
@@ -276,6 +280,8 @@ pub struct PreparedTarget {
     pub icp: IcpTarget,
     /// Median distance between neighbouring thinned points.
     pub spacing_m: f64,
+    /// Largest side of the thinned cloud's bounding box.
+    pub extent_m: f64,
     pub landmarks: Option<Vec<Landmark>>,
     pub viewpoint: [f64; 3],
     geometric: Option<GeometricCloud>,
@@ -287,10 +293,15 @@ struct GeometricCloud {
     features: Vec<fpfh::Fpfh>,
 }
 
-/// The geometric settings for a target: the voxel grown to the cloud's spacing, and the
-/// RANSAC distances with it.
-fn scaled_geometric(g: &GeometricConfig, spacing_m: f64) -> GeometricConfig {
-    let voxel_m = g.voxel_m.max(g.voxel_spacings * spacing_m);
+/// The geometric settings for a pair: the voxel shrunk to the clouds' size (`extent_m`, the
+/// smaller one's largest side) and grown to the target's spacing, and the RANSAC distances
+/// with it.
+fn scaled_geometric(g: &GeometricConfig, spacing_m: f64, extent_m: f64) -> GeometricConfig {
+    let mut voxel_m = g.voxel_m;
+    if g.max_voxel_fraction > 0.0 && extent_m > 0.0 {
+        voxel_m = voxel_m.min(g.max_voxel_fraction * extent_m);
+    }
+    let voxel_m = voxel_m.max(g.voxel_spacings * spacing_m);
     let k = if g.voxel_m > 0.0 {
         voxel_m / g.voxel_m
     } else {
@@ -335,10 +346,12 @@ pub fn prepare_target(cloud: &AlignCloud, config: &AlignConfig) -> PreparedTarge
         min_neighbours: 5,
     };
     let icp = IcpTarget::new(&thinned, &params, &cloud.viewpoint);
+    let extent_m = extent(&thinned);
     PreparedTarget {
         thinned,
         icp,
         spacing_m,
+        extent_m,
         landmarks: cloud.landmarks.clone(),
         viewpoint: cloud.viewpoint,
         geometric: None,
@@ -525,7 +538,8 @@ fn geometric_route(
     target_points: &[[f64; 3]],
     config: &AlignConfig,
 ) -> (Vec<RansacResult>, GeometricRouteDiagnostics) {
-    let scaled = scaled_geometric(&config.geometric, target.spacing_m);
+    let size = extent(&source.points).min(target.extent_m);
+    let scaled = scaled_geometric(&config.geometric, target.spacing_m, size);
     let g = &scaled;
     let small = source.points.len().max(target_points.len()) <= config.all_pairs_max_points;
     if small {
@@ -870,4 +884,26 @@ pub fn align_scans(
         prepare_s,
         prepare_cpu_s,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn geometric_voxel_follows_the_scene_size_and_the_spacing() {
+        let g = GeometricConfig::default();
+        // A building-sized scene keeps the configured voxel and RANSAC distances.
+        let big = scaled_geometric(&g, 0.05, 80.0);
+        assert_eq!(big.voxel_m, g.voxel_m);
+        assert_eq!(big.ransac.inlier_m, g.ransac.inlier_m);
+        // A 5 m room gets a voxel a fortieth of its size, and RANSAC distances shrink with it.
+        let room = scaled_geometric(&g, 0.005, 5.0);
+        assert!((room.voxel_m - 0.125).abs() < 1e-12);
+        assert!((room.ransac.inlier_m - g.ransac.inlier_m * 0.25).abs() < 1e-12);
+        // Sparse points win over size: features need several points per voxel.
+        let sparse = scaled_geometric(&g, 1.0, 5.0);
+        assert_eq!(sparse.voxel_m, 1.0);
+        assert!((sparse.ransac.min_edge_m - 2.0 * g.ransac.min_edge_m).abs() < 1e-12);
+    }
 }
