@@ -462,6 +462,10 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.max_observation_span_s > 0.0
         && c.refine.knot_spacing_s.is_finite()
         && c.refine.knot_spacing_s > 0.0
+        && c.refine.smoothing.is_finite()
+        && c.refine.smoothing >= 0.0
+        && c.refine.jerk_smoothing.is_finite()
+        && c.refine.jerk_smoothing >= 0.0
         && (0.0..1.0).contains(&c.refine.cost_tolerance);
     if ok {
         Ok(())

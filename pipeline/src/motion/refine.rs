@@ -26,6 +26,11 @@ pub struct RefineConfig {
     /// Weight of the second differences of control points against the bearing errors (rad²);
     /// only keeps knots without data well defined.
     pub smoothing: f64,
+    /// Weight of the third differences (jerk) of control points. Translation is observed
+    /// weakly (through parallax over ranges of tens of metres) and wanders knot to knot; a
+    /// jerk penalty damps that without pulling toward constant velocity, so the spline's ends
+    /// — the first frame is W — are not biased where the rig accelerates.
+    pub jerk_smoothing: f64,
     /// Residuals beyond this many pixels after the first pass are dropped.
     pub outlier_px: f64,
     /// A pass stops when an accepted step lowers the cost by less than this fraction of it
@@ -40,6 +45,7 @@ impl Default for RefineConfig {
             knot_spacing_s: 0.125,
             max_iterations: 12,
             smoothing: 1e-6,
+            jerk_smoothing: 0.1,
             outlier_px: 2.0,
             cost_tolerance: 1e-6,
         }
@@ -209,7 +215,7 @@ pub(crate) fn run(
         })
     };
     // Half bandwidth of the normal equations for a residual set: the widest gap between the
-    // segments a residual touches (and the smoothing term's three neighbours).
+    // segments a residual touches (and the smoothing terms' four neighbours).
     let bandwidth_of = |s: &PoseSpline, res: &[Res]| -> usize {
         let blocks = res
             .par_iter()
@@ -222,7 +228,7 @@ pub(crate) fn run(
             })
             .max()
             .unwrap_or(0)
-            .max(2);
+            .max(3);
         6 * (blocks + 1) - 1
     };
     let residual_of = |s: &PoseSpline, r: &Res| -> Option<Vector2<f64>> {
@@ -233,13 +239,8 @@ pub(crate) fn run(
         pair_residual(&to, &ta, &a.point, o).map(|x| x.0)
     };
     let regulariser_cost = |s: &PoseSpline| {
-        let mut c = 0.0;
-        for j in 1..s.coeffs.len().saturating_sub(1) {
-            c += rc.smoothing
-                * (s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1]).norm_squared();
-        }
-        c += GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared();
-        0.5 * c
+        smoothing_cost(s, rc)
+            + 0.5 * GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared()
     };
     let cost = |s: &PoseSpline, res: &[Res]| -> f64 {
         let data: f64 = res
@@ -309,14 +310,7 @@ pub(crate) fn run(
                     },
                 );
             let (mut h, mut g) = (h, g);
-            add_regularisers(
-                &spline,
-                rc.smoothing,
-                gauge_time,
-                &gauge_value,
-                &mut h,
-                &mut g,
-            );
+            add_regularisers(&spline, rc, gauge_time, &gauge_value, &mut h, &mut g);
             let mut accepted = false;
             for _ in 0..8 {
                 let mut a = h.clone();
@@ -401,27 +395,58 @@ pub(crate) fn run(
 /// Fixes the gauge (the pose at the first solved frame stays) and adds the smoothing term.
 const GAUGE_WEIGHT: f64 = 1e4;
 
+/// The smoothing terms: finite-difference stencils over consecutive control points, and their
+/// weights (second differences, then third).
+fn difference_penalties(rc: &RefineConfig) -> [(&'static [f64], f64); 2] {
+    [
+        (&[1.0, -2.0, 1.0], rc.smoothing),
+        (&[-1.0, 3.0, -3.0, 1.0], rc.jerk_smoothing),
+    ]
+}
+
+/// One stencil applied at control point `j`.
+fn difference(s: &PoseSpline, stencil: &[f64], j: usize) -> nalgebra::Vector6<f64> {
+    stencil
+        .iter()
+        .enumerate()
+        .map(|(k, w)| s.coeffs[j + k] * *w)
+        .sum()
+}
+
+/// The smoothing terms' cost, `½ Σ weight ‖stencil · c‖²` ([`add_regularisers`] adds its
+/// gradient and Gauss–Newton matrix).
+fn smoothing_cost(s: &PoseSpline, rc: &RefineConfig) -> f64 {
+    let mut c = 0.0;
+    for (stencil, weight) in difference_penalties(rc) {
+        for j in 0..(s.coeffs.len() + 1).saturating_sub(stencil.len()) {
+            c += weight * difference(s, stencil, j).norm_squared();
+        }
+    }
+    0.5 * c
+}
+
 fn add_regularisers(
     s: &PoseSpline,
-    smoothing: f64,
+    rc: &RefineConfig,
     gauge_time: f64,
     gauge_value: &nalgebra::Vector6<f64>,
     h: &mut Banded,
     g: &mut [f64],
 ) {
     let m = s.coeffs.len();
-    for j in 1..m.saturating_sub(1) {
-        let idx = [j - 1, j, j + 1];
-        let c = [1.0, -2.0, 1.0];
-        let r = s.coeffs[j - 1] - 2.0 * s.coeffs[j] + s.coeffs[j + 1];
-        for (x, cx) in idx.iter().zip(c) {
-            for d in 0..6 {
-                g[6 * x + d] += smoothing * cx * r[d];
-            }
-            for (y, cy) in idx.iter().zip(c) {
+    for (stencil, weight) in difference_penalties(rc) {
+        if weight == 0.0 {
+            continue;
+        }
+        for j in 0..(m + 1).saturating_sub(stencil.len()) {
+            let r = difference(s, stencil, j);
+            for (a, ca) in stencil.iter().enumerate() {
                 for d in 0..6 {
-                    if x >= y {
-                        h.add(6 * x + d, 6 * y + d, smoothing * cx * cy);
+                    g[6 * (j + a) + d] += weight * ca * r[d];
+                }
+                for (b, cb) in stencil.iter().enumerate().take(a + 1) {
+                    for d in 0..6 {
+                        h.add(6 * (j + a) + d, 6 * (j + b) + d, weight * ca * cb);
                     }
                 }
             }
@@ -442,5 +467,64 @@ fn add_regularisers(
                 );
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector6;
+
+    /// The smoothing and gauge terms are quadratic in the control points, so their gradient
+    /// and matrix must reproduce the cost's change for any step exactly.
+    #[test]
+    fn regulariser_gradient_and_matrix_match_its_cost() {
+        let m = 9;
+        let mut state = 7u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        let mut s = PoseSpline {
+            t0: 0.0,
+            dt: 0.125,
+            coeffs: (0..m).map(|_| Vector6::from_fn(|_, _| next())).collect(),
+            left: Isometry3::identity(),
+        };
+        let rc = RefineConfig {
+            smoothing: 0.3,
+            jerk_smoothing: 2.0,
+            ..RefineConfig::default()
+        };
+        let (gauge_time, gauge_value) = (0.2, Vector6::from_fn(|_, _| next()));
+        let total = |s: &PoseSpline| {
+            smoothing_cost(s, &rc)
+                + 0.5 * GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared()
+        };
+        let p = 6 * m;
+        let mut h = Banded::zeros(p, 6 * 4 - 1);
+        let mut g = vec![0.0; p];
+        add_regularisers(&s, &rc, gauge_time, &gauge_value, &mut h, &mut g);
+        let step: Vec<f64> = (0..p).map(|_| 1e-3 * next()).collect();
+        let before = total(&s);
+        for (j, c) in s.coeffs.iter_mut().enumerate() {
+            for d in 0..6 {
+                c[d] += step[6 * j + d];
+            }
+        }
+        let after = total(&s);
+        let linear: f64 = g.iter().zip(&step).map(|(a, b)| a * b).sum();
+        let quadratic: f64 = (0..p)
+            .flat_map(|i| (0..p).map(move |j| (i, j)))
+            .map(|(i, j)| step[i] * h.get(i, j) * step[j])
+            .sum();
+        let predicted = linear + 0.5 * quadratic;
+        assert!(
+            ((after - before) - predicted).abs() <= 1e-9 * (after - before).abs().max(1e-12),
+            "cost change {} vs predicted {predicted}",
+            after - before
+        );
     }
 }
