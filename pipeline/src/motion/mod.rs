@@ -466,6 +466,8 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.refine.smoothing >= 0.0
         && c.refine.jerk_smoothing.is_finite()
         && c.refine.jerk_smoothing >= 0.0
+        && c.refine.jerk_smoothing_rotation.is_finite()
+        && c.refine.jerk_smoothing_rotation >= 0.0
         && (0.0..1.0).contains(&c.refine.cost_tolerance);
     if ok {
         Ok(())

@@ -11,7 +11,7 @@ use super::solver::huber;
 use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
-use nalgebra::{DVector, Isometry3, Matrix2x6, Matrix6, Vector2};
+use nalgebra::{DVector, Isometry3, Matrix2x6, Matrix6, Vector2, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -26,11 +26,16 @@ pub struct RefineConfig {
     /// Weight of the second differences of control points against the bearing errors (rad²);
     /// only keeps knots without data well defined.
     pub smoothing: f64,
-    /// Weight of the third differences (jerk) of control points. Translation is observed
-    /// weakly (through parallax over ranges of tens of metres) and wanders knot to knot; a
-    /// jerk penalty damps that without pulling toward constant velocity, so the spline's ends
-    /// — the first frame is W — are not biased where the rig accelerates.
+    /// Weight of the third differences (jerk) of the control points' positions (m⁻²·rad²).
+    /// Translation is observed weakly (through parallax over ranges of tens of metres) and
+    /// wanders knot to knot; a jerk penalty damps that without pulling toward constant
+    /// velocity, so the spline's ends — the first frame is W — are not biased where the rig
+    /// accelerates. The default is about (bearing noise / the jerk of a crane's 2 Hz shake)²:
+    /// a balloon's slow sway would take ten times more, a crane's shake would be flattened.
     pub jerk_smoothing: f64,
+    /// The same for the rotation vectors (dimensionless). Off by default: rotation is observed
+    /// directly by every bearing and measured no better for it.
+    pub jerk_smoothing_rotation: f64,
     /// Residuals beyond this many pixels after the first pass are dropped.
     pub outlier_px: f64,
     /// A pass stops when an accepted step lowers the cost by less than this fraction of it
@@ -45,7 +50,8 @@ impl Default for RefineConfig {
             knot_spacing_s: 0.125,
             max_iterations: 12,
             smoothing: 1e-6,
-            jerk_smoothing: 0.1,
+            jerk_smoothing: 0.01,
+            jerk_smoothing_rotation: 0.0,
             outlier_px: 2.0,
             cost_tolerance: 1e-6,
         }
@@ -396,16 +402,17 @@ pub(crate) fn run(
 const GAUGE_WEIGHT: f64 = 1e4;
 
 /// The smoothing terms: finite-difference stencils over consecutive control points, and their
-/// weights (second differences, then third).
-fn difference_penalties(rc: &RefineConfig) -> [(&'static [f64], f64); 2] {
+/// weights per coordinate `[φx, φy, φz, px, py, pz]` (second differences, then third).
+fn difference_penalties(rc: &RefineConfig) -> [(&'static [f64], Vector6<f64>); 2] {
+    let (r, t) = (rc.jerk_smoothing_rotation, rc.jerk_smoothing);
     [
-        (&[1.0, -2.0, 1.0], rc.smoothing),
-        (&[-1.0, 3.0, -3.0, 1.0], rc.jerk_smoothing),
+        (&[1.0, -2.0, 1.0], Vector6::repeat(rc.smoothing)),
+        (&[-1.0, 3.0, -3.0, 1.0], Vector6::new(r, r, r, t, t, t)),
     ]
 }
 
 /// One stencil applied at control point `j`.
-fn difference(s: &PoseSpline, stencil: &[f64], j: usize) -> nalgebra::Vector6<f64> {
+fn difference(s: &PoseSpline, stencil: &[f64], j: usize) -> Vector6<f64> {
     stencil
         .iter()
         .enumerate()
@@ -419,7 +426,7 @@ fn smoothing_cost(s: &PoseSpline, rc: &RefineConfig) -> f64 {
     let mut c = 0.0;
     for (stencil, weight) in difference_penalties(rc) {
         for j in 0..(s.coeffs.len() + 1).saturating_sub(stencil.len()) {
-            c += weight * difference(s, stencil, j).norm_squared();
+            c += weight.dot(&difference(s, stencil, j).map(|x| x * x));
         }
     }
     0.5 * c
@@ -429,24 +436,24 @@ fn add_regularisers(
     s: &PoseSpline,
     rc: &RefineConfig,
     gauge_time: f64,
-    gauge_value: &nalgebra::Vector6<f64>,
+    gauge_value: &Vector6<f64>,
     h: &mut Banded,
     g: &mut [f64],
 ) {
     let m = s.coeffs.len();
     for (stencil, weight) in difference_penalties(rc) {
-        if weight == 0.0 {
+        if weight.iter().all(|w| *w == 0.0) {
             continue;
         }
         for j in 0..(m + 1).saturating_sub(stencil.len()) {
             let r = difference(s, stencil, j);
             for (a, ca) in stencil.iter().enumerate() {
                 for d in 0..6 {
-                    g[6 * (j + a) + d] += weight * ca * r[d];
+                    g[6 * (j + a) + d] += weight[d] * ca * r[d];
                 }
                 for (b, cb) in stencil.iter().enumerate().take(a + 1) {
                     for d in 0..6 {
-                        h.add(6 * (j + a) + d, 6 * (j + b) + d, weight * ca * cb);
+                        h.add(6 * (j + a) + d, 6 * (j + b) + d, weight[d] * ca * cb);
                     }
                 }
             }
@@ -473,7 +480,6 @@ fn add_regularisers(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Vector6;
 
     /// The smoothing and gauge terms are quadratic in the control points, so their gradient
     /// and matrix must reproduce the cost's change for any step exactly.
@@ -496,6 +502,7 @@ mod tests {
         let rc = RefineConfig {
             smoothing: 0.3,
             jerk_smoothing: 2.0,
+            jerk_smoothing_rotation: 0.7,
             ..RefineConfig::default()
         };
         let (gauge_time, gauge_value) = (0.2, Vector6::from_fn(|_, _| next()));
