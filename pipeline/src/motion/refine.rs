@@ -398,7 +398,7 @@ pub(crate) fn run(
     })
 }
 
-/// Fixes the gauge (the pose at the first solved frame stays) and adds the smoothing term.
+/// Weight of the gauge term (the pose at the first solved frame stays where it is).
 const GAUGE_WEIGHT: f64 = 1e4;
 
 /// The smoothing terms: finite-difference stencils over consecutive control points, and their
@@ -432,6 +432,8 @@ fn smoothing_cost(s: &PoseSpline, rc: &RefineConfig) -> f64 {
     0.5 * c
 }
 
+/// Adds the smoothing terms and the gauge term (which fixes the pose at the first solved
+/// frame) to the normal equations.
 fn add_regularisers(
     s: &PoseSpline,
     rc: &RefineConfig,
