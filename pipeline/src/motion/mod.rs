@@ -7,7 +7,9 @@
 //! 1. [`sequential`]: Algorithm 1, frame by frame, each pose by robust LM against the frames
 //!    already solved;
 //! 2. [`refine`]: all frames together, as a continuous-time trajectory (a cubic B-spline of
-//!    rotation vector and position), so each pair uses its exact scan time.
+//!    rotation vector and position), so each pair uses its exact scan time; there each pair's
+//!    feature is a point of its own, tied to its scan point by a prior, since the scan point's
+//!    offset from the feature is one error shared by all the track's observations.
 //!
 //! The world frame W is the camera frame at the first frame's exposure midpoint.
 
@@ -39,12 +41,15 @@ pub struct MotionConfig {
     pub min_residuals_per_frame: usize,
     /// LM iterations per frame.
     pub max_iterations: usize,
-    /// Per pair, at most this many of its track's observations enter one frame's solve or the
-    /// global problem (spread evenly over the track).
+    /// Per pair, at most this many of its track's observations enter one frame's solve in the
+    /// sequential step (spread evenly over the track); the refinement has its own
+    /// ([`refine::RefineConfig::max_observations_per_pair`]).
     pub max_observations_per_pair: usize,
     /// Tracking noise of one observation in pixels, and how fast a track's error grows with
-    /// time away from its pair (KLT drifts like a random walk: variance grows linearly): a
-    /// residual `Δt` seconds from its pair is weighted by `1 / (1 + drift · Δt / noise²)`.
+    /// time away from its pair (KLT drifts like a random walk: variance grows linearly): in the
+    /// sequential step, where the scan point stands for the feature, a residual `Δt` seconds
+    /// from its pair is weighted by `1 / (1 + drift · Δt / noise²)`. The refinement gives each
+    /// pair a point of its own, which takes up the track's error, and weighs all alike.
     pub track_noise_px: f64,
     pub track_drift_px2_per_s: f64,
     /// The estimate is refused when more than this fraction of frames cannot be solved.
@@ -454,6 +459,7 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.outlier_px.is_finite()
         && c.outlier_px > 0.0
         && c.max_observations_per_pair >= 2
+        && c.refine.max_observations_per_pair >= 2
         && c.track_noise_px.is_finite()
         && c.track_noise_px > 0.0
         && c.track_drift_px2_per_s.is_finite()
@@ -468,6 +474,10 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.refine.jerk_smoothing >= 0.0
         && c.refine.jerk_smoothing_rotation.is_finite()
         && c.refine.jerk_smoothing_rotation >= 0.0
+        && c.refine.point_lateral_px.is_finite()
+        && c.refine.point_lateral_px > 0.0
+        && c.refine.point_range_m.is_finite()
+        && c.refine.point_range_m > 0.0
         && (0.0..1.0).contains(&c.refine.cost_tolerance);
     if ok {
         Ok(())

@@ -1,17 +1,21 @@
 //! The global refinement: every pair against every frame that tracked its feature (Eq. 5 over
 //! all frames at once), on a continuous-time trajectory ([`PoseSpline`]) so each pair is placed
-//! by the pose at its exact scan time. Robust (Huber) LM on the spline's coefficients; the
-//! normal equations (6 per control point) are banded — a residual touches the 4 control points
-//! around its observation's time and the 4 around its pair's — so they are accumulated in
-//! parallel into a [`Banded`] matrix as wide as the longest span a residual bridges, and
-//! solved by banded Cholesky.
+//! by the pose at its exact scan time. Each pair's feature is a world point of its own, tied to
+//! its scan point by a prior ([`PairPoint`]): the scan point's error beside the feature is
+//! shared by all the track's observations, and Eq. 5 as written would count it once per
+//! observation. Robust (Huber) block-coordinate descent: the points by Gauss–Newton with the
+//! trajectory held (each point alone), then an LM step on the spline's coefficients with the
+//! points held; a residual then touches only the 4 control points around its own time, so the
+//! normal equations (6 per control point) are narrowly banded and solved by banded Cholesky.
 
 use super::banded::Banded;
 use super::solver::huber;
 use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
-use nalgebra::{DVector, Isometry3, Matrix2x6, Matrix6, Vector2, Vector6};
+use nalgebra::{
+    DVector, Isometry3, Matrix2x3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6,
+};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +42,19 @@ pub struct RefineConfig {
     pub jerk_smoothing_rotation: f64,
     /// Residuals beyond this many pixels after the first pass are dropped.
     pub outlier_px: f64,
+    /// Standard deviation of a pair's scan point across the feature's line of sight, in
+    /// pixels: the point nearest a feature lies up to half a profile spacing beside it (a
+    /// third of a pixel at the small and standard scales, two thirds at tiny), plus the
+    /// feature's own tracking error at that time.
+    pub point_lateral_px: f64,
+    /// Standard deviation of a pair's range beyond the lateral one (metres): the scanner's
+    /// noise; the lateral offset itself moves the range on a sloping surface, so the range
+    /// prior is never tighter than the lateral one.
+    pub point_range_m: f64,
+    /// Per pair, at most this many of its track's observations enter the refinement (spread
+    /// evenly). More than the sequential step's: every frame that saw a feature steadies its
+    /// own pose with it, and the first frame's pose is the output's frame W.
+    pub max_observations_per_pair: usize,
     /// A pass stops when an accepted step lowers the cost by less than this fraction of it
     /// (Ceres' default function tolerance); each iteration at the standard scale factors a
     /// matrix of thousands of unknowns, and steps below this move points by micrometres.
@@ -53,6 +70,9 @@ impl Default for RefineConfig {
             jerk_smoothing: 0.01,
             jerk_smoothing_rotation: 0.0,
             outlier_px: 2.0,
+            point_lateral_px: 0.5,
+            point_range_m: 0.005,
+            max_observations_per_pair: 100,
             cost_tolerance: 1e-6,
         }
     }
@@ -88,6 +108,8 @@ struct Linearised {
     sa: usize,
     wa: [f64; 4],
     ca: Matrix2x6<f64>,
+    /// Jacobian by the pair's point in the camera frame at its time.
+    cy: Matrix2x3<f64>,
 }
 
 impl Linearised {
@@ -131,11 +153,25 @@ impl Linearised {
     }
 }
 
+/// One observation of a pair's track: which pair, and which observation of its track.
 #[derive(Clone, Copy)]
 struct Res {
     anchor: u32,
     track: u32,
     obs: u32,
+}
+
+/// A pair's feature as the refinement holds it: a point of its own in the camera frame at the
+/// pair's time (so it moves with that pose), tied by a prior to the scan point. The scan point
+/// lies up to half a profile beside the feature, and that error is common to every
+/// observation of the track: were the scan point taken as exact, each of them would count it
+/// again and pull the pose at the pair's time toward it as if it were measured tens of times.
+#[derive(Clone, Copy)]
+struct PairPoint {
+    local: Vector3<f64>,
+    /// `L` with `Lᵀ L` the prior's information, in the bearing residuals' units (radians at
+    /// the tracking noise).
+    whiten: Matrix3<f64>,
 }
 
 /// Runs the refinement from the sequential poses.
@@ -173,11 +209,12 @@ pub(crate) fn run(
     let gauge_time = samples.first().map_or(problem.times[0], |s| s.0);
     let gauge_value = spline.value(gauge_time).2;
 
-    // Residuals whose frames the sequential step solved (others come in through the spline).
+    // Residuals whose frames the sequential step solved (others come in through the spline),
+    // grouped by pair.
     let all_residuals = || -> Vec<Res> {
         let mut res = Vec::new();
         for (ai, a) in problem.anchors.iter().enumerate() {
-            for (j, _) in problem.observations_of(a, config.max_observations_per_pair) {
+            for (j, _) in problem.observations_of(a, rc.max_observations_per_pair) {
                 res.push(Res {
                     anchor: ai as u32,
                     track: a.track,
@@ -187,21 +224,32 @@ pub(crate) fn run(
         }
         res
     };
-    let mut res = all_residuals();
     let p = 6 * m;
     let huber_rad = config.huber_px * problem.rad_per_px;
     let rad_per_px = problem.rad_per_px;
+    let noise_rad = config.track_noise_px * rad_per_px;
 
-    let eval_one = |s: &PoseSpline, r: &Res| -> Option<Linearised> {
+    let new_point = |ai: usize| -> PairPoint {
+        let x = problem.anchors[ai].point;
+        let range = x.norm().max(1e-3);
+        let d = x / range;
+        let lateral_m = rc.point_lateral_px * rad_per_px * range;
+        let range_m = rc.point_range_m.hypot(lateral_m);
+        let along = d * d.transpose();
+        let whiten = noise_rad * ((Matrix3::identity() - along) / lateral_m + along / range_m);
+        PairPoint { local: x, whiten }
+    };
+    let obs_eval = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<Linearised> {
         let a = &problem.anchors[r.anchor as usize];
         let o = &problem.tracks[r.track as usize][r.obs as usize];
         let (so, wo, vo) = s.value(problem.times[o.slot as usize]);
         let (sa, wa, va) = s.value(a.time_s);
         let to = PoseSpline::pose_of_value(&vo);
         let ta = PoseSpline::pose_of_value(&va);
-        let (e, jo, ja) = pair_residual(&to, &ta, &a.point, o)?;
-        let scale = problem.scale(a, o);
-        let (e, jo, ja) = (scale * e, scale * jo, scale * ja);
+        // Unweighted by time: the track's own error, which the sequential step's drift weight
+        // stands in for, is what each pair's point now takes up.
+        let (e, jo, ja) = pair_residual(&to, &ta, local, o)?;
+        let cy = ja.fixed_view::<2, 3>(0, 3) * ta.rotation.to_rotation_matrix().matrix();
         let jlo = left_jacobian(&vo.fixed_rows::<3>(0).into_owned());
         let jla = left_jacobian(&va.fixed_rows::<3>(0).into_owned());
         let mut co = jo;
@@ -218,7 +266,95 @@ pub(crate) fn run(
             sa,
             wa,
             ca,
+            cy,
         })
+    };
+    let prior_error =
+        |pt: &PairPoint, ai: usize| pt.whiten * (pt.local - problem.anchors[ai].point);
+    // Half the Huber cost of a residual (a bearing that turned away costs as one at 1 rad).
+    let obs_cost =
+        |lin: Option<&Linearised>| 0.5 * huber(lin.map_or(1.0, |l| l.e.norm()), huber_rad).1;
+
+    // Consecutive residuals of one pair, as (pair, range in the residual list).
+    let groups_of = |res: &[Res]| -> Vec<(usize, std::ops::Range<usize>)> {
+        let mut groups: Vec<(usize, std::ops::Range<usize>)> = Vec::new();
+        for (i, r) in res.iter().enumerate() {
+            match groups.last_mut() {
+                Some((a, range)) if *a == r.anchor as usize => range.end = i + 1,
+                _ => groups.push((r.anchor as usize, i..i + 1)),
+            }
+        }
+        groups
+    };
+    // The data cost of one pair: its prior and its observations.
+    let pair_cost = |s: &PoseSpline, pt: &PairPoint, ai: usize, rs: &[Res]| -> f64 {
+        0.5 * huber(prior_error(pt, ai).norm(), huber_rad).1
+            + rs.iter()
+                .map(|r| obs_cost(obs_eval(s, &pt.local, r).as_ref()))
+                .sum::<f64>()
+    };
+    let cost = |s: &PoseSpline,
+                pts: &[PairPoint],
+                res: &[Res],
+                groups: &[(usize, std::ops::Range<usize>)]| {
+        let data: f64 = groups
+            .par_iter()
+            .map(|(ai, range)| pair_cost(s, &pts[*ai], *ai, &res[range.clone()]))
+            .sum();
+        data + smoothing_cost(s, rc)
+            + 0.5 * GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared()
+    };
+    // A Gauss–Newton step on each pair's point with the trajectory held (the pairs are
+    // independent then), kept only where it lowers that pair's cost.
+    let update_points = |s: &PoseSpline,
+                         pts: &mut Vec<PairPoint>,
+                         res: &[Res],
+                         groups: &[(usize, std::ops::Range<usize>)]| {
+        let moved: Vec<(usize, Vector3<f64>)> = groups
+            .par_iter()
+            .filter_map(|(ai, range)| {
+                let rs = &res[range.clone()];
+                let pt = pts[*ai];
+                let prior = prior_error(&pt, *ai);
+                let (wp, _) = huber(prior.norm(), huber_rad);
+                let l = pt.whiten;
+                let mut h = wp * l.transpose() * l;
+                let mut grad = wp * l.transpose() * prior;
+                for r in rs {
+                    if let Some(lin) = obs_eval(s, &pt.local, r) {
+                        let (w, _) = huber(lin.e.norm(), huber_rad);
+                        h += w * lin.cy.transpose() * lin.cy;
+                        grad += w * lin.cy.transpose() * lin.e;
+                    }
+                }
+                let step = h.cholesky()?.solve(&grad);
+                let candidate = PairPoint {
+                    local: pt.local - step,
+                    ..pt
+                };
+                (pair_cost(s, &candidate, *ai, rs) < pair_cost(s, &pt, *ai, rs))
+                    .then_some((*ai, candidate.local))
+            })
+            .collect();
+        for (ai, local) in moved {
+            pts[ai].local = local;
+        }
+    };
+    // The unweighted bearing error of an observation, radians.
+    let obs_error_rad = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<f64> {
+        let a = &problem.anchors[r.anchor as usize];
+        let o = &problem.tracks[r.track as usize][r.obs as usize];
+        let to = s.pose(problem.times[o.slot as usize]);
+        let ta = s.pose(a.time_s);
+        pair_residual(&to, &ta, local, o).map(|x| x.0.norm())
+    };
+    let rms_px = |s: &PoseSpline, pts: &[PairPoint], res: &[Res]| -> f64 {
+        let (sum, n) = res
+            .par_iter()
+            .filter_map(|r| obs_error_rad(s, &pts[r.anchor as usize].local, r))
+            .map(|e| (e * e, 1usize))
+            .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        (sum / n.max(1) as f64).sqrt() / rad_per_px
     };
     // Half bandwidth of the normal equations for a residual set: the widest gap between the
     // segments a residual touches (and the smoothing terms' four neighbours).
@@ -237,71 +373,54 @@ pub(crate) fn run(
             .max(3);
         6 * (blocks + 1) - 1
     };
-    let residual_of = |s: &PoseSpline, r: &Res| -> Option<Vector2<f64>> {
-        let a = &problem.anchors[r.anchor as usize];
-        let o = &problem.tracks[r.track as usize][r.obs as usize];
-        let to = s.pose(problem.times[o.slot as usize]);
-        let ta = s.pose(a.time_s);
-        pair_residual(&to, &ta, &a.point, o).map(|x| x.0)
-    };
-    let regulariser_cost = |s: &PoseSpline| {
-        smoothing_cost(s, rc)
-            + 0.5 * GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared()
-    };
-    let cost = |s: &PoseSpline, res: &[Res]| -> f64 {
-        let data: f64 = res
-            .par_iter()
-            .map(|r| match residual_of(s, r) {
-                Some(e) => {
-                    let a = &problem.anchors[r.anchor as usize];
-                    let o = &problem.tracks[r.track as usize][r.obs as usize];
-                    0.5 * huber(problem.scale(a, o) * e.norm(), huber_rad).1
-                }
-                None => 0.5 * huber(1.0, huber_rad).1,
-            })
-            .sum();
-        data + regulariser_cost(s)
-    };
-    let rms_px = |s: &PoseSpline, res: &[Res]| -> f64 {
-        let (sum, n) = res
-            .par_iter()
-            .filter_map(|r| residual_of(s, r))
-            .map(|e| (e.norm_squared(), 1usize))
-            .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-        (sum / n.max(1) as f64).sqrt() / rad_per_px
-    };
 
-    // Outliers by the sequential trajectory: residuals beyond outlier_px are not used.
+    // Outliers: observations beyond outlier_px from their pair's point, and pairs whose scan
+    // point lies beyond it (in the prior's units) from that point.
     let outlier_rad = rc.outlier_px * rad_per_px;
-    let total = res.len();
-    let keep = |s: &PoseSpline, res: Vec<Res>| -> Vec<Res> {
+    let keep = |s: &PoseSpline, pts: &[PairPoint], res: Vec<Res>| -> Vec<Res> {
         res.into_par_iter()
-            .filter(|r| residual_of(s, r).is_some_and(|e| e.norm() < outlier_rad))
+            .filter(|r| {
+                let ai = r.anchor as usize;
+                prior_error(&pts[ai], ai).norm() < outlier_rad
+                    && obs_error_rad(s, &pts[ai].local, r).is_some_and(|e| e < outlier_rad)
+            })
             .collect()
     };
-    res = keep(&spline, res);
+    // Every point starts at its scan point, so the first selection is by the sequential
+    // trajectory on Eq. 4/5 as it stands.
+    let mut points: Vec<PairPoint> = (0..problem.anchors.len()).map(new_point).collect();
+    let everything = all_residuals();
+    let total = everything.len();
+    let mut res = keep(&spline, &points, everything);
+    let mut groups = groups_of(&res);
     let mut bw = bandwidth_of(&spline, &res);
-    let rms_initial_px = rms_px(&spline, &res);
+    let rms_initial_px = rms_px(&spline, &points, &res);
     let threads = rayon::current_num_threads().max(1);
     let mut lambda = 1e-4;
-    let mut current = cost(&spline, &res);
+    let mut current = cost(&spline, &points, &res, &groups);
     let mut iterations = 0;
     let mut converged = false;
     for pass in 0..2 {
         while iterations < rc.max_iterations * (pass + 1) {
             iterations += 1;
-            let chunk = res.len().div_ceil(threads).max(1);
-            let (h, g) = res
+            let before = current;
+            update_points(&spline, &mut points, &res, &groups);
+            current = cost(&spline, &points, &res, &groups);
+            let chunk = groups.len().div_ceil(threads).max(1);
+            let (mut h, mut g) = groups
                 .par_chunks(chunk)
                 .map(|part| {
                     let mut h = Banded::zeros(p, bw);
                     let mut g = vec![0.0; p];
-                    for r in part {
-                        let Some(lin) = eval_one(&spline, r) else {
-                            continue;
-                        };
-                        let (w, _) = huber(lin.e.norm(), huber_rad);
-                        lin.accumulate(w, &mut h, &mut g);
+                    for (ai, range) in part {
+                        let local = points[*ai].local;
+                        for r in &res[range.clone()] {
+                            let Some(lin) = obs_eval(&spline, &local, r) else {
+                                continue;
+                            };
+                            let (w, _) = huber(lin.e.norm(), huber_rad);
+                            lin.accumulate(w, &mut h, &mut g);
+                        }
                     }
                     (h, g)
                 })
@@ -315,7 +434,6 @@ pub(crate) fn run(
                         a
                     },
                 );
-            let (mut h, mut g) = (h, g);
             add_regularisers(&spline, rc, gauge_time, &gauge_value, &mut h, &mut g);
             let mut accepted = false;
             for _ in 0..8 {
@@ -329,40 +447,49 @@ pub(crate) fn run(
                 };
                 let delta = -DVector::from_vec(chol.cholesky_solve(&g));
                 let candidate = spline.add(&delta);
-                let c = cost(&candidate, &res);
+                let c = cost(&candidate, &points, &res, &groups);
                 if c.is_finite() && c <= current {
-                    let small = delta.amax() < 1e-9 || (current - c) < rc.cost_tolerance * current;
                     spline = candidate;
                     current = c;
                     lambda = (lambda / 3.0).max(1e-10);
                     accepted = true;
-                    converged = small;
                     break;
                 }
                 lambda *= 4.0;
             }
             progress((iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0));
-            if !accepted {
-                converged = true;
-            }
+            converged = !accepted || (before - current) < rc.cost_tolerance * before;
             if converged {
                 break;
             }
         }
         if pass == 0 {
-            // Second pass: re-select the inliers by the refined trajectory.
-            res = keep(&spline, all_residuals());
+            // Second pass: re-select the inliers by the refined trajectory; pairs left out so
+            // far start again from their scan point.
+            let mut used = vec![false; points.len()];
+            for (ai, _) in &groups {
+                used[*ai] = true;
+            }
+            for (ai, u) in used.iter().enumerate() {
+                if !u {
+                    points[ai] = new_point(ai);
+                }
+            }
+            let everything = all_residuals();
+            update_points(&spline, &mut points, &everything, &groups_of(&everything));
+            res = keep(&spline, &points, everything);
+            groups = groups_of(&res);
             bw = bandwidth_of(&spline, &res);
-            current = cost(&spline, &res);
+            current = cost(&spline, &points, &res, &groups);
             converged = false;
         }
     }
-    let rms_final_px = rms_px(&spline, &res);
+    let rms_final_px = rms_px(&spline, &points, &res);
     let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
     for r in &res {
-        if let Some(e) = residual_of(&spline, r) {
+        if let Some(e) = obs_error_rad(&spline, &points[r.anchor as usize].local, r) {
             let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
-            per_frame[slot].0 += e.norm_squared();
+            per_frame[slot].0 += e * e;
             per_frame[slot].1 += 1;
         }
     }
@@ -482,6 +609,7 @@ fn add_regularisers(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::motion::{Anchor, Obs};
 
     /// The smoothing and gauge terms are quadratic in the control points, so their gradient
     /// and matrix must reproduce the cost's change for any step exactly.
@@ -535,5 +663,131 @@ mod tests {
             "cost change {} vs predicted {predicted}",
             after - before
         );
+    }
+
+    /// A small deterministic generator for the synthetic problem below.
+    struct Lcg(u64);
+
+    impl Lcg {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+
+        fn normal(&mut self) -> f64 {
+            let (a, b) = (self.uniform().max(1e-12), self.uniform());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        }
+    }
+
+    /// A swaying rig among 400 points, every point tracked in every frame with 0.3 px noise
+    /// and anchored once by a scan point `lateral_px` beside it (the same error for all its
+    /// observations). Returns the refined trajectory's median rotation error (degrees) and
+    /// median position error (metres) against the truth, both relative to the first frame.
+    fn refine_synthetic(lateral_px: f64, point_lateral_px: f64) -> (f64, f64) {
+        let mut rng = Lcg(11);
+        let truth = |t: f64| {
+            let phi = Vector3::new(
+                0.03 * (1.3 * t).sin(),
+                0.02 * (0.9 * t + 1.0).sin(),
+                0.05 * (0.4 * t).sin(),
+            );
+            let p = Vector3::new(0.2 * (0.7 * t).sin(), 0.15 * (0.5 * t).cos(), 0.05 * t);
+            Isometry3::from_parts(p.into(), nalgebra::UnitQuaternion::from_scaled_axis(phi))
+        };
+        let rad_per_px = std::f64::consts::PI / 512.0;
+        let times: Vec<f64> = (0..48).map(|k| f64::from(k) / 16.0).collect();
+        let mut tracks = Vec::new();
+        let mut anchors = Vec::new();
+        let mut anchors_of_track = Vec::new();
+        for k in 0..400u32 {
+            let lat = (rng.uniform() - 0.5) * 2.0;
+            let lon = rng.uniform() * std::f64::consts::TAU;
+            let dir = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
+            let world = dir * (8.0 + 17.0 * rng.uniform());
+            let obs: Vec<Obs> = times
+                .iter()
+                .enumerate()
+                .map(|(slot, &t)| {
+                    let b = truth(t)
+                        .inverse_transform_point(&world.into())
+                        .coords
+                        .normalize();
+                    let o = Obs::new(slot as u32, b);
+                    let noise = 0.3 * rad_per_px;
+                    Obs::new(
+                        slot as u32,
+                        b + noise * (rng.normal() * o.e1 + rng.normal() * o.e2),
+                    )
+                })
+                .collect();
+            let time_s = rng.uniform() * times[times.len() - 1];
+            let x = truth(time_s).inverse_transform_point(&world.into()).coords;
+            let side = Obs::new(0, x);
+            let lateral = lateral_px * rad_per_px * x.norm();
+            let point = x + lateral * (rng.normal() * side.e1 + rng.normal() * side.e2);
+            let hi = times
+                .partition_point(|&t| t <= time_s)
+                .clamp(1, times.len() - 1);
+            anchors_of_track.push(vec![anchors.len() as u32]);
+            anchors.push(Anchor {
+                track: k,
+                time_s,
+                point,
+                lo: (hi - 1) as u32,
+                hi: hi as u32,
+                s: (time_s - times[hi - 1]) * 16.0,
+            });
+            tracks.push(obs);
+        }
+        let problem = Problem {
+            times: times.clone(),
+            tracks,
+            anchors,
+            anchors_of_track,
+            rad_per_px,
+            drift_rel_per_s: 0.0,
+            max_span_s: f64::INFINITY,
+        };
+        let start: Vec<Option<Isometry3<f64>>> = times.iter().map(|&t| Some(truth(t))).collect();
+        let mut config = MotionConfig::default();
+        config.refine.point_lateral_px = point_lateral_px;
+        let spline = run(&problem, &start, &config, &|_| {})
+            .expect("refine")
+            .spline;
+        let (base_est, base_true) = (spline.pose(times[0]).inverse(), truth(times[0]).inverse());
+        let mut rot: Vec<f64> = Vec::new();
+        let mut pos: Vec<f64> = Vec::new();
+        for &t in &times {
+            let e = (base_true * truth(t)).inverse() * (base_est * spline.pose(t));
+            rot.push(e.rotation.angle().to_degrees());
+            pos.push(e.translation.vector.norm());
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        (median(&mut rot), median(&mut pos))
+    }
+
+    /// A scan point beside its feature is one error however many frames see the feature:
+    /// modelled as such (each pair's own point, a prior of its size), the rotations come out
+    /// several times closer to the truth than when the scan point is taken as exact (Eq. 5 as
+    /// written: 0.043° against 0.012° here), the positions nearly twice.
+    #[test]
+    fn a_pairs_shared_error_does_not_pull_the_poses() {
+        let (rot_modelled, pos_modelled) = refine_synthetic(0.6, 0.6);
+        let (rot_exact, pos_exact) = refine_synthetic(0.6, 0.01);
+        let (rot_clean, pos_clean) = refine_synthetic(0.0, 0.6);
+        eprintln!(
+            "median rotation / position error: modelled {rot_modelled:.5} deg {pos_modelled:.5} m, \
+             taken as exact {rot_exact:.5} deg {pos_exact:.5} m, no lateral error {rot_clean:.5} deg {pos_clean:.5} m"
+        );
+        assert!(rot_modelled < 0.5 * rot_exact && pos_modelled < 0.7 * pos_exact);
+        // And nearly as close as if the scan points had no lateral error at all.
+        assert!(rot_modelled < 1.2 * rot_clean && pos_modelled < 1.2 * pos_clean);
     }
 }
