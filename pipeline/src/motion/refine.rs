@@ -85,7 +85,8 @@ pub struct RefineDiagnostics {
     pub residuals: usize,
     pub inliers: usize,
     pub iterations: usize,
-    /// RMS bearing error (pixels) of the inliers with the sequential trajectory and after.
+    /// RMS bearing error (pixels) of the inliers: with the sequential trajectory and the scan
+    /// points as they are, and after, against each pair's refined point.
     pub rms_initial_px: f64,
     pub rms_final_px: f64,
     pub converged: bool,
