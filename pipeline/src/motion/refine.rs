@@ -321,8 +321,12 @@ pub(crate) fn run(
                 let l = pt.whiten;
                 let mut h = wp * l.transpose() * l;
                 let mut grad = wp * l.transpose() * prior;
+                // The pair's cost as it stands, from the same linearisations ([`pair_cost`]).
+                let mut before = 0.5 * huber(prior.norm(), huber_rad).1;
                 for r in rs {
-                    if let Some(lin) = obs_eval(s, &pt.local, r) {
+                    let lin = obs_eval(s, &pt.local, r);
+                    before += obs_cost(lin.as_ref());
+                    if let Some(lin) = lin {
                         let (w, _) = huber(lin.e.norm(), huber_rad);
                         h += w * lin.cy.transpose() * lin.cy;
                         grad += w * lin.cy.transpose() * lin.e;
@@ -333,8 +337,7 @@ pub(crate) fn run(
                     local: pt.local - step,
                     ..pt
                 };
-                (pair_cost(s, &candidate, *ai, rs) < pair_cost(s, &pt, *ai, rs))
-                    .then_some((*ai, candidate.local))
+                (pair_cost(s, &candidate, *ai, rs) < before).then_some((*ai, candidate.local))
             })
             .collect();
         for (ai, local) in moved {
