@@ -273,8 +273,15 @@ pub(crate) fn run(
     let prior_error =
         |pt: &PairPoint, ai: usize| pt.whiten * (pt.local - problem.anchors[ai].point);
     // Half the Huber cost of a residual (a bearing that turned away costs as one at 1 rad).
-    let obs_cost =
-        |lin: Option<&Linearised>| 0.5 * huber(lin.map_or(1.0, |l| l.e.norm()), huber_rad).1;
+    let obs_cost = |e: Option<&Vector2<f64>>| 0.5 * huber(e.map_or(1.0, |e| e.norm()), huber_rad).1;
+    // An observation's residual alone, as [`obs_eval`] has it: costs need no Jacobians.
+    let obs_residual = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<Vector2<f64>> {
+        let a = &problem.anchors[r.anchor as usize];
+        let o = &problem.tracks[r.track as usize][r.obs as usize];
+        let to = PoseSpline::pose_of_value(&s.value(problem.times[o.slot as usize]).2);
+        let ta = PoseSpline::pose_of_value(&s.value(a.time_s).2);
+        pair_residual(&to, &ta, local, o).map(|x| x.0)
+    };
 
     // Consecutive residuals of one pair, as (pair, range in the residual list).
     let groups_of = |res: &[Res]| -> Vec<(usize, std::ops::Range<usize>)> {
@@ -291,7 +298,7 @@ pub(crate) fn run(
     let pair_cost = |s: &PoseSpline, pt: &PairPoint, ai: usize, rs: &[Res]| -> f64 {
         0.5 * huber(prior_error(pt, ai).norm(), huber_rad).1
             + rs.iter()
-                .map(|r| obs_cost(obs_eval(s, &pt.local, r).as_ref()))
+                .map(|r| obs_cost(obs_residual(s, &pt.local, r).as_ref()))
                 .sum::<f64>()
     };
     let cost = |s: &PoseSpline,
@@ -325,7 +332,7 @@ pub(crate) fn run(
                 let mut before = 0.5 * huber(prior.norm(), huber_rad).1;
                 for r in rs {
                     let lin = obs_eval(s, &pt.local, r);
-                    before += obs_cost(lin.as_ref());
+                    before += obs_cost(lin.as_ref().map(|l| &l.e));
                     if let Some(lin) = lin {
                         let (w, _) = huber(lin.e.norm(), huber_rad);
                         h += w * lin.cy.transpose() * lin.cy;
