@@ -33,6 +33,10 @@ use serde::{Deserialize, Serialize};
 #[serde(default)]
 pub struct MotionConfig {
     /// Huber threshold of the bearing error, in pixels (row spacing, π / height radians).
+    /// About the tracking noise: a feature whose patch is not one 3D point (a silhouette over
+    /// a far background) slides with parallax by tenths of a pixel to pixels, and all such
+    /// features slide alike as the rig moves, so a threshold of a pixel lets that coherent
+    /// error pull the poses (on simulated balloon captures: rotation error 40% higher).
     pub huber_px: f64,
     /// After a first solve, residuals beyond this many pixels are dropped and the pose solved
     /// again (the sequential step's outlier rejection).
@@ -64,7 +68,7 @@ pub struct MotionConfig {
 impl Default for MotionConfig {
     fn default() -> Self {
         MotionConfig {
-            huber_px: 1.0,
+            huber_px: 0.3,
             outlier_px: 5.0,
             min_residuals_per_frame: 12,
             max_iterations: 15,

@@ -40,7 +40,9 @@ pub struct RefineConfig {
     /// The same for the rotation vectors (dimensionless). Off by default: rotation is observed
     /// directly by every bearing and measured no better for it.
     pub jerk_smoothing_rotation: f64,
-    /// Residuals beyond this many pixels after the first pass are dropped.
+    /// Residuals beyond this many pixels after the first pass are dropped: about four times
+    /// the refined residuals' RMS, which leaves the features that slide along depth edges
+    /// out (see [`MotionConfig::huber_px`]).
     pub outlier_px: f64,
     /// Standard deviation of a pair's scan point across the feature's line of sight, in
     /// pixels: the point nearest a feature lies up to half a profile spacing beside it (a
@@ -69,7 +71,7 @@ impl Default for RefineConfig {
             smoothing: 1e-6,
             jerk_smoothing: 0.01,
             jerk_smoothing_rotation: 0.0,
-            outlier_px: 2.0,
+            outlier_px: 1.0,
             point_lateral_px: 0.5,
             point_range_m: 0.005,
             max_observations_per_pair: 100,
