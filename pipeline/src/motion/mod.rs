@@ -482,6 +482,10 @@ fn check_config(c: &MotionConfig) -> Result<()> {
         && c.refine.point_lateral_px > 0.0
         && c.refine.point_range_m.is_finite()
         && c.refine.point_range_m > 0.0
+        && c.refine.cauchy_px.is_finite()
+        && c.refine.cauchy_px > 0.0
+        && c.refine.outlier_px.is_finite()
+        && c.refine.outlier_px > 0.0
         && (0.0..1.0).contains(&c.refine.cost_tolerance);
     if ok {
         Ok(())

@@ -3,13 +3,14 @@
 //! by the pose at its exact scan time. Each pair's feature is a world point of its own, tied to
 //! its scan point by a prior ([`PairPoint`]): the scan point's error beside the feature is
 //! shared by all the track's observations, and Eq. 5 as written would count it once per
-//! observation. Robust (Huber) block-coordinate descent: the points by Gauss–Newton with the
-//! trajectory held (each point alone), then an LM step on the spline's coefficients with the
-//! points held; a residual then touches only the 4 control points around its own time, so the
-//! normal equations (6 per control point) are narrowly banded and solved by banded Cholesky.
+//! observation. Robust block-coordinate descent (Cauchy on the bearings, Huber on the priors):
+//! the points by Gauss–Newton with the trajectory held (each point alone), then an LM step on
+//! the spline's coefficients with the points held; a residual then touches only the 4 control
+//! points around its own time, so the normal equations (6 per control point) are narrowly
+//! banded and solved by banded Cholesky.
 
 use super::banded::Banded;
-use super::solver::huber;
+use super::solver::{cauchy, huber};
 use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
@@ -40,6 +41,12 @@ pub struct RefineConfig {
     /// The same for the rotation vectors (dimensionless). Off by default: rotation is observed
     /// directly by every bearing and measured no better for it.
     pub jerk_smoothing_rotation: f64,
+    /// Scale of the Cauchy loss on the bearing errors, in pixels: the tracking noise. Features
+    /// whose patch is not one 3D point (see [`MotionConfig::huber_px`]) err alike, so their
+    /// pull must fade with the error rather than stay constant as under Huber (on six
+    /// simulated balloon seeds of six, the aerial–aerial alignment came out closer to the
+    /// truth, by up to 2.3 mm).
+    pub cauchy_px: f64,
     /// Residuals beyond this many pixels after the first pass are dropped: about four times
     /// the refined residuals' RMS, which leaves the features that slide along depth edges
     /// out (see [`MotionConfig::huber_px`]).
@@ -71,6 +78,7 @@ impl Default for RefineConfig {
             smoothing: 1e-6,
             jerk_smoothing: 0.01,
             jerk_smoothing_rotation: 0.0,
+            cauchy_px: 0.3,
             outlier_px: 1.0,
             point_lateral_px: 0.5,
             point_range_m: 0.005,
@@ -229,6 +237,7 @@ pub(crate) fn run(
     };
     let p = 6 * m;
     let huber_rad = config.huber_px * problem.rad_per_px;
+    let cauchy_rad = rc.cauchy_px * problem.rad_per_px;
     let rad_per_px = problem.rad_per_px;
     let noise_rad = config.track_noise_px * rad_per_px;
 
@@ -274,8 +283,9 @@ pub(crate) fn run(
     };
     let prior_error =
         |pt: &PairPoint, ai: usize| pt.whiten * (pt.local - problem.anchors[ai].point);
-    // Half the Huber cost of a residual (a bearing that turned away costs as one at 1 rad).
-    let obs_cost = |e: Option<&Vector2<f64>>| 0.5 * huber(e.map_or(1.0, |e| e.norm()), huber_rad).1;
+    // Half the robust cost of a residual (a bearing that turned away costs as one at 1 rad).
+    let obs_cost =
+        |e: Option<&Vector2<f64>>| 0.5 * cauchy(e.map_or(1.0, |e| e.norm()), cauchy_rad).1;
     // An observation's residual alone, as [`obs_eval`] has it: costs need no Jacobians.
     let obs_residual = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<Vector2<f64>> {
         let a = &problem.anchors[r.anchor as usize];
@@ -336,7 +346,7 @@ pub(crate) fn run(
                     let lin = obs_eval(s, &pt.local, r);
                     before += obs_cost(lin.as_ref().map(|l| &l.e));
                     if let Some(lin) = lin {
-                        let (w, _) = huber(lin.e.norm(), huber_rad);
+                        let (w, _) = cauchy(lin.e.norm(), cauchy_rad);
                         h += w * lin.cy.transpose() * lin.cy;
                         grad += w * lin.cy.transpose() * lin.e;
                     }
@@ -431,7 +441,7 @@ pub(crate) fn run(
                             let Some(lin) = obs_eval(&spline, &local, r) else {
                                 continue;
                             };
-                            let (w, _) = huber(lin.e.norm(), huber_rad);
+                            let (w, _) = cauchy(lin.e.norm(), cauchy_rad);
                             lin.accumulate(w, &mut h, &mut g);
                         }
                     }

@@ -15,6 +15,15 @@ pub(crate) fn huber(e: f64, delta: f64) -> (f64, f64) {
     }
 }
 
+/// IRLS weight and Cauchy cost `ρ(e) = c² ln(1 + e²/c²)` of a residual of norm `e` for scale
+/// `c`: `e²` near zero like [`huber`], but an error well beyond `c` loses its pull, where
+/// Huber's stays constant; errors that are coherent across many residuals (features sliding
+/// alike on depth edges) then cannot add up to a bias.
+pub(crate) fn cauchy(e: f64, c: f64) -> (f64, f64) {
+    let r = (e / c).powi(2);
+    (1.0 / (1.0 + r), c * c * r.ln_1p())
+}
+
 /// Calls its sink with every residual and its Jacobian by the pose increment.
 pub(crate) type PoseResiduals<'a> =
     dyn Fn(&Isometry3<f64>, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)) + 'a;
@@ -145,6 +154,18 @@ mod tests {
         assert!(report.converged, "{report:?}");
         assert!((pose.translation.vector - truth.translation.vector).norm() < 1e-7);
         assert!(pose.rotation.angle_to(&truth.rotation) < 1e-8);
+    }
+
+    #[test]
+    fn cauchy_weight_is_its_cost_slope_over_twice_the_error() {
+        for e in [1e-4, 0.1, 0.3, 1.0, 10.0] {
+            let (w, c) = cauchy(e, 0.3);
+            let h = 1e-7;
+            let slope = (cauchy(e + h, 0.3).1 - cauchy(e - h, 0.3).1) / (2.0 * h);
+            assert!((w - slope / (2.0 * e)).abs() < 1e-5, "{e}: {w} vs {slope}");
+            assert!(c <= e * e + 1e-15);
+        }
+        assert!((cauchy(1e-4, 0.3).1 - 1e-8).abs() < 1e-12);
     }
 
     #[test]
