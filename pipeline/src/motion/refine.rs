@@ -43,9 +43,9 @@ pub struct RefineConfig {
     pub jerk_smoothing_rotation: f64,
     /// Scale of the Cauchy loss on the bearing errors, in pixels: the tracking noise. Features
     /// whose patch is not one 3D point (see [`MotionConfig::huber_px`]) err alike, so their
-    /// pull must fade with the error rather than stay constant as under Huber (on six
-    /// simulated balloon seeds of six, the aerial–aerial alignment came out closer to the
-    /// truth, by up to 2.3 mm).
+    /// pull must fade with the error rather than stay constant as under Huber (on eight
+    /// simulated balloon seeds of nine the aerial–aerial alignment came out closer to the
+    /// truth; the worst of them 8.8 → 6.5 mm).
     pub cauchy_px: f64,
     /// Residuals beyond this many pixels after the first pass are dropped: about four times
     /// the refined residuals' RMS, which leaves the features that slide along depth edges
