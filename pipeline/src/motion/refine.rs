@@ -365,11 +365,7 @@ pub(crate) fn run(
     };
     // The unweighted bearing error of an observation, radians.
     let obs_error_rad = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<f64> {
-        let a = &problem.anchors[r.anchor as usize];
-        let o = &problem.tracks[r.track as usize][r.obs as usize];
-        let to = s.pose(problem.times[o.slot as usize]);
-        let ta = s.pose(a.time_s);
-        pair_residual(&to, &ta, local, o).map(|x| x.0.norm())
+        obs_residual(s, local, r).map(|e| e.norm())
     };
     let rms_px = |s: &PoseSpline, pts: &[PairPoint], res: &[Res]| -> f64 {
         let (sum, n) = res
@@ -799,7 +795,7 @@ mod tests {
     /// A scan point beside its feature is one error however many frames see the feature:
     /// modelled as such (each pair's own point, a prior of its size), the rotations come out
     /// several times closer to the truth than when the scan point is taken as exact (Eq. 5 as
-    /// written: 0.043° against 0.012° here), the positions nearly twice.
+    /// written: 0.064° against 0.021° here with the default losses), the positions too.
     #[test]
     fn a_pairs_shared_error_does_not_pull_the_poses() {
         let (rot_modelled, pos_modelled) = refine_synthetic(0.6, 0.6);
