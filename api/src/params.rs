@@ -112,17 +112,18 @@ impl AlignParams {
 }
 
 /// `evaluate`: scores a succeeded rectify job against the truth in its capture (a simulated
-/// capture uploaded with its `truth/` folder), optionally with C2C to a static reference
-/// capture of the same scene.
+/// capture uploaded with its `truth/` folder), a static reference capture of the same site
+/// (each cloud's distance to the reference's local surface), or both.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluateParams {
-    /// At most one: the capture holding the truth; the rectify job's own capture by default.
+    /// At most one: the rectified capture (with its truth, if any); the rectify job's own
+    /// capture by default.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub captures: Vec<Uuid>,
     /// The rectify job to score.
     pub job: Uuid,
-    /// A static capture of the same scene for the C2C distance.
+    /// A static capture of the same site to compare with (required without a truth).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference: Option<Uuid>,
     /// Evaluate at most this many evenly spaced points (0 = all).

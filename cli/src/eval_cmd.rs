@@ -1,72 +1,112 @@
-//! `flyscan eval`: scores a rectification against a simulated capture's truth (DESIGN §4 step 8)
-//! and draws the point-error histograms beside metrics.json.
+//! `flyscan eval`: scores a rectification against a simulated capture's truth, a ground scan
+//! of the same site, or both (DESIGN §4 step 8), and draws the histograms, the distance
+//! pictures and evaluation.html beside metrics.json.
 
+use anyhow::bail;
 use clap::Args;
-use flyscan_pipeline::eval_run::evaluate_and_plot;
+use flyscan_pipeline::eval_run::{EvalRequest, evaluate_and_plot};
 use std::path::PathBuf;
 
-/// Score a rectification output folder against the truth; writes OUT/metrics.json and
-/// OUT/point_error_histogram.{png,svg}.
+/// Score a rectification output folder against the truth and/or a reference ground scan;
+/// writes OUT/metrics.json, the histograms and OUT/evaluation.html.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Output folder of `flyscan rectify`.
     output: PathBuf,
-    /// The capture's truth folder (CAPTURE/truth).
-    #[arg(long)]
-    truth: PathBuf,
+    /// The capture's truth folder (CAPTURE/truth), for simulated captures.
+    #[arg(long, required_unless_present = "reference")]
+    truth: Option<PathBuf>,
     /// The capture folder, when it is no longer where the rectification ran (e.g. results
     /// downloaded from the service).
     #[arg(long)]
     capture: Option<PathBuf>,
-    /// Evaluate at most this many evenly spaced points (0 = all).
+    /// Evaluate at most this many evenly spaced points (0 = all against the truth, 200,000
+    /// against a reference).
     #[arg(long, default_value_t = 0)]
     max_points: usize,
-    /// A static capture of the same scene: register the rectified cloud (and each baseline's)
-    /// to it and report the closest-point distance (C2C).
+    /// A ground scan of the same site (a static capture folder or a scan file): register the
+    /// rectified cloud (and each baseline's) to it and report each one's distance to its
+    /// local surface, where the reference is dense enough to have one.
     #[arg(long)]
     reference: Option<PathBuf>,
 }
 
-/// Runs the command and prints a table.
+/// Runs the command and prints tables; fails (after writing metrics.json) when the
+/// registration onto the reference is not trusted.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let evaluation = evaluate_and_plot(
-        &args.output,
-        &args.truth,
-        args.capture.as_deref(),
-        args.max_points,
-        args.reference.as_deref(),
-    )?;
+    let evaluation = evaluate_and_plot(&EvalRequest {
+        out_dir: &args.output,
+        truth_dir: args.truth.as_deref(),
+        capture_dir: args.capture.as_deref(),
+        reference: args.reference.as_deref(),
+        max_points: args.max_points,
+    })?;
     let m = &evaluation.metrics;
-    if let Some(c2c) = &m.c2c_to_reference_m {
+    if let Some(method) = &m.method {
         println!(
-            "{:<20} {:>14} {:>14}",
-            "C2C to reference", "median mm", "p95 mm"
+            "{:<20} {:>12} {:>12} {:>12} {:>10} {:>10}",
+            "against the truth", "median mm", "p95 mm", "rmse mm", "ATE mm", "rot deg"
         );
-        for (name, s) in c2c {
+        let rows = std::iter::once(("method", method))
+            .chain(m.baselines.iter().map(|(k, v)| (k.as_str(), v)));
+        for (name, v) in rows {
             println!(
-                "{:<20} {:>14.1} {:>14.1}",
+                "{:<20} {:>12.1} {:>12.1} {:>12.1} {:>10.1} {:>10.3}",
                 name,
-                s.median * 1e3,
-                s.p95 * 1e3
+                v.point_error_m.median * 1e3,
+                v.point_error_m.p95 * 1e3,
+                v.point_error_m.rmse * 1e3,
+                v.ate_m * 1e3,
+                v.rotation_rmse_deg
             );
         }
     }
-    println!(
-        "{:<20} {:>12} {:>12} {:>12} {:>10} {:>10}",
-        "trajectory", "median mm", "p95 mm", "rmse mm", "ATE mm", "rot deg"
-    );
-    let rows = std::iter::once(("method", &m.method))
-        .chain(m.baselines.iter().map(|(k, v)| (k.as_str(), v)));
-    for (name, v) in rows {
+    if let Some(r) = &m.reference {
+        let g = &r.registration;
         println!(
-            "{:<20} {:>12.1} {:>12.1} {:>12.1} {:>10.1} {:>10.3}",
-            name,
-            v.point_error_m.median * 1e3,
-            v.point_error_m.p95 * 1e3,
-            v.point_error_m.rmse * 1e3,
-            v.ate_m * 1e3,
-            v.rotation_rmse_deg
+            "registered to {} ({}, {:?}): {} inliers, overlap {:.1} % of the cloud and {:.1} % \
+             of the reference, residual {:.1} mm RMS",
+            r.reference,
+            g.direction,
+            g.route,
+            g.inliers,
+            g.overlap_cloud * 100.0,
+            g.overlap_reference * 100.0,
+            g.rmse_m * 1e3
         );
+        if !r.series.is_empty() {
+            println!(
+                "{:<20} {:>10} {:>10} {:>10} {:>9} {:>11} {:>11}",
+                "against the reference",
+                "median mm",
+                "p95 mm",
+                "signed mm",
+                "compared",
+                "M3C2 mm",
+                "nearest mm"
+            );
+            let order = std::iter::once("method").chain(
+                r.series
+                    .keys()
+                    .map(String::as_str)
+                    .filter(|k| *k != "method"),
+            );
+            for name in order {
+                let Some(s) = r.series.get(name) else {
+                    continue;
+                };
+                println!(
+                    "{:<20} {:>10.1} {:>10.1} {:>10.1} {:>8.1}% {:>11.1} {:>11.1}",
+                    name,
+                    s.distance_m.median * 1e3,
+                    s.distance_m.p95 * 1e3,
+                    s.signed_median_m * 1e3,
+                    s.share_compared * 100.0,
+                    s.m3c2.distance_m.median * 1e3,
+                    s.nearest_point_m.median * 1e3
+                );
+            }
+        }
     }
     for (name, why) in &m.baseline_failures {
         println!("{name:<20} no solution: {why}");
@@ -77,5 +117,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         .map(|f| args.output.join(f).display().to_string())
         .collect();
     println!("wrote {}", written.join(", "));
+    if let Some(why) = m.reference_refusal() {
+        bail!("no comparison with the reference: {why}");
+    }
     Ok(())
 }

@@ -80,6 +80,38 @@ fn rectify_and_eval_a_balloon_capture() {
         let listed = m.get(baseline).is_some() || m["baseline_failures"].get(baseline).is_some();
         assert!(listed, "{baseline} is neither scored nor explained: {m}");
     }
+    // Nothing to evaluate against is a usage error; a ground scan of another site is
+    // refused with the registration's reason, after metrics.json records the verdict.
+    let neither = flyscan(&["eval", &out]);
+    assert_eq!(neither.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&neither.stderr).contains("--truth"));
+    let elsewhere = dir
+        .path()
+        .join("hall-ground")
+        .to_string_lossy()
+        .into_owned();
+    ok(&[
+        "sim",
+        "--scene",
+        "hall",
+        "--motion",
+        "static",
+        "--scale",
+        "tiny",
+        "--seed",
+        "1",
+        "--max-frames",
+        "2",
+        "--give-extrinsic",
+        "-o",
+        &elsewhere,
+    ]);
+    let refused = flyscan(&["eval", &out, "--reference", &elsewhere]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("not trusted"), "{stderr}");
+    let m = metrics(&out);
+    assert_eq!(m["reference"]["registration"]["verdict"], "refused", "{m}");
     // A second run into the same folder is refused without --overwrite.
     let again = flyscan(&["rectify", &cap, "-o", &out]);
     assert!(!again.status.success());

@@ -1,11 +1,17 @@
 //! `flyscan eval` as a library call: scores a rectification's output folder against a simulated
-//! capture's truth — the method and every baseline of DESIGN §4 side by side — and writes
-//! metrics.json. Baselines run on the same tracks and 2D-3D pairs as the method; when the
+//! capture's truth, a ground scan of the same site ([`crate::compare`]), or both — the method
+//! and every baseline of DESIGN §4 side by side — and writes metrics.json and the pictures. Baselines run on the same tracks and 2D-3D pairs as the method; when the
 //! rectification did not save their trajectories, they are computed here (tracking and
 //! association are deterministic, so they see exactly the method's inputs).
 
+use crate::align::AlignConfig;
+use crate::align::inputs::{LoadOptions, load_input};
 use crate::baselines::{BaselineConfig, BaselineKind, run_baseline};
 use crate::capture::Capture;
+use crate::compare::registration::RegistrationVerdict;
+use crate::compare::{
+    CompareConfig, CompareInput, ReferenceComparison, SeriesDistances, compare_to_reference,
+};
 use crate::error::{Error, Result};
 use crate::evaluate::{
     TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory_with_errors,
@@ -14,6 +20,7 @@ use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
 };
+use crate::rectify::{RectifyConfig, rectify};
 use crate::rectify_capture::{StageTimings, track_and_associate};
 use crate::trajectory::Trajectory;
 use nalgebra::Isometry3;
@@ -31,56 +38,85 @@ pub const FITTED_BASELINES: [BaselineKind; 3] = [
     BaselineKind::VisualOdometry,
 ];
 
-/// metrics.json: the method and each baseline under its own name; a baseline that found no
-/// solution is listed in `baseline_failures` with its cause instead.
+/// metrics.json. Against the truth (a simulated capture): the method and each baseline under
+/// its own name. Against a ground scan: `reference`, the registration's verdict and each
+/// cloud's distance to the reference's surface. A baseline that found no solution is listed
+/// in `baseline_failures` with its cause instead.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Metrics {
-    pub method: TrajectoryMetrics,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<TrajectoryMetrics>,
     #[serde(flatten)]
     pub baselines: BTreeMap<String, TrajectoryMetrics>,
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub baseline_failures: BTreeMap<String, String>,
-    /// With `--reference`: closest-point distance to the ground scan after alignment, for the
-    /// method and each baseline.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub c2c_to_reference_m: Option<BTreeMap<String, crate::align::reference::C2cSummary>>,
+    pub reference: Option<ReferenceComparison>,
 }
 
-/// Scores `out_dir` (written by `flyscan rectify`) against `truth_dir`; writes and returns the
-/// metrics. `capture_dir` overrides the capture folder recorded in run.json (a rectification
-/// run by a worker recorded its scratch folder). `max_points` subsamples the scan evenly
-/// (0 = every point).
+impl Metrics {
+    /// Why the reference comparison was refused, when it was.
+    pub fn reference_refusal(&self) -> Option<String> {
+        match &self.reference.as_ref()?.registration.verdict {
+            RegistrationVerdict::Trusted => None,
+            RegistrationVerdict::Refused { reason, detail } => Some(format!(
+                "the registration onto the reference is not trusted ({}): {detail}",
+                serde_json::to_value(reason)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default()
+            )),
+        }
+    }
+}
+
+/// What to evaluate: a rectification's output folder against the truth, a ground scan, or
+/// both.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalRequest<'a> {
+    /// Output folder of `flyscan rectify`.
+    pub out_dir: &'a Path,
+    /// The capture's truth folder (simulated captures).
+    pub truth_dir: Option<&'a Path>,
+    /// The capture folder, when it is no longer where the rectification ran (a
+    /// rectification run by a worker recorded its scratch folder).
+    pub capture_dir: Option<&'a Path>,
+    /// A ground scan of the same site: a static capture folder or a scan file.
+    pub reference: Option<&'a Path>,
+    /// Evaluate at most this many evenly spaced points (0 = all against the truth, the
+    /// comparison's own default against a reference).
+    pub max_points: usize,
+}
+
+/// Scores `out_dir` against `truth_dir`; writes and returns the metrics (no pictures).
 pub fn evaluate_output(
     out_dir: &Path,
     truth_dir: &Path,
     capture_dir: Option<&Path>,
     max_points: usize,
 ) -> Result<Metrics> {
-    evaluate_output_with_reference(out_dir, truth_dir, capture_dir, max_points, None)
-}
-
-/// [`evaluate_output`], plus C2C to a static reference capture when `reference` is given.
-pub fn evaluate_output_with_reference(
-    out_dir: &Path,
-    truth_dir: &Path,
-    capture_dir: Option<&Path>,
-    max_points: usize,
-    reference: Option<&Path>,
-) -> Result<Metrics> {
-    evaluate(
+    let request = EvalRequest {
         out_dir,
-        truth_dir,
+        truth_dir: Some(truth_dir),
         capture_dir,
+        reference: None,
         max_points,
-        reference,
-        false,
-    )
-    .map(|e| e.metrics)
+    };
+    evaluate(&request, false).map(|e| e.metrics)
 }
 
 /// Stem of the point-error histograms `flyscan eval` draws beside metrics.json (`.png` and
 /// `.svg`): the method and every baseline on the same bins (the paper's Fig. 8).
 pub const HISTOGRAM_STEM: &str = "point_error_histogram";
+
+/// Stem of the histograms of distances to the reference's surface, likewise.
+pub const REFERENCE_HISTOGRAM_STEM: &str = "reference_distance_histogram";
+
+/// Prefix of the pictures of each cloud coloured by its distance to the reference.
+pub const REFERENCE_MAP_PREFIX: &str = "reference_distance_map_";
+
+/// The evaluation's page.
+pub const EVALUATION_PAGE: &str = "evaluation.html";
 
 /// Most errors per series drawn in a histogram (an even subsample beyond).
 const HISTOGRAM_MAX_VALUES: usize = 200_000;
@@ -93,30 +129,24 @@ pub struct Evaluation {
     pub files: Vec<String>,
 }
 
-/// `flyscan eval`: [`evaluate_output_with_reference`], and the point-error histograms of the
-/// method and the baselines beside metrics.json. Shared by the command and the service's
-/// `evaluate` job.
-pub fn evaluate_and_plot(
-    out_dir: &Path,
-    truth_dir: &Path,
-    capture_dir: Option<&Path>,
-    max_points: usize,
-    reference: Option<&Path>,
-) -> Result<Evaluation> {
-    evaluate(out_dir, truth_dir, capture_dir, max_points, reference, true)
+/// `flyscan eval`: scores the rectification against the truth and/or a reference, and draws
+/// the histograms of the method and the baselines, the distance pictures and evaluation.html
+/// beside metrics.json. Shared by the command and the service's `evaluate` job.
+pub fn evaluate_and_plot(request: &EvalRequest<'_>) -> Result<Evaluation> {
+    evaluate(request, true)
 }
 
-fn evaluate(
-    out_dir: &Path,
-    truth_dir: &Path,
-    capture_dir: Option<&Path>,
-    max_points: usize,
-    reference: Option<&Path>,
-    plot: bool,
-) -> Result<Evaluation> {
+fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
+    let out_dir = request.out_dir;
+    if request.truth_dir.is_none() && request.reference.is_none() {
+        return Err(Error::Stage(
+            "eval: nothing to evaluate against: give the capture's truth, a reference ground              scan, or both"
+                .into(),
+        ));
+    }
     let run = read_run_record(out_dir)?;
-    let capture = Capture::open(capture_dir.unwrap_or(&run.capture))?;
-    let truth = Truth::read(truth_dir)?;
+    let capture = Capture::open(request.capture_dir.unwrap_or(&run.capture))?;
+    let truth = request.truth_dir.map(Truth::read).transpose()?;
     let estimated = Trajectory::read_tum(&out_dir.join(TRAJECTORY_FILE))?;
     let calibration_path = out_dir.join(CALIBRATION_FILE);
     let text =
@@ -124,69 +154,289 @@ fn evaluate(
     let calibration: CalibrationRecord = serde_json::from_str(&text)
         .map_err(|e| Error::invalid(&calibration_path, format!("not a calibration record: {e}")))?;
     let extrinsic = calibration.extrinsic.camera_from_scanner();
-    let series = std::sync::Mutex::new(Vec::<(String, Vec<f64>)>::new());
-    let score_named = |name: &str, t: &Trajectory| -> Result<TrajectoryMetrics> {
-        let (m, errors) =
-            evaluate_trajectory_with_errors(&capture.scan, t, &extrinsic, &truth, max_points)?;
-        if plot && let Ok(mut s) = series.lock() {
-            let step = errors.len().div_ceil(HISTOGRAM_MAX_VALUES).max(1);
-            s.push((name.to_string(), errors.into_iter().step_by(step).collect()));
-        }
-        Ok(m)
-    };
-    let method = score_named("method", &estimated)?;
-    let mut baselines = BTreeMap::new();
-    let raw = constant_pose_trajectory(&estimated);
-    baselines.insert("raw".to_string(), score_named("raw", &raw)?);
-    let mut scored = vec![("raw".to_string(), raw)];
+    let mut trajectories = vec![("raw".to_string(), constant_pose_trajectory(&estimated))];
     let mut baseline_failures = BTreeMap::new();
     if run.given_trajectory.is_none() {
         for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, &run.config)?
         {
-            match trajectory.and_then(|t| score_named(kind.name(), &t).map(|m| (t, m))) {
-                Ok((t, m)) => {
-                    baselines.insert(kind.name().to_string(), m);
-                    scored.push((kind.name().to_string(), t));
-                }
+            match trajectory {
+                Ok(t) => trajectories.push((kind.name().to_string(), t)),
                 Err(e) => {
                     baseline_failures.insert(kind.name().to_string(), e.to_string());
                 }
             }
         }
     }
-    let c2c_to_reference_m = match reference {
-        Some(r) => Some(crate::align::reference::c2c_to_reference(
-            r,
-            out_dir,
-            &capture.scan,
-            &extrinsic,
-            &scored,
-            &crate::align::AlignConfig::default(),
-        )?),
+    let mut figures = Vec::new();
+    let mut method = None;
+    let mut baselines = BTreeMap::new();
+    if let Some(truth) = &truth {
+        let mut series = Vec::new();
+        let mut score = |name: &str, t: &Trajectory| -> Result<TrajectoryMetrics> {
+            let (m, errors) = evaluate_trajectory_with_errors(
+                &capture.scan,
+                t,
+                &extrinsic,
+                truth,
+                request.max_points,
+            )?;
+            if plot {
+                series.push((name.to_string(), subsample(errors)));
+            }
+            Ok(m)
+        };
+        method = Some(score("method", &estimated)?);
+        for (name, t) in &trajectories {
+            match score(name, t) {
+                Ok(m) => {
+                    baselines.insert(name.clone(), m);
+                }
+                Err(e) => {
+                    baseline_failures.insert(name.clone(), e.to_string());
+                }
+            }
+        }
+        if plot {
+            figures.push(crate::report::plot_error_histograms(
+                &series,
+                &out_dir.join(HISTOGRAM_STEM),
+                "point error against the truth (m)",
+            )?);
+        }
+    }
+    let mut maps = Vec::new();
+    let reference = match request.reference {
+        Some(r) => {
+            // Every cloud from the same raw points in the same order, the method's too, so
+            // that each is also measured on the method's points.
+            let mut series = Vec::new();
+            let named = std::iter::once(("method".to_string(), &estimated))
+                .chain(trajectories.iter().map(|(n, t)| (n.clone(), t)));
+            for (name, trajectory) in named {
+                let (cloud, _) = rectify(
+                    &capture.scan,
+                    trajectory,
+                    &extrinsic,
+                    &RectifyConfig::default(),
+                )?;
+                series.push((name, cloud.points));
+            }
+            let (comparison, distances) =
+                compare_with_reference(out_dir, r, series, request.max_points)?;
+            if plot {
+                let (figure, written) = plot_reference(out_dir, &comparison, &distances)?;
+                figures.extend(figure);
+                maps = written;
+            }
+            Some(comparison)
+        }
         None => None,
     };
     let metrics = Metrics {
         method,
         baselines,
         baseline_failures,
-        c2c_to_reference_m,
+        reference,
     };
     write_json(&out_dir.join(METRICS_FILE), &metrics)?;
     let mut files = vec![METRICS_FILE.to_string()];
-    let series = series.into_inner().unwrap_or_default();
-    if plot && !series.is_empty() {
-        let figure = crate::report::plot_error_histograms(
-            &series,
-            &out_dir.join(HISTOGRAM_STEM),
-            "point error (m)",
-        )?;
-        for path in [figure.png, figure.svg] {
-            if let Ok(rel) = path.strip_prefix(out_dir) {
-                files.push(rel.to_string_lossy().replace('\\', "/"));
-            }
+    for path in figures.iter().flat_map(|f| [&f.png, &f.svg]).chain(&maps) {
+        if let Ok(rel) = path.strip_prefix(out_dir) {
+            files.push(rel.to_string_lossy().replace('\\', "/"));
         }
     }
+    if plot {
+        write_evaluation_page(out_dir, &metrics, &figures, &maps)?;
+        files.push(EVALUATION_PAGE.to_string());
+    }
     Ok(Evaluation { metrics, files })
+}
+
+/// An even subsample of at most [`HISTOGRAM_MAX_VALUES`].
+fn subsample(values: Vec<f64>) -> Vec<f64> {
+    let step = values.len().div_ceil(HISTOGRAM_MAX_VALUES).max(1);
+    values.into_iter().step_by(step).collect()
+}
+
+/// A survey's check of one rectified capture against a static capture of the same site: the
+/// method's cloud alone (no baselines) against the reference, with metrics.json, the
+/// histogram, the distance picture and evaluation.html written into `write_dir`.
+pub fn compare_output_with_reference(
+    out_dir: &Path,
+    reference: &Path,
+    write_dir: &Path,
+) -> Result<Evaluation> {
+    let (comparison, distances) = compare_with_reference(out_dir, reference, Vec::new(), 0)?;
+    std::fs::create_dir_all(write_dir).map_err(|e| Error::io(write_dir, e))?;
+    let (figure, maps) = plot_reference(write_dir, &comparison, &distances)?;
+    let metrics = Metrics {
+        method: None,
+        baselines: BTreeMap::new(),
+        baseline_failures: BTreeMap::new(),
+        reference: Some(comparison),
+    };
+    write_json(&write_dir.join(METRICS_FILE), &metrics)?;
+    let figures: Vec<crate::report::Figure> = figure.into_iter().collect();
+    write_evaluation_page(write_dir, &metrics, &figures, &maps)?;
+    let mut files = vec![METRICS_FILE.to_string()];
+    for path in figures.iter().flat_map(|f| [&f.png, &f.svg]).chain(&maps) {
+        if let Ok(rel) = path.strip_prefix(write_dir) {
+            files.push(rel.to_string_lossy().replace('\\', "/"));
+        }
+    }
+    files.push(EVALUATION_PAGE.to_string());
+    Ok(Evaluation { metrics, files })
+}
+
+/// Named clouds in the method's frame W (the method's first; the output folder's own cloud
+/// alone when none are given) against the reference; the output folder's cloud, with its
+/// landmarks, is what is registered.
+fn compare_with_reference(
+    out_dir: &Path,
+    reference_path: &Path,
+    series: Vec<(String, Vec<[f64; 3]>)>,
+    max_points: usize,
+) -> Result<(ReferenceComparison, Vec<(String, SeriesDistances)>)> {
+    let options = LoadOptions::default();
+    let reference = load_input(reference_path, &options)?;
+    let mut method = load_input(out_dir, &options)?.cloud;
+    method.name = "method".into();
+    let series: Vec<CompareInput> = if series.is_empty() {
+        vec![CompareInput {
+            name: method.name.clone(),
+            points: method.points.clone(),
+            viewpoint: method.viewpoint,
+        }]
+    } else {
+        series
+            .into_iter()
+            .map(|(name, points)| CompareInput {
+                name,
+                points,
+                viewpoint: method.viewpoint,
+            })
+            .collect()
+    };
+    let mut config = CompareConfig::default();
+    if max_points > 0 {
+        config.max_points = max_points;
+    }
+    let (comparison, distances) = compare_to_reference(
+        &method,
+        &series,
+        &reference.cloud,
+        &AlignConfig::default(),
+        &config,
+    );
+    tracing::info!(verdict = ?comparison.registration.verdict, "compared with the reference");
+    Ok((comparison, distances))
+}
+
+/// The histogram of every cloud's distances (same bins) and their distance pictures, into
+/// `dir`; nothing when the comparison was refused.
+fn plot_reference(
+    dir: &Path,
+    comparison: &ReferenceComparison,
+    distances: &[(String, SeriesDistances)],
+) -> Result<(Option<crate::report::Figure>, Vec<std::path::PathBuf>)> {
+    if distances.is_empty() {
+        return Ok((None, Vec::new()));
+    }
+    let series: Vec<(String, Vec<f64>)> = distances
+        .iter()
+        .map(|(n, d)| (n.clone(), subsample(d.absolute())))
+        .collect();
+    let figure = crate::report::plot_error_histograms(
+        &series,
+        &dir.join(REFERENCE_HISTOGRAM_STEM),
+        "distance to the reference's surface (m)",
+    )?;
+    let maps = write_distance_maps(dir, comparison, distances)?;
+    Ok((Some(figure), maps))
+}
+
+/// One PNG per cloud, coloured by signed distance on one scale for all: three times the
+/// method's 95th percentile (between 5 mm and 0.5 m).
+fn write_distance_maps(
+    out_dir: &Path,
+    comparison: &ReferenceComparison,
+    distances: &[(String, SeriesDistances)],
+) -> Result<Vec<std::path::PathBuf>> {
+    let scale_m = comparison
+        .series
+        .get("method")
+        .map_or(0.05, |m| 3.0 * m.distance_m.p95)
+        .clamp(0.005, 0.5);
+    let mut paths = Vec::new();
+    for (name, d) in distances {
+        let png = crate::compare::picture::distance_map_png(&d.points, &d.outcomes, scale_m, 900)?;
+        let path = out_dir.join(format!("{REFERENCE_MAP_PREFIX}{name}.png"));
+        crate::formats::write_atomically(&path, &png)?;
+        paths.push(path);
+    }
+    Ok(paths)
+}
+
+/// evaluation.html: the histograms, the distance pictures and the figures' tables.
+fn write_evaluation_page(
+    out_dir: &Path,
+    metrics: &Metrics,
+    figures: &[crate::report::Figure],
+    maps: &[std::path::PathBuf],
+) -> Result<()> {
+    use crate::report::ReportSection;
+    let image = |p: &Path| {
+        p.file_name()
+            .map(std::path::PathBuf::from)
+            .unwrap_or_default()
+    };
+    let mut sections = Vec::new();
+    let mut figures = figures.iter();
+    if metrics.method.is_some() {
+        let mut truth = serde_json::Map::new();
+        if let Some(m) = &metrics.method {
+            truth.insert("method".into(), serde_json::to_value(m).unwrap_or_default());
+        }
+        for (k, v) in &metrics.baselines {
+            truth.insert(k.clone(), serde_json::to_value(v).unwrap_or_default());
+        }
+        sections.push(ReportSection {
+            title: "Against the truth".into(),
+            text: Some(
+                "Each raw point moved by the method's and each baseline's trajectory, against                  its true position (after an SE(3) alignment of the trajectories)."
+                    .into(),
+            ),
+            images: figures.next().map(|f| image(&f.png)).into_iter().collect(),
+            table: Some(serde_json::Value::Object(truth)),
+        });
+    }
+    if let Some(r) = &metrics.reference {
+        let trusted = r.registration.verdict.is_trusted();
+        let text = match metrics.reference_refusal() {
+            Some(why) => format!("No comparison with {}: {why}.", r.reference),
+            None => format!(
+                "Each cloud's signed distance to the local surface of the reference {} (a                  plane fitted to its points around the nearest one), counted where the                  reference is dense and both see the same side. In the pictures, red lies in                  front of the reference's surface, blue behind, grey was not compared.",
+                r.reference
+            ),
+        };
+        let mut images: Vec<std::path::PathBuf> = Vec::new();
+        if trusted {
+            images.extend(figures.next().map(|f| image(&f.png)));
+            images.extend(maps.iter().map(|p| image(p)));
+        }
+        let table = serde_json::json!({
+            "registration": r.registration,
+            "series": r.series,
+        });
+        sections.push(ReportSection {
+            title: "Against the reference ground scan".into(),
+            text: Some(text),
+            images,
+            table: Some(table),
+        });
+    }
+    crate::report::write_report_page(out_dir, EVALUATION_PAGE, "flyscan evaluation", &sections)?;
+    Ok(())
 }
 
 /// The fitted baselines' trajectories: read from `OUT/baselines/NAME.tum` when the

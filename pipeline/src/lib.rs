@@ -17,6 +17,7 @@ pub mod associate;
 pub mod baselines;
 pub mod calibrate;
 pub mod capture;
+pub mod compare;
 pub mod error;
 pub mod eval_run;
 pub mod evaluate;

@@ -53,7 +53,11 @@ fn check(scene: SceneKind, motion: MotionKind, seed: u64) {
     )
     .expect("write outputs");
     let metrics = evaluate_output(&out_dir, &cap_dir.join("truth"), None, 100_000).expect("eval");
-    let method = &metrics.method.point_error_m;
+    let method = &metrics
+        .method
+        .as_ref()
+        .expect("truth metrics")
+        .point_error_m;
     let mut lines = vec![format!(
         "{scene:?} {motion:?} seed {seed}: method median {:.1} mm, p95 {:.1} mm",
         method.median * 1e3,

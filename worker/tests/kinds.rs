@@ -2,8 +2,9 @@
 //! `calibrate` finds the static rig's extrinsic; a `survey` of two aerial captures of one scene
 //! rectifies each in a child job and aligns them with the true relative pose; `align` of the
 //! same two results agrees; `evaluate` scores a rectification against the capture's truth; a
-//! failed child fails its survey with the child's reason, and cancelling a survey cancels its
-//! children.
+//! survey holding a static ground capture aligns it with the rectified one and measures the
+//! rectification against it, and `evaluate` does the same without a truth; a failed child
+//! fails its survey with the child's reason, and cancelling a survey cancels its children.
 #![allow(clippy::unwrap_used)]
 
 use flyscan_pipeline::capture::Capture as PipelineCapture;
@@ -22,8 +23,9 @@ struct Sims {
     root: PathBuf,
 }
 
-/// Two aerial captures of the temple 10 m and 90° apart (extrinsic given), and a static one
-/// without its extrinsic (for calibration), simulated once in parallel.
+/// Two aerial captures of the temple 10 m and 90° apart (extrinsic given), a static one
+/// without its extrinsic (for calibration) and a static ground scan with it (a reference),
+/// simulated once in parallel.
 fn sims() -> &'static Sims {
     static SIMS: OnceLock<Sims> = OnceLock::new();
     SIMS.get_or_init(|| {
@@ -50,6 +52,15 @@ fn sims() -> &'static Sims {
             (
                 "g",
                 SimConfig {
+                    max_frames: Some(4),
+                    ..SimConfig::new(SceneKind::Temple, MotionKind::Static, Scale::Tiny, 1)
+                },
+            ),
+            (
+                "ground",
+                SimConfig {
+                    give_extrinsic: true,
+                    origin_s: Some([-30.0, -10.0, 1.6]),
                     max_frames: Some(4),
                     ..SimConfig::new(SceneKind::Temple, MotionKind::Static, Scale::Tiny, 1)
                 },
@@ -111,8 +122,13 @@ fn worker(env: &Env, registry: Registry, id: &str) -> Worker {
     )
 }
 
-/// Uploads every file of a simulated capture folder (truth/ included) as a capture.
+/// Uploads every file of a simulated capture folder (truth/ included) as an aerial capture.
 async fn upload(env: &Env, name: &str) -> Capture {
+    upload_as(env, name, "aerial", true).await
+}
+
+/// Uploads a simulated capture folder as a capture of `kind`, with or without its truth/.
+async fn upload_as(env: &Env, name: &str, kind: &str, with_truth: bool) -> Capture {
     let dir = sims().root.join(name);
     let capture = env
         .db
@@ -121,7 +137,7 @@ async fn upload(env: &Env, name: &str) -> Capture {
             project_id: env.project.id,
             name: name.into(),
             archive: None,
-            kind: "aerial".into(),
+            kind: kind.into(),
         })
         .await
         .unwrap();
@@ -130,7 +146,9 @@ async fn upload(env: &Env, name: &str) -> Capture {
         for e in std::fs::read_dir(&d).unwrap() {
             let path = e.unwrap().path();
             if path.is_dir() {
-                stack.push(path);
+                if with_truth || path.file_name().is_none_or(|n| n != "truth") {
+                    stack.push(path);
+                }
                 continue;
             }
             let rel = path
@@ -313,7 +331,7 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
-    all_stages_checkpointed(&done, &["fanout", "wait", "align", "publish"]);
+    all_stages_checkpointed(&done, &["fanout", "wait", "align", "evaluate", "publish"]);
     let events = env.db.store.job_events(survey.id, 0, 500).await.unwrap();
     assert!(
         events.iter().any(|e| e.kind == "waiting"),
@@ -533,4 +551,109 @@ async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
         "{kids:?}"
     );
     assert!(wr.run_once().await.unwrap().is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
+    let env = env("survey_ground").await;
+    // The aerial capture without its truth, as a real survey has it.
+    let a1 = upload_as(&env, "a1", "aerial", false).await;
+    let ground = upload_as(&env, "ground", "static", false).await;
+    let w = worker(&env, default_registry(), "w");
+    let survey = create(
+        &env,
+        "survey",
+        json!({"captures": [a1.id, ground.id], "align": {"voxel": 0.2}}),
+    )
+    .await;
+    let done = run_until_done(&env, &w, survey.id).await;
+    assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
+    all_stages_checkpointed(&done, &["fanout", "wait", "align", "evaluate", "publish"]);
+    let children = env
+        .db
+        .store
+        .job_list(JobList {
+            project_id: env.project.id,
+            state: None,
+            kind: None,
+            parent_id: Some(survey.id),
+            limit: 10,
+            before: None,
+        })
+        .await
+        .unwrap()
+        .items;
+    assert_eq!(children.len(), 1, "only the aerial capture is rectified");
+    let survey_doc: serde_json::Value =
+        serde_json::from_slice(&artifact_bytes(&env, survey.id, "survey.json").await).unwrap();
+    let pairs = survey_doc["evaluations"].as_array().unwrap();
+    assert_eq!(pairs.len(), 1, "{survey_doc}");
+    let pair = &pairs[0];
+    assert_eq!(pair["registration"]["verdict"], "trusted", "{pair}");
+    let median = pair["method"]["distance_m"]["median"].as_f64().unwrap();
+    assert!(median > 0.0 && median < 0.03, "{pair}");
+    let folder = pair["folder"].as_str().unwrap();
+    let artifacts = env.db.store.artifact_list(survey.id).await.unwrap();
+    let names = artifact_names(&artifacts);
+    for f in [
+        "metrics.json",
+        "reference_distance_map_method.png",
+        "evaluation.html",
+    ] {
+        let name = format!("{folder}/{f}");
+        assert!(
+            names.contains(&name.as_str()),
+            "{name} missing from {names:?}"
+        );
+    }
+    assert_eq!(done.result.unwrap()["evaluations"][0]["folder"], folder);
+
+    // `evaluate` of the same rectification without a truth needs the reference, and with it
+    // gives the same figures.
+    let rectified = children[0].id;
+    let none = create(&env, "evaluate", json!({"job": rectified})).await;
+    let failed = run_until_done(&env, &w, none.id).await;
+    assert_eq!(failed.state, JobState::Failed);
+    assert_eq!(failed.last_error.unwrap().code, "nothing_to_compare");
+    let eval = create(
+        &env,
+        "evaluate",
+        json!({"job": rectified, "reference": ground.id}),
+    )
+    .await;
+    let eval_done = run_until_done(&env, &w, eval.id).await;
+    assert_eq!(
+        eval_done.state,
+        JobState::Succeeded,
+        "{:?}",
+        eval_done.last_error
+    );
+    let metrics: serde_json::Value =
+        serde_json::from_slice(&artifact_bytes(&env, eval.id, "metrics.json").await).unwrap();
+    assert!(
+        metrics.get("method").is_none(),
+        "no truth, no truth metrics"
+    );
+    let series = &metrics["reference"]["series"];
+    let method = series["method"]["distance_m"]["median"].as_f64().unwrap();
+    assert!((method - median).abs() < 1e-4, "{method} vs {median}");
+    let raw = series["raw"]["distance_m"]["median"].as_f64().unwrap();
+    assert!(raw > method, "{series}");
+    let names: Vec<String> = env
+        .db
+        .store
+        .artifact_list(eval.id)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|a| a.name)
+        .collect();
+    for f in [
+        "reference_distance_histogram.png",
+        "reference_distance_histogram.svg",
+        "reference_distance_map_raw.png",
+        "evaluation.html",
+    ] {
+        assert!(names.iter().any(|n| n == f), "{f} missing from {names:?}");
+    }
 }

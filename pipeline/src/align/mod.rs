@@ -4,7 +4,7 @@
 //! Owns: descriptor matching of landmarks between captures ([`matching`]), RANSAC over 3D–3D
 //! pairs with Umeyama's fit ([`ransac`]), the geometric fallback for scans whose images do not
 //! match (FPFH + RANSAC, [`fpfh`]), point-to-plane ICP with a robust kernel ([`icp`]), normals,
-//! voxel thinning, nearest neighbours, cloud-to-cloud distance ([`c2c`]), loading inputs
+//! voxel thinning, nearest neighbours, loading inputs
 //! ([`inputs`]), writing the merged result ([`output`]) and the whole `flyscan align` as one
 //! call ([`run`], shared by the command and the service's jobs).
 //!
@@ -17,7 +17,6 @@
 //! features on the thinned clouds replace the landmarks; with a guess, ICP alone runs. The
 //! result says which route it took and how well the scans then overlap.
 
-pub mod c2c;
 pub mod fpfh;
 pub mod icp;
 pub mod inputs;
@@ -27,7 +26,6 @@ pub mod normals;
 pub mod output;
 pub mod picture;
 pub mod ransac;
-pub mod reference;
 pub mod run;
 pub mod voxel;
 

@@ -126,6 +126,17 @@ pub fn write_report_html(
     title: &str,
     sections: &[ReportSection],
 ) -> Result<PathBuf> {
+    write_report_page(out_dir, REPORT_FILE, title, sections)
+}
+
+/// Writes one page of the report (`file_name` in `out_dir`, e.g. the evaluation's) and
+/// returns its path.
+pub fn write_report_page(
+    out_dir: &Path,
+    file_name: &str,
+    title: &str,
+    sections: &[ReportSection],
+) -> Result<PathBuf> {
     let mut page = String::new();
     let _ = write!(
         page,
@@ -184,7 +195,7 @@ pub fn write_report_html(
         page.push_str("</section>\n");
     }
     page.push_str("</body>\n</html>\n");
-    let path = out_dir.join(REPORT_FILE);
+    let path = out_dir.join(file_name);
     crate::formats::write_atomically(&path, page.as_bytes())?;
     Ok(path)
 }

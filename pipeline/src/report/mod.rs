@@ -11,7 +11,7 @@
 pub mod html;
 pub mod plots;
 
-pub use html::{ReportSection, write_report_html};
+pub use html::{ReportSection, write_report_html, write_report_page};
 pub use plots::{
     Figure, TrajectorySeries, plot_error_histograms, plot_per_frame, plot_top_and_side_views,
     plot_trajectory,

@@ -1,17 +1,20 @@
-//! `evaluate`: scores a succeeded rectify job against the truth of a simulated capture
-//! (DESIGN §4 step 8), as `flyscan eval RESULTS --truth CAPTURE/truth --capture CAPTURE
-//! [--reference STATIC]` does, through [`flyscan_pipeline::eval_run::evaluate_and_plot`].
-//! Params [`flyscan_api::EvaluateParams`]: `{"job": "<rectify job>", "captures"?: [the capture
-//! with `truth/`, by default the job's own], "reference"?: "<static capture>",
-//! "max_points"?: n}`. Stage `evaluate` downloads the results, the capture and the reference
-//! and writes metrics.json and the point-error histograms; stage `publish` makes those
-//! artifacts (the rectify job's own files stay with that job).
+//! `evaluate`: scores a succeeded rectify job against the truth of a simulated capture, a
+//! static ground capture of the same site, or both (DESIGN §4 step 8), as `flyscan eval
+//! RESULTS [--truth CAPTURE/truth] --capture CAPTURE [--reference STATIC]` does, through
+//! [`flyscan_pipeline::eval_run::evaluate_and_plot`]. Params [`flyscan_api::EvaluateParams`]:
+//! `{"job": "<rectify job>", "captures"?: [the capture, by default the job's own],
+//! "reference"?: "<static capture>", "max_points"?: n}`. The capture's `truth/` is used when
+//! it has one; without it the reference is required. Stage `evaluate` downloads the results,
+//! the capture and the reference and writes metrics.json, the histograms, the distance
+//! pictures and evaluation.html; stage `publish` makes those artifacts (the rectify job's own
+//! files stay with that job). A registration onto the reference that is not trusted fails the
+//! job with code `reference_not_trusted` and the reason.
 
 use crate::kinds;
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::EvaluateParams;
-use flyscan_pipeline::eval_run::evaluate_and_plot;
+use flyscan_pipeline::eval_run::{EvalRequest, evaluate_and_plot};
 use flyscan_store::{CaptureId, Job, JobId};
 use std::path::PathBuf;
 
@@ -65,12 +68,14 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     kinds::download_capture(ctx, CaptureId(capture_id), &capture, (0.3, 0.6))
         .await?
         .require_clean()?;
-    if !capture.join("truth").is_dir() {
+    let has_truth = capture.join("truth").is_dir();
+    if !has_truth && p.reference.is_none() {
         return Err(JobFailure::permanent(
-            "no_truth",
+            "nothing_to_compare",
             format!(
-                "capture {capture_id} has no truth/ folder: only simulated captures uploaded \
-                 with their truth can be evaluated"
+                "capture {capture_id} has no truth/ folder and no reference was given: give \
+                 a static capture of the same site as `reference` (or evaluate a simulated \
+                 capture uploaded with its truth)"
             ),
         ));
     }
@@ -89,13 +94,17 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let done = ctx
         .run_blocking(move |progress, _cancelled| -> Result<Done, JobFailure> {
             progress(0.7);
-            let e = evaluate_and_plot(
-                &out,
-                &capture.join("truth"),
-                Some(&capture),
+            let truth = capture.join("truth");
+            let e = evaluate_and_plot(&EvalRequest {
+                out_dir: &out,
+                truth_dir: has_truth.then_some(truth.as_path()),
+                capture_dir: Some(&capture),
+                reference: reference.as_deref(),
                 max_points,
-                reference.as_deref(),
-            )?;
+            })?;
+            if let Some(why) = e.metrics.reference_refusal() {
+                return Err(JobFailure::permanent("reference_not_trusted", why));
+            }
             Ok(Done {
                 metrics: serde_json::to_value(&e.metrics)?,
                 files: e.files,

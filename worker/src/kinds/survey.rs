@@ -1,16 +1,24 @@
-//! `survey`: one child `rectify` job per capture, then one alignment of all their results
-//! (DESIGN §6). Params [`flyscan_api::SurveyParams`]: `{"captures": [two or more], "config"?:
-//! {rectify settings}, "align"?: {"voxel"?, "route"?, "config"?}}`. Stages:
-//! - `fanout` creates the children (parent = the survey, idempotency key
-//!   `survey-<id>-<index>`, so a rerun finds the same ones); checkpoint: their ids in capture
-//!   order.
+//! `survey`: one child `rectify` job per aerial capture, then one alignment of all their
+//! results and of the survey's static captures (DESIGN §6), and each rectified capture
+//! measured against every static one. Params [`flyscan_api::SurveyParams`]: `{"captures":
+//! [two or more, at least one aerial], "config"?: {rectify settings}, "align"?: {"voxel"?,
+//! "route"?, "config"?}}`. Stages:
+//! - `fanout` creates a child per aerial capture (parent = the survey, idempotency key
+//!   `survey-<id>-<index>`, so a rerun finds the same ones); checkpoint: every capture in
+//!   order with its child's id (none for a static capture).
 //! - `wait` looks at the children. Any failed (or cancelled by someone else): the survey
 //!   fails with the child's reason and the other children are cancelled. All succeeded: done.
 //!   Otherwise it returns [`JobFailure::waiting`]: the runner parks the survey
 //!   (`Store::job_wait`) without holding a worker, and the store makes it claimable again
 //!   the moment a child finishes (or after [`Survey::recheck`] at the latest).
-//! - `align` downloads every child's results and aligns them ([`super::align::align_folders`]);
-//!   `publish` makes the alignment's files artifacts, with survey.json (the children).
+//! - `align` downloads every child's results and the static captures and aligns them in
+//!   capture order ([`super::align::align_folders`]).
+//! - `evaluate` compares each rectified capture with each static capture
+//!   ([`flyscan_pipeline::eval_run::compare_output_with_reference`]: the distance to the
+//!   ground scan's local surface, or the reason the registration was not trusted) into
+//!   `evaluation/<aerial>/<static>/`; nothing to do without static captures.
+//! - `publish` makes the alignment's and the evaluations' files artifacts, with survey.json
+//!   (the children and the evaluations).
 //!
 //! Cancelling the survey cancels its children (the store does it in the same transaction).
 
@@ -38,11 +46,13 @@ impl Default for Survey {
     }
 }
 
-/// One child of a survey, as checkpointed.
+/// One capture of a survey, as checkpointed: an aerial one with its child rectify job, a
+/// static one without.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct Child {
     capture: uuid::Uuid,
-    job: JobId,
+    #[serde(default)]
+    job: Option<JobId>,
 }
 
 fn params(job: &Job) -> Result<SurveyParams, JobFailure> {
@@ -63,6 +73,20 @@ async fn fanout(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let p = params(&ctx.job)?;
     let mut children = Vec::new();
     for (i, capture) in p.captures.iter().enumerate() {
+        let found = ctx
+            .store
+            .capture_get(flyscan_store::CaptureId(*capture), Some(ctx.job.project_id))
+            .await?;
+        if found.kind == "static" {
+            ctx.log(format!(
+                "capture {capture} is static: aligned and compared with, not rectified"
+            ));
+            children.push(Child {
+                capture: *capture,
+                job: None,
+            });
+            continue;
+        }
         let mut child_params = serde_json::json!({ "captures": [capture] });
         if let Some(config) = &p.config {
             child_params["config"] = config.clone();
@@ -83,18 +107,27 @@ async fn fanout(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         ));
         children.push(Child {
             capture: *capture,
-            job: created.job.id,
+            job: Some(created.job.id),
         });
         ctx.progress((i + 1) as f64 / p.captures.len() as f64);
+    }
+    if children.iter().all(|c| c.job.is_none()) {
+        return Err(JobFailure::permanent(
+            "invalid_params",
+            "a survey needs at least one aerial capture to rectify (all are static: use an \
+             `align` job)",
+        ));
     }
     Ok(Bytes::from(serde_json::to_vec(&children)?))
 }
 
 async fn wait(ctx: &StageContext) -> Result<Bytes, JobFailure> {
-    let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
+    let all: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
+    // The static captures have no child to wait for.
+    let children: Vec<Child> = all.into_iter().filter(|c| c.job.is_some()).collect();
     let mut jobs = Vec::with_capacity(children.len());
-    for c in &children {
-        jobs.push(ctx.store.job_get(c.job, Some(ctx.job.project_id)).await?);
+    for id in children.iter().filter_map(|c| c.job) {
+        jobs.push(ctx.store.job_get(id, Some(ctx.job.project_id)).await?);
     }
     let bad = jobs
         .iter()
@@ -151,33 +184,123 @@ async fn wait(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
 }
 
+/// Where a survey's capture `i` is downloaded for the alignment: its rectification's results
+/// (aerial) or the capture itself (static).
+fn input_dir(ctx: &StageContext, i: usize, name: &str) -> std::path::PathBuf {
+    ctx.workdir.join("inputs").join(format!("{i:02}-{name}"))
+}
+
+async fn capture_name(ctx: &StageContext, capture: uuid::Uuid) -> String {
+    match ctx
+        .store
+        .capture_get(flyscan_store::CaptureId(capture), Some(ctx.job.project_id))
+        .await
+    {
+        Ok(capture) => sanitize(&capture.name),
+        Err(_) => capture.to_string(),
+    }
+}
+
 async fn align(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let p = params(&ctx.job)?;
     let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
-    let inputs = ctx.workdir.join("inputs");
     let n = children.len().max(1) as f64;
     let mut folders = Vec::new();
     for (i, c) in children.iter().enumerate() {
-        let name = match ctx
-            .store
-            .capture_get(
-                flyscan_store::CaptureId(c.capture),
-                Some(ctx.job.project_id),
-            )
-            .await
-        {
-            Ok(capture) => sanitize(&capture.name),
-            Err(_) => c.capture.to_string(),
-        };
-        let dir = inputs.join(format!("{i:02}-{name}"));
+        let dir = input_dir(ctx, i, &capture_name(ctx, c.capture).await);
         let span = (0.2 * i as f64 / n, 0.2 * (i + 1) as f64 / n);
-        kinds::download_results(ctx, c.job, &dir, span).await?;
+        match c.job {
+            Some(job) => {
+                kinds::download_results(ctx, job, &dir, span).await?;
+            }
+            None => {
+                kinds::download_capture(ctx, flyscan_store::CaptureId(c.capture), &dir, span)
+                    .await?
+                    .require_clean()?;
+            }
+        }
         folders.push(dir);
     }
     let out = kinds::align::out_dir(ctx);
     let summary = kinds::align::align_folders(ctx, folders, &p.align, &out, 0.2).await?;
     ctx.progress(1.0);
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
+}
+
+/// The folder of the evaluations among the survey's outputs.
+const EVALUATION_DIR: &str = "evaluation";
+
+/// Each rectified capture against each static one; checkpoint: one entry per pair with the
+/// registration's verdict and the method's figures, and the files written.
+async fn evaluate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
+    let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
+    let out = kinds::align::out_dir(ctx);
+    if !out.exists() {
+        align(ctx).await?;
+    }
+    let mut named = Vec::new();
+    for (i, c) in children.iter().enumerate() {
+        let name = capture_name(ctx, c.capture).await;
+        named.push((c.clone(), input_dir(ctx, i, &name), name));
+    }
+    let aerial: Vec<_> = named
+        .iter()
+        .filter(|c| c.0.job.is_some())
+        .cloned()
+        .collect();
+    let statics: Vec<_> = named
+        .iter()
+        .filter(|c| c.0.job.is_none())
+        .cloned()
+        .collect();
+    if statics.is_empty() {
+        return Ok(Bytes::from(serde_json::to_vec(&serde_json::json!({
+            "pairs": [], "files": []
+        }))?));
+    }
+    ctx.log(format!(
+        "comparing {} rectified captures with {} static ones",
+        aerial.len(),
+        statics.len()
+    ));
+    let out_eval = out.join(EVALUATION_DIR);
+    let done = ctx
+        .run_blocking(
+            move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
+                let mut pairs = Vec::new();
+                let mut files = Vec::new();
+                let total = (aerial.len() * statics.len()).max(1) as f64;
+                let mut k = 0.0;
+                for (a, a_dir, a_name) in &aerial {
+                    for (s, s_dir, s_name) in &statics {
+                        if cancelled.load(std::sync::atomic::Ordering::Relaxed) {
+                            return Err(kinds::cancelled());
+                        }
+                        let rel = format!("{EVALUATION_DIR}/{a_name}/{s_name}");
+                        let dir = out_eval.join(a_name).join(s_name);
+                        let e = flyscan_pipeline::eval_run::compare_output_with_reference(
+                            a_dir, s_dir, &dir,
+                        )?;
+                        let reference = e.metrics.reference.as_ref();
+                        pairs.push(serde_json::json!({
+                            "capture": a.capture,
+                            "reference": s.capture,
+                            "folder": rel,
+                            "registration": reference.map(|r| &r.registration),
+                            "method": reference.and_then(|r| r.series.get("method")),
+                            "refused": e.metrics.reference_refusal(),
+                        }));
+                        files.extend(e.files.iter().map(|f| format!("{rel}/{f}")));
+                        k += 1.0;
+                        progress(k / total);
+                    }
+                }
+                Ok(serde_json::json!({ "pairs": pairs, "files": files }))
+            },
+        )
+        .await??;
+    ctx.progress(1.0);
+    Ok(Bytes::from(serde_json::to_vec(&done)?))
 }
 
 /// A capture name as one safe path component.
@@ -204,9 +327,18 @@ async fn publish(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     if !out.exists() {
         align(ctx).await?;
     }
+    let evaluations: serde_json::Value = kinds::checkpoint_json(ctx, "evaluate").await?;
+    if !evaluations["pairs"].as_array().is_none_or(Vec::is_empty)
+        && !out.join(EVALUATION_DIR).exists()
+    {
+        evaluate(ctx).await?;
+    }
     let children = ctx.checkpoint("wait").await?;
     let doc: serde_json::Value = serde_json::from_slice(&children)?;
-    let text = serde_json::to_vec_pretty(&serde_json::json!({ "children": doc }))?;
+    let text = serde_json::to_vec_pretty(&serde_json::json!({
+        "children": doc,
+        "evaluations": evaluations["pairs"],
+    }))?;
     tokio::fs::write(out.join(SURVEY_FILE), text).await?;
     kinds::publish_dir(ctx, &out).await
 }
@@ -219,7 +351,7 @@ impl JobKind for Survey {
 
     fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
         params(job)?;
-        Ok(["fanout", "wait", "align", "publish"]
+        Ok(["fanout", "wait", "align", "evaluate", "publish"]
             .map(String::from)
             .to_vec())
     }
@@ -233,6 +365,7 @@ impl JobKind for Survey {
             "fanout" => fanout(ctx).await,
             "wait" => wait(ctx).await,
             "align" => align(ctx).await,
+            "evaluate" => evaluate(ctx).await,
             "publish" => publish(ctx).await,
             other => Err(JobFailure::permanent(
                 "internal",
@@ -244,6 +377,11 @@ impl JobKind for Survey {
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
         let children: serde_json::Value = kinds::checkpoint_json(ctx, "wait").await?;
         let alignment: serde_json::Value = kinds::checkpoint_json(ctx, "align").await?;
-        Ok(serde_json::json!({ "children": children, "alignment": alignment }))
+        let evaluations: serde_json::Value = kinds::checkpoint_json(ctx, "evaluate").await?;
+        Ok(serde_json::json!({
+            "children": children,
+            "alignment": alignment,
+            "evaluations": evaluations["pairs"],
+        }))
     }
 }
