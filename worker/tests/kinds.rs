@@ -609,7 +609,8 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
     assert_eq!(done.result.unwrap()["evaluations"][0]["folder"], folder);
 
     // `evaluate` of the same rectification without a truth needs the reference, and with it
-    // gives the same figures.
+    // gives the same figures (within sampling: it measures the raw scan re-rectified, so
+    // that the baselines share its points; the survey the published cloud).
     let rectified = children[0].id;
     let none = create(&env, "evaluate", json!({"job": rectified})).await;
     let failed = run_until_done(&env, &w, none.id).await;
@@ -636,7 +637,10 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
     );
     let series = &metrics["reference"]["series"];
     let method = series["method"]["distance_m"]["median"].as_f64().unwrap();
-    assert!((method - median).abs() < 1e-4, "{method} vs {median}");
+    assert!(
+        (method - median).abs() < 0.15 * median,
+        "{method} vs {median}"
+    );
     let raw = series["raw"]["distance_m"]["median"].as_f64().unwrap();
     assert!(raw > method, "{series}");
     let names: Vec<String> = env
