@@ -265,7 +265,7 @@ pub fn judge(
                 trust.min_overlap * 100.0
             ),
         )
-    } else if !(rmse_m <= trust.max_rmse_m) {
+    } else if rmse_m.is_nan() || rmse_m > trust.max_rmse_m {
         refuse(
             RefusalReason::ResidualTooLarge,
             format!(

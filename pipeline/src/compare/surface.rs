@@ -159,7 +159,7 @@ fn fit_surface(
         eig.eigenvalues[order[2]],
     );
     // A line of points (one scan line): the second spread is tiny against the first.
-    if !(hi > 0.0) || mid < 1e-4 * hi || !lo.is_finite() {
+    if hi.is_nan() || hi <= 0.0 || mid < 1e-4 * hi || !lo.is_finite() {
         return None;
     }
     let mut normal: Vector3<f64> = eig.eigenvectors.column(order[0]).into_owned();
