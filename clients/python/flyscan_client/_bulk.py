@@ -26,8 +26,9 @@ from .errors import (
     NetworkError,
     ProblemError,
     UnauthorizedError,
+    UnprocessableError,
 )
-from .models import PARAMS_KINDS, CaptureKind, CaptureState, Job, JobCreate, JobState
+from .models import PARAMS_KINDS, Capture, CaptureKind, CaptureState, Job, JobCreate, JobState
 from .state import ResumeState, StateLike, default_state_dir, resolve
 
 if TYPE_CHECKING:
@@ -243,14 +244,19 @@ async def _run_one(
     )
     result.capture_id = capture.id
     if capture.state == CaptureState.INVALID:
-        problems = list(capture.problems)
-        problems += [f"{f.path}: {'; '.join(f.problems)}" for f in capture.files if f.problems]
-        result.code = "invalid_capture"
-        result.reason = "; ".join(problems) or "the capture is invalid"
+        _invalid(result, capture)
         return
     request = JobCreate(kind=kind, captures=[capture.id], params=body)
     key = job_idempotency_key(kind, capture.id, body)
-    job = await client.create_job(request, idempotency_key=key)
+    try:
+        job = await client.create_job(request, idempotency_key=key)
+    except UnprocessableError:
+        # Validation may have found the capture invalid since it was created: say why.
+        capture = await client.capture(capture.id)
+        if capture.state != CaptureState.INVALID:
+            raise
+        _invalid(result, capture)
+        return
     if retry_failed and job.state in (JobState.FAILED, JobState.CANCELLED):
         job = await client.retry_job(job.id)
 
@@ -279,3 +285,12 @@ async def _run_one(
         result.outcome = Outcome.FAILED
         result.code = error.code if error else "failed"
         result.reason = error.message if error else "the job failed without a reason"
+
+
+def _invalid(result: CaptureResult, capture: Capture) -> None:
+    """Fills in the failure of a capture that validation refused, with its problems."""
+    problems = list(capture.problems)
+    problems += [f"{f.path}: {'; '.join(f.problems)}" for f in capture.files if f.problems]
+    result.outcome = Outcome.FAILED
+    result.code = "invalid_capture"
+    result.reason = "; ".join(problems) or "the capture failed validation"

@@ -2,7 +2,7 @@
 scripts and notebooks that do not use asyncio.
 
 Rather than a second implementation, :class:`Client` runs the async client's coroutines on
-an event loop of its own, on a daemon thread. That loop never is the caller's, so the client
+an event loop of its own, on a daemon thread. That loop is never the caller's, so the client
 works where a loop is already running (Jupyter) and where none is. Consequences worth
 knowing: callbacks (``progress``, ``on_change``, ``on_progress``) run on that thread (keep
 them quick, and do not call the same ``Client`` from inside one: that would wait on itself,
@@ -47,18 +47,30 @@ class _LoopThread:
                 "a flyscan Client was called from one of its own callbacks; "
                 "use AsyncClient, or record what you need and act after the call"
             )
-        future = asyncio.run_coroutine_threadsafe(_awaited(coroutine), self.loop)
+        done = threading.Event()
+        box: "dict[str, asyncio.Task[R]]" = {}
+
+        def start() -> None:
+            task = self.loop.create_task(_awaited(coroutine))
+            task.add_done_callback(lambda _: done.set())
+            box["task"] = task
+
+        self.loop.call_soon_threadsafe(start)
         try:
-            return future.result()
+            done.wait()
         except BaseException:
-            if not future.done():
-                # Interrupted (Ctrl-C): cancel the coroutine and let it unwind its cleanups.
-                future.cancel()
-                try:
-                    future.result(timeout=10)
-                except (concurrent.futures.CancelledError, concurrent.futures.TimeoutError, Exception):
-                    pass
+            # Interrupted (Ctrl-C): cancel the task, and give it time to run its cleanups
+            # (close streams, finish writing resume records) before the caller unwinds.
+            self.loop.call_soon_threadsafe(lambda: box["task"].cancel())
+            done.wait(timeout=10)
             raise
+        task = box["task"]
+        if task.cancelled():
+            raise concurrent.futures.CancelledError()
+        error = task.exception()
+        if error is not None:
+            raise error
+        return task.result()
 
     def close(self) -> None:
         if self.loop.is_closed():
