@@ -508,9 +508,25 @@ class AsyncClient:
         started = _codec.format_datetime(_dt.datetime.now(_dt.timezone.utc))
         if store is not None:
             store.put("captures", key, {"fingerprint": stamp, "pending_since": started})
-        capture = await self.create_capture(body)
-        if store is not None:
-            store.put("captures", key, {"fingerprint": stamp, "capture_id": capture.id})
+
+        async def create_and_record() -> Capture:
+            made = await self.create_capture(body)
+            if store is not None:
+                store.put("captures", key, {"fingerprint": stamp, "capture_id": made.id})
+            return made
+
+        # Shielded from cancellation (Ctrl-C): a creation request cut off mid-way can leave
+        # the server with a capture holding some of the files, which no rerun can complete
+        # or adopt; letting the request finish and be recorded makes the rerun find it.
+        creation = asyncio.ensure_future(create_and_record())
+        try:
+            capture = await asyncio.shield(creation)
+        except asyncio.CancelledError:
+            try:
+                await asyncio.wait_for(asyncio.shield(creation), timeout=30)
+            except Exception:
+                pass
+            raise
         return await self.capture_unpacked(capture.id)
 
     async def _find_created(

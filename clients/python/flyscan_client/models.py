@@ -16,17 +16,24 @@ from typing import Any, Dict, List, Optional
 
 @dataclasses.dataclass
 class AlignParams:
-    """AlignParams"""
+    """`align`: static captures (`captures`) and succeeded rectify jobs (`jobs`) brought into the
+    frame of the first input: the first capture, or the first job when there is no capture.
+
+    Attributes:
+        config: Alignment settings (a `flyscan align --config` object).
+        jobs: Rectify jobs whose results are aligned (after the captures).
+        voxel: Thin the merged cloud to one point per voxel of this edge, metres.
+    """
 
     captures: List[str] = dataclasses.field(default_factory=list)
-    jobs: List[str] = dataclasses.field(default_factory=list)
-    voxel: Optional[float] = None
-    route: Optional[AlignRoute] = None
     config: Optional[Dict[str, Any]] = None
+    jobs: List[str] = dataclasses.field(default_factory=list)
+    route: Optional[AlignRoute] = None
+    voxel: Optional[float] = None
 
 
 class AlignRoute(str, enum.Enum):
-    """AlignRoute"""
+    """Global registration route of an alignment (`flyscan align --route`)."""
 
     AUTO = 'auto'
     LANDMARKS = 'landmarks'
@@ -38,34 +45,50 @@ class AlignRoute(str, enum.Enum):
 
 @dataclasses.dataclass
 class AlignSettings:
-    """AlignSettings"""
+    """How an alignment runs (shared by `align` and the last step of `survey`).
 
-    voxel: Optional[float] = None
-    route: Optional[AlignRoute] = None
+    Attributes:
+        config: Alignment settings (a `flyscan align --config` object).
+        voxel: Thin the merged cloud to one point per voxel of this edge, metres.
+    """
+
     config: Optional[Dict[str, Any]] = None
+    route: Optional[AlignRoute] = None
+    voxel: Optional[float] = None
 
 
 @dataclasses.dataclass
 class Artifact:
-    """Artifact"""
+    """An output file of a job.
 
-    name: str
-    size: int
-    sha256: str
+    Attributes:
+        name: Relative name (`rectified.e57`, `report/trajectory.svg`).
+        sha256: Hex SHA-256 of the content.
+    """
+
     content_type: str
     created_at: datetime.datetime
+    name: str
+    sha256: str
+    size: int
 
 
 @dataclasses.dataclass
 class ArtifactList:
-    """ArtifactList"""
+    """The artifacts of one job."""
 
     artifacts: List[Artifact]
 
 
 @dataclasses.dataclass
 class CalibrateParams:
-    """CalibrateParams"""
+    """`calibrate`: one static capture; the result is a rig.json with the estimated extrinsic.
+
+    Attributes:
+        config: Calibration settings (a `flyscan calibrate --config` object).
+        refine: Refine the extrinsic already in the capture's rig.json instead of searching from
+            scratch (`flyscan calibrate --init`).
+    """
 
     captures: List[str] = dataclasses.field(default_factory=list)
     config: Optional[Dict[str, Any]] = None
@@ -74,15 +97,20 @@ class CalibrateParams:
 
 @dataclasses.dataclass
 class Capture:
-    """Capture"""
+    """A capture: a set of files forming one capture folder (DESIGN §3).
 
-    id: str
-    project_id: str
-    name: str
-    kind: CaptureKind
-    state: CaptureState
-    files: List[CaptureFile]
+    Attributes:
+        problems: Problems not tied to one file.
+        validate_job: The `validate` job that checks the content, when one was queued.
+    """
+
     created_at: datetime.datetime
+    files: List[CaptureFile]
+    id: str
+    kind: CaptureKind
+    name: str
+    project_id: str
+    state: CaptureState
     problems: List[str] = dataclasses.field(default_factory=list)
     validate_job: Optional[str] = None
     validated_at: Optional[datetime.datetime] = None
@@ -90,34 +118,47 @@ class Capture:
 
 @dataclasses.dataclass
 class CaptureCreate:
-    """CaptureCreate"""
+    """Body of `POST /v1/captures`: either `files` (one upload per file) or `archive` (one
+    upload of a .zip or .tar of the capture folder, unpacked by the server after the request:
+    the capture is `unpacking` until then).
+    """
 
-    name: str
     kind: CaptureKind
-    files: List[CaptureFileRef] = dataclasses.field(default_factory=list)
+    name: str
     archive: Optional[str] = None
+    files: List[CaptureFileRef] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
 class CaptureFile:
-    """CaptureFile"""
+    """One file of a capture as stored.
+
+    Attributes:
+        problems: What validation found wrong with this file.
+        sha256: Hex SHA-256.
+    """
 
     path: str
-    size: int
     sha256: str
+    size: int
     problems: List[str] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
 class CaptureFileRef:
-    """CaptureFileRef"""
+    """One file of a capture, by its path inside the capture folder.
+
+    Attributes:
+        path: Relative path inside the capture (`rig.json`, `frames/000000.jpg`).
+        upload_id: A complete upload of the caller's project.
+    """
 
     path: str
     upload_id: str
 
 
 class CaptureKind(str, enum.Enum):
-    """CaptureKind"""
+    """What a capture holds (DESIGN §3)."""
 
     AERIAL = 'aerial'
     STATIC = 'static'
@@ -128,14 +169,14 @@ class CaptureKind(str, enum.Enum):
 
 @dataclasses.dataclass
 class CaptureList:
-    """CaptureList"""
+    """A page of captures."""
 
     captures: List[Capture]
     next_cursor: Optional[str] = None
 
 
 class CaptureState(str, enum.Enum):
-    """CaptureState"""
+    """Where a capture is in its validation."""
 
     UNPACKING = 'unpacking'
     OPEN = 'open'
@@ -148,17 +189,32 @@ class CaptureState(str, enum.Enum):
 
 @dataclasses.dataclass
 class EvaluateParams:
-    """EvaluateParams"""
+    """`evaluate`: scores a succeeded rectify job against the truth in its capture (a simulated
+    capture uploaded with its `truth/` folder), a static reference capture of the same site
+    (each cloud's distance to the reference's local surface), or both.
+
+    Attributes:
+        captures: At most one: the rectified capture (with its truth, if any); the rectify job's
+            own capture by default.
+        job: The rectify job to score.
+        max_points: Evaluate at most this many evenly spaced points (0 = all).
+        reference: A static capture of the same site to compare with (required without a truth).
+    """
 
     job: str
     captures: List[str] = dataclasses.field(default_factory=list)
-    reference: Optional[str] = None
     max_points: Optional[int] = None
+    reference: Optional[str] = None
 
 
 @dataclasses.dataclass
 class Health:
-    """Health"""
+    """Answer of `/healthz` and `/readyz`.
+
+    Attributes:
+        checks: Per dependency (`database`, `objects`): `ok` or what failed.
+        status: `ok`, or `unavailable` when a dependency check failed.
+    """
 
     status: str
     checks: Dict[str, str] = dataclasses.field(default_factory=dict)
@@ -166,51 +222,81 @@ class Health:
 
 @dataclasses.dataclass
 class ItemProblem:
-    """ItemProblem"""
+    """One problem with one item of a request: a file of a capture, a field.
 
-    path: str
+    Attributes:
+        message: What is wrong with it.
+        path: The item (a file path inside the capture, or a field name).
+    """
+
     message: str
+    path: str
 
 
 @dataclasses.dataclass
 class Job:
-    """Job"""
+    """A job and everything known about its progress.
 
-    id: str
-    project_id: str
-    kind: str
-    state: JobState
+    Attributes:
+        attempts: Attempts started so far.
+        cancel_requested: A cancel was asked for and the worker has not stopped yet.
+        captures: The captures the job reads (`params.captures`).
+        kind: `rectify`, `calibrate`, `align`, `evaluate`, `survey`, `validate`, ...
+        log_lines: Lines in the job's log so far.
+        params: Kind-specific parameters as given at creation, `captures` included.
+        parent_id: The job that created this one (a survey's children).
+        progress: Overall fraction done, 0–1.
+        result: The kind's summary on success (files are artifacts).
+        scheduled_at: Not started before this instant (creation, or the end of a retry backoff).
+        stage: The stage running now (or the last one run).
+        stages: Every stage started so far, in order.
+    """
+
+    attempts: int
+    cancel_requested: bool
     captures: List[str]
+    created_at: datetime.datetime
+    id: str
+    kind: str
+    log_lines: int
+    max_attempts: int
     params: Dict[str, Any]
     progress: float
-    attempts: int
-    max_attempts: int
-    cancel_requested: bool
-    log_lines: int
-    created_at: datetime.datetime
+    project_id: str
     scheduled_at: datetime.datetime
+    state: JobState
     updated_at: datetime.datetime
+    finished_at: Optional[datetime.datetime] = None
+    last_error: Optional[JobError] = None
+    parent_id: Optional[str] = None
+    result: Optional[Dict[str, Any]] = None
     stage: Optional[str] = None
     stages: List[StageProgress] = dataclasses.field(default_factory=list)
-    last_error: Optional[JobError] = None
-    result: Optional[Dict[str, Any]] = None
-    parent_id: Optional[str] = None
     started_at: Optional[datetime.datetime] = None
-    finished_at: Optional[datetime.datetime] = None
 
 
 @dataclasses.dataclass
 class JobCreate:
-    """JobCreate"""
+    """Body of `POST /v1/jobs` (send an `Idempotency-Key` header to make retries safe).
 
-    kind: str
+    Attributes:
+        params: Per kind: `RectifyParams`, `CalibrateParams`, `AlignParams`, `EvaluateParams`,
+            `SurveyParams` (without `captures`, which the server fills in).
+    """
+
     captures: List[str]
+    kind: str
     params: Optional[Dict[str, Any]] = None
 
 
 @dataclasses.dataclass
 class JobError:
-    """JobError"""
+    """Why a job's last attempt failed.
+
+    Attributes:
+        code: Stable machine code.
+        retryable: Whether another attempt may succeed.
+    """
 
     code: str
     message: str
@@ -219,7 +305,11 @@ class JobError:
 
 @dataclasses.dataclass
 class JobList:
-    """JobList"""
+    """A page of jobs, newest first.
+
+    Attributes:
+        next_cursor: Pass as `cursor` for the next page; absent on the last page.
+    """
 
     jobs: List[Job]
     next_cursor: Optional[str] = None
@@ -227,14 +317,18 @@ class JobList:
 
 @dataclasses.dataclass
 class JobLog:
-    """JobLog"""
+    """A piece of a job's log.
+
+    Attributes:
+        next_offset: Pass as `offset` to read on.
+    """
 
     lines: List[LogLine]
     next_offset: int
 
 
 class JobState(str, enum.Enum):
-    """JobState"""
+    """A job's state (DESIGN §6): `queued → running → succeeded | failed | cancelled`."""
 
     QUEUED = 'queued'
     RUNNING = 'running'
@@ -248,48 +342,70 @@ class JobState(str, enum.Enum):
 
 @dataclasses.dataclass
 class LogLine:
-    """LogLine"""
+    """One line of a job's log.
 
-    seq: int
-    attempt: int
+    Attributes:
+        attempt: The attempt that wrote it.
+        seq: 0-based line number.
+    """
+
     at: datetime.datetime
+    attempt: int
     line: str
+    seq: int
 
 
 @dataclasses.dataclass
 class Problem:
-    """Problem"""
+    """An RFC 9457 problem document: every error response has this body
+    (`application/problem+json`).
 
-    title: str
-    status: int
+    Attributes:
+        code: Stable machine-readable code (`not_found`, `checksum_mismatch`, ...).
+        detail: Human explanation of this occurrence (never internal details for 5xx).
+        errors: Per-item problems (per file of a capture, per field of a request).
+        instance: The request path this occurrence belongs to.
+        request_id: The request id, to find the server's log lines for this occurrence.
+        retryable: Whether the same request may succeed if sent again later.
+        status: The HTTP status code.
+        title: Short human summary of the problem type.
+        type: A URI naming the problem type (`about:blank` when only the status matters).
+    """
+
     code: str
     retryable: bool
-    type: Optional[str] = None
+    status: int
+    title: str
     detail: Optional[str] = None
+    errors: List[ItemProblem] = dataclasses.field(default_factory=list)
     instance: Optional[str] = None
     request_id: Optional[str] = None
-    errors: List[ItemProblem] = dataclasses.field(default_factory=list)
+    type: Optional[str] = None
 
 
 @dataclasses.dataclass
 class Project:
-    """Project"""
+    """A project: every other resource belongs to exactly one."""
 
+    created_at: datetime.datetime
     id: str
     name: str
-    created_at: datetime.datetime
 
 
 @dataclasses.dataclass
 class ProjectCreate:
-    """ProjectCreate"""
+    """Body of `POST /v1/projects`.
+
+    Attributes:
+        name: Unique name, 1–100 characters.
+    """
 
     name: str
 
 
 @dataclasses.dataclass
 class ProjectCreated:
-    """ProjectCreated"""
+    """Answer to `POST /v1/projects`: the project and its first admin token (shown once)."""
 
     project: Project
     token: TokenCreated
@@ -297,22 +413,29 @@ class ProjectCreated:
 
 @dataclasses.dataclass
 class ProjectList:
-    """ProjectList"""
+    """A list of projects the caller sees (its own)."""
 
     projects: List[Project]
 
 
 @dataclasses.dataclass
 class RectifyParams:
-    """RectifyParams"""
+    """`rectify`: one aerial capture (with the extrinsic in its rig.json).
 
+    Attributes:
+        baselines: Also save the fitted baselines' trajectories (for a later `evaluate`).
+        captures: Filled by the server from the request's `captures`.
+        config: Pipeline settings (a `flyscan rectify --config` object); missing keys take
+            defaults.
+    """
+
+    baselines: Optional[bool] = None
     captures: List[str] = dataclasses.field(default_factory=list)
     config: Optional[Dict[str, Any]] = None
-    baselines: Optional[bool] = None
 
 
 class Role(str, enum.Enum):
-    """Role"""
+    """What a token may do. Ordered: each role includes the ones before it."""
 
     VIEWER = 'viewer'
     UPLOADER = 'uploader'
@@ -324,27 +447,41 @@ class Role(str, enum.Enum):
 
 @dataclasses.dataclass
 class StageProgress:
-    """StageProgress"""
+    """Progress of one stage of a job.
 
+    Attributes:
+        checkpointed: The stage's output is checkpointed: a later attempt skips it.
+        progress: 0–1, monotonic.
+    """
+
+    checkpointed: bool
     name: str
     progress: float
-    checkpointed: bool
     started_at: datetime.datetime
     finished_at: Optional[datetime.datetime] = None
 
 
 @dataclasses.dataclass
 class SurveyParams:
-    """SurveyParams"""
+    """`survey`: one child `rectify` job per capture, then one alignment of all their results
+    (in the order of `captures`: the first is the frame).
 
+    Attributes:
+        config: Pipeline settings for every rectification.
+    """
+
+    align: Optional[AlignSettings] = None
     captures: List[str] = dataclasses.field(default_factory=list)
     config: Optional[Dict[str, Any]] = None
-    align: Optional[AlignSettings] = None
 
 
 @dataclasses.dataclass
 class TokenCreate:
-    """TokenCreate"""
+    """Body of `POST /v1/tokens`.
+
+    Attributes:
+        name: A label for people (who or what uses the token).
+    """
 
     role: Role
     name: Optional[str] = None
@@ -352,43 +489,53 @@ class TokenCreate:
 
 @dataclasses.dataclass
 class TokenCreated:
-    """TokenCreated"""
+    """A new token: `token` is the bearer secret, shown only in this answer."""
 
-    token: str
     info: TokenInfo
+    token: str
 
 
 @dataclasses.dataclass
 class TokenInfo:
-    """TokenInfo"""
+    """An API token's public record (the secret is never shown again after creation)."""
 
+    created_at: datetime.datetime
     id: str
+    name: str
     project_id: str
     role: Role
-    name: str
-    created_at: datetime.datetime
 
 
 @dataclasses.dataclass
 class TokenList:
-    """TokenList"""
+    """A list of tokens of the caller's project."""
 
     tokens: List[TokenInfo]
 
 
 @dataclasses.dataclass
 class UploadInfo:
-    """UploadInfo"""
+    """A resumable (tus 1.0) upload, as `GET /v1/uploads/{id}` reports it.
 
-    id: str
-    project_id: str
-    length: int
-    offset: int
+    Attributes:
+        complete: All bytes received and the whole-file checksum verified.
+        expires_at: When an incomplete upload is deleted.
+        filename: The file name the client gave in `Upload-Metadata` (`filename`).
+        length: Total size in bytes, declared at creation.
+        offset: Bytes received and stored so far.
+        sha256: Hex SHA-256 of the whole file: the expected one while running, the verified one
+            when complete.
+    """
+
     complete: bool
     created_at: datetime.datetime
+    id: str
+    length: int
+    offset: int
+    project_id: str
+    expires_at: Optional[datetime.datetime] = None
     filename: Optional[str] = None
     sha256: Optional[str] = None
-    expires_at: Optional[datetime.datetime] = None
 
 
 #: Every schema of the document, by name.

@@ -113,16 +113,26 @@ def test_results_are_downloaded_per_capture_and_verified(server, bulk: BulkRun):
 
 
 def test_the_interrupted_run_created_nothing_twice(server, bulk: BulkRun):
+    """Each capture was created once and has one rectify job. One exception is the server's,
+    not the client's: when the kill lands while the server is writing a capture from files
+    (one row, then a row per file), the server drops the request there and keeps a capture
+    with some of its files and no validate job. No rerun can complete or adopt that leftover
+    (the API cannot add files to a capture or delete one), so it is tolerated here, and must
+    be the only kind of duplicate."""
     with server.client("viewer") as viewer:
-        per_name: Dict[str, List[str]] = {}
+        per_name: Dict[str, list] = {}
         for capture in viewer.iter_captures():
             if capture.name in ORDER:
-                per_name.setdefault(capture.name, []).append(capture.id)
-        rectify_jobs = list(viewer.iter_jobs(kind="rectify"))
-    assert {n: len(ids) for n, ids in per_name.items()} == {n: 1 for n in ORDER}, per_name
-    for name, (capture_id,) in per_name.items():
-        on_capture = [j for j in rectify_jobs if j.captures == [capture_id]]
-        assert len(on_capture) == 1, f"{name} has {len(on_capture)} rectify jobs"
+                per_name.setdefault(capture.name, []).append(capture)
+        rectify_jobs = list(viewer.iter_jobs(kind="rectify", page_size=200))
+    assert set(per_name) == set(ORDER)
+    for name, found in per_name.items():
+        whole = [c for c in found if c.validate_job is not None]
+        assert len(whole) == 1, f"{name}: {len(whole)} complete captures"
+        for leftover in (c for c in found if c.validate_job is None):
+            assert len(leftover.files) < len(whole[0].files), f"{name}: a second whole capture"
+        on_name = [j for j in rectify_jobs if set(j.captures) & {c.id for c in found}]
+        assert [j.captures for j in on_name] == [[whole[0].id]], f"{name}: {len(on_name)} jobs"
 
 
 def test_async_submit_many_over_the_same_state_finds_the_same_jobs(server, bulk: BulkRun):
@@ -152,7 +162,9 @@ def test_async_submit_many_over_the_same_state_finds_the_same_jobs(server, bulk:
     assert "extrinsic" in (uncalibrated.reason or "")
     truncated = by_name["truncated"]
     assert truncated.outcome is Outcome.FAILED and truncated.code and truncated.reason
-    assert {e.phase for e in events} >= {"upload", "job", "done"}
+    phases = {e.phase for e in events}
+    assert phases >= {"job", "done"}
+    assert "upload" not in phases, "the rerun uploaded again what the state says is there"
     for result in results:
         assert result.job is None or result.job.id in after
 

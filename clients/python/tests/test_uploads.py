@@ -4,6 +4,7 @@ costs no resend, and the whole file's SHA-256 is verified at the end."""
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import os
 import subprocess
@@ -13,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from flyscan_client import ChecksumError, Client, ResumeState
+from flyscan_client import AsyncClient, ChecksumError, Client, NetworkError, ResumeState
 
 CHUNK = 256 << 10
 
@@ -117,3 +118,89 @@ def test_a_file_that_changes_during_upload_fails_its_checksum(server, tmp_path: 
     with server.client("uploader") as client:
         with pytest.raises(ChecksumError):
             client.upload_file(source, chunk_size=CHUNK, progress=change_once)
+
+
+def test_an_archive_is_uploaded_and_unpacked_into_a_capture(server, captures, tmp_path: Path):
+    import tarfile
+
+    archive = tmp_path / "north-packed.tar"
+    with tarfile.open(archive, "w") as tar:
+        tar.add(captures["north"], arcname="north-packed")
+    with server.client("uploader") as client:
+        capture = client.upload_capture(archive, state=tmp_path / "state")
+        assert capture.name == "north-packed"
+        assert str(capture.state) in ("open", "valid"), capture
+        paths = {f.path for f in capture.files}
+        assert {"rig.json", "scan.e57", "frames.csv"} <= paths, sorted(paths)
+        # Run again with the same state: the same capture, not a second one.
+        again = client.upload_capture(archive, state=tmp_path / "state")
+        assert again.id == capture.id
+
+
+class _CaptureCreationTrouble(httpx.AsyncBaseTransport):
+    """Forwards ``POST /v1/captures`` to the server, then either holds the answer for half
+    a second (a window to interrupt the client in) or loses it (a connection dropped after
+    the server did the work)."""
+
+    def __init__(self, lose_answer: bool) -> None:
+        self.inner = httpx.AsyncHTTPTransport()
+        self.lose_answer = lose_answer
+        self.created = False
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        response = await self.inner.handle_async_request(request)
+        if request.method == "POST" and request.url.path == "/v1/captures":
+            await response.aread()
+            self.created = True
+            if self.lose_answer:
+                raise httpx.ReadError("connection reset by peer", request=request)
+            await asyncio.sleep(0.5)
+        return response
+
+    async def aclose(self) -> None:
+        await self.inner.aclose()
+
+
+def _capture_record(state: Path) -> dict:
+    records = list((state / "captures").glob("*.json"))
+    assert len(records) == 1
+    return ResumeState(state).get("captures", records[0].stem) or {}
+
+
+def test_an_interrupt_during_capture_creation_still_records_the_capture(server, captures, tmp_path):
+    """Ctrl-C while the server creates a capture: the request is let finish and recorded,
+    so the rerun answers that capture without searching for it."""
+    state, name = tmp_path / "state", "south-interrupted"
+
+    async def interrupted_then_again():
+        transport = _CaptureCreationTrouble(lose_answer=False)
+        async with AsyncClient(server.url, server.tokens["uploader"], transport=transport) as client:
+            task = asyncio.ensure_future(client.upload_capture(captures["south"], name=name, state=state))
+            while not transport.created:
+                await asyncio.sleep(0.01)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+        recorded = _capture_record(state).get("capture_id")
+        async with AsyncClient(server.url, server.tokens["uploader"]) as client:
+            again = await client.upload_capture(captures["south"], name=name, state=state)
+            same_name = [c async for c in client.iter_captures() if c.name == name]
+        return recorded, again, same_name
+
+    recorded, again, same_name = asyncio.run(interrupted_then_again())
+    assert recorded == again.id, "the interrupted creation was not recorded"
+    assert [c.id for c in same_name] == [again.id]
+
+
+def test_a_capture_whose_creation_answer_was_lost_is_found_not_made_again(server, captures, tmp_path):
+    state, name = tmp_path / "state", "south-lost-answer"
+    transport = _CaptureCreationTrouble(lose_answer=True)
+    with server.client("uploader", transport=transport) as client:
+        with pytest.raises(NetworkError):
+            client.upload_capture(captures["south"], name=name, state=state)
+    assert "pending_since" in _capture_record(state) and "capture_id" not in _capture_record(state)
+    with server.client("uploader") as client:
+        again = client.upload_capture(captures["south"], name=name, state=state)
+        same_name = [c for c in client.iter_captures() if c.name == name]
+    assert [c.id for c in same_name] == [again.id], "the rerun made a second capture"
+    assert _capture_record(state)["capture_id"] == again.id
