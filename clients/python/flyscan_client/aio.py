@@ -35,7 +35,6 @@ from .errors import (
     ChecksumError,
     FlyscanError,
     GoneError,
-    HTTPStatusError,
     NetworkError,
     NotFoundError,
     ProblemError,

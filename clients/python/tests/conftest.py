@@ -34,8 +34,8 @@ def binary() -> Path:
         return find_binary(os.environ.get("FLYSCAN_BIN") or default)
     except FileNotFoundError as error:
         pytest.fail(
-            f"{error}. Set FLYSCAN_BIN to a flyscan binary, or build one "
-            "(cargo build -p flyscan, or scripts/test, which runs cargo test first).",
+            f"{error}, or set FLYSCAN_BIN to one (scripts/test runs cargo test first, "
+            "which builds target/debug/flyscan)",
             pytrace=False,
         )
 

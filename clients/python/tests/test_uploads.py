@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from flyscan_client import AsyncClient, ChecksumError, Client, NetworkError, ResumeState
+from flyscan_client import AsyncClient, ChecksumError, NetworkError, ResumeState
 
 CHUNK = 256 << 10
 

@@ -29,7 +29,30 @@ def _doc(obj: Any) -> str:
     """The docstring with its reST markup made Markdown (roles and double backquotes)."""
     text = inspect.getdoc(obj) or ""
     text = re.sub(r":(?:class|meth|func|mod|attr|data):`~?([^`]+)`", r"`\1`", text)
-    return re.sub(r"``([^`]+)``", r"`\1`", text)
+    text = re.sub(r"``([^`]+)``", r"`\1`", text)
+    return _attributes(text)
+
+
+def _attributes(text: str) -> str:
+    """A Google-style ``Attributes:`` section as a Markdown list (indented, it would render
+    as a code block)."""
+    out: List[str] = []
+    in_section = False
+    for line in text.splitlines():
+        if line.strip() == "Attributes:":
+            in_section = True
+            out.append("Attributes:")
+            out.append("")
+            continue
+        if in_section and line.startswith("        ") and out:
+            out[-1] += " " + line.strip()
+        elif in_section and line.startswith("    "):
+            name, _, rest = line.strip().partition(": ")
+            out.append(f"- `{name}`: {rest}")
+        else:
+            in_section = False
+            out.append(line)
+    return "\n".join(out)
 
 
 def _annotation(value: Any) -> str:
@@ -81,6 +104,8 @@ def _members(cls: type) -> List[tuple]:
             continue
         if isinstance(member, property):
             out.append((name, "property", member))
+        elif isinstance(member, (staticmethod, classmethod)):
+            out.append((name, "method", getattr(cls, name)))
         elif callable(member):
             out.append((name, "method", member))
     return out
@@ -103,6 +128,8 @@ def _class(cls: type, level: str = "##") -> List[str]:
             continue
         asynchronous = inspect.iscoroutinefunction(member) or inspect.isasyncgenfunction(member)
         prefix = "async " if asynchronous else ""
+        if lines[-1] != "":
+            lines.append("")
         lines += [f"### `{prefix}{cls.__name__}.{name}{_signature(member)}`", ""]
         if _doc(member):
             lines += [_doc(member), ""]
@@ -123,7 +150,7 @@ def generate() -> str:
         "",
     ]
     sync = flyscan_client.Client
-    out += [f"## `Client`", "", "```python", f"Client{_signature(sync.__init__)}", "```", ""]
+    out += ["## `Client`", "", "```python", f"Client{_signature(sync.__init__)}", "```", ""]
     out += [_doc(sync), "", "Methods (each documented under `AsyncClient` below):", ""]
     for name, what, member in _members(sync):
         if what == "method":
