@@ -1,8 +1,8 @@
 """Fixtures: a real ``flyscan serve`` on the embedded default (SQLite, a local folder, two
 in-process workers) with tokens of every role, and tiny simulated captures, made once per
-session. The binary is ``$FLYSCAN_BIN``, else the workspace's ``target/debug/flyscan``
-(which ``cargo test --workspace`` builds); a missing binary fails the tests that need it,
-it never skips them.
+session. The binary is ``$FLYSCAN_BIN``, else the workspace's ``target/debug/flyscan`` (or
+``$CARGO_TARGET_DIR/debug/flyscan``), which ``cargo test --workspace`` builds; a missing
+binary fails the tests that need it, it never skips them.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ PROJECT = "pytest"
 
 @pytest.fixture(scope="session")
 def binary() -> Path:
-    default = REPO / "target" / "debug" / "flyscan"
+    target = Path(os.environ.get("CARGO_TARGET_DIR") or REPO / "target")
+    default = target / "debug" / "flyscan"
     try:
         return find_binary(os.environ.get("FLYSCAN_BIN") or default)
     except FileNotFoundError as error:
