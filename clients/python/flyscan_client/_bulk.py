@@ -32,7 +32,8 @@ from .models import PARAMS_KINDS, Capture, CaptureKind, CaptureState, Job, JobCr
 from .state import ResumeState, StateLike, default_state_dir, resolve
 
 if TYPE_CHECKING:
-    from .aio import AsyncClient, JobParams
+    from .aio import AsyncClient
+    from .models import JobParams
 
 __all__ = ["Outcome", "CaptureResult", "BulkProgress", "submit_many", "job_idempotency_key"]
 

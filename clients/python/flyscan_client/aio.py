@@ -42,6 +42,7 @@ from .errors import (
 )
 from .models import (
     PARAMS_KINDS,
+    JobParams,
     Artifact,
     ArtifactList,
     Capture,
@@ -73,7 +74,7 @@ from .state import ResumeState, StateLike, resolve
 if TYPE_CHECKING:
     from ._bulk import BulkProgress, CaptureResult
 
-__all__ = ["AsyncClient", "ProgressCallback", "JobParams", "TERMINAL_STATES", "__version__"]
+__all__ = ["AsyncClient", "ProgressCallback", "TERMINAL_STATES", "__version__"]
 
 __version__ = "0.1.0"
 
@@ -82,9 +83,6 @@ M = TypeVar("M")
 #: ``progress(done_bytes, total_bytes)``, called as a transfer advances (on the event loop's
 #: thread: keep it quick).
 ProgressCallback = Callable[[int, int], None]
-
-#: The typed params of a job kind (``RectifyParams``, ``SurveyParams``, ...).
-JobParams = Any
 
 TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
 

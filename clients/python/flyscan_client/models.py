@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import enum
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Union
 
 
 @dataclasses.dataclass
@@ -588,6 +588,9 @@ PARAMS_KINDS: Dict[type, str] = {
     SurveyParams: 'survey',
 }
 
+#: The typed params of any job kind, as ``create_job`` takes them.
+JobParams = Union[AlignParams, CalibrateParams, EvaluateParams, RectifyParams, SurveyParams]
+
 __all__ = [
     'AlignParams',
     'AlignRoute',
@@ -628,4 +631,5 @@ __all__ = [
     'UploadInfo',
     'SCHEMAS',
     'PARAMS_KINDS',
+    'JobParams',
 ]

@@ -42,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import enum
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Union
 '''
 
 
@@ -249,8 +249,10 @@ def generate(document: Dict[str, Any]) -> str:
     out.append("PARAMS_KINDS: Dict[type, str] = {\n")
     out += [f"    {name}: {kind!r},\n" for name, kind in kinds.items()]
     out.append("}\n")
+    out.append("\n#: The typed params of any job kind, as ``create_job`` takes them.\n")
+    out.append(f"JobParams = Union[{', '.join(kinds)}]\n")
     out.append("\n__all__ = [\n")
-    out += [f"    {name!r},\n" for name in classes + ["SCHEMAS", "PARAMS_KINDS"]]
+    out += [f"    {name!r},\n" for name in classes + ["SCHEMAS", "PARAMS_KINDS", "JobParams"]]
     out.append("]\n")
     return "".join(out)
 
