@@ -208,3 +208,41 @@ def test_a_running_job_is_cancelled_live_and_retried(server, bulk: BulkRun):
         client.cancel_job(job.id)
         final = client.wait_job(job.id, timeout=120)
         assert final.state == JobState.CANCELLED
+
+
+def test_a_cancelled_job_is_reported_cancelled_and_retry_failed_retries(server, bulk: BulkRun):
+    """The third outcome: a job cancelled while it runs (here by the script itself, from its
+    progress callback) is ``cancelled``; a later run with ``retry_failed`` queues it again."""
+    params = RectifyParams(config={})  # other params than the bulk run's: another job
+
+    async def cancelled_then_retried():
+        async with AsyncClient(server.url, server.tokens["uploader"]) as client:
+            cancelling = []
+
+            def cancel_once(event):
+                if event.phase == "job" and event.job is not None and not cancelling:
+                    cancelling.append(asyncio.ensure_future(client.cancel_job(event.job.id)))
+
+            (first,) = await client.submit_many(
+                [bulk.paths[2]], params=params, state=bulk.state, on_progress=cancel_once
+            )
+            await asyncio.gather(*cancelling)
+            retried = []
+
+            def cancel_retried(event):
+                if event.phase == "job" and event.job is not None and not retried:
+                    retried.append(event.job)
+                    asyncio.ensure_future(client.cancel_job(event.job.id))
+
+            (second,) = await client.submit_many(
+                [bulk.paths[2]], params=params, state=bulk.state, retry_failed=True,
+                on_progress=cancel_retried,
+            )
+            return first, second, retried
+
+    first, second, retried = asyncio.run(cancelled_then_retried())
+    assert first.outcome is Outcome.CANCELLED, first.summary()
+    assert first.reason and first.job is not None
+    assert second.job is not None and second.job.id == first.job.id  # the same job, again
+    assert retried[0].state not in TERMINAL_STATES, "retry_failed did not queue the job again"
+    assert second.outcome is Outcome.CANCELLED
