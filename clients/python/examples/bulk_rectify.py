@@ -47,7 +47,7 @@ def main(argv: "list[str] | None" = None) -> int:
             return
         if event.phase == "job" and event.job is not None:
             step = (event.phase, str(event.job.state), event.job.stage)
-            detail = f"{event.job.state} {event.job.stage or ''} {event.done:.0%}"
+            detail = " ".join(filter(None, [str(event.job.state), event.job.stage, f"{event.done:.0%}"]))
         else:
             fraction = event.done / event.total if event.total else 1.0
             step = (event.phase, int(fraction * 4))
