@@ -19,6 +19,7 @@ import pytest
 
 from flyscan_client import (
     AsyncClient,
+    CaptureState,
     ChecksumError,
     JobState,
     Outcome,
@@ -94,7 +95,10 @@ def test_the_example_reports_each_capture_and_fails_if_any_failed(bulk: BulkRun)
     assert lines["south"].startswith("south: succeeded"), lines["south"]
     assert lines["uncalibrated"].startswith("uncalibrated: failed"), lines["uncalibrated"]
     assert "extrinsic" in lines["uncalibrated"]
+    # Refused by validation before its job was asked for, or failed by the job: either way
+    # failed, and the reason names the file.
     assert lines["truncated"].startswith("truncated: failed"), lines["truncated"]
+    assert "scan.e57" in lines["truncated"]
 
 
 def test_results_are_downloaded_per_capture_and_verified(server, bulk: BulkRun):
@@ -131,8 +135,10 @@ def test_the_interrupted_run_created_nothing_twice(server, bulk: BulkRun):
         assert len(whole) == 1, f"{name}: {len(whole)} complete captures"
         for leftover in (c for c in found if c.validate_job is None):
             assert len(leftover.files) < len(whole[0].files), f"{name}: a second whole capture"
-        on_name = [j for j in rectify_jobs if set(j.captures) & {c.id for c in found}]
-        assert [j.captures for j in on_name] == [[whole[0].id]], f"{name}: {len(on_name)} jobs"
+        on_name = [j.captures for j in rectify_jobs if set(j.captures) & {c.id for c in found}]
+        if name == "truncated" and not on_name:
+            continue  # validation refused it before its job was asked for: no job at all
+        assert on_name == [[whole[0].id]], f"{name}: {len(on_name)} jobs"
 
 
 def test_async_submit_many_over_the_same_state_finds_the_same_jobs(server, bulk: BulkRun):
@@ -162,6 +168,7 @@ def test_async_submit_many_over_the_same_state_finds_the_same_jobs(server, bulk:
     assert "extrinsic" in (uncalibrated.reason or "")
     truncated = by_name["truncated"]
     assert truncated.outcome is Outcome.FAILED and truncated.code and truncated.reason
+    assert "scan.e57" in truncated.reason
     phases = {e.phase for e in events}
     assert phases >= {"job", "done"}
     assert "upload" not in phases, "the rerun uploaded again what the state says is there"
@@ -246,3 +253,24 @@ def test_a_cancelled_job_is_reported_cancelled_and_retry_failed_retries(server, 
     assert second.job is not None and second.job.id == first.job.id  # the same job, again
     assert retried[0].state not in TERMINAL_STATES, "retry_failed did not queue the job again"
     assert second.outcome is Outcome.CANCELLED
+
+
+def test_a_capture_validation_refused_fails_with_its_problems(server, captures, tmp_path: Path):
+    """Whether validation or the job finds the truncated scan first depends on timing in the
+    bulk run; here validation is let finish first, so the refusal path is the one taken."""
+    import shutil
+
+    folder = tmp_path / "truncated-validated"
+    shutil.copytree(captures["truncated"], folder)
+    state = tmp_path / "state"
+    with server.client("uploader") as client:
+        capture = client.upload_capture(folder, state=state)
+        assert capture.validate_job is not None
+        validation = client.wait_job(capture.validate_job, timeout=120)
+        assert validation.state == JobState.SUCCEEDED  # it ran; what it found is on the capture
+        assert client.capture(capture.id).state == CaptureState.INVALID
+        (result,) = client.submit_many([folder], state=state)
+        assert result.capture_id == capture.id
+        assert result.outcome is Outcome.FAILED and result.job is None
+        assert result.code == "invalid_capture" and "scan.e57" in (result.reason or ""), result
+        assert all(j.captures != [capture.id] for j in client.iter_jobs(kind="rectify"))
