@@ -42,7 +42,6 @@ from .errors import (
 )
 from .models import (
     PARAMS_KINDS,
-    JobParams,
     Artifact,
     ArtifactList,
     Capture,
@@ -56,6 +55,7 @@ from .models import (
     JobCreate,
     JobList,
     JobLog,
+    JobParams,
     JobState,
     LogLine,
     Project,
@@ -530,7 +530,9 @@ class AsyncClient:
         self, body: CaptureCreate, uploads: Sequence[UploadInfo], since: str
     ) -> Optional[Capture]:
         """The capture a lost creation request made: same name, kind and files, created
-        after ``since`` (less a minute of clock skew). None when there is none."""
+        after ``since`` (less a minute of clock skew), and finished by the server (its
+        validation queued; a request the server dropped half-way leaves a capture without).
+        None when there is none."""
         after = _codec.parse_datetime(since) - _dt.timedelta(minutes=1)
         want = sorted((f.path, u.sha256) for f, u in zip(body.files, uploads))
         async for capture in self.iter_captures(page_size=50):
@@ -540,7 +542,8 @@ class AsyncClient:
                 continue
             if body.archive is not None:
                 return capture
-            if sorted((f.path, f.sha256) for f in capture.files) == want:
+            whole = capture.validate_job is not None
+            if whole and sorted((f.path, f.sha256) for f in capture.files) == want:
                 return capture
         return None
 
