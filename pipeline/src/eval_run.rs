@@ -239,12 +239,7 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
         reference,
     };
     write_json(&out_dir.join(METRICS_FILE), &metrics)?;
-    let mut files = vec![METRICS_FILE.to_string()];
-    for path in figures.iter().flat_map(|f| [&f.png, &f.svg]).chain(&maps) {
-        if let Ok(rel) = path.strip_prefix(out_dir) {
-            files.push(rel.to_string_lossy().replace('\\', "/"));
-        }
-    }
+    let mut files = written_files(out_dir, &figures, &maps);
     if plot {
         write_evaluation_page(out_dir, &metrics, &figures, &maps)?;
         files.push(EVALUATION_PAGE.to_string());
@@ -278,14 +273,24 @@ pub fn compare_output_with_reference(
     write_json(&write_dir.join(METRICS_FILE), &metrics)?;
     let figures: Vec<crate::report::Figure> = figure.into_iter().collect();
     write_evaluation_page(write_dir, &metrics, &figures, &maps)?;
+    let mut files = written_files(write_dir, &figures, &maps);
+    files.push(EVALUATION_PAGE.to_string());
+    Ok(Evaluation { metrics, files })
+}
+
+/// metrics.json, the figures' PNG and SVG and the pictures, relative to `dir`.
+fn written_files(
+    dir: &Path,
+    figures: &[crate::report::Figure],
+    maps: &[std::path::PathBuf],
+) -> Vec<String> {
     let mut files = vec![METRICS_FILE.to_string()];
-    for path in figures.iter().flat_map(|f| [&f.png, &f.svg]).chain(&maps) {
-        if let Ok(rel) = path.strip_prefix(write_dir) {
+    for path in figures.iter().flat_map(|f| [&f.png, &f.svg]).chain(maps) {
+        if let Ok(rel) = path.strip_prefix(dir) {
             files.push(rel.to_string_lossy().replace('\\', "/"));
         }
     }
-    files.push(EVALUATION_PAGE.to_string());
-    Ok(Evaluation { metrics, files })
+    files
 }
 
 /// Named clouds in the method's frame W (the method's first; the output folder's own cloud

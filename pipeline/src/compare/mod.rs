@@ -194,7 +194,14 @@ pub fn compare_to_reference(
     align: &AlignConfig,
     config: &CompareConfig,
 ) -> (ReferenceComparison, Vec<(String, SeriesDistances)>) {
-    let registration = register_to_reference(registration_cloud, reference, align, &config.trust);
+    let mut target = prepare_target(reference, align);
+    let registration = register_to_reference(
+        registration_cloud,
+        reference,
+        &mut target,
+        align,
+        &config.trust,
+    );
     let mut comparison = ReferenceComparison {
         reference: reference.name.clone(),
         registration,
@@ -217,7 +224,6 @@ pub fn compare_to_reference(
     let rmse_m = comparison.registration.rmse_m;
     let sample = sample_indices(method.points.len(), config.max_points);
     let cores = sample_indices(sample.len(), config.m3c2.core_points);
-    let mut target = prepare_target(reference, align);
     let mut measured = Vec::new();
     for (k, s) in series.iter().enumerate() {
         let t = if k == 0 {
