@@ -8,7 +8,7 @@
 use crate::align::icp::{IcpTarget, transform_points};
 use crate::align::knn::PointIndex;
 use crate::align::{
-    AlignCloud, AlignConfig, PairRegistration, Route, prepare_target, register_pair,
+    AlignCloud, AlignConfig, PairRegistration, PreparedTarget, Route, prepare_target, register_pair,
 };
 use nalgebra::{Isometry3, Matrix3, Matrix6, SymmetricEigen, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
@@ -109,11 +109,13 @@ pub struct ReferenceRegistration {
     pub notes: Vec<String>,
 }
 
-/// Registers `cloud` onto `reference` with no guess (both ways round, keeping the one with
-/// the larger mutual overlap) and judges it.
+/// Registers `cloud` onto `reference` (prepared as `reference_target` by
+/// [`prepare_target`]) with no guess, both ways round, keeping the trusted one with the larger
+/// mutual overlap, and judges it.
 pub fn register_to_reference(
     cloud: &AlignCloud,
     reference: &AlignCloud,
+    reference_target: &mut PreparedTarget,
     align: &AlignConfig,
     trust: &TrustConfig,
 ) -> ReferenceRegistration {
@@ -122,14 +124,7 @@ pub fn register_to_reference(
         ..align.clone()
     };
     let mut candidates: Vec<(PairRegistration, Isometry3<f64>, &str)> = Vec::new();
-    let mut reference_target = prepare_target(reference, &config);
-    if let Some(r) = register_pair(
-        cloud,
-        &mut reference_target,
-        &reference.points,
-        None,
-        &config,
-    ) {
+    if let Some(r) = register_pair(cloud, reference_target, &reference.points, None, &config) {
         let t = r.t_target_source;
         candidates.push((r, t, "cloud_onto_reference"));
     }
