@@ -9,8 +9,8 @@ use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture};
-use flyscan_pipeline::rig::Rig;
+use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture, rig_extrinsic};
+use flyscan_pipeline::rig::{Extrinsic, Rig};
 use flyscan_pipeline::trajectory::Trajectory;
 use std::path::PathBuf;
 
@@ -77,13 +77,10 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
             };
             (ex, path.display().to_string())
         }
-        None => match capture.rig.extrinsic {
-            Some(ex) => (ex, "rig.json".to_string()),
-            None => bail!(
-                "{}: rig.json has no extrinsic; give --calibration rig.json (see `flyscan calibrate`)",
-                args.capture.display()
-            ),
-        },
+        None => {
+            let (ex, source) = rig_extrinsic(&capture, args.trajectory.is_some())?;
+            (Extrinsic::from_isometry(&ex), source.to_string())
+        }
     };
     let given = match &args.trajectory {
         Some(path) => Some(Trajectory::read_tum(path)?),

@@ -29,6 +29,35 @@ pub enum Error {
     /// missing extrinsic); the message names the cause.
     #[error("{0}")]
     Stage(String),
+    /// A step needs something rig.json does not say and the data cannot tell (DESIGN §3: every
+    /// section is optional, each step asks only for what it uses). `field` is the rig.json
+    /// field or section, `instead` what else would do (or why the data does not say it).
+    #[error("{step} needs rig.json's {field}{}", instead.as_ref().map(|i| format!(" ({i})")).unwrap_or_default())]
+    RigNeeds {
+        step: Step,
+        field: &'static str,
+        instead: Option<String>,
+    },
+}
+
+/// The steps that read a capture, for messages saying which one needs what.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    Rectify,
+    Calibrate,
+    Align,
+    Evaluate,
+}
+
+impl std::fmt::Display for Step {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Step::Rectify => "rectify",
+            Step::Calibrate => "calibrate",
+            Step::Align => "align",
+            Step::Evaluate => "evaluate",
+        })
+    }
 }
 
 impl Error {
@@ -48,11 +77,40 @@ impl Error {
         }
     }
 
+    /// A step needing a rig.json field (see [`Error::RigNeeds`]).
+    pub fn rig_needs(step: Step, field: &'static str, instead: impl Into<String>) -> Self {
+        Error::RigNeeds {
+            step,
+            field,
+            instead: Some(instead.into()),
+        }
+    }
+
     /// An unsupported feature of `path`.
     pub fn unsupported(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
         Error::Unsupported {
             path: path.as_ref().to_path_buf(),
             message: message.into(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rig_needs_names_the_step_and_the_field() {
+        let e = Error::rig_needs(Step::Rectify, "camera section", "or frames to read its size from");
+        assert_eq!(
+            e.to_string(),
+            "rectify needs rig.json's camera section (or frames to read its size from)"
+        );
+        let e = Error::RigNeeds {
+            step: Step::Calibrate,
+            field: "extrinsic",
+            instead: None,
+        };
+        assert_eq!(e.to_string(), "calibrate needs rig.json's extrinsic");
     }
 }

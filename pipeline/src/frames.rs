@@ -27,6 +27,18 @@ pub fn parse_frames_csv(
     name: &Path,
     default_exposure_s: f64,
 ) -> Result<Vec<FrameInfo>> {
+    parse_frames_csv_partial(text, name, Some(default_exposure_s)).map(|(frames, _)| frames)
+}
+
+/// Parses frames.csv where the exposure may be unknown (rig.json need not give one: only the
+/// steps that use frame times do): an exposure neither the column nor `default_exposure_s`
+/// gives is recorded as 0, and the flag answered says whether every exposure was known.
+pub fn parse_frames_csv_partial(
+    text: &str,
+    name: &Path,
+    default_exposure_s: Option<f64>,
+) -> Result<(Vec<FrameInfo>, bool)> {
+    let mut all_known = true;
     let mut lines = text
         .lines()
         .enumerate()
@@ -57,11 +69,20 @@ pub fn parse_frames_csv(
         let t_start_s: f64 = get(ct)
             .parse()
             .map_err(|_| bad("t_start is not a number"))?;
-        let exposure_s = match ce.map(get) {
-            Some(s) if !s.is_empty() => s.parse().map_err(|_| bad("exposure_s is not a number"))?,
-            _ => default_exposure_s,
+        let mut unknown = false;
+        let exposure_s = match (ce.map(get), default_exposure_s) {
+            (Some(s), _) if !s.is_empty() => {
+                s.parse().map_err(|_| bad("exposure_s is not a number"))?
+            }
+            (_, Some(d)) => d,
+            (_, None) => {
+                unknown = true;
+                0.0
+            }
         };
-        if !(t_start_s.is_finite() && exposure_s.is_finite() && exposure_s > 0.0) {
+        all_known &= !unknown;
+        let exposure_ok = exposure_s > 0.0 || unknown;
+        if !(t_start_s.is_finite() && exposure_s.is_finite() && exposure_ok) {
             return Err(bad("t_start must be finite and exposure_s positive"));
         }
         let file = get(cf);
@@ -86,13 +107,23 @@ pub fn parse_frames_csv(
             exposure_s,
         });
     }
-    Ok(out)
+    Ok((out, all_known))
 }
 
 /// Reads frames.csv from a file.
 pub fn read_frames_csv(path: &Path, default_exposure_s: f64) -> Result<Vec<FrameInfo>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     parse_frames_csv(&text, path, default_exposure_s)
+}
+
+/// Reads frames.csv from a file where the exposure may be unknown (see
+/// [`parse_frames_csv_partial`]).
+pub fn read_frames_csv_partial(
+    path: &Path,
+    default_exposure_s: Option<f64>,
+) -> Result<(Vec<FrameInfo>, bool)> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    parse_frames_csv_partial(&text, path, default_exposure_s)
 }
 
 /// frames.csv text for a list of frames.
@@ -221,5 +252,19 @@ mod tests {
         )
         .expect("ok");
         assert_eq!(e[0].exposure_s, 0.01);
+    }
+
+    #[test]
+    fn an_unknown_exposure_is_flagged_not_invented() {
+        let text = "index,file,t_start,exposure_s\n0,a.jpg,2,\n1,b.jpg,3,0.02\n";
+        let (f, known) = parse_frames_csv_partial(text, Path::new("f.csv"), None).expect("ok");
+        assert!(!known);
+        assert_eq!((f[0].exposure_s, f[1].exposure_s), (0.0, 0.02));
+        let (_, known) =
+            parse_frames_csv_partial(text, Path::new("f.csv"), Some(0.01)).expect("ok");
+        assert!(known);
+        // A given exposure of 0 is still refused.
+        let zero = "index,file,t_start,exposure_s\n0,a.jpg,2,0\n";
+        assert!(parse_frames_csv_partial(zero, Path::new("f.csv"), None).is_err());
     }
 }

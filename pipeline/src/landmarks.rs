@@ -130,7 +130,11 @@ pub fn landmarks_with_trajectory(
 
 /// Landmarks of a static capture: features tracked over its first `tracked_frames` frames
 /// (the checks of tracking weed out unstable corners), each held at its first pixel for the
-/// whole scan, associated over every frame, placed with the identity (W = C).
+/// whole scan, associated over every frame, placed with the identity (W = C). A static rig does
+/// not move, so when its frames were taken does not matter: the scan's points are spread over
+/// the frames' span in their measuring order (each frame window then holds one slice of the
+/// scan, as when the frames are taken during it), whatever the scan's own times, or without
+/// any.
 pub fn landmarks_of_static_capture(
     capture: &Capture,
     extrinsic_camera_scanner: &Isometry3<f64>,
@@ -176,8 +180,9 @@ pub fn landmarks_of_static_capture(
             .collect(),
         ..tracked
     };
+    let scan = restamped_over_frames(&capture.scan, frames);
     let associations = associate(
-        &capture.scan,
+        &scan,
         frames,
         &held,
         extrinsic_camera_scanner,
@@ -186,6 +191,23 @@ pub fn landmarks_of_static_capture(
     Ok(landmarks_from_pairs(&held, &associations, &|_| {
         Some(Isometry3::identity())
     }))
+}
+
+/// A copy of a static scan whose point times run evenly, in the points' order, from the first
+/// frame's exposure midpoint to the last one's.
+fn restamped_over_frames(scan: &crate::scan::Scan, frames: &[crate::frames::FrameInfo]) -> crate::scan::Scan {
+    let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
+        return scan.clone();
+    };
+    let (t0, t1) = (first.t_mid_s(), last.t_mid_s());
+    let n = scan.len().max(2) - 1;
+    let mut out = scan.clone();
+    out.time_s = Some(
+        (0..scan.len())
+            .map(|i| t0 + (t1 - t0) * i as f64 / n as f64)
+            .collect(),
+    );
+    out
 }
 
 /// Encodes landmarks in the file format above.

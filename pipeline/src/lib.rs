@@ -35,4 +35,4 @@ pub mod scan;
 pub mod track;
 pub mod trajectory;
 
-pub use error::{Error, Result};
+pub use error::{Error, Result, Step};

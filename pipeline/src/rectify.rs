@@ -92,6 +92,7 @@ pub fn rectify(
         column: filter(&raw.column, &keep),
         color: filter(&raw.color, &keep),
         pose: Isometry3::identity(),
+        acquisition_s: raw.acquisition_s,
     };
     diagnostics.points_out = out.len();
     Ok((out, diagnostics))

@@ -6,7 +6,8 @@
 
 use crate::associate::{AssociateConfig, Associations, associate};
 use crate::capture::Capture;
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Step};
+use crate::rig::CameraModel;
 use crate::frames::{read_panorama_luma, read_panorama_rgb};
 use crate::motion::{MotionConfig, MotionEstimate, estimate_motion};
 use crate::rectify::{RectifyConfig, RectifyDiagnostics, colorize, rectify};
@@ -96,6 +97,7 @@ pub fn rectify_capture(
     let mut timings = StageTimings::default();
     let mut warnings = Vec::new();
     let frames = &capture.frames;
+    check_rectifiable(capture)?;
     let (trajectory, dense, tracks, associations, motion) = match given_trajectory {
         Some(t) => {
             if t.is_empty() {
@@ -174,6 +176,59 @@ pub fn rectify_capture(
         timings,
         warnings,
     })
+}
+
+/// The calibration source recorded for a scanner without camera rectified by a given
+/// trajectory: the extrinsic is the identity, so the trajectory is the scanner's pose (C = L).
+pub const SCANNER_ONLY_SOURCE: &str =
+    "none: no camera, the given trajectory is the scanner's pose (identity extrinsic)";
+
+/// The extrinsic to rectify with when no calibration is given: rig.json's; for a scanner alone
+/// (no frames) with a given trajectory, the identity, the trajectory being the scanner's pose.
+/// Answers it with its source for `run.json`; the error names what is missing.
+pub fn rig_extrinsic(
+    capture: &Capture,
+    trajectory_given: bool,
+) -> Result<(Isometry3<f64>, &'static str)> {
+    match capture.rig.extrinsic {
+        Some(e) => Ok((e.camera_from_scanner(), "rig.json")),
+        None if trajectory_given && capture.frames.is_empty() => {
+            Ok((Isometry3::identity(), SCANNER_ONLY_SOURCE))
+        }
+        None if trajectory_given => Err(Error::rig_needs(
+            Step::Rectify,
+            "extrinsic",
+            "to colour the points from the frames; or give a calibration, see `flyscan calibrate`",
+        )),
+        None => Err(Error::rig_needs(
+            Step::Rectify,
+            "extrinsic",
+            "or a calibration, see `flyscan calibrate`; a scan without frames rectifies with a \
+             given trajectory alone",
+        )),
+    }
+}
+
+/// What rectification asks of a capture beyond what opening it checked: per-point time, and
+/// where frames are read, a panoramic camera, known exposures and frames taken during the scan
+/// (the capture is aerial). The errors name the rig.json field that would help.
+pub fn check_rectifiable(capture: &Capture) -> Result<()> {
+    capture.point_times(Step::Rectify)?;
+    if capture.frames.is_empty() {
+        return Ok(());
+    }
+    match capture.camera(Step::Rectify)? {
+        CameraModel::Equirectangular { .. } => {}
+        CameraModel::Pinhole { .. } => {
+            return Err(Error::unsupported(
+                capture.dir.join(crate::capture::RIG_FILE),
+                "rectify reads equirectangular panoramas; rig.json's camera is a pinhole model \
+                 (pinhole frames serve calibration only)",
+            ));
+        }
+    }
+    capture.require_exposure(Step::Rectify)?;
+    capture.check_frames_overlap_scan()
 }
 
 /// Steps 3 and 4: KLT tracks over the panoramas, then Eq. 3 anchors them to scan points.

@@ -25,6 +25,10 @@ pub struct Scan {
     /// The file's own pose of this scan (E57 scan pose, PTX transform): maps scan coordinates
     /// into the file's common frame. Identity when the file gives none.
     pub pose: Isometry3<f64>,
+    /// The acquisition's start and end time in seconds, when the file records them (E57
+    /// `acquisitionStart`/`acquisitionEnd`): with the row/column grid, this dates the points of
+    /// a structured scan that has no per-point time.
+    pub acquisition_s: Option<(f64, f64)>,
 }
 
 impl Scan {

@@ -77,7 +77,7 @@ fn fails_clearly_without_texture_to_match() {
     simulate(SceneKind::Hall, 5, &dir);
     let capture = Capture::open(&dir).expect("open");
     // Frames that show nothing: no cross-modal match can exist.
-    let (w, h) = capture.rig.camera.size();
+    let (w, h) = capture.camera.as_ref().expect("a camera").size();
     let grey = image::RgbImage::from_pixel(w, h, image::Rgb([128, 128, 128]));
     for f in &capture.frames {
         grey.save(capture.frame_path(f)).expect("overwrite frame");

@@ -245,22 +245,22 @@ impl Simulation {
     pub fn rig(&self, with_extrinsic: bool) -> Rig {
         Rig {
             format: RIG_FORMAT.into(),
-            camera: CameraModel::Equirectangular {
+            camera: Some(CameraModel::Equirectangular {
                 width: self.spec.width,
                 height: self.spec.height,
-            },
-            scanner: ScannerModel {
-                points_per_profile: self.pattern.points_per_profile,
-                profiles: self.pattern.profiles,
-                profile_period_s: self.pattern.profile_period_s,
+            }),
+            scanner: Some(ScannerModel {
+                points_per_profile: Some(self.pattern.points_per_profile),
+                profiles: Some(self.pattern.profiles),
+                profile_period_s: Some(self.pattern.profile_period_s),
                 start_time_s: None,
-                mirror_limit_deg: self.pattern.mirror_limit_deg,
-                head_sweep_deg: self.pattern.head_sweep_deg,
-            },
+                mirror_limit_deg: Some(self.pattern.mirror_limit_deg),
+                head_sweep_deg: Some(self.pattern.head_sweep_deg),
+            }),
             extrinsic: with_extrinsic
                 .then(|| Extrinsic::from_isometry(&self.extrinsic_camera_scanner)),
             camera_time_offset_s: 0.0,
-            exposure_s: EXPOSURE_S,
+            exposure_s: Some(EXPOSURE_S),
         }
     }
 

@@ -121,10 +121,11 @@ fn static_and_balloon_with_one_seed_share_the_rig() {
     assert_eq!(cap.frames.len(), 3);
     let times = cap.scan.time_s.as_ref().expect("times");
     assert!(times[0] > 1.6e9, "absolute times");
-    assert!((cap.frames[0].t_start_s - times[0]).abs() < cap.rig.scanner.profile_period_s);
+    let s = cap.rig.scanner.as_ref().expect("the sim gives the scanner");
+    let period = s.profile_period_s.expect("period");
+    assert!((cap.frames[0].t_start_s - times[0]).abs() < period);
     let rows = cap.scan.row.as_ref().expect("rows");
     let cols = cap.scan.column.as_ref().expect("columns");
-    let s = &cap.rig.scanner;
     // Every point's time follows its grid position: t = t0 + (column + row / rows) period.
     let t0 = t0_of(times[0], rows[0], cols[0], s);
     for k in (0..times.len()).step_by(97) {
@@ -137,7 +138,8 @@ fn static_and_balloon_with_one_seed_share_the_rig() {
 
 /// The scan start implied by a point's time and grid position.
 fn t0_of(t: f64, row: u32, col: u32, s: &flyscan_pipeline::rig::ScannerModel) -> f64 {
-    t - (f64::from(col) + f64::from(row) / f64::from(s.points_per_profile)) * s.profile_period_s
+    let rows = s.points_per_profile.expect("rows");
+    t - (f64::from(col) + f64::from(row) / f64::from(rows)) * s.profile_period_s.expect("period")
 }
 
 #[test]

@@ -6,7 +6,7 @@
 
 use super::AlignCloud;
 use crate::associate::AssociateConfig;
-use crate::capture::{Capture, RIG_FILE};
+use crate::capture::{Capture, RIG_FILE, SCAN_FILES};
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, read_scans, read_single_scan};
 use crate::geometry::transform_point;
@@ -81,12 +81,16 @@ pub fn load_input(path: &Path, options: &LoadOptions) -> Result<LoadedScan> {
         if path.join(RUN_FILE).exists() {
             return load_rectify_output(path, options);
         }
-        if path.join(RIG_FILE).exists() {
+        if path.join(RIG_FILE).exists() || SCAN_FILES.iter().any(|f| path.join(f).exists()) {
             return load_static_capture(path, options);
         }
         return Err(Error::invalid(
             path,
-            "neither a rectify output folder (run.json) nor a capture folder (rig.json)",
+            format!(
+                "neither a rectify output folder (run.json) nor a capture folder (rig.json or \
+                 one of {})",
+                SCAN_FILES.join(", ")
+            ),
         ));
     }
     if !path.exists() {
@@ -141,18 +145,38 @@ fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
     })
 }
 
+/// A static capture: with its extrinsic the scan is moved into C and the frames' features give
+/// landmarks; without one (`{}`, a scanner alone) the scan stays in L, its own pose applied as
+/// for a scan file, and only the geometric route applies to it.
 fn load_static_capture(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> {
     let capture = Capture::open(dir)?;
-    let extrinsic = capture
-        .rig
-        .extrinsic
-        .ok_or_else(|| {
-            Error::invalid(
-                dir.join(RIG_FILE),
-                "a static capture needs its extrinsic in rig.json (see `flyscan calibrate`)",
-            )
-        })?
-        .camera_from_scanner();
+    let Some(extrinsic) = capture.rig.extrinsic.map(|e| e.camera_from_scanner()) else {
+        let mut scan = capture.scan.clone();
+        let pose = scan.pose;
+        scan.points = scan
+            .points
+            .iter()
+            .map(|p| transform_point(&pose, p))
+            .collect();
+        scan.pose = Isometry3::identity();
+        let why = if capture.frames.is_empty() {
+            "none: the capture has no frames"
+        } else {
+            "none: rig.json has no extrinsic to tie the frames to the scan"
+        };
+        let t = pose.translation.vector;
+        return Ok(LoadedScan {
+            kind: InputKind::StaticCapture,
+            cloud: AlignCloud {
+                name: name_of(dir),
+                points: scan.points.clone(),
+                landmarks: None,
+                viewpoint: [t.x, t.y, t.z],
+            },
+            scan,
+            landmark_source: why.to_string(),
+        });
+    };
     let mut scan = capture.scan.clone();
     scan.points = scan
         .points
@@ -160,8 +184,17 @@ fn load_static_capture(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
         .map(|p| transform_point(&extrinsic, p))
         .collect();
     scan.pose = Isometry3::identity();
+    let panoramic = matches!(
+        capture.camera(crate::error::Step::Align),
+        Ok(crate::rig::CameraModel::Equirectangular { .. })
+    );
     let (landmarks, landmark_source) = if capture.frames.is_empty() {
         (None, "none: the capture has no frames".to_string())
+    } else if !panoramic {
+        (
+            None,
+            "none: the frames are not equirectangular panoramas".to_string(),
+        )
     } else {
         let lm = landmarks_of_static_capture(
             &capture,

@@ -108,6 +108,7 @@ pub fn concat_scans(scans: &[Scan], name: &str) -> Scan {
         column: None,
         color: all(scans, |s| s.color.as_ref()),
         pose: Isometry3::identity(),
+        acquisition_s: None,
     }
 }
 
@@ -124,6 +125,7 @@ fn keep(scan: &Scan, idx: &[usize]) -> Scan {
         column: pick(&scan.column, idx),
         color: pick(&scan.color, idx),
         pose: scan.pose,
+        acquisition_s: scan.acquisition_s,
     }
 }
 

@@ -24,7 +24,7 @@ pub mod views;
 pub mod yaw;
 
 use crate::capture::Capture;
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, Step};
 use crate::rig::{CameraModel, Extrinsic};
 use crate::scan::Scan;
 use dense::{AlignOptions, align_patches, downsample};
@@ -202,7 +202,7 @@ pub fn calibrate(
             capture.dir.display()
         )));
     }
-    let camera = Camera::from_model(&capture.rig.camera);
+    let camera = Camera::from_model(capture.camera(Step::Calibrate)?);
     let n = config.frames_to_average.min(capture.frames.len());
     let paths: Vec<_> = capture.frames[..n]
         .iter()
@@ -210,14 +210,17 @@ pub fn calibrate(
         .collect();
     let image = average_frames(&paths, camera.size())?;
     progress(0.05);
-    let s = &capture.rig.scanner;
-    let spacing = (2.0 * s.mirror_limit_deg / f64::from(s.points_per_profile))
-        .max(s.head_sweep_deg / f64::from(s.profiles));
+    // The scanner's sample spacing from rig.json's grid when it gives one, else from the scan.
+    let spacing = capture
+        .rig
+        .scanner
+        .as_ref()
+        .and_then(|s| s.sample_spacing_deg());
     let mut cal = calibrate_scan_image(
         &capture.scan,
         &image,
         &camera,
-        Some(spacing),
+        spacing,
         init,
         config,
         progress,
@@ -252,6 +255,7 @@ pub fn calibrate_scan_image(
             image.width, image.height
         )));
     }
+    check_has_texture(scan, image)?;
     let mut diag = CalibrationDiagnostics {
         camera_model: match camera {
             Camera::Equirect { .. } => "equirectangular".into(),
@@ -730,6 +734,62 @@ fn fill_holes(img: &mut ReflectanceImage, passes: usize) {
                 }
             }
         }
+    }
+}
+
+/// Smallest spread (between the 1st and 99th percentile) of the laser intensity, or of the
+/// camera image's grey levels, that can carry features: below it the picture is uniform.
+pub const MIN_TEXTURE_SPREAD: f32 = 2.0 / 255.0;
+
+/// The verdict on inputs with nothing to match: a scan without intensity or with one
+/// intensity everywhere, a camera image that is black or uniform. Without it these end as
+/// "too few matches", which hides the cause.
+fn check_has_texture(scan: &Scan, image: &Plane) -> Result<()> {
+    let Some(intensity) = scan.intensity.as_deref() else {
+        return Err(Error::Stage(
+            "calibration needs laser intensity, and the scan has none".into(),
+        ));
+    };
+    let spread = |values: &[f32]| -> Option<(f32, f32, f32)> {
+        let step = (values.len() / 100_000).max(1);
+        let mut v: Vec<f32> = values
+            .iter()
+            .step_by(step)
+            .copied()
+            .filter(|x| x.is_finite())
+            .collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f32::total_cmp);
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+        Some((at(0.01), at(0.5), at(0.99)))
+    };
+    match spread(intensity) {
+        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => {}
+        Some((_, mid, _)) => {
+            return Err(Error::Stage(format!(
+                "the scan's intensity is constant ({mid:.3} on 98% of the points): the \
+                 reflectance panorama has no texture to match against the camera"
+            )));
+        }
+        None => {
+            return Err(Error::Stage(
+                "the scan's intensity holds no finite value".into(),
+            ));
+        }
+    }
+    match spread(&image.data) {
+        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => Ok(()),
+        Some((_, mid, _)) if mid < 1.0 / 255.0 => Err(Error::Stage(
+            "the camera image is black: nothing to match the laser's reflectance against".into(),
+        )),
+        Some((_, mid, _)) => Err(Error::Stage(format!(
+            "the camera image is uniform (grey {:.0} of 255 on 98% of its pixels): nothing to \
+             match the laser's reflectance against",
+            mid * 255.0
+        ))),
+        None => Err(Error::Stage("the camera image holds no finite value".into())),
     }
 }
 

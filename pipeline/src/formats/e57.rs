@@ -658,8 +658,16 @@ impl Layout {
                 *x = r.normalise(f64::from(*x)).0;
             }
         }
+        let start = pc.acquisition_start.as_ref().map(|d| d.gps_time);
+        let end = pc.acquisition_end.as_ref().map(|d| d.gps_time);
+        if let (Some(a), Some(b)) = (start, end)
+            && a.is_finite()
+            && b.is_finite()
+            && b >= a
+        {
+            scan.acquisition_s = Some((a, b));
+        }
         if let Some(t) = &mut scan.time_s {
-            let start = pc.acquisition_start.as_ref().map(|d| d.gps_time);
             if let Some(start) = start.filter(|s| s.is_finite() && *s > 0.0)
                 && !t.is_empty()
                 && t.iter().all(|v| *v < start / 2.0)
@@ -972,6 +980,14 @@ pub fn write_to<W: Read + Write + Seek>(writer: W, scans: &[Scan], name: &Path) 
             pc.set_name(Some(scan.name.clone()));
         }
         pc.set_transform(Some(pose_to_e57(&scan.pose)));
+        if let Some((start, end)) = scan.acquisition_s {
+            let at = |gps_time| ::e57::DateTime {
+                gps_time,
+                atomic_reference: false,
+            };
+            pc.set_acquisition_start(Some(at(start)));
+            pc.set_acquisition_end(Some(at(end)));
+        }
         let fields = 3
             + usize::from(scan.intensity.is_some())
             + usize::from(scan.time_s.is_some())
@@ -1373,6 +1389,21 @@ mod tests {
         let t = back[0].time_s.as_ref().expect("times");
         assert_eq!(t[0], 1.4e9);
         assert_eq!(t[4], 1.4e9 + 2.0);
+    }
+
+    #[test]
+    fn acquisition_span_round_trips() {
+        let scan = Scan {
+            name: "grid".into(),
+            points: vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]],
+            row: Some(vec![0, 1]),
+            column: Some(vec![0, 0]),
+            acquisition_s: Some((1.4e9, 1.4e9 + 60.0)),
+            ..Default::default()
+        };
+        let back = round_trip(std::slice::from_ref(&scan));
+        assert_eq!(back[0].acquisition_s, Some((1.4e9, 1.4e9 + 60.0)));
+        assert_eq!(back[0].time_s, None);
     }
 
     #[test]
