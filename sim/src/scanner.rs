@@ -111,6 +111,7 @@ pub fn scan(
         column: Some(Vec::with_capacity(n)),
         color: None,
         pose: Isometry3::identity(),
+        acquisition_s: None,
     };
     for (c, col) in columns.into_iter().enumerate() {
         out.points.extend(col.points);

@@ -1198,6 +1198,7 @@ mod tests {
                 Translation3::new(1.5, -2.0, 30.25),
                 UnitQuaternion::from_euler_angles(0.1, -0.2, 2.9),
             ),
+            acquisition_s: None,
         }
     }
 

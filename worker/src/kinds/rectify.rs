@@ -56,10 +56,12 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .run_blocking(move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
             let capture = Capture::open(&root)?;
             let Some(extrinsic) = capture.rig.extrinsic else {
-                return Err(JobFailure::permanent(
-                    "stage",
-                    "rig.json has no extrinsic: calibrate the rig first (a calibrate job) or upload a rig.json with one",
-                ));
+                return Err(flyscan_pipeline::Error::rig_needs(
+                    flyscan_pipeline::Step::Rectify,
+                    "extrinsic",
+                    "calibrate the rig first (a calibrate job) or upload a rig.json with one",
+                )
+                .into());
             };
             let output = rectify_capture(
                 &capture,

@@ -83,6 +83,7 @@ fn locate(err: &flyscan_pipeline::Error, root: &Path) -> (Option<String>, String
             Some(path.as_path())
         }
         E::Stage(_) => None,
+        E::RigNeeds { .. } => None,
     };
     let rel = path
         .and_then(|p| p.strip_prefix(root).ok())
@@ -149,8 +150,17 @@ async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let mut problems = Vec::new();
     let summary = if file_problems.is_empty() {
         let dir = root.clone();
+        // A static rig does not move: its frames may be taken at any time. An aerial capture is
+        // there to be rectified: its scan must be dated and its frames taken during it.
+        let aerial = capture.kind == "aerial";
         let opened = ctx
-            .run_blocking(move |_progress, _cancel| flyscan_pipeline::capture::Capture::open(&dir))
+            .run_blocking(move |_progress, _cancel| {
+                let c = flyscan_pipeline::capture::Capture::open(&dir)?;
+                if aerial {
+                    flyscan_pipeline::rectify_capture::check_rectifiable(&c)?;
+                }
+                Ok::<_, flyscan_pipeline::Error>(c)
+            })
             .await?;
         match opened {
             Ok(c) => Some(CaptureSummary {
