@@ -85,10 +85,49 @@ fn fails_clearly_without_texture_to_match() {
     let err =
         calibrate(&capture, None, &CalibrateConfig::default(), &|_| {}).expect_err("must fail");
     assert!(matches!(err, flyscan_pipeline::Error::Stage(_)), "{err}");
+    assert!(err.to_string().contains("camera image is uniform"), "{err}");
+    // A black panorama is named as such.
+    let black = image::RgbImage::new(w, h);
+    for f in &capture.frames {
+        black.save(capture.frame_path(f)).expect("overwrite frame");
+    }
+    let err = calibrate(&capture, None, &CalibrateConfig::default(), &|_| {}).expect_err("black");
+    assert!(err.to_string().contains("camera image is black"), "{err}");
     // A scan without intensity has no reflectance image.
     let capture = Capture::open(&dir).expect("open");
     let mut s = capture.clone();
     s.scan.intensity = None;
     let err = calibrate(&s, None, &CalibrateConfig::default(), &|_| {}).expect_err("no intensity");
     assert!(err.to_string().contains("intensity"), "{err}");
+    // Nor one whose intensity is the same everywhere (checked before the frames are looked at).
+    let n = s.scan.len();
+    s.scan.intensity = Some(vec![0.4; n]);
+    let err = calibrate(&s, None, &CalibrateConfig::default(), &|_| {}).expect_err("constant");
+    assert!(err.to_string().contains("intensity is constant (0.400"), "{err}");
+}
+
+#[test]
+fn a_static_capture_calibrates_with_frames_taken_before_the_scan_and_an_empty_rig() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("temple");
+    simulate(SceneKind::Temple, 1, &dir);
+    // The panoramas were taken an hour before the scan, and rig.json says nothing: the camera's
+    // size comes from the first frame, the scanner's spacing from the scan.
+    let csv = dir.join("frames.csv");
+    let text = std::fs::read_to_string(&csv).expect("frames.csv");
+    let mut frames = flyscan_pipeline::frames::parse_frames_csv(&text, &csv, 0.01).expect("parse");
+    for f in &mut frames {
+        f.t_start_s -= 3600.0;
+    }
+    std::fs::write(&csv, flyscan_pipeline::frames::frames_csv(&frames)).expect("write");
+    std::fs::write(dir.join("rig.json"), "{}").expect("rig");
+    let capture = Capture::open(&dir).expect("a static capture's frames may be taken any time");
+    let (s0, _) = capture.scan.time_range().expect("times");
+    assert!(capture.frames.last().expect("frames").t_start_s < s0 - 3000.0);
+    // As an aerial capture it would be refused.
+    let e = capture.check_frames_overlap_scan().unwrap_err().to_string();
+    assert!(e.contains("do not overlap"), "{e}");
+    let (rot, tr, _) = errors(&dir);
+    assert!(rot <= MAX_ROTATION_DEG, "rotation error {rot} deg");
+    assert!(tr <= MAX_TRANSLATION_M, "translation error {tr} m");
 }
