@@ -110,7 +110,7 @@ fn a_rig_without_extrinsic_is_refused_with_the_cause() {
     let r = flyscan(&["rectify", &cap_s, "-o", &out]);
     assert!(!r.status.success());
     let err = String::from_utf8_lossy(&r.stderr);
-    assert!(err.contains("no extrinsic"), "{err}");
+    assert!(err.contains("rectify needs rig.json's extrinsic"), "{err}");
     assert!(
         !Path::new(&out).exists(),
         "nothing may be written on failure"
@@ -132,4 +132,67 @@ fn frames_that_stop_early_are_named() {
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("stop early"), "{err}");
     assert!(!Path::new(&out).exists());
+}
+
+/// A real airborne LAS (PDAL's `autzen_trim.las`, `../shared/data`, read there directly as
+/// the other real-file tests do) with no camera: rig.json `{}`, a trajectory covering its
+/// gps_time, no frames.
+#[test]
+fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cap = dir.path().join("autzen");
+    std::fs::create_dir_all(&cap).expect("dir");
+    let las = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/las/pdal/autzen_trim.las");
+    std::fs::copy(las, cap.join("scan.las")).expect("copy");
+    std::fs::write(cap.join("rig.json"), "{}").expect("rig");
+    // gps_time runs from about 247,000 s over 6.5 s: cover it, moving 1 m/s along x.
+    let scan = flyscan_pipeline::formats::read_single_scan(&cap.join("scan.las")).expect("las");
+    let (t0, t1) = scan.time_range().expect("gps_time");
+    let mut tum = String::new();
+    let mut t = t0 - 0.5;
+    while t < t1 + 0.5 {
+        tum += &format!("{t:.6} {:.6} 0 0 0 0 0 1\n", t - t0);
+        t += 0.05;
+    }
+    let poses = dir.path().join("poses.tum");
+    std::fs::write(&poses, tum).expect("tum");
+    let cap_s = cap.to_string_lossy().into_owned();
+    let out = dir.path().join("out");
+    let out_s = out.to_string_lossy().into_owned();
+    let poses_s = poses.to_string_lossy().into_owned();
+    // Without the trajectory the command says what is missing.
+    let r = flyscan(&["rectify", &cap_s, "-o", &out_s]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("rectify needs rig.json's extrinsic"), "{err}");
+    let stdout = ok(&[
+        "rectify", &cap_s, "--trajectory", &poses_s, "--format", "las", "-o", &out_s,
+    ]);
+    assert!(stdout.contains("rectified 110000 of 110000 points"), "{stdout}");
+    let rectified =
+        flyscan_pipeline::formats::read_single_scan(&out.join("rectified.las")).expect("output");
+    assert_eq!(rectified.len(), 110_000);
+    // The file's times are monotonic, so the output keeps its order: every point moved by
+    // (t - t0, 0, 0), to the LAS writer's millimetre.
+    let times = rectified.time_s.as_ref().expect("times kept");
+    for k in (0..rectified.len()).step_by(101) {
+        let d: Vec<f64> = (0..3)
+            .map(|i| rectified.points[k][i] - scan.points[k][i])
+            .collect();
+        let expected = [times[k] - t0, 0.0, 0.0];
+        for i in 0..3 {
+            assert!((d[i] - expected[i]).abs() < 2e-3, "point {k}: moved by {d:?}");
+        }
+    }
+    let run = std::fs::read_to_string(out.join("run.json")).expect("run.json");
+    assert!(run.contains("identity extrinsic"), "{run}");
+}
+
+/// The server checks capture layouts without the pipeline: both must accept the same scans.
+#[test]
+fn the_server_and_the_pipeline_accept_the_same_scan_files() {
+    assert_eq!(
+        flyscan_server::capture_check::SCAN_FILES,
+        flyscan_pipeline::capture::SCAN_FILES
+    );
 }

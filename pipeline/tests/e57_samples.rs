@@ -516,6 +516,7 @@ fn written_scan_reads_back_exactly() {
             Translation3::new(-4.0, 2.25, 31.0),
             UnitQuaternion::from_euler_angles(0.02, -0.05, 1.2),
         ),
+        acquisition_s: None,
     };
     e57::write(&path, std::slice::from_ref(&scan)).expect("write");
     let back = read_scans(&path).expect("read through the dispatcher");

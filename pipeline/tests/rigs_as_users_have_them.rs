@@ -337,3 +337,46 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
         );
     }
 }
+
+#[test]
+fn an_aerial_capture_keeps_the_overlap_check() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path().join("crane");
+    let config = flyscan_sim::SimConfig {
+        max_frames: Some(6),
+        give_extrinsic: true,
+        ..flyscan_sim::SimConfig::new(
+            flyscan_sim::SceneKind::Temple,
+            flyscan_sim::MotionKind::Crane,
+            flyscan_sim::Scale::Tiny,
+            7,
+        )
+    };
+    flyscan_sim::simulate(&config, &dir, &|_| {}).expect("simulate");
+    // The camera's clock is an hour off and rig.json does not say so.
+    let csv = dir.join("frames.csv");
+    let text = std::fs::read_to_string(&csv).expect("frames.csv");
+    let mut frames = flyscan_pipeline::frames::parse_frames_csv(&text, &csv, 0.01).expect("csv");
+    for f in &mut frames {
+        f.t_start_s += 3600.0;
+    }
+    std::fs::write(&csv, flyscan_pipeline::frames::frames_csv(&frames)).expect("write");
+    // It opens (as a static capture it would be fine) but is not rectifiable, with or without
+    // a given trajectory.
+    let capture = Capture::open(&dir).expect("opens");
+    let extrinsic = capture.rig.extrinsic.expect("given").camera_from_scanner();
+    let (t0, t1) = capture.scan.time_range().expect("times");
+    let trajectory = moving_trajectory(t0, t1);
+    for given in [None, Some(&trajectory)] {
+        let e = rectify_capture(
+            &capture,
+            &extrinsic,
+            given,
+            &PipelineConfig::default(),
+            &|_, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("do not overlap in time"), "{e}");
+    }
+}

@@ -11,8 +11,12 @@ use std::path::{Path, PathBuf};
 use flyscan_api::{CaptureKind, ItemProblem};
 use sha2::Digest;
 
-/// Scan file names a capture may carry (DESIGN §3).
-pub const SCAN_FILES: [&str; 4] = ["scan.e57", "scan.las", "scan.laz", "scan.ply"];
+/// Scan file names a capture may carry (DESIGN §3): the same list as the pipeline's
+/// `flyscan_pipeline::capture::SCAN_FILES`, which the worker opens (the server does not
+/// depend on the pipeline, so the list is repeated here; the cli's tests compare the two).
+pub const SCAN_FILES: [&str; 6] = [
+    "scan.e57", "scan.las", "scan.laz", "scan.ply", "scan.ptx", "scan.pcd",
+];
 /// Largest `rig.json` accepted.
 const MAX_RIG_BYTES: u64 = 1 << 20;
 /// Largest `frames.csv` accepted.
@@ -47,9 +51,10 @@ pub fn check_path(path: &str) -> Result<String, String> {
     Ok(segments.join("/"))
 }
 
-/// Checks that a capture's files form a capture folder: `rig.json`, one scan file, and for
-/// an aerial capture `frames.csv` with frames under `frames/`. Answers the problems, per
-/// file where there is one.
+/// Checks that a capture's files form a capture folder: one scan file, and for an aerial
+/// capture `rig.json` and `frames.csv` with frames under `frames/`. A static capture's
+/// rig.json is optional (absent means `{}`, DESIGN §3: a bare scan is a static capture).
+/// Answers the problems, per file where there is one.
 pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<ItemProblem> {
     let mut problems = Vec::new();
     let mut problem = |path: &str, message: &str| {
@@ -59,7 +64,11 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
         })
     };
     match files.get("rig.json") {
-        None => problem("rig.json", "missing: every capture needs its rig file"),
+        None if kind == CaptureKind::Aerial => problem(
+            "rig.json",
+            "missing: an aerial capture needs its rig file (at least the extrinsic)",
+        ),
+        None => {}
         Some(0) => problem("rig.json", "empty"),
         Some(&size) if size > MAX_RIG_BYTES => problem("rig.json", "larger than 1 MiB"),
         Some(_) => {}
@@ -71,7 +80,7 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
     match scans.len() {
         0 => problem(
             "scan.e57",
-            "missing: a capture needs one of scan.e57, scan.las, scan.laz, scan.ply",
+            &format!("missing: a capture needs one of {}", SCAN_FILES.join(", ")),
         ),
         1 => {
             if files.get(*scans[0]) == Some(&0) {
@@ -417,6 +426,28 @@ mod tests {
         assert_eq!(check_structure(CaptureKind::Static, &two_scans).len(), 1);
         let static_ok = sizes(&[("rig.json", 10), ("scan.las", 1)]);
         assert!(check_structure(CaptureKind::Static, &static_ok).is_empty());
+    }
+
+    #[test]
+    fn a_bare_scan_of_any_format_is_a_static_capture() {
+        for name in SCAN_FILES {
+            let bare = sizes(&[(name, 100)]);
+            assert!(
+                check_structure(CaptureKind::Static, &bare).is_empty(),
+                "{name}"
+            );
+            // An aerial capture still needs its rig file and frames.
+            let paths: Vec<String> = check_structure(CaptureKind::Aerial, &bare)
+                .into_iter()
+                .map(|p| p.path)
+                .collect();
+            assert_eq!(paths, ["rig.json", "frames.csv", "frames/"], "{name}");
+        }
+        // A static capture's frames may come without a time rule: only their presence counts.
+        let with_frames = sizes(&[("scan.ptx", 1), ("frames.csv", 10), ("frames/a.jpg", 3)]);
+        assert!(check_structure(CaptureKind::Static, &with_frames).is_empty());
+        let problems = check_structure(CaptureKind::Static, &sizes(&[("rig.json", 2)]));
+        assert!(problems[0].message.contains("scan.pcd"), "{problems:?}");
     }
 
     fn tar_with(entries: &[(&str, &[u8])]) -> tempfile::NamedTempFile {
