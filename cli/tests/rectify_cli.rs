@@ -142,7 +142,10 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
     let dir = tempfile::tempdir().expect("tempdir");
     let cap = dir.path().join("autzen");
     std::fs::create_dir_all(&cap).expect("dir");
-    let las = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/las/pdal/autzen_trim.las");
+    let las = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../shared/data/las/pdal/autzen_trim.las"
+    );
     std::fs::copy(las, cap.join("scan.las")).expect("copy");
     std::fs::write(cap.join("rig.json"), "{}").expect("rig");
     // gps_time runs from about 247,000 s over 6.5 s: cover it, moving 1 m/s along x.
@@ -166,9 +169,19 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("rectify needs rig.json's extrinsic"), "{err}");
     let stdout = ok(&[
-        "rectify", &cap_s, "--trajectory", &poses_s, "--format", "las", "-o", &out_s,
+        "rectify",
+        &cap_s,
+        "--trajectory",
+        &poses_s,
+        "--format",
+        "las",
+        "-o",
+        &out_s,
     ]);
-    assert!(stdout.contains("rectified 110000 of 110000 points"), "{stdout}");
+    assert!(
+        stdout.contains("rectified 110000 of 110000 points"),
+        "{stdout}"
+    );
     let rectified =
         flyscan_pipeline::formats::read_single_scan(&out.join("rectified.las")).expect("output");
     assert_eq!(rectified.len(), 110_000);
@@ -181,7 +194,10 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
             .collect();
         let expected = [times[k] - t0, 0.0, 0.0];
         for i in 0..3 {
-            assert!((d[i] - expected[i]).abs() < 2e-3, "point {k}: moved by {d:?}");
+            assert!(
+                (d[i] - expected[i]).abs() < 2e-3,
+                "point {k}: moved by {d:?}"
+            );
         }
     }
     let run = std::fs::read_to_string(out.join("run.json")).expect("run.json");

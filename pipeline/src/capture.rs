@@ -294,8 +294,11 @@ mod tests {
             for r in 0..4u32 {
                 let a = f64::from(c) * 0.3;
                 let e = f64::from(r) * 0.2 - 0.3;
-                s.points
-                    .push([5.0 * e.cos() * a.cos(), 5.0 * e.cos() * a.sin(), 5.0 * e.sin()]);
+                s.points.push([
+                    5.0 * e.cos() * a.cos(),
+                    5.0 * e.cos() * a.sin(),
+                    5.0 * e.sin(),
+                ]);
                 rows.push(r);
                 cols.push(c);
             }
@@ -310,9 +313,11 @@ mod tests {
         let mut frames = Vec::new();
         for (k, &t) in times.iter().enumerate() {
             let file = PathBuf::from(format!("frames/{k:06}.png"));
-            image::GrayImage::from_fn(size.0, size.1, |x, y| image::Luma([((x * 7 + y * 3) % 256) as u8]))
-                .save(dir.join(&file))
-                .expect("frame");
+            image::GrayImage::from_fn(size.0, size.1, |x, y| {
+                image::Luma([((x * 7 + y * 3) % 256) as u8])
+            })
+            .save(dir.join(&file))
+            .expect("frame");
             frames.push(FrameInfo {
                 index: k as u32,
                 file,
@@ -343,7 +348,10 @@ mod tests {
                 }
             );
             let e = c.point_times(Step::Rectify).unwrap_err().to_string();
-            assert!(e.starts_with("rectify needs rig.json's scanner.start_time_s"), "{e}");
+            assert!(
+                e.starts_with("rectify needs rig.json's scanner.start_time_s"),
+                "{e}"
+            );
             let e = c.camera(Step::Calibrate).unwrap_err().to_string();
             assert_eq!(
                 e,

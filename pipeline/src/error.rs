@@ -101,7 +101,11 @@ mod tests {
 
     #[test]
     fn rig_needs_names_the_step_and_the_field() {
-        let e = Error::rig_needs(Step::Rectify, "camera section", "or frames to read its size from");
+        let e = Error::rig_needs(
+            Step::Rectify,
+            "camera section",
+            "or frames to read its size from",
+        );
         assert_eq!(
             e.to_string(),
             "rectify needs rig.json's camera section (or frames to read its size from)"

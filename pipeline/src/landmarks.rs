@@ -195,7 +195,10 @@ pub fn landmarks_of_static_capture(
 
 /// A copy of a static scan whose point times run evenly, in the points' order, from the first
 /// frame's exposure midpoint to the last one's.
-fn restamped_over_frames(scan: &crate::scan::Scan, frames: &[crate::frames::FrameInfo]) -> crate::scan::Scan {
+fn restamped_over_frames(
+    scan: &crate::scan::Scan,
+    frames: &[crate::frames::FrameInfo],
+) -> crate::scan::Scan {
     let (Some(first), Some(last)) = (frames.first(), frames.last()) else {
         return scan.clone();
     };

@@ -7,10 +7,10 @@
 use crate::associate::{AssociateConfig, Associations, associate};
 use crate::capture::Capture;
 use crate::error::{Error, Result, Step};
-use crate::rig::CameraModel;
 use crate::frames::{read_panorama_luma, read_panorama_rgb};
 use crate::motion::{MotionConfig, MotionEstimate, estimate_motion};
 use crate::rectify::{RectifyConfig, RectifyDiagnostics, colorize, rectify};
+use crate::rig::CameraModel;
 use crate::scan::Scan;
 use crate::track::{TrackConfig, TrackSet, track_panoramas};
 use crate::trajectory::Trajectory;

@@ -261,8 +261,7 @@ impl Rig {
             if s.points_per_profile == Some(0) || s.profiles == Some(0) {
                 return Err("scanner points_per_profile and profiles must be positive".into());
             }
-            if s
-                .profile_period_s
+            if s.profile_period_s
                 .is_some_and(|p| !(p.is_finite() && p > 0.0))
             {
                 return Err("scanner profile_period_s must be positive".into());
@@ -270,14 +269,12 @@ impl Rig {
             if s.start_time_s.is_some_and(|t| !t.is_finite()) {
                 return Err("scanner start_time_s must be finite".into());
             }
-            if s
-                .mirror_limit_deg
+            if s.mirror_limit_deg
                 .is_some_and(|m| !(m.is_finite() && m > 0.0 && m <= 180.0))
             {
                 return Err("scanner mirror_limit_deg must be in (0, 180]".into());
             }
-            if s
-                .head_sweep_deg
+            if s.head_sweep_deg
                 .is_some_and(|m| !(m.is_finite() && m > 0.0 && m <= 360.0))
             {
                 return Err("scanner head_sweep_deg must be in (0, 360]".into());
@@ -360,7 +357,8 @@ mod tests {
         let empty: Rig = serde_json::from_str("{}").expect("{} is a rig");
         assert_eq!(empty, Rig::default());
         assert!(empty.validate().is_ok());
-        let text = r#"{"extrinsic": {"rotation_wxyz": [1, 0, 0, 0], "translation_m": [0, 0, 0.1]}}"#;
+        let text =
+            r#"{"extrinsic": {"rotation_wxyz": [1, 0, 0, 0], "translation_m": [0, 0, 0.1]}}"#;
         let only: Rig = serde_json::from_str(text).expect("extrinsic-only rig");
         assert!(only.validate().is_ok());
         assert!(only.camera.is_none() && only.scanner.is_none() && only.exposure_s.is_none());

@@ -103,7 +103,10 @@ fn fails_clearly_without_texture_to_match() {
     let n = s.scan.len();
     s.scan.intensity = Some(vec![0.4; n]);
     let err = calibrate(&s, None, &CalibrateConfig::default(), &|_| {}).expect_err("constant");
-    assert!(err.to_string().contains("intensity is constant (0.400"), "{err}");
+    assert!(
+        err.to_string().contains("intensity is constant (0.400"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -63,7 +63,9 @@ fn a_scan_only_las_is_rectified_with_a_given_trajectory() {
         UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4),
     );
     for given in [None, Some(extrinsic)] {
-        let cap = tmp.path().join(if given.is_some() { "ex" } else { "empty" });
+        let cap = tmp
+            .path()
+            .join(if given.is_some() { "ex" } else { "empty" });
         std::fs::create_dir_all(&cap).expect("dir");
         std::fs::copy(data("las/pdal/autzen_trim.las"), cap.join("scan.las")).expect("copy");
         std::fs::write(cap.join("rig.json"), rig_text(given.as_ref())).expect("rig");
@@ -172,7 +174,10 @@ fn a_scan_that_cannot_be_dated_is_refused_by_rectify_only() {
     )
     .unwrap_err()
     .to_string();
-    assert!(e.starts_with("rectify needs rig.json's scanner.start_time_s"), "{e}");
+    assert!(
+        e.starts_with("rectify needs rig.json's scanner.start_time_s"),
+        "{e}"
+    );
     // With a start and a period the grid dates every point, and rectify runs.
     std::fs::write(
         cap.join("rig.json"),
@@ -227,11 +232,7 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
     let scan = read_single_scan(&data("e57/pye57/pumpAVisualReferenceImage.e57")).expect("reads");
     // Where each scanner stood in the room (M_k), and the rig's extrinsic E_k (None: `{}`).
     let placements = [
-        (
-            (0.2, 0.8),
-            Isometry3::identity(),
-            None::<Isometry3<f64>>,
-        ),
+        ((0.2, 0.8), Isometry3::identity(), None::<Isometry3<f64>>),
         (
             (0.0, 0.5),
             Isometry3::from_parts(
@@ -293,7 +294,11 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
             error.translation.vector.norm(),
             error.rotation.angle().to_degrees(),
         );
-        assert!(t < 0.02 && r < 0.2, "scan {k}: off by {:.1} mm, {r:.3} deg", t * 1e3);
+        assert!(
+            t < 0.02 && r < 0.2,
+            "scan {k}: off by {:.1} mm, {r:.3} deg",
+            t * 1e3
+        );
     }
     assert!(out.join("merged.e57").exists() && out.join("transforms.json").exists());
 }
@@ -304,7 +309,10 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
         ("e57/pye57/pumpAVisualReferenceImage.e57", Some(155_201)),
         ("las/pdal/autzen_trim.las", Some(110_000)),
         ("las/laspy/autzen_trim.laz", Some(110_000)),
-        ("calib/pjlab/lidar2camera/manual_calib/data/0.pcd", Some(78_238)),
+        (
+            "calib/pjlab/lidar2camera/manual_calib/data/0.pcd",
+            Some(78_238),
+        ),
         ("e57/cry-inc/tinyCartesianFloatRgb.e57", Some(2_090)),
         ("ply/pdal/simple_text.ply", None),
         ("ptx/pdal/1.2-with-color.ptx", None),
@@ -312,8 +320,8 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
     for (rel, points) in files {
         let path = data(rel);
         assert!(path.exists(), "missing sample {}", path.display());
-        let loaded = load_input(&path, &LoadOptions::default())
-            .unwrap_or_else(|e| panic!("{rel}: {e}"));
+        let loaded =
+            load_input(&path, &LoadOptions::default()).unwrap_or_else(|e| panic!("{rel}: {e}"));
         assert_eq!(loaded.kind, InputKind::ScanFile, "{rel}");
         assert!(!loaded.cloud.points.is_empty(), "{rel}");
         if let Some(n) = points {
@@ -324,7 +332,10 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
     let tmp = tempfile::tempdir().expect("tempdir");
     for (rel, name) in [
         ("las/laspy/autzen_trim.laz", "scan.laz"),
-        ("calib/pjlab/lidar2camera/manual_calib/data/0.pcd", "scan.pcd"),
+        (
+            "calib/pjlab/lidar2camera/manual_calib/data/0.pcd",
+            "scan.pcd",
+        ),
     ] {
         let dir = tmp.path().join(name);
         std::fs::create_dir_all(&dir).expect("dir");

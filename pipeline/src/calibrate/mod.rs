@@ -789,7 +789,9 @@ fn check_has_texture(scan: &Scan, image: &Plane) -> Result<()> {
              match the laser's reflectance against",
             mid * 255.0
         ))),
-        None => Err(Error::Stage("the camera image holds no finite value".into())),
+        None => Err(Error::Stage(
+            "the camera image holds no finite value".into(),
+        )),
     }
 }
 

@@ -53,59 +53,65 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .require_clean()?;
     let out = out_dir(ctx);
     let summary = ctx
-        .run_blocking(move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
-            let capture = Capture::open(&root)?;
-            let Some(extrinsic) = capture.rig.extrinsic else {
-                return Err(flyscan_pipeline::Error::rig_needs(
-                    flyscan_pipeline::Step::Rectify,
-                    "extrinsic",
-                    "calibrate the rig first (a calibrate job) or upload a rig.json with one",
-                )
-                .into());
-            };
-            let output = rectify_capture(
-                &capture,
-                &extrinsic.camera_from_scanner(),
-                None,
-                &config,
-                &|stage, f| {
-                    let (start, end) = stage_span(stage);
-                    progress(start + (end - start) * f.clamp(0.0, 1.0));
-                },
-            )?;
-            if cancelled.load(Ordering::Relaxed) {
-                return Err(kinds::cancelled());
-            }
-            let mut extra_files = Vec::new();
-            if baselines
-                && let (Some(tracks), Some(associations)) = (&output.tracks, &output.associations)
-            {
-                for (kind, result) in run_fitted_baselines(&capture, tracks, associations) {
-                    if let Ok(t) = result {
-                        extra_files.push((format!("{BASELINES_DIR}/{kind}.tum"), t.to_tum().into_bytes()));
+        .run_blocking(
+            move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
+                let capture = Capture::open(&root)?;
+                let Some(extrinsic) = capture.rig.extrinsic else {
+                    return Err(flyscan_pipeline::Error::rig_needs(
+                        flyscan_pipeline::Step::Rectify,
+                        "extrinsic",
+                        "calibrate the rig first (a calibrate job) or upload a rig.json with one",
+                    )
+                    .into());
+                };
+                let output = rectify_capture(
+                    &capture,
+                    &extrinsic.camera_from_scanner(),
+                    None,
+                    &config,
+                    &|stage, f| {
+                        let (start, end) = stage_span(stage);
+                        progress(start + (end - start) * f.clamp(0.0, 1.0));
+                    },
+                )?;
+                if cancelled.load(Ordering::Relaxed) {
+                    return Err(kinds::cancelled());
+                }
+                let mut extra_files = Vec::new();
+                if baselines
+                    && let (Some(tracks), Some(associations)) =
+                        (&output.tracks, &output.associations)
+                {
+                    for (kind, result) in run_fitted_baselines(&capture, tracks, associations) {
+                        if let Ok(t) = result {
+                            extra_files.push((
+                                format!("{BASELINES_DIR}/{kind}.tum"),
+                                t.to_tum().into_bytes(),
+                            ));
+                        }
                     }
                 }
-            }
-            write_outputs(
-                &out,
-                &OutputRequest {
-                    capture: &capture,
-                    output: &output,
-                    config: &config,
-                    format: ScanFormat::E57,
-                    calibration_source: "rig.json".into(),
-                    given_trajectory: None,
-                    extra_files,
-                },
-                true,
-            )?;
-            Ok(serde_json::json!({
-                "points_in": output.rectify.points_in,
-                "points_out": output.rectify.points_out,
-                "timings_s": output.timings,
-                "warnings": output.warnings,
-            }))
-        })
+                write_outputs(
+                    &out,
+                    &OutputRequest {
+                        capture: &capture,
+                        output: &output,
+                        config: &config,
+                        format: ScanFormat::E57,
+                        calibration_source: "rig.json".into(),
+                        given_trajectory: None,
+                        extra_files,
+                    },
+                    true,
+                )?;
+                Ok(serde_json::json!({
+                    "points_in": output.rectify.points_in,
+                    "points_out": output.rectify.points_out,
+                    "timings_s": output.timings,
+                    "warnings": output.warnings,
+                }))
+            },
+        )
         .await??;
     ctx.progress(1.0);
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
