@@ -667,19 +667,18 @@ impl Layout {
         {
             scan.acquisition_s = Some((a, b));
         }
-        if let Some(t) = &mut scan.time_s {
-            if let Some(start) = start.filter(|s| s.is_finite() && *s > 0.0)
-                && !t.is_empty()
-                && t.iter().all(|v| *v < start / 2.0)
-            {
-                tracing::debug!(
-                    scan = si,
-                    start,
-                    "E57 timeStamps are relative to acquisitionStart"
-                );
-                for v in t.iter_mut() {
-                    *v += start;
-                }
+        if let Some(t) = &mut scan.time_s
+            && let Some(start) = start.filter(|s| s.is_finite() && *s > 0.0)
+            && !t.is_empty()
+            && t.iter().all(|v| *v < start / 2.0)
+        {
+            tracing::debug!(
+                scan = si,
+                start,
+                "E57 timeStamps are relative to acquisitionStart"
+            );
+            for v in t.iter_mut() {
+                *v += start;
             }
         }
         if let Some(i) = scan.first_time_reversal() {
