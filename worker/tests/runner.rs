@@ -548,8 +548,17 @@ async fn an_idle_worker_wakes_on_a_new_job(env: Env) {
     task.await.unwrap();
 }
 
+/// How [`upload_capture`] changes the simulated capture before uploading it.
+#[derive(Clone, Copy, PartialEq)]
+enum Upload {
+    AsSimulated,
+    BrokenRig,
+    /// Frames an hour after the scan, uploaded as this kind.
+    FramesAnHourLate(&'static str),
+}
+
 /// Simulates a tiny capture (3 frames) and uploads its files as a capture.
-async fn upload_capture(env: &Env, break_rig: bool) -> (Capture, tempfile::TempDir) {
+async fn upload_capture(env: &Env, variant: Upload) -> (Capture, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().to_path_buf();
     tokio::task::spawn_blocking(move || {
@@ -564,8 +573,21 @@ async fn upload_capture(env: &Env, break_rig: bool) -> (Capture, tempfile::TempD
     })
     .await
     .unwrap();
-    if break_rig {
-        std::fs::write(dir.path().join("rig.json"), "{ not json").unwrap();
+    let mut kind = "aerial";
+    match variant {
+        Upload::AsSimulated => {}
+        Upload::BrokenRig => std::fs::write(dir.path().join("rig.json"), "{ not json").unwrap(),
+        Upload::FramesAnHourLate(k) => {
+            kind = k;
+            let csv = dir.path().join("frames.csv");
+            let text = std::fs::read_to_string(&csv).unwrap();
+            let mut frames =
+                flyscan_pipeline::frames::parse_frames_csv(&text, &csv, 0.01).unwrap();
+            for f in &mut frames {
+                f.t_start_s += 3600.0;
+            }
+            std::fs::write(&csv, flyscan_pipeline::frames::frames_csv(&frames)).unwrap();
+        }
     }
     let capture = env
         .db
@@ -573,7 +595,7 @@ async fn upload_capture(env: &Env, break_rig: bool) -> (Capture, tempfile::TempD
         .capture_create(CaptureCreate {
             project_id: env.project.id,
             name: "tiny".into(),
-            kind: "aerial".into(),
+            kind: kind.into(),
             archive: None,
         })
         .await
@@ -612,7 +634,7 @@ async fn upload_capture(env: &Env, break_rig: bool) -> (Capture, tempfile::TempD
 async fn validate_checks_a_simulated_capture(env: Env) {
     let reg = Arc::new(default_registry());
     let w = worker(&env, &reg, config("w"));
-    let (good, _dir) = upload_capture(&env, false).await;
+    let (good, _dir) = upload_capture(&env, Upload::AsSimulated).await;
     let job = create(&env, "validate", json!({"captures": [good.id]})).await;
     let report = w.run_once().await.unwrap().unwrap();
     assert_eq!(report.outcome, Outcome::Succeeded);
@@ -638,7 +660,7 @@ async fn validate_checks_a_simulated_capture(env: Env) {
 
     // A broken rig.json: the job succeeds (validation ran) and the capture is invalid, with
     // the problem on that file.
-    let (bad, _dir2) = upload_capture(&env, true).await;
+    let (bad, _dir2) = upload_capture(&env, Upload::BrokenRig).await;
     let job = create(&env, "validate", json!({"captures": [bad.id]})).await;
     assert_eq!(
         w.run_once().await.unwrap().unwrap().outcome,
@@ -650,6 +672,30 @@ async fn validate_checks_a_simulated_capture(env: Env) {
     assert_eq!(rig.problems.len(), 1, "{c:?}");
     let j = env.db.store.job_get(job.id, None).await.unwrap();
     assert_eq!(j.result.unwrap()["valid"], json!(false));
+
+    // Frames an hour after the scan: fine for a static rig (it does not move), not for an
+    // aerial capture, which says why.
+    for (kind, valid) in [("static", true), ("aerial", false)] {
+        let (c, _dir3) = upload_capture(&env, Upload::FramesAnHourLate(kind)).await;
+        let job = create(&env, "validate", json!({"captures": [c.id]})).await;
+        assert_eq!(
+            w.run_once().await.unwrap().unwrap().outcome,
+            Outcome::Succeeded
+        );
+        let j = env.db.store.job_get(job.id, None).await.unwrap();
+        assert_eq!(j.result.unwrap()["valid"], json!(valid), "{kind}");
+        let c = env.db.store.capture_get(c.id, None).await.unwrap();
+        if valid {
+            assert_eq!(c.state, CaptureState::Valid, "{c:?}");
+        } else {
+            assert_eq!(c.state, CaptureState::Invalid);
+            assert!(
+                c.problems.iter().any(|p| p.contains("do not overlap in time")),
+                "{:?}",
+                c.problems
+            );
+        }
+    }
 
     // Bad params fail for good, without retries.
     let job = create(&env, "validate", json!({"captures": []})).await;
