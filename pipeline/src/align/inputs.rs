@@ -1,8 +1,9 @@
 //! What `align` accepts, loaded into one shape: a rectify output folder (the rectified cloud in
 //! its W, landmarks from `landmarks.bin` or re-tracked with its trajectory), a static capture
-//! folder (the scan moved into C by the extrinsic, landmarks from a few tracked frames), or a
-//! plain scan file (every scan in it moved by its own pose into the file's frame; no images,
-//! so only the geometric route applies).
+//! folder (rig.json, or just a scan file named `scan.<ext>`; the scan moved into C by the
+//! extrinsic, landmarks from a few tracked frames; without an extrinsic, treated as its scan
+//! file), or a plain scan file (every scan in it moved by its own pose into the file's frame;
+//! no images, so only the geometric route applies).
 
 use super::AlignCloud;
 use crate::associate::AssociateConfig;
