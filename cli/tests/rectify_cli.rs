@@ -200,8 +200,8 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
             );
         }
     }
-    let run = std::fs::read_to_string(out.join("run.json")).expect("run.json");
-    assert!(run.contains("identity extrinsic"), "{run}");
+    let cal = std::fs::read_to_string(out.join("calibration.json")).expect("calibration.json");
+    assert!(cal.contains("identity extrinsic"), "{cal}");
 }
 
 /// The server checks capture layouts without the pipeline: both must accept the same scans.
