@@ -581,8 +581,7 @@ async fn upload_capture(env: &Env, variant: Upload) -> (Capture, tempfile::TempD
             kind = k;
             let csv = dir.path().join("frames.csv");
             let text = std::fs::read_to_string(&csv).unwrap();
-            let mut frames =
-                flyscan_pipeline::frames::parse_frames_csv(&text, &csv, 0.01).unwrap();
+            let mut frames = flyscan_pipeline::frames::parse_frames_csv(&text, &csv, 0.01).unwrap();
             for f in &mut frames {
                 f.t_start_s += 3600.0;
             }
@@ -690,7 +689,9 @@ async fn validate_checks_a_simulated_capture(env: Env) {
         } else {
             assert_eq!(c.state, CaptureState::Invalid);
             assert!(
-                c.problems.iter().any(|p| p.contains("do not overlap in time")),
+                c.problems
+                    .iter()
+                    .any(|p| p.contains("do not overlap in time")),
                 "{:?}",
                 c.problems
             );
