@@ -10,7 +10,8 @@
 #   bench/compare/run.sh [SCALE] [CASE...]   CASE = scene:seed:X,Y,Z (the ground scanner in S)
 #
 # Default: small, temple:1:-30,-10,1.6 hall:3:default. CAPTURES=DIR keeps the simulated
-# captures in DIR and reuses them.
+# captures in DIR and reuses them; OUTPUTS=DIR keeps the rectifications and their
+# evaluations (evaluation.html, the histograms and distance pictures).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 scale=${1:-small}
@@ -28,13 +29,13 @@ echo "### Reference comparison, scale $scale ($(date -u +%F))"
 echo
 bench/machine.sh
 echo
-echo "| case | series | truth median / p95 mm | reference median / p95 mm | compared | signed median mm | M3C2 median mm | closest point median / p95 mm |"
-echo "|---|---|---|---|---|---|---|---|"
+echo "| case | series | truth median / p95 mm | 3D estimate mm (on the method's points) | surface median / p95 mm | compared | signed median mm | M3C2 median mm | closest point median / p95 mm |"
+echo "|---|---|---|---|---|---|---|---|---|"
 for c in "${cases[@]}"; do
   IFS=: read -r scene seed origin <<<"$c"
   aerial="$caps/$scale-$scene-balloon-$seed"
   ground="$caps/$scale-$scene-ground-$seed-${origin//,/_}"
-  out="$work/$scale-$scene-$seed-out"
+  out="${OUTPUTS:-$work}/$scale-$scene-$seed-out"
   if [ ! -f "$aerial/frames.csv" ]; then
     rm -rf "$aerial"
     "$bin" sim --scene "$scene" --motion balloon --scale "$scale" --seed "$seed" --give-extrinsic -o "$aerial" >/dev/null 2>&1
@@ -43,9 +44,9 @@ for c in "${cases[@]}"; do
     rm -rf "$ground"
     origin_args=()
     [ "$origin" = default ] || origin_args=(--origin "$origin")
-    "$bin" sim --scene "$scene" --motion static --scale "$scale" --seed "$seed" "${origin_args[@]}" --give-extrinsic -o "$ground" >/dev/null 2>&1
+    "$bin" sim --scene "$scene" --motion static --scale "$scale" --seed "$seed" "${origin_args[@]}" --max-frames 4 --give-extrinsic -o "$ground" >/dev/null 2>&1
   fi
-  "$bin" rectify "$aerial" -o "$out" --baselines >/dev/null 2>&1
+  "$bin" rectify "$aerial" -o "$out" --baselines --overwrite >/dev/null 2>&1
   start=$(date +%s.%N)
   "$bin" eval "$out" --truth "$aerial/truth" --reference "$ground" >/dev/null 2>&1
   eval_s=$(python3 -c "print($(date +%s.%N) - $start)")
@@ -62,11 +63,14 @@ for k in order:
     truth = f"{t['point_error_m']['median']*1e3:.1f} / {t['point_error_m']['p95']*1e3:.1f}" if t else "-"
     d = s["distance_m"]
     n = s["nearest_point_m"]
-    print(f"| {name} | {k} | {truth} | {d['median']*1e3:.1f} / {d['p95']*1e3:.1f} | "
+    p = s.get("paired") or {}
+    e3 = p.get("error_3d_median_m")
+    e3 = f"{e3*1e3:.1f}" if e3 is not None else "beyond reach"
+    print(f"| {name} | {k} | {truth} | {e3} | {d['median']*1e3:.1f} / {d['p95']*1e3:.1f} | "
           f"{s['share_compared']*100:.1f} % | {s['signed_median_m']*1e3:.1f} | "
           f"{s['m3c2']['distance_m']['median']*1e3:.1f} | {n['median']*1e3:.1f} / {n['p95']*1e3:.1f} |")
 print(f"| {name} | registration: {g['verdict']}, {g['direction']}, {g['inliers']} inliers, "
       f"overlap {g['overlap_cloud']*100:.0f} % / {g['overlap_reference']*100:.0f} %, "
-      f"rmse {g['rmse_m']*1e3:.1f} mm; eval {eval_s:.0f} s wall | | | | | | |")
+      f"rmse {g['rmse_m']*1e3:.1f} mm; eval {eval_s:.0f} s wall | | | | | | | |")
 PY
 done
