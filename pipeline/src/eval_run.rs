@@ -140,7 +140,8 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     let out_dir = request.out_dir;
     if request.truth_dir.is_none() && request.reference.is_none() {
         return Err(Error::Stage(
-            "eval: nothing to evaluate against: give the capture's truth, a reference ground              scan, or both"
+            "eval: nothing to evaluate against: give the capture's truth, a reference ground \
+             scan, or both"
                 .into(),
         ));
     }
@@ -360,8 +361,9 @@ fn plot_reference(
     Ok((Some(figure), maps))
 }
 
-/// One PNG per cloud, coloured by signed distance on one scale for all: three times the
-/// method's 95th percentile (between 5 mm and 0.5 m).
+/// One PNG per cloud, coloured by signed distance on one scale for all: the method's 95th
+/// percentile (between 5 mm and 0.5 m), so that its tail shows and a baseline's errors
+/// saturate.
 fn write_distance_maps(
     out_dir: &Path,
     comparison: &ReferenceComparison,
@@ -370,7 +372,7 @@ fn write_distance_maps(
     let scale_m = comparison
         .series
         .get("method")
-        .map_or(0.05, |m| 3.0 * m.distance_m.p95)
+        .map_or(0.05, |m| m.distance_m.p95)
         .clamp(0.005, 0.5);
     let mut paths = Vec::new();
     for (name, d) in distances {
@@ -408,7 +410,8 @@ fn write_evaluation_page(
         sections.push(ReportSection {
             title: "Against the truth".into(),
             text: Some(
-                "Each raw point moved by the method's and each baseline's trajectory, against                  its true position (after an SE(3) alignment of the trajectories)."
+                "Each raw point moved by the method's and each baseline's trajectory, against \
+                 its true position (after an SE(3) alignment of the trajectories)."
                     .into(),
             ),
             images: figures.next().map(|f| image(&f.png)).into_iter().collect(),
@@ -420,7 +423,11 @@ fn write_evaluation_page(
         let text = match metrics.reference_refusal() {
             Some(why) => format!("No comparison with {}: {why}.", r.reference),
             None => format!(
-                "Each cloud's signed distance to the local surface of the reference {} (a                  plane fitted to its points around the nearest one), counted where the                  reference is dense and both see the same side. In the pictures, red lies in                  front of the reference's surface, blue behind, grey was not compared.",
+                "Each cloud's signed distance to the local surface of the reference {} (a \
+                 plane fitted to its points around the nearest one), counted where the \
+                 reference is dense and both see the same side. In the pictures, red lies in \
+                 front of the reference's surface, blue behind, green on it; grey was not \
+                 compared.",
                 r.reference
             ),
         };
