@@ -76,8 +76,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
         if !r.series.is_empty() {
             println!(
-                "{:<20} {:>10} {:>10} {:>10} {:>9} {:>11} {:>11}",
+                "{:<20} {:>10} {:>10} {:>10} {:>10} {:>9} {:>11} {:>11}",
                 "against the reference",
+                "3D est mm",
                 "median mm",
                 "p95 mm",
                 "signed mm",
@@ -95,9 +96,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
                 let Some(s) = r.series.get(name) else {
                     continue;
                 };
+                let estimate = s
+                    .paired
+                    .as_ref()
+                    .and_then(|p| p.error_3d_median_m)
+                    .map_or("beyond".to_string(), |e| format!("{:.1}", e * 1e3));
                 println!(
-                    "{:<20} {:>10.1} {:>10.1} {:>10.1} {:>8.1}% {:>11.1} {:>11.1}",
+                    "{:<20} {:>10} {:>10.1} {:>10.1} {:>10.1} {:>8.1}% {:>11.1} {:>11.1}",
                     name,
+                    estimate,
                     s.distance_m.median * 1e3,
                     s.distance_m.p95 * 1e3,
                     s.signed_median_m * 1e3,
