@@ -4,8 +4,9 @@
 //! clouds' different sampling and roughness, and defined for surfaces seen from both sides
 //! (each side's cylinder holds only what lies within its depth).
 
+use super::surface::principal_axes;
 use crate::align::knn::PointIndex;
-use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -94,29 +95,12 @@ fn reference_normal(
     if scratch.len() < config.min_points.max(6) {
         return None;
     }
-    let n = scratch.len() as f64;
-    let origin = Vector3::from(*c);
-    let mean = scratch
-        .iter()
-        .map(|&(i, _)| Vector3::from(reference.points[i]) - origin)
-        .sum::<Vector3<f64>>()
-        / n;
-    let mut cov = Matrix3::zeros();
-    for &(i, _) in scratch.iter() {
-        let d = Vector3::from(reference.points[i]) - origin - mean;
-        cov += d * d.transpose();
-    }
-    let eig = SymmetricEigen::new(cov / n);
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-    if eig.eigenvalues[order[1]] < 1e-4 * eig.eigenvalues[order[2]] {
-        return None;
-    }
-    let mut normal: Vector3<f64> = eig.eigenvectors.column(order[0]).into_owned();
-    if normal.dot(&(Vector3::from(reference.viewpoint) - (origin + mean))) < 0.0 {
-        normal = -normal;
-    }
-    Some(normal)
+    principal_axes(
+        reference.points,
+        scratch,
+        &Vector3::from(reference.viewpoint),
+    )
+    .map(|axes| axes.normal)
 }
 
 /// Mean and variance of the positions along `normal` of one cloud's points inside the

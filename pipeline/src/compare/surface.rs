@@ -130,15 +130,24 @@ impl LocalSurface {
     }
 }
 
-/// Fits the local surface to `neighbours` (indices into `points`); None when they lie on a
-/// line or a point.
-fn fit_surface(
+/// A neighbourhood's principal axes: its centroid, and its spread's axes from the smallest
+/// (the normal of a surface, oriented toward `viewpoint`) to the largest.
+pub(crate) struct PrincipalAxes {
+    pub centroid: Vector3<f64>,
+    pub normal: Vector3<f64>,
+    pub largest: Vector3<f64>,
+}
+
+/// The principal axes of `neighbours` (indices into `points`); None when they lie on a line
+/// or a point (the second spread tiny against the first: one scan line).
+pub(crate) fn principal_axes(
     points: &[[f64; 3]],
     neighbours: &[(usize, f64)],
     viewpoint: &Vector3<f64>,
-    model: SurfaceModel,
-) -> Option<LocalSurface> {
+) -> Option<PrincipalAxes> {
     let n = neighbours.len() as f64;
+    // Moments about the first neighbour, near the centroid, so that far coordinates do not
+    // cancel.
     let origin = Vector3::from(points[neighbours.first()?.0]);
     let mut sum = Vector3::zeros();
     for &(i, _) in neighbours {
@@ -158,7 +167,6 @@ fn fit_surface(
         eig.eigenvalues[order[1]],
         eig.eigenvalues[order[2]],
     );
-    // A line of points (one scan line): the second spread is tiny against the first.
     if hi.is_nan() || hi <= 0.0 || mid < 1e-4 * hi || !lo.is_finite() {
         return None;
     }
@@ -166,8 +174,27 @@ fn fit_surface(
     if normal.dot(&(viewpoint - centroid)) < 0.0 {
         normal = -normal;
     }
-    let a0: Vector3<f64> = eig.eigenvectors.column(order[2]).into_owned();
-    let axes = [a0, normal.cross(&a0)];
+    Some(PrincipalAxes {
+        centroid,
+        normal,
+        largest: eig.eigenvectors.column(order[2]).into_owned(),
+    })
+}
+
+/// Fits the local surface to `neighbours` (indices into `points`); None when they lie on a
+/// line or a point.
+fn fit_surface(
+    points: &[[f64; 3]],
+    neighbours: &[(usize, f64)],
+    viewpoint: &Vector3<f64>,
+    model: SurfaceModel,
+) -> Option<LocalSurface> {
+    let PrincipalAxes {
+        centroid,
+        normal,
+        largest,
+    } = principal_axes(points, neighbours, viewpoint)?;
+    let axes = [largest, normal.cross(&largest)];
     let quadric = match model {
         SurfaceModel::Plane => None,
         SurfaceModel::Quadric => fit_quadric(points, neighbours, &centroid, &normal, &axes),
