@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Fills fuzz/corpus/<target>/ (gitignored) with seed inputs: small real files from
-# ../shared/data (never copied into git) and a few tiny inputs written here.
-# Usage: fuzz/seed_corpus.sh [path/to/shared/data]
+# tests/data (the repository's copy of the real sample files) and a few tiny inputs written
+# here.
+# Usage: fuzz/seed_corpus.sh [path/to/data]
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-data="${1:-$here/../../shared/data}"
+data="${1:-$here/../tests/data}"
 corpus="$here/corpus"
 max_bytes=262144   # larger seeds slow every libFuzzer iteration down
 

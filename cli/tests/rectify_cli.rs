@@ -166,8 +166,7 @@ fn frames_that_stop_early_are_named() {
     assert!(!Path::new(&out).exists());
 }
 
-/// A real airborne LAS (PDAL's `autzen_trim.las`, `../shared/data`, read there directly as
-/// the other real-file tests do) with no camera: rig.json `{}`, a trajectory covering its
+/// A real airborne LAS (PDAL's `autzen_trim.las`, in `tests/data`) with no camera: rig.json `{}`, a trajectory covering its
 /// gps_time, no frames.
 #[test]
 fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
@@ -176,7 +175,7 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
     std::fs::create_dir_all(&cap).expect("dir");
     let las = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/data/las/pdal/autzen_trim.las"
+        "/../tests/data/las/pdal/autzen_trim.las"
     );
     std::fs::copy(las, cap.join("scan.las")).expect("copy");
     std::fs::write(cap.join("rig.json"), "{}").expect("rig");

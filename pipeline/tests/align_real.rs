@@ -1,4 +1,4 @@
-//! Alignment of real scans written by other software (`../shared/data`), without a guess:
+//! Alignment of real scans written by other software (`tests/data`), without a guess:
 //! - PDAL's `A_B.e57` and `A_moved_B.e57` hold the same two scans, scan A moved by a known
 //!   translation in the second; four of the six points move, so the registration must find the
 //!   motion most points share.
@@ -14,7 +14,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use std::path::PathBuf;
 
 fn data(rel: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data")).join(rel)
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data")).join(rel)
 }
 
 /// PDAL's test suite moved scan A by this (metres).

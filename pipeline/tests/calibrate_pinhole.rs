@@ -1,4 +1,4 @@
-//! The pinhole path on a real sample (PJLab SensorsCalibration, `../shared/data/calib/`): a
+//! The pinhole path on a real sample (PJLab SensorsCalibration, `tests/data/calib/`): a
 //! street lidar scan (PCD) and a 1920x1200 camera image with intrinsics and the published
 //! lidar-to-camera extrinsic. Draws the scan over the image with that extrinsic, and measures
 //! how close the calibration comes to it (refinement from a perturbed extrinsic; from scratch
@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 fn data() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/data/calib/pjlab/lidar2camera/manual_calib/data"
+        "/../tests/data/calib/pjlab/lidar2camera/manual_calib/data"
     ))
 }
 

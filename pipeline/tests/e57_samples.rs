@@ -1,5 +1,5 @@
-//! The E57 reader against real files written by other software (`shared/data/e57`, provenance
-//! in `shared/data/MANIFEST.tsv`, facts in `shared/data/README.md`), and the writer against the
+//! The E57 reader against real files written by other software (`tests/data/e57`, provenance
+//! in `tests/data/MANIFEST.tsv`, facts in `tests/data/README.md`), and the writer against the
 //! reader. Every `.e57` file there must have a declared outcome below: a new sample file fails
 //! the suite until someone says what it should read as.
 
@@ -10,7 +10,7 @@ use flyscan_pipeline::scan::Scan;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use std::path::{Path, PathBuf};
 
-const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data");
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data");
 
 fn sample(rel: &str) -> PathBuf {
     Path::new(DATA).join("e57").join(rel)

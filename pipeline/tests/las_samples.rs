@@ -1,4 +1,4 @@
-//! Every LAS/LAZ file in `shared/data/las` read through flyscan's reader, with the facts the
+//! Every LAS/LAZ file in `tests/data/las` read through flyscan's reader, with the facts the
 //! data README gives checked exactly, plus write/read round trips (LAS and LAZ).
 
 use flyscan_pipeline::formats::las::{self, GpsTimeKind};
@@ -8,7 +8,7 @@ use proptest::prelude::*;
 use std::path::{Path, PathBuf};
 
 fn data() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data"))
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data"))
 }
 
 /// What a sample must give: `Ok((points, point format))` or an error containing the text.
@@ -65,7 +65,7 @@ const EXPECTED: &[(&str, Expected)] = &[
     ("las/pdal/warsaw_small.las", Ok((3_000, 3))),
 ];
 
-/// Every .las/.laz file below `shared/data`, relative to it.
+/// Every .las/.laz file below `tests/data`, relative to it.
 fn all_las_files() -> Vec<String> {
     fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
         for entry in std::fs::read_dir(dir).expect("readable data folder") {

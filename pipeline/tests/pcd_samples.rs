@@ -1,4 +1,4 @@
-//! The PCD sample in `shared/data` (a real street lidar cloud) through flyscan's reader.
+//! The PCD sample in `tests/data` (a real street lidar cloud) through flyscan's reader.
 
 use flyscan_pipeline::formats::{pcd, read_scans};
 use std::path::PathBuf;
@@ -6,7 +6,7 @@ use std::path::PathBuf;
 fn sample() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/data/calib/pjlab/lidar2camera/manual_calib/data/0.pcd"
+        "/../tests/data/calib/pjlab/lidar2camera/manual_calib/data/0.pcd"
     ))
 }
 

@@ -1,4 +1,4 @@
-//! Every PLY file in `shared/data/ply` through flyscan's reader (each reads or fails with a
+//! Every PLY file in `tests/data/ply` through flyscan's reader (each reads or fails with a
 //! clear error, asserted per file), and write/read round trips with absolute times.
 
 use flyscan_pipeline::formats::{ScanFormat, ply, read_scans, write_scan};
@@ -9,7 +9,7 @@ use std::path::PathBuf;
 fn data() -> PathBuf {
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/data/ply/pdal"
+        "/../tests/data/ply/pdal"
     ))
 }
 

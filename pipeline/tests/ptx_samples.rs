@@ -1,4 +1,4 @@
-//! Every PTX (and PTS) file in `shared/data` through flyscan's readers: scan counts, grids,
+//! Every PTX (and PTS) file in `tests/data` through flyscan's readers: scan counts, grids,
 //! missing points and transforms (row-vector convention) checked per file.
 
 use flyscan_pipeline::formats::{ptx, read_scans};
@@ -7,7 +7,7 @@ use nalgebra::{Point3, Vector3};
 use std::path::PathBuf;
 
 fn data(sub: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data")).join(sub)
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data")).join(sub)
 }
 
 fn ptx(file: &str) -> Vec<Scan> {

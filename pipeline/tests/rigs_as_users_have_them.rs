@@ -1,13 +1,11 @@
 //! Rigs as users have them (issue 14): a rig.json holding only what the user knows, on real
-//! files written by other software (`../shared/data`, provenance in its MANIFEST.tsv):
+//! files written by other software (`tests/data`, provenance in its MANIFEST.tsv):
 //! - PDAL's `autzen_trim.las` (a real airborne flight line, 110,000 points with gps_time over
 //!   6.5 s, no camera) rectified with a given trajectory, its rig `{}` or extrinsic-only;
 //! - the pump-room scan `pumpAVisualReferenceImage.e57` (a real structured terrestrial scan, no
 //!   timestamps) cut into three static capture folders with `{}` and extrinsic-only rigs and
 //!   aligned;
 //! - bare scan files of every extension flyscan reads accepted where a static capture is.
-//!
-//! As the other real-file tests of this crate, these read `../shared/data` directly.
 
 use flyscan_pipeline::align::inputs::{InputKind, LoadOptions, load_input};
 use flyscan_pipeline::align::run::{AlignRequest, align_inputs};
@@ -26,7 +24,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use std::path::PathBuf;
 
 fn data(rel: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data")).join(rel)
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data")).join(rel)
 }
 
 fn rig_text(extrinsic: Option<&Isometry3<f64>>) -> String {
@@ -188,7 +186,7 @@ fn a_scan_that_cannot_be_dated_is_refused_by_rectify_only() {
     let PointTimes::FromGrid(grid) = capture.point_times else {
         panic!("dated from the grid: {:?}", capture.point_times);
     };
-    // rowIndex 0..1073 and columnIndex 0..344 (shared/data/README.md).
+    // rowIndex 0..1073 and columnIndex 0..344 (tests/data/README.md).
     assert_eq!((grid.rows, grid.profiles), (1074, 345));
     let out = rectify_capture(
         &capture,

@@ -2,14 +2,14 @@
 //! every feature in every frame follows from rotating its bearing, so sub-pixel accuracy, the
 //! seam, the poles and the forward–backward check can be asserted against exact truth.
 //!
-//! Source: `e57/e57-js/image_1.jpg` (1960x980 equirectangular, shared/data).
+//! Source: `e57/e57-js/image_1.jpg` (1960x980 equirectangular, tests/data).
 
 use flyscan_pipeline::geometry::{equirect_project, equirect_unproject};
 use flyscan_pipeline::track::{TrackConfig, TrackSet, track_panoramas, wrapped_du};
 use nalgebra::Rotation3;
 use rayon::prelude::*;
 
-const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data");
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data");
 
 fn source() -> image::GrayImage {
     let path = format!("{DATA}/e57/e57-js/image_1.jpg");

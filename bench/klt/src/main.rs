@@ -2,7 +2,7 @@
 //! `compare.py`) OpenCV's calcOpticalFlowPyrLK, on the same frames and the same initial points,
 //! against exact truth.
 //!
-//! The frames are a real 8192x4096 panorama (shared/data/pano/atis) downscaled to the asked
+//! The frames are a real 8192x4096 panorama (tests/data/pano/atis) downscaled to the asked
 //! width and re-rendered under two known camera orientations a small rig sway apart, so the
 //! true position of every point in the second frame follows from rotating its bearing.
 //!
@@ -167,7 +167,7 @@ fn prepare(args: &[String]) -> Result<()> {
     let data: String = arg(
         args,
         "--data",
-        concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data").to_string(),
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../../tests/data").to_string(),
     )?;
     std::fs::create_dir_all(&out)?;
     let src_path = Path::new(&data).join("pano/atis/image_atis_rcn_1.jpg");
