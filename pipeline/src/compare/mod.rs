@@ -244,12 +244,15 @@ pub fn compare_to_reference(
             )
             .map_or(t_method, |r| r.t_target_source)
         };
-        let own_sample;
+        // A cloud of other points than the method's gets a sample (and cores) of its own.
+        let own;
         let (sample, cores) = if s.points.len() == method.points.len() {
             (&sample, &cores)
         } else {
-            own_sample = sample_indices(s.points.len(), config.max_points);
-            (&own_sample, &cores)
+            let own_sample = sample_indices(s.points.len(), config.max_points);
+            let own_cores = sample_indices(own_sample.len(), config.m3c2.core_points);
+            own = (own_sample, own_cores);
+            (&own.0, &own.1)
         };
         measured.push(measure_cloud(
             &s.points,

@@ -298,15 +298,24 @@ mod tests {
         Some([0.0, 0.0, 1.0])
     }
 
+    /// A reference over `points` seen from `viewpoint`, with its index.
+    fn reference<'a>(
+        points: &'a [[f64; 3]],
+        index: &'a PointIndex,
+        viewpoint: [f64; 3],
+    ) -> ReferenceSurface<'a> {
+        ReferenceSurface {
+            points,
+            index,
+            viewpoint,
+        }
+    }
+
     #[test]
     fn a_point_above_a_floor_is_at_its_height_wherever_the_samples_are() {
         let pts = floor(0.05, 20);
         let index = PointIndex::new(&pts);
-        let r = ReferenceSurface {
-            points: &pts,
-            index: &index,
-            viewpoint: [0.0, 0.0, 2.0],
-        };
+        let r = reference(&pts, &index, [0.0, 0.0, 2.0]);
         let c = SurfaceConfig::default();
         let mut s = Vec::new();
         // Between samples the closest-point distance overstates the height; the plane does not.
@@ -322,11 +331,7 @@ mod tests {
     fn each_reason_to_leave_a_point_out() {
         let pts = floor(0.05, 10);
         let index = PointIndex::new(&pts);
-        let r = ReferenceSurface {
-            points: &pts,
-            index: &index,
-            viewpoint: [0.0, 0.0, 2.0],
-        };
+        let r = reference(&pts, &index, [0.0, 0.0, 2.0]);
         let c = SurfaceConfig::default();
         let mut s = Vec::new();
         let out = |p: [f64; 3], n: Option<[f64; 3]>, s: &mut Vec<(usize, f64)>| {
@@ -351,20 +356,12 @@ mod tests {
         // A sparse reference, and one scan line.
         let sparse = floor(0.5, 3);
         let si = PointIndex::new(&sparse);
-        let rs = ReferenceSurface {
-            points: &sparse,
-            index: &si,
-            viewpoint: [0.0, 0.0, 2.0],
-        };
+        let rs = reference(&sparse, &si, [0.0, 0.0, 2.0]);
         let d = distance_to_surface(&[0.0, 0.0, 0.01], up().as_ref(), &rs, &c, &mut s);
         assert_eq!(d.outcome, Err(Exclusion::SparseReference));
         let line: Vec<[f64; 3]> = (0..50).map(|i| [f64::from(i) * 0.01, 0.0, 0.0]).collect();
         let li = PointIndex::new(&line);
-        let rl = ReferenceSurface {
-            points: &line,
-            index: &li,
-            viewpoint: [0.0, 0.0, 2.0],
-        };
+        let rl = reference(&line, &li, [0.0, 0.0, 2.0]);
         let d = distance_to_surface(&[0.2, 0.0, 0.01], up().as_ref(), &rl, &c, &mut s);
         assert_eq!(d.outcome, Err(Exclusion::DegenerateReference));
     }
@@ -380,11 +377,7 @@ mod tests {
             }
         }
         let index = PointIndex::new(&pts);
-        let r = ReferenceSurface {
-            points: &pts,
-            index: &index,
-            viewpoint: [5.0, 0.0, 0.0],
-        };
+        let r = reference(&pts, &index, [5.0, 0.0, 0.0]);
         let mut s = Vec::new();
         // On the surface between samples; 200 neighbours span about ±6 cm of arc, whose
         // sagitta (a few mm) the plane cannot follow.
