@@ -42,10 +42,11 @@ x, y, z, w = rot_to_quat(init[:3, :3])
 json.dump({"scans": [{"name": "c1", "rotation_wxyz": [1, 0, 0, 0], "translation_m": [0, 0, 0]},
                      {"name": "c2", "rotation_wxyz": [w, x, y, z], "translation_m": init[:3, 3].tolist()}]},
           open("guess.json", "w"))
-json.dump({"icp": {"max_correspondence_m": 0.5, "min_correspondence_m": 0.5, "kernel_fraction": 0.5,
-                   "max_iterations_per_stage": 30}, "normal_radius_m": 1.0, "normal_spacings": 0.0,
-           "icp_voxel_m": 0.05}, open("icp_config.json", "w"))
-json.dump({"icp_voxel_m": 0.05, "hypotheses": 1}, open("global_config.json", "w"))
+json.dump({"align": {"icp": {"max_correspondence_m": 0.5, "min_correspondence_m": 0.5,
+                             "kernel_fraction": 0.5, "max_iterations_per_stage": 30},
+                     "normal_radius_m": 1.0, "normal_spacings": 0.0, "icp_voxel_m": 0.05}},
+          open("icp_config.json", "w"))
+json.dump({"align": {"icp_voxel_m": 0.05, "hypotheses": 1}}, open("global_config.json", "w"))
 PY
 T="/usr/bin/time -v"
 $T -o icp.time "$F" align rc1/rectified.ply rc2/rectified.ply -o icp --guess guess.json --config icp_config.json --overwrite

@@ -3,12 +3,13 @@
 //! diagnostics and a top view.
 
 use crate::progress::StageBars;
-use anyhow::{Context as _, bail};
+use anyhow::bail;
 use clap::Args;
 use clap::builder::PossibleValuesParser;
+use flyscan_pipeline::Config;
+use flyscan_pipeline::align::RouteChoice;
 use flyscan_pipeline::align::output::TransformsFile;
-use flyscan_pipeline::align::run::{AlignRequest, AlignRun, align_inputs};
-use flyscan_pipeline::align::{AlignConfig, RouteChoice};
+use flyscan_pipeline::align::{self, AlignRequest, AlignRun};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use std::path::PathBuf;
 
@@ -31,8 +32,9 @@ pub struct AlignArgs {
     /// Global registration: landmarks first with the geometric fallback, or one of them.
     #[arg(long, default_value = "auto", value_parser = PossibleValuesParser::new(["auto", "landmarks", "geometric"]))]
     route: String,
-    /// A JSON file of alignment settings (the `config` of a diagnostics.json); missing keys
-    /// take defaults.
+    /// A JSON file of settings, every stage's section under one root (the `config` of a
+    /// diagnostics.json; alignment reads `align`, and `track` / `associate` for inputs without
+    /// stored landmarks); missing keys take defaults, unknown ones are refused.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Replace the output folder if it exists.
@@ -42,16 +44,11 @@ pub struct AlignArgs {
 
 /// Runs the command.
 pub fn run(args: AlignArgs) -> anyhow::Result<()> {
-    let mut config: AlignConfig = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("{} is not an alignment config", path.display()))?
-        }
-        None => AlignConfig::default(),
+    let mut config = match &args.config {
+        Some(path) => Config::read(path)?,
+        None => Config::default(),
     };
-    config.route = match args.route.as_str() {
+    config.align.route = match args.route.as_str() {
         "landmarks" => RouteChoice::Landmarks,
         "geometric" => RouteChoice::Geometric,
         _ => RouteChoice::Auto,
@@ -77,7 +74,7 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         None => None,
     };
     let bars = StageBars::new();
-    let run = align_inputs(
+    let run = align::run(
         &AlignRequest {
             inputs: &args.scans,
             guesses: guesses.as_deref(),

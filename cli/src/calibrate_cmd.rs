@@ -1,9 +1,10 @@
 //! `flyscan calibrate`: estimates the rig's extrinsic from a static capture (DESIGN §4 step 2,
 //! §7) and writes it as a rig.json, with diagnostics and pictures beside it.
 
-use anyhow::{Context as _, bail};
+use anyhow::bail;
 use clap::Args;
-use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate, write_calibration};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::calibrate::{self, CalibrateRequest, CalibrationRun};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::rig::Rig;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -20,21 +21,17 @@ pub struct CalibrateArgs {
     /// A rig.json whose extrinsic is refined instead of searched for from scratch.
     #[arg(long)]
     init: Option<PathBuf>,
-    /// A JSON file of calibration settings; missing keys take defaults.
+    /// A JSON file of settings (the configuration root; calibration reads its `calibrate`
+    /// section); missing keys take defaults, unknown ones are refused.
     #[arg(long)]
     config: Option<PathBuf>,
 }
 
 /// Runs the command.
 pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
-    let config: CalibrateConfig = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a calibration config", path.display()))?
-        }
-        None => CalibrateConfig::default(),
+    let config = match &args.config {
+        Some(path) => Config::read(path)?,
+        None => Config::default(),
     };
     let capture = Capture::open(&args.capture)?;
     let init = match &args.init {
@@ -52,12 +49,19 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("calibrate [{elapsed_precise}] {wide_bar} {percent:>3}%")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let cal = calibrate(&capture, init.as_ref(), &config, &|f| {
+    let request = CalibrateRequest {
+        capture: &capture,
+        init: init.as_ref(),
+        output: &args.output,
+    };
+    let run = calibrate::run(&request, &config, &|f| {
         bar.set_position((f.clamp(0.0, 1.0) * 1000.0) as u64)
     });
     bar.finish_and_clear();
-    let cal = cal?;
-    let dir = write_calibration(&args.output, &capture.rig, &cal, &capture.scan, &config)?;
+    let CalibrationRun {
+        calibration: cal,
+        diagnostics_dir: dir,
+    } = run?;
     let d = &cal.diagnostics;
     for w in &d.warnings {
         tracing::warn!("{w}");

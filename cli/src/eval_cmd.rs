@@ -4,6 +4,7 @@
 
 use anyhow::bail;
 use clap::Args;
+use flyscan_pipeline::Config;
 use flyscan_pipeline::eval_run::{EvalRequest, evaluate_and_plot};
 use std::path::PathBuf;
 
@@ -29,17 +30,24 @@ pub struct EvalArgs {
     /// local surface, where the reference is dense enough to have one.
     #[arg(long)]
     reference: Option<PathBuf>,
+    /// A JSON file of settings (the configuration root; `compare` for the comparison with the
+    /// reference, `baselines` for baselines fitted here); without it, those the rectification
+    /// ran with.
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 /// Runs the command and prints tables; fails (after writing metrics.json) when the
 /// registration onto the reference is not trusted.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let config = args.config.as_deref().map(Config::read).transpose()?;
     let evaluation = evaluate_and_plot(&EvalRequest {
         out_dir: &args.output,
         truth_dir: args.truth.as_deref(),
         capture_dir: args.capture.as_deref(),
         reference: args.reference.as_deref(),
         max_points: args.max_points,
+        config: config.as_ref(),
     })?;
     let m = &evaluation.metrics;
     if let Some(method) = &m.method {

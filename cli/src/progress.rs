@@ -1,6 +1,6 @@
 //! Progress bars for the pipeline's stages: one bar per stage, shown as the stage starts.
 
-use flyscan_pipeline::rectify_capture::Stage;
+use flyscan_pipeline::rectify::Stage;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use std::collections::HashMap;
 use std::sync::Mutex;

@@ -5,12 +5,12 @@ use crate::progress::StageBars;
 use anyhow::{Context as _, bail};
 use clap::Args;
 use clap::builder::PossibleValuesParser;
+use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
-use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
-use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture, rig_extrinsic};
-use flyscan_pipeline::rig::{Extrinsic, Rig};
+use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
+use flyscan_pipeline::rig::Rig;
 use flyscan_pipeline::trajectory::Trajectory;
 use std::path::PathBuf;
 
@@ -25,7 +25,8 @@ pub struct RectifyArgs {
     /// A rig.json whose extrinsic replaces the capture's (e.g. from `flyscan calibrate`).
     #[arg(long)]
     calibration: Option<PathBuf>,
-    /// A static capture to calibrate from first (`flyscan calibrate` with defaults).
+    /// A static capture to calibrate from first (`flyscan calibrate` with the config's
+    /// `calibrate` section).
     #[arg(long, conflicts_with = "calibration")]
     calibration_capture: Option<PathBuf>,
     /// A TUM trajectory of the camera (`t_world_camera`): skip motion estimation and rectify
@@ -35,7 +36,8 @@ pub struct RectifyArgs {
     /// Format of the rectified cloud.
     #[arg(long, default_value = "e57", value_parser = PossibleValuesParser::new(["e57", "las", "laz", "ply"]))]
     format: String,
-    /// A JSON file of stage settings (the `config` of a run.json); missing keys take defaults.
+    /// A JSON file of settings, every stage's section under one root (the `config` of a
+    /// run.json); missing keys take defaults, unknown ones are refused.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Replace the output folder if it exists.
@@ -49,92 +51,73 @@ pub struct RectifyArgs {
 
 /// Runs the command.
 pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
-    let config: PipelineConfig = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            serde_json::from_str(&text)
-                .with_context(|| format!("{} is not a pipeline config", path.display()))?
-        }
-        None => PipelineConfig::default(),
+    let config = match &args.config {
+        Some(path) => Config::read(path)?,
+        None => Config::default(),
     };
     let format = ScanFormat::from_extension(std::path::Path::new(&format!("x.{}", args.format)))
         .context("unknown format")?;
     let capture = Capture::open(&args.capture)?;
-    let (extrinsic, source) = match &args.calibration {
-        None if args.calibration_capture.is_some() => {
-            let dir = args
-                .calibration_capture
-                .as_deref()
-                .unwrap_or(std::path::Path::new(""));
-            let ex = flyscan_pipeline::calibrate::calibrate_capture_dir(dir)?;
-            (ex, format!("calibrated from {}", dir.display()))
-        }
-        Some(path) => {
-            let rig = Rig::read(path)?;
-            let Some(ex) = rig.extrinsic else {
+    let static_capture = args
+        .calibration_capture
+        .as_deref()
+        .map(Capture::open)
+        .transpose()?;
+    let extrinsic = match (&args.calibration, &static_capture) {
+        (Some(path), _) => {
+            let Some(extrinsic) = Rig::read(path)?.extrinsic else {
                 bail!("{}: the calibration file has no extrinsic", path.display());
             };
-            (ex, path.display().to_string())
-        }
-        None => {
-            let (ex, source) = rig_extrinsic(&capture, args.trajectory.is_some())?;
-            (Extrinsic::from_isometry(&ex), source.to_string())
-        }
-    };
-    let given = match &args.trajectory {
-        Some(path) => Some(Trajectory::read_tum(path)?),
-        None => None,
-    };
-    let bars = StageBars::new();
-    let output = rectify_capture(
-        &capture,
-        &extrinsic.camera_from_scanner(),
-        given.as_ref(),
-        &config,
-        &|stage, f| bars.stage(stage, f),
-    )?;
-    bars.clear();
-    let mut extra_files = Vec::new();
-    let baselines_started = std::time::Instant::now();
-    if args.baselines
-        && let (Some(tracks), Some(associations)) = (&output.tracks, &output.associations)
-    {
-        for (kind, result) in run_fitted_baselines(&capture, tracks, associations) {
-            match result {
-                Ok(t) => extra_files.push((
-                    format!("{BASELINES_DIR}/{kind}.tum"),
-                    t.to_tum().into_bytes(),
-                )),
-                Err(e) => tracing::warn!("baseline {kind} found no solution: {e}"),
+            ExtrinsicSource::Given {
+                extrinsic,
+                source: path.display().to_string(),
             }
         }
-    }
-    let baselines_s = baselines_started.elapsed().as_secs_f64();
+        (None, Some(static_capture)) => ExtrinsicSource::Calibrate(static_capture),
+        (None, None) => ExtrinsicSource::Rig,
+    };
+    let given = args
+        .trajectory
+        .as_deref()
+        .map(Trajectory::read_tum)
+        .transpose()?;
+    let request = RectifyRequest {
+        capture: &capture,
+        extrinsic,
+        trajectory: given.as_ref(),
+        baselines: args.baselines,
+    };
+    let bars = StageBars::new();
+    let rectification = rectify::run(&request, &config, &|stage, f| bars.stage(stage, f));
+    bars.clear();
+    let rectification = rectification?;
     let written = write_outputs(
         &args.output,
         &OutputRequest {
             capture: &capture,
-            output: &output,
+            output: &rectification,
             config: &config,
             format,
-            calibration_source: source,
             given_trajectory: args.trajectory.as_deref(),
-            extra_files,
         },
         args.overwrite,
     )?;
-    for w in &output.warnings {
+    for w in &rectification.warnings {
         tracing::warn!("{w}");
     }
-    let t = &output.timings;
+    for (kind, fitted) in &rectification.baselines {
+        if let Err(e) = fitted {
+            tracing::warn!("baseline {kind} found no solution: {e}");
+        }
+    }
+    let t = &rectification.timings;
     if args.baselines {
-        println!("baselines {baselines_s:.1} s");
+        println!("baselines {:.1} s", t.baselines_s);
     }
     println!(
         "rectified {} of {} points into {} ({} files); track {:.1} s, associate {:.1} s, motion {:.1} s, rectify {:.1} s, colour {:.1} s",
-        output.rectify.points_out,
-        output.rectify.points_in,
+        rectification.rectify.points_out,
+        rectification.rectify.points_in,
         args.output.display(),
         written.len(),
         t.track_s,

@@ -36,7 +36,7 @@ pub enum AssociationWindow {
 
 /// Settings of the association stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct AssociateConfig {
     pub window: AssociationWindow,
     /// Largest angular distance between a feature and its scan point, in pixels of the
@@ -182,7 +182,7 @@ pub(crate) fn associate_observations(
     extrinsic: &Isometry3<f64>,
     config: &AssociateConfig,
 ) -> Result<Associations> {
-    check_config(config)?;
+    config.validate()?;
     if !(width > 0.0 && height > 0.0) {
         return Err(Error::Stage(format!(
             "association: the tracks' image size {width}x{height} is empty"
@@ -286,21 +286,31 @@ pub(crate) fn associate_observations(
     })
 }
 
-fn check_config(c: &AssociateConfig) -> Result<()> {
-    let ok = c.max_distance_px.is_finite()
-        && c.max_distance_px > 0.0
-        && c.max_range_slope.is_finite()
-        && c.max_range_slope > 0.0
-        && c.min_range_m.is_finite()
-        && c.pole_margin_deg.is_finite()
-        && (0.0..90.0).contains(&c.pole_margin_deg)
-        && c.min_intensity.is_finite();
-    if ok {
+impl AssociateConfig {
+    /// Checks every setting; the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let r = crate::config::Rules::new("associate");
+        r.positive("max_distance_px", self.max_distance_px)?;
+        r.positive("max_range_slope", self.max_range_slope)?;
+        if !self.min_range_m.is_finite() {
+            return Err(r.fail(format!(
+                "min_range_m must be finite, got {}",
+                self.min_range_m
+            )));
+        }
+        if !(0.0..90.0).contains(&self.pole_margin_deg) {
+            return Err(r.fail(format!(
+                "pole_margin_deg must be in [0, 90), got {}",
+                self.pole_margin_deg
+            )));
+        }
+        if !self.min_intensity.is_finite() {
+            return Err(r.fail(format!(
+                "min_intensity must be finite, got {}",
+                self.min_intensity
+            )));
+        }
         Ok(())
-    } else {
-        Err(Error::Stage(format!(
-            "association: invalid configuration {c:?}"
-        )))
     }
 }
 

@@ -29,6 +29,13 @@ pub enum Error {
     /// missing extrinsic); the message names the cause.
     #[error("{0}")]
     Stage(String),
+    /// A setting of the configuration is out of its range or unknown; `section` is the root's
+    /// section (`track`, `motion`, ...) so the message says where to look.
+    #[error("config {section}: {message}")]
+    Config {
+        section: &'static str,
+        message: String,
+    },
     /// A step needs something rig.json does not say and the data cannot tell (DESIGN §3: every
     /// section is optional, each step asks only for what it uses). `field` is the rig.json
     /// field or section, `instead` what else would do (or why the data does not say it).
@@ -83,6 +90,14 @@ impl Error {
             step,
             field,
             instead: Some(instead.into()),
+        }
+    }
+
+    /// A bad setting in the root configuration's `section`.
+    pub fn config(section: &'static str, message: impl Into<String>) -> Self {
+        Error::Config {
+            section,
+            message: message.into(),
         }
     }
 

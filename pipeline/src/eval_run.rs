@@ -1,17 +1,16 @@
 //! `flyscan eval` as a library call: scores a rectification's output folder against a simulated
 //! capture's truth, a ground scan of the same site ([`crate::compare`]), or both — the method
-//! and every baseline of DESIGN §4 side by side — and writes metrics.json and the pictures. Baselines run on the same tracks and 2D-3D pairs as the method; when the
+//! and every baseline of DESIGN §4 side by side — and writes metrics.json and the pictures.
+//! Baselines run on the same tracks and 2D-3D pairs as the method; when the
 //! rectification did not save their trajectories, they are computed here (tracking and
 //! association are deterministic, so they see exactly the method's inputs).
 
-use crate::align::AlignConfig;
-use crate::align::inputs::{LoadOptions, load_input};
-use crate::baselines::{BaselineConfig, BaselineKind, run_baseline};
+use crate::align::inputs::load_input;
+use crate::baselines::{BaselineKind, FITTED_BASELINES};
 use crate::capture::Capture;
 use crate::compare::registration::RegistrationVerdict;
-use crate::compare::{
-    CompareConfig, CompareInput, ReferenceComparison, SeriesDistances, compare_to_reference,
-};
+use crate::compare::{CompareInput, ReferenceComparison, SeriesDistances, compare_to_reference};
+use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::evaluate::{
     TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory_with_errors,
@@ -20,8 +19,7 @@ use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
 };
-use crate::rectify::{RectifyConfig, rectify};
-use crate::rectify_capture::{StageTimings, track_and_associate};
+use crate::rectify::{fit_baselines, move_points, track_and_associate};
 use crate::trajectory::Trajectory;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
@@ -30,13 +28,6 @@ use std::path::Path;
 
 /// The metrics file name.
 pub const METRICS_FILE: &str = "metrics.json";
-
-/// The baselines every evaluation reports, after `raw`.
-pub const FITTED_BASELINES: [BaselineKind; 3] = [
-    BaselineKind::ConstantVelocity,
-    BaselineKind::SmoothC2,
-    BaselineKind::VisualOdometry,
-];
 
 /// metrics.json. Against the truth (a simulated capture): the method and each baseline under
 /// its own name. Against a ground scan: `reference`, the registration's verdict and each
@@ -86,6 +77,9 @@ pub struct EvalRequest<'a> {
     /// Evaluate at most this many evenly spaced points (0 = all against the truth, the
     /// comparison's own default against a reference).
     pub max_points: usize,
+    /// Settings of the comparison and of the baselines fitted here; None: those the
+    /// rectification ran with (its run.json).
+    pub config: Option<&'a Config>,
 }
 
 /// Scores `out_dir` against `truth_dir`; writes and returns the metrics (no pictures).
@@ -101,6 +95,7 @@ pub fn evaluate_output(
         capture_dir,
         reference: None,
         max_points,
+        config: None,
     };
     evaluate(&request, false).map(|e| e.metrics)
 }
@@ -146,6 +141,8 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
         ));
     }
     let run = read_run_record(out_dir)?;
+    let config = request.config.unwrap_or(&run.config);
+    config.validate()?;
     let capture = Capture::open(request.capture_dir.unwrap_or(&run.capture))?;
     let truth = request.truth_dir.map(Truth::read).transpose()?;
     let estimated = Trajectory::read_tum(&out_dir.join(TRAJECTORY_FILE))?;
@@ -158,8 +155,7 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     let mut trajectories = vec![("raw".to_string(), constant_pose_trajectory(&estimated))];
     let mut baseline_failures = BTreeMap::new();
     if run.given_trajectory.is_none() {
-        for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, &run.config)?
-        {
+        for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, config)? {
             match trajectory {
                 Ok(t) => trajectories.push((kind.name().to_string(), t)),
                 Err(e) => {
@@ -214,16 +210,12 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
             let named = std::iter::once(("method".to_string(), &estimated))
                 .chain(trajectories.iter().map(|(n, t)| (n.clone(), t)));
             for (name, trajectory) in named {
-                let (cloud, _) = rectify(
-                    &capture.scan,
-                    trajectory,
-                    &extrinsic,
-                    &RectifyConfig::default(),
-                )?;
+                let (cloud, _) =
+                    move_points(&capture.scan, trajectory, &extrinsic, &config.rectify)?;
                 series.push((name, cloud.points));
             }
             let (comparison, distances) =
-                compare_with_reference(out_dir, r, series, request.max_points)?;
+                compare_with_reference(out_dir, r, series, request.max_points, config)?;
             if plot {
                 let (figure, written) = plot_reference(out_dir, &comparison, &distances)?;
                 figures.extend(figure);
@@ -262,7 +254,9 @@ pub fn compare_output_with_reference(
     reference: &Path,
     write_dir: &Path,
 ) -> Result<Evaluation> {
-    let (comparison, distances) = compare_with_reference(out_dir, reference, Vec::new(), 0)?;
+    let run = read_run_record(out_dir)?;
+    let (comparison, distances) =
+        compare_with_reference(out_dir, reference, Vec::new(), 0, &run.config)?;
     std::fs::create_dir_all(write_dir).map_err(|e| Error::io(write_dir, e))?;
     let (figure, maps) = plot_reference(write_dir, &comparison, &distances)?;
     let metrics = Metrics {
@@ -302,10 +296,10 @@ fn compare_with_reference(
     reference_path: &Path,
     series: Vec<(String, Vec<[f64; 3]>)>,
     max_points: usize,
+    config: &Config,
 ) -> Result<(ReferenceComparison, Vec<(String, SeriesDistances)>)> {
-    let options = LoadOptions::default();
-    let reference = load_input(reference_path, &options)?;
-    let mut method = load_input(out_dir, &options)?.cloud;
+    let reference = load_input(reference_path, config)?;
+    let mut method = load_input(out_dir, config)?.cloud;
     method.name = "method".into();
     let series: Vec<CompareInput> = if series.is_empty() {
         vec![CompareInput {
@@ -323,17 +317,12 @@ fn compare_with_reference(
             })
             .collect()
     };
-    let mut config = CompareConfig::default();
+    let mut compare = config.compare.clone();
     if max_points > 0 {
-        config.max_points = max_points;
+        compare.max_points = max_points;
     }
-    let (comparison, distances) = compare_to_reference(
-        &method,
-        &series,
-        &reference.cloud,
-        &AlignConfig::default(),
-        &config,
-    );
+    let (comparison, distances) =
+        compare_to_reference(&method, &series, &reference.cloud, &config.align, &compare);
     tracing::info!(verdict = ?comparison.registration.verdict, "compared with the reference");
     Ok((comparison, distances))
 }
@@ -457,7 +446,7 @@ fn baseline_trajectories(
     out_dir: &Path,
     capture: &Capture,
     extrinsic: &Isometry3<f64>,
-    config: &crate::rectify_capture::PipelineConfig,
+    config: &Config,
 ) -> Result<Vec<(BaselineKind, Result<Trajectory>)>> {
     let dir = out_dir.join(BASELINES_DIR);
     let path = |k: BaselineKind| dir.join(format!("{}.tum", k.name()));
@@ -467,10 +456,14 @@ fn baseline_trajectories(
             .map(|&k| (k, Trajectory::read_tum(&path(k))))
             .collect());
     }
-    let mut timings = StageTimings::default();
-    let (tracks, associations) =
-        track_and_associate(capture, extrinsic, config, &mut timings, &|_, _| {})?;
-    let results = run_fitted_baselines(capture, &tracks, &associations);
+    let (tracks, associations) = track_and_associate(capture, extrinsic, config, &|_, _| {})?;
+    let results = fit_baselines(
+        capture,
+        &tracks,
+        &associations,
+        &config.baselines,
+        &|_, _| {},
+    );
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     for (kind, r) in &results {
         if let Ok(t) = r {
@@ -478,21 +471,4 @@ fn baseline_trajectories(
         }
     }
     Ok(results)
-}
-
-/// Runs every fitted baseline on the method's inputs; each may fail on its own.
-pub fn run_fitted_baselines(
-    capture: &Capture,
-    tracks: &crate::track::TrackSet,
-    associations: &crate::associate::Associations,
-) -> Vec<(BaselineKind, Result<Trajectory>)> {
-    let config = BaselineConfig::default();
-    FITTED_BASELINES
-        .iter()
-        .map(|&k| {
-            let r = run_baseline(k, &capture.frames, tracks, associations, &config)
-                .map(|b| b.trajectory);
-            (k, r)
-        })
-        .collect()
 }

@@ -88,15 +88,10 @@ pub fn landmarks_from_pairs(
 
 /// Landmarks of a rectification, placed by its trajectory (the refined spline when the
 /// motion was estimated); None when it did not track (a given trajectory).
-pub fn landmarks_of_output(
-    output: &crate::rectify_capture::RectifyOutput,
-) -> Option<Vec<Landmark>> {
-    let (tracks, associations) = (output.tracks.as_ref()?, output.associations.as_ref()?);
-    let pose = |t: f64| match &output.motion {
-        Some(m) => Some(m.spline.pose(t)),
-        None => output.trajectory.pose_at_clamped(t),
-    };
-    Some(landmarks_from_pairs(tracks, associations, &pose))
+pub fn landmarks_of_output(output: &crate::rectify::Rectification) -> Option<Vec<Landmark>> {
+    let e = output.estimation.as_ref()?;
+    let pose = |t: f64| Some(e.motion.spline.pose(t));
+    Some(landmarks_from_pairs(&e.tracks, &e.associations, &pose))
 }
 
 /// Tracks and associates a capture's frames and places the landmarks with a known trajectory

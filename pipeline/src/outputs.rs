@@ -3,9 +3,10 @@
 //! the end, so a failed run never leaves a half-written result under the final name.
 
 use crate::capture::Capture;
+use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, write_atomically, write_scan};
-use crate::rectify_capture::{PipelineConfig, RectifyOutput};
+use crate::rectify::Rectification;
 use crate::rig::Extrinsic;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -39,7 +40,8 @@ pub struct RunRecord {
     /// The trajectory file given instead of estimation, if any.
     pub given_trajectory: Option<PathBuf>,
     pub output_format: String,
-    pub config: PipelineConfig,
+    /// The whole configuration the rectification ran with.
+    pub config: Config,
 }
 
 /// Reads run.json from an output folder.
@@ -62,13 +64,11 @@ pub fn rectified_file_name(format: ScanFormat) -> &'static str {
 /// Everything needed to write one run's outputs.
 pub struct OutputRequest<'a> {
     pub capture: &'a Capture,
-    pub output: &'a RectifyOutput,
-    pub config: &'a PipelineConfig,
+    pub output: &'a Rectification,
+    pub config: &'a Config,
     pub format: ScanFormat,
-    pub calibration_source: String,
+    /// The trajectory file given instead of estimation, recorded in run.json.
     pub given_trajectory: Option<&'a Path>,
-    /// Extra files (relative name, bytes) to place in the folder, e.g. the report's pictures.
-    pub extra_files: Vec<(String, Vec<u8>)>,
 }
 
 /// Writes the outputs into `out_dir` (created; must not exist or be empty unless `overwrite`).
@@ -129,7 +129,7 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
 
     let calibration = CalibrationRecord {
         extrinsic: Extrinsic::from_isometry(&r.output.extrinsic_camera_scanner),
-        source: r.calibration_source.clone(),
+        source: r.output.calibration_source.clone(),
     };
     write_json(&dir.join(CALIBRATION_FILE), &calibration)?;
     names.push(CALIBRATION_FILE.into());
@@ -164,13 +164,18 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
     write_json(&dir.join(RUN_FILE), &run)?;
     names.push(RUN_FILE.into());
 
-    for (name, bytes) in &r.extra_files {
-        let path = dir.join(name);
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    // The baselines fitted on the same inputs, for `flyscan eval`; one that found no solution
+    // is named in diagnostics.json instead.
+    if r.output.baselines.iter().any(|(_, fitted)| fitted.is_ok()) {
+        let folder = dir.join(BASELINES_DIR);
+        std::fs::create_dir_all(&folder).map_err(|e| Error::io(&folder, e))?;
+        for (kind, fitted) in &r.output.baselines {
+            if let Ok(t) = fitted {
+                let name = format!("{BASELINES_DIR}/{}.tum", kind.name());
+                t.write_tum(&dir.join(&name))?;
+                names.push(name);
+            }
         }
-        write_atomically(&path, bytes)?;
-        names.push(name.clone());
     }
     Ok(names)
 }
@@ -215,7 +220,7 @@ fn write_report(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
         rotations_deg: &rotations,
     };
     figures.push(plot_trajectory(series, None, &dir.join("trajectory"))?);
-    if let Some(m) = &out.motion {
+    if let Some(m) = out.estimation.as_ref().map(|e| &e.motion) {
         let pairs: Vec<u32> = m.diagnostics.frames.iter().map(|f| f.pairs).collect();
         let residuals: Vec<f64> = m
             .diagnostics
@@ -258,11 +263,19 @@ fn write_report(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
 }
 
 /// diagnostics.json: per stage counts, residuals, timings and warnings.
-pub fn diagnostics_json(output: &RectifyOutput) -> serde_json::Value {
+pub fn diagnostics_json(output: &Rectification) -> serde_json::Value {
+    let estimation = output.estimation.as_ref();
+    let baseline_failures: std::collections::BTreeMap<&str, String> = output
+        .baselines
+        .iter()
+        .filter_map(|(kind, fitted)| fitted.as_ref().err().map(|e| (kind.name(), e.to_string())))
+        .collect();
     serde_json::json!({
         "timings_s": output.timings,
         "warnings": output.warnings,
-        "track": output.tracks.as_ref().map(|t| serde_json::json!({
+        "calibrate": output.calibration,
+        "baseline_failures": baseline_failures,
+        "track": estimation.map(|e| &e.tracks).map(|t| serde_json::json!({
             "tracks": t.tracks.len(),
             "summary": {
                 "tracks_started": t.diagnostics.tracks_started,
@@ -272,8 +285,8 @@ pub fn diagnostics_json(output: &RectifyOutput) -> serde_json::Value {
             },
             "frames": t.diagnostics.frames,
         })),
-        "associate": output.associations.as_ref().map(|a| &a.diagnostics),
-        "motion": output.motion.as_ref().map(|m| &m.diagnostics),
+        "associate": estimation.map(|e| &e.associations.diagnostics),
+        "motion": estimation.map(|e| &e.motion.diagnostics),
         "rectify": output.rectify,
     })
 }

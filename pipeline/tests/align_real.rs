@@ -7,7 +7,8 @@
 //!   turned by 110° and moved by 3.6 m: the geometric route must find that on real clutter
 //!   (pipes, a pump, walls) in a scene a hundred times smaller than the simulated temple.
 
-use flyscan_pipeline::align::inputs::{LoadOptions, load_input};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::align::inputs::load_input;
 use flyscan_pipeline::align::{AlignCloud, AlignConfig, Route, align_scans};
 use flyscan_pipeline::formats::read_single_scan;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -22,7 +23,7 @@ const A_MOVED_BY_M: [f64; 3] = [0.83276, 2.05460, 0.0];
 
 #[test]
 fn pdal_moved_scan_is_registered_without_a_guess() {
-    let options = LoadOptions::default();
+    let options = Config::default();
     for (fixed, moved) in [("A_B", "A_moved_B"), ("A4", "A4_moved")] {
         let inputs: Vec<_> = [fixed, moved]
             .iter()

@@ -6,15 +6,17 @@
 //! Truth: `T_W1_W2 = T_SC1(t1_mid0)⁻¹ · T_SC2(t2_mid0)`, W = the camera at each capture's first
 //! frame exposure midpoint (a static capture's W is its C).
 
-use flyscan_pipeline::align::inputs::{LoadOptions, load_input};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::align::inputs::load_input;
 use flyscan_pipeline::align::output::{TransformsFile, diagnostics_json, write_alignment};
 use flyscan_pipeline::align::{AlignCloud, AlignConfig, Route, RouteChoice, align_scans};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::landmarks::landmarks_with_trajectory;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
-use flyscan_pipeline::rectify::{RectifyConfig, rectify};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture};
+use flyscan_pipeline::rectify::{
+    self, ExtrinsicSource, RectifyConfig, RectifyRequest, move_points,
+};
 use flyscan_pipeline::track::TrackConfig;
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
@@ -112,14 +114,14 @@ fn truly_rectified(capture: &Path) -> AlignCloud {
     let extrinsic = c.rig.extrinsic.expect("given").camera_from_scanner();
     let trajectory = true_trajectory(capture);
     let (cloud, _) =
-        rectify(&c.scan, &trajectory, &extrinsic, &RectifyConfig::default()).expect("rectify");
-    let options = LoadOptions::default();
+        move_points(&c.scan, &trajectory, &extrinsic, &RectifyConfig::default()).expect("rectify");
+    let config = Config::default();
     let landmarks = landmarks_with_trajectory(
         &c,
         &extrinsic,
         &trajectory,
-        &options.track,
-        &options.associate,
+        &config.track,
+        &config.associate,
     )
     .expect("landmarks");
     AlignCloud {
@@ -180,7 +182,7 @@ fn aerial_to_aerial_ten_metres_and_ninety_degrees_apart() {
 fn aerial_to_static_ground_scan_by_landmarks_in_the_hall() {
     let s = sims();
     let (h1, hg) = (s.root.join("h1"), s.root.join("hg"));
-    let ground = load_input(&hg, &LoadOptions::default()).expect("static capture");
+    let ground = load_input(&hg, &Config::default()).expect("static capture");
     assert!(
         ground
             .cloud
@@ -200,7 +202,7 @@ fn aerial_to_static_ground_scan_by_landmarks_in_the_hall() {
 fn aerial_to_static_ground_scan_by_the_geometric_fallback() {
     let s = sims();
     let (a1, g) = (s.root.join("a1"), s.root.join("g"));
-    let ground = load_input(&g, &LoadOptions::default()).expect("static capture");
+    let ground = load_input(&g, &Config::default()).expect("static capture");
     let clouds = [truly_rectified(&a1), ground.cloud];
     let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect("aligned");
     let (dt, dr) = errors(&a.transforms[1], &truth_between(&a1, &g));
@@ -220,10 +222,14 @@ fn estimated_rectifications_align_through_the_output_folders() {
     let mut folders = Vec::new();
     for name in ["a1", "a2"] {
         let capture = Capture::open(&s.root.join(name)).expect("capture");
-        let extrinsic = capture.rig.extrinsic.expect("given").camera_from_scanner();
-        let config = PipelineConfig::default();
-        let output =
-            rectify_capture(&capture, &extrinsic, None, &config, &|_, _| {}).expect("rectify");
+        let config = Config::default();
+        let request = RectifyRequest {
+            capture: &capture,
+            extrinsic: ExtrinsicSource::Rig,
+            trajectory: None,
+            baselines: false,
+        };
+        let output = rectify::run(&request, &config, &|_, _| {}).expect("rectify");
         let dir = out.path().join(format!("r{name}"));
         write_outputs(
             &dir,
@@ -232,9 +238,7 @@ fn estimated_rectifications_align_through_the_output_folders() {
                 output: &output,
                 config: &config,
                 format: flyscan_pipeline::formats::ScanFormat::E57,
-                calibration_source: "rig.json".into(),
                 given_trajectory: None,
-                extra_files: Vec::new(),
             },
             false,
         )
@@ -245,18 +249,15 @@ fn estimated_rectifications_align_through_the_output_folders() {
         );
         folders.push(dir);
     }
-    let options = LoadOptions {
-        retrack_missing: false,
-        ..LoadOptions::default()
-    };
+    let mut config = Config::default();
+    config.align.retrack_missing = false;
     let inputs: Vec<_> = folders
         .iter()
-        .map(|f| load_input(f, &options).expect("load"))
+        .map(|f| load_input(f, &config).expect("load"))
         .collect();
     assert!(inputs.iter().all(|i| i.landmark_source == "landmarks.bin"));
     let clouds: Vec<AlignCloud> = inputs.iter().map(|i| i.cloud.clone()).collect();
-    let config = AlignConfig::default();
-    let a = align_scans(&clouds, None, &config, &|_| {}).expect("aligned");
+    let a = align_scans(&clouds, None, &config.align, &|_| {}).expect("aligned");
     let (dt, dr) = errors(
         &a.transforms[1],
         &truth_between(&s.root.join("a1"), &s.root.join("a2")),
@@ -282,7 +283,7 @@ fn estimated_rectifications_align_through_the_output_folders() {
     );
     assert!(image::image_dimensions(result.join("top_view.png")).is_ok());
     // ICP alone from the found transforms reproduces them.
-    let again = align_scans(&clouds, Some(&a.transforms), &config, &|_| {}).expect("guess");
+    let again = align_scans(&clouds, Some(&a.transforms), &config.align, &|_| {}).expect("guess");
     assert_eq!(
         again.pairs[1].as_ref().map(|p| p.1.route),
         Some(Route::Guess)
@@ -296,8 +297,8 @@ fn estimated_rectifications_align_through_the_output_folders() {
 fn inputs_that_cannot_be_aligned_are_errors() {
     assert!(align_scans(&[], None, &AlignConfig::default(), &|_| {}).is_err());
     let empty = tempfile::tempdir().expect("tempdir");
-    assert!(load_input(empty.path(), &LoadOptions::default()).is_err());
-    assert!(load_input(&empty.path().join("missing.e57"), &LoadOptions::default()).is_err());
+    assert!(load_input(empty.path(), &Config::default()).is_err());
+    assert!(load_input(&empty.path().join("missing.e57"), &Config::default()).is_err());
     // Two unrelated clouds: a plane and a line of points far away.
     let plane: Vec<[f64; 3]> = (0..400)
         .map(|i| [f64::from(i % 20) * 0.3, f64::from(i / 20) * 0.3, 0.0])

@@ -8,6 +8,7 @@
 //! order by both measures (series whose truth medians lie within 25 % of each other are a
 //! tie). A reference of another scene is refused with its reason.
 
+use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::eval_run::{
     EVALUATION_PAGE, EvalRequest, REFERENCE_HISTOGRAM_STEM, evaluate_and_plot,
@@ -15,7 +16,7 @@ use flyscan_pipeline::eval_run::{
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture};
+use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -81,16 +82,15 @@ fn sims() -> &'static Sims {
 
 fn rectify(capture_dir: &Path, out_dir: &Path) {
     let capture = Capture::open(capture_dir).expect("open capture");
-    let extrinsic = capture.rig.extrinsic.expect("extrinsic given");
-    let config = PipelineConfig::default();
-    let output = rectify_capture(
-        &capture,
-        &extrinsic.camera_from_scanner(),
-        None,
-        &config,
-        &|_, _| {},
-    )
-    .expect("rectify");
+    assert!(capture.rig.extrinsic.is_some(), "extrinsic given");
+    let config = Config::default();
+    let request = RectifyRequest {
+        capture: &capture,
+        extrinsic: ExtrinsicSource::Rig,
+        trajectory: None,
+        baselines: false,
+    };
+    let output = rectify::run(&request, &config, &|_, _| {}).expect("rectify");
     write_outputs(
         out_dir,
         &OutputRequest {
@@ -98,9 +98,7 @@ fn rectify(capture_dir: &Path, out_dir: &Path) {
             output: &output,
             config: &config,
             format: ScanFormat::Ply,
-            calibration_source: "rig.json".into(),
             given_trajectory: None,
-            extra_files: Vec::new(),
         },
         false,
     )
@@ -146,6 +144,7 @@ fn check_scene(scene: &str) {
         capture_dir: Some(&capture),
         reference: Some(&root.join(format!("{scene}-ground"))),
         max_points: 0,
+        config: None,
     })
     .expect("evaluate");
     let m = &e.metrics;
@@ -268,6 +267,7 @@ fn a_ground_scan_of_another_site_is_refused_with_its_reason() {
         capture_dir: Some(&root.join("hall-aerial")),
         reference: Some(&root.join("temple-ground")),
         max_points: 0,
+        config: None,
     })
     .expect("an evaluation with a verdict");
     let why = e.metrics.reference_refusal().expect("refused");

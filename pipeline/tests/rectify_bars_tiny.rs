@@ -4,11 +4,12 @@
 //! p95 ≤ 6 cm, ≥ 10x below raw; tiny captures have a quarter of the pixels and of the frames
 //! and a 5 s scan, so the thresholds here are wider (measured figures in bench/RESULTS.md).
 
+use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::eval_run::evaluate_output;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, rectify_capture};
+use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 
 /// Largest median point error of the method at tiny, metres.
@@ -27,16 +28,15 @@ fn check(scene: SceneKind, motion: MotionKind, seed: u64) {
     };
     flyscan_sim::simulate(&config, &cap_dir, &|_| {}).expect("simulate");
     let capture = Capture::open(&cap_dir).expect("open capture");
-    let extrinsic = capture.rig.extrinsic.expect("extrinsic given");
-    let pipeline = PipelineConfig::default();
-    let output = rectify_capture(
-        &capture,
-        &extrinsic.camera_from_scanner(),
-        None,
-        &pipeline,
-        &|_, _| {},
-    )
-    .expect("rectify");
+    assert!(capture.rig.extrinsic.is_some(), "extrinsic given");
+    let pipeline = Config::default();
+    let request = RectifyRequest {
+        capture: &capture,
+        extrinsic: ExtrinsicSource::Rig,
+        trajectory: None,
+        baselines: false,
+    };
+    let output = rectify::run(&request, &pipeline, &|_, _| {}).expect("rectify");
     let out_dir = tmp.path().join("out");
     write_outputs(
         &out_dir,
@@ -45,9 +45,7 @@ fn check(scene: SceneKind, motion: MotionKind, seed: u64) {
             output: &output,
             config: &pipeline,
             format: ScanFormat::Ply,
-            calibration_source: "rig.json".into(),
             given_trajectory: None,
-            extra_files: Vec::new(),
         },
         false,
     )

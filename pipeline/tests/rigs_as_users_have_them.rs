@@ -7,15 +7,16 @@
 //!   aligned;
 //! - bare scan files of every extension flyscan reads accepted where a static capture is.
 
-use flyscan_pipeline::align::inputs::{InputKind, LoadOptions, load_input};
-use flyscan_pipeline::align::run::{AlignRequest, align_inputs};
-use flyscan_pipeline::align::{AlignConfig, RouteChoice};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::align::RouteChoice;
+use flyscan_pipeline::align::inputs::{InputKind, load_input};
+use flyscan_pipeline::align::{self, AlignRequest};
 use flyscan_pipeline::capture::{Capture, PointTimes};
 use flyscan_pipeline::formats::{ScanFormat, read_single_scan, write_scan};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{
-    PipelineConfig, SCANNER_ONLY_SOURCE, rectify_capture, rig_extrinsic,
+use flyscan_pipeline::rectify::{
+    self, ExtrinsicSource, Rectification, RectifyRequest, SCANNER_ONLY_SOURCE, rig_extrinsic,
 };
 use flyscan_pipeline::scan::Scan;
 use flyscan_pipeline::trajectory::Trajectory;
@@ -103,14 +104,8 @@ fn a_scan_only_las_is_rectified_with_a_given_trajectory() {
         let tum = tmp.path().join("poses.tum");
         std::fs::write(&tum, trajectory.to_tum()).expect("tum");
         let trajectory = Trajectory::read_tum(&tum).expect("read back");
-        let output = rectify_capture(
-            &capture,
-            &ex,
-            Some(&trajectory),
-            &PipelineConfig::default(),
-            &|_, _| {},
-        )
-        .expect("rectified");
+        let output =
+            rectify_with(&capture, ExtrinsicSource::Rig, Some(&trajectory)).expect("rectified");
         assert_eq!(output.rectify.points_out, 110_000);
         // Every point sits where the trajectory at its own time puts it: p_W = T(t) E p_L.
         let times = output.rectified.time_s.as_ref().expect("times kept");
@@ -132,11 +127,9 @@ fn a_scan_only_las_is_rectified_with_a_given_trajectory() {
             &OutputRequest {
                 capture: &capture,
                 output: &output,
-                config: &PipelineConfig::default(),
+                config: &Config::default(),
                 format: ScanFormat::Las,
-                calibration_source: source.to_string(),
                 given_trajectory: Some(&tum),
-                extra_files: Vec::new(),
             },
             false,
         )
@@ -163,15 +156,9 @@ fn a_scan_that_cannot_be_dated_is_refused_by_rectify_only() {
     let capture = Capture::open(&cap).expect("opens");
     assert!(matches!(capture.point_times, PointTimes::Unknown { .. }));
     let trajectory = moving_trajectory(0.0, 1.0);
-    let e = rectify_capture(
-        &capture,
-        &Isometry3::identity(),
-        Some(&trajectory),
-        &PipelineConfig::default(),
-        &|_, _| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let e = rectify_with(&capture, identity(), Some(&trajectory))
+        .unwrap_err()
+        .to_string();
     assert!(
         e.starts_with("rectify needs rig.json's scanner.start_time_s"),
         "{e}"
@@ -188,14 +175,7 @@ fn a_scan_that_cannot_be_dated_is_refused_by_rectify_only() {
     };
     // rowIndex 0..1073 and columnIndex 0..344 (tests/data/README.md).
     assert_eq!((grid.rows, grid.profiles), (1074, 345));
-    let out = rectify_capture(
-        &capture,
-        &Isometry3::identity(),
-        Some(&trajectory),
-        &PipelineConfig::default(),
-        &|_, _| {},
-    )
-    .expect("rectified");
+    let out = rectify_with(&capture, identity(), Some(&trajectory)).expect("rectified");
     assert_eq!(out.rectify.points_out, capture.scan.len());
 }
 
@@ -258,17 +238,15 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
         let part = pump_part(&scan, *from, *to, &m.inverse());
         write_scan(&dir.join("scan.e57"), &part, ScanFormat::E57).expect("scan");
         std::fs::write(dir.join("rig.json"), rig_text(e.as_ref())).expect("rig");
-        let loaded = load_input(&dir, &LoadOptions::default()).expect("a static capture loads");
+        let loaded = load_input(&dir, &Config::default()).expect("a static capture loads");
         assert_eq!(loaded.kind, InputKind::StaticCapture);
         assert!(loaded.cloud.landmarks.is_none());
         folders.push(dir);
     }
-    let config = AlignConfig {
-        route: RouteChoice::Auto,
-        ..AlignConfig::default()
-    };
+    let mut config = Config::default();
+    config.align.route = RouteChoice::Auto;
     let out = tmp.path().join("aligned");
-    let run = align_inputs(
+    let run = align::run(
         &AlignRequest {
             inputs: &folders,
             guesses: None,
@@ -318,8 +296,7 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
     for (rel, points) in files {
         let path = data(rel);
         assert!(path.exists(), "missing sample {}", path.display());
-        let loaded =
-            load_input(&path, &LoadOptions::default()).unwrap_or_else(|e| panic!("{rel}: {e}"));
+        let loaded = load_input(&path, &Config::default()).unwrap_or_else(|e| panic!("{rel}: {e}"));
         assert_eq!(loaded.kind, InputKind::ScanFile, "{rel}");
         assert!(!loaded.cloud.points.is_empty(), "{rel}");
         if let Some(n) = points {
@@ -338,7 +315,7 @@ fn bare_scan_files_of_every_extension_are_accepted_as_static_scans() {
         let dir = tmp.path().join(name);
         std::fs::create_dir_all(&dir).expect("dir");
         std::fs::copy(data(rel), dir.join(name)).expect("copy");
-        let loaded = load_input(&dir, &LoadOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+        let loaded = load_input(&dir, &Config::default()).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(loaded.kind, InputKind::StaticCapture);
         assert!(
             Capture::open(&dir).is_ok(),
@@ -373,19 +350,36 @@ fn an_aerial_capture_keeps_the_overlap_check() {
     // It opens (as a static capture it would be fine) but is not rectifiable, with or without
     // a given trajectory.
     let capture = Capture::open(&dir).expect("opens");
-    let extrinsic = capture.rig.extrinsic.expect("given").camera_from_scanner();
+    assert!(capture.rig.extrinsic.is_some(), "given");
     let (t0, t1) = capture.scan.time_range().expect("times");
     let trajectory = moving_trajectory(t0, t1);
     for given in [None, Some(&trajectory)] {
-        let e = rectify_capture(
-            &capture,
-            &extrinsic,
-            given,
-            &PipelineConfig::default(),
-            &|_, _| {},
-        )
-        .unwrap_err()
-        .to_string();
+        let e = rectify_with(&capture, ExtrinsicSource::Rig, given)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("do not overlap in time"), "{e}");
+    }
+}
+
+/// Rectifies with the default configuration, no baselines.
+fn rectify_with(
+    capture: &Capture,
+    extrinsic: ExtrinsicSource<'_>,
+    trajectory: Option<&Trajectory>,
+) -> flyscan_pipeline::Result<Rectification> {
+    let request = RectifyRequest {
+        capture,
+        extrinsic,
+        trajectory,
+        baselines: false,
+    };
+    rectify::run(&request, &Config::default(), &|_, _| {})
+}
+
+/// The identity extrinsic: a scanner alone, its trajectory its own pose.
+fn identity() -> ExtrinsicSource<'static> {
+    ExtrinsicSource::Given {
+        extrinsic: flyscan_pipeline::rig::Extrinsic::from_isometry(&Isometry3::identity()),
+        source: "identity".into(),
     }
 }

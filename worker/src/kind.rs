@@ -96,6 +96,7 @@ impl From<flyscan_pipeline::Error> for JobFailure {
             E::Invalid { .. } => ("invalid_input", false),
             E::Unsupported { .. } => ("unsupported", false),
             E::Stage(_) => ("stage", false),
+            E::Config { .. } => ("invalid_params", false),
             // The capture's rig.json lacks what the step needs: the user's to fix.
             E::RigNeeds { .. } => ("invalid_input", false),
         };

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of ICP.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct IcpConfig {
     /// Pairing distance of the first (coarsest) stage.
     pub max_correspondence_m: f64,

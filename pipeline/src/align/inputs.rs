@@ -6,8 +6,8 @@
 //! no images, so only the geometric route applies).
 
 use super::AlignCloud;
-use crate::associate::AssociateConfig;
 use crate::capture::{Capture, RIG_FILE, SCAN_FILES};
+use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, read_scans, read_single_scan};
 use crate::geometry::transform_point;
@@ -19,7 +19,6 @@ use crate::outputs::{
     rectified_file_name,
 };
 use crate::scan::Scan;
-use crate::track::TrackConfig;
 use crate::trajectory::Trajectory;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
@@ -32,30 +31,6 @@ pub enum InputKind {
     RectifyOutput,
     StaticCapture,
     ScanFile,
-}
-
-/// How landmarks are found where a folder has none stored.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct LoadOptions {
-    pub track: TrackConfig,
-    pub associate: AssociateConfig,
-    /// Frames tracked in a static capture.
-    pub static_tracked_frames: usize,
-    /// Track a rectify output's capture again when it has no landmarks.bin (e.g. it was
-    /// rectified with a given trajectory).
-    pub retrack_missing: bool,
-}
-
-impl Default for LoadOptions {
-    fn default() -> Self {
-        LoadOptions {
-            track: TrackConfig::default(),
-            associate: AssociateConfig::default(),
-            static_tracked_frames: 4,
-            retrack_missing: true,
-        }
-    }
 }
 
 /// One loaded input: the cloud to register and the full scan (attributes kept) to merge.
@@ -76,14 +51,15 @@ fn name_of(path: &Path) -> String {
         .unwrap_or_else(|| path.display().to_string())
 }
 
-/// Loads one input (see the module comment for the kinds).
-pub fn load_input(path: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+/// Loads one input (see the module comment for the kinds); landmarks a folder lacks are found
+/// with the configuration's `track`, `associate` and `align` sections.
+pub fn load_input(path: &Path, config: &Config) -> Result<LoadedScan> {
     if path.is_dir() {
         if path.join(RUN_FILE).exists() {
-            return load_rectify_output(path, options);
+            return load_rectify_output(path, config);
         }
         if path.join(RIG_FILE).exists() || SCAN_FILES.iter().any(|f| path.join(f).exists()) {
-            return load_static_capture(path, options);
+            return load_static_capture(path, config);
         }
         return Err(Error::invalid(
             path,
@@ -103,7 +79,7 @@ pub fn load_input(path: &Path, options: &LoadOptions) -> Result<LoadedScan> {
     load_scan_file(path)
 }
 
-fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+fn load_rectify_output(dir: &Path, config: &Config) -> Result<LoadedScan> {
     let run = read_run_record(dir)?;
     let format = ScanFormat::from_extension(Path::new(&format!("x.{}", run.output_format)))
         .unwrap_or(ScanFormat::E57);
@@ -111,7 +87,7 @@ fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
     let lm_path = dir.join(LANDMARKS_FILE);
     let (landmarks, landmark_source) = if lm_path.exists() {
         (Some(read_landmarks(&lm_path)?), LANDMARKS_FILE.to_string())
-    } else if options.retrack_missing {
+    } else if config.align.retrack_missing {
         let capture = Capture::open(&run.capture)?;
         if capture.frames.len() < 2 {
             (None, "none: the capture has no frames".to_string())
@@ -125,8 +101,8 @@ fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
                 &capture,
                 &cal.extrinsic.camera_from_scanner(),
                 &trajectory,
-                &options.track,
-                &options.associate,
+                &config.track,
+                &config.associate,
             )?;
             (Some(lm), "tracked again with trajectory.tum".to_string())
         }
@@ -149,7 +125,7 @@ fn load_rectify_output(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
 /// A static capture: with its extrinsic the scan is moved into C and the frames' features give
 /// landmarks; without one (`{}`, a scanner alone) the scan stays in L, its own pose applied as
 /// for a scan file, and only the geometric route applies to it.
-fn load_static_capture(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> {
+fn load_static_capture(dir: &Path, config: &Config) -> Result<LoadedScan> {
     let capture = Capture::open(dir)?;
     let Some(extrinsic) = capture.rig.extrinsic.map(|e| e.camera_from_scanner()) else {
         let mut scan = capture.scan.clone();
@@ -200,13 +176,13 @@ fn load_static_capture(dir: &Path, options: &LoadOptions) -> Result<LoadedScan> 
         let lm = landmarks_of_static_capture(
             &capture,
             &extrinsic,
-            options.static_tracked_frames,
-            &options.track,
-            &options.associate,
+            config.align.static_tracked_frames,
+            &config.track,
+            &config.associate,
         )?;
         (
             Some(lm),
-            format!("{} tracked frames", options.static_tracked_frames),
+            format!("{} tracked frames", config.align.static_tracked_frames),
         )
     };
     Ok(LoadedScan {

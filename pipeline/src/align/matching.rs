@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of descriptor matching.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct MatchConfig {
     /// Largest Hamming distance of a match, bits of 256.
     pub max_hamming: u32,

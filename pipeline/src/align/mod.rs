@@ -29,6 +29,10 @@ pub mod ransac;
 pub mod run;
 pub mod voxel;
 
+pub use run::{AlignRequest, AlignRun, run};
+
+use crate::config::Rules;
+use crate::error::Result;
 use crate::landmarks::Landmark;
 use icp::{IcpConfig, IcpResult, IcpTarget, icp_point_to_plane, tight_share};
 use knn::PointIndex;
@@ -100,7 +104,7 @@ pub enum Route {
 /// Settings of the geometric fallback (the lengths follow Open3D's global-registration
 /// recipe: normals at 2, features at 5, inliers at 1.5 voxels).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GeometricConfig {
     /// Voxel of the clouds features are computed on.
     pub voxel_m: f64,
@@ -140,7 +144,7 @@ impl Default for GeometricConfig {
 
 /// Settings of alignment, stored with every result.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct AlignConfig {
     pub route: RouteChoice,
     /// Voxel the clouds are thinned to for ICP (0 = every point).
@@ -167,6 +171,11 @@ pub struct AlignConfig {
     pub hypotheses: usize,
     /// Clouds of at most this many points skip features: every pair is a putative match.
     pub all_pairs_max_points: usize,
+    /// Frames tracked in a static capture for its landmarks.
+    pub static_tracked_frames: usize,
+    /// Track a rectify output's capture again when it has no landmarks.bin (e.g. it was
+    /// rectified with a given trajectory).
+    pub retrack_missing: bool,
 }
 
 impl Default for AlignConfig {
@@ -187,8 +196,79 @@ impl Default for AlignConfig {
             min_score: 0.2,
             hypotheses: 4,
             all_pairs_max_points: 64,
+            static_tracked_frames: 4,
+            retrack_missing: true,
         }
     }
+}
+
+impl AlignConfig {
+    /// Checks every setting; the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let r = Rules::new("align");
+        r.non_negative("icp_voxel_m", self.icp_voxel_m)?;
+        r.at_least("normal_neighbours", self.normal_neighbours, 3)?;
+        r.positive("normal_radius_m", self.normal_radius_m)?;
+        r.non_negative("normal_spacings", self.normal_spacings)?;
+        r.non_negative("icp_spacings", self.icp_spacings)?;
+        r.positive("max_landmark_spread_m", self.max_landmark_spread_m)?;
+        r.positive("score_residual_m", self.score_residual_m)?;
+        r.within("min_score", self.min_score, 0.0, 1.0)?;
+        r.at_least("hypotheses", self.hypotheses, 1)?;
+        r.at_least("static_tracked_frames", self.static_tracked_frames, 1)?;
+        r.within("matching.ratio", self.matching.ratio, 0.0, 1.0)?;
+        if self.matching.max_hamming > 256 {
+            return Err(r.fail(format!(
+                "matching.max_hamming must be at most 256 bits, got {}",
+                self.matching.max_hamming
+            )));
+        }
+        validate_ransac(r, "landmark_ransac", &self.landmark_ransac)?;
+        let g = &self.geometric;
+        r.positive("geometric.voxel_m", g.voxel_m)?;
+        r.positive("geometric.normal_radius_voxels", g.normal_radius_voxels)?;
+        r.positive("geometric.feature_radius_voxels", g.feature_radius_voxels)?;
+        r.at_least(
+            "geometric.max_feature_neighbours",
+            g.max_feature_neighbours,
+            3,
+        )?;
+        r.positive("geometric.voxel_spacings", g.voxel_spacings)?;
+        r.within(
+            "geometric.max_voxel_fraction",
+            g.max_voxel_fraction,
+            1e-6,
+            1.0,
+        )?;
+        validate_ransac(r, "geometric.ransac", &g.ransac)?;
+        let i = &self.icp;
+        r.positive("icp.max_correspondence_m", i.max_correspondence_m)?;
+        r.positive("icp.min_correspondence_m", i.min_correspondence_m)?;
+        if i.min_correspondence_m > i.max_correspondence_m {
+            return Err(r.fail("icp.min_correspondence_m exceeds icp.max_correspondence_m"));
+        }
+        r.positive("icp.kernel_fraction", i.kernel_fraction)?;
+        r.at_least(
+            "icp.max_iterations_per_stage",
+            i.max_iterations_per_stage as usize,
+            1,
+        )?;
+        r.positive("icp.converged_rotation_rad", i.converged_rotation_rad)?;
+        r.positive("icp.converged_translation_m", i.converged_translation_m)
+    }
+}
+
+fn validate_ransac(r: Rules, name: &str, c: &RansacConfig) -> Result<()> {
+    r.positive(&format!("{name}.inlier_m"), c.inlier_m)?;
+    r.at_least(
+        &format!("{name}.max_iterations"),
+        c.max_iterations as usize,
+        1,
+    )?;
+    r.within(&format!("{name}.confidence"), c.confidence, 0.0, 1.0)?;
+    r.within(&format!("{name}.edge_ratio"), c.edge_ratio, 0.0, 1.0)?;
+    r.non_negative(&format!("{name}.min_edge_m"), c.min_edge_m)?;
+    r.at_least(&format!("{name}.min_inliers"), c.min_inliers, 3)
 }
 
 /// One scan to align: points in its own frame (W of a rectified capture, C of a static one,

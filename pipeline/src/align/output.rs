@@ -4,7 +4,8 @@
 //! rectification's outputs, so a failed run leaves nothing half-written.
 
 use super::inputs::LoadedScan;
-use super::{AlignConfig, Alignment, voxel};
+use super::{Alignment, voxel};
+use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, temporary_sibling, write_scan};
 use crate::geometry::{isometry_to_wxyz, transform_point};
@@ -149,12 +150,13 @@ pub fn merged_scan(inputs: &[LoadedScan], alignment: &Alignment, voxel_m: Option
 }
 
 /// Writes the output folder (created; must not exist or be empty unless `overwrite`).
-/// `diagnostics` is written as diagnostics.json. Returns the paths written.
+/// `diagnostics` is written as diagnostics.json, with the whole configuration under `config`.
+/// Returns the paths written.
 pub fn write_alignment(
     out_dir: &Path,
     inputs: &[LoadedScan],
     alignment: &Alignment,
-    config: &AlignConfig,
+    config: &Config,
     voxel_m: Option<f64>,
     diagnostics: &serde_json::Value,
     overwrite: bool,

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of a RANSAC run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RansacConfig {
     /// A pair is an inlier when the transformed source lies within this of its target.
     pub inlier_m: f64,

@@ -2,9 +2,10 @@
 //! `survey` jobs: load every input, align them into the first one's frame, and write the
 //! output folder (merged cloud, transforms, diagnostics with timings, top view).
 
-use super::inputs::{LoadOptions, LoadedScan, load_input};
+use super::inputs::{LoadedScan, load_input};
 use super::output::{diagnostics_json, write_alignment};
-use super::{AlignConfig, Alignment, align_scans};
+use super::{Alignment, align_scans};
+use crate::config::Config;
 use crate::error::{Error, Result};
 use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
@@ -17,7 +18,9 @@ pub struct AlignRequest<'a> {
     pub inputs: &'a [PathBuf],
     /// An initial transform per input (into the first one's frame): ICP alone refines them.
     pub guesses: Option<&'a [Isometry3<f64>]>,
-    pub config: &'a AlignConfig,
+    /// The whole configuration: `align`, and `track` / `associate` for inputs without
+    /// stored landmarks.
+    pub config: &'a Config,
     /// Thin the merged cloud to one point per voxel of this edge, metres.
     pub voxel_m: Option<f64>,
     pub output: &'a Path,
@@ -37,10 +40,8 @@ pub struct AlignRun {
 }
 
 /// Loads, aligns and writes. `progress(phase, fraction)` reports `load` then `align`.
-pub fn align_inputs(
-    request: &AlignRequest<'_>,
-    progress: &(dyn Fn(&str, f64) + Sync),
-) -> Result<AlignRun> {
+pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) -> Result<AlignRun> {
+    request.config.validate()?;
     if request.inputs.len() < 2 {
         return Err(Error::Stage(format!(
             "align needs at least two inputs, got {}",
@@ -64,10 +65,9 @@ pub fn align_inputs(
         )));
     }
     let started = Instant::now();
-    let options = LoadOptions::default();
     let mut inputs = Vec::with_capacity(request.inputs.len());
     for (i, path) in request.inputs.iter().enumerate() {
-        let loaded = load_input(path, &options)?;
+        let loaded = load_input(path, request.config)?;
         tracing::info!(
             scan = %loaded.cloud.name, kind = ?loaded.kind, points = loaded.scan.points.len(),
             landmarks = loaded.cloud.landmarks.as_ref().map_or(0, Vec::len), "loaded"
@@ -78,7 +78,7 @@ pub fn align_inputs(
     let load_s = started.elapsed().as_secs_f64();
     let clouds: Vec<_> = inputs.iter().map(|i| i.cloud.clone()).collect();
     let started = Instant::now();
-    let alignment = align_scans(&clouds, request.guesses, request.config, &|f| {
+    let alignment = align_scans(&clouds, request.guesses, &request.config.align, &|f| {
         progress("align", f)
     })?;
     let align_s = started.elapsed().as_secs_f64();

@@ -84,10 +84,17 @@ impl FromStr for BaselineKind {
     }
 }
 
+/// The baselines fitted on the method's inputs (every evaluation reports them after `raw`).
+pub const FITTED_BASELINES: [BaselineKind; 3] = [
+    BaselineKind::ConstantVelocity,
+    BaselineKind::SmoothC2,
+    BaselineKind::VisualOdometry,
+];
+
 /// Settings of the baselines. The robust-fit settings mirror the method's
 /// ([`crate::motion::MotionConfig`]) so that the comparison is of models, not of tuning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BaselineConfig {
     /// Huber threshold of the bearing error, pixels.
     pub huber_px: f64,
@@ -121,21 +128,46 @@ impl Default for BaselineConfig {
 }
 
 impl BaselineConfig {
-    fn check(&self) -> Result<()> {
-        let pos = |v: f64| v.is_finite() && v > 0.0;
-        if pos(self.huber_px)
-            && pos(self.initial_huber_px)
-            && pos(self.outlier_px)
-            && pos(self.inlier_px)
-            && self.max_observations_per_pair >= 2
-            && self.max_iterations >= 1
-        {
-            Ok(())
-        } else {
-            Err(Error::Stage(format!(
-                "baselines: invalid configuration {self:?}"
-            )))
-        }
+    /// Checks every setting (the smooth-C2 and odometry sections' included).
+    pub fn validate(&self) -> Result<()> {
+        let r = crate::config::Rules::new("baselines");
+        r.positive("huber_px", self.huber_px)?;
+        r.positive("initial_huber_px", self.initial_huber_px)?;
+        r.positive("outlier_px", self.outlier_px)?;
+        r.positive("inlier_px", self.inlier_px)?;
+        r.at_least(
+            "max_observations_per_pair",
+            self.max_observations_per_pair,
+            2,
+        )?;
+        r.at_least("max_iterations", self.max_iterations, 1)?;
+        let c = &self.smooth_c2;
+        r.positive("smooth_c2.knot_spacing_s", c.knot_spacing_s)?;
+        r.positive(
+            "smooth_c2.acceleration_sigma_rad_s2",
+            c.acceleration_sigma_rad_s2,
+        )?;
+        r.positive(
+            "smooth_c2.acceleration_sigma_m_s2",
+            c.acceleration_sigma_m_s2,
+        )?;
+        let v = &self.visual_odometry;
+        r.positive("visual_odometry.ransac_threshold_px", v.ransac_threshold_px)?;
+        r.at_least("visual_odometry.ransac_iterations", v.ransac_iterations, 1)?;
+        r.at_least(
+            "visual_odometry.min_shared_features",
+            v.min_shared_features,
+            5,
+        )?;
+        r.non_negative(
+            "visual_odometry.keyframe_parallax_px",
+            v.keyframe_parallax_px,
+        )?;
+        r.at_least("visual_odometry.max_keyframe_gap", v.max_keyframe_gap, 1)?;
+        r.non_negative(
+            "visual_odometry.min_triangulation_parallax_px",
+            v.min_triangulation_parallax_px,
+        )
     }
 
     fn fit_options(&self) -> FitOptions {
@@ -219,7 +251,7 @@ pub fn run_baseline(
     associations: &Associations,
     config: &BaselineConfig,
 ) -> Result<BaselineResult> {
-    config.check()?;
+    config.validate()?;
     let started = Instant::now();
     let obs = track_observations(frames, tracks);
     let size = (f64::from(tracks.width), f64::from(tracks.height));
@@ -330,6 +362,6 @@ mod tests {
             huber_px: f64::NAN,
             ..BaselineConfig::default()
         };
-        assert!(bad.check().is_err());
+        assert!(bad.validate().is_err());
     }
 }

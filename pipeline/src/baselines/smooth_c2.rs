@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of the smooth-trajectory baseline.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SmoothC2Config {
     /// Knot spacing of the spline, seconds: coarse on purpose (the method's is 0.125 s).
     pub knot_spacing_s: f64,

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of the visual-odometry baseline.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct VisualOdometryConfig {
     /// RANSAC inlier threshold on the angular epipolar error, pixels.
     pub ransac_threshold_px: f64,

@@ -19,6 +19,7 @@ pub mod features;
 pub mod pictures;
 pub mod pinhole;
 pub mod reflectance;
+pub mod run;
 pub mod solve;
 pub mod views;
 pub mod yaw;
@@ -38,9 +39,11 @@ use std::path::Path;
 use std::time::Instant;
 use views::{Plane, View, view_set};
 
+pub use run::{CalibrateRequest, CalibrationRun, run};
+
 /// Settings of the calibration stage; every field has a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct CalibrateConfig {
     /// Frames averaged into the camera image (a static rig sees the same view in all).
     pub frames_to_average: usize,
@@ -99,7 +102,7 @@ impl Default for CalibrateConfig {
 impl CalibrateConfig {
     /// Checks the settings; the message names the bad one.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(Error::Stage(format!("calibrate config: {m}")));
+        let bad = |m: &str| Err(Error::config("calibrate", m));
         if self.frames_to_average == 0 {
             return bad("frames_to_average must be at least 1");
         }
@@ -856,20 +859,6 @@ pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<
     Ok(acc)
 }
 
-/// Calibrates from a static capture folder with default settings: what
-/// `flyscan rectify --calibration-capture DIR` runs first.
-pub fn calibrate_capture_dir(dir: &Path) -> Result<Extrinsic> {
-    let capture = Capture::open(dir)?;
-    let init = capture.rig.extrinsic.map(|e| e.camera_from_scanner());
-    let cal = calibrate(
-        &capture,
-        init.as_ref(),
-        &CalibrateConfig::default(),
-        &|_| {},
-    )?;
-    Ok(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner))
-}
-
 /// The camera model's name for messages.
 pub fn model_name(model: &CameraModel) -> &'static str {
     match model {
@@ -889,14 +878,14 @@ pub fn diagnostics_dir(rig_path: &Path) -> std::path::PathBuf {
 }
 
 /// Writes the capture's rig with the estimated extrinsic to `rig_path` (atomically), and
-/// beside it diagnostics.json (with the config and the extrinsic's covariance), matches.png
-/// and overlay.png. Returns the diagnostics folder.
+/// beside it diagnostics.json (with the whole configuration and the extrinsic's covariance),
+/// matches.png and overlay.png. Returns the diagnostics folder.
 pub fn write_calibration(
     rig_path: &Path,
     capture_rig: &crate::rig::Rig,
     cal: &Calibration,
     scan: &Scan,
-    config: &CalibrateConfig,
+    config: &crate::config::Config,
 ) -> Result<std::path::PathBuf> {
     let mut rig = capture_rig.clone();
     rig.extrinsic = Some(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner));

@@ -59,6 +59,47 @@ impl Default for CompareConfig {
     }
 }
 
+impl CompareConfig {
+    /// Checks every setting; the error names it.
+    pub fn validate(&self) -> crate::Result<()> {
+        let r = crate::config::Rules::new("compare");
+        r.at_least("max_points", self.max_points, 1)?;
+        r.positive("normal_radius_m", self.normal_radius_m)?;
+        r.positive("normal_spacings", self.normal_spacings)?;
+        r.at_least("normal_neighbours", self.normal_neighbours, 3)?;
+        let s = &self.surface;
+        r.positive("surface.radius_m", s.radius_m)?;
+        r.at_least("surface.min_neighbours", s.min_neighbours, 3)?;
+        r.at_least("surface.max_neighbours", s.max_neighbours, s.min_neighbours)?;
+        r.positive("surface.max_distance_m", s.max_distance_m)?;
+        r.within(
+            "surface.max_normal_angle_deg",
+            s.max_normal_angle_deg,
+            0.0,
+            180.0,
+        )?;
+        let m = &self.m3c2;
+        r.at_least("m3c2.core_points", m.core_points, 1)?;
+        r.positive("m3c2.normal_radius_m", m.normal_radius_m)?;
+        r.positive("m3c2.cylinder_radius_m", m.cylinder_radius_m)?;
+        r.positive("m3c2.max_depth_m", m.max_depth_m)?;
+        r.at_least("m3c2.min_points", m.min_points, 1)?;
+        r.at_least(
+            "m3c2.max_points_per_cylinder",
+            m.max_points_per_cylinder,
+            m.min_points,
+        )?;
+        let t = &self.trust;
+        r.positive("trust.inlier_m", t.inlier_m)?;
+        r.positive("trust.pairing_spacings", t.pairing_spacings)?;
+        r.within("trust.min_overlap", t.min_overlap, 0.0, 1.0)?;
+        r.at_least("trust.min_inliers", t.min_inliers, 3)?;
+        r.positive("trust.max_rmse_m", t.max_rmse_m)?;
+        r.non_negative("trust.min_constraint", t.min_constraint)?;
+        r.within("trust.min_score", t.min_score, 0.0, 1.0)
+    }
+}
+
 /// How many points were left out, per reason (see [`Exclusion`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct ExclusionCounts {

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of motion estimation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct MotionConfig {
     /// Huber threshold of the bearing error, in pixels (row spacing, π / height radians).
     /// About the tracking noise: a feature whose patch is not one 3D point (a silhouette over
@@ -380,7 +380,7 @@ pub(crate) fn estimate_motion_observations(
     config: &MotionConfig,
     progress: &dyn Fn(f64),
 ) -> Result<MotionEstimate> {
-    check_config(config)?;
+    config.validate()?;
     let mut problem = Problem::new(frames, obs, size, associations)?;
     problem.drift_rel_per_s = config.track_drift_px2_per_s / config.track_noise_px.powi(2);
     problem.max_span_s = config.max_observation_span_s;
@@ -457,40 +457,42 @@ pub(crate) fn estimate_motion_observations(
     })
 }
 
-fn check_config(c: &MotionConfig) -> Result<()> {
-    let ok = c.huber_px.is_finite()
-        && c.huber_px > 0.0
-        && c.outlier_px.is_finite()
-        && c.outlier_px > 0.0
-        && c.max_observations_per_pair >= 2
-        && c.refine.max_observations_per_pair >= 2
-        && c.track_noise_px.is_finite()
-        && c.track_noise_px > 0.0
-        && c.track_drift_px2_per_s.is_finite()
-        && c.track_drift_px2_per_s >= 0.0
-        && (0.0..=1.0).contains(&c.max_failed_fraction)
-        && c.max_observation_span_s > 0.0
-        && c.refine.knot_spacing_s.is_finite()
-        && c.refine.knot_spacing_s > 0.0
-        && c.refine.smoothing.is_finite()
-        && c.refine.smoothing >= 0.0
-        && c.refine.jerk_smoothing.is_finite()
-        && c.refine.jerk_smoothing >= 0.0
-        && c.refine.jerk_smoothing_rotation.is_finite()
-        && c.refine.jerk_smoothing_rotation >= 0.0
-        && c.refine.point_lateral_px.is_finite()
-        && c.refine.point_lateral_px > 0.0
-        && c.refine.point_range_m.is_finite()
-        && c.refine.point_range_m > 0.0
-        && c.refine.cauchy_px.is_finite()
-        && c.refine.cauchy_px > 0.0
-        && c.refine.outlier_px.is_finite()
-        && c.refine.outlier_px > 0.0
-        && (0.0..1.0).contains(&c.refine.cost_tolerance);
-    if ok {
+impl MotionConfig {
+    /// Checks every setting (the refinement's included); the error names it.
+    pub fn validate(&self) -> Result<()> {
+        let r = crate::config::Rules::new("motion");
+        r.positive("huber_px", self.huber_px)?;
+        r.positive("outlier_px", self.outlier_px)?;
+        r.at_least(
+            "max_observations_per_pair",
+            self.max_observations_per_pair,
+            2,
+        )?;
+        r.positive("track_noise_px", self.track_noise_px)?;
+        r.non_negative("track_drift_px2_per_s", self.track_drift_px2_per_s)?;
+        r.within("max_failed_fraction", self.max_failed_fraction, 0.0, 1.0)?;
+        r.positive("max_observation_span_s", self.max_observation_span_s)?;
+        let f = &self.refine;
+        r.at_least(
+            "refine.max_observations_per_pair",
+            f.max_observations_per_pair,
+            2,
+        )?;
+        r.positive("refine.knot_spacing_s", f.knot_spacing_s)?;
+        r.non_negative("refine.smoothing", f.smoothing)?;
+        r.non_negative("refine.jerk_smoothing", f.jerk_smoothing)?;
+        r.non_negative("refine.jerk_smoothing_rotation", f.jerk_smoothing_rotation)?;
+        r.positive("refine.point_lateral_px", f.point_lateral_px)?;
+        r.positive("refine.point_range_m", f.point_range_m)?;
+        r.positive("refine.cauchy_px", f.cauchy_px)?;
+        r.positive("refine.outlier_px", f.outlier_px)?;
+        if !(0.0..1.0).contains(&f.cost_tolerance) {
+            return Err(r.fail(format!(
+                "refine.cost_tolerance must be in [0, 1), got {}",
+                f.cost_tolerance
+            )));
+        }
         Ok(())
-    } else {
-        Err(Error::Stage(format!("motion: invalid configuration {c:?}")))
     }
 }
 

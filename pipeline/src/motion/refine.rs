@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of the global refinement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RefineConfig {
     /// Spacing of the spline's knots in seconds (2 frames at 16 fps by default: the crane's
     /// 2 Hz shake is still followed).

@@ -115,7 +115,7 @@ impl Default for TrackConfig {
 impl TrackConfig {
     /// Checks every field's range; the message names the field.
     pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::Stage(format!("track config: {m}")));
+        let bad = |m: String| Err(Error::config("track", m));
         if !(1..=32).contains(&self.window_radius_px) {
             return bad(format!(
                 "window_radius_px {} not in 1..=32",

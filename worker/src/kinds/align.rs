@@ -1,6 +1,6 @@
 //! `align`: static captures and rectify results brought into the first input's frame
 //! (DESIGN §4 step 7), as `flyscan align` does, through
-//! [`flyscan_pipeline::align::run::align_inputs`]. Params [`flyscan_api::AlignParams`]:
+//! [`flyscan_pipeline::align::run()`]. Params [`flyscan_api::AlignParams`]:
 //! `{"captures": [static capture ids], "jobs": [succeeded rectify job ids], "voxel"?, "route"?,
 //! "config"?}`; the inputs are the captures then the jobs, the first is the frame. Stage
 //! `align` downloads every input into the scratch folder and writes merged.e57,
@@ -11,8 +11,9 @@ use crate::kinds;
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::{AlignParams, AlignRoute, AlignSettings};
-use flyscan_pipeline::align::run::{AlignRequest, align_inputs};
-use flyscan_pipeline::align::{AlignConfig, RouteChoice};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::align::RouteChoice;
+use flyscan_pipeline::align::{self, AlignRequest};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use flyscan_store::{CaptureId, Job, JobId};
 use std::path::{Path, PathBuf};
@@ -34,9 +35,9 @@ fn params(job: &Job) -> Result<AlignParams, JobFailure> {
 }
 
 /// The pipeline's settings for a request's.
-fn align_config(settings: &AlignSettings) -> Result<AlignConfig, JobFailure> {
-    let mut config: AlignConfig = kinds::config(&settings.config, "align")?;
-    config.route = match settings.route {
+fn align_config(settings: &AlignSettings) -> Result<Config, JobFailure> {
+    let mut config = kinds::config(&settings.config)?;
+    config.align.route = match settings.route {
         AlignRoute::Auto => RouteChoice::Auto,
         AlignRoute::Landmarks => RouteChoice::Landmarks,
         AlignRoute::Geometric => RouteChoice::Geometric,
@@ -63,7 +64,7 @@ pub(crate) async fn align_folders(
     ctx.log(format!("aligning {} inputs", folders.len()));
     ctx.run_blocking(
         move |progress, _cancelled| -> Result<serde_json::Value, JobFailure> {
-            let run = align_inputs(
+            let run = align::run(
                 &AlignRequest {
                     inputs: &folders,
                     guesses: None,

@@ -2,16 +2,17 @@
 //! `flyscan calibrate CAPTURE -o rig.json` does. Params [`flyscan_api::CalibrateParams`]:
 //! `{"captures": ["<id>"], "config"?: {...}, "refine"?: bool}` (`refine`: start from the
 //! extrinsic in the capture's rig.json, `flyscan calibrate --init`). Stage `calibrate`
-//! downloads the capture, runs [`flyscan_pipeline::calibrate::calibrate`] and writes `rig.json`
-//! with `rig.calibration/` (diagnostics.json, matches.png, overlay.png) beside it through
-//! [`flyscan_pipeline::calibrate::write_calibration`]; stage `publish` makes them artifacts.
+//! downloads the capture and runs [`flyscan_pipeline::calibrate::run`], which writes `rig.json`
+//! with `rig.calibration/` (diagnostics.json, matches.png, overlay.png) beside it; stage
+//! `publish` makes them artifacts.
 //! The rig.json is what a later upload of aerial captures carries.
 
 use crate::kinds;
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::CalibrateParams;
-use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate, write_calibration};
+use flyscan_pipeline::Config;
+use flyscan_pipeline::calibrate::{self, CalibrateRequest};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use flyscan_store::{CaptureId, Job};
@@ -25,10 +26,10 @@ pub struct Calibrate;
 /// The rig file written (and published) by the kind.
 pub const RIG_OUTPUT: &str = "rig.json";
 
-fn params(job: &Job) -> Result<(CaptureId, CalibrateConfig, bool), JobFailure> {
+fn params(job: &Job) -> Result<(CaptureId, Config, bool), JobFailure> {
     let p: CalibrateParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "calibrate", "static capture")?;
-    let config = kinds::config(&p.config, "calibrate")?;
+    let config = kinds::config(&p.config)?;
     Ok((CaptureId(capture), config, p.refine))
 }
 
@@ -57,23 +58,23 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                         ));
                     }
                 };
-                let cal = calibrate(&capture, init.as_ref(), &config, &|f| {
-                    progress(0.1 + 0.85 * f.clamp(0.0, 1.0))
-                })?;
-                if cancelled.load(Ordering::Relaxed) {
-                    return Err(kinds::cancelled());
-                }
                 if out.exists() {
                     std::fs::remove_dir_all(&out)?;
                 }
                 std::fs::create_dir_all(&out)?;
-                write_calibration(
-                    &out.join(RIG_OUTPUT),
-                    &capture.rig,
-                    &cal,
-                    &capture.scan,
-                    &config,
-                )?;
+                let rig = out.join(RIG_OUTPUT);
+                let request = CalibrateRequest {
+                    capture: &capture,
+                    init: init.as_ref(),
+                    output: &rig,
+                };
+                let cal = calibrate::run(&request, &config, &|f| {
+                    progress(0.1 + 0.85 * f.clamp(0.0, 1.0))
+                })?
+                .calibration;
+                if cancelled.load(Ordering::Relaxed) {
+                    return Err(kinds::cancelled());
+                }
                 let (q, t) = isometry_to_wxyz(&cal.extrinsic_camera_scanner);
                 let d = &cal.diagnostics;
                 Ok(serde_json::json!({

@@ -101,6 +101,7 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                 capture_dir: Some(&capture),
                 reference: reference.as_deref(),
                 max_points,
+                config: None,
             })?;
             if let Some(why) = e.metrics.reference_refusal() {
                 return Err(JobFailure::permanent("reference_not_trusted", why));

@@ -18,6 +18,7 @@ pub mod validate;
 
 use crate::{JobFailure, Registry, StageContext};
 use bytes::Bytes;
+use flyscan_pipeline::Config;
 use flyscan_store::{Capture, CaptureId, JobId, JobState};
 use serde::de::DeserializeOwned;
 use std::collections::BTreeMap;
@@ -47,16 +48,12 @@ pub(crate) fn params<T: DeserializeOwned>(ctx_job: &flyscan_store::Job) -> Resul
     })
 }
 
-/// An opaque pipeline settings object (`config`) as the pipeline type, defaults when absent.
-pub(crate) fn config<T: DeserializeOwned + Default>(
-    value: &Option<serde_json::Value>,
-    what: &str,
-) -> Result<T, JobFailure> {
+/// A job's settings object (`config`) as the pipeline's configuration root, checked as a
+/// whole (defaults when absent): a bad setting fails the job before any stage runs.
+pub(crate) fn config(value: &Option<serde_json::Value>) -> Result<Config, JobFailure> {
     match value {
-        None => Ok(T::default()),
-        Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
-            JobFailure::permanent("invalid_params", format!("{what} config does not fit: {e}"))
-        }),
+        None => Ok(Config::default()),
+        Some(v) => Config::from_json(v.clone()).map_err(JobFailure::from),
     }
 }
 

@@ -1,19 +1,20 @@
 //! `rectify`: the rectification pipeline on an uploaded capture (DESIGN §4 steps 3–6).
-//! Params `{"captures": ["<id>"]}`, optionally `"config"` (a pipeline config object) and
-//! `"baselines": true`. Stage `rectify` downloads the capture into the scratch folder, runs
-//! [`flyscan_pipeline::rectify_capture::rectify_capture`] on the blocking pool and writes the
-//! output folder exactly as `flyscan rectify` does; stage `publish` uploads every output file as
-//! an artifact. Both are idempotent: a rerun replaces what an earlier attempt left.
+//! Params `{"captures": ["<id>"]}`, optionally `"config"` (the configuration root, as
+//! `flyscan rectify --config` reads it) and `"baselines": true`. Stage `rectify` downloads the
+//! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
+//! pool and writes the output folder exactly as `flyscan rectify` does; stage `publish` uploads
+//! every output file as an artifact. Both are idempotent: a rerun replaces what an earlier
+//! attempt left.
 
 use crate::kinds;
 use crate::{JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::RectifyParams;
+use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
-use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
-use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
-use flyscan_pipeline::rectify_capture::{PipelineConfig, Stage, rectify_capture};
+use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
 use flyscan_store::{CaptureId, Job};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
@@ -22,10 +23,10 @@ use std::sync::atomic::Ordering;
 #[derive(Debug, Clone, Copy)]
 pub struct Rectify;
 
-fn params(job: &Job) -> Result<(CaptureId, PipelineConfig, bool), JobFailure> {
+fn params(job: &Job) -> Result<(CaptureId, Config, bool), JobFailure> {
     let p: RectifyParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "rectify", "capture")?;
-    let config = kinds::config(&p.config, "rectify")?;
+    let config = kinds::config(&p.config)?;
     Ok((CaptureId(capture), config, p.baselines))
 }
 
@@ -33,11 +34,13 @@ fn params(job: &Job) -> Result<(CaptureId, PipelineConfig, bool), JobFailure> {
 /// the reported fraction only grows.
 fn stage_span(stage: Stage) -> (f64, f64) {
     match stage {
+        Stage::Calibrate => (0.1, 0.1),
         Stage::Track => (0.1, 0.5),
         Stage::Associate => (0.5, 0.55),
-        Stage::Motion => (0.55, 0.85),
-        Stage::Rectify => (0.85, 0.9),
-        Stage::Colour => (0.9, 1.0),
+        Stage::Motion => (0.55, 0.8),
+        Stage::Rectify => (0.8, 0.85),
+        Stage::Colour => (0.85, 0.9),
+        Stage::Baselines => (0.9, 1.0),
     }
 }
 
@@ -56,40 +59,18 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .run_blocking(
             move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
                 let capture = Capture::open(&root)?;
-                let Some(extrinsic) = capture.rig.extrinsic else {
-                    return Err(flyscan_pipeline::Error::rig_needs(
-                        flyscan_pipeline::Step::Rectify,
-                        "extrinsic",
-                        "calibrate the rig first (a calibrate job) or upload a rig.json with one",
-                    )
-                    .into());
+                let request = RectifyRequest {
+                    capture: &capture,
+                    extrinsic: ExtrinsicSource::Rig,
+                    trajectory: None,
+                    baselines,
                 };
-                let output = rectify_capture(
-                    &capture,
-                    &extrinsic.camera_from_scanner(),
-                    None,
-                    &config,
-                    &|stage, f| {
-                        let (start, end) = stage_span(stage);
-                        progress(start + (end - start) * f.clamp(0.0, 1.0));
-                    },
-                )?;
+                let output = rectify::run(&request, &config, &|stage, f| {
+                    let (start, end) = stage_span(stage);
+                    progress(start + (end - start) * f.clamp(0.0, 1.0));
+                })?;
                 if cancelled.load(Ordering::Relaxed) {
                     return Err(kinds::cancelled());
-                }
-                let mut extra_files = Vec::new();
-                if baselines
-                    && let (Some(tracks), Some(associations)) =
-                        (&output.tracks, &output.associations)
-                {
-                    for (kind, result) in run_fitted_baselines(&capture, tracks, associations) {
-                        if let Ok(t) = result {
-                            extra_files.push((
-                                format!("{BASELINES_DIR}/{kind}.tum"),
-                                t.to_tum().into_bytes(),
-                            ));
-                        }
-                    }
                 }
                 write_outputs(
                     &out,
@@ -98,9 +79,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                         output: &output,
                         config: &config,
                         format: ScanFormat::E57,
-                        calibration_source: "rig.json".into(),
                         given_trajectory: None,
-                        extra_files,
                     },
                     true,
                 )?;

@@ -82,8 +82,7 @@ fn locate(err: &flyscan_pipeline::Error, root: &Path) -> (Option<String>, String
         E::Io { path, .. } | E::Invalid { path, .. } | E::Unsupported { path, .. } => {
             Some(path.as_path())
         }
-        E::Stage(_) => None,
-        E::RigNeeds { .. } => None,
+        E::Stage(_) | E::RigNeeds { .. } | E::Config { .. } => None,
     };
     let rel = path
         .and_then(|p| p.strip_prefix(root).ok())
@@ -157,7 +156,7 @@ async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             .run_blocking(move |_progress, _cancel| {
                 let c = flyscan_pipeline::capture::Capture::open(&dir)?;
                 if aerial {
-                    flyscan_pipeline::rectify_capture::check_rectifiable(&c)?;
+                    flyscan_pipeline::rectify::check_rectifiable(&c)?;
                 }
                 Ok::<_, flyscan_pipeline::Error>(c)
             })

@@ -1,4 +1,4 @@
-//! Rectification (DESIGN §4 step 6): every raw point moved by the pose at its own timestamp
+//! Rectification proper (DESIGN §4 step 6): every raw point moved by the pose at its own timestamp
 //! into the world frame W, `p_W = T_WC(t) (R p_L + T)`, then coloured from the frame of its time.
 
 use crate::error::{Error, Result};
@@ -25,6 +25,13 @@ impl Default for RectifyConfig {
     }
 }
 
+impl RectifyConfig {
+    /// Checks the setting.
+    pub fn validate(&self) -> Result<()> {
+        crate::config::Rules::new("rectify").non_negative("max_clamp_s", self.max_clamp_s)
+    }
+}
+
 /// What rectification did, for diagnostics.json.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct RectifyDiagnostics {
@@ -40,7 +47,7 @@ pub struct RectifyDiagnostics {
 
 /// Moves every point of a raw scan (in L, with per-point time) into W. Attributes travel with
 /// their points; the pose field of the result is the identity (points are in W).
-pub fn rectify(
+pub fn move_points(
     raw: &Scan,
     t_world_camera: &Trajectory,
     extrinsic_camera_scanner: &Isometry3<f64>,
@@ -197,7 +204,7 @@ mod tests {
             intensity: Some(vec![0.1, 0.2, 0.3]),
             ..Default::default()
         };
-        let (out, d) = rectify(&raw, &traj, &extrinsic, &RectifyConfig::default()).expect("ok");
+        let (out, d) = move_points(&raw, &traj, &extrinsic, &RectifyConfig::default()).expect("ok");
         assert_eq!(d.dropped_outside_trajectory, 1);
         assert_eq!(out.points, vec![[1.0, 0.0, 0.5], [1.5, 0.0, 0.5]]);
         assert_eq!(out.intensity, Some(vec![0.1, 0.2]));
@@ -211,7 +218,7 @@ mod tests {
             time_s: Some(vec![50.0]),
             ..Default::default()
         };
-        let e = rectify(
+        let e = move_points(
             &raw,
             &traj,
             &Isometry3::identity(),
