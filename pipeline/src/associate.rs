@@ -154,7 +154,9 @@ pub(crate) fn track_observations(frames: &[FrameInfo], tracks: &TrackSet) -> Vec
 
 /// Eq. 3 plus outlier removal: anchors tracked features to scan points. The scan must be in
 /// the scanner frame L, carry per-point time and be sorted by time (as `Capture::open` leaves
-/// it); frames' times must be on the scanner's clock.
+/// it); frames' times must be on the scanner's clock. Windows are associated in parallel;
+/// the result is that of [`associate_serial`] exactly (windows are independent and merged in
+/// order).
 pub fn associate(
     scan: &Scan,
     frames: &[FrameInfo],
@@ -170,7 +172,35 @@ pub fn associate(
         (f64::from(tracks.width), f64::from(tracks.height)),
         extrinsic_camera_scanner,
         config,
+        Exec::Parallel,
     )
+}
+
+/// The serial reference of [`associate`]: one window after the other on the calling thread.
+pub fn associate_serial(
+    scan: &Scan,
+    frames: &[FrameInfo],
+    tracks: &TrackSet,
+    extrinsic_camera_scanner: &Isometry3<f64>,
+    config: &AssociateConfig,
+) -> Result<Associations> {
+    let obs = track_observations(frames, tracks);
+    associate_observations(
+        scan,
+        frames,
+        &obs,
+        (f64::from(tracks.width), f64::from(tracks.height)),
+        extrinsic_camera_scanner,
+        config,
+        Exec::Serial,
+    )
+}
+
+/// How the windows of one association run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Exec {
+    Serial,
+    Parallel,
 }
 
 /// [`associate`] on observations already mapped to frame slots.
@@ -181,6 +211,7 @@ pub(crate) fn associate_observations(
     (width, height): (f64, f64),
     extrinsic: &Isometry3<f64>,
     config: &AssociateConfig,
+    exec: Exec,
 ) -> Result<Associations> {
     check_config(config)?;
     if !(width > 0.0 && height > 0.0) {
@@ -245,14 +276,15 @@ pub(crate) fn associate_observations(
             }
         }
     }
-    let results: Vec<(Vec<Pair>, Counts)> = windows
-        .par_iter()
-        .map(|&(slot, tb, te)| {
-            let lo = times.partition_point(|&t| t < tb);
-            let hi = times.partition_point(|&t| t < te);
-            ctx.window(slot, lo, hi, tb, te, &by_slot[slot])
-        })
-        .collect();
+    let one = |&(slot, tb, te): &(usize, f64, f64)| {
+        let lo = times.partition_point(|&t| t < tb);
+        let hi = times.partition_point(|&t| t < te);
+        ctx.window(slot, lo, hi, tb, te, &by_slot[slot])
+    };
+    let results: Vec<(Vec<Pair>, Counts)> = match exec {
+        Exec::Serial => windows.iter().map(one).collect(),
+        Exec::Parallel => windows.par_iter().map(one).collect(),
+    };
     let mut pairs = Vec::new();
     let mut diag = AssociateDiagnostics {
         pairs_per_frame: vec![0; frames.len()],

@@ -19,6 +19,7 @@ pub mod calibrate;
 pub mod capture;
 pub mod compare;
 pub mod error;
+pub mod estimate;
 pub mod eval_run;
 pub mod evaluate;
 pub mod formats;

@@ -3,7 +3,9 @@
 //! profile, and feature tracks that are the true projections of the wall points (with or without
 //! noise). The estimate must recover the true motion.
 
-use flyscan_pipeline::associate::{AssociateConfig, AssociationWindow, associate};
+use flyscan_pipeline::associate::{
+    AssociateConfig, AssociationWindow, associate, associate_serial,
+};
 use flyscan_pipeline::frames::FrameInfo;
 use flyscan_pipeline::geometry::{apply_increment, equirect_project, scanner_beam};
 use flyscan_pipeline::motion::{MotionConfig, estimate_motion};
@@ -287,4 +289,36 @@ fn association_anchors_lie_on_the_truth() {
         "reprojection {rep50} / {rep95} px"
     );
     assert!(r50 < 0.01 && r95 < 0.1, "range {r50} / {r95} m");
+}
+
+/// The parallel association equals its serial reference exactly, in both window modes and
+/// whatever the thread count.
+#[test]
+fn parallel_association_equals_the_serial_reference() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let frames = frames();
+    let scan = scan(&mut rng, 0.002);
+    let tracks = tracks(&mut rng, 700, 0.3, &frames);
+    for window in [
+        AssociationWindow::FrameInterval,
+        AssociationWindow::Exposure,
+    ] {
+        let config = AssociateConfig {
+            window,
+            ..Default::default()
+        };
+        let serial =
+            associate_serial(&scan, &frames, &tracks, &extrinsic(), &config).expect("serial");
+        assert!(serial.pairs.len() > 100, "{}", serial.pairs.len());
+        for threads in [1, 3, 8] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let parallel = pool
+                .install(|| associate(&scan, &frames, &tracks, &extrinsic(), &config))
+                .expect("parallel");
+            assert_eq!(parallel, serial, "{window:?}, {threads} threads");
+        }
+    }
 }

@@ -2,12 +2,13 @@
 //! solver (three pairs), shared by both global routes: landmarks matched by descriptor and
 //! FPFH matches. A sample is checked before it is solved: pairwise distances must agree
 //! between the two sides (a rigid motion keeps them), which rejects most bad samples for the
-//! price of three subtractions. Hypotheses are drawn from a seeded generator and scored in
-//! fixed blocks in parallel; blocks are merged in order, so results do not depend on threads.
+//! price of three subtractions. The search itself is the estimator core's
+//! ([`crate::estimate::ransac`]): seeded, in parallel blocks merged in order, so results do not
+//! depend on threads.
 
+use crate::estimate::{Estimator, RansacSettings, Refit, Stream, ransac};
 use crate::rigid_fit::umeyama;
 use nalgebra::{Isometry3, Point3, Vector3};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Settings of a RANSAC run.
@@ -54,39 +55,52 @@ pub struct RansacResult {
     pub iterations: u32,
 }
 
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+/// The 3-point rigid solver over putative pairs `src[i] ↔ dst[i]`; residuals are squared
+/// distances (m²).
+struct RigidPairs<'a> {
+    src: &'a [Vector3<f64>],
+    dst: &'a [Vector3<f64>],
+    edge_ratio: f64,
+    min_edge2: f64,
 }
 
-fn inliers_of(
-    src: &[Vector3<f64>],
-    dst: &[Vector3<f64>],
-    t: &Isometry3<f64>,
-    tol2: f64,
-) -> Vec<usize> {
-    (0..src.len())
-        .filter(|&i| ((t * Point3::from(src[i])).coords - dst[i]).norm_squared() <= tol2)
-        .collect()
-}
+impl Estimator for RigidPairs<'_> {
+    type Model = Isometry3<f64>;
+    const SAMPLE_SIZE: usize = 3;
 
-fn count_inliers(
-    src: &[Vector3<f64>],
-    dst: &[Vector3<f64>],
-    t: &Isometry3<f64>,
-    tol2: f64,
-) -> usize {
-    src.iter()
-        .zip(dst)
-        .filter(|(s, d)| ((t * Point3::from(**s)).coords - **d).norm_squared() <= tol2)
-        .count()
-}
+    fn len(&self) -> usize {
+        self.src.len().min(self.dst.len())
+    }
 
-/// Hypotheses scored per parallel block (fixed: it sets the order of the search).
-const BLOCK: u32 = 256;
+    /// Corresponding sample edges long enough and of about the same length.
+    fn admissible(&self, s: &[usize]) -> bool {
+        let (a, b, c) = (s[0], s[1], s[2]);
+        [(a, b), (b, c), (a, c)].into_iter().all(|(i, j)| {
+            let ds = (self.src[i] - self.src[j]).norm_squared();
+            let dd = (self.dst[i] - self.dst[j]).norm_squared();
+            !(ds < self.min_edge2 || dd < self.min_edge2)
+                && !((ds.min(dd) / ds.max(dd)).sqrt() < self.edge_ratio)
+        })
+    }
+
+    fn fit(&self, s: &[usize]) -> Option<Isometry3<f64>> {
+        let (a, b, c) = (s[0], s[1], s[2]);
+        umeyama(
+            &[self.src[a], self.src[b], self.src[c]],
+            &[self.dst[a], self.dst[b], self.dst[c]],
+        )
+    }
+
+    fn residual(&self, t: &Isometry3<f64>, i: usize) -> f64 {
+        ((t * Point3::from(self.src[i])).coords - self.dst[i]).norm_squared()
+    }
+
+    fn refit(&self, inliers: &[usize]) -> Option<Isometry3<f64>> {
+        let s: Vec<_> = inliers.iter().map(|&i| self.src[i]).collect();
+        let d: Vec<_> = inliers.iter().map(|&i| self.dst[i]).collect();
+        umeyama(&s, &d)
+    }
+}
 
 /// Finds `t_dst_src` from putative pairs `src[i] ↔ dst[i]`; `None` when no hypothesis gathers
 /// `min_inliers`.
@@ -99,74 +113,28 @@ pub fn ransac_rigid(
     if n < 3 || n < config.min_inliers {
         return None;
     }
-    let tol2 = config.inlier_m * config.inlier_m;
-    let min_edge2 = config.min_edge_m * config.min_edge_m;
-    let hypothesis = |it: u32| -> Option<(usize, Isometry3<f64>)> {
-        let mut state = config.seed ^ (u64::from(it).wrapping_mul(0xA24B_AED4_963E_E407));
-        let mut pick = || (splitmix64(&mut state) % n as u64) as usize;
-        let (a, b, c) = (pick(), pick(), pick());
-        if a == b || b == c || a == c {
-            return None;
-        }
-        for (i, j) in [(a, b), (b, c), (a, c)] {
-            let ds = (src[i] - src[j]).norm_squared();
-            let dd = (dst[i] - dst[j]).norm_squared();
-            if ds < min_edge2 || dd < min_edge2 {
-                return None;
-            }
-            let r = (ds.min(dd) / ds.max(dd)).sqrt();
-            if r < config.edge_ratio {
-                return None;
-            }
-        }
-        let t = umeyama(&[src[a], src[b], src[c]], &[dst[a], dst[b], dst[c]])?;
-        Some((count_inliers(src, dst, &t, tol2), t))
+    let estimator = RigidPairs {
+        src,
+        dst,
+        edge_ratio: config.edge_ratio,
+        min_edge2: config.min_edge_m * config.min_edge_m,
     };
-    let mut best: Option<(usize, Isometry3<f64>)> = None;
-    let mut needed = config.max_iterations;
-    let mut it = 0u32;
-    while it < needed.min(config.max_iterations) {
-        let end = (it + BLOCK).min(config.max_iterations);
-        let block: Vec<Option<(usize, Isometry3<f64>)>> =
-            (it..end).into_par_iter().map(hypothesis).collect();
-        for (count, t) in block.into_iter().flatten() {
-            if best.as_ref().is_none_or(|(c, _)| count > *c) {
-                best = Some((count, t));
-                let w = count as f64 / n as f64;
-                let p_good = w.powi(3);
-                if p_good >= 1.0 {
-                    needed = end;
-                } else if p_good > 0.0 {
-                    let k = (1.0 - config.confidence).ln() / (1.0 - p_good).ln();
-                    needed = needed.min(k.ceil().min(f64::from(u32::MAX)) as u32);
-                }
-            }
-        }
-        it = end;
-    }
-    let (count, mut t) = best?;
-    if count < config.min_inliers.max(3) {
-        return None;
-    }
-    // Refit on the inliers (twice: the refit can gather a few more).
-    let mut inliers = inliers_of(src, dst, &t, tol2);
-    for _ in 0..2 {
-        let s: Vec<_> = inliers.iter().map(|&i| src[i]).collect();
-        let d: Vec<_> = inliers.iter().map(|&i| dst[i]).collect();
-        let Some(refit) = umeyama(&s, &d) else { break };
-        let again = inliers_of(src, dst, &refit, tol2);
-        if again.len() < inliers.len() {
-            break;
-        }
-        t = refit;
-        inliers = again;
-    }
-    if inliers.len() < config.min_inliers.max(3) {
-        return None;
-    }
+    let settings = RansacSettings {
+        threshold: config.inlier_m * config.inlier_m,
+        max_hypotheses: config.max_iterations,
+        confidence: config.confidence,
+        min_inliers: config.min_inliers.max(3),
+        seed: config.seed,
+        stream: Stream::PerHypothesis,
+        // Twice: the refit can gather a few more.
+        refit: Refit::WhileNoLoss { rounds: 2 },
+    };
+    let c = ransac(&estimator, &settings)?;
+    let t = c.model;
+    let inliers = c.inliers;
     let rmse = (inliers
         .iter()
-        .map(|&i| ((t * Point3::from(src[i])).coords - dst[i]).norm_squared())
+        .map(|&i| estimator.residual(&t, i))
         .sum::<f64>()
         / inliers.len() as f64)
         .sqrt();
@@ -174,7 +142,7 @@ pub fn ransac_rigid(
         t_dst_src: t,
         inliers,
         rmse_m: rmse,
-        iterations: it,
+        iterations: c.hypotheses,
     })
 }
 
@@ -219,8 +187,8 @@ mod tests {
         #[test]
         fn finds_the_motion_among_outliers(rz in -3.1f64..3.1, tx in -20.0f64..20.0, seed in 0u64..1000) {
             let truth = apply_increment(&Isometry3::identity(), &[0.05, -0.02, rz, tx, 3.0, -1.0]);
-            let mut s = seed;
-            let mut next = || (splitmix64(&mut s) >> 11) as f64 / (1u64 << 53) as f64 * 40.0 - 20.0;
+            let mut rng = crate::estimate::SplitMix64::new(seed);
+            let mut next = || rng.uniform() * 40.0 - 20.0;
             let mut src = Vec::new();
             let mut dst = Vec::new();
             for i in 0..200 {

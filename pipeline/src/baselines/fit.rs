@@ -7,7 +7,7 @@
 //! the derivative of that pose's increment (the workspace's `[ω, v]` convention) by 6-column
 //! blocks of the parameters. The normal equations are dense; baselines have tens of parameters.
 
-use crate::motion::solver::huber;
+use crate::estimate::{Damping, LeastSquares, LmSettings, Normal, Shrink, Stop, huber, minimise};
 use crate::motion::{Problem, pair_residual};
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Matrix6, Vector2};
 use rayon::prelude::*;
@@ -180,36 +180,36 @@ fn cost(problem: &Problem, res: &[Res], model: &dyn PoseModel, p: &DVector<f64>,
     data + model.prior(p, None)
 }
 
-/// One robust LM run: parameters, iterations, converged.
-fn lm(
-    problem: &Problem,
-    res: &[Res],
-    model: &dyn PoseModel,
-    mut params: DVector<f64>,
+/// The fit of one model under one Huber threshold, for the estimator core's driver.
+struct ModelFit<'a> {
+    problem: &'a Problem,
+    res: &'a [Res],
+    model: &'a dyn PoseModel,
     huber_rad: f64,
-    max_iterations: usize,
-) -> Option<(DVector<f64>, usize, bool)> {
-    let n = model.param_count();
-    let mut current = cost(problem, res, model, &params, huber_rad);
-    if !current.is_finite() {
-        return None;
+}
+
+impl LeastSquares for ModelFit<'_> {
+    type Params = DVector<f64>;
+    type Normal = Normal<DMatrix<f64>, DVector<f64>>;
+
+    fn cost(&self, p: &DVector<f64>) -> f64 {
+        cost(self.problem, self.res, self.model, p, self.huber_rad)
     }
-    let mut lambda = 1e-4;
-    let mut iterations = 0;
-    let mut converged = false;
-    let threads = rayon::current_num_threads().max(1);
-    while iterations < max_iterations {
-        iterations += 1;
+
+    fn linearise(&self, params: &DVector<f64>) -> Self::Normal {
+        let (problem, res, model, huber_rad) = (self.problem, self.res, self.model, self.huber_rad);
+        let n = model.param_count();
+        let threads = rayon::current_num_threads().max(1);
         // Poses and their Jacobians at every time the residuals use.
         let at_frames: Vec<PoseJacobian> = problem
             .times
             .par_iter()
-            .map(|&t| model.pose_jacobian(&params, t))
+            .map(|&t| model.pose_jacobian(params, t))
             .collect();
         let at_anchors: Vec<PoseJacobian> = problem
             .anchors
             .par_iter()
-            .map(|a| model.pose_jacobian(&params, a.time_s))
+            .map(|a| model.pose_jacobian(params, a.time_s))
             .collect();
         let chunk = res.len().div_ceil(threads).max(1);
         let (mut h, mut g) = res
@@ -250,38 +250,48 @@ fn lm(
                     a
                 },
             );
-        model.prior(&params, Some((&mut h, &mut g)));
-        let mut accepted = false;
-        for _ in 0..10 {
-            let mut a = h.clone();
-            for d in 0..n {
-                a[(d, d)] += lambda * h[(d, d)].max(1e-12) + 1e-15;
-            }
-            let Some(chol) = a.cholesky() else {
-                lambda *= 10.0;
-                continue;
-            };
-            let delta = -chol.solve(&g);
-            let candidate = &params + &delta;
-            let c = cost(problem, res, model, &candidate, huber_rad);
-            if c.is_finite() && c <= current {
-                let small = delta.amax() < 1e-10 || (current - c) <= 1e-12 * current;
-                params = candidate;
-                current = c;
-                lambda = (lambda / 3.0).max(1e-10);
-                accepted = true;
-                converged = small;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        if !accepted {
-            // No step lowers the cost: a minimum to numerical precision.
-            converged = true;
-        }
-        if converged {
-            break;
-        }
+        model.prior(params, Some((&mut h, &mut g)));
+        Normal { h, g }
     }
-    Some((params, iterations, converged))
+
+    fn retract(&self, p: &DVector<f64>, step: &DVector<f64>) -> DVector<f64> {
+        p + step
+    }
+}
+
+/// One robust LM run: parameters, iterations, converged.
+fn lm(
+    problem: &Problem,
+    res: &[Res],
+    model: &dyn PoseModel,
+    params: DVector<f64>,
+    huber_rad: f64,
+    max_iterations: usize,
+) -> Option<(DVector<f64>, usize, bool)> {
+    let settings = LmSettings {
+        damping: Damping {
+            initial: 1e-4,
+            diagonal_floor: 1e-12,
+            diagonal_add: 1e-15,
+            tries: 10,
+            singular_factor: 10.0,
+            reject_factor: 4.0,
+            accept: Shrink::Divide(3.0),
+            min_lambda: 1e-10,
+        },
+        stop: Stop {
+            step_l2: None,
+            step_max: Some(1e-10),
+            cost_relative: Some(1e-12),
+        },
+        max_iterations,
+    };
+    let fit = ModelFit {
+        problem,
+        res,
+        model,
+        huber_rad,
+    };
+    let m = minimise(&fit, params, &settings)?;
+    Some((m.params, m.iterations, m.converged))
 }

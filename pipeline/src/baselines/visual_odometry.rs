@@ -16,9 +16,11 @@
 
 use crate::associate::Obs2d;
 use crate::error::{Error, Result};
+use crate::estimate::{
+    Damping, LeastSquares, LmSettings, Normal, Shrink, SplitMix64, Stop, huber, minimise,
+};
 use crate::geometry::equirect_unproject;
 use crate::motion::Problem;
-use crate::motion::solver::huber;
 use nalgebra::{
     Isometry3, Matrix3, Rotation3, SMatrix, SymmetricEigen, Translation3, UnitQuaternion, Vector3,
 };
@@ -71,31 +73,6 @@ pub struct VisualOdometryDiagnostics {
     /// The global scale from the scan, metres per odometry unit, and its number of samples.
     pub scale: f64,
     pub scale_samples: usize,
-}
-
-/// Deterministic sampling for RANSAC (SplitMix64): a few lines instead of a dependency.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) % n.max(1) as u64) as usize
-    }
-
-    /// `k` distinct indices below `n` (k ≤ n).
-    fn distinct(&mut self, k: usize, n: usize) -> Vec<usize> {
-        let mut out: Vec<usize> = Vec::with_capacity(k);
-        while out.len() < k {
-            let i = self.below(n);
-            if !out.contains(&i) {
-                out.push(i);
-            }
-        }
-        out
-    }
 }
 
 /// Angular distance of bearing `bi` from the epipolar plane of `q = R b_j` and `t`.
@@ -205,7 +182,7 @@ fn relative_pose(
     pairs: &[(Vector3<f64>, Vector3<f64>)],
     threshold_rad: f64,
     iterations: usize,
-    rng: &mut SplitMix,
+    rng: &mut SplitMix64,
 ) -> Option<(Rotation3<f64>, Vector3<f64>, f64)> {
     if pairs.len() < 8 {
         return None;
@@ -313,78 +290,91 @@ fn tangent_basis(t: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// unobservable one (t's length) stalls it when the parallax is tiny.
 fn refine_relative_pose(
     pairs: &[(Vector3<f64>, Vector3<f64>)],
-    mut r: Rotation3<f64>,
-    mut t: Vector3<f64>,
+    r: Rotation3<f64>,
+    t: Vector3<f64>,
     huber_rad: f64,
 ) -> Option<(Rotation3<f64>, Vector3<f64>, f64)> {
-    type V5 = SMatrix<f64, 5, 1>;
-    let moved = |r: &Rotation3<f64>, t: &Vector3<f64>, x: &V5| {
+    let problem = RelativePose { pairs, huber_rad };
+    let settings = LmSettings {
+        damping: Damping {
+            initial: 1e-3,
+            diagonal_floor: 1e-12,
+            diagonal_add: 0.0,
+            tries: 10,
+            singular_factor: 10.0,
+            reject_factor: 4.0,
+            accept: Shrink::Divide(3.0),
+            min_lambda: 1e-12,
+        },
+        stop: Stop {
+            step_l2: None,
+            step_max: Some(1e-13),
+            cost_relative: Some(1e-15),
+        },
+        max_iterations: 30,
+    };
+    let m = minimise(&problem, (r, t), &settings)?;
+    Some((m.params.0, m.params.1, m.cost))
+}
+
+type V5 = SMatrix<f64, 5, 1>;
+
+/// The relative pose (R, unit t) on the Huber-weighted epipolar errors of bearing pairs.
+struct RelativePose<'a> {
+    pairs: &'a [(Vector3<f64>, Vector3<f64>)],
+    huber_rad: f64,
+}
+
+impl RelativePose<'_> {
+    /// (R, t) moved by a rotation increment and a step on t's tangent plane.
+    fn moved(r: &Rotation3<f64>, t: &Vector3<f64>, x: &V5) -> (Rotation3<f64>, Vector3<f64>) {
         let (e1, e2) = tangent_basis(t);
         let r2 = Rotation3::from_scaled_axis(Vector3::new(x[0], x[1], x[2])) * r;
         let t2 = (t + x[3] * e1 + x[4] * e2).normalize();
         (r2, t2)
-    };
-    let cost = |r: &Rotation3<f64>, t: &Vector3<f64>| -> f64 {
-        pairs
-            .iter()
-            .map(|(bi, bj)| 0.5 * huber(epipolar_signed(bi, &(r * bj), t), huber_rad).1)
-            .sum()
-    };
-    let mut current = cost(&r, &t);
-    if !current.is_finite() {
-        return None;
     }
-    let mut lambda = 1e-3;
-    let h_step = 1e-7;
-    for _ in 0..30 {
+}
+
+impl LeastSquares for RelativePose<'_> {
+    type Params = (Rotation3<f64>, Vector3<f64>);
+    type Normal = Normal<SMatrix<f64, 5, 5>, V5>;
+
+    fn cost(&self, (r, t): &Self::Params) -> f64 {
+        self.pairs
+            .iter()
+            .map(|(bi, bj)| 0.5 * huber(epipolar_signed(bi, &(r * bj), t), self.huber_rad).1)
+            .sum()
+    }
+
+    /// Central differences: the epipolar error's closed-form Jacobian through the tangent
+    /// basis is long, and 5 parameters make this cheap.
+    fn linearise(&self, (r, t): &Self::Params) -> Self::Normal {
+        let h_step = 1e-7;
         let mut h = SMatrix::<f64, 5, 5>::zeros();
         let mut g = V5::zeros();
-        for (bi, bj) in pairs {
-            let e0 = epipolar_signed(bi, &(r * bj), &t);
+        for (bi, bj) in self.pairs {
+            let e0 = epipolar_signed(bi, &(r * bj), t);
             let mut j = V5::zeros();
             for k in 0..5 {
                 let mut x = V5::zeros();
                 x[k] = h_step;
-                let (rp, tp) = moved(&r, &t, &x);
+                let (rp, tp) = Self::moved(r, t, &x);
                 x[k] = -h_step;
-                let (rm, tm) = moved(&r, &t, &x);
+                let (rm, tm) = Self::moved(r, t, &x);
                 j[k] = (epipolar_signed(bi, &(rp * bj), &tp)
                     - epipolar_signed(bi, &(rm * bj), &tm))
                     / (2.0 * h_step);
             }
-            let (w, _) = huber(e0.abs(), huber_rad);
+            let (w, _) = huber(e0.abs(), self.huber_rad);
             h += w * j * j.transpose();
             g += w * e0 * j;
         }
-        let mut accepted = false;
-        for _ in 0..10 {
-            let mut a = h;
-            for d in 0..5 {
-                a[(d, d)] += lambda * h[(d, d)].max(1e-12);
-            }
-            let Some(chol) = a.cholesky() else {
-                lambda *= 10.0;
-                continue;
-            };
-            let x = -chol.solve(&g);
-            let (r2, t2) = moved(&r, &t, &x);
-            let c = cost(&r2, &t2);
-            if c.is_finite() && c <= current {
-                let small = x.amax() < 1e-13 || current - c <= 1e-15 * current;
-                r = r2;
-                t = t2;
-                current = c;
-                lambda = (lambda / 3.0).max(1e-12);
-                accepted = !small;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        if !accepted {
-            break;
-        }
+        Normal { h, g }
     }
-    Some((r, t, current))
+
+    fn retract(&self, (r, t): &Self::Params, x: &V5) -> Self::Params {
+        Self::moved(r, t, x)
+    }
 }
 
 /// Signed angular distance of `bi` from the epipolar plane of `q` and `t`.
@@ -401,7 +391,7 @@ fn translation_direction(
     r: &Rotation3<f64>,
     threshold_rad: f64,
     iterations: usize,
-    rng: &mut SplitMix,
+    rng: &mut SplitMix64,
 ) -> Option<(Vector3<f64>, Vec<usize>)> {
     if pairs.len() < 3 {
         return None;
@@ -530,7 +520,7 @@ pub(crate) fn run(
     let rad = problem.rad_per_px;
     let threshold = config.ransac_threshold_px * rad;
     let per_slot = bearings_per_slot(obs, n, size);
-    let mut rng = SplitMix(config.seed);
+    let mut rng = SplitMix64::new(config.seed);
     let mut diag = VisualOdometryDiagnostics::default();
 
     // 1. Rotations, chained over consecutive frames.
@@ -768,7 +758,7 @@ mod tests {
         let r = Rotation3::from_euler_angles(0.02, -0.01, 0.05);
         let t = Vector3::new(0.3, -0.1, 0.05);
         let pairs = bearings(&r, &t);
-        let mut rng = SplitMix(3);
+        let mut rng = SplitMix64::new(3);
         let (re, te, frac) = relative_pose(&pairs, 1e-3, 100, &mut rng).expect("solved");
         assert!(angle(&re, &r) < 1e-8, "{}", angle(&re, &r));
         assert!((te - t.normalize()).norm() < 1e-6, "{te:?}");
@@ -786,7 +776,7 @@ mod tests {
         for k in (0..pairs.len()).step_by(7) {
             pairs[k].1 = Rotation3::from_euler_angles(0.1, 0.0, 0.2) * pairs[k].1;
         }
-        let mut rng = SplitMix(5);
+        let mut rng = SplitMix64::new(5);
         let (re, _, frac) = relative_pose(&pairs, 1e-3, 200, &mut rng).expect("solved");
         // Noise-free, yet the epipolar cost of a near pure rotation has shallow local minima:
         // 2e-5 rad here, far below the 1e-3 rad of a pixel's noise at this size.

@@ -5,6 +5,10 @@
 //! equations. Written here (about 200 lines) rather than taken from a solver crate because
 //! those pin an older nalgebra (CRATES.md) and we need the covariance too.
 
+use crate::estimate::{
+    Damping, Estimator, LeastSquares, LmSettings, Normal, RansacSettings, Refit, Shrink, Stop,
+    Stream, huber, minimise, ransac,
+};
 use crate::geometry::apply_increment;
 use nalgebra::{
     Isometry3, Matrix2x6, Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector2, Vector3, Vector6,
@@ -25,18 +29,6 @@ pub fn angular_error(t_cs: &Isometry3<f64>, c: &Correspondence) -> f64 {
         return std::f64::consts::PI;
     }
     (q.coords / n).dot(&c.bearing_c).clamp(-1.0, 1.0).acos()
-}
-
-/// Small deterministic generator for RANSAC samples (splitmix64).
-struct Rng(u64);
-impl Rng {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) % n as u64) as usize
-    }
 }
 
 /// The rotation best aligning bearing pairs `a_k → b_k` (Kabsch on unit vectors).
@@ -73,37 +65,49 @@ pub fn ransac_rotation(
         .iter()
         .map(|c| (c.point_l.normalize(), c.bearing_c))
         .collect();
-    let cos_t = threshold_rad.cos();
-    let inliers_of = |r: &UnitQuaternion<f64>| -> Vec<usize> {
-        dirs.iter()
-            .enumerate()
-            .filter(|(_, (a, b))| (r * a).dot(b) >= cos_t)
-            .map(|(k, _)| k)
-            .collect()
+    let settings = RansacSettings {
+        // `1 − cos` of the angle, exact beside `cos θ ≥ cos t` for thresholds below 60°.
+        threshold: 1.0 - threshold_rad.cos(),
+        max_hypotheses: u32::try_from(iterations).unwrap_or(u32::MAX),
+        confidence: 1.0,
+        min_inliers: 0,
+        seed: 0x5EED_CA11_B4A7_0001 ^ corr.len() as u64,
+        stream: Stream::Sequential,
+        refit: Refit::Once,
     };
-    let mut rng = Rng(0x5EED_CA11_B4A7_0001 ^ corr.len() as u64);
-    let mut best: Option<(UnitQuaternion<f64>, Vec<usize>)> = None;
-    for _ in 0..iterations {
-        let i = rng.below(dirs.len());
-        let j = rng.below(dirs.len());
-        // Two distinct, well separated directions.
-        if i == j || dirs[i].0.dot(&dirs[j].0) > 0.98 {
-            continue;
-        }
-        let Some(r) = rotation_from_bearings(&[dirs[i], dirs[j]]) else {
-            continue;
-        };
-        let inl = inliers_of(&r);
-        if best.as_ref().is_none_or(|b| inl.len() > b.1.len()) {
-            best = Some((r, inl));
-        }
+    let c = ransac(&RotationFromBearings(&dirs), &settings)?;
+    Some((c.model, c.inliers))
+}
+
+/// The 2-point minimal solver of [`ransac_rotation`] over pairs of laser and camera bearings.
+struct RotationFromBearings<'a>(&'a [(Vector3<f64>, Vector3<f64>)]);
+
+impl Estimator for RotationFromBearings<'_> {
+    type Model = UnitQuaternion<f64>;
+    const SAMPLE_SIZE: usize = 2;
+
+    fn len(&self) -> usize {
+        self.0.len()
     }
-    let (r, inl) = best?;
-    // Refit on all inliers, then take its inliers.
-    let pairs: Vec<_> = inl.iter().map(|&k| dirs[k]).collect();
-    let r = rotation_from_bearings(&pairs).unwrap_or(r);
-    let inl = inliers_of(&r);
-    Some((r, inl))
+
+    /// Two well separated directions.
+    fn admissible(&self, s: &[usize]) -> bool {
+        !(self.0[s[0]].0.dot(&self.0[s[1]].0) > 0.98)
+    }
+
+    fn fit(&self, s: &[usize]) -> Option<UnitQuaternion<f64>> {
+        rotation_from_bearings(&[self.0[s[0]], self.0[s[1]]])
+    }
+
+    fn residual(&self, r: &UnitQuaternion<f64>, i: usize) -> f64 {
+        let (a, b) = &self.0[i];
+        1.0 - (r * a).dot(b)
+    }
+
+    fn refit(&self, inliers: &[usize]) -> Option<UnitQuaternion<f64>> {
+        let pairs: Vec<_> = inliers.iter().map(|&k| self.0[k]).collect();
+        rotation_from_bearings(&pairs)
+    }
 }
 
 /// Settings of the robust solve.
@@ -180,23 +184,40 @@ fn residual(t: &Isometry3<f64>, c: &Correspondence) -> Option<(Vector2<f64>, Mat
 }
 
 fn huber_weight(e: f64, delta: f64) -> f64 {
-    if e <= delta { 1.0 } else { delta / e }
+    huber(e, delta).0
 }
 
 fn cost(t: &Isometry3<f64>, corr: &[Correspondence], delta: f64) -> f64 {
     corr.iter()
         .map(|c| match residual(t, c) {
-            Some((r, _)) => {
-                let e = r.norm();
-                if e <= delta {
-                    e * e
-                } else {
-                    2.0 * delta * e - delta * delta
-                }
-            }
+            Some((r, _)) => huber(r.norm(), delta).1,
             None => 2.0 * delta * std::f64::consts::PI,
         })
         .sum()
+}
+
+/// Eq. 2 under Huber ρ as a problem for the estimator core's driver.
+struct Eq2<'a> {
+    corr: &'a [Correspondence],
+    delta: f64,
+}
+
+impl LeastSquares for Eq2<'_> {
+    type Params = Isometry3<f64>;
+    type Normal = Normal<Matrix6<f64>, Vector6<f64>>;
+
+    fn cost(&self, t: &Isometry3<f64>) -> f64 {
+        cost(t, self.corr, self.delta)
+    }
+
+    fn linearise(&self, t: &Isometry3<f64>) -> Self::Normal {
+        let (h, g) = normal_equations(t, self.corr, self.delta);
+        Normal { h, g }
+    }
+
+    fn retract(&self, t: &Isometry3<f64>, step: &Vector6<f64>) -> Isometry3<f64> {
+        apply_increment(t, &[step[0], step[1], step[2], step[3], step[4], step[5]])
+    }
 }
 
 /// Minimises Eq. 2 with Huber ρ from `initial`. None if there are fewer than 4 pairs or the
@@ -210,39 +231,28 @@ pub fn solve_lm(
         return None;
     }
     let delta = options.huber_rad;
-    let mut t = *initial;
-    let mut c0 = cost(&t, corr, delta);
-    let mut lambda = 1e-3;
-    let mut iterations = 0;
-    for _ in 0..options.max_iterations {
-        iterations += 1;
-        let (h, g) = normal_equations(&t, corr, delta);
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut hd = h;
-            for k in 0..6 {
-                hd[(k, k)] += lambda * h[(k, k)].max(1e-12);
-            }
-            let Some(step) = hd.cholesky().map(|ch| ch.solve(&(-g))) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let cand = apply_increment(&t, &[step[0], step[1], step[2], step[3], step[4], step[5]]);
-            let c1 = cost(&cand, corr, delta);
-            if c1 <= c0 {
-                t = cand;
-                let small = step.norm() < 1e-10;
-                c0 = c1;
-                lambda = (lambda * 0.3).max(1e-9);
-                improved = !small;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
+    let settings = LmSettings {
+        damping: Damping {
+            initial: 1e-3,
+            diagonal_floor: 1e-12,
+            diagonal_add: 0.0,
+            tries: 10,
+            singular_factor: 10.0,
+            reject_factor: 10.0,
+            accept: Shrink::Multiply(0.3),
+            min_lambda: 1e-9,
+        },
+        stop: Stop {
+            step_l2: Some(1e-10),
+            ..Stop::default()
+        },
+        max_iterations: options.max_iterations,
+    };
+    // A start whose cost is not finite takes no step (one iteration tried, as ever).
+    let (t, iterations) = minimise(&Eq2 { corr, delta }, *initial, &settings)
+        .map_or((*initial, options.max_iterations.min(1)), |m| {
+            (m.params, m.iterations)
+        });
     let (h, _) = normal_equations(&t, corr, delta);
     let residuals_rad: Vec<f64> = corr.iter().map(|c| angular_error(&t, c)).collect();
     let dof = (2 * corr.len()).saturating_sub(6).max(1) as f64;
@@ -315,7 +325,7 @@ mod tests {
 
     fn synthetic(n: usize, outliers: usize) -> Vec<Correspondence> {
         let t = truth();
-        let mut rng = Rng(7);
+        let mut rng = crate::estimate::SplitMix64::new(7);
         (0..n)
             .map(|k| {
                 let az = rng.below(3600) as f64 * 0.1f64.to_radians();

@@ -6,6 +6,9 @@
 // Band entries are indexed by row and column throughout; index loops read like the maths.
 #![allow(clippy::needless_range_loop)]
 
+use crate::estimate::{Damping, NormalEquations};
+use nalgebra::DVector;
+
 /// The lower band of a symmetric `n x n` matrix: entries `(i, j)` with `i - bw <= j <= i`.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Banded {
@@ -132,6 +135,25 @@ impl Banded {
             y[i] = s / self.data[i * w + bw - i + i];
         }
         y
+    }
+}
+
+/// Banded normal equations `H δ = −g`, solving themselves for the estimator core's driver.
+pub(crate) struct BandedNormal {
+    pub h: Banded,
+    pub g: Vec<f64>,
+}
+
+impl NormalEquations for BandedNormal {
+    type Step = DVector<f64>;
+
+    fn solve_damped(&self, lambda: f64, damping: &Damping) -> Option<DVector<f64>> {
+        let mut a = self.h.clone();
+        for d in 0..self.h.n {
+            a.add(d, d, damping.diagonal(lambda, self.h.get(d, d)));
+        }
+        let chol = a.cholesky()?;
+        Some(-DVector::from_vec(chol.cholesky_solve(&self.g)))
     }
 }
 

@@ -7,18 +7,20 @@
 //! the points by Gauss–Newton with the trajectory held (each point alone), then an LM step on
 //! the spline's coefficients with the points held; a residual then touches only the 4 control
 //! points around its own time, so the normal equations (6 per control point) are narrowly
-//! banded and solved by banded Cholesky.
+//! banded and solved by banded Cholesky. The trajectory's problem is a [`Refinement`], its
+//! steps the estimator core's driver's ([`Lm`]).
 
-use super::banded::Banded;
-use super::solver::{cauchy, huber};
+use super::banded::{Banded, BandedNormal};
 use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
+use crate::estimate::{Damping, LeastSquares, Lm, Shrink, Stop, cauchy, huber};
 use nalgebra::{
     DVector, Isometry3, Matrix2x3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 
 /// Settings of the global refinement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -185,6 +187,22 @@ struct PairPoint {
     whiten: Matrix3<f64>,
 }
 
+/// Consecutive residuals of one pair, as (pair, range in the residual list).
+type Groups = Vec<(usize, Range<usize>)>;
+
+/// The damping schedule of the trajectory's LM steps.
+const DAMPING: Damping = Damping {
+    initial: 1e-4,
+    // The normal equations are positive semi-definite: their diagonal needs no floor.
+    diagonal_floor: 0.0,
+    diagonal_add: 1e-12,
+    tries: 8,
+    singular_factor: 10.0,
+    reject_factor: 4.0,
+    accept: Shrink::Divide(3.0),
+    min_lambda: 1e-10,
+};
+
 /// Runs the refinement from the sequential poses.
 pub(crate) fn run(
     problem: &Problem,
@@ -193,6 +211,76 @@ pub(crate) fn run(
     progress: &dyn Fn(f64),
 ) -> Result<RefineResult> {
     let rc = &config.refine;
+    let (mut spline, gauge_time) = initial_spline(problem, sequential, rc)?;
+    let m = spline.coeffs.len();
+    let mut refinement = Refinement::new(problem, config, &spline, gauge_time);
+    // Every point starts at its scan point, so the first selection is by the sequential
+    // trajectory on Eq. 4/5 as it stands.
+    let everything = refinement.all_residuals();
+    let total = everything.len();
+    refinement.select(&spline, everything);
+    let rms_initial_px = refinement.rms_px(&spline);
+    let stop = Stop {
+        cost_relative: Some(rc.cost_tolerance),
+        ..Stop::default()
+    };
+    let mut lm = Lm::new(DAMPING);
+    let mut current = refinement.cost(&spline);
+    let mut iterations = 0;
+    let mut converged = false;
+    for pass in 0..2 {
+        let limit = rc.max_iterations * (pass + 1);
+        while iterations < limit {
+            iterations += 1;
+            let before = current;
+            // Block-coordinate descent: the points with the trajectory held, then one LM step
+            // of the trajectory with the points held.
+            refinement.update_points(&spline);
+            current = refinement.cost(&spline);
+            let step = lm.step(&refinement, &mut spline, &mut current);
+            progress((iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0));
+            converged = step.is_none() || stop.cost_converged(before, current);
+            if converged {
+                break;
+            }
+        }
+        if pass == 0 {
+            refinement.reselect(&spline);
+            current = refinement.cost(&spline);
+            converged = false;
+        }
+    }
+    let rms_final_px = refinement.rms_px(&spline);
+    let per_frame_rms_px = refinement.per_frame_rms_px(&spline);
+    let inliers = refinement.res.len();
+    tracing::info!(
+        rms_initial_px,
+        rms_final_px,
+        iterations,
+        inliers,
+        "refinement done"
+    );
+    Ok(RefineResult {
+        spline,
+        diagnostics: RefineDiagnostics {
+            control_points: m,
+            residuals: total,
+            inliers,
+            iterations,
+            rms_initial_px,
+            rms_final_px,
+            converged,
+        },
+        per_frame_rms_px,
+    })
+}
+
+/// The spline through the sequential poses, and the gauge's time (the first solved frame).
+fn initial_spline(
+    problem: &Problem,
+    sequential: &[Option<Isometry3<f64>>],
+    rc: &RefineConfig,
+) -> Result<(PoseSpline, f64)> {
     let samples: Vec<(f64, Isometry3<f64>)> = sequential
         .iter()
         .enumerate()
@@ -216,16 +304,71 @@ pub(crate) fn run(
             rc.knot_spacing_s
         )));
     }
-    let mut spline = PoseSpline::fit(t_lo, t_hi, rc.knot_spacing_s, &samples, 1e-6);
+    let spline = PoseSpline::fit(t_lo, t_hi, rc.knot_spacing_s, &samples, 1e-6);
     let gauge_time = samples.first().map_or(problem.times[0], |s| s.0);
-    let gauge_value = spline.value(gauge_time).2;
+    Ok((spline, gauge_time))
+}
 
-    // Residuals whose frames the sequential step solved (others come in through the spline),
-    // grouped by pair.
-    let all_residuals = || -> Vec<Res> {
+/// The refinement as a least-squares problem over the spline ([`LeastSquares`]): the data
+/// and their scales, each pair's point (held while the trajectory moves, updated between its
+/// steps) and the inlier residuals, grouped by pair.
+struct Refinement<'a> {
+    problem: &'a Problem,
+    rc: &'a RefineConfig,
+    rad_per_px: f64,
+    huber_rad: f64,
+    cauchy_rad: f64,
+    noise_rad: f64,
+    outlier_rad: f64,
+    gauge_time: f64,
+    /// The gauge: the spline's value at `gauge_time` stays this.
+    gauge_value: Vector6<f64>,
+    points: Vec<PairPoint>,
+    res: Vec<Res>,
+    groups: Groups,
+    /// Half bandwidth of the normal equations for `res`.
+    bw: usize,
+}
+
+impl<'a> Refinement<'a> {
+    fn new(
+        problem: &'a Problem,
+        config: &'a MotionConfig,
+        spline: &PoseSpline,
+        gauge_time: f64,
+    ) -> Refinement<'a> {
+        let rc = &config.refine;
+        let rad_per_px = problem.rad_per_px;
+        let mut r = Refinement {
+            problem,
+            rc,
+            rad_per_px,
+            huber_rad: config.huber_px * rad_per_px,
+            cauchy_rad: rc.cauchy_px * rad_per_px,
+            noise_rad: config.track_noise_px * rad_per_px,
+            outlier_rad: rc.outlier_px * rad_per_px,
+            gauge_time,
+            gauge_value: spline.value(gauge_time).2,
+            points: Vec::new(),
+            res: Vec::new(),
+            groups: Vec::new(),
+            bw: 0,
+        };
+        r.points = (0..problem.anchors.len())
+            .map(|ai| r.new_point(ai))
+            .collect();
+        r
+    }
+
+    /// Residuals whose frames the sequential step solved (others come in through the
+    /// spline), grouped by pair.
+    fn all_residuals(&self) -> Vec<Res> {
         let mut res = Vec::new();
-        for (ai, a) in problem.anchors.iter().enumerate() {
-            for (j, _) in problem.observations_of(a, rc.max_observations_per_pair) {
+        for (ai, a) in self.problem.anchors.iter().enumerate() {
+            for (j, _) in self
+                .problem
+                .observations_of(a, self.rc.max_observations_per_pair)
+            {
                 res.push(Res {
                     anchor: ai as u32,
                     track: a.track,
@@ -234,24 +377,25 @@ pub(crate) fn run(
             }
         }
         res
-    };
-    let p = 6 * m;
-    let huber_rad = config.huber_px * problem.rad_per_px;
-    let cauchy_rad = rc.cauchy_px * problem.rad_per_px;
-    let rad_per_px = problem.rad_per_px;
-    let noise_rad = config.track_noise_px * rad_per_px;
+    }
 
-    let new_point = |ai: usize| -> PairPoint {
-        let x = problem.anchors[ai].point;
+    /// Pair `ai`'s point at its scan point, with the prior of its lateral and range errors.
+    fn new_point(&self, ai: usize) -> PairPoint {
+        let rc = self.rc;
+        let x = self.problem.anchors[ai].point;
         let range = x.norm().max(1e-3);
         let d = x / range;
-        let lateral_m = rc.point_lateral_px * rad_per_px * range;
+        let lateral_m = rc.point_lateral_px * self.rad_per_px * range;
         let range_m = rc.point_range_m.hypot(lateral_m);
         let along = d * d.transpose();
-        let whiten = noise_rad * ((Matrix3::identity() - along) / lateral_m + along / range_m);
+        let whiten = self.noise_rad * ((Matrix3::identity() - along) / lateral_m + along / range_m);
         PairPoint { local: x, whiten }
-    };
-    let obs_eval = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<Linearised> {
+    }
+
+    /// An observation's residual and its Jacobians at spline `s` with the pair's point at
+    /// `local`.
+    fn obs_eval(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<Linearised> {
+        let problem = self.problem;
         let a = &problem.anchors[r.anchor as usize];
         let o = &problem.tracks[r.track as usize][r.obs as usize];
         let (so, wo, vo) = s.value(problem.times[o.slot as usize]);
@@ -280,104 +424,133 @@ pub(crate) fn run(
             ca,
             cy,
         })
-    };
-    let prior_error =
-        |pt: &PairPoint, ai: usize| pt.whiten * (pt.local - problem.anchors[ai].point);
-    // Half the robust cost of a residual (a bearing that turned away costs as one at 1 rad).
-    let obs_cost =
-        |e: Option<&Vector2<f64>>| 0.5 * cauchy(e.map_or(1.0, |e| e.norm()), cauchy_rad).1;
-    // An observation's residual alone, as [`obs_eval`] has it: costs need no Jacobians.
-    let obs_residual = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<Vector2<f64>> {
+    }
+
+    /// An observation's residual alone, as [`Refinement::obs_eval`] has it: costs need no
+    /// Jacobians.
+    fn obs_residual(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<Vector2<f64>> {
+        let problem = self.problem;
         let a = &problem.anchors[r.anchor as usize];
         let o = &problem.tracks[r.track as usize][r.obs as usize];
         let to = PoseSpline::pose_of_value(&s.value(problem.times[o.slot as usize]).2);
         let ta = PoseSpline::pose_of_value(&s.value(a.time_s).2);
         pair_residual(&to, &ta, local, o).map(|x| x.0)
-    };
+    }
 
-    // Consecutive residuals of one pair, as (pair, range in the residual list).
-    let groups_of = |res: &[Res]| -> Vec<(usize, std::ops::Range<usize>)> {
-        let mut groups: Vec<(usize, std::ops::Range<usize>)> = Vec::new();
-        for (i, r) in res.iter().enumerate() {
-            match groups.last_mut() {
-                Some((a, range)) if *a == r.anchor as usize => range.end = i + 1,
-                _ => groups.push((r.anchor as usize, i..i + 1)),
+    /// The unweighted bearing error of an observation, radians.
+    fn obs_error_rad(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<f64> {
+        self.obs_residual(s, local, r).map(|e| e.norm())
+    }
+
+    /// The whitened prior error of pair `ai`'s point against its scan point.
+    fn prior_error(&self, pt: &PairPoint, ai: usize) -> Vector3<f64> {
+        pt.whiten * (pt.local - self.problem.anchors[ai].point)
+    }
+
+    /// Half the robust cost of a residual (a bearing that turned away costs as one at 1 rad).
+    fn obs_cost(&self, e: Option<&Vector2<f64>>) -> f64 {
+        0.5 * cauchy(e.map_or(1.0, |e| e.norm()), self.cauchy_rad).1
+    }
+
+    /// The data cost of one pair: its prior and its observations.
+    fn pair_cost(&self, s: &PoseSpline, pt: &PairPoint, ai: usize, rs: &[Res]) -> f64 {
+        0.5 * huber(self.prior_error(pt, ai).norm(), self.huber_rad).1
+            + rs.iter()
+                .map(|r| self.obs_cost(self.obs_residual(s, &pt.local, r).as_ref()))
+                .sum::<f64>()
+    }
+
+    /// A Gauss–Newton step of pair `ai`'s point with the trajectory held, if it lowers that
+    /// pair's cost.
+    fn point_step(&self, s: &PoseSpline, ai: usize, rs: &[Res]) -> Option<Vector3<f64>> {
+        let pt = self.points[ai];
+        let prior = self.prior_error(&pt, ai);
+        let (wp, _) = huber(prior.norm(), self.huber_rad);
+        let l = pt.whiten;
+        let mut h = wp * l.transpose() * l;
+        let mut grad = wp * l.transpose() * prior;
+        // The pair's cost as it stands, from the same linearisations ([`pair_cost`]).
+        let mut before = 0.5 * huber(prior.norm(), self.huber_rad).1;
+        for r in rs {
+            let lin = self.obs_eval(s, &pt.local, r);
+            before += self.obs_cost(lin.as_ref().map(|l| &l.e));
+            if let Some(lin) = lin {
+                let (w, _) = cauchy(lin.e.norm(), self.cauchy_rad);
+                h += w * lin.cy.transpose() * lin.cy;
+                grad += w * lin.cy.transpose() * lin.e;
             }
         }
-        groups
-    };
-    // The data cost of one pair: its prior and its observations.
-    let pair_cost = |s: &PoseSpline, pt: &PairPoint, ai: usize, rs: &[Res]| -> f64 {
-        0.5 * huber(prior_error(pt, ai).norm(), huber_rad).1
-            + rs.iter()
-                .map(|r| obs_cost(obs_residual(s, &pt.local, r).as_ref()))
-                .sum::<f64>()
-    };
-    let cost = |s: &PoseSpline,
-                pts: &[PairPoint],
-                res: &[Res],
-                groups: &[(usize, std::ops::Range<usize>)]| {
-        let data: f64 = groups
-            .par_iter()
-            .map(|(ai, range)| pair_cost(s, &pts[*ai], *ai, &res[range.clone()]))
-            .sum();
-        data + smoothing_cost(s, rc)
-            + 0.5 * GAUGE_WEIGHT * (s.value(gauge_time).2 - gauge_value).norm_squared()
-    };
-    // A Gauss–Newton step on each pair's point with the trajectory held (the pairs are
-    // independent then), kept only where it lowers that pair's cost.
-    let update_points = |s: &PoseSpline,
-                         pts: &mut Vec<PairPoint>,
-                         res: &[Res],
-                         groups: &[(usize, std::ops::Range<usize>)]| {
+        let step = h.cholesky()?.solve(&grad);
+        let candidate = PairPoint {
+            local: pt.local - step,
+            ..pt
+        };
+        (self.pair_cost(s, &candidate, ai, rs) < before).then_some(candidate.local)
+    }
+
+    /// Steps every pair's point of `groups` (the pairs are independent with the trajectory
+    /// held).
+    fn update_points_of(&mut self, s: &PoseSpline, res: &[Res], groups: &Groups) {
+        let this = &*self;
         let moved: Vec<(usize, Vector3<f64>)> = groups
             .par_iter()
             .filter_map(|(ai, range)| {
-                let rs = &res[range.clone()];
-                let pt = pts[*ai];
-                let prior = prior_error(&pt, *ai);
-                let (wp, _) = huber(prior.norm(), huber_rad);
-                let l = pt.whiten;
-                let mut h = wp * l.transpose() * l;
-                let mut grad = wp * l.transpose() * prior;
-                // The pair's cost as it stands, from the same linearisations ([`pair_cost`]).
-                let mut before = 0.5 * huber(prior.norm(), huber_rad).1;
-                for r in rs {
-                    let lin = obs_eval(s, &pt.local, r);
-                    before += obs_cost(lin.as_ref().map(|l| &l.e));
-                    if let Some(lin) = lin {
-                        let (w, _) = cauchy(lin.e.norm(), cauchy_rad);
-                        h += w * lin.cy.transpose() * lin.cy;
-                        grad += w * lin.cy.transpose() * lin.e;
-                    }
-                }
-                let step = h.cholesky()?.solve(&grad);
-                let candidate = PairPoint {
-                    local: pt.local - step,
-                    ..pt
-                };
-                (pair_cost(s, &candidate, *ai, rs) < before).then_some((*ai, candidate.local))
+                this.point_step(s, *ai, &res[range.clone()])
+                    .map(|local| (*ai, local))
             })
             .collect();
         for (ai, local) in moved {
-            pts[ai].local = local;
+            self.points[ai].local = local;
         }
-    };
-    // The unweighted bearing error of an observation, radians.
-    let obs_error_rad = |s: &PoseSpline, local: &Vector3<f64>, r: &Res| -> Option<f64> {
-        obs_residual(s, local, r).map(|e| e.norm())
-    };
-    let rms_px = |s: &PoseSpline, pts: &[PairPoint], res: &[Res]| -> f64 {
-        let (sum, n) = res
+    }
+
+    /// Steps the inlier pairs' points.
+    fn update_points(&mut self, s: &PoseSpline) {
+        let res = std::mem::take(&mut self.res);
+        let groups = std::mem::take(&mut self.groups);
+        self.update_points_of(s, &res, &groups);
+        self.res = res;
+        self.groups = groups;
+    }
+
+    /// RMS bearing error of the inliers, pixels.
+    fn rms_px(&self, s: &PoseSpline) -> f64 {
+        let (sum, n) = self
+            .res
             .par_iter()
-            .filter_map(|r| obs_error_rad(s, &pts[r.anchor as usize].local, r))
+            .filter_map(|r| self.obs_error_rad(s, &self.points[r.anchor as usize].local, r))
             .map(|e| (e * e, 1usize))
             .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-        (sum / n.max(1) as f64).sqrt() / rad_per_px
-    };
-    // Half bandwidth of the normal equations for a residual set: the widest gap between the
-    // segments a residual touches (and the smoothing terms' four neighbours).
-    let bandwidth_of = |s: &PoseSpline, res: &[Res]| -> usize {
+        (sum / n.max(1) as f64).sqrt() / self.rad_per_px
+    }
+
+    /// RMS bearing error of the inliers per frame slot, pixels (NaN where a frame has none).
+    fn per_frame_rms_px(&self, s: &PoseSpline) -> Vec<f64> {
+        let problem = self.problem;
+        let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
+        for r in &self.res {
+            if let Some(e) = self.obs_error_rad(s, &self.points[r.anchor as usize].local, r) {
+                let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
+                per_frame[slot].0 += e * e;
+                per_frame[slot].1 += 1;
+            }
+        }
+        per_frame
+            .iter()
+            .map(|(sum, n)| {
+                if *n > 0 {
+                    (sum / *n as f64).sqrt() / self.rad_per_px
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
+
+    /// Half bandwidth of the normal equations for a residual set: the widest gap between the
+    /// segments a residual touches (and the smoothing terms' four neighbours).
+    fn bandwidth_of(&self, s: &PoseSpline, res: &[Res]) -> usize {
+        let problem = self.problem;
         let blocks = res
             .par_iter()
             .map(|r| {
@@ -391,157 +564,139 @@ pub(crate) fn run(
             .unwrap_or(0)
             .max(3);
         6 * (blocks + 1) - 1
-    };
+    }
 
-    // Outliers: observations beyond outlier_px from their pair's point, and pairs whose scan
-    // point lies beyond it (in the prior's units) from that point.
-    let outlier_rad = rc.outlier_px * rad_per_px;
-    let keep = |s: &PoseSpline, pts: &[PairPoint], res: Vec<Res>| -> Vec<Res> {
-        res.into_par_iter()
+    /// Keeps the inliers of `res` as the inlier set: observations within outlier_px of their
+    /// pair's point, of pairs whose scan point lies within it (in the prior's units) of that
+    /// point.
+    fn select(&mut self, s: &PoseSpline, res: Vec<Res>) {
+        self.res = res
+            .into_par_iter()
             .filter(|r| {
                 let ai = r.anchor as usize;
-                prior_error(&pts[ai], ai).norm() < outlier_rad
-                    && obs_error_rad(s, &pts[ai].local, r).is_some_and(|e| e < outlier_rad)
+                self.prior_error(&self.points[ai], ai).norm() < self.outlier_rad
+                    && self
+                        .obs_error_rad(s, &self.points[ai].local, r)
+                        .is_some_and(|e| e < self.outlier_rad)
             })
-            .collect()
-    };
-    // Every point starts at its scan point, so the first selection is by the sequential
-    // trajectory on Eq. 4/5 as it stands.
-    let mut points: Vec<PairPoint> = (0..problem.anchors.len()).map(new_point).collect();
-    let everything = all_residuals();
-    let total = everything.len();
-    let mut res = keep(&spline, &points, everything);
-    let mut groups = groups_of(&res);
-    let mut bw = bandwidth_of(&spline, &res);
-    let rms_initial_px = rms_px(&spline, &points, &res);
-    let threads = rayon::current_num_threads().max(1);
-    let mut lambda = 1e-4;
-    let mut current = cost(&spline, &points, &res, &groups);
-    let mut iterations = 0;
-    let mut converged = false;
-    for pass in 0..2 {
-        while iterations < rc.max_iterations * (pass + 1) {
-            iterations += 1;
-            let before = current;
-            update_points(&spline, &mut points, &res, &groups);
-            current = cost(&spline, &points, &res, &groups);
-            let chunk = groups.len().div_ceil(threads).max(1);
-            let (mut h, mut g) = groups
-                .par_chunks(chunk)
-                .map(|part| {
-                    let mut h = Banded::zeros(p, bw);
-                    let mut g = vec![0.0; p];
-                    for (ai, range) in part {
-                        let local = points[*ai].local;
-                        for r in &res[range.clone()] {
-                            let Some(lin) = obs_eval(&spline, &local, r) else {
-                                continue;
-                            };
-                            let (w, _) = cauchy(lin.e.norm(), cauchy_rad);
-                            lin.accumulate(w, &mut h, &mut g);
-                        }
-                    }
-                    (h, g)
-                })
-                .reduce(
-                    || (Banded::zeros(p, bw), vec![0.0; p]),
-                    |mut a, b| {
-                        a.0.add_assign(&b.0);
-                        for (x, y) in a.1.iter_mut().zip(&b.1) {
-                            *x += y;
-                        }
-                        a
-                    },
-                );
-            add_regularisers(&spline, rc, gauge_time, &gauge_value, &mut h, &mut g);
-            let mut accepted = false;
-            for _ in 0..8 {
-                let mut a = h.clone();
-                for d in 0..p {
-                    a.add(d, d, lambda * h.get(d, d) + 1e-12);
-                }
-                let Some(chol) = a.cholesky() else {
-                    lambda *= 10.0;
+            .collect();
+        self.groups = groups_of(&self.res);
+        self.bw = self.bandwidth_of(s, &self.res);
+    }
+
+    /// Between the passes: re-selects the inliers by the refined trajectory; pairs left out
+    /// so far start again from their scan point.
+    fn reselect(&mut self, s: &PoseSpline) {
+        let mut used = vec![false; self.points.len()];
+        for (ai, _) in &self.groups {
+            used[*ai] = true;
+        }
+        for (ai, u) in used.iter().enumerate() {
+            if !u {
+                self.points[ai] = self.new_point(ai);
+            }
+        }
+        let everything = self.all_residuals();
+        self.update_points_of(s, &everything, &groups_of(&everything));
+        self.select(s, everything);
+    }
+
+    /// The data terms' normal equations of some pairs, in order (the serial kernel, and
+    /// each parallel chunk's).
+    fn accumulate(&self, s: &PoseSpline, groups: &[(usize, Range<usize>)]) -> (Banded, Vec<f64>) {
+        let p = 6 * s.coeffs.len();
+        let mut h = Banded::zeros(p, self.bw);
+        let mut g = vec![0.0; p];
+        for (ai, range) in groups {
+            let local = self.points[*ai].local;
+            for r in &self.res[range.clone()] {
+                let Some(lin) = self.obs_eval(s, &local, r) else {
                     continue;
                 };
-                let delta = -DVector::from_vec(chol.cholesky_solve(&g));
-                let candidate = spline.add(&delta);
-                let c = cost(&candidate, &points, &res, &groups);
-                if c.is_finite() && c <= current {
-                    spline = candidate;
-                    current = c;
-                    lambda = (lambda / 3.0).max(1e-10);
-                    accepted = true;
-                    break;
-                }
-                lambda *= 4.0;
-            }
-            progress((iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0));
-            converged = !accepted || (before - current) < rc.cost_tolerance * before;
-            if converged {
-                break;
+                let (w, _) = cauchy(lin.e.norm(), self.cauchy_rad);
+                lin.accumulate(w, &mut h, &mut g);
             }
         }
-        if pass == 0 {
-            // Second pass: re-select the inliers by the refined trajectory; pairs left out so
-            // far start again from their scan point.
-            let mut used = vec![false; points.len()];
-            for (ai, _) in &groups {
-                used[*ai] = true;
-            }
-            for (ai, u) in used.iter().enumerate() {
-                if !u {
-                    points[ai] = new_point(ai);
-                }
-            }
-            let everything = all_residuals();
-            update_points(&spline, &mut points, &everything, &groups_of(&everything));
-            res = keep(&spline, &points, everything);
-            groups = groups_of(&res);
-            bw = bandwidth_of(&spline, &res);
-            current = cost(&spline, &points, &res, &groups);
-            converged = false;
+        (h, g)
+    }
+
+    /// The normal equations with the regularisers, from the data terms' `(h, g)`.
+    fn with_regularisers(
+        &self,
+        s: &PoseSpline,
+        (mut h, mut g): (Banded, Vec<f64>),
+    ) -> BandedNormal {
+        add_regularisers(
+            s,
+            self.rc,
+            self.gauge_time,
+            &self.gauge_value,
+            &mut h,
+            &mut g,
+        );
+        BandedNormal { h, g }
+    }
+
+    /// The serial reference of [`LeastSquares::linearise`]: the same sums in one order.
+    #[cfg(test)]
+    fn linearise_serial(&self, s: &PoseSpline) -> BandedNormal {
+        self.with_regularisers(s, self.accumulate(s, &self.groups))
+    }
+}
+
+impl LeastSquares for Refinement<'_> {
+    type Params = PoseSpline;
+    type Normal = BandedNormal;
+
+    /// Data, smoothing and gauge terms.
+    fn cost(&self, s: &PoseSpline) -> f64 {
+        let data: f64 = self
+            .groups
+            .par_iter()
+            .map(|(ai, range)| self.pair_cost(s, &self.points[*ai], *ai, &self.res[range.clone()]))
+            .sum();
+        data + smoothing_cost(s, self.rc)
+            + 0.5 * GAUGE_WEIGHT * (s.value(self.gauge_time).2 - self.gauge_value).norm_squared()
+    }
+
+    /// The Gauss–Newton normal equations in the spline's coefficients, the points held: one
+    /// chunk of pairs per thread, summed in chunk order.
+    fn linearise(&self, s: &PoseSpline) -> BandedNormal {
+        let p = 6 * s.coeffs.len();
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = self.groups.len().div_ceil(threads).max(1);
+        let hg = self
+            .groups
+            .par_chunks(chunk)
+            .map(|part| self.accumulate(s, part))
+            .reduce(
+                || (Banded::zeros(p, self.bw), vec![0.0; p]),
+                |mut a, b| {
+                    a.0.add_assign(&b.0);
+                    for (x, y) in a.1.iter_mut().zip(&b.1) {
+                        *x += y;
+                    }
+                    a
+                },
+            );
+        self.with_regularisers(s, hg)
+    }
+
+    fn retract(&self, s: &PoseSpline, step: &DVector<f64>) -> PoseSpline {
+        s.add(step)
+    }
+}
+
+/// Consecutive residuals of one pair, as (pair, range in the residual list).
+fn groups_of(res: &[Res]) -> Groups {
+    let mut groups: Groups = Vec::new();
+    for (i, r) in res.iter().enumerate() {
+        match groups.last_mut() {
+            Some((a, range)) if *a == r.anchor as usize => range.end = i + 1,
+            _ => groups.push((r.anchor as usize, i..i + 1)),
         }
     }
-    let rms_final_px = rms_px(&spline, &points, &res);
-    let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
-    for r in &res {
-        if let Some(e) = obs_error_rad(&spline, &points[r.anchor as usize].local, r) {
-            let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
-            per_frame[slot].0 += e * e;
-            per_frame[slot].1 += 1;
-        }
-    }
-    let per_frame_rms_px = per_frame
-        .iter()
-        .map(|(s, n)| {
-            if *n > 0 {
-                (s / *n as f64).sqrt() / rad_per_px
-            } else {
-                f64::NAN
-            }
-        })
-        .collect();
-    tracing::info!(
-        rms_initial_px,
-        rms_final_px,
-        iterations,
-        inliers = res.len(),
-        "refinement done"
-    );
-    Ok(RefineResult {
-        spline,
-        diagnostics: RefineDiagnostics {
-            control_points: m,
-            residuals: total,
-            inliers: res.len(),
-            iterations,
-            rms_initial_px,
-            rms_final_px,
-            converged,
-        },
-        per_frame_rms_px,
-    })
+    groups
 }
 
 /// Weight of the gauge term (the pose at the first solved frame stays where it is).
@@ -702,21 +857,22 @@ mod tests {
         }
     }
 
+    /// The true trajectory of the synthetic rig.
+    fn truth(t: f64) -> Isometry3<f64> {
+        let phi = Vector3::new(
+            0.03 * (1.3 * t).sin(),
+            0.02 * (0.9 * t + 1.0).sin(),
+            0.05 * (0.4 * t).sin(),
+        );
+        let p = Vector3::new(0.2 * (0.7 * t).sin(), 0.15 * (0.5 * t).cos(), 0.05 * t);
+        Isometry3::from_parts(p.into(), nalgebra::UnitQuaternion::from_scaled_axis(phi))
+    }
+
     /// A swaying rig among 400 points, every point tracked in every frame with 0.3 px noise
     /// and anchored once by a scan point `lateral_px` beside it (the same error for all its
-    /// observations). Returns the refined trajectory's median rotation error (degrees) and
-    /// median position error (metres) against the truth, both relative to the first frame.
-    fn refine_synthetic(lateral_px: f64, point_lateral_px: f64) -> (f64, f64) {
+    /// observations); and the true poses as the sequential start.
+    fn synthetic(lateral_px: f64) -> (Problem, Vec<Option<Isometry3<f64>>>) {
         let mut rng = Lcg(11);
-        let truth = |t: f64| {
-            let phi = Vector3::new(
-                0.03 * (1.3 * t).sin(),
-                0.02 * (0.9 * t + 1.0).sin(),
-                0.05 * (0.4 * t).sin(),
-            );
-            let p = Vector3::new(0.2 * (0.7 * t).sin(), 0.15 * (0.5 * t).cos(), 0.05 * t);
-            Isometry3::from_parts(p.into(), nalgebra::UnitQuaternion::from_scaled_axis(phi))
-        };
         let rad_per_px = std::f64::consts::PI / 512.0;
         let times: Vec<f64> = (0..48).map(|k| f64::from(k) / 16.0).collect();
         let mut tracks = Vec::new();
@@ -762,8 +918,9 @@ mod tests {
             });
             tracks.push(obs);
         }
+        let start: Vec<Option<Isometry3<f64>>> = times.iter().map(|&t| Some(truth(t))).collect();
         let problem = Problem {
-            times: times.clone(),
+            times,
             tracks,
             anchors,
             anchors_of_track,
@@ -771,7 +928,15 @@ mod tests {
             drift_rel_per_s: 0.0,
             max_span_s: f64::INFINITY,
         };
-        let start: Vec<Option<Isometry3<f64>>> = times.iter().map(|&t| Some(truth(t))).collect();
+        (problem, start)
+    }
+
+    /// The synthetic rig refined. Returns the refined trajectory's median rotation error
+    /// (degrees) and median position error (metres) against the truth, both relative to the
+    /// first frame.
+    fn refine_synthetic(lateral_px: f64, point_lateral_px: f64) -> (f64, f64) {
+        let (problem, start) = synthetic(lateral_px);
+        let times = problem.times.clone();
         let mut config = MotionConfig::default();
         config.refine.point_lateral_px = point_lateral_px;
         let spline = run(&problem, &start, &config, &|_| {})
@@ -790,6 +955,64 @@ mod tests {
             v[v.len() / 2]
         };
         (median(&mut rot), median(&mut pos))
+    }
+
+    /// The parallel linearisation (chunks per thread, summed in order) agrees with its
+    /// serial reference to rounding, and equals it on one thread; and so does the cost.
+    #[test]
+    fn parallel_linearisation_agrees_with_the_serial_reference() {
+        let (problem, start) = synthetic(0.6);
+        let config = MotionConfig::default();
+        let (spline, gauge_time) =
+            initial_spline(&problem, &start, &config.refine).expect("spline");
+        let mut refinement = Refinement::new(&problem, &config, &spline, gauge_time);
+        let everything = refinement.all_residuals();
+        refinement.select(&spline, everything);
+        refinement.update_points(&spline);
+        assert!(refinement.res.len() > 10_000, "{}", refinement.res.len());
+        let serial = refinement.linearise_serial(&spline);
+        let p = serial.g.len();
+        let scale = (0..p).map(|i| serial.h.get(i, i)).fold(0.0, f64::max);
+        for threads in [1, 2, 5] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let parallel = pool.install(|| refinement.linearise(&spline));
+            if threads == 1 {
+                assert_eq!(parallel.h, serial.h);
+                assert_eq!(parallel.g, serial.g);
+            }
+            for i in 0..p {
+                for j in i.saturating_sub(refinement.bw)..=i {
+                    let (a, b) = (parallel.h.get(i, j), serial.h.get(i, j));
+                    assert!((a - b).abs() <= 1e-12 * scale, "h({i}, {j}) {a} vs {b}");
+                }
+                let (a, b) = (parallel.g[i], serial.g[i]);
+                assert!(
+                    (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
+                    "g[{i}] {a} vs {b}"
+                );
+            }
+            let cost = pool.install(|| refinement.cost(&spline));
+            let serial_cost: f64 = refinement
+                .groups
+                .iter()
+                .map(|(ai, range)| {
+                    refinement.pair_cost(
+                        &spline,
+                        &refinement.points[*ai],
+                        *ai,
+                        &refinement.res[range.clone()],
+                    )
+                })
+                .sum::<f64>()
+                + smoothing_cost(&spline, &config.refine)
+                + 0.5
+                    * GAUGE_WEIGHT
+                    * (spline.value(gauge_time).2 - refinement.gauge_value).norm_squared();
+            assert!((cost - serial_cost).abs() <= 1e-12 * serial_cost);
+        }
     }
 
     /// A scan point beside its feature is one error however many frames see the feature:

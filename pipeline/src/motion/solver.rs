@@ -1,28 +1,10 @@
-//! A small robust Levenberg–Marquardt for one 6-DoF pose (dense 6x6 normal equations), with
-//! Huber weights on 2-vector bearing errors. Written here because the solver crates pin an
-//! older nalgebra than the workspace's 0.35 (CRATES.md).
+//! The robust solve of one 6-DoF pose (dense 6x6 normal equations) with Huber weights on
+//! 2-vector bearing errors: a [`LeastSquares`] problem for the estimator core's driver. Written
+//! here because the solver crates pin an older nalgebra than the workspace's 0.35 (CRATES.md).
 
+use crate::estimate::{Damping, LeastSquares, LmSettings, Normal, Stop, huber, minimise};
 use crate::geometry::apply_increment;
 use nalgebra::{Isometry3, Matrix2x6, Matrix6, Vector2, Vector6};
-
-/// IRLS weight and Huber cost `ρ(e)` of a residual of norm `e` for threshold `delta`:
-/// `ρ = e²` inside, `2 δ e − δ²` outside; weight `ρ'(e) / 2e`.
-pub(crate) fn huber(e: f64, delta: f64) -> (f64, f64) {
-    if e <= delta {
-        (1.0, e * e)
-    } else {
-        (delta / e, 2.0 * delta * e - delta * delta)
-    }
-}
-
-/// IRLS weight and Cauchy cost `ρ(e) = c² ln(1 + e²/c²)` of a residual of norm `e` for scale
-/// `c`: `e²` near zero like [`huber`], but an error well beyond `c` loses its pull, where
-/// Huber's stays constant; errors that are coherent across many residuals (features sliding
-/// alike on depth edges) then cannot add up to a bias.
-pub(crate) fn cauchy(e: f64, c: f64) -> (f64, f64) {
-    let r = (e / c).powi(2);
-    (1.0 / (1.0 + r), c * c * r.ln_1p())
-}
 
 /// Calls its sink with every residual and its Jacobian by the pose increment.
 pub(crate) type PoseResiduals<'a> =
@@ -45,6 +27,42 @@ pub(crate) struct LmReport {
     pub converged: bool,
 }
 
+/// One pose's bearing residuals under Huber weights.
+struct PoseProblem<'a, 'b> {
+    eval: &'a PoseResiduals<'b>,
+    huber_rad: f64,
+}
+
+impl LeastSquares for PoseProblem<'_, '_> {
+    type Params = Isometry3<f64>;
+    type Normal = Normal<Matrix6<f64>, Vector6<f64>>;
+
+    fn cost(&self, pose: &Isometry3<f64>) -> f64 {
+        let mut c = 0.0;
+        (self.eval)(pose, &mut |r, _| {
+            c += 0.5 * huber(r.norm(), self.huber_rad).1
+        });
+        c
+    }
+
+    fn linearise(&self, pose: &Isometry3<f64>) -> Self::Normal {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        (self.eval)(pose, &mut |r, j| {
+            let (w, _) = huber(r.norm(), self.huber_rad);
+            let jt = j.transpose();
+            h += w * jt * j;
+            g += w * jt * r;
+        });
+        Normal { h, g }
+    }
+
+    fn retract(&self, pose: &Isometry3<f64>, step: &Vector6<f64>) -> Isometry3<f64> {
+        let step: [f64; 6] = (*step).into();
+        apply_increment(pose, &step)
+    }
+}
+
 /// Minimises `Σ ρ(|r_k(pose)|)` over a pose, with increments in the workspace convention
 /// ([`apply_increment`]). `eval(pose, sink)` calls `sink(r, J)` for every residual, `J` being
 /// `∂r/∂increment`. Returns `None` if the cost is not finite at the start.
@@ -53,69 +71,24 @@ pub(crate) fn solve_pose(
     options: &LmOptions,
     eval: &PoseResiduals,
 ) -> Option<(Isometry3<f64>, LmReport)> {
-    let cost_of = |pose: &Isometry3<f64>| {
-        let mut c = 0.0;
-        eval(pose, &mut |r, _| {
-            c += 0.5 * huber(r.norm(), options.huber_rad).1
-        });
-        c
+    let problem = PoseProblem {
+        eval,
+        huber_rad: options.huber_rad,
     };
-    let mut pose = *initial;
-    let mut cost = cost_of(&pose);
-    if !cost.is_finite() {
-        return None;
-    }
-    let mut lambda = 1e-4;
-    let mut converged = false;
-    let mut iterations = 0;
-    while iterations < options.max_iterations {
-        iterations += 1;
-        let mut h = Matrix6::<f64>::zeros();
-        let mut g = Vector6::<f64>::zeros();
-        eval(&pose, &mut |r, j| {
-            let (w, _) = huber(r.norm(), options.huber_rad);
-            let jt = j.transpose();
-            h += w * jt * j;
-            g += w * jt * r;
-        });
-        let mut accepted = false;
-        for _ in 0..10 {
-            let mut a = h;
-            for d in 0..6 {
-                a[(d, d)] += lambda * h[(d, d)].max(1e-9);
-            }
-            let Some(chol) = a.cholesky() else {
-                lambda *= 10.0;
-                continue;
-            };
-            let delta = -chol.solve(&g);
-            let step: [f64; 6] = delta.into();
-            let candidate = apply_increment(&pose, &step);
-            let c = cost_of(&candidate);
-            if c.is_finite() && c <= cost {
-                pose = candidate;
-                let small = delta.norm() < options.step_tolerance;
-                cost = c;
-                lambda = (lambda / 3.0).max(1e-9);
-                accepted = true;
-                converged = small;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        if !accepted {
-            // No step lowers the cost: we are at a minimum to numerical precision.
-            converged = true;
-        }
-        if converged {
-            break;
-        }
-    }
+    let settings = LmSettings {
+        damping: Damping::default(),
+        stop: Stop {
+            step_l2: Some(options.step_tolerance),
+            ..Stop::default()
+        },
+        max_iterations: options.max_iterations,
+    };
+    let m = minimise(&problem, *initial, &settings)?;
     Some((
-        pose,
+        m.params,
         LmReport {
-            iterations,
-            converged,
+            iterations: m.iterations,
+            converged: m.converged,
         },
     ))
 }
@@ -154,26 +127,5 @@ mod tests {
         assert!(report.converged, "{report:?}");
         assert!((pose.translation.vector - truth.translation.vector).norm() < 1e-7);
         assert!(pose.rotation.angle_to(&truth.rotation) < 1e-8);
-    }
-
-    #[test]
-    fn cauchy_weight_is_its_cost_slope_over_twice_the_error() {
-        for e in [1e-4, 0.1, 0.3, 1.0, 10.0] {
-            let (w, c) = cauchy(e, 0.3);
-            let h = 1e-7;
-            let slope = (cauchy(e + h, 0.3).1 - cauchy(e - h, 0.3).1) / (2.0 * h);
-            assert!((w - slope / (2.0 * e)).abs() < 1e-5, "{e}: {w} vs {slope}");
-            assert!(c <= e * e + 1e-15);
-        }
-        assert!((cauchy(1e-4, 0.3).1 - 1e-8).abs() < 1e-12);
-    }
-
-    #[test]
-    fn huber_is_continuous() {
-        let (w0, c0) = huber(1.0, 1.0);
-        let (_, c1) = huber(1.0 + 1e-9, 1.0);
-        assert_eq!(w0, 1.0);
-        assert!((c1 - c0).abs() < 1e-8);
-        assert!((huber(4.0, 1.0).0 - 0.25).abs() < 1e-12);
     }
 }

@@ -9,6 +9,7 @@
 //! samples, BRIEF's "G II" layout), so descriptors are identical across runs and machines.
 
 use super::pyramid::Pyramid;
+use crate::estimate::SplitMix64;
 use crate::geometry::{equirect_project, equirect_unproject};
 use nalgebra::Vector3;
 use std::sync::OnceLock;
@@ -18,22 +19,14 @@ pub const DESCRIPTOR_BYTES: usize = 32;
 /// Half side of the sampled patch, in samples.
 const PATCH_RADIUS: i32 = 15;
 
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// The fixed test pairs `(x1, y1, x2, y2)`, patch coordinates in [-15, 15].
 fn test_pairs() -> &'static [[i32; 4]; 256] {
     static PAIRS: OnceLock<[[i32; 4]; 256]> = OnceLock::new();
     PAIRS.get_or_init(|| {
-        let mut state = 0x666C_7973_6361_6E00; // "flyscan\0"
+        let mut rng = SplitMix64::new(0x666C_7973_6361_6E00); // "flyscan\0"
         let mut coord = || -> i32 {
             (0..3)
-                .map(|_| (splitmix64(&mut state) % 11) as i32 - 5)
+                .map(|_| (rng.next_u64() % 11) as i32 - 5)
                 .sum::<i32>()
                 .clamp(-PATCH_RADIUS, PATCH_RADIUS)
         };
