@@ -78,8 +78,9 @@ impl Estimator for RigidPairs<'_> {
         [(a, b), (b, c), (a, c)].into_iter().all(|(i, j)| {
             let ds = (self.src[i] - self.src[j]).norm_squared();
             let dd = (self.dst[i] - self.dst[j]).norm_squared();
-            !(ds < self.min_edge2 || dd < self.min_edge2)
-                && !((ds.min(dd) / ds.max(dd)).sqrt() < self.edge_ratio)
+            let short = ds < self.min_edge2 || dd < self.min_edge2;
+            let unequal = (ds.min(dd) / ds.max(dd)).sqrt() < self.edge_ratio;
+            !(short || unequal)
         })
     }
 

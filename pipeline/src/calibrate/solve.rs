@@ -92,7 +92,8 @@ impl Estimator for RotationFromBearings<'_> {
 
     /// Two well separated directions.
     fn admissible(&self, s: &[usize]) -> bool {
-        !(self.0[s[0]].0.dot(&self.0[s[1]].0) > 0.98)
+        let close = self.0[s[0]].0.dot(&self.0[s[1]].0) > 0.98;
+        !close
     }
 
     fn fit(&self, s: &[usize]) -> Option<UnitQuaternion<f64>> {
