@@ -20,6 +20,7 @@ pub mod capture;
 pub mod compare;
 pub mod config;
 pub mod error;
+pub mod estimate;
 pub mod eval_run;
 pub mod evaluate;
 pub mod formats;
