@@ -1,12 +1,13 @@
-//! E57 reader on arbitrary bytes: must return Ok or a typed error, never panic, hang or
-//! allocate without bound.
-#![no_main]
-use libfuzzer_sys::fuzz_target;
-use std::path::Path;
+//! The E57 reader on arbitrary bytes: must return Ok or a typed error, never panic, hang or
+//! allocate without bound. The body is
+//! [`flyscan_fuzz::e57`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let _ = flyscan_pipeline::formats::e57::read_from_reader(
-        std::io::Cursor::new(data),
-        Path::new("fuzz.e57"),
-    );
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::e57(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("e57");
+}

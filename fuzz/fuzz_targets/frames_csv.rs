@@ -1,11 +1,12 @@
-//! frames.csv parsing on arbitrary text.
-#![no_main]
-use libfuzzer_sys::fuzz_target;
-use std::path::Path;
+//! frames.csv parsing on arbitrary text. The body is
+//! [`flyscan_fuzz::frames_csv`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else {
-        return;
-    };
-    let _ = flyscan_pipeline::frames::parse_frames_csv(text, Path::new("fuzz.csv"), 0.01);
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::frames_csv(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("frames_csv");
+}

@@ -1,11 +1,12 @@
-//! PCD reader (ascii, binary, binary_compressed) on arbitrary bytes.
-#![no_main]
-use libfuzzer_sys::fuzz_target;
-use std::path::Path;
+//! The PCD reader (ascii, binary, binary_compressed) on arbitrary bytes. The body is
+//! [`flyscan_fuzz::pcd`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let _ = flyscan_pipeline::formats::pcd::read_from_reader(
-        std::io::Cursor::new(data),
-        Path::new("fuzz.pcd"),
-    );
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::pcd(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("pcd");
+}

@@ -1,10 +1,12 @@
-//! PTX reader, and the PTS reader beside it, on arbitrary bytes.
-#![no_main]
-use flyscan_pipeline::formats::ptx;
-use libfuzzer_sys::fuzz_target;
-use std::path::Path;
+//! The PTX reader, and the PTS reader beside it, on arbitrary bytes. The body is
+//! [`flyscan_fuzz::ptx`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let _ = ptx::read_from_reader(std::io::Cursor::new(data), Path::new("fuzz.ptx"));
-    let _ = ptx::read_pts_from_reader(std::io::Cursor::new(data), Path::new("fuzz.pts"));
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::ptx(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("ptx");
+}

@@ -1,12 +1,12 @@
-//! rig.json parsing and validation on arbitrary text.
-#![no_main]
-use libfuzzer_sys::fuzz_target;
+//! rig.json parsing and validation on arbitrary text. The body is
+//! [`flyscan_fuzz::rig_json`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else {
-        return;
-    };
-    if let Ok(rig) = serde_json::from_str::<flyscan_pipeline::rig::Rig>(text) {
-        let _ = rig.validate();
-    }
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::rig_json(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("rig_json");
+}

@@ -1,17 +1,12 @@
-//! TUM trajectory parsing on arbitrary text, and interpolation on whatever parses.
-#![no_main]
-use flyscan_pipeline::trajectory::Trajectory;
-use libfuzzer_sys::fuzz_target;
-use std::path::Path;
+//! TUM trajectory parsing on arbitrary text, and interpolation on whatever parses. The body is
+//! [`flyscan_fuzz::tum`]: under cargo-fuzz (`--cfg fuzzing`) a libFuzzer target, otherwise
+//! a replay of the files and folders given as arguments.
+#![cfg_attr(fuzzing, no_main)]
 
-fuzz_target!(|data: &[u8]| {
-    let Ok(text) = std::str::from_utf8(data) else {
-        return;
-    };
-    if let Ok(trajectory) = Trajectory::parse_tum(text, Path::new("fuzz.tum"))
-        && let Some((t0, t1)) = trajectory.time_range()
-    {
-        let _ = trajectory.pose_at(0.5 * (t0 + t1));
-        let _ = trajectory.pose_at_clamped(t1 + 1.0);
-    }
-});
+#[cfg(fuzzing)]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::tum(data));
+
+#[cfg(not(fuzzing))]
+fn main() {
+    flyscan_fuzz::replay_main("tum");
+}
