@@ -213,8 +213,7 @@ fn relative_times_get_the_acquisition_start() {
         pc.finalize().expect("finalize");
         w.finalize().expect("finalize file");
     }
-    let back =
-        read_from_reader(Cursor::new(buf.into_inner()), Path::new("rel.e57")).expect("read");
+    let back = read_from_reader(Cursor::new(buf.into_inner()), Path::new("rel.e57")).expect("read");
     let t = back[0].time_s.as_ref().expect("times");
     assert_eq!(t[0], 1.4e9);
     assert_eq!(t[4], 1.4e9 + 2.0);

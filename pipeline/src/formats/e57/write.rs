@@ -5,7 +5,9 @@ use super::e57_error;
 use crate::error::{Error, Result};
 use crate::formats::temporary_sibling;
 use crate::scan::Scan;
-use ::e57::{E57Writer, Quaternion, Record, RecordDataType, RecordName, RecordValue, Transform, Translation};
+use ::e57::{
+    E57Writer, Quaternion, Record, RecordDataType, RecordName, RecordValue, Transform, Translation,
+};
 use nalgebra::Isometry3;
 use std::io::{Read, Seek, Write};
 use std::path::Path;
