@@ -5,10 +5,37 @@
 #               plus AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_REGION for the clients
 #   tus clients: tuspy (pip) and tus-js-client (npm, into the cargo target folder, never the
 #               repository)                            -> FLYSCAN_TEST_TUS_JS
-# Anything that cannot be started is reported; the tests that need it then fail under CI=true.
-# Services already given (the variables set beforehand) are used as they are.
+# Services already given (the variables set beforehand) are used as they are. A service that
+# cannot be started makes the sourcing fail (after trying the others), unless the run opts
+# out of it by name: FLYSCAN_TEST_SKIP=postgres,s3,openapi-validator,tuspy,tus-js (or all).
+# An opted-out service is not started, and the tests needing it skip and record themselves
+# (tests/testenv: the one rule), so that scripts/test can count them on its last line.
 
 _fs_log() { echo "services.sh: $*" >&2; }
+
+# Whether FLYSCAN_TEST_SKIP names $1 (or all).
+_fs_opted_out() {
+    local s
+    IFS=',' read -ra _fs_skips <<<"${FLYSCAN_TEST_SKIP:-}"
+    for s in "${_fs_skips[@]}"; do
+        s="${s// /}"
+        [ "$s" = "$1" ] || [ "$s" = all ] && return 0
+    done
+    return 1
+}
+_FS_FAILED=()
+# $1 could not be started ($2 says what failed): remembered, and the sourcing fails at the end.
+_fs_unavailable() {
+    _fs_log "$2: its tests would fail (opt out with FLYSCAN_TEST_SKIP=$1)"
+    _FS_FAILED+=("$1")
+}
+# Whether to start $1: not when the run opted out of it.
+_fs_wanted() {
+    if _fs_opted_out "$1"; then
+        _fs_log "$1 opted out (FLYSCAN_TEST_SKIP): not started, its tests skip"
+        return 1
+    fi
+}
 
 _fs_pg_ready() { pg_isready -q -h 127.0.0.1 -p 5432 2>/dev/null; }
 
@@ -84,23 +111,24 @@ _fs_stop_services() {
 }
 trap _fs_stop_services EXIT
 
-if [ -z "${FLYSCAN_TEST_DATABASE_URL:-}" ]; then
-    _fs_start_postgres || _fs_log "PostgreSQL unavailable: its tests will fail under CI"
+if [ -z "${FLYSCAN_TEST_DATABASE_URL:-}" ] && _fs_wanted postgres; then
+    _fs_start_postgres || _fs_unavailable postgres "PostgreSQL unavailable"
 fi
-if [ -z "${FLYSCAN_TEST_S3_ENDPOINT:-}" ]; then
-    _fs_start_moto || _fs_log "moto unavailable: the S3 tests will fail under CI"
+if [ -z "${FLYSCAN_TEST_S3_ENDPOINT:-}" ] && _fs_wanted s3; then
+    _fs_start_moto || _fs_unavailable s3 "moto unavailable"
 fi
 # The OpenAPI test validates the document with openapi-spec-validator (Python).
-if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1; then
+if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1 && _fs_wanted openapi-validator; then
     _fs_log "installing openapi-spec-validator (pip)"
-    pip install -q openapi-spec-validator >/dev/null 2>&1 || _fs_log "could not install openapi-spec-validator: the OpenAPI test will fail under CI"
+    pip install -q openapi-spec-validator >/dev/null 2>&1 ||
+        _fs_unavailable openapi-validator "could not install openapi-spec-validator"
 fi
 
 # Real tus clients for server/tests/tus_clients.rs: tuspy (Python) and tus-js-client, run with
 # the machine's node (installed with apt if missing).
-if ! python3 -c 'import tusclient' >/dev/null 2>&1; then
+if ! python3 -c 'import tusclient' >/dev/null 2>&1 && _fs_wanted tuspy; then
     _fs_log "installing tuspy (pip)"
-    pip install -q tuspy >/dev/null 2>&1 || _fs_log "could not install tuspy: its test will fail under CI"
+    pip install -q tuspy >/dev/null 2>&1 || _fs_unavailable tuspy "could not install tuspy"
 fi
 _fs_install_tus_js() {
     local dir="$1"
@@ -113,11 +141,16 @@ _fs_install_tus_js() {
     mkdir -p "$dir" &&
         (cd "$dir" && npm install --silent --no-audit --no-fund --no-save 'tus-js-client@^4') >/dev/null 2>&1
 }
-if [ -z "${FLYSCAN_TEST_TUS_JS:-}" ]; then
+if [ -z "${FLYSCAN_TEST_TUS_JS:-}" ] && _fs_wanted tus-js; then
     _fs_tus_js="${CARGO_TARGET_DIR:-$PWD/target}/test-clients/tus-js"
     if [ -f "$_fs_tus_js/node_modules/tus-js-client/package.json" ] || _fs_install_tus_js "$_fs_tus_js"; then
         export FLYSCAN_TEST_TUS_JS="$_fs_tus_js"
     else
-        _fs_log "tus-js-client unavailable: its test will fail under CI"
+        _fs_unavailable tus-js "tus-js-client unavailable"
     fi
+fi
+
+if [ "${#_FS_FAILED[@]}" -gt 0 ]; then
+    _fs_log "could not start: ${_FS_FAILED[*]} (opt out with FLYSCAN_TEST_SKIP=$(IFS=,; echo "${_FS_FAILED[*]}"))"
+    return 1
 fi

@@ -1,6 +1,6 @@
 //! The OpenAPI document generated from the code: it parses, documents every route the
 //! server has (and every documented route exists), and passes openapi-spec-validator when
-//! that is installed (required under CI=true).
+//! that is installed (required unless the run opts out: FLYSCAN_TEST_SKIP=openapi-validator).
 
 #![allow(clippy::unwrap_used)]
 mod common;
@@ -134,22 +134,25 @@ print('valid')";
         .arg(script)
         .arg(&file)
         .output();
-    let ci = std::env::var("CI").as_deref() == Ok("true");
     match output {
         Ok(out) if out.status.success() => {
             assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "valid");
         }
         Ok(out) => {
             let stderr = String::from_utf8_lossy(&out.stderr);
-            if stderr.contains("No module named") && !ci {
-                eprintln!("openapi-spec-validator not installed: skipped");
-                return;
+            if stderr.contains("No module named") {
+                return flyscan_testenv::unavailable(
+                    "openapi-validator",
+                    "openapi-spec-validator is not installed",
+                    "openapi",
+                );
             }
             panic!("openapi-spec-validator rejects the document:\n{stderr}");
         }
-        Err(error) => {
-            assert!(!ci, "python3 is needed under CI=true: {error}");
-            eprintln!("python3 not found: skipped");
-        }
+        Err(error) => flyscan_testenv::unavailable(
+            "openapi-validator",
+            &format!("python3 not found: {error}"),
+            "openapi",
+        ),
     }
 }

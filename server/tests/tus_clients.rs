@@ -3,7 +3,7 @@
 //! Each resumes an upload whose connection a proxy cuts part-way. The scripts are in
 //! tests/tus_clients/; scripts/services.sh installs the clients (tuspy with pip,
 //! tus-js-client with npm into the target folder, named by FLYSCAN_TEST_TUS_JS). Without
-//! them the tests are skipped, except under CI=true where they fail.
+//! them the tests fail, unless the run opts out (FLYSCAN_TEST_SKIP=tuspy,tus-js).
 
 #![allow(clippy::unwrap_used)]
 mod common;
@@ -23,12 +23,9 @@ const FILE_LEN: usize = 1_500_000;
 /// Client-to-server bytes the proxy forwards before it cuts the connection it is on.
 const CUT_AFTER: u64 = 800_000;
 
-fn missing(what: &str) {
-    assert!(
-        std::env::var("CI").as_deref() != Ok("true"),
-        "CI=true but {what} (scripts/services.sh installs it)"
-    );
-    eprintln!("{what}: skipping");
+/// `client` (`tuspy`, `tus-js`) is not available: fails, unless the run opted out of it.
+fn missing(client: &str, what: &str) {
+    flyscan_testenv::unavailable(client, what, "tus_clients");
 }
 
 fn script(name: &str) -> PathBuf {
@@ -176,7 +173,7 @@ async fn tuspy_uploads_with_checksums_and_resumes_after_a_cut() {
         .args(["-c", "import tusclient"])
         .output();
     if !python.is_ok_and(|o| o.status.success()) {
-        return missing("python3 with tuspy (tusclient) is not installed");
+        return missing("tuspy", "python3 with tuspy (tusclient) is not installed");
     }
     let app = spawn(Db::Sqlite).await.unwrap();
     let out = run_client(&app, "python3", "tuspy_client.py", &[]).await;
@@ -204,7 +201,10 @@ async fn tus_js_client_uploads_overrides_terminates_and_resumes_after_a_cut() {
         .map(|dir| PathBuf::from(dir).join("node_modules"))
         .filter(|m| m.join("tus-js-client").is_dir())
     else {
-        return missing("FLYSCAN_TEST_TUS_JS does not name a folder with tus-js-client");
+        return missing(
+            "tus-js",
+            "FLYSCAN_TEST_TUS_JS does not name a folder with tus-js-client",
+        );
     };
     let app = spawn(Db::Sqlite).await.unwrap();
     let node_path = modules.to_string_lossy().into_owned();

@@ -1,7 +1,7 @@
 //! Test fixtures (feature `testkit`): a fresh store on SQLite (a temp file) or PostgreSQL (a
 //! schema of its own in `FLYSCAN_TEST_DATABASE_URL`), and a blob store in a temp folder or
-//! under a fresh prefix of the moto bucket. A service that is not configured skips the test
-//! with a message locally, and fails it under `CI=true`.
+//! under a fresh prefix of the moto bucket. A service that is not configured fails the test,
+//! unless the run opted out of it (`FLYSCAN_TEST_SKIP`, see flyscan-testenv).
 
 use crate::{BlobStore, Clock, ManualClock, S3Config, Store};
 use std::sync::Arc;
@@ -28,24 +28,20 @@ pub struct TestDb {
     _dir: Option<tempfile::TempDir>,
 }
 
-/// The value of a service variable, or None (skip) when it is unset outside CI.
+/// The value of a service variable (`FLYSCAN_TEST_DATABASE_URL`, `FLYSCAN_TEST_S3_ENDPOINT`),
+/// or None (skip, recorded) when it is unset and the run opted out of the service; the rule is
+/// [`flyscan_testenv::service_var`]'s.
 ///
 /// # Panics
-/// Under `CI=true` when the variable is unset: a test needing a service must not pass by
-/// skipping in CI.
+/// When the variable is unset and the run did not opt out: a test needing a service must not
+/// pass by skipping.
 pub fn service_var(var: &str, test: &str) -> Option<String> {
-    match std::env::var(var) {
-        Ok(v) if !v.is_empty() => Some(v),
-        _ => {
-            let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
-            assert!(
-                !ci,
-                "{var} is not set under CI=true: scripts/services.sh should have started the service for {test}"
-            );
-            eprintln!("SKIPPED {test}: {var} is not set (source scripts/services.sh to run it)");
-            None
-        }
-    }
+    let service = match var {
+        "FLYSCAN_TEST_DATABASE_URL" => "postgres",
+        "FLYSCAN_TEST_S3_ENDPOINT" => "s3",
+        other => other,
+    };
+    flyscan_testenv::service_var(service, var, test)
 }
 
 /// Appends `options[search_path]=schema` to a PostgreSQL URL.

@@ -16,20 +16,14 @@ pub enum Db {
     Postgres,
 }
 
-/// The PostgreSQL URL for tests, if any. Under CI=true a missing one fails the test (the
-/// test command starts PostgreSQL).
+/// The PostgreSQL URL for tests; None (skip, recorded) only when the run opted out of
+/// `postgres` (flyscan-testenv's rule: otherwise a missing one fails the test).
 pub fn postgres_url() -> Option<String> {
-    match std::env::var("FLYSCAN_TEST_DATABASE_URL") {
-        Ok(url) if !url.trim().is_empty() => Some(url),
-        _ => {
-            assert!(
-                std::env::var("CI").as_deref() != Ok("true"),
-                "CI=true but FLYSCAN_TEST_DATABASE_URL is not set (scripts/services.sh sets it)"
-            );
-            eprintln!("FLYSCAN_TEST_DATABASE_URL not set: skipping the PostgreSQL variant");
-            None
-        }
-    }
+    flyscan_testenv::service_var(
+        "postgres",
+        "FLYSCAN_TEST_DATABASE_URL",
+        "the PostgreSQL variant",
+    )
 }
 
 pub struct TestApp {

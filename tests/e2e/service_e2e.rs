@@ -82,26 +82,16 @@ impl Drop for Kill {
     }
 }
 
-fn service_var(var: &str) -> Option<String> {
-    match std::env::var(var) {
-        Ok(v) if !v.is_empty() => Some(v),
-        _ => {
-            let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
-            assert!(
-                !ci,
-                "{var} is not set under CI=true: scripts/services.sh starts it"
-            );
-            eprintln!("SKIPPED: {var} is not set (source scripts/services.sh to run it)");
-            None
-        }
-    }
+/// A service's variable, or None (skip, recorded) when the run opted out of the service.
+fn service_var(service: &str, var: &str) -> Option<String> {
+    flyscan_testenv::service_var(service, var, "service_e2e")
 }
 
 #[test]
 fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
     let (Some(db_base), Some(endpoint)) = (
-        service_var("FLYSCAN_TEST_DATABASE_URL"),
-        service_var("FLYSCAN_TEST_S3_ENDPOINT"),
+        service_var("postgres", "FLYSCAN_TEST_DATABASE_URL"),
+        service_var("s3", "FLYSCAN_TEST_S3_ENDPOINT"),
     ) else {
         return;
     };
