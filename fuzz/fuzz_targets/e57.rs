@@ -5,7 +5,9 @@
 #![cfg_attr(fuzzing, no_main)]
 
 #[cfg(fuzzing)]
-libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::e57(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    flyscan_fuzz::e57(data);
+});
 
 #[cfg(not(fuzzing))]
 fn main() {

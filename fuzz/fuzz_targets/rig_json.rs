@@ -4,7 +4,9 @@
 #![cfg_attr(fuzzing, no_main)]
 
 #[cfg(fuzzing)]
-libfuzzer_sys::fuzz_target!(|data: &[u8]| flyscan_fuzz::rig_json(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    flyscan_fuzz::rig_json(data);
+});
 
 #[cfg(not(fuzzing))]
 fn main() {
