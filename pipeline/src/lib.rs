@@ -9,6 +9,8 @@
 //! - transforms are named by their frames: `t_world_camera` maps camera coordinates into the
 //!   world (`p_W = t_world_camera * p_C`); the extrinsic `extrinsic_camera_scanner` maps
 //!   scanner coordinates into the camera (`p_C = R p_L + T`);
+//! - the world frame W is the camera frame at the first frame's exposure midpoint
+//!   ([`frames::world_frame_time`]);
 //! - a 6-vector pose increment is `[ωx, ωy, ωz, vx, vy, vz]`: a rotation vector first, then a
 //!   translation; see [`geometry::apply_increment`].
 

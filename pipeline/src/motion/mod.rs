@@ -412,8 +412,10 @@ pub(crate) fn estimate_motion_observations(
     let refined = refine::run(&problem, &seq.poses, config, &|f| progress(0.5 + 0.5 * f))?;
     let seconds_refine = started.elapsed().as_secs_f64();
 
-    // W = C at the first frame: re-base both results on the refined pose there.
-    let base = refined.spline.pose(problem.times[0]).inverse();
+    // W = C at the first frame's exposure midpoint: re-base both results on the refined pose
+    // there.
+    let w_time = crate::frames::world_frame_time(frames).unwrap_or(problem.times[0]);
+    let base = refined.spline.pose(w_time).inverse();
     let refined_poses: Vec<Isometry3<f64>> = problem
         .times
         .iter()
