@@ -146,132 +146,267 @@ pub struct SurveyParams {
     pub align: AlignSettings,
 }
 
-/// Checks the shape of a job's params for the kinds of DESIGN §6 (`captures` is the
-/// request's list). Kinds not listed here (a deployment's own) are accepted as they are.
-/// Checks needing the database (that the captures and jobs exist) are the server's.
-pub fn check_job_params(
-    kind: &str,
-    captures: &[Uuid],
-    params: &serde_json::Value,
-) -> Result<(), Vec<ItemProblem>> {
-    let mut problems = Vec::new();
-    let mut problem = |path: &str, message: String| {
-        problems.push(ItemProblem {
-            path: path.to_owned(),
-            message,
-        })
-    };
-    fn parse<T: serde::de::DeserializeOwned>(params: &serde_json::Value) -> Result<T, ItemProblem> {
-        serde_json::from_value(params.clone()).map_err(|e| ItemProblem {
-            path: "params".into(),
-            message: e.to_string(),
+/// `validate`: the content check of one capture, queued by the server when the capture's
+/// structure passed. Extra fields are ignored, as they always were.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ValidateParams {
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub captures: Vec<Uuid>,
+}
+
+/// The typed params of every job kind of DESIGN §6, tagged by the kind's name: exactly the
+/// (`kind`, `params`) pair a job is created and stored with. A request is parsed into it once
+/// where it enters (the server's `POST /v1/jobs`, a survey's children), and the worker runs a
+/// job from it, so no crate matches kinds by their names.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", content = "params", rename_all = "snake_case")]
+pub enum JobParams {
+    Rectify(RectifyParams),
+    Calibrate(CalibrateParams),
+    Align(AlignParams),
+    Evaluate(EvaluateParams),
+    Survey(SurveyParams),
+    Validate(ValidateParams),
+}
+
+/// Why a job's params could not be read back from storage (a job of a DESIGN §6 kind whose
+/// stored params do not fit it).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{kind} params do not fit: {message}")]
+pub struct ParamsError {
+    /// The job's kind.
+    pub kind: String,
+    /// What does not fit.
+    pub message: String,
+}
+
+impl JobParams {
+    /// The names of the kinds, as the queue and the wire spell them.
+    pub const KINDS: [&'static str; 6] = [
+        "rectify",
+        "calibrate",
+        "align",
+        "evaluate",
+        "survey",
+        "validate",
+    ];
+
+    /// Whether `kind` names one of these kinds (others are a deployment's or a test's own).
+    pub fn is_kind(kind: &str) -> bool {
+        Self::KINDS.contains(&kind)
+    }
+
+    /// The kind's name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            JobParams::Rectify(_) => "rectify",
+            JobParams::Calibrate(_) => "calibrate",
+            JobParams::Align(_) => "align",
+            JobParams::Evaluate(_) => "evaluate",
+            JobParams::Survey(_) => "survey",
+            JobParams::Validate(_) => "validate",
+        }
+    }
+
+    /// The captures the job reads.
+    pub fn captures(&self) -> &[Uuid] {
+        match self {
+            JobParams::Rectify(p) => &p.captures,
+            JobParams::Calibrate(p) => &p.captures,
+            JobParams::Align(p) => &p.captures,
+            JobParams::Evaluate(p) => &p.captures,
+            JobParams::Survey(p) => &p.captures,
+            JobParams::Validate(p) => &p.captures,
+        }
+    }
+
+    fn captures_mut(&mut self) -> &mut Vec<Uuid> {
+        match self {
+            JobParams::Rectify(p) => &mut p.captures,
+            JobParams::Calibrate(p) => &mut p.captures,
+            JobParams::Align(p) => &mut p.captures,
+            JobParams::Evaluate(p) => &mut p.captures,
+            JobParams::Survey(p) => &mut p.captures,
+            JobParams::Validate(p) => &mut p.captures,
+        }
+    }
+
+    /// Replaces the captures the job reads.
+    pub fn set_captures(&mut self, captures: Vec<Uuid>) {
+        *self.captures_mut() = captures;
+    }
+
+    /// Reads the params of `POST /v1/jobs` (`captures` is the request's list; a `captures`
+    /// inside `params` is ignored) and checks their shape. `None`: `kind` is not one of
+    /// [`Self::KINDS`]. Checks needing the database (that the captures and jobs exist) are
+    /// the server's.
+    pub fn from_request(
+        kind: &str,
+        captures: &[Uuid],
+        params: &serde_json::Map<String, serde_json::Value>,
+    ) -> Option<Result<JobParams, Vec<ItemProblem>>> {
+        if !Self::is_kind(kind) {
+            return None;
+        }
+        let mut shape = params.clone();
+        shape.remove(CAPTURES);
+        let tagged = serde_json::json!({ "kind": kind, "params": shape });
+        Some(match serde_json::from_value::<JobParams>(tagged) {
+            Err(e) => Err(vec![ItemProblem {
+                path: "params".into(),
+                message: e.to_string(),
+            }]),
+            Ok(mut typed) => {
+                typed.set_captures(captures.to_vec());
+                let problems = typed.check();
+                if problems.is_empty() {
+                    Ok(typed)
+                } else {
+                    Err(problems)
+                }
+            }
         })
     }
-    let object = |config: &Option<serde_json::Value>| {
-        config.as_ref().is_none_or(serde_json::Value::is_object)
-    };
-    let check_align = |s: &AlignSettings, prefix: &str, problem: &mut dyn FnMut(&str, String)| {
-        if let Some(v) = s.voxel
-            && !(v.is_finite() && v > 0.0)
-        {
-            problem(
-                &format!("{prefix}voxel"),
-                format!("must be a positive length in metres, got {v}"),
-            );
+
+    /// Reads a stored job's params (`captures` included). `None`: `kind` is not one of
+    /// [`Self::KINDS`].
+    pub fn from_stored(
+        kind: &str,
+        params: &serde_json::Value,
+    ) -> Option<Result<JobParams, ParamsError>> {
+        if !Self::is_kind(kind) {
+            return None;
         }
-        if !object(&s.config) {
-            problem(&format!("{prefix}config"), "must be an object".into());
-        }
-    };
-    let distinct = |ids: &[Uuid]| {
-        let mut seen = std::collections::BTreeSet::new();
-        ids.iter().all(|id| seen.insert(*id))
-    };
-    let result = match kind {
-        "rectify" => parse::<RectifyParams>(params).map(|p| {
-            if captures.len() != 1 {
-                problem(
-                    "captures",
-                    format!("takes one capture, got {}", captures.len()),
-                );
-            }
-            if !object(&p.config) {
-                problem("params.config", "must be an object".into());
-            }
-        }),
-        "calibrate" => parse::<CalibrateParams>(params).map(|p| {
-            if captures.len() != 1 {
-                problem(
-                    "captures",
-                    format!("takes one static capture, got {}", captures.len()),
-                );
-            }
-            if !object(&p.config) {
-                problem("params.config", "must be an object".into());
-            }
-        }),
-        "align" => parse::<AlignParams>(params).map(|p| {
-            let n = captures.len() + p.jobs.len();
-            if n < 2 {
-                problem(
-                    "captures",
-                    format!("align needs at least two inputs (captures and jobs), got {n}"),
-                );
-            }
-            if !distinct(captures) || !distinct(&p.jobs) {
-                problem("captures", "an input is listed twice".into());
-            }
-            check_align(&p.settings(), "params.", &mut problem);
-        }),
-        "evaluate" => parse::<EvaluateParams>(params).map(|_| {
-            if captures.len() > 1 {
-                problem(
-                    "captures",
-                    format!(
-                        "takes at most one capture (the one with the truth), got {}",
-                        captures.len()
-                    ),
-                );
-            }
-        }),
-        "survey" => parse::<SurveyParams>(params).map(|p| {
-            if captures.len() < 2 {
-                problem(
-                    "captures",
-                    format!(
-                        "a survey aligns its captures: it needs at least two, got {}",
-                        captures.len()
-                    ),
-                );
-            }
-            if !distinct(captures) {
-                problem("captures", "a capture is listed twice".into());
-            }
-            if !object(&p.config) {
-                problem("params.config", "must be an object".into());
-            }
-            check_align(&p.align, "params.align.", &mut problem);
-        }),
-        "validate" => {
-            if captures.len() != 1 {
-                problem(
-                    "captures",
-                    format!("takes one capture, got {}", captures.len()),
-                );
-            }
-            Ok(())
-        }
-        _ => Ok(()),
-    };
-    if let Err(p) = result {
-        problems.push(p);
+        let tagged = serde_json::json!({ "kind": kind, "params": params });
+        Some(
+            serde_json::from_value::<JobParams>(tagged).map_err(|e| ParamsError {
+                kind: kind.to_owned(),
+                message: e.to_string(),
+            }),
+        )
     }
-    if problems.is_empty() {
-        Ok(())
-    } else {
-        Err(problems)
+
+    /// The params object to store (`captures` included).
+    pub fn to_stored(&self) -> serde_json::Value {
+        let tagged = serde_json::to_value(self).unwrap_or_default();
+        tagged
+            .get("params")
+            .cloned()
+            .unwrap_or_else(|| serde_json::Value::Object(serde_json::Map::new()))
+    }
+
+    /// The shape problems of these params: how many captures the kind takes, lengths that
+    /// must be positive, settings that must be objects.
+    pub fn check(&self) -> Vec<ItemProblem> {
+        let mut problems = Vec::new();
+        let mut problem = |path: &str, message: String| {
+            problems.push(ItemProblem {
+                path: path.to_owned(),
+                message,
+            })
+        };
+        let object = |config: &Option<serde_json::Value>| {
+            config.as_ref().is_none_or(serde_json::Value::is_object)
+        };
+        let check_align =
+            |s: &AlignSettings, prefix: &str, problem: &mut dyn FnMut(&str, String)| {
+                if let Some(v) = s.voxel
+                    && !(v.is_finite() && v > 0.0)
+                {
+                    problem(
+                        &format!("{prefix}voxel"),
+                        format!("must be a positive length in metres, got {v}"),
+                    );
+                }
+                if !object(&s.config) {
+                    problem(&format!("{prefix}config"), "must be an object".into());
+                }
+            };
+        let distinct = |ids: &[Uuid]| {
+            let mut seen = std::collections::BTreeSet::new();
+            ids.iter().all(|id| seen.insert(*id))
+        };
+        let captures = self.captures();
+        match self {
+            JobParams::Rectify(p) => {
+                if captures.len() != 1 {
+                    problem(
+                        "captures",
+                        format!("takes one capture, got {}", captures.len()),
+                    );
+                }
+                if !object(&p.config) {
+                    problem("params.config", "must be an object".into());
+                }
+            }
+            JobParams::Calibrate(p) => {
+                if captures.len() != 1 {
+                    problem(
+                        "captures",
+                        format!("takes one static capture, got {}", captures.len()),
+                    );
+                }
+                if !object(&p.config) {
+                    problem("params.config", "must be an object".into());
+                }
+            }
+            JobParams::Align(p) => {
+                let n = captures.len() + p.jobs.len();
+                if n < 2 {
+                    problem(
+                        "captures",
+                        format!("align needs at least two inputs (captures and jobs), got {n}"),
+                    );
+                }
+                if !distinct(captures) || !distinct(&p.jobs) {
+                    problem("captures", "an input is listed twice".into());
+                }
+                check_align(&p.settings(), "params.", &mut problem);
+            }
+            JobParams::Evaluate(_) => {
+                if captures.len() > 1 {
+                    problem(
+                        "captures",
+                        format!(
+                            "takes at most one capture (the one with the truth), got {}",
+                            captures.len()
+                        ),
+                    );
+                }
+            }
+            JobParams::Survey(p) => {
+                if captures.len() < 2 {
+                    problem(
+                        "captures",
+                        format!(
+                            "a survey aligns its captures: it needs at least two, got {}",
+                            captures.len()
+                        ),
+                    );
+                }
+                if !distinct(captures) {
+                    problem("captures", "a capture is listed twice".into());
+                }
+                if !object(&p.config) {
+                    problem("params.config", "must be an object".into());
+                }
+                check_align(&p.align, "params.align.", &mut problem);
+            }
+            JobParams::Validate(_) => {
+                if captures.len() != 1 {
+                    problem(
+                        "captures",
+                        format!("takes one capture, got {}", captures.len()),
+                    );
+                }
+            }
+        }
+        problems
     }
 }
+
+/// The key of a job's params that holds the captures it reads.
+pub const CAPTURES: &str = "captures";
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
@@ -283,27 +418,74 @@ mod tests {
         (1..=n).map(Uuid::from_u128).collect()
     }
 
+    fn check(
+        kind: &str,
+        captures: &[Uuid],
+        params: serde_json::Value,
+    ) -> Option<Result<JobParams, Vec<ItemProblem>>> {
+        JobParams::from_request(kind, captures, params.as_object().unwrap())
+    }
+
     #[test]
     fn each_kind_checks_its_captures_and_fields() {
-        assert!(check_job_params("rectify", &ids(1), &json!({})).is_ok());
-        assert!(check_job_params("rectify", &ids(2), &json!({})).is_err());
-        let e = check_job_params("rectify", &ids(1), &json!({"confg": {}})).unwrap_err();
+        let ok =
+            |kind, captures: &[Uuid], params| matches!(check(kind, captures, params), Some(Ok(_)));
+        let err = |kind, captures: &[Uuid], params| -> Vec<ItemProblem> {
+            match check(kind, captures, params) {
+                Some(Err(e)) => e,
+                other => panic!("{kind}: expected problems, got {other:?}"),
+            }
+        };
+        assert!(ok("rectify", &ids(1), json!({})));
+        err("rectify", &ids(2), json!({}));
+        let e = err("rectify", &ids(1), json!({"confg": {}}));
         assert!(e[0].message.contains("confg"), "{e:?}");
-        assert!(check_job_params("calibrate", &ids(1), &json!({"refine": true})).is_ok());
-        assert!(check_job_params("align", &ids(1), &json!({})).is_err());
+        assert!(ok("calibrate", &ids(1), json!({"refine": true})));
+        err("align", &ids(1), json!({}));
         let job = Uuid::from_u128(99);
-        assert!(check_job_params("align", &ids(1), &json!({"jobs": [job]})).is_ok());
-        let e = check_job_params("align", &ids(2), &json!({"voxel": -1.0})).unwrap_err();
+        assert!(ok("align", &ids(1), json!({"jobs": [job]})));
+        let e = err("align", &ids(2), json!({"voxel": -1.0}));
         assert_eq!(e[0].path, "params.voxel");
-        assert!(check_job_params("align", &ids(2), &json!({"route": "sideways"})).is_err());
-        assert!(check_job_params("evaluate", &[], &json!({"job": job})).is_ok());
-        assert!(check_job_params("evaluate", &[], &json!({})).is_err());
-        assert!(check_job_params("evaluate", &ids(2), &json!({"job": job})).is_err());
-        assert!(check_job_params("survey", &ids(2), &json!({"align": {"voxel": 0.1}})).is_ok());
-        assert!(check_job_params("survey", &ids(1), &json!({})).is_err());
+        err("align", &ids(2), json!({"route": "sideways"}));
+        assert!(ok("evaluate", &[], json!({"job": job})));
+        err("evaluate", &[], json!({}));
+        err("evaluate", &ids(2), json!({"job": job}));
+        assert!(ok("survey", &ids(2), json!({"align": {"voxel": 0.1}})));
+        err("survey", &ids(1), json!({}));
         let twice = [Uuid::from_u128(1), Uuid::from_u128(1)];
-        assert!(check_job_params("survey", &twice, &json!({})).is_err());
-        assert!(check_job_params("noop", &[], &json!({"anything": 1})).is_ok());
+        err("survey", &twice, json!({}));
+        assert!(ok("validate", &ids(1), json!({"anything": 1})));
+        err("validate", &[], json!({}));
+        assert!(check("noop", &[], json!({"anything": 1})).is_none());
+    }
+
+    #[test]
+    fn the_request_captures_replace_those_in_params() {
+        let Some(Ok(p)) = check("rectify", &ids(1), json!({"captures": ids(3)})) else {
+            panic!("rectify params")
+        };
+        assert_eq!(p.captures(), ids(1).as_slice());
+        assert_eq!(p.kind(), "rectify");
+    }
+
+    #[test]
+    fn every_kind_round_trips_through_storage() {
+        for kind in JobParams::KINDS {
+            let stored = json!({"captures": ids(2), "job": Uuid::from_u128(9)});
+            let stored = if kind == "evaluate" {
+                stored
+            } else {
+                json!({"captures": ids(2)})
+            };
+            let p = JobParams::from_stored(kind, &stored).unwrap().unwrap();
+            assert_eq!(p.kind(), kind);
+            assert_eq!(p.to_stored(), stored, "{kind}");
+        }
+        assert!(JobParams::from_stored("teleport", &json!({})).is_none());
+        let e = JobParams::from_stored("rectify", &json!({"confg": 1}))
+            .unwrap()
+            .unwrap_err();
+        assert!(e.to_string().contains("confg"), "{e}");
     }
 
     #[test]

@@ -273,10 +273,15 @@ pub struct CaptureList {
 }
 
 /// A job's state (DESIGN §6): `queued → running → succeeded | failed | cancelled`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+/// The one definition of the states: the store keeps jobs in them, the wire reports them.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
+    /// Waiting for a worker (possibly not before `scheduled_at`, after a retryable failure).
     Queued,
+    /// Claimed by a worker that holds a lease on it.
     Running,
     Succeeded,
     Failed,
@@ -313,6 +318,12 @@ impl JobState {
     ];
 }
 
+impl std::fmt::Display for JobState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 impl std::str::FromStr for JobState {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
@@ -322,16 +333,6 @@ impl std::str::FromStr for JobState {
             .ok_or_else(|| format!("unknown job state {s:?}"))
     }
 }
-
-/// The job kinds of DESIGN §6; a server may accept more (those its workers register).
-pub const JOB_KINDS: [&str; 6] = [
-    "rectify",
-    "calibrate",
-    "align",
-    "evaluate",
-    "survey",
-    "validate",
-];
 
 /// Progress of one stage of a job.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

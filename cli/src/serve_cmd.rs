@@ -27,7 +27,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let registry = Arc::new(default_registry());
-    let state = flyscan_server::open_state(&args.server, registry.names())
+    let state = flyscan_server::open_state(&args.server)
         .await
         .context("open the database and the object store")?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

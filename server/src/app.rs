@@ -169,11 +169,9 @@ pub enum StartError {
 }
 
 /// Opens the database and the object store named by the configuration (defaults: a SQLite
-/// file and a folder in the data folder) and builds the state.
-pub async fn open_state(
-    config: &ServerConfig,
-    job_kinds: impl IntoIterator<Item = String>,
-) -> Result<AppState, StartError> {
+/// file and a folder in the data folder) and builds the state. The server accepts the job
+/// kinds of [`flyscan_api::JobParams`] and no others.
+pub async fn open_state(config: &ServerConfig) -> Result<AppState, StartError> {
     tokio::fs::create_dir_all(&config.data).await?;
     let database_url = config
         .database_url
@@ -197,7 +195,7 @@ pub async fn open_state(
         blobs,
         config.limits(),
         config.data.clone(),
-        job_kinds,
+        [],
     ))
 }
 

@@ -3,9 +3,6 @@
 use flyscan_api as api;
 use flyscan_store as store;
 
-/// The key of a job's params that lists its captures.
-pub const CAPTURES_PARAM: &str = "captures";
-
 pub fn project(p: store::Project) -> api::Project {
     api::Project {
         id: p.id.0,
@@ -80,30 +77,10 @@ pub fn capture(c: store::Capture) -> api::Capture {
     }
 }
 
-pub fn job_state(s: store::JobState) -> api::JobState {
-    match s {
-        store::JobState::Queued => api::JobState::Queued,
-        store::JobState::Running => api::JobState::Running,
-        store::JobState::Succeeded => api::JobState::Succeeded,
-        store::JobState::Failed => api::JobState::Failed,
-        store::JobState::Cancelled => api::JobState::Cancelled,
-    }
-}
-
-pub fn job_state_to_store(s: api::JobState) -> store::JobState {
-    match s {
-        api::JobState::Queued => store::JobState::Queued,
-        api::JobState::Running => store::JobState::Running,
-        api::JobState::Succeeded => store::JobState::Succeeded,
-        api::JobState::Failed => store::JobState::Failed,
-        api::JobState::Cancelled => store::JobState::Cancelled,
-    }
-}
-
 /// The capture ids a job's params name.
 pub fn job_captures(params: &serde_json::Value) -> Vec<uuid::Uuid> {
     params
-        .get(CAPTURES_PARAM)
+        .get(api::CAPTURES)
         .and_then(|v| v.as_array())
         .map(|items| {
             items
@@ -119,7 +96,7 @@ pub fn job(j: store::Job) -> api::Job {
         id: j.id.0,
         project_id: j.project_id.0,
         kind: j.kind,
-        state: job_state(j.state),
+        state: j.state,
         captures: job_captures(&j.params),
         params: j.params,
         stage: j.stage,

@@ -1,5 +1,6 @@
-//! The state every handler shares: the store, the object store, the limits, the job kinds
-//! accepted, the metrics handle, and the per-upload locks. Explicit and cheap to clone.
+//! The state every handler shares: the store, the object store, the limits, the extra job
+//! kinds accepted (tests'), the metrics handle, and the per-upload locks. Explicit and cheap
+//! to clone.
 
 use std::collections::{BTreeSet, HashMap};
 use std::ops::Deref;
@@ -22,8 +23,9 @@ pub struct Shared {
     pub limits: Limits,
     /// The data folder: free-space checks and the spool for archives.
     pub data_dir: PathBuf,
-    /// Job kinds `POST /v1/jobs` accepts (DESIGN's kinds plus the workers' registry).
-    pub job_kinds: BTreeSet<String>,
+    /// Kinds `POST /v1/jobs` accepts besides [`flyscan_api::JobParams::KINDS`], with opaque
+    /// params: a test's own kinds, which a test worker claims.
+    pub extra_job_kinds: BTreeSet<String>,
     pub metrics: PrometheusHandle,
     /// Wakes the archive unpacker when a capture starts `unpacking`.
     pub unpack_wakeup: tokio::sync::Notify,
@@ -50,25 +52,25 @@ impl std::fmt::Debug for AppState {
 }
 
 impl AppState {
-    /// Builds the state; `job_kinds` extends the kinds of DESIGN §6.
+    /// Builds the state; `extra_job_kinds` extends the kinds of DESIGN §6 (tests' own; the
+    /// names of those kinds are ignored).
     pub fn new(
         store: Arc<dyn Store>,
         blobs: BlobStore,
         limits: Limits,
         data_dir: PathBuf,
-        job_kinds: impl IntoIterator<Item = String>,
+        extra_job_kinds: impl IntoIterator<Item = String>,
     ) -> Self {
-        let mut kinds: BTreeSet<String> = flyscan_api::JOB_KINDS
-            .iter()
-            .map(|k| k.to_string())
+        let kinds: BTreeSet<String> = extra_job_kinds
+            .into_iter()
+            .filter(|k| !flyscan_api::JobParams::is_kind(k))
             .collect();
-        kinds.extend(job_kinds);
         AppState(Arc::new(Shared {
             store,
             blobs,
             limits,
             data_dir,
-            job_kinds: kinds,
+            extra_job_kinds: kinds,
             metrics: crate::metrics::handle(),
             unpack_wakeup: tokio::sync::Notify::new(),
             upload_locks: Mutex::new(HashMap::new()),

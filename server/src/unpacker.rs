@@ -14,9 +14,10 @@ use flyscan_api::ItemProblem;
 use flyscan_store::{Capture, CaptureFileAdd, CaptureReady, StoreError, UploadState};
 
 use crate::capture_check::{self, ArchiveLimits};
-use crate::convert::{self, CAPTURES_PARAM};
+use crate::convert;
 use crate::error::ApiError;
 use crate::state::AppState;
+use flyscan_api::{JobParams, ValidateParams};
 
 /// How long a claim on a capture holds without renewal.
 pub const LEASE: Duration = Duration::from_secs(300);
@@ -234,16 +235,15 @@ async fn unpack(state: &AppState, capture: &Capture) -> Result<(), Failure> {
 }
 
 /// Queues the `validate` job of a capture whose files are all there (once: the idempotency
-/// key is the capture), if the workers know that kind.
+/// key is the capture).
 pub async fn queue_validation(
     state: &AppState,
     capture: &Capture,
 ) -> Result<Option<flyscan_store::JobId>, StoreError> {
-    if !state.job_kinds.contains("validate") {
-        return Ok(None);
-    }
-    let params = serde_json::json!({ CAPTURES_PARAM: [capture.id.to_string()] });
-    let mut create = flyscan_store::JobCreate::new(capture.project_id, "validate", params);
+    let params = JobParams::Validate(ValidateParams {
+        captures: vec![capture.id.0],
+    });
+    let mut create = flyscan_store::JobCreate::typed(capture.project_id, &params);
     create.idempotency_key = Some(format!("validate:{}", capture.id));
     Ok(Some(state.store.job_create(create).await?.job.id))
 }

@@ -372,63 +372,9 @@ pub struct Page<T, C> {
 // ---------------------------------------------------------------------------------------------
 // Jobs
 
-/// A job's life: see store/README.md for who moves a job from one state to the next.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum JobState {
-    /// Waiting for a worker (possibly not before `scheduled_at`, after a retryable failure).
-    Queued,
-    /// Claimed by a worker that holds a lease on it.
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl JobState {
-    /// Every state, in life order (for metrics).
-    pub const ALL: [JobState; 5] = [
-        JobState::Queued,
-        JobState::Running,
-        JobState::Succeeded,
-        JobState::Failed,
-        JobState::Cancelled,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobState::Queued => "queued",
-            JobState::Running => "running",
-            JobState::Succeeded => "succeeded",
-            JobState::Failed => "failed",
-            JobState::Cancelled => "cancelled",
-        }
-    }
-
-    /// A state the job never leaves by itself.
-    pub fn is_terminal(self) -> bool {
-        matches!(
-            self,
-            JobState::Succeeded | JobState::Failed | JobState::Cancelled
-        )
-    }
-}
-
-impl fmt::Display for JobState {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for JobState {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        JobState::ALL
-            .into_iter()
-            .find(|st| st.as_str() == s)
-            .ok_or_else(|| format!("unknown job state {s:?}"))
-    }
-}
+/// A job's life is the wire's [`flyscan_api::JobState`] (one definition): see store/README.md
+/// for who moves a job from one state to the next.
+pub use flyscan_api::JobState;
 
 /// Why an attempt failed: a stable machine code, a human message, and whether trying again
 /// may help (I/O hiccup) or not (bad input).
@@ -536,6 +482,11 @@ impl JobCreate {
             parent_id: None,
             scheduled_at: None,
         }
+    }
+
+    /// A job of one of the service's kinds, from its typed params (`captures` included).
+    pub fn typed(project_id: ProjectId, params: &flyscan_api::JobParams) -> Self {
+        Self::new(project_id, params.kind(), params.to_stored())
     }
 }
 

@@ -11,8 +11,8 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use flyscan_api::{
-    IDEMPOTENCY_KEY, Job, JobCreate, JobList, JobListQuery, JobLog, LogLine, LogQuery, Problem,
-    Role,
+    CAPTURES, IDEMPOTENCY_KEY, Job, JobCreate, JobList, JobListQuery, JobLog, JobParams, JobState,
+    LogLine, LogQuery, Problem, Role,
 };
 use flyscan_store::{CaptureId, CaptureState, JobCancel, JobId, JobRetry, Notice, StoreError};
 use futures_util::Stream;
@@ -21,7 +21,7 @@ use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
 use crate::auth::Caller;
-use crate::convert::{self, CAPTURES_PARAM};
+use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
 
@@ -41,7 +41,7 @@ const EVENT_POLL: Duration = Duration::from_millis(500);
 
 /// Queues a job. With an `Idempotency-Key` header, repeating the request answers the job the
 /// first one created (200 instead of 201); the same key with a different body is a 422.
-/// The params are checked against the kind's shape (`flyscan_api::check_job_params`) and
+/// The params are read into their kind's type (`flyscan_api::JobParams`, shape checked) and
 /// the jobs they name (an `align`'s results, an `evaluate`'s rectification) must be
 /// succeeded rectify jobs of the project; pipeline settings are the worker's to check.
 #[utoipa::path(post, path = "/v1/jobs", tag = "jobs", request_body = JobCreate,
@@ -59,8 +59,11 @@ pub async fn create_job(
     Json(body): Json<JobCreate>,
 ) -> ApiResult<(StatusCode, Json<Job>)> {
     caller.require(Role::Uploader)?;
-    if !state.job_kinds.contains(&body.kind) {
-        let known: Vec<&str> = state.job_kinds.iter().map(String::as_str).collect();
+    if !JobParams::is_kind(&body.kind) && !state.extra_job_kinds.contains(&body.kind) {
+        let known: Vec<&str> = JobParams::KINDS
+            .into_iter()
+            .chain(state.extra_job_kinds.iter().map(String::as_str))
+            .collect();
         return Err(ApiError::invalid(format!(
             "unknown job kind {:?} (known: {})",
             body.kind,
@@ -97,30 +100,34 @@ pub async fn create_job(
             });
         }
     };
-    // The request's captures are the params' `captures`; the kind's shape is checked on both.
-    params.remove(CAPTURES_PARAM);
+    // The request's captures are the params' `captures`. The params are read into their
+    // kind's type here, once; a test's own kind (registered with the state) stays opaque.
+    params.remove(CAPTURES);
+    let typed = match JobParams::from_request(&body.kind, &body.captures, &params) {
+        None => None,
+        Some(Ok(typed)) => Some(typed),
+        Some(Err(errors)) => {
+            return Err(ApiError::InvalidParams {
+                detail: format!("the params do not fit a {} job", body.kind),
+                errors,
+            });
+        }
+    };
     let mut captures = body.captures.clone();
-    let shape = serde_json::Value::Object(params.clone());
-    if let Err(errors) = flyscan_api::check_job_params(&body.kind, &captures, &shape) {
-        return Err(ApiError::InvalidParams {
-            detail: format!("the params do not fit a {} job", body.kind),
-            errors,
-        });
-    }
-    let referenced = referenced_jobs(&state, &caller, &body.kind, &shape).await?;
-    if body.kind == "evaluate" && captures.is_empty() {
-        // The truth is in the scored rectification's capture unless another one is named.
-        if let Some(job) = referenced.first() {
-            captures = job_captures(job);
+    let mut extra_captures = Vec::new();
+    if let Some(typed) = &typed {
+        let referenced = referenced_jobs(&state, &caller, typed).await?;
+        if let JobParams::Evaluate(p) = typed {
+            // The truth is in the scored rectification's capture unless another one is named.
+            if captures.is_empty()
+                && let Some(job) = referenced.first()
+            {
+                captures = convert::job_captures(&job.params);
+            }
+            extra_captures.extend(p.reference);
         }
     }
     let mut problems = Vec::new();
-    let mut extra_captures = Vec::new();
-    if body.kind == "evaluate"
-        && let Ok(p) = serde_json::from_value::<flyscan_api::EvaluateParams>(shape.clone())
-    {
-        extra_captures.extend(p.reference);
-    }
     for id in captures.iter().chain(&extra_captures) {
         match state
             .store
@@ -153,8 +160,9 @@ pub async fn create_job(
             errors: problems,
         });
     }
+    // Stored as given (what `GET /v1/jobs/{id}` answers), with the captures the job reads.
     params.insert(
-        CAPTURES_PARAM.to_owned(),
+        CAPTURES.to_owned(),
         serde_json::Value::Array(captures.iter().map(|id| id.to_string().into()).collect()),
     );
     let mut create =
@@ -180,28 +188,21 @@ pub async fn create_job(
 async fn referenced_jobs(
     state: &AppState,
     caller: &Caller,
-    kind: &str,
-    params: &serde_json::Value,
+    params: &JobParams,
 ) -> ApiResult<Vec<flyscan_store::Job>> {
-    let (ids, field): (Vec<Uuid>, &str) = match kind {
-        "align" => match serde_json::from_value::<flyscan_api::AlignParams>(params.clone()) {
-            Ok(p) => (p.jobs, "params.jobs"),
-            Err(_) => return Ok(Vec::new()),
-        },
-        "evaluate" => match serde_json::from_value::<flyscan_api::EvaluateParams>(params.clone()) {
-            Ok(p) => (vec![p.job], "params.job"),
-            Err(_) => return Ok(Vec::new()),
-        },
+    let (ids, field): (&[Uuid], &str) = match params {
+        JobParams::Align(p) => (&p.jobs, "params.jobs"),
+        JobParams::Evaluate(p) => (std::slice::from_ref(&p.job), "params.job"),
         _ => return Ok(Vec::new()),
     };
     let mut jobs = Vec::new();
     let mut errors = Vec::new();
-    for id in ids {
+    for &id in ids {
         let problem = match state.store.job_get(JobId(id), caller.scope()).await {
-            Ok(job) if job.kind != "rectify" => {
+            Ok(job) if !is_rectify(&job) => {
                 Some(format!("job {id} is a {} job, not rectify", job.kind))
             }
-            Ok(job) if job.state != flyscan_store::JobState::Succeeded => Some(format!(
+            Ok(job) if job.state != JobState::Succeeded => Some(format!(
                 "job {id} is {}; only a succeeded rectify job has results",
                 job.state
             )),
@@ -229,12 +230,12 @@ async fn referenced_jobs(
     }
 }
 
-/// The captures a stored job reads.
-fn job_captures(job: &flyscan_store::Job) -> Vec<Uuid> {
-    job.params
-        .get(CAPTURES_PARAM)
-        .and_then(|c| serde_json::from_value(c.clone()).ok())
-        .unwrap_or_default()
+/// Whether a stored job is a rectification (its params read as rectify params).
+fn is_rectify(job: &flyscan_store::Job) -> bool {
+    matches!(
+        JobParams::from_stored(&job.kind, &job.params),
+        Some(Ok(JobParams::Rectify(_)))
+    )
 }
 
 /// Jobs of the project, newest first, filtered by state, kind or parent; `next_cursor`
@@ -257,7 +258,7 @@ pub async fn list_jobs(
         .store
         .job_list(flyscan_store::JobList {
             project_id: caller.project_id,
-            state: query.state.map(convert::job_state_to_store),
+            state: query.state,
             kind: query.kind.clone(),
             parent_id: query.parent.map(JobId),
             limit,
