@@ -22,7 +22,7 @@ pub struct RectifyParams {
     #[schema(value_type = Option<Object>)]
     pub config: Option<serde_json::Value>,
     /// Also save the fitted baselines' trajectories (for a later `evaluate`).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub baselines: bool,
 }
 
@@ -152,6 +152,9 @@ pub struct SurveyParams {
 pub struct ValidateParams {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub captures: Vec<Uuid>,
+    /// The older spelling of a one-capture list, still read.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capture_id: Option<Uuid>,
 }
 
 /// The typed params of every job kind of DESIGN §6, tagged by the kind's name: exactly the

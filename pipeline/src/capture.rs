@@ -17,14 +17,9 @@ use crate::rig::{CameraModel, Rig, ScanGrid};
 use crate::scan::Scan;
 use std::path::{Path, PathBuf};
 
-/// File names inside a capture folder.
-pub const RIG_FILE: &str = "rig.json";
-/// The frame list.
-pub const FRAMES_FILE: &str = "frames.csv";
-/// Scan file names tried in order when opening a capture.
-pub const SCAN_FILES: [&str; 6] = [
-    "scan.e57", "scan.las", "scan.laz", "scan.ply", "scan.ptx", "scan.pcd",
-];
+/// File names inside a capture folder, defined once for the pipeline, the server and the
+/// worker.
+pub use flyscan_layout::{FRAMES_FILE, RIG_FILE, SCAN_FILES};
 
 /// Where the scan's per-point times come from.
 #[derive(Debug, Clone, Copy, PartialEq)]

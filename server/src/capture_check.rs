@@ -11,45 +11,15 @@ use std::path::{Path, PathBuf};
 use flyscan_api::{CaptureKind, ItemProblem};
 use sha2::Digest;
 
-/// Scan file names a capture may carry (DESIGN §3): the same list as the pipeline's
-/// `flyscan_pipeline::capture::SCAN_FILES`, which the worker opens (the server does not
-/// depend on the pipeline, so the list is repeated here; the cli's tests compare the two).
-pub const SCAN_FILES: [&str; 6] = [
-    "scan.e57", "scan.las", "scan.laz", "scan.ply", "scan.ptx", "scan.pcd",
-];
+use flyscan_layout::{FRAMES_FILE, RIG_FILE};
+pub use flyscan_layout::{SCAN_FILES, check_path};
+
 /// Largest `rig.json` accepted.
 const MAX_RIG_BYTES: u64 = 1 << 20;
 /// Largest `frames.csv` accepted.
 const MAX_FRAMES_CSV_BYTES: u64 = 64 << 20;
 /// Largest unpacked/packed ratio of one zip entry above 1 MiB (zip bombs).
 const MAX_COMPRESSION_RATIO: u64 = 200;
-
-/// Checks one relative path of a capture file; answers it normalised (`/` separators).
-pub fn check_path(path: &str) -> Result<String, String> {
-    if path.is_empty() || path.len() > 512 {
-        return Err("a path has 1–512 bytes".into());
-    }
-    if path
-        .chars()
-        .any(|c| c.is_control() || c == '\\' || c == ':')
-    {
-        return Err("a path may not hold control characters, `\\` or `:`".into());
-    }
-    if path.starts_with('/') {
-        return Err("a path must be relative".into());
-    }
-    let segments: Vec<&str> = path
-        .split('/')
-        .filter(|s| !s.is_empty() && *s != ".")
-        .collect();
-    if segments.is_empty() {
-        return Err("a path must name a file".into());
-    }
-    if segments.contains(&"..") {
-        return Err("a path may not contain `..`".into());
-    }
-    Ok(segments.join("/"))
-}
 
 /// Checks that a capture's files form a capture folder: one scan file, and for an aerial
 /// capture `rig.json` and `frames.csv` with frames under `frames/`. A static capture's
@@ -63,14 +33,14 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
             message: message.to_owned(),
         })
     };
-    match files.get("rig.json") {
+    match files.get(RIG_FILE) {
         None if kind == CaptureKind::Aerial => problem(
-            "rig.json",
+            RIG_FILE,
             "missing: an aerial capture needs its rig file (at least the extrinsic)",
         ),
         None => {}
-        Some(0) => problem("rig.json", "empty"),
-        Some(&size) if size > MAX_RIG_BYTES => problem("rig.json", "larger than 1 MiB"),
+        Some(0) => problem(RIG_FILE, "empty"),
+        Some(&size) if size > MAX_RIG_BYTES => problem(RIG_FILE, "larger than 1 MiB"),
         Some(_) => {}
     }
     let scans: Vec<&&str> = SCAN_FILES
@@ -91,20 +61,20 @@ pub fn check_structure(kind: CaptureKind, files: &BTreeMap<String, u64>) -> Vec<
     }
     let frames: Vec<(&String, &u64)> = files
         .iter()
-        .filter(|(p, _)| p.starts_with("frames/"))
+        .filter(|(p, _)| flyscan_layout::is_frame(p))
         .collect();
-    let has_csv = files.contains_key("frames.csv");
+    let has_csv = files.contains_key(FRAMES_FILE);
     if kind == CaptureKind::Aerial && !has_csv {
         problem(
-            "frames.csv",
+            FRAMES_FILE,
             "missing: an aerial capture needs its frame list",
         );
     }
-    if let Some(&size) = files.get("frames.csv") {
+    if let Some(&size) = files.get(FRAMES_FILE) {
         if size == 0 {
-            problem("frames.csv", "empty");
+            problem(FRAMES_FILE, "empty");
         } else if size > MAX_FRAMES_CSV_BYTES {
-            problem("frames.csv", "larger than 64 MiB");
+            problem(FRAMES_FILE, "larger than 64 MiB");
         }
     }
     if (kind == CaptureKind::Aerial || has_csv) && frames.is_empty() {
@@ -201,7 +171,7 @@ pub fn unpack(
         .and_then(|f| f.path.split_once('/').map(|(top, _)| format!("{top}/")));
     if let Some(prefix) = prefix
         && files.iter().all(|f| f.path.starts_with(&prefix))
-        && !files.iter().any(|f| f.path == "rig.json")
+        && !files.iter().any(|f| f.path == RIG_FILE)
     {
         for file in &mut files {
             file.path = file.path[prefix.len()..].to_owned();
@@ -286,7 +256,7 @@ fn unpack_zip(
                 "links are not allowed in a capture archive",
             ));
         }
-        let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m))?;
+        let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m.to_string()))?;
         let size = entry.size();
         let packed = entry.compressed_size().max(1);
         if size > 1 << 20 && size / packed > MAX_COMPRESSION_RATIO {
@@ -355,7 +325,7 @@ fn unpack_tar(
                 format!("more than {} entries", limits.max_entries),
             ));
         }
-        let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m))?;
+        let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m.to_string()))?;
         let size = entry.size();
         total = total.saturating_add(size);
         if total > limits.max_total_bytes {
@@ -386,27 +356,6 @@ mod tests {
 
     fn sizes(items: &[(&str, u64)]) -> BTreeMap<String, u64> {
         items.iter().map(|(p, s)| (p.to_string(), *s)).collect()
-    }
-
-    #[test]
-    fn paths_are_normalised_or_refused() {
-        assert_eq!(
-            check_path("frames//000001.jpg").unwrap(),
-            "frames/000001.jpg"
-        );
-        assert_eq!(check_path("./rig.json").unwrap(), "rig.json");
-        for bad in [
-            "",
-            "/etc/passwd",
-            "../x",
-            "a/../../x",
-            "a\\b",
-            "c:x",
-            "a\u{0}b",
-            "./",
-        ] {
-            assert!(check_path(bad).is_err(), "{bad:?} accepted");
-        }
     }
 
     #[test]

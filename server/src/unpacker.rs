@@ -242,6 +242,7 @@ pub async fn queue_validation(
 ) -> Result<Option<flyscan_store::JobId>, StoreError> {
     let params = JobParams::Validate(ValidateParams {
         captures: vec![capture.id.0],
+        capture_id: None,
     });
     let mut create = flyscan_store::JobCreate::typed(capture.project_id, &params);
     create.idempotency_key = Some(format!("validate:{}", capture.id));

@@ -192,6 +192,14 @@ async fn errors_are_problem_documents() {
             422,
             "invalid",
         ),
+        // `noop` is a kind of the worker's tests only.
+        (
+            "POST",
+            "/v1/jobs",
+            Some(r#"{"kind":"noop","captures":[]}"#),
+            422,
+            "invalid",
+        ),
     ] {
         let mut request = http
             .request(method.parse().unwrap(), app.url(path))

@@ -4,6 +4,7 @@
 //! implementing [`JobKind`] and registering in a [`Registry`].
 
 use bytes::Bytes;
+use flyscan_api::JobParams;
 use flyscan_store::{Artifact, ArtifactPut, Attempt, BlobStore, Job, JobError, Store, StoreError};
 use sha2::Digest;
 use std::collections::BTreeMap;
@@ -119,6 +120,35 @@ impl From<serde_json::Error> for JobFailure {
     }
 }
 
+/// A claimed job with its params read once, when the worker claimed it: typed for the kinds
+/// of [`JobParams`], `None` for a test's own kind (whose params stay in `job.params`). Reads
+/// as the stored [`Job`] it wraps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClaimedJob {
+    pub job: Job,
+    pub typed: Option<JobParams>,
+}
+
+impl ClaimedJob {
+    /// Reads the params of a job of the service's kinds; a permanent `invalid_params` failure
+    /// when they do not fit the kind.
+    pub fn read(job: Job) -> Result<Self, JobFailure> {
+        let typed = match JobParams::from_stored(&job.kind, &job.params) {
+            None => None,
+            Some(Ok(typed)) => Some(typed),
+            Some(Err(e)) => return Err(JobFailure::permanent("invalid_params", e.to_string())),
+        };
+        Ok(ClaimedJob { job, typed })
+    }
+}
+
+impl std::ops::Deref for ClaimedJob {
+    type Target = Job;
+    fn deref(&self) -> &Job {
+        &self.job
+    }
+}
+
 /// A kind of job: its stages and how to run each.
 ///
 /// Contract: stages are idempotent. A stage may be run again after a crash (at-least-once),
@@ -130,7 +160,7 @@ pub trait JobKind: Send + Sync + 'static {
     fn name(&self) -> &'static str;
 
     /// The stages this job runs, in order (may depend on the params, e.g. a survey's size).
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure>;
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure>;
 
     /// Runs one stage; the returned bytes are its checkpoint, stored in object storage and
     /// handed to later stages (also on another worker after a crash) by
@@ -150,36 +180,67 @@ pub trait JobKind: Send + Sync + 'static {
     }
 }
 
-/// The kinds a worker can run, by name.
+/// The kinds a worker can run: the service's own (chosen by a job's typed params, see
+/// [`crate::kinds::builtin`]) when built with [`Registry::service`], and kinds registered by
+/// name (a test's own, or one of the service's alone or with other settings), which win.
 #[derive(Default, Clone)]
 pub struct Registry {
+    service: bool,
     kinds: BTreeMap<&'static str, Arc<dyn JobKind>>,
 }
 
 impl std::fmt::Debug for Registry {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_list().entries(self.kinds.keys()).finish()
+        f.debug_list().entries(self.names()).finish()
     }
 }
 
 impl Registry {
+    /// No kinds: register the ones to run.
     pub fn new() -> Self {
         Self::default()
     }
 
-    /// Adds (or replaces) a kind.
+    /// Every kind of [`JobParams`], what `flyscan worker` runs.
+    pub fn service() -> Self {
+        Registry {
+            service: true,
+            kinds: BTreeMap::new(),
+        }
+    }
+
+    /// Adds (or replaces) a kind by its name.
     pub fn register(&mut self, kind: impl JobKind) -> &mut Self {
         self.kinds.insert(kind.name(), Arc::new(kind));
         self
     }
 
-    pub fn get(&self, name: &str) -> Option<Arc<dyn JobKind>> {
-        self.kinds.get(name).cloned()
+    /// The kind that runs a claimed job, if this registry has it.
+    pub fn get(&self, job: &ClaimedJob) -> Option<Arc<dyn JobKind>> {
+        if let Some(kind) = self.kinds.get(job.kind.as_str()) {
+            return Some(kind.clone());
+        }
+        match &job.typed {
+            Some(params) if self.service => Some(crate::kinds::builtin(params)),
+            _ => None,
+        }
     }
 
     /// Names to claim with.
     pub fn names(&self) -> Vec<String> {
-        self.kinds.keys().map(|k| k.to_string()).collect()
+        let service = if self.service {
+            JobParams::KINDS.as_slice()
+        } else {
+            &[]
+        };
+        let mut names: Vec<String> = service
+            .iter()
+            .chain(self.kinds.keys())
+            .map(|k| k.to_string())
+            .collect();
+        names.sort();
+        names.dedup();
+        names
     }
 }
 
@@ -204,7 +265,7 @@ pub fn artifact_key(job: &Job, name: &str) -> String {
 
 /// What a stage sees of its job and the world.
 pub struct StageContext {
-    pub job: Job,
+    pub job: ClaimedJob,
     pub store: Arc<dyn Store>,
     pub blob: BlobStore,
     /// A scratch folder for this attempt, removed afterwards.

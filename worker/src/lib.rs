@@ -10,7 +10,7 @@ pub mod maintenance;
 pub mod runner;
 
 pub use kind::{
-    JobFailure, JobKind, Registry, StageContext, WAITING, artifact_key, checkpoint_key,
+    ClaimedJob, JobFailure, JobKind, Registry, StageContext, WAITING, artifact_key, checkpoint_key,
 };
 pub use kinds::default_registry;
 pub use maintenance::{ExpiryCounts, Maintenance, MaintenanceConfig};

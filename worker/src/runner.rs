@@ -3,7 +3,9 @@
 //! `run_once` is one claim-and-run; `run` is the thin loop around it that waits for a notice
 //! (or a poll interval) when the queue is empty.
 
-use crate::kind::{JobFailure, JobKind, Registry, Report, StageContext, checkpoint_key};
+use crate::kind::{
+    ClaimedJob, JobFailure, JobKind, Registry, Report, StageContext, checkpoint_key,
+};
 use flyscan_store::{
     Attempt, Backoff, BlobStore, Job, JobClaim, JobFail, JobId, JobProgress, JobState, JobWait,
     Notice, Store, StoreError,
@@ -196,8 +198,8 @@ impl Worker {
             stages_skipped: Vec::new(),
         };
         let attempt = Attempt::of(&job);
-        let prepared = self.prepare(&job);
-        let (kind, stages, workdir) = match prepared {
+        let prepared = self.prepare(job);
+        let (job, kind, stages, workdir) = match prepared {
             Ok(p) => p,
             Err(failure) => {
                 report.outcome = self.fail(attempt, failure).await;
@@ -289,19 +291,21 @@ impl Worker {
         report
     }
 
-    fn prepare(&self, job: &Job) -> Result<Prepared, JobFailure> {
-        let kind = self.registry.get(&job.kind).ok_or_else(|| {
+    /// Reads the job's params into their type (once), picks its kind and lists its stages.
+    fn prepare(&self, job: Job) -> Result<Prepared, JobFailure> {
+        let job = ClaimedJob::read(job)?;
+        let kind = self.registry.get(&job).ok_or_else(|| {
             JobFailure::permanent(
                 "unknown_kind",
                 format!("no worker kind {:?} is registered", job.kind),
             )
         })?;
-        let stages = kind.stages(job)?;
+        let stages = kind.stages(&job)?;
         let workdir = tempfile::Builder::new()
             .prefix("flyscan-job-")
             .tempdir()
             .map_err(JobFailure::from)?;
-        Ok((kind, stages, workdir))
+        Ok((job, kind, stages, workdir))
     }
 
     async fn fail(&self, attempt: Attempt, failure: JobFailure) -> Outcome {
@@ -379,8 +383,8 @@ impl Worker {
     }
 }
 
-/// A claimed job ready to run: its kind, its stages and a scratch folder.
-type Prepared = (Arc<dyn JobKind>, Vec<String>, tempfile::TempDir);
+/// A claimed job ready to run: its typed params, its kind, its stages and a scratch folder.
+type Prepared = (ClaimedJob, Arc<dyn JobKind>, Vec<String>, tempfile::TempDir);
 
 /// How a stage sequence ended other than by success.
 enum StageEnd {

@@ -138,7 +138,7 @@ impl JobKind for Steps {
     fn name(&self) -> &'static str {
         "steps"
     }
-    fn stages(&self, _job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         Ok(vec!["a".into(), "b".into(), "c".into()])
     }
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
@@ -321,7 +321,7 @@ impl JobKind for Flaky {
     fn name(&self) -> &'static str {
         "flaky"
     }
-    fn stages(&self, _job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         Ok(vec!["only".into()])
     }
     async fn run_stage(&self, _stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
@@ -384,7 +384,7 @@ impl JobKind for Forever {
     fn name(&self) -> &'static str {
         "forever"
     }
-    fn stages(&self, _job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         Ok(vec!["spin".into()])
     }
     async fn run_stage(&self, _stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
@@ -444,7 +444,7 @@ impl JobKind for Record {
     fn name(&self) -> &'static str {
         "record"
     }
-    fn stages(&self, _job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         Ok(vec!["run".into()])
     }
     async fn run_stage(&self, _stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
@@ -502,9 +502,26 @@ async fn four_workers_run_each_job_exactly_once(env: Env) {
     }
 }
 
+/// `noop`: one stage that does nothing, a kind of these tests only (no production worker or
+/// server knows it).
+struct Noop;
+
+#[async_trait::async_trait]
+impl JobKind for Noop {
+    fn name(&self) -> &'static str {
+        "noop"
+    }
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
+        Ok(vec!["run".into()])
+    }
+    async fn run_stage(&self, _stage: &str, _ctx: &StageContext) -> Result<Bytes, JobFailure> {
+        Ok(Bytes::new())
+    }
+}
+
 async fn an_idle_worker_wakes_on_a_new_job(env: Env) {
     let mut r = Registry::new();
-    r.register(flyscan_worker::kinds::noop::Noop);
+    r.register(Noop);
     let reg = Arc::new(r);
     // A poll interval far longer than the test: only the notice can wake the worker.
     let w = worker(

@@ -93,10 +93,10 @@ async fn from_files(
     for file in &body.files {
         let path = match capture_check::check_path(&file.path) {
             Ok(path) => path,
-            Err(message) => {
+            Err(why) => {
                 problems.push(ItemProblem {
                     path: file.path.clone(),
-                    message,
+                    message: why.to_string(),
                 });
                 continue;
             }

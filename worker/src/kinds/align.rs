@@ -8,20 +8,20 @@
 //! [`align_folders`] is shared with the last step of a `survey`.
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::{AlignParams, AlignRoute, AlignSettings};
 use flyscan_pipeline::align::run::{AlignRequest, align_inputs};
 use flyscan_pipeline::align::{AlignConfig, RouteChoice};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
-use flyscan_store::{CaptureId, Job, JobId};
+use flyscan_store::{CaptureId, JobId};
 use std::path::{Path, PathBuf};
 
 /// The `align` kind.
 #[derive(Debug, Clone, Copy)]
 pub struct Align;
 
-fn params(job: &Job) -> Result<AlignParams, JobFailure> {
+fn params(job: &ClaimedJob) -> Result<AlignParams, JobFailure> {
     let p: AlignParams = kinds::params(job)?;
     let n = p.captures.len() + p.jobs.len();
     if n < 2 {
@@ -144,7 +144,7 @@ impl JobKind for Align {
         "align"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["align".into(), "publish".into()])
     }

@@ -8,13 +8,13 @@
 //! The rig.json is what a later upload of aerial captures carries.
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::CalibrateParams;
 use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate, write_calibration};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::geometry::isometry_to_wxyz;
-use flyscan_store::{CaptureId, Job};
+use flyscan_store::CaptureId;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
@@ -25,7 +25,7 @@ pub struct Calibrate;
 /// The rig file written (and published) by the kind.
 pub const RIG_OUTPUT: &str = "rig.json";
 
-fn params(job: &Job) -> Result<(CaptureId, CalibrateConfig, bool), JobFailure> {
+fn params(job: &ClaimedJob) -> Result<(CaptureId, CalibrateConfig, bool), JobFailure> {
     let p: CalibrateParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "calibrate", "static capture")?;
     let config = kinds::config(&p.config, "calibrate")?;
@@ -98,7 +98,7 @@ impl JobKind for Calibrate {
         "calibrate"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["calibrate".into(), "publish".into()])
     }

@@ -11,18 +11,18 @@
 //! job with code `reference_not_trusted` and the reason.
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
-use flyscan_api::EvaluateParams;
+use flyscan_api::{EvaluateParams, JobParams};
 use flyscan_pipeline::eval_run::{EvalRequest, evaluate_and_plot};
-use flyscan_store::{CaptureId, Job, JobId};
+use flyscan_store::{CaptureId, JobId};
 use std::path::PathBuf;
 
 /// The `evaluate` kind.
 #[derive(Debug, Clone, Copy)]
 pub struct Evaluate;
 
-fn params(job: &Job) -> Result<EvaluateParams, JobFailure> {
+fn params(job: &ClaimedJob) -> Result<EvaluateParams, JobFailure> {
     let p: EvaluateParams = kinds::params(job)?;
     if p.captures.len() > 1 {
         return Err(JobFailure::permanent(
@@ -51,18 +51,16 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let p = params(&ctx.job)?;
     let results = results_dir(ctx);
     let rectified = kinds::download_results(ctx, JobId(p.job), &results, (0.0, 0.3)).await?;
-    if rectified.kind != "rectify" {
+    let rectified = ClaimedJob::read(rectified)?;
+    let Some(JobParams::Rectify(theirs)) = &rectified.typed else {
         return Err(JobFailure::permanent(
             "invalid_params",
             format!("job {} is a {} job, not rectify", p.job, rectified.kind),
         ));
-    }
+    };
     let capture_id = match p.captures.first() {
         Some(id) => *id,
-        None => {
-            let theirs: flyscan_api::RectifyParams = kinds::params(&rectified)?;
-            kinds::one(&theirs.captures, "rectify", "capture")?
-        }
+        None => kinds::one(&theirs.captures, "rectify", "capture")?,
     };
     let capture = ctx.workdir.join("capture");
     kinds::download_capture(ctx, CaptureId(capture_id), &capture, (0.3, 0.6))
@@ -121,7 +119,7 @@ impl JobKind for Evaluate {
         "evaluate"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["evaluate".into(), "publish".into()])
     }

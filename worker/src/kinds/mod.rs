@@ -1,6 +1,7 @@
 //! The job kinds this worker runs, each a [`crate::JobKind`] over the pipeline's public API
-//! (the same calls as the matching `flyscan` command), and what they share: reading typed
-//! params (`flyscan_api::*Params`), downloading a capture's files or a finished job's
+//! (the same calls as the matching `flyscan` command), chosen by the job's typed params
+//! ([`builtin`]), and what they share: taking the kind's variant of
+//! [`flyscan_api::JobParams`], downloading a capture's files or a finished job's
 //! artifacts into the scratch folder, and publishing an output folder as artifacts.
 //!
 //! Every pipeline kind has a compute stage (download, run on the blocking pool, write the
@@ -11,38 +12,74 @@
 pub mod align;
 pub mod calibrate;
 pub mod evaluate;
-pub mod noop;
 pub mod rectify;
 pub mod survey;
 pub mod validate;
 
-use crate::{JobFailure, Registry, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, Registry, StageContext};
 use bytes::Bytes;
+use flyscan_api::{
+    AlignParams, CalibrateParams, EvaluateParams, JobParams, RectifyParams, SurveyParams,
+    ValidateParams,
+};
 use flyscan_store::{Capture, CaptureId, JobId, JobState};
 use serde::de::DeserializeOwned;
 use std::collections::BTreeMap;
-use std::path::{Component, Path, PathBuf};
+use std::path::Path;
+use std::sync::Arc;
 
-/// Every kind the `flyscan worker` runs.
+/// Every kind the `flyscan worker` runs: the service's, and no other.
 pub fn default_registry() -> Registry {
-    let mut r = Registry::new();
-    r.register(validate::Validate);
-    r.register(noop::Noop);
-    r.register(rectify::Rectify);
-    r.register(calibrate::Calibrate);
-    r.register(align::Align);
-    r.register(evaluate::Evaluate);
-    r.register(survey::Survey::default());
-    r
+    Registry::service()
 }
 
-/// The job's params as `T` (the kind's `flyscan_api` params type); a permanent
-/// `invalid_params` failure naming the kind otherwise.
-pub(crate) fn params<T: DeserializeOwned>(ctx_job: &flyscan_store::Job) -> Result<T, JobFailure> {
-    serde_json::from_value(ctx_job.params.clone()).map_err(|e| {
+/// The kind that runs a job with these params.
+pub fn builtin(params: &JobParams) -> Arc<dyn JobKind> {
+    match params {
+        JobParams::Validate(_) => Arc::new(validate::Validate),
+        JobParams::Rectify(_) => Arc::new(rectify::Rectify),
+        JobParams::Calibrate(_) => Arc::new(calibrate::Calibrate),
+        JobParams::Align(_) => Arc::new(align::Align),
+        JobParams::Evaluate(_) => Arc::new(evaluate::Evaluate),
+        JobParams::Survey(_) => Arc::new(survey::Survey::default()),
+    }
+}
+
+/// A kind's own variant of [`JobParams`].
+pub(crate) trait Variant: Clone {
+    /// These params, when `params` is this kind's.
+    fn of(params: &JobParams) -> Option<&Self>;
+}
+
+macro_rules! variant {
+    ($($ty:ty => $variant:ident),* $(,)?) => {$(
+        impl Variant for $ty {
+            fn of(params: &JobParams) -> Option<&Self> {
+                match params {
+                    JobParams::$variant(p) => Some(p),
+                    _ => None,
+                }
+            }
+        }
+    )*};
+}
+
+variant!(
+    RectifyParams => Rectify,
+    CalibrateParams => Calibrate,
+    AlignParams => Align,
+    EvaluateParams => Evaluate,
+    SurveyParams => Survey,
+    ValidateParams => Validate,
+);
+
+/// The job's typed params as its kind's variant `T` (read once, when the job was claimed); a
+/// permanent `invalid_params` failure when the job is of another kind.
+pub(crate) fn params<T: Variant>(job: &ClaimedJob) -> Result<T, JobFailure> {
+    job.typed.as_ref().and_then(T::of).cloned().ok_or_else(|| {
         JobFailure::permanent(
             "invalid_params",
-            format!("{} params do not fit: {e}", ctx_job.kind),
+            format!("a {} job does not have these params", job.kind),
         )
     })
 }
@@ -74,13 +111,6 @@ pub(crate) fn one<T: Copy>(ids: &[T], kind: &str, what: &str) -> Result<T, JobFa
 /// The failure a stage returns when it notices a cancel (the runner confirms the cancel).
 pub(crate) fn cancelled() -> JobFailure {
     JobFailure::retryable("cancelled", "cancelled")
-}
-
-/// A capture's path as a safe relative path (no `..`, not absolute).
-pub(crate) fn safe_relative(path: &str) -> Option<PathBuf> {
-    let p = Path::new(path);
-    let ok = !path.is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)));
-    ok.then(|| p.to_path_buf())
 }
 
 /// A capture downloaded into a folder, with what was wrong with its files.
@@ -126,12 +156,15 @@ pub(crate) async fn download_capture(
         if ctx.is_cancelled() {
             return Err(cancelled());
         }
-        let Some(rel) = safe_relative(&f.path) else {
-            file_problems
-                .entry(f.path.clone())
-                .or_default()
-                .push("the path must be relative, without '..'".into());
-            continue;
+        let rel = match flyscan_layout::relative_path(&f.path) {
+            Ok(rel) => rel,
+            Err(why) => {
+                file_problems
+                    .entry(f.path.clone())
+                    .or_default()
+                    .push(why.to_string());
+                continue;
+            }
         };
         let size = ctx
             .blob
@@ -187,13 +220,10 @@ pub(crate) async fn download_results(
         if ctx.is_cancelled() {
             return Err(cancelled());
         }
-        let rel = safe_relative(&a.name).ok_or_else(|| {
+        let rel = flyscan_layout::relative_path(&a.name).map_err(|why| {
             JobFailure::permanent(
                 "invalid_input",
-                format!(
-                    "job {job_id}: artifact name {:?} is not a relative path",
-                    a.name
-                ),
+                format!("job {job_id}: artifact name {:?}: {why}", a.name),
             )
         })?;
         ctx.blob.get_to_file(&a.object_key, &root.join(rel)).await?;
@@ -300,11 +330,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn only_plain_relative_paths_are_accepted() {
-        assert!(safe_relative("frames/000001.jpg").is_some());
-        assert!(safe_relative("rig.json").is_some());
-        for bad in ["", "/etc/passwd", "../x", "a/../../b", "./a"] {
-            assert!(safe_relative(bad).is_none(), "{bad:?}");
+    fn the_worker_runs_the_service_kinds_and_no_other() {
+        let mut names = JobParams::KINDS.map(String::from).to_vec();
+        names.sort();
+        assert_eq!(default_registry().names(), names);
+        assert!(!default_registry().names().contains(&"noop".to_string()));
+    }
+
+    #[test]
+    fn each_kind_is_chosen_by_its_params() {
+        for kind in JobParams::KINDS {
+            let params = serde_json::json!({"job": uuid::Uuid::nil()});
+            let params = if kind == "evaluate" {
+                params
+            } else {
+                serde_json::json!({})
+            };
+            let typed = JobParams::from_stored(kind, &params)
+                .and_then(Result::ok)
+                .unwrap_or_else(|| panic!("{kind} params"));
+            assert_eq!(builtin(&typed).name(), kind);
         }
     }
 

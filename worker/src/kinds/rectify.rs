@@ -6,7 +6,7 @@
 //! an artifact. Both are idempotent: a rerun replaces what an earlier attempt left.
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::RectifyParams;
 use flyscan_pipeline::capture::Capture;
@@ -14,7 +14,7 @@ use flyscan_pipeline::eval_run::run_fitted_baselines;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{BASELINES_DIR, OutputRequest, write_outputs};
 use flyscan_pipeline::rectify_capture::{PipelineConfig, Stage, rectify_capture};
-use flyscan_store::{CaptureId, Job};
+use flyscan_store::CaptureId;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
@@ -22,7 +22,7 @@ use std::sync::atomic::Ordering;
 #[derive(Debug, Clone, Copy)]
 pub struct Rectify;
 
-fn params(job: &Job) -> Result<(CaptureId, PipelineConfig, bool), JobFailure> {
+fn params(job: &ClaimedJob) -> Result<(CaptureId, PipelineConfig, bool), JobFailure> {
     let p: RectifyParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "rectify", "capture")?;
     let config = kinds::config(&p.config, "rectify")?;
@@ -123,7 +123,7 @@ impl JobKind for Rectify {
         "rectify"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["rectify".into(), "publish".into()])
     }

@@ -23,10 +23,10 @@
 //! Cancelling the survey cancels its children (the store does it in the same transaction).
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
-use flyscan_api::SurveyParams;
-use flyscan_store::{Job, JobCancel, JobCreate, JobId, JobState};
+use flyscan_api::{JobParams, RectifyParams, SurveyParams};
+use flyscan_store::{JobCancel, JobCreate, JobId, JobState};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
@@ -55,7 +55,7 @@ struct Child {
     job: Option<JobId>,
 }
 
-fn params(job: &Job) -> Result<SurveyParams, JobFailure> {
+fn params(job: &ClaimedJob) -> Result<SurveyParams, JobFailure> {
     let p: SurveyParams = kinds::params(job)?;
     if p.captures.len() < 2 {
         return Err(JobFailure::permanent(
@@ -87,11 +87,12 @@ async fn fanout(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             });
             continue;
         }
-        let mut child_params = serde_json::json!({ "captures": [capture] });
-        if let Some(config) = &p.config {
-            child_params["config"] = config.clone();
-        }
-        let mut create = JobCreate::new(ctx.job.project_id, "rectify", child_params);
+        let child = JobParams::Rectify(RectifyParams {
+            captures: vec![*capture],
+            config: p.config.clone(),
+            baselines: false,
+        });
+        let mut create = JobCreate::typed(ctx.job.project_id, &child);
         create.parent_id = Some(ctx.job.id);
         create.priority = ctx.job.priority;
         create.idempotency_key = Some(format!("survey-{}-{i}", ctx.job.id));
@@ -349,7 +350,7 @@ impl JobKind for Survey {
         "survey"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(["fanout", "wait", "align", "evaluate", "publish"]
             .map(String::from)

@@ -7,9 +7,10 @@
 //! pipeline itself).
 
 use crate::kinds::{Downloaded, download_capture};
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
-use flyscan_store::{CaptureId, CaptureValidation, Job};
+use flyscan_api::ValidateParams;
+use flyscan_store::{CaptureId, CaptureValidation};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -17,14 +18,6 @@ use std::path::Path;
 /// The `validate` kind.
 #[derive(Debug, Clone, Copy)]
 pub struct Validate;
-
-#[derive(Debug, Deserialize)]
-struct RawParams {
-    #[serde(default)]
-    captures: Vec<CaptureId>,
-    #[serde(default)]
-    capture_id: Option<CaptureId>,
-}
 
 #[derive(Debug)]
 struct Params {
@@ -58,19 +51,20 @@ pub struct CaptureSummary {
     pub has_extrinsic: bool,
 }
 
-fn params(job: &Job) -> Result<Params, JobFailure> {
+fn params(job: &ClaimedJob) -> Result<Params, JobFailure> {
     let bad = |why: String| {
         JobFailure::permanent(
             "invalid_params",
             format!("validate takes {{\"captures\": [one capture id]}}: {why}"),
         )
     };
-    let raw: RawParams =
-        serde_json::from_value(job.params.clone()).map_err(|e| bad(e.to_string()))?;
+    let raw: ValidateParams = crate::kinds::params(job)?;
     let mut ids = raw.captures;
     ids.extend(raw.capture_id);
     match ids.as_slice() {
-        [one] => Ok(Params { capture_id: *one }),
+        [one] => Ok(Params {
+            capture_id: CaptureId(*one),
+        }),
         _ => Err(bad(format!("got {} capture ids", ids.len()))),
     }
 }
@@ -103,7 +97,7 @@ impl JobKind for Validate {
         "validate"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["validate".into(), "report".into()])
     }

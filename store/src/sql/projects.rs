@@ -1,0 +1,119 @@
+//! Projects and their API tokens (stored as SHA-256 hashes of the secrets). The SQL of both
+//! backends, written once: `impl_projects!` adds these methods to a backend type (see
+//! `common.rs` for what the type provides), and `impl_store!` answers the `Store` trait with
+//! them.
+
+macro_rules! impl_projects {
+    ($ty:ty, $conn:ty) => {
+        impl $ty {
+            pub(crate) async fn sql_project_create(&self, name: &str) -> Result<Project> {
+                check_name("project name", name, 100)?;
+                let row: std::result::Result<ProjectRow, sqlx::Error> = sqlx::query_as(
+                    "INSERT INTO projects (id, name, created_at) VALUES ($1, $2, $3) RETURNING *",
+                )
+                .bind(ProjectId::new().to_string())
+                .bind(name)
+                .bind(self.now_ms())
+                .fetch_one(&self.pool)
+                .await;
+                match row {
+                    Ok(r) => r.into_project(),
+                    Err(e) if is_unique_violation(&e) => Err(StoreError::Conflict(format!(
+                        "a project named {name:?} exists"
+                    ))),
+                    Err(e) => Err(e.into()),
+                }
+            }
+
+            pub(crate) async fn sql_project_get(&self, id: ProjectId) -> Result<Project> {
+                let row: Option<ProjectRow> =
+                    sqlx::query_as("SELECT * FROM projects WHERE id = $1")
+                        .bind(id.to_string())
+                        .fetch_optional(&self.pool)
+                        .await?;
+                row.ok_or_else(|| StoreError::not_found(format!("project {id}")))?
+                    .into_project()
+            }
+
+            pub(crate) async fn sql_project_get_by_name(&self, name: &str) -> Result<Project> {
+                let row: Option<ProjectRow> =
+                    sqlx::query_as("SELECT * FROM projects WHERE name = $1")
+                        .bind(name)
+                        .fetch_optional(&self.pool)
+                        .await?;
+                row.ok_or_else(|| StoreError::not_found(format!("project {name:?}")))?
+                    .into_project()
+            }
+
+            pub(crate) async fn sql_token_create(&self, params: TokenCreate) -> Result<NewToken> {
+                if params.label.len() > 200 {
+                    return Err(StoreError::Invalid("token label over 200 characters".into()));
+                }
+                let secret = token_secret();
+                let row: std::result::Result<TokenRow, sqlx::Error> = sqlx::query_as(
+                    "INSERT INTO tokens (id, project_id, role, label, hash, created_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6) RETURNING *",
+                )
+                .bind(TokenId::new().to_string())
+                .bind(params.project_id.to_string())
+                .bind(params.role.as_str())
+                .bind(&params.label)
+                .bind(token_hash(&secret))
+                .bind(self.now_ms())
+                .fetch_one(&self.pool)
+                .await;
+                match row {
+                    Ok(r) => Ok(NewToken {
+                        token: r.into_token()?,
+                        secret,
+                    }),
+                    Err(sqlx::Error::Database(d)) if d.is_foreign_key_violation() => Err(
+                        StoreError::not_found(format!("project {}", params.project_id)),
+                    ),
+                    Err(e) => Err(e.into()),
+                }
+            }
+
+            pub(crate) async fn sql_token_authenticate(&self, secret: &str) -> Result<Principal> {
+                let row: Option<PrincipalRow> = sqlx::query_as(
+                    "SELECT t.id, t.project_id, p.name AS project_name, t.role \
+                     FROM tokens t JOIN projects p ON p.id = t.project_id \
+                     WHERE t.hash = $1 AND t.revoked_at IS NULL",
+                )
+                .bind(token_hash(secret))
+                .fetch_optional(&self.pool)
+                .await?;
+                row.ok_or_else(|| StoreError::not_found("token"))?
+                    .into_principal()
+            }
+
+            pub(crate) async fn sql_token_list(&self, project_id: ProjectId) -> Result<Vec<Token>> {
+                let rows: Vec<TokenRow> = sqlx::query_as(
+                    "SELECT * FROM tokens WHERE project_id = $1 ORDER BY id",
+                )
+                .bind(project_id.to_string())
+                .fetch_all(&self.pool)
+                .await?;
+                rows.into_iter().map(TokenRow::into_token).collect()
+            }
+
+            pub(crate) async fn sql_token_revoke(&self, id: TokenId, project_id: Option<ProjectId>) -> Result<()> {
+                let done = sqlx::query(
+                    "UPDATE tokens SET revoked_at = COALESCE(revoked_at, $3) \
+                     WHERE id = $1 AND ($2 IS NULL OR project_id = $2)",
+                )
+                .bind(id.to_string())
+                .bind(opt_id(project_id))
+                .bind(self.now_ms())
+                .execute(&self.pool)
+                .await?;
+                if done.rows_affected() == 0 {
+                    return Err(StoreError::not_found(format!("token {id}")));
+                }
+                Ok(())
+            }
+        }
+    };
+}
+
+pub(crate) use impl_projects;
