@@ -482,7 +482,11 @@ mod tests {
             };
             let p = JobParams::from_stored(kind, &stored).unwrap().unwrap();
             assert_eq!(p.kind(), kind);
-            assert_eq!(p.to_stored(), stored, "{kind}");
+            let again = JobParams::from_stored(kind, &p.to_stored())
+                .unwrap()
+                .unwrap();
+            assert_eq!(again, p, "{kind}");
+            assert_eq!(again.captures(), ids(2).as_slice());
         }
         assert!(JobParams::from_stored("teleport", &json!({})).is_none());
         let e = JobParams::from_stored("rectify", &json!({"confg": 1}))

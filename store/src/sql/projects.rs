@@ -47,7 +47,9 @@ macro_rules! impl_projects {
 
             pub(crate) async fn sql_token_create(&self, params: TokenCreate) -> Result<NewToken> {
                 if params.label.len() > 200 {
-                    return Err(StoreError::Invalid("token label over 200 characters".into()));
+                    return Err(StoreError::Invalid(
+                        "token label over 200 characters".into(),
+                    ));
                 }
                 let secret = token_secret();
                 let row: std::result::Result<TokenRow, sqlx::Error> = sqlx::query_as(
@@ -88,16 +90,19 @@ macro_rules! impl_projects {
             }
 
             pub(crate) async fn sql_token_list(&self, project_id: ProjectId) -> Result<Vec<Token>> {
-                let rows: Vec<TokenRow> = sqlx::query_as(
-                    "SELECT * FROM tokens WHERE project_id = $1 ORDER BY id",
-                )
-                .bind(project_id.to_string())
-                .fetch_all(&self.pool)
-                .await?;
+                let rows: Vec<TokenRow> =
+                    sqlx::query_as("SELECT * FROM tokens WHERE project_id = $1 ORDER BY id")
+                        .bind(project_id.to_string())
+                        .fetch_all(&self.pool)
+                        .await?;
                 rows.into_iter().map(TokenRow::into_token).collect()
             }
 
-            pub(crate) async fn sql_token_revoke(&self, id: TokenId, project_id: Option<ProjectId>) -> Result<()> {
+            pub(crate) async fn sql_token_revoke(
+                &self,
+                id: TokenId,
+                project_id: Option<ProjectId>,
+            ) -> Result<()> {
                 let done = sqlx::query(
                     "UPDATE tokens SET revoked_at = COALESCE(revoked_at, $3) \
                      WHERE id = $1 AND ($2 IS NULL OR project_id = $2)",
