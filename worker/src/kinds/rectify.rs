@@ -7,7 +7,7 @@
 //! attempt left.
 
 use crate::kinds;
-use crate::{JobFailure, JobKind, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::RectifyParams;
 use flyscan_pipeline::Config;
@@ -15,7 +15,7 @@ use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
-use flyscan_store::{CaptureId, Job};
+use flyscan_store::CaptureId;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
@@ -23,7 +23,7 @@ use std::sync::atomic::Ordering;
 #[derive(Debug, Clone, Copy)]
 pub struct Rectify;
 
-fn params(job: &Job) -> Result<(CaptureId, Config, bool), JobFailure> {
+fn params(job: &ClaimedJob) -> Result<(CaptureId, Config, bool), JobFailure> {
     let p: RectifyParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "rectify", "capture")?;
     let config = kinds::config(&p.config)?;
@@ -102,7 +102,7 @@ impl JobKind for Rectify {
         "rectify"
     }
 
-    fn stages(&self, job: &Job) -> Result<Vec<String>, JobFailure> {
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
         params(job)?;
         Ok(vec!["rectify".into(), "publish".into()])
     }
