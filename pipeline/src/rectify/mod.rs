@@ -144,6 +144,10 @@ pub fn run(
     config.validate()?;
     let capture = request.capture;
     check_rectifiable(capture)?;
+    if let ExtrinsicSource::Rig = request.extrinsic {
+        // A missing extrinsic is named before what the frames lack.
+        rig_extrinsic(capture, request.trajectory.is_some())?;
+    }
     if request.trajectory.is_none() {
         check_estimable(capture)?;
     }
