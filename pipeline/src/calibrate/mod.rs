@@ -13,9 +13,15 @@
 //! Works for an equirectangular panorama and for a pinhole camera with distortion
 //! ([`pinhole`]). "No solution" (too few matches, ill-conditioned) is an `Error::Stage` that
 //! names the cause, never a wrong answer.
+//!
+//! The settings are in `config.rs`, the result and its diagnostics in `diagnostics.rs`, the
+//! file I/O in `output.rs`; all are re-exported here.
 
+mod config;
 pub mod dense;
+mod diagnostics;
 pub mod features;
+mod output;
 pub mod pictures;
 pub mod pinhole;
 pub mod reflectance;
@@ -26,169 +32,20 @@ pub mod yaw;
 
 use crate::capture::Capture;
 use crate::error::{Error, Result, Step};
-use crate::rig::{CameraModel, Extrinsic};
 use crate::scan::Scan;
 use dense::{AlignOptions, align_patches, downsample};
 use features::{DetectOptions, Feature, detect_on_views, match_global, match_guided};
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use pinhole::Camera;
 use reflectance::ReflectanceImage;
-use serde::{Deserialize, Serialize};
 use solve::{Correspondence, LmOptions, Solution, angular_error, ransac_rotation, solve_lm};
-use std::path::Path;
 use std::time::Instant;
 use views::{Plane, View, view_set};
 
+pub use config::CalibrateConfig;
+pub use diagnostics::{Calibration, CalibrationDiagnostics, MatchPicture};
+pub use output::{average_frames, diagnostics_dir, model_name, write_calibration};
 pub use run::{CalibrateRequest, CalibrationRun, run};
-
-/// Settings of the calibration stage; every field has a default.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CalibrateConfig {
-    /// Frames averaged into the camera image (a static rig sees the same view in all).
-    pub frames_to_average: usize,
-    /// Pixel size of the feature views, degrees; None: the coarser of the camera's pixel and
-    /// the scanner's sample spacing.
-    pub feature_pixel_deg: Option<f64>,
-    /// Field of view of each perspective view, degrees.
-    pub view_fov_deg: f64,
-    /// Smallest NCC of a putative cross-modal match.
-    pub min_match_ncc: f32,
-    /// RANSAC threshold on the rotation-only bearing error, degrees (it must absorb the
-    /// parallax of the unknown translation).
-    pub ransac_threshold_deg: f64,
-    pub ransac_iterations: usize,
-    /// How far from the yaw search's prediction a match may lie, degrees (it must cover the
-    /// tilt between the sensors and the parallax of their baseline); 180 matches globally.
-    pub prior_radius_deg: f64,
-    /// Fewest RANSAC inliers accepted.
-    pub min_matches: usize,
-    /// Fewest aligned patches accepted in the refinement.
-    pub min_refine_patches: usize,
-    /// Smallest fraction of the tried patches that must align in the refinement: under a wrong
-    /// estimate few do, so this rejects wrong answers.
-    pub min_aligned_fraction: f64,
-    /// Re-draw and re-align rounds per refinement level.
-    pub refine_rounds: usize,
-    /// Largest accepted 1σ of the rotation, degrees.
-    pub max_sigma_rotation_deg: f64,
-    /// Largest accepted 1σ of the translation, metres.
-    pub max_sigma_translation_m: f64,
-    /// The prior: the sensors' centres are at most this far apart, metres.
-    pub max_baseline_m: f64,
-}
-
-impl Default for CalibrateConfig {
-    fn default() -> Self {
-        CalibrateConfig {
-            frames_to_average: 8,
-            feature_pixel_deg: None,
-            view_fov_deg: 60.0,
-            min_match_ncc: 0.5,
-            ransac_threshold_deg: 3.0,
-            ransac_iterations: 3000,
-            prior_radius_deg: 10.0,
-            min_matches: 12,
-            min_refine_patches: 30,
-            min_aligned_fraction: 0.2,
-            refine_rounds: 4,
-            max_sigma_rotation_deg: 0.5,
-            max_sigma_translation_m: 0.05,
-            max_baseline_m: 1.5,
-        }
-    }
-}
-
-impl CalibrateConfig {
-    /// Checks the settings; the message names the bad one.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(Error::config("calibrate", m));
-        if self.frames_to_average == 0 {
-            return bad("frames_to_average must be at least 1");
-        }
-        if self
-            .feature_pixel_deg
-            .is_some_and(|p| !(p.is_finite() && p > 0.0 && p < 10.0))
-        {
-            return bad("feature_pixel_deg must be in (0, 10)");
-        }
-        if !(self.view_fov_deg > 10.0 && self.view_fov_deg < 120.0) {
-            return bad("view_fov_deg must be in (10, 120)");
-        }
-        if !(self.ransac_threshold_deg > 0.0 && self.ransac_threshold_deg < 30.0) {
-            return bad("ransac_threshold_deg must be in (0, 30)");
-        }
-        if self.min_matches < 6 || self.min_refine_patches < 6 {
-            return bad("min_matches and min_refine_patches must be at least 6");
-        }
-        if !(self.max_sigma_rotation_deg > 0.0
-            && self.max_sigma_translation_m > 0.0
-            && self.max_baseline_m > 0.0)
-        {
-            return bad("the sigma limits and max_baseline_m must be positive");
-        }
-        Ok(())
-    }
-}
-
-/// A match drawn in the pictures: positions on the laser panorama (in L) and the camera image.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct MatchPicture {
-    pub laser_uv: [f64; 2],
-    pub camera_uv: [f64; 2],
-    pub inlier: bool,
-}
-
-/// What the calibration did, for diagnostics.json.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct CalibrationDiagnostics {
-    pub camera_model: String,
-    pub frames_averaged: usize,
-    pub started_from_init: bool,
-    pub feature_pixel_deg: f64,
-    /// Yaw between the sensors found by panorama correlation, and its correlation.
-    pub yaw_deg: f64,
-    pub yaw_score: f64,
-    pub laser_features: usize,
-    pub camera_features: usize,
-    /// Mutual-best cross-modal matches before RANSAC.
-    pub matches_before_ransac: usize,
-    /// RANSAC (rotation) inliers.
-    pub matches_after_ransac: usize,
-    /// Inliers of the 6-DoF feature solution after guided matching.
-    pub matches_final: usize,
-    /// Aligned patches in the last refinement round.
-    pub refine_patches: usize,
-    pub refine_rounds: usize,
-    /// Fraction of the tried patches that aligned in the last round.
-    pub refine_aligned_fraction: f64,
-    pub residual_rms_deg: f64,
-    pub residual_median_deg: f64,
-    /// 1σ of the rotation (largest axis), degrees.
-    pub sigma_rotation_deg: f64,
-    /// 1σ of the translation (largest axis), metres.
-    pub sigma_translation_m: f64,
-    /// Condition number of the information matrix (translation scaled by the median range).
-    pub condition: f64,
-    pub warnings: Vec<String>,
-    pub seconds: f64,
-}
-
-/// The calibration's result: the extrinsic, its diagnostics and the images to draw.
-#[derive(Debug, Clone)]
-pub struct Calibration {
-    /// `p_C = R p_L + T`.
-    pub extrinsic_camera_scanner: Isometry3<f64>,
-    /// 6x6 covariance of `[ω, v]` (rad², m²).
-    pub covariance: nalgebra::Matrix6<f64>,
-    pub diagnostics: CalibrationDiagnostics,
-    pub matches: Vec<MatchPicture>,
-    /// The laser's reflectance panorama in L (intensity in [0, 1]).
-    pub reflectance_panorama: Plane,
-    /// The (averaged) camera image, grey in [0, 1].
-    pub camera_image: Plane,
-    pub camera: Camera,
-}
 
 /// Calibrates the rig from a static capture: `init` refines a given extrinsic; without it, the
 /// only prior is that the sensors are within about a metre and roughly upright.
@@ -826,86 +683,4 @@ fn estimate_spacing_rad(scan: &Scan) -> f64 {
         .collect();
     nn.sort_by(f64::total_cmp);
     nn[nn.len() / 2].max(1e-4)
-}
-
-/// The mean of the first frames as a grey image in [0, 1] (Rec. 601 luma of 8-bit values).
-pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<Plane> {
-    let (w, h) = (size.0 as usize, size.1 as usize);
-    let mut acc = Plane::filled(w, h, 0.0);
-    for path in paths {
-        let img = image::ImageReader::open(path)
-            .map_err(|e| Error::io(path, e))?
-            .with_guessed_format()
-            .map_err(|e| Error::io(path, e))?
-            .decode()
-            .map_err(|e| Error::invalid(path, format!("image does not decode: {e}")))?
-            .into_luma8();
-        if (img.width() as usize, img.height() as usize) != (w, h) {
-            return Err(Error::invalid(
-                path,
-                format!(
-                    "frame is {}x{}, the camera is {w}x{h}",
-                    img.width(),
-                    img.height()
-                ),
-            ));
-        }
-        for (a, p) in acc.data.iter_mut().zip(img.as_raw()) {
-            *a += f32::from(*p) / 255.0;
-        }
-    }
-    let n = paths.len().max(1) as f32;
-    acc.data.iter_mut().for_each(|v| *v /= n);
-    Ok(acc)
-}
-
-/// The camera model's name for messages.
-pub fn model_name(model: &CameraModel) -> &'static str {
-    match model {
-        CameraModel::Equirectangular { .. } => "equirectangular",
-        CameraModel::Pinhole { .. } => "pinhole",
-    }
-}
-
-/// The folder beside an output rig file that holds its calibration's diagnostics and pictures:
-/// `rig.json` → `rig.calibration/`.
-pub fn diagnostics_dir(rig_path: &Path) -> std::path::PathBuf {
-    let stem = rig_path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "rig".into());
-    rig_path.with_file_name(format!("{stem}.calibration"))
-}
-
-/// Writes the capture's rig with the estimated extrinsic to `rig_path` (atomically), and
-/// beside it diagnostics.json (with the whole configuration and the extrinsic's covariance),
-/// matches.png and overlay.png. Returns the diagnostics folder.
-pub fn write_calibration(
-    rig_path: &Path,
-    capture_rig: &crate::rig::Rig,
-    cal: &Calibration,
-    scan: &Scan,
-    config: &crate::config::Config,
-) -> Result<std::path::PathBuf> {
-    let mut rig = capture_rig.clone();
-    rig.extrinsic = Some(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner));
-    let dir = diagnostics_dir(rig_path);
-    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-    let cov: Vec<Vec<f64>> = (0..6)
-        .map(|i| (0..6).map(|j| cal.covariance[(i, j)]).collect())
-        .collect();
-    let doc = serde_json::json!({
-        "stage": "calibrate",
-        "extrinsic": rig.extrinsic,
-        "covariance_omega_v": cov,
-        "diagnostics": cal.diagnostics,
-        "config": config,
-    });
-    let path = dir.join("diagnostics.json");
-    let text =
-        serde_json::to_string_pretty(&doc).map_err(|e| Error::invalid(&path, e.to_string()))?;
-    crate::formats::write_atomically(&path, text.as_bytes())?;
-    pictures::write_pictures(&dir, cal, scan)?;
-    rig.write(rig_path)?;
-    Ok(dir)
 }
