@@ -328,7 +328,9 @@ class JobLog:
 
 
 class JobState(str, enum.Enum):
-    """A job's state (DESIGN §6): `queued → running → succeeded | failed | cancelled`."""
+    """A job's state (DESIGN §6): `queued → running → succeeded | failed | cancelled`.
+    The one definition of the states: the store keeps jobs in them, the wire reports them.
+    """
 
     QUEUED = 'queued'
     RUNNING = 'running'
