@@ -164,12 +164,10 @@ pub fn associate(
     extrinsic_camera_scanner: &Isometry3<f64>,
     config: &AssociateConfig,
 ) -> Result<Associations> {
-    let obs = track_observations(frames, tracks);
-    associate_observations(
+    associate_tracks(
         scan,
         frames,
-        &obs,
-        (f64::from(tracks.width), f64::from(tracks.height)),
+        tracks,
         extrinsic_camera_scanner,
         config,
         Exec::Parallel,
@@ -184,15 +182,35 @@ pub fn associate_serial(
     extrinsic_camera_scanner: &Isometry3<f64>,
     config: &AssociateConfig,
 ) -> Result<Associations> {
+    associate_tracks(
+        scan,
+        frames,
+        tracks,
+        extrinsic_camera_scanner,
+        config,
+        Exec::Serial,
+    )
+}
+
+/// [`associate`] and [`associate_serial`]: the tracks' observations, associated as `exec` says.
+fn associate_tracks(
+    scan: &Scan,
+    frames: &[FrameInfo],
+    tracks: &TrackSet,
+    extrinsic_camera_scanner: &Isometry3<f64>,
+    config: &AssociateConfig,
+    exec: Exec,
+) -> Result<Associations> {
     let obs = track_observations(frames, tracks);
+    let size = (f64::from(tracks.width), f64::from(tracks.height));
     associate_observations(
         scan,
         frames,
         &obs,
-        (f64::from(tracks.width), f64::from(tracks.height)),
+        size,
         extrinsic_camera_scanner,
         config,
-        Exec::Serial,
+        exec,
     )
 }
 

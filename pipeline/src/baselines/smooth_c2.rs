@@ -147,15 +147,7 @@ pub(crate) fn fit_smooth_c2(
     options: &FitOptions,
     config: &SmoothC2Config,
 ) -> Result<(Vec<Isometry3<f64>>, usize, FitReport)> {
-    let ok = |v: f64| v.is_finite() && v > 0.0;
-    if !(ok(config.knot_spacing_s)
-        && ok(config.acceleration_sigma_rad_s2)
-        && ok(config.acceleration_sigma_m_s2))
-    {
-        return Err(Error::Stage(format!(
-            "smooth_c2: invalid configuration {config:?}"
-        )));
-    }
+    // The settings were checked with the others (`BaselineConfig::validate`).
     let times = &problem.times;
     let t_lo = problem
         .anchors

@@ -504,18 +504,7 @@ pub(crate) fn run(
     size: (f64, f64),
     config: &VisualOdometryConfig,
 ) -> Result<(Vec<Isometry3<f64>>, VisualOdometryDiagnostics)> {
-    let ok = config.ransac_threshold_px.is_finite()
-        && config.ransac_threshold_px > 0.0
-        && config.ransac_iterations > 0
-        && config.min_shared_features >= 8
-        && config.keyframe_parallax_px.is_finite()
-        && config.max_keyframe_gap >= 1
-        && config.min_triangulation_parallax_px.is_finite();
-    if !ok {
-        return Err(Error::Stage(format!(
-            "visual_odometry: invalid configuration {config:?}"
-        )));
-    }
+    // The settings were checked with the others (`BaselineConfig::validate`).
     let n = problem.times.len();
     let rad = problem.rad_per_px;
     let threshold = config.ransac_threshold_px * rad;
