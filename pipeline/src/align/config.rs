@@ -4,6 +4,7 @@
 
 use super::icp::IcpConfig;
 use super::matching::MatchConfig;
+use super::multiway::MultiwayConfig;
 use super::ransac::RansacConfig;
 use crate::config::Rules;
 use crate::error::Result;
@@ -97,6 +98,8 @@ pub struct AlignConfig {
     /// Track a rectify output's capture again when it has no landmarks.bin (e.g. it was
     /// rectified with a given trajectory).
     pub retrack_missing: bool,
+    /// Three scans or more: the pair graph and the joint solve.
+    pub multiway: MultiwayConfig,
 }
 
 impl Default for AlignConfig {
@@ -119,6 +122,7 @@ impl Default for AlignConfig {
             all_pairs_max_points: 64,
             static_tracked_frames: 4,
             retrack_missing: true,
+            multiway: MultiwayConfig::default(),
         }
     }
 }
@@ -175,7 +179,28 @@ impl AlignConfig {
             1,
         )?;
         r.positive("icp.converged_rotation_rad", i.converged_rotation_rad)?;
-        r.positive("icp.converged_translation_m", i.converged_translation_m)
+        r.positive("icp.converged_translation_m", i.converged_translation_m)?;
+        let m = &self.multiway;
+        r.at_least("multiway.all_pairs_max_scans", m.all_pairs_max_scans, 2)?;
+        r.at_least("multiway.window", m.window, 1)?;
+        r.within("multiway.loop_overlap", m.loop_overlap, 0.0, 1.0)?;
+        r.positive("multiway.occupancy_voxel_m", m.occupancy_voxel_m)?;
+        r.at_least("multiway.min_inliers", m.min_inliers, 6)?;
+        r.positive("multiway.graph.scale_m", m.graph.scale_m)?;
+        r.within("multiway.graph.prune_weight", m.graph.prune_weight, 0.0, 1.0)?;
+        r.positive("multiway.graph.min_sigma_m", m.graph.min_sigma_m)?;
+        r.at_least("multiway.graph.max_iterations", m.graph.max_iterations, 1)?;
+        r.positive("multiway.graph.annealing_factor", m.graph.annealing_factor)?;
+        r.at_least("multiway.joint.iterations_per_round", m.joint.iterations_per_round, 1)?;
+        r.at_least("multiway.joint.max_points_per_pair", m.joint.max_points_per_pair, 6)?;
+        r.positive(
+            "multiway.joint.converged_translation_m",
+            m.joint.converged_translation_m,
+        )?;
+        r.positive(
+            "multiway.joint.converged_rotation_rad",
+            m.joint.converged_rotation_rad,
+        )
     }
 }
 

@@ -1,8 +1,10 @@
 //! What an alignment returns: each pairwise registration ([`PairRegistration`]) with the
 //! route it took ([`Route`]) and how each global route went ([`LandmarkRouteDiagnostics`],
-//! [`GeometricRouteDiagnostics`]), and the whole [`Alignment`].
+//! [`GeometricRouteDiagnostics`]), the multiway solve's per pair and per scan report
+//! ([`MultiwayDiagnostics`]), and the whole [`Alignment`].
 
 use super::icp::IcpResult;
+use super::pose_graph::EdgeVerdict;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
@@ -98,4 +100,85 @@ pub struct Alignment {
     /// The same as process CPU seconds.
     #[serde(default)]
     pub prepare_cpu_s: Vec<Option<f64>>,
+    /// How the multiway solve went (three scans or more); `pairs` then names each scan's
+    /// link in the spanning tree of the kept pairs.
+    #[serde(default)]
+    pub multiway: Option<MultiwayDiagnostics>,
+}
+
+/// One candidate pair of a multiway alignment: how it registered and what the graph made of
+/// it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MultiwayPair {
+    /// The scan registered onto (index, name)…
+    pub target: usize,
+    /// …and the scan registered.
+    pub source: usize,
+    pub target_name: String,
+    pub source_name: String,
+    /// Whether a route found the pair (false: it never entered the graph).
+    pub registered: bool,
+    pub route: Option<Route>,
+    /// Share of the thinned source paired at the finest ICP distance.
+    pub overlap: f64,
+    /// RMS point-to-plane residual of the inliers at the pair's own registration, metres.
+    pub residual_m: f64,
+    /// Source points paired with a residual below `score_residual_m`.
+    pub inliers: usize,
+    /// The agreement the route was chosen by.
+    pub score: f64,
+    /// `Σ JᵀJ` of the inliers (rows; `[ω, v]` about the target's centroid, target's axes).
+    pub information: [[f64; 6]; 6],
+    /// RMS normal displacement of the inliers between the pair's own transform and the
+    /// graph's (metres).
+    pub graph_displacement_m: Option<f64>,
+    /// Its robust weight in the graph (1: full, near 0: no pull).
+    pub weight: Option<f64>,
+    /// Kept, kept as the only link of a scan, or cut.
+    pub verdict: Option<EdgeVerdict>,
+    /// Why, in words.
+    pub reason: String,
+    /// Registered again from the graph's prediction after a first cut.
+    pub re_registered: bool,
+    /// Found by prediction from the first poses (surveys beyond all pairs).
+    pub loop_closure: bool,
+    /// Inlier residual and count under the final joint poses.
+    pub final_residual_m: Option<f64>,
+    pub final_inliers: Option<usize>,
+    /// The pair's own registration.
+    pub t_target_source: Option<Isometry3<f64>>,
+}
+
+/// One scan of a multiway alignment: its pose and uncertainty.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MultiwayScan {
+    pub name: String,
+    /// `t_first_scan` as a `[w, x, y, z]` quaternion and a translation (metres).
+    pub rotation_wxyz: [f64; 4],
+    pub translation_m: [f64; 3],
+    /// The thinned cloud's centroid in its own frame: the uncertainty turns about it.
+    pub anchor_m: [f64; 3],
+    /// One-sigma rotation about the scan's centroid (first scan's axes), degrees, and
+    /// translation, metres, from the inverse of the graph's information (formal: pairs'
+    /// residuals taken as independent). Zero for the first scan (the gauge).
+    pub sigma_rotation_deg: Option<[f64; 3]>,
+    pub sigma_translation_m: Option<[f64; 3]>,
+    /// The whole 6 x 6 covariance of `[ω, v]` (rows).
+    pub covariance: Option<[[f64; 6]; 6]>,
+    /// Kept pairs the scan is in.
+    pub pairs_kept: usize,
+}
+
+/// The multiway solve: every candidate pair and every scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MultiwayDiagnostics {
+    pub candidate_pairs: usize,
+    pub registered_pairs: usize,
+    pub cut_pairs: usize,
+    pub graph_iterations: usize,
+    pub graph_converged: bool,
+    pub joint_rounds: usize,
+    pub joint_iterations: usize,
+    pub pairs: Vec<MultiwayPair>,
+    pub scans: Vec<MultiwayScan>,
 }

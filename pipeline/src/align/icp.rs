@@ -1,7 +1,10 @@
-//! Point-to-plane ICP with a robust (Geman–McClure) kernel, coarse to fine: each stage pairs
+//! Point-to-plane ICP with a robust kernel (Geman–McClure by default; Huber or Cauchy from the
+//! estimator core's losses, [`IcpLoss`]), coarse to fine: each stage pairs
 //! every source point with its nearest target point within the stage's distance, and takes
 //! Gauss–Newton steps on `Σ ρ(nᵀ(T p − x))` until the step is negligible; then the distance
-//! halves, down to the finest. The update is the workspace's one convention
+//! halves, down to the finest — or, with `adaptive_distance`, shrinks to a few times the
+//! residuals' robust spread as soon as the fit is that tight (KISS-ICP's adaptive threshold in
+//! spirit: mixed pixels and moving objects beyond it are never paired). The update is the workspace's one convention
 //! (`R ← exp(ω) R, t ← t + v`, see [`crate::geometry::apply_increment`]), so with `a = R p` the
 //! residual's Jacobian is `[(a × n)ᵀ, nᵀ]`.
 //!
@@ -13,10 +16,46 @@
 
 use super::knn::PointIndex;
 use super::normals::{NormalParams, estimate_normals};
+use crate::estimate::loss::{cauchy, huber};
 use crate::geometry::apply_increment;
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// The robust kernel of ICP, its scale `s` being `kernel_fraction` of the stage's distance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IcpLoss {
+    /// `ρ(r) = r² s² / (s² + r²) / 2`: a far residual loses all pull.
+    #[default]
+    GemanMcClure,
+    /// [`huber`]: convex, a far residual keeps a constant pull.
+    Huber,
+    /// [`cauchy`]: a far residual's pull falls off as `1 / r`.
+    Cauchy,
+}
+
+impl IcpLoss {
+    /// IRLS weight and cost (in the same halved units as Geman–McClure's) of residual `r`.
+    #[inline]
+    fn weight_cost(self, r: f64, s: f64) -> (f64, f64) {
+        match self {
+            IcpLoss::GemanMcClure => {
+                let s2 = s * s;
+                let denom = s2 + r * r;
+                ((s2 / denom).powi(2), 0.5 * r * r * s2 / denom)
+            }
+            IcpLoss::Huber => {
+                let (w, c) = huber(r.abs(), s);
+                (w, 0.5 * c)
+            }
+            IcpLoss::Cauchy => {
+                let (w, c) = cauchy(r.abs(), s);
+                (w, 0.5 * c)
+            }
+        }
+    }
+}
 
 /// Settings of ICP.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,6 +75,13 @@ pub struct IcpConfig {
     pub converged_translation_m: f64,
     /// Use rayon (results are identical either way).
     pub parallel: bool,
+    /// The robust kernel.
+    pub loss: IcpLoss,
+    /// After each stage, the next distance is at most `adaptive_spreads` times the robust
+    /// spread (1.4826 × median |r|) of the stage's residuals, never below the finest: stages
+    /// the fit no longer needs are skipped, and pairs that far are never made.
+    pub adaptive_distance: bool,
+    pub adaptive_spreads: f64,
 }
 
 impl Default for IcpConfig {
@@ -48,6 +94,9 @@ impl Default for IcpConfig {
             converged_rotation_rad: 1e-6,
             converged_translation_m: 1e-5,
             parallel: true,
+            loss: IcpLoss::GemanMcClure,
+            adaptive_distance: false,
+            adaptive_spreads: 6.0,
         }
     }
 }
@@ -158,17 +207,33 @@ const CHUNK: usize = 512;
 /// Stride of the subset each ICP stage converges on first.
 const SUBSET_STRIDE: usize = 4;
 
+/// How a linearisation weighs residuals: the kernel and its scale.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Kernel {
+    pub loss: IcpLoss,
+    pub scale_m: f64,
+}
+
+impl Kernel {
+    /// Geman–McClure at `scale_m` (ICP's default kernel).
+    pub fn geman_mcclure(scale_m: f64) -> Kernel {
+        Kernel {
+            loss: IcpLoss::GemanMcClure,
+            scale_m,
+        }
+    }
+}
+
 fn accumulate_chunk(
     source: &[[f64; 3]],
     pairs: &mut [u32],
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
-    kernel_m: f64,
+    kernel: Kernel,
 ) -> NormalEquations {
     let mut eq = NormalEquations::zero();
     let max_d2 = max_distance_m * max_distance_m;
-    let s2 = kernel_m * kernel_m;
     for (p, pair) in source.iter().zip(pairs.iter_mut()) {
         let a = t_target_source.rotation * Vector3::from(*p);
         let q = a + t_target_source.translation.vector;
@@ -178,9 +243,7 @@ fn accumulate_chunk(
         *pair = k as u32;
         let n = Vector3::from(target.normals[k]);
         let r = n.dot(&(q - Vector3::from(target.points[k])));
-        // Geman–McClure: ρ(r) = r² s² / (s² + r²) / 2, IRLS weight (s² / (s² + r²))².
-        let denom = s2 + r * r;
-        let w = (s2 / denom).powi(2);
+        let (w, cost) = kernel.loss.weight_cost(r, kernel.scale_m);
         let an = a.cross(&n);
         let j = Vector6::new(an.x, an.y, an.z, n.x, n.y, n.z);
         // Only the upper triangle: the caller mirrors it.
@@ -191,7 +254,7 @@ fn accumulate_chunk(
             }
         }
         eq.gradient += r * wj;
-        eq.cost += 0.5 * r * r * s2 / denom;
+        eq.cost += cost;
         eq.squared_residuals += r * r;
         eq.pairs += 1;
     }
@@ -206,7 +269,7 @@ pub fn accumulate_serial(
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
-    kernel_m: f64,
+    kernel: Kernel,
 ) -> NormalEquations {
     let mut total = NormalEquations::zero();
     for (chunk, p) in source.chunks(CHUNK).zip(pairs.chunks_mut(CHUNK)) {
@@ -216,7 +279,7 @@ pub fn accumulate_serial(
             target,
             t_target_source,
             max_distance_m,
-            kernel_m,
+            kernel,
         ));
     }
     total.mirror();
@@ -230,12 +293,12 @@ pub fn accumulate_parallel(
     target: &IcpTarget,
     t_target_source: &Isometry3<f64>,
     max_distance_m: f64,
-    kernel_m: f64,
+    kernel: Kernel,
 ) -> NormalEquations {
     let parts: Vec<NormalEquations> = source
         .par_chunks(CHUNK)
         .zip(pairs.par_chunks_mut(CHUNK))
-        .map(|(c, p)| accumulate_chunk(c, p, target, t_target_source, max_distance_m, kernel_m))
+        .map(|(c, p)| accumulate_chunk(c, p, target, t_target_source, max_distance_m, kernel))
         .collect();
     let mut total = NormalEquations::zero();
     for p in &parts {
@@ -306,7 +369,10 @@ pub fn icp_point_to_plane(
         vec![NO_PAIR; passes[1].len()],
     ];
     loop {
-        let kernel = (config.kernel_fraction * distance).max(1e-9);
+        let kernel = Kernel {
+            loss: config.loss,
+            scale_m: (config.kernel_fraction * distance).max(1e-9),
+        };
         let mut stage_converged = false;
         for (points, pairs) in passes.iter().zip(pairs.iter_mut()) {
             if points.is_empty() {
@@ -342,7 +408,13 @@ pub fn icp_point_to_plane(
         if distance <= finest * (1.0 + 1e-9) {
             break;
         }
-        distance = (distance * 0.5).max(finest);
+        let mut next = distance * 0.5;
+        if config.adaptive_distance
+            && let Some(spread) = robust_spread(source, target, &pose, distance)
+        {
+            next = next.min(config.adaptive_spreads * spread);
+        }
+        distance = next.max(finest);
     }
     let last = if passes[1].is_empty() { 0 } else { 1 };
     let eq = accumulate(
@@ -351,7 +423,10 @@ pub fn icp_point_to_plane(
         target,
         &pose,
         finest,
-        config.kernel_fraction * finest,
+        Kernel {
+            loss: config.loss,
+            scale_m: config.kernel_fraction * finest,
+        },
     );
     IcpResult {
         t_target_source: pose * shift.inverse(),
@@ -365,6 +440,38 @@ pub fn icp_point_to_plane(
             f64::NAN
         },
     }
+}
+
+/// 1.4826 × the median absolute point-to-plane residual of the source points paired within
+/// `max_distance_m` (a robust standard deviation), over a fixed stride of at most about 4000
+/// points; `None` with fewer than 6 pairs.
+fn robust_spread(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    pose: &Isometry3<f64>,
+    max_distance_m: f64,
+) -> Option<f64> {
+    let step = (source.len() / 4000).max(1);
+    let max_d2 = max_distance_m * max_distance_m;
+    let mut r: Vec<f64> = source
+        .iter()
+        .step_by(step)
+        .filter_map(|p| {
+            let q = pose * Point3::from(*p);
+            let (k, _) = target.pair(&[q.x, q.y, q.z], max_d2, NO_PAIR)?;
+            Some(
+                Vector3::from(target.normals[k])
+                    .dot(&(q.coords - Vector3::from(target.points[k])))
+                    .abs(),
+            )
+        })
+        .collect();
+    if r.len() < 6 {
+        return None;
+    }
+    let mid = r.len() / 2;
+    let (_, median, _) = r.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(1.4826 * *median)
 }
 
 /// Share of `source` whose nearest target point lies within `max_distance_m` and whose
@@ -464,14 +571,15 @@ mod tests {
             &[0.01, -0.02, 0.03, 0.1, 0.05, -0.1],
         );
         let mut pairs = vec![NO_PAIR; source.len()];
-        let a = accumulate_serial(&source, &mut pairs, &target, &pose, 0.5, 0.25);
+        let k = Kernel::geman_mcclure(0.25);
+        let a = accumulate_serial(&source, &mut pairs, &target, &pose, 0.5, k);
         let mut again = vec![NO_PAIR; source.len()];
-        let b = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, 0.25);
+        let b = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, k);
         assert!(a.pairs > 1000);
         assert_eq!(a, b);
         assert_eq!(pairs, again);
         // Remembered pairs only bound the search: the same pose pairs the same way.
-        let c = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, 0.25);
+        let c = accumulate_parallel(&source, &mut again, &target, &pose, 0.5, k);
         assert_eq!(a, c);
         assert_eq!(a.hessian, a.hessian.transpose());
     }
@@ -495,6 +603,74 @@ mod tests {
             prop_assert!((r.t_target_source.translation.vector - truth.translation.vector).norm() < 2e-3);
             prop_assert!(r.overlap > 0.9 && r.rmse_m < 0.01);
         }
+    }
+
+    /// `points` with `share` of them replaced by what real scans carry: a person standing in
+    /// the room (a dense column only this scan saw), mixed pixels (points strung between the
+    /// box's edge and the wall behind it) and clutter spread through the room.
+    fn corrupted(points: &[[f64; 3]], share: f64, seed: u64) -> Vec<[f64; 3]> {
+        let mut rng = crate::estimate::rng::SplitMix64::new(seed);
+        let mut out = points.to_vec();
+        let count = (share * points.len() as f64) as usize;
+        for k in 0..count {
+            let slot = rng.below(out.len());
+            let (u, v, w) = (rng.uniform(), rng.uniform(), rng.uniform());
+            out[slot] = match k % 3 {
+                // A person: a 0.4 m x 0.4 m x 1.8 m column at (-2, 3).
+                0 => [-2.0 + 0.4 * u, 3.0 + 0.4 * v, 1.8 * w],
+                // Mixed pixels: between the box's top edge and the wall at y = 6.
+                1 => [1.0 + 2.0 * u, 1.0 + 5.0 * v, 2.0 + 0.2 * w],
+                // Clutter anywhere in the room.
+                _ => [12.0 * u - 6.0, 12.0 * v - 6.0, 4.0 * w],
+            };
+        }
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(10))]
+        /// Random rigid motions of the room are recovered with robust kernels when up to a
+        /// third of the source is outliers (Geman–McClure and Cauchy), a tenth with Huber
+        /// (convex: every outlier keeps a constant pull); the adaptive distance does not
+        /// change that.
+        #[test]
+        fn robust_kernels_tolerate_outliers(wx in -0.05f64..0.05, wy in -0.05f64..0.05,
+                                            wz in -0.15f64..0.15, tx in -0.4f64..0.4,
+                                            ty in -0.4f64..0.4, tz in -0.2f64..0.2,
+                                            share in 0.0f64..0.3, seed in 0u64..1000) {
+            let truth = apply_increment(&Isometry3::identity(), &[wx, wy, wz, tx, ty, tz]);
+            let target = target_of(&room(8));
+            for (loss, share) in [
+                (IcpLoss::GemanMcClure, share),
+                (IcpLoss::Cauchy, share),
+                (IcpLoss::Huber, share / 3.0),
+            ] {
+                for adaptive_distance in [false, true] {
+                    let source = transform_points(&corrupted(&room(9), share, seed), &truth.inverse());
+                    let config = IcpConfig {
+                        loss,
+                        adaptive_distance,
+                        min_correspondence_m: 0.05,
+                        ..IcpConfig::default()
+                    };
+                    let r = icp_point_to_plane(&source, &target, &Isometry3::identity(), &config);
+                    let dr = r.t_target_source.rotation.angle_to(&truth.rotation);
+                    let dt = (r.t_target_source.translation.vector - truth.translation.vector).norm();
+                    prop_assert!(dr < 5e-4 && dt < 5e-3,
+                                 "{:?} adaptive {}: {} rad, {} m", loss, adaptive_distance, dr, dt);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_default_kernel_is_geman_mcclure_as_before() {
+        // Two-scan alignment must not change: the default weighs exactly as it always did.
+        let (w, c) = IcpLoss::default().weight_cost(0.3, 0.5);
+        let (s2, denom) = (0.25, 0.25 + 0.09);
+        assert_eq!(w, (s2 / denom).powi(2));
+        assert_eq!(c, 0.5 * 0.09 * s2 / denom);
+        assert!(!IcpConfig::default().adaptive_distance);
     }
 
     #[test]

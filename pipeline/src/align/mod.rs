@@ -6,7 +6,9 @@
 //! match (FPFH + RANSAC, [`fpfh`]), point-to-plane ICP with a robust kernel ([`icp`]), normals,
 //! voxel thinning, nearest neighbours, loading inputs
 //! ([`inputs`]), writing the merged result ([`output`]) and the whole `flyscan align` as one
-//! call ([`run`], shared by the command and the service's jobs).
+//! call ([`run`], shared by the command and the service's jobs). With three scans or more,
+//! [`multiway`] registers every overlapping pair and solves all poses jointly over the pair
+//! graph ([`pairs`], [`pose_graph`], [`joint`]).
 //!
 //! [`register_pair`] is the method, in the paper's order:
 //! 1. match the two captures' landmarks (feature tracks with 3D points) by descriptor;
@@ -25,20 +27,27 @@ mod diagnostics;
 pub mod fpfh;
 pub mod icp;
 pub mod inputs;
+pub mod joint;
 pub mod knn;
 pub mod matching;
+pub mod multiway;
 pub mod normals;
 pub mod output;
+pub mod pairs;
 pub mod picture;
+pub mod pose_graph;
 pub mod ransac;
+pub mod report;
 mod routes;
 pub mod run;
 pub mod voxel;
 
 pub use config::{AlignConfig, GeometricConfig, RouteChoice};
 pub use diagnostics::{
-    Alignment, GeometricRouteDiagnostics, LandmarkRouteDiagnostics, PairRegistration, Route,
+    Alignment, GeometricRouteDiagnostics, LandmarkRouteDiagnostics, MultiwayDiagnostics,
+    MultiwayPair, MultiwayScan, PairRegistration, Route,
 };
+pub use multiway::{MultiwayConfig, align_multiway};
 pub use run::{AlignRequest, AlignRun, run};
 
 use crate::landmarks::Landmark;
@@ -420,5 +429,6 @@ pub fn align_scans(
         pairs,
         prepare_s,
         prepare_cpu_s,
+        multiway: None,
     })
 }

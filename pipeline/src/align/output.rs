@@ -1,6 +1,6 @@
 //! The files an alignment leaves in its output folder: `merged.e57` (every scan in the first
-//! one's frame, optionally voxel-thinned), `transforms.json`, `diagnostics.json` and
-//! `top_view.png`. Written into a temporary sibling and renamed into place, like a
+//! one's frame, optionally voxel-thinned), `transforms.json`, `diagnostics.json`,
+//! `top_view.png` and, for a multiway alignment, `multiway.md`. Written into a temporary sibling and renamed into place, like a
 //! rectification's outputs, so a failed run leaves nothing half-written.
 
 use super::inputs::LoadedScan;
@@ -23,6 +23,9 @@ pub const TRANSFORMS_FILE: &str = "transforms.json";
 pub const DIAGNOSTICS_FILE: &str = "diagnostics.json";
 /// The scans from above, coloured by source.
 pub const TOP_VIEW_FILE: &str = "top_view.png";
+/// A multiway alignment's report: every pair (kept or cut, and why), every scan's pose and
+/// uncertainty.
+pub const MULTIWAY_REPORT_FILE: &str = "multiway.md";
 
 /// One entry of transforms.json.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -211,12 +214,20 @@ pub fn write_alignment(
         let refs: Vec<&[[f64; 3]]> = moved.iter().map(Vec::as_slice).collect();
         let png = super::picture::top_view_png(&refs, 1024)?;
         crate::formats::write_atomically(&staging.join(TOP_VIEW_FILE), &png)?;
-        Ok(vec![
+        let mut written = vec![
             MERGED_FILE.into(),
             TRANSFORMS_FILE.into(),
             DIAGNOSTICS_FILE.into(),
             TOP_VIEW_FILE.into(),
-        ])
+        ];
+        if let Some(m) = &alignment.multiway {
+            crate::formats::write_atomically(
+                &staging.join(MULTIWAY_REPORT_FILE),
+                super::report::multiway_report(m).as_bytes(),
+            )?;
+            written.push(MULTIWAY_REPORT_FILE.into());
+        }
+        Ok(written)
     })();
     let names = match result {
         Ok(n) => n,
@@ -253,5 +264,8 @@ pub fn diagnostics_json(inputs: &[LoadedScan], alignment: &Alignment) -> serde_j
             })
         })
         .collect();
-    serde_json::json!({ "scans": scans })
+    match &alignment.multiway {
+        Some(m) => serde_json::json!({ "scans": scans, "multiway": m }),
+        None => serde_json::json!({ "scans": scans }),
+    }
 }

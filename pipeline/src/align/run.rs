@@ -1,10 +1,11 @@
 //! `flyscan align` as one library call, shared by the command and the service's `align` and
-//! `survey` jobs: load every input, align them into the first one's frame, and write the
-//! output folder (merged cloud, transforms, diagnostics with timings, top view).
+//! `survey` jobs: load every input, align them into the first one's frame (multiway for three
+//! or more), and write the output folder (merged cloud, transforms, diagnostics with timings,
+//! top view, and the multiway report).
 
 use super::inputs::{LoadedScan, load_input};
 use super::output::{diagnostics_json, write_alignment};
-use super::{Alignment, align_scans};
+use super::{Alignment, align_multiway, align_scans};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use nalgebra::Isometry3;
@@ -78,7 +79,13 @@ pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) ->
     let load_s = started.elapsed().as_secs_f64();
     let clouds: Vec<_> = inputs.iter().map(|i| i.cloud.clone()).collect();
     let started = Instant::now();
-    let alignment = align_scans(&clouds, request.guesses, &request.config.align, &|f| {
+    // Three scans or more: every pair and the joint solve; two: the pair as it is.
+    let align = if clouds.len() >= 3 {
+        align_multiway
+    } else {
+        align_scans
+    };
+    let alignment = align(&clouds, request.guesses, &request.config.align, &|f| {
         progress("align", f)
     })?;
     let align_s = started.elapsed().as_secs_f64();

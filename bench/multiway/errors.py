@@ -1,0 +1,62 @@
+#!/usr/bin/env python3
+"""Errors of each scan's transform into the first scan's frame against the simulator's truth,
+for flyscan (transforms.json) and Open3D (open3d_multiway.py's output), and the table.
+
+usage: errors.py FLYSCAN_OUT OPEN3D.json CAPTURE0 CAPTURE1 ...
+"""
+import json, os, sys
+import numpy as np
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "align"))
+from truth import world_of, quat_to_rot  # noqa: E402
+
+
+def err(T, truth):
+    d = np.linalg.inv(truth) @ T
+    ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(T[:3, 3] - truth[:3, 3])), float(ang)
+
+
+def main():
+    fly_dir, o3d_path, caps = sys.argv[1], sys.argv[2], sys.argv[3:]
+    w0 = world_of(caps[0])
+    truths = [np.linalg.inv(w0) @ world_of(c) for c in caps]
+    fly = []
+    for e in json.load(open(os.path.join(fly_dir, "transforms.json")))["scans"]:
+        w, x, y, z = e["rotation_wxyz"]
+        T = np.eye(4)
+        T[:3, :3] = quat_to_rot(x, y, z, w)
+        T[:3, 3] = e["translation_m"]
+        fly.append(T)
+    o = json.load(open(o3d_path))
+    peer = [np.array(p) for p in o["poses"]]
+    diag = json.load(open(os.path.join(fly_dir, "diagnostics.json")))
+    mw = diag.get("multiway", {})
+    print("| scan | flyscan error | Open3D multiway error | flyscan σ (formal) |")
+    print("|---|---|---|---|")
+    worst = {"flyscan": [0, 0], "open3d": [0, 0]}
+    for k, c in enumerate(caps):
+        ft, fr = err(fly[k], truths[k])
+        ot, orr = err(peer[k], truths[k])
+        for key, (t, r) in (("flyscan", (ft, fr)), ("open3d", (ot, orr))):
+            worst[key] = [max(worst[key][0], t), max(worst[key][1], r)]
+        s = mw.get("scans", [{}] * len(caps))[k]
+        st = s.get("sigma_translation_m") or [0, 0, 0]
+        sr = s.get("sigma_rotation_deg") or [0, 0, 0]
+        print(f"| {os.path.basename(c)} | {ft * 1e3:.2f} mm, {fr:.4f}° | {ot * 1e3:.2f} mm, {orr:.4f}° "
+              f"| {max(st) * 1e3:.3f} mm, {max(sr):.5f}° |")
+    print(f"| worst | {worst['flyscan'][0] * 1e3:.2f} mm, {worst['flyscan'][1]:.4f}° | "
+          f"{worst['open3d'][0] * 1e3:.2f} mm, {worst['open3d'][1]:.4f}° | |")
+    kept = [p for p in mw.get("pairs", []) if p.get("verdict") in ("kept", "kept_bridge")]
+    cut = [p for p in mw.get("pairs", []) if p.get("verdict") == "cut"]
+    print(f"\nflyscan: {mw.get('registered_pairs')} of {mw.get('candidate_pairs')} pairs registered, "
+          f"{len(kept)} kept, {len(cut)} cut")
+    print(f"Open3D: {len(o['pairs'])} pairs registered, {o['edges_kept']} edges kept after pruning")
+    print(f"Open3D time: prepare {o['prepare_s']:.1f} s wall / {o['prepare_cpu_s']:.1f} s CPU, "
+          f"pairs {o['pairs_s']:.1f} / {o['pairs_cpu_s']:.1f} s, graph {o['graph_s']:.2f} / "
+          f"{o['graph_cpu_s']:.2f} s")
+    t = diag.get("timings_s", {})
+    print(f"flyscan time: load {t.get('load', 0):.1f} s, align {t.get('align', 0):.1f} s wall")
+
+
+if __name__ == "__main__":
+    main()

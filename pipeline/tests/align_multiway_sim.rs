@@ -1,0 +1,236 @@
+//! Multiway alignment of a simulated survey (tiny scale, generated here): five captures of the
+//! temple, three aerial (balloon, rectified by their true trajectories so that the errors are
+//! the alignment's alone) and two static ground scans, up to 30 m apart, headings spread over
+//! 360°, the last one far from the first. Aligned with no guess, every pair registered and the
+//! poses solved jointly; each scan must land within the bar of the truth, and the report must
+//! say, per pair and per scan, what the graph made of it.
+//!
+//! Truth: `T_0k = T_SC0(t0)⁻¹ · T_SCk(tk)`, W = the camera at each capture's first frame
+//! exposure midpoint (a static capture's frame is its C).
+
+use flyscan_pipeline::align::output::{
+    MULTIWAY_REPORT_FILE, TransformsFile, diagnostics_json, write_alignment,
+};
+use flyscan_pipeline::align::pose_graph::EdgeVerdict;
+use flyscan_pipeline::align::{AlignCloud, AlignConfig, align_multiway, align_scans};
+use flyscan_pipeline::capture::Capture;
+use flyscan_pipeline::evaluate::Truth;
+use flyscan_pipeline::geometry::transform_point;
+use flyscan_pipeline::rectify::{RectifyConfig, move_points};
+use flyscan_pipeline::trajectory::Trajectory;
+use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
+use nalgebra::Isometry3;
+use std::path::{Path, PathBuf};
+
+/// (name, motion, origin in S, heading in degrees, seed).
+const SURVEY: [(&str, MotionKind, [f64; 3], f64, u64); 5] = [
+    ("a0", MotionKind::Balloon, [-36.0, -16.0, 17.0], 0.0, 31),
+    ("g1", MotionKind::Static, [-30.0, -6.0, 1.6], 72.0, 32),
+    ("a2", MotionKind::Balloon, [-24.0, -14.0, 17.0], 144.0, 33),
+    ("g3", MotionKind::Static, [-18.0, -24.0, 1.6], 216.0, 34),
+    ("a4", MotionKind::Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
+];
+
+fn simulate(root: &Path) -> Vec<PathBuf> {
+    let dirs: Vec<PathBuf> = SURVEY.iter().map(|s| root.join(s.0)).collect();
+    std::thread::scope(|scope| {
+        for ((_, motion, origin, heading, seed), dir) in SURVEY.iter().zip(&dirs) {
+            scope.spawn(move || {
+                let config = SimConfig {
+                    origin_s: Some(*origin),
+                    heading_deg: *heading,
+                    give_extrinsic: true,
+                    // Frames are not used (no landmarks): one or two suffice for W.
+                    max_frames: Some(2),
+                    ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
+                };
+                flyscan_sim::simulate(&config, dir, &|_| {}).expect("simulate");
+            });
+        }
+    });
+    dirs
+}
+
+fn world_of(capture: &Path) -> Isometry3<f64> {
+    let c = Capture::open(capture).expect("capture");
+    let truth = Truth::read(&capture.join("truth")).expect("truth");
+    truth
+        .t_scene_camera
+        .pose_at(c.frames[0].t_mid_s())
+        .expect("truth covers the first frame")
+}
+
+/// The capture's cloud in its W: rectified by the true trajectory (aerial), or moved into C by
+/// the extrinsic (static). No landmarks: the geometric route registers every pair.
+fn cloud_of(capture: &Path, aerial: bool) -> AlignCloud {
+    let c = Capture::open(capture).expect("capture");
+    let extrinsic = c.rig.extrinsic.expect("given").camera_from_scanner();
+    let points = if aerial {
+        let truth = Truth::read(&capture.join("truth")).expect("truth");
+        let w_inv = world_of(capture).inverse();
+        let poses = truth
+            .t_scene_camera
+            .poses
+            .iter()
+            .map(|p| w_inv * p)
+            .collect();
+        let trajectory =
+            Trajectory::new(truth.t_scene_camera.times_s.clone(), poses).expect("trajectory");
+        move_points(&c.scan, &trajectory, &extrinsic, &RectifyConfig::default())
+            .expect("rectify")
+            .0
+            .points
+    } else {
+        c.scan
+            .points
+            .iter()
+            .map(|p| transform_point(&extrinsic, p))
+            .collect()
+    };
+    AlignCloud {
+        name: capture
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        points,
+        landmarks: None,
+        viewpoint: if aerial {
+            [0.0; 3]
+        } else {
+            extrinsic.translation.vector.into()
+        },
+    }
+}
+
+fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    (
+        (estimate.translation.vector - truth.translation.vector).norm(),
+        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+    )
+}
+
+#[test]
+fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dirs = simulate(tmp.path());
+    let clouds: Vec<AlignCloud> = dirs
+        .iter()
+        .zip(&SURVEY)
+        .map(|(d, s)| cloud_of(d, s.1 != MotionKind::Static))
+        .collect();
+    let truth: Vec<Isometry3<f64>> = dirs
+        .iter()
+        .map(|d| world_of(&dirs[0]).inverse() * world_of(d))
+        .collect();
+    let far = truth[4].translation.vector.norm();
+    assert!(far > 25.0 && far < 31.0, "the last capture is {far:.1} m from the first");
+    let config = AlignConfig::default();
+    let started = std::time::Instant::now();
+    let a = align_multiway(&clouds, None, &config, &|_| {}).expect("aligned");
+    let seconds = started.elapsed().as_secs_f64();
+    let m = a.multiway.as_ref().expect("a multiway report");
+    for p in &m.pairs {
+        eprintln!(
+            "{} -> {}: {:?} overlap {:.3} residual {:.2} mm inliers {} disagreement {:?} {:?}",
+            p.source_name,
+            p.target_name,
+            p.route,
+            p.overlap,
+            p.residual_m * 1e3,
+            p.inliers,
+            p.graph_displacement_m.map(|d| d * 1e3),
+            p.verdict
+        );
+    }
+    let mut worst = (0.0f64, 0.0f64);
+    for k in 1..5 {
+        let (dt, dr) = errors(&a.transforms[k], &truth[k]);
+        let s = &m.scans[k];
+        eprintln!(
+            "{}: {:.2} mm, {:.4} deg (sigma {:?} mm, {:?} deg)",
+            s.name,
+            dt * 1e3,
+            dr,
+            s.sigma_translation_m.map(|v| v.map(|x| x * 1e3)),
+            s.sigma_rotation_deg
+        );
+        worst = (worst.0.max(dt), worst.1.max(dr));
+    }
+    eprintln!(
+        "multiway: worst {:.2} mm, {:.4} deg in {seconds:.1} s",
+        worst.0 * 1e3,
+        worst.1
+    );
+    // Every pair of five was a candidate; every scan is in the graph, the first its gauge.
+    assert_eq!(m.candidate_pairs, 10);
+    assert_eq!(m.pairs.len(), 10);
+    assert_eq!(m.scans.len(), 5);
+    assert!(m.registered_pairs >= 6, "{} pairs registered", m.registered_pairs);
+    assert!(m.scans.iter().all(|s| s.pairs_kept >= 1));
+    assert_eq!(m.scans[0].sigma_translation_m, Some([0.0; 3]));
+    for s in &m.scans[1..] {
+        let st = s.sigma_translation_m.expect("an uncertainty");
+        assert!(st.iter().all(|v| *v > 0.0 && *v < 0.01), "{st:?}");
+    }
+    for p in m.pairs.iter().filter(|p| p.registered) {
+        assert!(p.verdict.is_some() && !p.reason.is_empty());
+        assert!(p.inliers > 0 && p.residual_m.is_finite() && p.overlap > 0.0);
+        assert!(p.information[3][3] > 0.0);
+    }
+    assert!(a.pairs[0].is_none() && a.pairs[1..].iter().all(Option::is_some));
+    // The bar: every scan within 1 cm and 0.05 degrees of the truth.
+    assert!(
+        worst.0 < 0.01 && worst.1 < 0.05,
+        "worst {:.2} mm, {:.4} deg",
+        worst.0 * 1e3,
+        worst.1
+    );
+
+    // Registering each scan onto the first only (the sequential path) for comparison.
+    let sequential = align_scans(&clouds, None, &config, &|_| {}).expect("aligned");
+    let seq_worst = (1..5).fold((0.0f64, 0.0f64), |w, k| {
+        let (dt, dr) = errors(&sequential.transforms[k], &truth[k]);
+        (w.0.max(dt), w.1.max(dr))
+    });
+    eprintln!(
+        "sequential: worst {:.2} mm, {:.4} deg",
+        seq_worst.0 * 1e3,
+        seq_worst.1
+    );
+
+    // The output folder carries the report and the diagnostics.
+    let inputs: Vec<flyscan_pipeline::align::inputs::LoadedScan> = clouds
+        .iter()
+        .map(|c| flyscan_pipeline::align::inputs::LoadedScan {
+            kind: flyscan_pipeline::align::inputs::InputKind::ScanFile,
+            cloud: c.clone(),
+            scan: flyscan_pipeline::scan::Scan {
+                name: c.name.clone(),
+                points: c.points.iter().step_by(50).copied().collect(),
+                ..Default::default()
+            },
+            landmark_source: "none".into(),
+        })
+        .collect();
+    let out = tmp.path().join("aligned");
+    let diag = diagnostics_json(&inputs, &a);
+    let cfg = flyscan_pipeline::Config::default();
+    write_alignment(&out, &inputs, &a, &cfg, None, &diag, false).expect("written");
+    let report = std::fs::read_to_string(out.join(MULTIWAY_REPORT_FILE)).expect("report");
+    assert!(report.contains("| a4 → a0 |") && report.contains("σ rotation"), "{report}");
+    let json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("diagnostics.json")).expect("diagnostics"),
+    )
+    .expect("json");
+    assert_eq!(json["multiway"]["pairs"].as_array().map(Vec::len), Some(10));
+    let verdict = json["multiway"]["pairs"][0]["verdict"].as_str().unwrap_or("none");
+    assert!(["kept", "kept_bridge", "cut", "none"].contains(&verdict));
+    let kept = m
+        .pairs
+        .iter()
+        .filter(|p| matches!(p.verdict, Some(EdgeVerdict::Kept | EdgeVerdict::KeptBridge)))
+        .count();
+    assert!(kept >= 4);
+    let file = TransformsFile::read(&out.join("transforms.json")).expect("transforms");
+    assert_eq!(file.scans.len(), 5);
+}
