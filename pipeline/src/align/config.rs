@@ -187,12 +187,25 @@ impl AlignConfig {
         r.positive("multiway.occupancy_voxel_m", m.occupancy_voxel_m)?;
         r.at_least("multiway.min_inliers", m.min_inliers, 6)?;
         r.positive("multiway.graph.scale_m", m.graph.scale_m)?;
-        r.within("multiway.graph.prune_weight", m.graph.prune_weight, 0.0, 1.0)?;
+        r.within(
+            "multiway.graph.prune_weight",
+            m.graph.prune_weight,
+            0.0,
+            1.0,
+        )?;
         r.positive("multiway.graph.min_sigma_m", m.graph.min_sigma_m)?;
         r.at_least("multiway.graph.max_iterations", m.graph.max_iterations, 1)?;
         r.positive("multiway.graph.annealing_factor", m.graph.annealing_factor)?;
-        r.at_least("multiway.joint.iterations_per_round", m.joint.iterations_per_round, 1)?;
-        r.at_least("multiway.joint.max_points_per_pair", m.joint.max_points_per_pair, 6)?;
+        r.at_least(
+            "multiway.joint.iterations_per_round",
+            m.joint.iterations_per_round,
+            1,
+        )?;
+        r.at_least(
+            "multiway.joint.max_points_per_pair",
+            m.joint.max_points_per_pair,
+            6,
+        )?;
         r.positive(
             "multiway.joint.converged_translation_m",
             m.joint.converged_translation_m,

@@ -667,7 +667,7 @@ mod tests {
     fn the_default_kernel_is_geman_mcclure_as_before() {
         // Two-scan alignment must not change: the default weighs exactly as it always did.
         let (w, c) = IcpLoss::default().weight_cost(0.3, 0.5);
-        let (s2, denom) = (0.25, 0.25 + 0.09);
+        let (s2, denom): (f64, f64) = (0.25, 0.25 + 0.09);
         assert_eq!(w, (s2 / denom).powi(2));
         assert_eq!(c, 0.5 * 0.09 * s2 / denom);
         assert!(!IcpConfig::default().adaptive_distance);

@@ -230,7 +230,10 @@ pub fn refine_round(
 pub fn largest_change(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> (f64, f64) {
     a.iter().zip(b).fold((0.0, 0.0), |(r, t), (x, y)| {
         let d = x.inverse() * y;
-        (r.max(d.rotation.angle()), t.max(d.translation.vector.norm()))
+        (
+            r.max(d.rotation.angle()),
+            t.max(d.translation.vector.norm()),
+        )
     })
 }
 

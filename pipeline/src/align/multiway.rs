@@ -7,8 +7,9 @@
 //!    pair gives the graph its transform, inliers, residual and information
 //!    ([`pairs::pair_evidence`]).
 //! 2. Start from the maximum spanning tree over the pairs' inlier counts, rooted at the first
-//!    scan (the gauge); in windowed surveys, also register (ICP from the tree's prediction)
-//!    the pairs the tree says overlap ([`pairs::occupancy_overlap`]): loop closures.
+//!    scan (the gauge); then register (ICP from the tree's prediction) the pairs not yet
+//!    registered that the tree says overlap ([`pairs::occupancy_overlap`]): loop closures,
+//!    which let the graph check pairs that would otherwise be a scan's only link.
 //! 3. Solve the pose graph ([`pose_graph::solve`]): robust edges, the ones that disagree cut.
 //!    A cut pair is registered once more from the graph's prediction: if ICP there agrees
 //!    with its clouds at least as well as the first registration did, that one had found a
@@ -40,10 +41,10 @@ use serde::{Deserialize, Serialize};
 pub struct MultiwayConfig {
     /// Up to this many scans, every pair is registered without a guess…
     pub all_pairs_max_scans: usize,
-    /// …beyond, each scan with this many scans before it in input order,
+    /// …beyond, each scan with this many scans before it in input order.
     pub window: usize,
-    /// and the pairs the first poses predict to share at least this share of occupied voxels
-    /// (ICP from the prediction).
+    /// Then the pairs not registered that the first poses predict to share at least this
+    /// share of occupied voxels are registered by ICP from the prediction.
     pub loop_overlap: f64,
     /// Voxel edge of that prediction, metres.
     pub occupancy_voxel_m: f64,
@@ -307,7 +308,7 @@ pub fn align_multiway(
         )));
     }
     let mut anchored: Vec<Isometry3<f64>> = tree.into_iter().flatten().collect();
-    if n > mw.all_pairs_max_scans {
+    {
         let voxel_m = mw.occupancy_voxel_m;
         let occupied: Vec<_> = scans
             .iter()
@@ -315,7 +316,11 @@ pub fn align_multiway(
             .collect();
         for i in 0..n {
             for j in i + 1..n {
-                if candidates.contains(&(i, j)) {
+                // Pairs registered already, and those without a guess that found nothing when
+                // a guess was given (ICP from the guess is what they had).
+                if registered.iter().any(|r| (r.target, r.source) == (i, j))
+                    || (guesses.is_some() && candidates.contains(&(i, j)))
+                {
                     continue;
                 }
                 let predicted = shift(&scans[i].anchor)
@@ -336,6 +341,7 @@ pub fn align_multiway(
                 ) {
                     let evidence = evidence_of(&scans, i, j, &r.t_target_source, config);
                     if evidence.inliers >= mw.min_inliers {
+                        unregistered.retain(|u| (u.0, u.1) != (i, j));
                         registered.push(Registered {
                             target: i,
                             source: j,
@@ -417,7 +423,8 @@ pub fn align_multiway(
                     )
                 })
                 .collect();
-            let Some((next, iterations)) = joint::refine_round(n, &edge_pairs, &anchored, &mw.joint)
+            let Some((next, iterations)) =
+                joint::refine_round(n, &edge_pairs, &anchored, &mw.joint)
             else {
                 break;
             };
@@ -462,10 +469,7 @@ pub fn align_multiway(
         active: &active,
         scale_m: mw.graph.scale_m,
     };
-    let covariance = graph
-        .information(&anchored)
-        .cholesky()
-        .map(|c| c.inverse());
+    let covariance = graph.information(&anchored).cholesky().map(|c| c.inverse());
     let transforms: Vec<Isometry3<f64>> = (0..n)
         .map(|k| shift(&scans[0].anchor) * anchored[k] * shift(&scans[k].anchor).inverse())
         .collect();
@@ -530,35 +534,43 @@ pub fn align_multiway(
                 t_target_source: Some(r.registration.t_target_source),
             }
         })
-        .chain(unregistered.iter().map(|(i, j, why)| (*i, *j, why)).map(|(i, j, why)| MultiwayPair {
-            target: i,
-            source: j,
-            target_name: clouds[i].name.clone(),
-            source_name: clouds[j].name.clone(),
-            registered: false,
-            route: None,
-            overlap: 0.0,
-            residual_m: f64::NAN,
-            inliers: 0,
-            score: 0.0,
-            information: [[0.0; 6]; 6],
-            graph_displacement_m: None,
-            weight: None,
-            verdict: None,
-            reason: why.clone(),
-            re_registered: false,
-            loop_closure: false,
-            final_residual_m: None,
-            final_inliers: None,
-            t_target_source: None,
-        }))
+        .chain(
+            unregistered
+                .iter()
+                .map(|(i, j, why)| (*i, *j, why))
+                .map(|(i, j, why)| MultiwayPair {
+                    target: i,
+                    source: j,
+                    target_name: clouds[i].name.clone(),
+                    source_name: clouds[j].name.clone(),
+                    registered: false,
+                    route: None,
+                    overlap: 0.0,
+                    residual_m: f64::NAN,
+                    inliers: 0,
+                    score: 0.0,
+                    information: [[0.0; 6]; 6],
+                    graph_displacement_m: None,
+                    weight: None,
+                    verdict: None,
+                    reason: why.clone(),
+                    re_registered: false,
+                    loop_closure: false,
+                    final_residual_m: None,
+                    final_inliers: None,
+                    t_target_source: None,
+                }),
+        )
         .collect();
     let scan_reports: Vec<MultiwayScan> = (0..n)
         .map(|k| {
             let (rotation_wxyz, translation_m) = isometry_to_wxyz(&transforms[k]);
             let cov = match (&covariance, k) {
                 (_, 0) => Some(Matrix6::zeros()),
-                (Some(inv), _) => Some(inv.fixed_view::<6, 6>(6 * (k - 1), 6 * (k - 1)).into_owned()),
+                (Some(inv), _) => Some(
+                    inv.fixed_view::<6, 6>(6 * (k - 1), 6 * (k - 1))
+                        .into_owned(),
+                ),
                 (None, _) => None,
             };
             let sd = |c: &Matrix6<f64>, d: usize| c[(d, d)].max(0.0).sqrt();
@@ -567,16 +579,21 @@ pub fn align_multiway(
                 rotation_wxyz,
                 translation_m,
                 anchor_m: scans[k].anchor.into(),
-                sigma_rotation_deg: cov
-                    .as_ref()
-                    .map(|c| [sd(c, 0).to_degrees(), sd(c, 1).to_degrees(), sd(c, 2).to_degrees()]),
+                sigma_rotation_deg: cov.as_ref().map(|c| {
+                    [
+                        sd(c, 0).to_degrees(),
+                        sd(c, 1).to_degrees(),
+                        sd(c, 2).to_degrees(),
+                    ]
+                }),
                 sigma_translation_m: cov.as_ref().map(|c| [sd(c, 3), sd(c, 4), sd(c, 5)]),
                 covariance: cov.as_ref().map(matrix_rows),
                 pairs_kept: registered
                     .iter()
                     .enumerate()
                     .filter(|(e, r)| {
-                        solution.verdicts[*e] != EdgeVerdict::Cut && (r.target == k || r.source == k)
+                        solution.verdicts[*e] != EdgeVerdict::Cut
+                            && (r.target == k || r.source == k)
                     })
                     .count(),
             }
@@ -589,7 +606,11 @@ pub fn align_multiway(
         .filter(|v| **v == EdgeVerdict::Cut)
         .count();
     tracing::info!(
-        scans = n, pairs = registered.len(), cut, joint_rounds, "multiway alignment solved"
+        scans = n,
+        pairs = registered.len(),
+        cut,
+        joint_rounds,
+        "multiway alignment solved"
     );
     Ok(Alignment {
         transforms,

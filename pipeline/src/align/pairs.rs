@@ -10,7 +10,11 @@ use std::collections::HashSet;
 /// The pairs `(target, source)` with `target < source` to register without a guess: all of
 /// them when there are at most `all_pairs_max_scans` scans, else each scan with the `window`
 /// scans before it (a survey's captures are usually given in the order they were taken).
-pub fn candidate_pairs(scans: usize, all_pairs_max_scans: usize, window: usize) -> Vec<(usize, usize)> {
+pub fn candidate_pairs(
+    scans: usize,
+    all_pairs_max_scans: usize,
+    window: usize,
+) -> Vec<(usize, usize)> {
     let mut pairs = Vec::new();
     for j in 1..scans {
         let from = if scans <= all_pairs_max_scans {
@@ -125,10 +129,7 @@ mod tests {
 
     #[test]
     fn small_surveys_register_every_pair_and_large_ones_a_window() {
-        assert_eq!(
-            candidate_pairs(3, 8, 2),
-            vec![(0, 1), (0, 2), (1, 2)]
-        );
+        assert_eq!(candidate_pairs(3, 8, 2), vec![(0, 1), (0, 2), (1, 2)]);
         assert_eq!(candidate_pairs(5, 8, 2).len(), 10);
         let windowed = candidate_pairs(10, 8, 2);
         assert_eq!(windowed.len(), 1 + 2 * 8);
@@ -142,7 +143,9 @@ mod tests {
             .flat_map(|i| (0..20).map(move |j| [f64::from(i) * 0.5, f64::from(j) * 0.5, 0.2]))
             .collect();
         let target = occupancy(&grid, 1.0);
-        assert!((occupancy_overlap(&target, &grid, &Isometry3::identity(), 1.0) - 1.0).abs() < 1e-12);
+        assert!(
+            (occupancy_overlap(&target, &grid, &Isometry3::identity(), 1.0) - 1.0).abs() < 1e-12
+        );
         let half = occupancy_overlap(&target, &grid, &Isometry3::translation(5.0, 0.0, 0.0), 1.0);
         assert!((half - 0.5).abs() < 1e-12, "{half}");
         assert_eq!(

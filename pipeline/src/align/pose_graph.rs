@@ -10,9 +10,10 @@
 //! them by, and `r = √(eᵀ Λ e / pairs)` their RMS in metres: the quantity the robust loss and
 //! the cut are judged on, in the pair's own geometric terms.
 //!
-//! Each edge costs `(pairs / σ²) ρ(r)` with ρ Cauchy at `scale_m` (σ the pair's residual RMS),
-//! so a pair that agrees costs what its information says and one that registered wrongly loses
-//! its pull, as the line processes of Choi et al.'s robust reconstruction (Open3D's multiway
+//! Each edge costs `pairs · ρ(r)` with ρ Cauchy at `scale_m`, so a pair that agrees costs what
+//! its information says and one that registered wrongly loses its pull; the residual σ is left
+//! out of the solve (a wrong registration on a symmetric structure can fit tightly, and must not
+//! outvote a right one for it) and enters only the uncertainty, as the line processes of Choi et al.'s robust reconstruction (Open3D's multiway
 //! registration) do in closed form. A robust loss cannot pull a pose out of a wrong start (a
 //! spanning tree through the wrong pair), so each solve anneals: it starts with the scale
 //! `annealing_factor^k` times wider, nearly least squares, where every pair pulls and the
@@ -104,7 +105,7 @@ pub struct PoseGraph<'a> {
 
 impl PoseGraph<'_> {
     fn edge_weight_factor(edge: &GraphEdge) -> f64 {
-        edge.pairs as f64 / (edge.sigma_m * edge.sigma_m)
+        edge.pairs as f64
     }
 
     /// Jacobian (6 x 12) of an edge's error with respect to the increments of its target's
@@ -129,10 +130,24 @@ impl PoseGraph<'_> {
         j
     }
 
-    /// The information of the graph at `poses` (robust weights included, no damping):
-    /// the Gauss–Newton Hessian over nodes 1…n−1.
+    /// The information of the graph at `poses` (robust weights included, each edge's point
+    /// information over its residual variance σ², no damping): the Gauss–Newton Hessian over
+    /// nodes 1…n−1, whose inverse is the poses' covariance.
     pub fn information(&self, poses: &[Isometry3<f64>]) -> DMatrix<f64> {
-        self.linearise(&poses.to_vec()).h
+        let scaled: Vec<GraphEdge> = self
+            .edges
+            .iter()
+            .map(|e| GraphEdge {
+                point_information: e.point_information / (e.sigma_m * e.sigma_m),
+                ..e.clone()
+            })
+            .collect();
+        PoseGraph {
+            edges: &scaled,
+            ..*self
+        }
+        .linearise(&poses.to_vec())
+        .h
     }
 
     /// Each edge's robust weight at `poses`.
@@ -167,7 +182,7 @@ impl LeastSquares for PoseGraph<'_> {
         for (edge, _) in self.edges.iter().zip(self.active).filter(|(_, a)| **a) {
             let e = edge_error(edge, poses);
             let r = edge_displacement_m(edge, poses);
-            let w = cauchy(r, self.scale_m).0 / (edge.sigma_m * edge.sigma_m);
+            let w = cauchy(r, self.scale_m).0;
             let j = Self::edge_jacobian(edge, poses);
             let jt_l = j.transpose() * edge.point_information;
             let hh = w * jt_l * j;
@@ -355,12 +370,17 @@ pub fn solve(
         active: &active,
         scale_m: config.scale_m,
     };
-    let displacement_m = edges.iter().map(|e| edge_displacement_m(e, &poses)).collect();
+    let displacement_m = edges
+        .iter()
+        .map(|e| edge_displacement_m(e, &poses))
+        .collect();
     let info = problem.information(&poses);
     let mut covariance = vec![Matrix6::zeros(); nodes];
     if let Some(inv) = info.clone().cholesky().map(|c| c.inverse()) {
         for (k, cov) in covariance.iter_mut().enumerate().skip(1) {
-            *cov = inv.fixed_view::<6, 6>(6 * (k - 1), 6 * (k - 1)).into_owned();
+            *cov = inv
+                .fixed_view::<6, 6>(6 * (k - 1), 6 * (k - 1))
+                .into_owned();
         }
     }
     GraphSolution {
@@ -463,8 +483,9 @@ mod tests {
             }
             for (p, t) in s.poses.iter().zip(&truth) {
                 let d = p.inverse() * t;
-                prop_assert!(d.translation.vector.norm() < 3e-3, "{}", d.translation.vector.norm());
-                prop_assert!(d.rotation.angle() < 2e-4);
+                // The pairs' own noise (0.1 mrad over 20 m, 2 mm) is what remains.
+                prop_assert!(d.translation.vector.norm() < 6e-3, "{}", d.translation.vector.norm());
+                prop_assert!(d.rotation.angle() < 3e-4);
             }
             prop_assert_eq!(s.poses[0], Isometry3::identity());
             // The uncertainty is that of millimetre pairs: well under a centimetre.
@@ -495,7 +516,11 @@ mod tests {
         let s = solve(3, &edges, &truth, &PoseGraphConfig::default());
         assert_eq!(s.verdicts, vec![EdgeVerdict::Kept, EdgeVerdict::Kept]);
         // The chain is followed exactly: scan 2 lands where the (wrong) edge puts it.
-        assert!(s.displacement_m.iter().all(|d| *d < 1e-6), "{:?}", s.displacement_m);
+        assert!(
+            s.displacement_m.iter().all(|d| *d < 1e-6),
+            "{:?}",
+            s.displacement_m
+        );
     }
 
     #[test]
@@ -506,8 +531,8 @@ mod tests {
         let j = PoseGraph::edge_jacobian(&e, &poses);
         let delta = [1e-4, -2e-4, 3e-4, 1e-3, 2e-3, -1e-3];
         let moved = vec![poses[0], apply_increment(&poses[1], &delta)];
-        let predicted = edge_error(&e, &poses)
-            + j.fixed_columns::<6>(6) * Vector6::from_column_slice(&delta);
+        let predicted =
+            edge_error(&e, &poses) + j.fixed_columns::<6>(6) * Vector6::from_column_slice(&delta);
         assert!((edge_error(&e, &moved) - predicted).norm() < 1e-6);
     }
 }
