@@ -36,9 +36,10 @@ pub enum IcpLoss {
 }
 
 impl IcpLoss {
-    /// IRLS weight and cost (in the same halved units as Geman–McClure's) of residual `r`.
+    /// IRLS weight and cost `ρ(r) / 2` (Geman–McClure's halved units) of residual `r` at
+    /// scale `s`.
     #[inline]
-    fn weight_cost(self, r: f64, s: f64) -> (f64, f64) {
+    pub fn weight_cost(self, r: f64, s: f64) -> (f64, f64) {
         match self {
             IcpLoss::GemanMcClure => {
                 let s2 = s * s;

@@ -9,8 +9,8 @@
 //! (`[((R_P p) × n)ᵀ, nᵀ]` in the increment convention of [`apply_increment`]); the chain to
 //! the two poses' increments is a central difference of `P`, one 6 x 12 per pair.
 
+use super::icp::IcpLoss;
 use crate::estimate::lm::{Damping, LeastSquares, LmSettings, Normal, Stop, minimise};
-use crate::estimate::loss::Loss;
 use crate::geometry::apply_increment;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, SMatrix, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
@@ -55,13 +55,15 @@ pub struct PlanePair {
     pub normal: [f64; 3],
 }
 
-/// The pairs of one scan pair, with its robust loss.
+/// The pairs of one scan pair, with its robust kernel: ICP's, at the scale of ICP's last
+/// stage, so that a pair alone keeps the optimum its ICP found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EdgePairs {
     pub target: usize,
     pub source: usize,
     pub pairs: Vec<PlanePair>,
-    pub loss: Loss,
+    pub loss: IcpLoss,
+    pub scale_m: f64,
 }
 
 /// The joint problem over fixed pairs; node 0 fixed.
@@ -123,7 +125,7 @@ impl LeastSquares for JointPlanes<'_> {
                 let p = relative(poses, e);
                 e.pairs
                     .iter()
-                    .map(|pair| 0.5 * e.loss.cost(residual(&p, pair).0.abs()))
+                    .map(|pair| e.loss.weight_cost(residual(&p, pair).0, e.scale_m).1)
                     .sum::<f64>()
             })
             .sum()
@@ -142,7 +144,7 @@ impl LeastSquares for JointPlanes<'_> {
                 let normal = Vector3::from(pair.normal);
                 let an = a.cross(&normal);
                 let j = Vector6::new(an.x, an.y, an.z, normal.x, normal.y, normal.z);
-                let w = e.loss.weight(r.abs());
+                let w = e.loss.weight_cost(r, e.scale_m).0;
                 he += w * j * j.transpose();
                 ge += w * r * j;
             }
@@ -287,7 +289,8 @@ mod tests {
                     }
                 })
                 .collect(),
-            loss: Loss::Cauchy(0.05),
+            loss: IcpLoss::GemanMcClure,
+            scale_m: 0.05,
         };
         let edges = [edge(0, 1), edge(0, 2), edge(1, 2)];
         let start: Vec<_> = truth

@@ -15,7 +15,8 @@
 //!    with its clouds at least as well as the first registration did, that one had found a
 //!    wrong minimum and the new one replaces it; otherwise the cut stands.
 //! 4. Refine all poses jointly on the point-to-plane pairs of every kept pair
-//!    ([`joint`]); the uncertainty of each pose is the inverse of the graph's information
+//!    ([`joint`]), when the kept pairs close a loop (a tree has nothing to reconcile); the
+//!    uncertainty of each pose is the inverse of the graph's information
 //!    at the end.
 //!
 //! Inside, every scan's frame is anchored at its thinned cloud's centroid (`A_k = S_0⁻¹ T_k
@@ -30,7 +31,6 @@ use super::{
     AlignCloud, AlignConfig, Alignment, PairRegistration, PreparedTarget, Stopwatch,
     prepare_target, register_pair, resolved_icp, voxel,
 };
-use crate::estimate::loss::Loss;
 use crate::geometry::isometry_to_wxyz;
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -210,7 +210,8 @@ fn plane_pairs(
         target,
         source,
         pairs: out,
-        loss: Loss::Cauchy((icp.kernel_fraction * pairing_m).max(1e-6)),
+        loss: icp.loss,
+        scale_m: (icp.kernel_fraction * pairing_m).max(1e-9),
     }
 }
 
@@ -409,7 +410,8 @@ pub fn align_multiway(
         .collect();
     let mut joint_rounds = 0;
     let mut joint_iterations = 0;
-    if mw.joint.enabled {
+    // A tree of kept pairs has nothing to reconcile: each pair alone is at its ICP's optimum.
+    if mw.joint.enabled && kept.len() >= n {
         for _ in 0..mw.joint.rounds {
             let edge_pairs: Vec<EdgePairs> = kept
                 .iter()
