@@ -146,9 +146,8 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         );
     }
     let mut worst = (0.0f64, 0.0f64);
-    for k in 1..5 {
-        let (dt, dr) = errors(&a.transforms[k], &truth[k]);
-        let s = &m.scans[k];
+    for ((t, want), s) in a.transforms.iter().zip(&truth).zip(&m.scans).skip(1) {
+        let (dt, dr) = errors(t, want);
         eprintln!(
             "{}: {:.2} mm, {:.4} deg (sigma {:?} mm, {:?} deg)",
             s.name,

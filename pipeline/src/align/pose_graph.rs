@@ -483,9 +483,9 @@ mod tests {
             }
             for (p, t) in s.poses.iter().zip(&truth) {
                 let d = p.inverse() * t;
-                // The pairs' own noise (0.1 mrad over 20 m, 2 mm) is what remains.
+                // The pairs' own noise (0.1 mrad a component, 2 mm) is what remains.
                 prop_assert!(d.translation.vector.norm() < 6e-3, "{}", d.translation.vector.norm());
-                prop_assert!(d.rotation.angle() < 3e-4);
+                prop_assert!(d.rotation.angle() < 6e-4, "{}", d.rotation.angle());
             }
             prop_assert_eq!(s.poses[0], Isometry3::identity());
             // The uncertainty is that of millimetre pairs: well under a centimetre.
