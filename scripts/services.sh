@@ -5,9 +5,12 @@
 #               plus AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY / AWS_REGION for the clients
 #   tus clients: tuspy (pip) and tus-js-client (npm, into the cargo target folder, never the
 #               repository)                            -> FLYSCAN_TEST_TUS_JS
+#   browser:    Debian's chromium and chromium-driver (apt) for the dashboard's browser test
+#                                                      -> FLYSCAN_TEST_CHROMEDRIVER, _CHROMIUM
 # Services already given (the variables set beforehand) are used as they are. A service that
 # cannot be started makes the sourcing fail (after trying the others), unless the run opts
-# out of it by name: FLYSCAN_TEST_SKIP=postgres,s3,openapi-validator,tuspy,tus-js (or all).
+# out of it by name: FLYSCAN_TEST_SKIP=postgres,s3,openapi-validator,tuspy,tus-js,browser
+# (or all).
 # An opted-out service is not started, and the tests needing it skip and record themselves
 # (tests/testenv: the one rule), so that scripts/test can count them on its last line.
 
@@ -147,6 +150,27 @@ if [ -z "${FLYSCAN_TEST_TUS_JS:-}" ] && _fs_wanted tus-js; then
         export FLYSCAN_TEST_TUS_JS="$_fs_tus_js"
     else
         _fs_unavailable tus-js "tus-js-client unavailable"
+    fi
+fi
+
+# Headless Chromium and its WebDriver for tests/e2e/dashboard_browser.rs.
+_fs_find_browser() {
+    _fs_chromedriver=$(command -v chromedriver || true)
+    _fs_chromium=$(command -v chromium || true)
+    [ -n "$_fs_chromedriver" ] && [ -n "$_fs_chromium" ]
+}
+if [ -z "${FLYSCAN_TEST_CHROMEDRIVER:-}" ] && _fs_wanted browser; then
+    if ! _fs_find_browser; then
+        _fs_log "installing chromium and chromium-driver (apt)"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver) \
+            >/dev/null 2>&1 || _fs_log "could not install chromium"
+        hash -r
+    fi
+    if _fs_find_browser; then
+        export FLYSCAN_TEST_CHROMEDRIVER="$_fs_chromedriver" FLYSCAN_TEST_CHROMIUM="$_fs_chromium"
+        _fs_log "browser: $("$_fs_chromium" --version 2>/dev/null || echo chromium) via $_fs_chromedriver"
+    else
+        _fs_unavailable browser "chromium or chromedriver unavailable"
     fi
 fi
 

@@ -486,6 +486,39 @@ impl Client {
         }))
     }
 
+    /// The project's live job changes (`GET /v1/events`): a `Job` snapshot each time any job
+    /// of the token's project is created or changes. Never ends by itself.
+    pub async fn events(&self) -> Result<impl Stream<Item = Result<Job>> + use<>> {
+        let response = self
+            .request(Method::GET, "/v1/events")
+            .header(header::ACCEPT, "text/event-stream")
+            .send()
+            .await?;
+        let response = check(response).await?;
+        let events = crate::sse::events(Box::pin(response.bytes_stream()));
+        Ok(events.filter_map(|event| async move {
+            match event {
+                Err(error) => Some(Err(ClientError::Protocol(format!("event stream: {error}")))),
+                Ok(event) if event.event == "job" => Some(
+                    serde_json::from_str::<Job>(&event.data)
+                        .map_err(|error| ClientError::Protocol(format!("bad job event: {error}"))),
+                ),
+                Ok(_) => None,
+            }
+        }))
+    }
+
+    /// A one-time code that signs a browser in as this client's token (`/#signin=<code>`).
+    pub async fn sign_in_code(&self) -> Result<SignInCode> {
+        self.json(self.request(Method::POST, "/v1/signin-codes"))
+            .await
+    }
+
+    /// The token's project and role.
+    pub async fn me(&self) -> Result<Me> {
+        self.json(self.request(Method::GET, "/v1/me")).await
+    }
+
     /// Follows a job until it ends, calling `on_change` with every new snapshot; reconnects
     /// the event stream when it drops. Answers the final job.
     pub async fn watch_job(

@@ -98,6 +98,31 @@ pub struct Project {
     pub created_at: DateTime<Utc>,
 }
 
+/// Answer to `GET /v1/me`: whom the token speaks for, so that a client (the dashboard) shows
+/// only the controls the role allows (the API refuses the others anyway).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Me {
+    pub project: Project,
+    pub role: Role,
+    /// The id of the token the request carried.
+    pub token_id: Uuid,
+}
+
+/// Answer to `POST /v1/signin-codes`: a one-time code that signs a browser in as the token
+/// that asked for it, without the token ever being in a URL (`/#signin=<code>`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SignInCode {
+    pub code: String,
+    /// After this instant the code is refused; it is also refused once used.
+    pub expires_at: DateTime<Utc>,
+}
+
+/// Answer to `POST /v1/signin-codes/{code}`: the token the code stood for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SignInToken {
+    pub token: String,
+}
+
 /// Body of `POST /v1/projects`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ProjectCreate {
@@ -433,6 +458,15 @@ pub struct JobListQuery {
     /// Only children of this job (a survey's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub parent: Option<Uuid>,
+    /// Only jobs that read this capture.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capture: Option<Uuid>,
+    /// Only jobs created at or after this instant (RFC 3339).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created_after: Option<DateTime<Utc>>,
+    /// Only jobs created before this instant (RFC 3339).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub created_before: Option<DateTime<Utc>>,
     /// Page size, 1–200 (default 50).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub limit: Option<u32>,

@@ -2,7 +2,7 @@
 //! tiny aerial capture, starts the embedded default service (`flyscan serve`: SQLite and a
 //! local folder, one in-process worker), creates a token, submits the capture through the API
 //! (`flyscan submit`), waits for the rectification, downloads the results and says where they
-//! and the service are. Each step is the real command run as a child process, so the demo
+//! and the service are, with a one-time link that signs a browser in to the dashboard. Each step is the real command run as a child process, so the demo
 //! exercises exactly what a user runs.
 
 use anyhow::{Context as _, bail};
@@ -115,6 +115,15 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("results:  {}", results.display());
     println!("capture:  {} (truth in truth/)", capture.display());
     println!("service:  {url} (API docs {url}/docs, OpenAPI {url}/openapi.json)");
+    match dashboard_link(&url, &token) {
+        Ok(link) => println!(
+            "dashboard: {link} (signs a browser in to the demo project, once, within {} minutes)",
+            flyscan_server::routes::signin::CODE_LIFETIME.as_secs() / 60
+        ),
+        Err(error) => {
+            println!("dashboard: {url}/ (sign in with the token below; no link: {error:#})")
+        }
+    }
     println!("token:    {token}");
     println!(
         "score it: flyscan eval {} --truth {} --capture {}",
@@ -131,6 +140,17 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         bail!("the service stopped: {status}");
     }
     Ok(())
+}
+
+/// The dashboard's address with a one-time sign-in code for `token` (the token itself never
+/// goes into the URL).
+fn dashboard_link(url: &str, token: &str) -> anyhow::Result<String> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let client = flyscan_api::client::Client::new(url, token)?;
+    let code = runtime.block_on(client.sign_in_code())?;
+    Ok(format!("{url}/#signin={}", code.code))
 }
 
 /// An admin token for the demo project, made with `flyscan token create`.

@@ -43,11 +43,13 @@ pub fn documented_routes(state: &AppState) -> (Router<AppState>, utoipa::openapi
         .merge(routes::captures::router())
         .merge(routes::jobs::router())
         .merge(routes::ops::router())
+        .merge(routes::me::router())
+        .merge(routes::signin::router())
         .layer(json_layers);
     // Streams: uploads (limited by Upload-Length and idle time), downloads, events.
     let uploads =
         routes::uploads::router().layer(middleware::from_fn(routes::uploads::tus_headers));
-    let streams = routes::artifacts::router();
+    let streams = routes::artifacts::router().merge(routes::events::router());
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(json)
         .merge(uploads)
@@ -65,6 +67,7 @@ pub fn router(state: AppState) -> Router {
             "/docs",
             doc.as_ref().clone(),
         ))
+        .merge(crate::web::router())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(Extension(doc))

@@ -15,6 +15,7 @@ pub mod routes;
 pub mod state;
 pub mod unpacker;
 pub mod upload_engine;
+pub mod web;
 
 pub use app::{Running, StartError, open_state, router, start};
 pub use config::{Limits, ServerConfig};

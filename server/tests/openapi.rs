@@ -16,6 +16,9 @@ const ROUTES: &[(&str, &str)] = &[
     ("get", "/v1/projects"),
     ("post", "/v1/projects"),
     ("get", "/v1/projects/{id}"),
+    ("get", "/v1/me"),
+    ("post", "/v1/signin-codes"),
+    ("post", "/v1/signin-codes/{code}"),
     ("get", "/v1/tokens"),
     ("post", "/v1/tokens"),
     ("delete", "/v1/tokens/{id}"),
@@ -38,6 +41,7 @@ const ROUTES: &[(&str, &str)] = &[
     ("post", "/v1/jobs/{id}/retry"),
     ("get", "/v1/jobs/{id}/artifacts"),
     ("get", "/v1/jobs/{id}/artifacts/{name}"),
+    ("get", "/v1/events"),
 ];
 
 const METHODS: [&str; 8] = [

@@ -65,6 +65,18 @@ fn demo_on_the_embedded_default_matches_a_local_run() {
             .arg(&data)
             .args(["--seed", "2", "--exit-when-done"]));
     assert!(stdout.contains("results:"), "{stdout}");
+    // The dashboard's sign-in link carries a one-time code, never the token.
+    let token = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("token:"))
+        .map(str::trim)
+        .expect("the token line");
+    let link = stdout
+        .lines()
+        .find(|l| l.starts_with("dashboard: http://"))
+        .expect("the dashboard line");
+    assert!(link.contains("/#signin="), "{link}");
+    assert!(!link.contains(token), "{link}");
     let capture = data.join("capture");
     let service = medians(&data.join("results"), &capture);
     let local = rectify_locally(&capture, &dir.path().join("local"));

@@ -238,8 +238,9 @@ fn is_rectify(job: &flyscan_store::Job) -> bool {
     )
 }
 
-/// Jobs of the project, newest first, filtered by state, kind or parent; `next_cursor`
-/// pages on.
+/// Jobs of the project, newest first, filtered by state, kind, parent, a capture they read
+/// and when they were created; `next_cursor` pages on (a filtered page may be short: read on
+/// while there is a cursor).
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobListQuery),
     responses((status = 200, body = JobList, description = "OK"), (status = 400, body = Problem, content_type = "application/problem+json", description = "Bad request")))]
 pub async fn list_jobs(
@@ -247,28 +248,7 @@ pub async fn list_jobs(
     caller: Caller,
     Query(query): Query<JobListQuery>,
 ) -> ApiResult<Json<JobList>> {
-    let limit = query.limit.unwrap_or(50).clamp(1, 200);
-    let before = match &query.cursor {
-        None => None,
-        Some(cursor) => Some(cursor.parse::<JobId>().map_err(|_| {
-            ApiError::bad_request("bad_cursor", "cursor is not one this server gave")
-        })?),
-    };
-    let page = state
-        .store
-        .job_list(flyscan_store::JobList {
-            project_id: caller.project_id,
-            state: query.state,
-            kind: query.kind.clone(),
-            parent_id: query.parent.map(JobId),
-            limit,
-            before,
-        })
-        .await?;
-    Ok(Json(JobList {
-        jobs: page.items.into_iter().map(convert::job).collect(),
-        next_cursor: page.next.map(|id| id.to_string()),
-    }))
+    Ok(Json(super::job_query::page(&state, &caller, &query).await?))
 }
 
 /// A job's status. Its ETag changes with every change of the job: send it back in

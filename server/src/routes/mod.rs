@@ -2,8 +2,12 @@
 
 pub mod artifacts;
 pub mod captures;
+pub mod events;
+pub mod job_query;
 pub mod jobs;
+pub mod me;
 pub mod ops;
 pub mod projects;
+pub mod signin;
 pub mod tokens;
 pub mod uploads;

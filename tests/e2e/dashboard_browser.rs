@@ -1,0 +1,565 @@
+//! The dashboard in a real browser (headless Chromium through chromedriver, driven with
+//! fantoccini): `flyscan serve` with its in-process worker, a field team's uploader signs in,
+//! uploads a tiny simulated capture through the page (an archive, with tus), starts its
+//! rectification and watches it reach `succeeded` live, the stage changing on screen without
+//! a reload; the results (files, pictures) appear; a viewer sees the jobs but no upload or
+//! cancel control; another project's token sees none of them. Screenshots of every page are
+//! written under the target folder (`CARGO_TARGET_TMPDIR/dashboard/`).
+//!
+//! Needs chromedriver and Chromium (`scripts/services.sh` installs Debian's `chromium` and
+//! `chromium-driver` and sets `FLYSCAN_TEST_CHROMEDRIVER`); opted out with
+//! `FLYSCAN_TEST_SKIP=browser`.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use fantoccini::{Client, ClientBuilder, Locator};
+use serde_json::json;
+
+const TEST: &str = "dashboard_browser";
+
+fn exe() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_flyscan"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+fn ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("the command runs");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+struct Kill(Vec<Child>);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn free_port() -> u16 {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+    listener.local_addr().expect("addr").port()
+}
+
+fn wait_listening(port: u16, what: &str) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "{what} did not listen");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn token(data: &Path, project: &str, role: &str) -> String {
+    ok(exe()
+        .args([
+            "token",
+            "create",
+            "--project",
+            project,
+            "--role",
+            role,
+            "--data",
+        ])
+        .arg(data))
+    .trim()
+    .to_owned()
+}
+
+/// Writes a screenshot of the page as `name.png` under the target folder.
+async fn screenshot(client: &Client, dir: &Path, name: &str) {
+    let png = client.screenshot().await.expect("a screenshot");
+    std::fs::write(dir.join(format!("{name}.png")), png).expect("write the screenshot");
+}
+
+/// Evaluates `script` (a function body that returns a value) in the page.
+async fn eval(client: &Client, script: &str) -> serde_json::Value {
+    client
+        .execute(script, Vec::new())
+        .await
+        .expect("script runs")
+}
+
+/// Waits until `script` returns true, or fails with `what` after `timeout`.
+async fn wait_for(client: &Client, script: &str, timeout: Duration, what: &str) {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if eval(client, script).await == json!(true) {
+            return;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(150)).await;
+    }
+}
+
+async fn sign_in(client: &Client, base: &str, secret: &str) {
+    client.goto(base).await.expect("open the dashboard");
+    // A new sign-in: forget the last one (the token lives in session storage only).
+    eval(client, "sessionStorage.clear(); return true;").await;
+    client.goto(&format!("{base}/#/jobs")).await.expect("open");
+    client.refresh().await.expect("reload");
+    let field = client
+        .wait()
+        .at_most(Duration::from_secs(10))
+        .for_element(Locator::Css("#token"))
+        .await
+        .expect("the sign-in form");
+    field.send_keys(secret).await.expect("type the token");
+    client
+        .find(Locator::Css("#sign-in-form button[type=submit]"))
+        .await
+        .expect("the sign-in button")
+        .click()
+        .await
+        .expect("sign in");
+    wait_for(
+        client,
+        "return !document.getElementById('who').hidden && document.getElementById('live').dataset.status === 'live';",
+        Duration::from_secs(15),
+        "the signed-in header with a live event stream",
+    )
+    .await;
+    let stored = eval(client, "return sessionStorage.getItem('flyscan.token');").await;
+    assert_eq!(
+        stored,
+        json!(secret),
+        "the token is kept in session storage"
+    );
+    let url = client.current_url().await.expect("url");
+    assert!(
+        !url.as_str().contains(secret),
+        "the token is never in the URL"
+    );
+    let cookies = eval(client, "return document.cookie;").await;
+    assert_eq!(cookies, json!(""), "no cookie is set");
+}
+
+fn chromium() -> Option<(String, String)> {
+    let driver = flyscan_testenv::service_var("browser", "FLYSCAN_TEST_CHROMEDRIVER", TEST)?;
+    let browser =
+        std::env::var("FLYSCAN_TEST_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    Some((driver, browser))
+}
+
+async fn browser(port: u16, binary: &str, width: u32, height: u32) -> Client {
+    let mut caps = serde_json::Map::new();
+    caps.insert(
+        "goog:chromeOptions".into(),
+        json!({
+            "binary": binary,
+            "args": [
+                "--headless=new",
+                "--no-sandbox",
+                "--disable-dev-shm-usage",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                format!("--window-size={width},{height}"),
+            ],
+        }),
+    );
+    let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+    ClientBuilder::new(connector)
+        .capabilities(caps)
+        .connect(&format!("http://127.0.0.1:{port}"))
+        .await
+        .expect("a chromedriver session")
+}
+
+fn screenshots_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard");
+    std::fs::create_dir_all(&dir).expect("screenshot folder");
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn field_upload_to_live_results_with_roles_and_projects_apart() {
+    let Some((driver, chromium)) = chromium() else {
+        return;
+    };
+    let started = Instant::now();
+    let shots = screenshots_dir();
+    let dir = tempfile::tempdir().expect("tempdir");
+
+    // A tiny simulated capture, as the archive a field laptop would hold.
+    let capture = dir.path().join("hall-crane");
+    ok(exe()
+        .args([
+            "sim",
+            "--scene",
+            "hall",
+            "--motion",
+            "crane",
+            "--scale",
+            "tiny",
+            "--seed",
+            "4",
+            "--give-extrinsic",
+            "-o",
+        ])
+        .arg(&capture));
+    let archive = dir.path().join("hall-crane.tar");
+    let tar = Command::new("tar")
+        .arg("-cf")
+        .arg(&archive)
+        .arg("-C")
+        .arg(dir.path())
+        .args(["--exclude=truth", "--exclude=preview.png", "hall-crane"])
+        .status()
+        .expect("tar runs");
+    assert!(tar.success(), "tar the capture");
+
+    // The service with one in-process worker, and chromedriver.
+    let data = dir.path().join("service");
+    let port = free_port();
+    let mut children = Kill(vec![
+        exe()
+            .args([
+                "serve",
+                "--workers",
+                "1",
+                "--listen",
+                &format!("127.0.0.1:{port}"),
+                "--data",
+            ])
+            .arg(&data)
+            .env_remove("DATABASE_URL")
+            .env_remove("FLYSCAN_STORE_URL")
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("start serve"),
+    ]);
+    wait_listening(port, "flyscan serve");
+    let driver_port = free_port();
+    children.0.push(
+        Command::new(&driver)
+            .arg(format!("--port={driver_port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start chromedriver"),
+    );
+    wait_listening(driver_port, "chromedriver");
+    let base = format!("http://127.0.0.1:{port}");
+    let uploader = token(&data, "field", "uploader");
+    let viewer = token(&data, "field", "viewer");
+    let stranger = token(&data, "elsewhere", "admin");
+
+    let client = browser(driver_port, &chromium, 1280, 800).await;
+
+    // --- the uploader: sign in, upload, start, watch live -----------------------------------
+    sign_in(&client, &base, &uploader).await;
+    screenshot(&client, &shots, "01-jobs-empty").await;
+    client
+        .goto(&format!("{base}/#/upload"))
+        .await
+        .expect("upload page");
+    let picker = client
+        .wait()
+        .at_most(Duration::from_secs(10))
+        .for_element(Locator::Css("#pick-archive"))
+        .await
+        .expect("the archive picker");
+    picker
+        .send_keys(archive.to_str().expect("a UTF-8 path"))
+        .await
+        .expect("choose the archive");
+    wait_for(
+        &client,
+        "const b = document.querySelector('#upload-files tr progress'); return !!b && b.value === 1;",
+        Duration::from_secs(60),
+        "the file's upload to finish",
+    )
+    .await;
+    screenshot(&client, &shots, "02-upload-done").await;
+    wait_for(
+        &client,
+        "const box = document.querySelector('#start-job input[type=checkbox]'); return !!box && box.checked;",
+        Duration::from_secs(120),
+        "the capture to be validated and offered for a job",
+    )
+    .await;
+    let problems = eval(
+        &client,
+        "return document.getElementById('capture-problems').textContent;",
+    )
+    .await;
+    assert_eq!(problems, json!(""), "the capture is valid");
+    screenshot(&client, &shots, "03-capture-valid").await;
+    client
+        .find(Locator::Css("#start-job-button"))
+        .await
+        .expect("the start button")
+        .click()
+        .await
+        .expect("start the rectification");
+    wait_for(
+        &client,
+        "return /^#\\/jobs\\/[0-9a-f-]{36}$/.test(location.hash) && !!document.getElementById('job-state');",
+        Duration::from_secs(20),
+        "the new job's page",
+    )
+    .await;
+    let hash = eval(&client, "return location.hash;").await;
+    let job_id = hash
+        .as_str()
+        .expect("a hash")
+        .trim_start_matches("#/jobs/")
+        .to_owned();
+    // A mark that a reload would wipe: the page must update in place.
+    eval(&client, "window.__notReloaded = true; return true;").await;
+    let mut stages = BTreeSet::new();
+    let mut states = BTreeSet::new();
+    let mut shot_running = false;
+    let deadline = Instant::now() + Duration::from_secs(240);
+    loop {
+        let seen = eval(
+            &client,
+            "return [document.getElementById('job-state')?.dataset.state || '', document.getElementById('job-stage')?.textContent || ''];",
+        )
+        .await;
+        let state = seen[0].as_str().unwrap_or_default().to_owned();
+        let stage = seen[1].as_str().unwrap_or_default().to_owned();
+        if stage != "—" && !stage.is_empty() {
+            stages.insert(stage);
+        }
+        if state == "running" && !shot_running {
+            screenshot(&client, &shots, "04-job-running").await;
+            shot_running = true;
+        }
+        states.insert(state.clone());
+        if state == "succeeded" {
+            break;
+        }
+        assert!(
+            state != "failed" && state != "cancelled",
+            "the job ended {state}: {}",
+            eval(
+                &client,
+                "return document.getElementById('job-error')?.textContent;"
+            )
+            .await
+        );
+        assert!(
+            Instant::now() < deadline,
+            "the job did not succeed in time (states {states:?}, stages {stages:?})"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_eq!(
+        eval(&client, "return window.__notReloaded === true;").await,
+        json!(true),
+        "the page was reloaded"
+    );
+    assert!(
+        stages.len() >= 2,
+        "the stage changed on screen: saw {stages:?}"
+    );
+    assert!(states.contains("running"), "saw {states:?}");
+    // The results: every file with size and checksum, and the report's pictures.
+    wait_for(
+        &client,
+        "return document.querySelectorAll('#job-artifacts tbody tr').length > 0;",
+        Duration::from_secs(20),
+        "the files of the job",
+    )
+    .await;
+    let files = eval(
+        &client,
+        "return [...document.querySelectorAll('#job-artifacts tbody tr')].map(r => r.dataset.artifact);",
+    )
+    .await;
+    let files: Vec<String> = serde_json::from_value(files).expect("names");
+    for expected in ["trajectory.tum", "diagnostics.json"] {
+        assert!(
+            files.iter().any(|f| f == expected),
+            "{expected} not in {files:?}"
+        );
+    }
+    let checksums = eval(
+        &client,
+        "return [...document.querySelectorAll('#job-artifacts code.sha')].every(c => /^[0-9a-f]{64}$/.test(c.textContent));",
+    )
+    .await;
+    assert_eq!(checksums, json!(true), "every file shows its SHA-256");
+    let stage_rows = eval(
+        &client,
+        "return document.querySelectorAll('#job-stages tr').length;",
+    )
+    .await;
+    assert!(
+        stage_rows.as_u64().unwrap_or(0) >= 2,
+        "the stage timeline has rows"
+    );
+    if files
+        .iter()
+        .any(|f| f.ends_with(".png") || f.ends_with(".svg"))
+    {
+        wait_for(
+            &client,
+            "const i = [...document.querySelectorAll('#job-pictures img')]; return i.length > 0 && i.every(x => x.complete && x.naturalWidth > 0);",
+            Duration::from_secs(20),
+            "the report's pictures to be drawn",
+        )
+        .await;
+    }
+    screenshot(&client, &shots, "05-job-succeeded").await;
+    client
+        .goto(&format!("{base}/#/jobs"))
+        .await
+        .expect("jobs page");
+    wait_for(
+        &client,
+        &format!("return !!document.querySelector('#jobs-body tr[data-job=\"{job_id}\"][data-state=\"succeeded\"]');"),
+        Duration::from_secs(10),
+        "the job in the list",
+    )
+    .await;
+    screenshot(&client, &shots, "06-jobs-list").await;
+
+    // A second job, left queued or running, for the role checks.
+    let api = flyscan_api::client::Client::new(&base, &uploader).expect("an API client");
+    let first = api
+        .job(job_id.parse().expect("a uuid"))
+        .await
+        .expect("the job");
+    let second = api
+        .create_job(
+            &flyscan_api::JobCreate {
+                kind: "rectify".into(),
+                captures: first.captures.clone(),
+                params: json!({}),
+            },
+            None,
+        )
+        .await
+        .expect("a second job");
+
+    // --- the viewer: sees the jobs, no upload, no cancel -------------------------------------
+    sign_in(&client, &base, &viewer).await;
+    assert_eq!(
+        eval(
+            &client,
+            "return document.getElementById('nav-upload').hidden;"
+        )
+        .await,
+        json!(true),
+        "a viewer has no upload link"
+    );
+    client
+        .goto(&format!("{base}/#/jobs/{}", second.id))
+        .await
+        .expect("job page");
+    wait_for(
+        &client,
+        "return !!document.getElementById('job-state');",
+        Duration::from_secs(10),
+        "the job page",
+    )
+    .await;
+    let state = eval(
+        &client,
+        "return document.getElementById('job-state').dataset.state;",
+    )
+    .await;
+    assert!(
+        state == json!("queued") || state == json!("running"),
+        "{state}"
+    );
+    assert_eq!(
+        eval(&client, "return !!document.getElementById('job-cancel');").await,
+        json!(false),
+        "a viewer has no cancel control"
+    );
+    screenshot(&client, &shots, "07-viewer-job").await;
+    client
+        .goto(&format!("{base}/#/upload"))
+        .await
+        .expect("upload page");
+    assert_eq!(
+        eval(&client, "return !!document.getElementById('pick-archive');").await,
+        json!(false),
+        "a viewer has no upload control"
+    );
+
+    // --- the uploader can cancel that job from its page ------------------------------------
+    sign_in(&client, &base, &uploader).await;
+    client
+        .goto(&format!("{base}/#/jobs/{}", second.id))
+        .await
+        .expect("job page");
+    let cancel = client
+        .wait()
+        .at_most(Duration::from_secs(10))
+        .for_element(Locator::Css("#job-cancel"))
+        .await
+        .expect("the uploader's cancel control");
+    cancel.click().await.expect("cancel");
+    wait_for(
+        &client,
+        "const s = document.getElementById('job-state'); return !!s && (s.dataset.state === 'cancelled' || s.textContent.includes('cancel requested'));",
+        Duration::from_secs(30),
+        "the cancel to show",
+    )
+    .await;
+
+    // --- another project: none of these jobs ------------------------------------------------
+    sign_in(&client, &base, &stranger).await;
+    client
+        .goto(&format!("{base}/#/jobs"))
+        .await
+        .expect("jobs page");
+    wait_for(
+        &client,
+        "return document.getElementById('jobs-status')?.textContent === 'No jobs match.';",
+        Duration::from_secs(10),
+        "the other project's empty list",
+    )
+    .await;
+    screenshot(&client, &shots, "08-other-project").await;
+    client
+        .goto(&format!("{base}/#/jobs/{job_id}"))
+        .await
+        .expect("job page");
+    wait_for(
+        &client,
+        "return document.querySelector('#job-head h1')?.textContent === 'Job not found';",
+        Duration::from_secs(10),
+        "another project's job to be refused",
+    )
+    .await;
+
+    // --- a tablet: the same list at 1024x768 ------------------------------------------------
+    client.set_window_size(1024, 768).await.expect("resize");
+    sign_in(&client, &base, &uploader).await;
+    wait_for(
+        &client,
+        "return document.querySelectorAll('#jobs-body tr').length >= 2;",
+        Duration::from_secs(10),
+        "the jobs at 1024x768",
+    )
+    .await;
+    let overflow = eval(
+        &client,
+        "return document.documentElement.scrollWidth <= window.innerWidth;",
+    )
+    .await;
+    assert_eq!(overflow, json!(true), "no sideways scrolling at 1024x768");
+    screenshot(&client, &shots, "09-jobs-1024").await;
+
+    client.close().await.expect("close the browser");
+    eprintln!(
+        "dashboard browser test: {:.0} s, screenshots in {}",
+        started.elapsed().as_secs_f64(),
+        shots.display()
+    );
+}
