@@ -358,6 +358,20 @@ class LogLine:
 
 
 @dataclasses.dataclass
+class Me:
+    """Answer to `GET /v1/me`: whom the token speaks for, so that a client (the dashboard) shows
+    only the controls the role allows (the API refuses the others anyway).
+
+    Attributes:
+        token_id: The id of the token the request carried.
+    """
+
+    project: Project
+    role: Role
+    token_id: str
+
+
+@dataclasses.dataclass
 class Problem:
     """An RFC 9457 problem document: every error response has this body
     (`application/problem+json`).
@@ -445,6 +459,26 @@ class Role(str, enum.Enum):
 
     def __str__(self) -> str:
         return str(self.value)
+
+
+@dataclasses.dataclass
+class SignInCode:
+    """Answer to `POST /v1/signin-codes`: a one-time code that signs a browser in as the token
+    that asked for it, without the token ever being in a URL (`/#signin=<code>`).
+
+    Attributes:
+        expires_at: After this instant the code is refused; it is also refused once used.
+    """
+
+    code: str
+    expires_at: datetime.datetime
+
+
+@dataclasses.dataclass
+class SignInToken:
+    """Answer to `POST /v1/signin-codes/{code}`: the token the code stood for."""
+
+    token: str
 
 
 @dataclasses.dataclass
@@ -565,6 +599,7 @@ SCHEMAS: Dict[str, type] = {
     'JobLog': JobLog,
     'JobState': JobState,
     'LogLine': LogLine,
+    'Me': Me,
     'Problem': Problem,
     'Project': Project,
     'ProjectCreate': ProjectCreate,
@@ -572,6 +607,8 @@ SCHEMAS: Dict[str, type] = {
     'ProjectList': ProjectList,
     'RectifyParams': RectifyParams,
     'Role': Role,
+    'SignInCode': SignInCode,
+    'SignInToken': SignInToken,
     'StageProgress': StageProgress,
     'SurveyParams': SurveyParams,
     'TokenCreate': TokenCreate,
@@ -617,6 +654,7 @@ __all__ = [
     'JobLog',
     'JobState',
     'LogLine',
+    'Me',
     'Problem',
     'Project',
     'ProjectCreate',
@@ -624,6 +662,8 @@ __all__ = [
     'ProjectList',
     'RectifyParams',
     'Role',
+    'SignInCode',
+    'SignInToken',
     'StageProgress',
     'SurveyParams',
     'TokenCreate',
