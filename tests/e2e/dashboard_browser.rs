@@ -497,13 +497,19 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
         .goto(&format!("{base}/#/jobs/{}", second.id))
         .await
         .expect("job page");
-    let cancel = client
-        .wait()
-        .at_most(Duration::from_secs(10))
-        .for_element(Locator::Css("#job-cancel"))
-        .await
-        .expect("the uploader's cancel control");
-    cancel.click().await.expect("cancel");
+    wait_for(
+        &client,
+        "return !!document.getElementById('job-cancel');",
+        Duration::from_secs(10),
+        "the uploader's cancel control",
+    )
+    .await;
+    // Clicked in the page: the job's events may redraw the page between a look-up and a click.
+    eval(
+        &client,
+        "document.getElementById('job-cancel').click(); return true;",
+    )
+    .await;
     wait_for(
         &client,
         "const s = document.getElementById('job-state'); return !!s && (s.dataset.state === 'cancelled' || s.textContent.includes('cancel requested'));",

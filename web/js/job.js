@@ -79,12 +79,22 @@ export function showJob(view, id) {
         el("dt", {}, "Took"), el("dd", {}, job.started_at ? duration(job.started_at, job.finished_at) : "—"),
       ),
     );
-    controls.replaceChildren();
-    if (session.canWrite && !TERMINAL.has(job.state)) {
-      controls.append(el("button", { type: "button", id: "job-cancel", onclick: () => act("cancel") }, "Cancel job"));
-    }
-    if (session.canWrite && (job.state === "failed" || job.state === "cancelled")) {
-      controls.append(el("button", { type: "button", id: "job-retry", onclick: () => act("retry") }, "Retry job"));
+    // Rebuilt only when the set of controls changes, so keyboard focus stays put.
+    const wanted = [
+      session.canWrite && !TERMINAL.has(job.state) && !job.cancel_requested ? "cancel" : null,
+      session.canWrite && (job.state === "failed" || job.state === "cancelled") ? "retry" : null,
+    ].filter(Boolean);
+    if (controls.dataset.shown !== wanted.join(",")) {
+      controls.dataset.shown = wanted.join(",");
+      controls.replaceChildren(
+        ...wanted.map((action) =>
+          el(
+            "button",
+            { type: "button", id: `job-${action}`, onclick: () => act(action) },
+            action === "cancel" ? "Cancel job" : "Retry job",
+          ),
+        ),
+      );
     }
     if (job.last_error && job.state !== "succeeded") {
       failure.hidden = false;
