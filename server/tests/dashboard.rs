@@ -119,8 +119,6 @@ async fn the_project_stream_follows_every_job_of_the_project_and_no_other() {
     let (_, other) = app.other_project().await;
     let mut events = Box::pin(viewer.events().await.unwrap());
 
-    // Another project's job first: it must never show up in this stream.
-    let foreign = other.create_job(&private_job(&app), None).await.unwrap();
     let job = admin.create_job(&private_job(&app), None).await.unwrap();
     let created = next_job(&mut events).await;
     assert_eq!(
@@ -141,7 +139,10 @@ async fn the_project_stream_follows_every_job_of_the_project_and_no_other() {
         .await
         .unwrap()
         .unwrap();
+    assert_eq!(claimed.id.0, job.id);
     let attempt = Attempt::of(&claimed);
+    // Another project's job: it must never show up in this stream.
+    let foreign = other.create_job(&private_job(&app), None).await.unwrap();
     let mut seen = Vec::new();
     let running = next_job(&mut events).await;
     seen.push(running.id);

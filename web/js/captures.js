@@ -15,7 +15,7 @@ export function capture(id) {
 /** Elements naming the captures (their names once known, their ids until then). */
 export function captureNames(ids) {
   return (ids || []).map((id) => {
-    const node = el("span", { class: "capture", title: id, "data-capture": id }, id.slice(0, 8));
+    const node = el("span", { class: "capture", title: id, "data-capture": id }, id.slice(-8));
     capture(id).then((c) => {
       if (c) node.textContent = c.name;
     });

@@ -74,9 +74,10 @@ export function stateBadge(state) {
   return el("span", { class: `state state-${state}`, "data-state": state }, state);
 }
 
-/** The first 8 characters of an id, the whole in the tooltip. */
+/** The last 8 characters of an id (ids are UUID v7: their start is the creation time, alike
+ * for jobs made together), the whole in the tooltip. */
 export function shortId(id) {
-  return el("code", { title: id }, id.slice(0, 8));
+  return el("code", { title: id }, id.slice(-8));
 }
 
 /** Every string under a `warnings` key of `value`, however deep. */

@@ -182,7 +182,7 @@ export function showJob(view, id) {
       el("td", {}, captureNames(child.captures)),
       el("td", {}, stateBadge(child.state)),
       el("td", {}, child.stage || "—"),
-      el("td", {}, progressBar(child.progress, `Progress of job ${child.id.slice(0, 8)}`), " ", percent(child.progress)),
+      el("td", {}, progressBar(child.progress, `Progress of job ${child.id.slice(-8)}`), " ", percent(child.progress)),
     );
     childrenCard.hidden = false;
   }

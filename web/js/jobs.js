@@ -163,7 +163,7 @@ export function showJobs(view) {
       el(
         "td",
         { class: "progress" },
-        progressBar(job.progress, `Progress of job ${job.id.slice(0, 8)}`),
+        progressBar(job.progress, `Progress of job ${job.id.slice(-8)}`),
         " ",
         percent(job.progress),
       ),

@@ -235,7 +235,7 @@ export function showUpload(view) {
       el(
         "li",
         {},
-        el("label", {}, el("input", { type: "checkbox", value: c.id, "data-kind": c.kind, checked: made.includes(c.id) }), ` ${c.name} (${c.kind}) `, el("code", { class: "muted" }, c.id.slice(0, 8))),
+        el("label", {}, el("input", { type: "checkbox", value: c.id, "data-kind": c.kind, checked: made.includes(c.id) }), ` ${c.name} (${c.kind}) `, el("code", { class: "muted" }, c.id.slice(-8))),
       ),
     );
     const jobKind = el("select", { id: "job-kind" }, el("option", { value: "rectify" }, "rectify each aerial capture"), el("option", { value: "survey" }, "survey: rectify, align and compare them all"));
