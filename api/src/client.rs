@@ -172,6 +172,7 @@ impl Client {
         let body = TokenCreate {
             role,
             name: name.to_owned(),
+            expires_in_s: None,
         };
         self.json(self.request(Method::POST, "/v1/tokens").json(&body))
             .await

@@ -35,7 +35,7 @@ pub const REQUEST_ID: &str = "x-request-id";
     modifiers(&BearerAuth),
     security(("bearer" = [])),
     components(schemas(
-        Role, Problem, ItemProblem, Project, ProjectCreate, ProjectCreated, ProjectList,
+        Role, Problem, ProblemLimit, ItemProblem, Project, ProjectCreate, ProjectCreated, ProjectList,
         TokenInfo, TokenCreate, TokenCreated, TokenList, UploadInfo, CaptureKind, CaptureState,
         CaptureFileRef, CaptureCreate, CaptureFile, Capture, CaptureList, JobState,
         StageProgress, JobError, Job, JobCreate, JobList, LogLine, JobLog, Artifact, ArtifactList, Health,

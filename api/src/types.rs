@@ -75,6 +75,20 @@ pub struct Problem {
     /// Per-item problems (per file of a capture, per field of a request).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub errors: Vec<ItemProblem>,
+    /// The limit the request ran into, when a limit refused it (a quota, free disk space, a
+    /// cap on connections or event streams).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub limit: Option<ProblemLimit>,
+}
+
+/// A limit that refused a request: which one, and its value.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct ProblemLimit {
+    /// The limit's name, as the server's configuration calls it (`project_quota_bytes`,
+    /// `disk_free_bytes`, `max_connections`, `max_event_streams_per_token`, ...).
+    pub name: String,
+    /// The limit's value, in the unit its name says (bytes, or a count).
+    pub value: u64,
 }
 
 fn about_blank() -> String {
@@ -120,6 +134,12 @@ pub struct TokenInfo {
     pub role: Role,
     pub name: String,
     pub created_at: DateTime<Utc>,
+    /// When the token stops working; absent for never.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expires_at: Option<DateTime<Utc>>,
+    /// When it last authenticated a request (to the minute); absent if never.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub last_used_at: Option<DateTime<Utc>>,
 }
 
 /// Body of `POST /v1/tokens`.
@@ -129,6 +149,9 @@ pub struct TokenCreate {
     /// A label for people (who or what uses the token).
     #[serde(default)]
     pub name: String,
+    /// Seconds until the token stops working (1 to 10 years' worth); absent for never.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expires_in_s: Option<u64>,
 }
 
 /// A new token: `token` is the bearer secret, shown only in this answer.

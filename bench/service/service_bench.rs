@@ -185,6 +185,7 @@ async fn main() {
             project_id: project.id,
             role: Role::Uploader,
             label: "bench".into(),
+            expires_at: None,
         })
         .await
         .unwrap()

@@ -3,7 +3,8 @@
 //! local folder, one in-process worker), creates a token, submits the capture through the API
 //! (`flyscan submit`), waits for the rectification, downloads the results and says where they
 //! and the service are. Each step is the real command run as a child process, so the demo
-//! exercises exactly what a user runs.
+//! exercises exactly what a user runs. The admin token reaches the child through its
+//! environment and the user through a file only they can read, never a command line.
 
 use anyhow::{Context as _, bail};
 use clap::Args;
@@ -100,12 +101,13 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         std::fs::remove_dir_all(&results)?;
     }
     let url = format!("http://{listen}");
+    // The token goes to the child in its environment, never on its command line (which any
+    // user of the machine can read in the process list).
     let status = Command::new(&exe)
-        .args([
-            "submit", "--server", &url, "--token", &token, "--watch", "-o",
-        ])
+        .args(["submit", "--server", &url, "--watch", "-o"])
         .arg(&results)
         .arg(&capture)
+        .env("FLYSCAN_TOKEN", &token)
         .status()
         .context("run flyscan submit")?;
     if !status.success() {
@@ -115,7 +117,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     println!("results:  {}", results.display());
     println!("capture:  {} (truth in truth/)", capture.display());
     println!("service:  {url} (API docs {url}/docs, OpenAPI {url}/openapi.json)");
-    println!("token:    {token}");
+    let token_file = write_private(&data.join("token"), &token)?;
+    println!(
+        "token:    in {} (readable by you only; FLYSCAN_TOKEN=$(cat {}) flyscan submit ...)",
+        token_file.display(),
+        token_file.display()
+    );
     println!(
         "score it: flyscan eval {} --truth {} --capture {}",
         results.display(),
@@ -160,6 +167,28 @@ fn create_token(exe: &Path, service_data: &Path) -> anyhow::Result<String> {
     Ok(token)
 }
 
+/// Writes `secret` to `path` readable and writable by the owner only (0600 on Unix).
+fn write_private(path: &Path, secret: &str) -> anyhow::Result<PathBuf> {
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt as _;
+        options.mode(0o600);
+    }
+    let mut file = options
+        .open(path)
+        .with_context(|| format!("write {}", path.display()))?;
+    #[cfg(unix)]
+    {
+        // An older file keeps its mode through `open`: set it.
+        use std::os::unix::fs::PermissionsExt as _;
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+    }
+    writeln!(file, "{secret}")?;
+    Ok(path.to_owned())
+}
+
 fn free_local_port() -> anyhow::Result<SocketAddr> {
     let listener = TcpListener::bind("127.0.0.1:0").context("find a free port")?;
     Ok(listener.local_addr()?)
@@ -188,5 +217,25 @@ fn wait_healthy(addr: SocketAddr, child: &mut Child) -> anyhow::Result<()> {
             bail!("flyscan serve did not become healthy within 60 s");
         }
         std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[cfg(unix)]
+    #[test]
+    fn the_token_file_is_readable_by_its_owner_only() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("token");
+        std::fs::write(&path, "old").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        write_private(&path, "fs_secret").unwrap();
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        assert_eq!(std::fs::read_to_string(&path).unwrap().trim(), "fs_secret");
     }
 }

@@ -463,6 +463,7 @@ mod tests {
             retryable: false,
             request_id: None,
             errors: vec![],
+            limit: None,
         };
         let failure: Failure = ClientError::Problem(Box::new(problem)).into();
         assert_eq!(failure.code, exit::REJECTED);

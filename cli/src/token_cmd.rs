@@ -77,6 +77,7 @@ async fn create(args: CreateArgs) -> anyhow::Result<()> {
             project_id: project.id,
             role: args.role,
             label: args.label,
+            expires_at: None,
         })
         .await?;
     eprintln!(

@@ -226,8 +226,8 @@ impl Running {
     }
 }
 
-/// Binds `addr` and serves `state` until `shutdown` resolves, running upload expiry and the
-/// archive unpacker beside.
+/// Binds `addr` and serves `state` until `shutdown` resolves (then stops within the shutdown
+/// grace, event streams included), running upload expiry and the archive unpacker beside.
 pub async fn start(
     addr: SocketAddr,
     state: AppState,
@@ -240,16 +240,9 @@ pub async fn start(
         Duration::from_secs(60),
     ));
     let unpacker = tokio::spawn(crate::unpacker::unpack_loop(state.clone()));
-    // Before routing: a method override changes which route a request takes.
-    let app = tower::Layer::layer(
-        &tower::util::MapRequestLayer::new(crate::cors::method_override),
-        router(state),
-    );
-    let task = tokio::spawn(async move {
-        axum::serve(listener, axum::ServiceExt::into_make_service(app))
-            .with_graceful_shutdown(shutdown)
-            .await
-    });
+    let limits = state.limits.connections;
+    let app = router(state.clone());
+    let task = tokio::spawn(crate::serve::serve(listener, app, state, limits, shutdown));
     tracing::info!(%addr, "listening");
     Ok(Running {
         addr,

@@ -58,32 +58,38 @@ pub fn role_to_store(role: Role) -> flyscan_store::Role {
     }
 }
 
+/// The bearer secret of a request (401 when there is none).
+fn bearer(parts: &Parts) -> Result<&str, ApiError> {
+    let value = parts
+        .headers
+        .get(header::AUTHORIZATION)
+        .ok_or_else(|| ApiError::Unauthorized("send `Authorization: Bearer <token>`".into()))?;
+    let text = value
+        .to_str()
+        .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
+    let secret = text
+        .strip_prefix("Bearer ")
+        .or_else(|| text.strip_prefix("bearer "))
+        .map(str::trim)
+        .filter(|secret| !secret.is_empty())
+        .ok_or_else(|| ApiError::Unauthorized("the Authorization scheme must be Bearer".into()))?;
+    if secret.len() > 256 {
+        return Err(ApiError::Unauthorized("unknown or revoked token".into()));
+    }
+    Ok(secret)
+}
+
 impl FromRequestParts<AppState> for Caller {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
-        let value = parts
-            .headers
-            .get(header::AUTHORIZATION)
-            .ok_or_else(|| ApiError::Unauthorized("send `Authorization: Bearer <token>`".into()))?;
-        let text = value
-            .to_str()
-            .map_err(|_| ApiError::Unauthorized("the Authorization header is not text".into()))?;
-        let secret = text
-            .strip_prefix("Bearer ")
-            .or_else(|| text.strip_prefix("bearer "))
-            .map(str::trim)
-            .filter(|secret| !secret.is_empty())
-            .ok_or_else(|| {
-                ApiError::Unauthorized("the Authorization scheme must be Bearer".into())
-            })?;
-        if secret.len() > 256 {
-            return Err(ApiError::Unauthorized("unknown or revoked token".into()));
-        }
+        let secret = bearer(parts)?;
         let principal: Principal = match state.store.token_authenticate(secret).await {
             Ok(principal) => principal,
             Err(StoreError::NotFound { .. }) => {
-                return Err(ApiError::Unauthorized("unknown or revoked token".into()));
+                return Err(ApiError::Unauthorized(
+                    "unknown, expired or revoked token".into(),
+                ));
             }
             Err(other) => return Err(other.into()),
         };
@@ -93,5 +99,56 @@ impl FromRequestParts<AppState> for Caller {
             project_name: principal.project_name,
             role: role_to_api(principal.role),
         })
+    }
+}
+
+/// The operator, authenticated by the server's operator credential
+/// (`FLYSCAN_OPERATOR_TOKEN`): operations across projects (creating projects, the queue in
+/// `/metrics`). A project's token is refused (403) however high its role.
+#[derive(Debug, Clone, Copy)]
+pub struct Operator;
+
+impl FromRequestParts<AppState> for Operator {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let secret = bearer(parts)?;
+        if let Some(operator) = &state.limits.operator
+            && operator.matches(secret)
+        {
+            return Ok(Operator);
+        }
+        // A project token gets 403 (it is known, it may not do this); anything else 401.
+        match state.store.token_authenticate(secret).await {
+            Ok(_) => Err(ApiError::Forbidden(if state.limits.operator.is_some() {
+                "this needs the operator credential, not a project's token".into()
+            } else {
+                "this needs the operator credential, and this server has none configured \
+                 (FLYSCAN_OPERATOR_TOKEN)"
+                    .into()
+            })),
+            Err(StoreError::NotFound { .. }) => Err(ApiError::Unauthorized(
+                "unknown, expired or revoked token".into(),
+            )),
+            Err(other) => Err(other.into()),
+        }
+    }
+}
+
+/// The operator if the request carries the operator credential, else None (never a refusal).
+pub struct MaybeOperator(pub Option<Operator>);
+
+impl FromRequestParts<AppState> for MaybeOperator {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &AppState,
+    ) -> Result<Self, std::convert::Infallible> {
+        let found = bearer(parts)
+            .ok()
+            .zip(state.limits.operator.as_ref())
+            .is_some_and(|(secret, operator)| operator.matches(secret));
+        Ok(MaybeOperator(found.then_some(Operator)))
     }
 }

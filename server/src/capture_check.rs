@@ -18,7 +18,8 @@ pub use flyscan_layout::{SCAN_FILES, check_path};
 const MAX_RIG_BYTES: u64 = 1 << 20;
 /// Largest `frames.csv` accepted.
 const MAX_FRAMES_CSV_BYTES: u64 = 64 << 20;
-/// Largest unpacked/packed ratio of one zip entry above 1 MiB (zip bombs).
+/// Largest unpacked/packed ratio of one zip entry above 1 MiB, and of a whole archive that
+/// unpacks to more than 1 MiB (zip bombs, of one big entry or of many small ones).
 const MAX_COMPRESSION_RATIO: u64 = 200;
 
 /// Checks that a capture's files form a capture folder: one scan file, and for an aerial
@@ -122,8 +123,23 @@ pub fn sniff_archive(path: &Path) -> std::io::Result<Option<ArchiveKind>> {
 /// Limits on an untrusted archive.
 #[derive(Debug, Clone, Copy)]
 pub struct ArchiveLimits {
+    /// Largest total unpacked size, in bytes.
     pub max_total_bytes: u64,
+    /// Most files (directories are not counted).
     pub max_entries: usize,
+}
+
+/// What an archive declares it unpacks to, checked against the limits before anything is
+/// written: the free-space check uses `unpacked_bytes`, and unpacking then holds the archive
+/// to it (declarations lie: every entry is cut off one byte past its declared size).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Declared {
+    /// Regular files in the archive.
+    pub entries: usize,
+    /// Sum of the files' declared sizes.
+    pub unpacked_bytes: u64,
+    /// Size of the archive file itself.
+    pub archive_bytes: u64,
 }
 
 /// One unpacked file.
@@ -152,9 +168,87 @@ fn refuse(path: impl Into<String>, message: impl Into<String>) -> ArchiveRefusal
     }
 }
 
-/// Unpacks an archive into `out` (an empty folder) after checking every entry, answering the
-/// files with their sizes and SHA-256. One top-level folder shared by every entry (as `tar
-/// -c capture/` makes) is stripped. Blocking: call from `spawn_blocking`.
+/// Adds up declared entries against the limits: the count, the total, and the compression
+/// ratio of the whole archive (many small entries of zeros are as much a bomb as one big one).
+struct Tally {
+    limits: ArchiveLimits,
+    archive_bytes: u64,
+    entries: usize,
+    unpacked_bytes: u64,
+}
+
+impl Tally {
+    fn new(limits: ArchiveLimits, archive_bytes: u64) -> Self {
+        Tally {
+            limits,
+            archive_bytes,
+            entries: 0,
+            unpacked_bytes: 0,
+        }
+    }
+
+    /// Counts one file of `size` declared bytes.
+    fn add(&mut self, size: u64) -> Result<(), ArchiveRefusal> {
+        self.entries += 1;
+        if self.entries > self.limits.max_entries {
+            return Err(refuse(
+                "",
+                format!("more than {} entries", self.limits.max_entries),
+            ));
+        }
+        self.unpacked_bytes = self.unpacked_bytes.saturating_add(size);
+        if self.unpacked_bytes > self.limits.max_total_bytes {
+            return Err(refuse(
+                "",
+                format!("unpacks to more than {} bytes", self.limits.max_total_bytes),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The whole archive's ratio, once every entry is counted.
+    fn finish(self) -> Result<Declared, ArchiveRefusal> {
+        if self.unpacked_bytes > RATIO_FREE_BYTES
+            && self.unpacked_bytes / self.archive_bytes.max(1) > MAX_COMPRESSION_RATIO
+        {
+            return Err(refuse(
+                "",
+                format!(
+                    "unpacks to {} bytes from {}: compressed suspiciously well (a zip bomb?)",
+                    self.unpacked_bytes, self.archive_bytes
+                ),
+            ));
+        }
+        Ok(Declared {
+            entries: self.entries,
+            unpacked_bytes: self.unpacked_bytes,
+            archive_bytes: self.archive_bytes,
+        })
+    }
+}
+
+/// Unpacked bytes below which an archive's ratio is not checked (a few small text files
+/// compress well and harm nobody).
+const RATIO_FREE_BYTES: u64 = 1 << 20;
+
+/// Checks every entry of an archive without writing anything (names, links, count, declared
+/// total, compression ratio) and answers what it declares. Blocking.
+pub fn declared(
+    archive: &Path,
+    kind: ArchiveKind,
+    limits: ArchiveLimits,
+) -> Result<Declared, ArchiveRefusal> {
+    match kind {
+        ArchiveKind::Zip => Ok(plan_zip(archive, limits)?.0),
+        ArchiveKind::Tar => plan_tar(archive, limits),
+    }
+}
+
+/// Unpacks an archive into `out` (an empty folder) after checking every entry (see
+/// [`declared`]), answering the files with their sizes and SHA-256. While writing, no entry
+/// may exceed its declared size, so the total stays within the declared total. One top-level
+/// folder shared by every entry (as `tar -c capture/` makes) is stripped. Blocking: call from
+/// `spawn_blocking`.
 pub fn unpack(
     archive: &Path,
     kind: ArchiveKind,
@@ -163,7 +257,10 @@ pub fn unpack(
 ) -> Result<Vec<Unpacked>, ArchiveRefusal> {
     let mut files = match kind {
         ArchiveKind::Zip => unpack_zip(archive, out, limits)?,
-        ArchiveKind::Tar => unpack_tar(archive, out, limits)?,
+        ArchiveKind::Tar => {
+            let declared = plan_tar(archive, limits)?;
+            unpack_tar(archive, out, declared)?
+        }
     };
     // Strip one shared top-level folder.
     let prefix = files
@@ -197,8 +294,14 @@ fn copy_checked(
     if let Some(parent) = dest.parent() {
         std::fs::create_dir_all(parent).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
     }
-    let mut file =
-        std::fs::File::create(dest).map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
+    if dest.exists() {
+        return Err(refuse(name, "appears twice in the archive"));
+    }
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(dest)
+        .map_err(|e| refuse(name, format!("cannot unpack: {e}")))?;
     let mut hasher = sha2::Sha256::new();
     let mut limited = reader.take(declared + 1);
     let mut buffer = vec![0u8; 1 << 20];
@@ -221,23 +324,36 @@ fn copy_checked(
     Ok((total, hex::encode(hasher.finalize())))
 }
 
-fn unpack_zip(
+fn archive_len(archive: &Path) -> Result<u64, ArchiveRefusal> {
+    std::fs::metadata(archive)
+        .map(|m| m.len())
+        .map_err(|e| refuse("", format!("cannot read the archive: {e}")))
+}
+
+fn open_zip(
     archive: &Path,
-    out: &Path,
-    limits: ArchiveLimits,
-) -> Result<Vec<Unpacked>, ArchiveRefusal> {
+) -> Result<zip::ZipArchive<std::io::BufReader<std::fs::File>>, ArchiveRefusal> {
     let file = std::fs::File::open(archive)
         .map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
-    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
-        .map_err(|e| refuse("", format!("not a readable zip: {e}")))?;
-    if zip.len() > limits.max_entries {
+    zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| refuse("", format!("not a readable zip: {e}")))
+}
+
+/// Checks a zip's central directory: answers what it declares and the files to unpack
+/// (index, path, declared size).
+fn plan_zip(
+    archive: &Path,
+    limits: ArchiveLimits,
+) -> Result<(Declared, Vec<(usize, String, u64)>), ArchiveRefusal> {
+    let mut zip = open_zip(archive)?;
+    if zip.len() > limits.max_entries.saturating_mul(2).saturating_add(16) {
+        // Directories are not counted, but a directory per file is the most a capture has.
         return Err(refuse(
             "",
             format!("more than {} entries", limits.max_entries),
         ));
     }
-    // Check every entry before writing anything.
-    let mut total = 0u64;
+    let mut tally = Tally::new(limits, archive_len(archive)?);
     let mut plan = Vec::new();
     for index in 0..zip.len() {
         let entry = zip
@@ -247,14 +363,14 @@ fn unpack_zip(
             .name()
             .map_err(|e| refuse("", format!("zip entry {index} has a bad name: {e}")))?
             .into_owned();
-        if entry.is_dir() {
-            continue;
-        }
         if entry.is_symlink() {
             return Err(refuse(
                 raw_name,
                 "links are not allowed in a capture archive",
             ));
+        }
+        if entry.is_dir() {
+            continue;
         }
         let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m.to_string()))?;
         let size = entry.size();
@@ -265,15 +381,20 @@ fn unpack_zip(
                 "compressed suspiciously well (a zip bomb?)",
             ));
         }
-        total = total.saturating_add(size);
-        if total > limits.max_total_bytes {
-            return Err(refuse(
-                "",
-                format!("unpacks to more than {} bytes", limits.max_total_bytes),
-            ));
-        }
+        tally.add(size)?;
         plan.push((index, path, size));
     }
+    Ok((tally.finish()?, plan))
+}
+
+fn unpack_zip(
+    archive: &Path,
+    out: &Path,
+    limits: ArchiveLimits,
+) -> Result<Vec<Unpacked>, ArchiveRefusal> {
+    let (declared, plan) = plan_zip(archive, limits)?;
+    let mut zip = open_zip(archive)?;
+    let mut written_total = 0u64;
     let mut files = Vec::new();
     for (index, path, size) in plan {
         let mut entry = zip
@@ -281,6 +402,10 @@ fn unpack_zip(
             .map_err(|e| refuse(&path, format!("cannot read the entry: {e}")))?;
         let dest = out.join(&path);
         let (written, sha256) = copy_checked(&mut entry, &dest, size, &path)?;
+        written_total += written;
+        if written_total > declared.unpacked_bytes {
+            return Err(refuse("", "unpacks to more than it declares"));
+        }
         files.push(Unpacked {
             path,
             file: dest,
@@ -291,53 +416,84 @@ fn unpack_zip(
     Ok(files)
 }
 
+fn open_tar(
+    archive: &Path,
+) -> Result<tar::Archive<std::io::BufReader<std::fs::File>>, ArchiveRefusal> {
+    let file = std::fs::File::open(archive)
+        .map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
+    Ok(tar::Archive::new(std::io::BufReader::new(file)))
+}
+
+/// Whether a tar entry is skipped (directories and pax headers); a refusal for anything but
+/// a regular file (links, devices, sparse files).
+fn tar_entry_kind(
+    entry: &tar::Entry<'_, std::io::BufReader<std::fs::File>>,
+    raw_name: &str,
+) -> Result<bool, ArchiveRefusal> {
+    let kind = entry.header().entry_type();
+    if kind.is_dir() || kind.is_pax_global_extensions() || kind.is_pax_local_extensions() {
+        return Ok(true);
+    }
+    if !kind.is_file() {
+        return Err(refuse(
+            raw_name,
+            "only regular files are allowed in a capture archive",
+        ));
+    }
+    Ok(false)
+}
+
+/// Reads a tar's headers (seeking past the contents) and answers what it declares.
+fn plan_tar(archive: &Path, limits: ArchiveLimits) -> Result<Declared, ArchiveRefusal> {
+    let mut tally = Tally::new(limits, archive_len(archive)?);
+    let mut tar = open_tar(archive)?;
+    let entries = tar
+        .entries_with_seek()
+        .map_err(|e| refuse("", format!("not a readable tar: {e}")))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| refuse("", format!("corrupt tar entry: {e}")))?;
+        let raw_name = String::from_utf8_lossy(&entry.path_bytes()).into_owned();
+        if tar_entry_kind(&entry, &raw_name)? {
+            continue;
+        }
+        check_path(&raw_name).map_err(|m| refuse(&raw_name, m.to_string()))?;
+        tally.add(entry.size())?;
+    }
+    tally.finish()
+}
+
 fn unpack_tar(
     archive: &Path,
     out: &Path,
-    limits: ArchiveLimits,
+    declared: Declared,
 ) -> Result<Vec<Unpacked>, ArchiveRefusal> {
-    let file = std::fs::File::open(archive)
-        .map_err(|e| refuse("", format!("cannot read the archive: {e}")))?;
-    let mut tar = tar::Archive::new(std::io::BufReader::new(file));
+    let mut tar = open_tar(archive)?;
     let entries = tar
         .entries()
         .map_err(|e| refuse("", format!("not a readable tar: {e}")))?;
-    let mut total = 0u64;
     let mut count = 0usize;
+    let mut written_total = 0u64;
     let mut files = Vec::new();
     for entry in entries {
         let mut entry = entry.map_err(|e| refuse("", format!("corrupt tar entry: {e}")))?;
         let raw_name = String::from_utf8_lossy(&entry.path_bytes()).into_owned();
-        let kind = entry.header().entry_type();
-        if kind.is_dir() || kind.is_pax_global_extensions() || kind.is_pax_local_extensions() {
+        if tar_entry_kind(&entry, &raw_name)? {
             continue;
         }
-        if !kind.is_file() {
-            return Err(refuse(
-                raw_name,
-                "only regular files are allowed in a capture archive",
-            ));
-        }
         count += 1;
-        if count > limits.max_entries {
-            return Err(refuse(
-                "",
-                format!("more than {} entries", limits.max_entries),
-            ));
+        if count > declared.entries {
+            return Err(refuse("", "holds more entries than it declares"));
         }
         let path = check_path(&raw_name).map_err(|m| refuse(&raw_name, m.to_string()))?;
         let size = entry.size();
-        total = total.saturating_add(size);
-        if total > limits.max_total_bytes {
-            return Err(refuse(
-                "",
-                format!("unpacks to more than {} bytes", limits.max_total_bytes),
-            ));
-        }
         let dest = out.join(&path);
         let (written, sha256) = copy_checked(&mut entry, &dest, size, &path)?;
         if written != size {
             return Err(refuse(&path, "is shorter than its header says"));
+        }
+        written_total += written;
+        if written_total > declared.unpacked_bytes {
+            return Err(refuse("", "unpacks to more than it declares"));
         }
         files.push(Unpacked {
             path,
@@ -476,5 +632,198 @@ mod tests {
             refusal.problems[0].message.contains("zip bomb"),
             "{refusal:?}"
         );
+    }
+
+    fn zip_with(entries: &[(&str, &[u8])]) -> tempfile::NamedTempFile {
+        let file = tempfile::NamedTempFile::new().unwrap();
+        let mut writer = zip::ZipWriter::new(file.reopen().unwrap());
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated);
+        for (name, data) in entries {
+            writer.start_file(*name, options).unwrap();
+            writer.write_all(data).unwrap();
+        }
+        writer.finish().unwrap();
+        file
+    }
+
+    const ROOMY: ArchiveLimits = ArchiveLimits {
+        max_total_bytes: 1 << 30,
+        max_entries: 1000,
+    };
+
+    fn is_empty_dir(path: &Path) -> bool {
+        std::fs::read_dir(path).map_or(true, |mut d| d.next().is_none())
+    }
+
+    #[test]
+    fn many_small_entries_of_zeros_are_a_bomb_too() {
+        // 64 entries of 1 MiB of zeros: no entry is over 1 MiB, the whole is ≈ 1000:1.
+        let zeros = vec![0u8; 1 << 20];
+        let names: Vec<String> = (0..64).map(|i| format!("frames/{i:03}.jpg")).collect();
+        let entries: Vec<(&str, &[u8])> = names
+            .iter()
+            .map(|n| (n.as_str(), zeros.as_slice()))
+            .collect();
+        let archive = zip_with(&entries);
+        assert!(std::fs::metadata(archive.path()).unwrap().len() < 200 << 10);
+        let refusal = declared(archive.path(), ArchiveKind::Zip, ROOMY).unwrap_err();
+        assert!(
+            refusal.problems[0].message.contains("zip bomb"),
+            "{refusal:?}"
+        );
+        let out = tempfile::tempdir().unwrap();
+        assert!(unpack(archive.path(), ArchiveKind::Zip, out.path(), ROOMY).is_err());
+        assert!(
+            is_empty_dir(out.path()),
+            "nothing is written before the check"
+        );
+        // The same files with incompressible content pass and are declared in full.
+        let noise: Vec<Vec<u8>> = (0..64u64)
+            .map(|seed| {
+                let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+                (0..(16 << 10))
+                    .map(|_| {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        (state >> 24) as u8
+                    })
+                    .collect()
+            })
+            .collect();
+        let entries: Vec<(&str, &[u8])> = names
+            .iter()
+            .zip(&noise)
+            .map(|(n, d)| (n.as_str(), d.as_slice()))
+            .collect();
+        let archive = zip_with(&entries);
+        let found = declared(archive.path(), ArchiveKind::Zip, ROOMY).unwrap();
+        assert_eq!((found.entries, found.unpacked_bytes), (64, 64 * (16 << 10)));
+    }
+
+    #[test]
+    fn entry_count_and_total_are_bounded_for_zip_and_tar() {
+        let small = ArchiveLimits {
+            max_total_bytes: 1000,
+            max_entries: 5,
+        };
+        let names: Vec<String> = (0..6).map(|i| format!("f{i}")).collect();
+        let entries: Vec<(&str, &[u8])> = names.iter().map(|n| (n.as_str(), &b"x"[..])).collect();
+        let out = tempfile::tempdir().unwrap();
+        for (kind, archive) in [
+            (ArchiveKind::Zip, zip_with(&entries)),
+            (ArchiveKind::Tar, tar_with(&entries)),
+        ] {
+            let refusal = declared(archive.path(), kind, small).unwrap_err();
+            assert!(
+                refusal.problems[0].message.contains("more than 5 entries"),
+                "{kind:?}"
+            );
+            assert!(unpack(archive.path(), kind, out.path(), small).is_err());
+        }
+        let big = vec![7u8; 600];
+        let two: [(&str, &[u8]); 2] = [("a", &big), ("b", &big)];
+        for (kind, archive) in [
+            (ArchiveKind::Zip, zip_with(&two)),
+            (ArchiveKind::Tar, tar_with(&two)),
+        ] {
+            let refusal = declared(archive.path(), kind, small).unwrap_err();
+            assert!(
+                refusal.problems[0].message.contains("more than 1000 bytes"),
+                "{kind:?}: {refusal:?}"
+            );
+        }
+        assert!(is_empty_dir(out.path()));
+    }
+
+    #[test]
+    fn a_tar_whose_header_lies_about_its_size_is_refused() {
+        // A header claiming 1 GiB with 10 bytes of data behind it (a truncated or forged tar).
+        let file = tempfile::NamedTempFile::new().unwrap();
+        let mut header = tar::Header::new_gnu();
+        header.set_path("scan.e57").unwrap();
+        header.set_size(1 << 30);
+        header.set_mode(0o644);
+        header.set_entry_type(tar::EntryType::Regular);
+        header.set_cksum();
+        let mut bytes = header.as_bytes().to_vec();
+        bytes.extend_from_slice(&[1u8; 512]);
+        std::fs::write(file.path(), &bytes).unwrap();
+        let out = tempfile::tempdir().unwrap();
+        let unpacked = unpack(file.path(), ArchiveKind::Tar, out.path(), ROOMY);
+        assert!(unpacked.is_err(), "{unpacked:?}");
+        // Sparse and device entries are not regular files.
+        let file = tempfile::NamedTempFile::new().unwrap();
+        let mut builder = tar::Builder::new(file.reopen().unwrap());
+        let mut header = tar::Header::new_gnu();
+        header.set_path("scan.e57").unwrap();
+        header.set_size(0);
+        header.set_entry_type(tar::EntryType::GNUSparse);
+        header.set_cksum();
+        builder.append(&header, &[][..]).unwrap();
+        builder.finish().unwrap();
+        let out = tempfile::tempdir().unwrap();
+        assert!(unpack(file.path(), ArchiveKind::Tar, out.path(), ROOMY).is_err());
+        assert!(is_empty_dir(out.path()));
+    }
+
+    #[test]
+    fn traversal_absolute_and_link_names_are_refused_in_zip_and_tar() {
+        for name in [
+            "../evil",
+            "a/../../evil",
+            "/etc/evil",
+            "a\\..\\evil",
+            "c:/evil",
+        ] {
+            for (kind, archive) in [
+                (ArchiveKind::Zip, zip_with(&[(name, b"x")])),
+                (ArchiveKind::Tar, tar_with(&[(name, b"x")])),
+            ] {
+                let out = tempfile::tempdir().unwrap();
+                let refusal = unpack(archive.path(), kind, out.path(), ROOMY).unwrap_err();
+                assert_eq!(refusal.problems[0].path, name, "{kind:?}");
+                assert!(is_empty_dir(out.path()), "{kind:?} {name}");
+            }
+        }
+        // A zip symlink entry.
+        let file = tempfile::NamedTempFile::new().unwrap();
+        {
+            let mut writer = zip::ZipWriter::new(file.reopen().unwrap());
+            writer
+                .add_symlink(
+                    "scan.e57",
+                    "/etc/passwd",
+                    zip::write::SimpleFileOptions::default(),
+                )
+                .unwrap();
+            writer.finish().unwrap();
+        }
+        let refusal = declared(file.path(), ArchiveKind::Zip, ROOMY).unwrap_err();
+        assert!(refusal.problems[0].message.contains("links"), "{refusal:?}");
+        // Tar symlinks and hard links.
+        for kind in [tar::EntryType::Symlink, tar::EntryType::Link] {
+            let file = tempfile::NamedTempFile::new().unwrap();
+            let mut builder = tar::Builder::new(file.reopen().unwrap());
+            let mut header = tar::Header::new_gnu();
+            header.set_path("scan.e57").unwrap();
+            header.set_link_name("/etc/passwd").unwrap();
+            header.set_size(0);
+            header.set_entry_type(kind);
+            header.set_cksum();
+            builder.append(&header, &[][..]).unwrap();
+            builder.finish().unwrap();
+            let refusal = declared(file.path(), ArchiveKind::Tar, ROOMY).unwrap_err();
+            assert!(
+                refusal.problems[0].message.contains("regular files"),
+                "{kind:?}"
+            );
+        }
+        // The same name twice.
+        let archive = tar_with(&[("rig.json", b"{}"), ("./rig.json", b"{}")]);
+        let out = tempfile::tempdir().unwrap();
+        let refusal = unpack(archive.path(), ArchiveKind::Tar, out.path(), ROOMY).unwrap_err();
+        assert!(refusal.problems[0].message.contains("twice"), "{refusal:?}");
     }
 }

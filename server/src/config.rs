@@ -40,12 +40,39 @@ pub struct ServerConfig {
     /// Free bytes that must remain on the data folder's disk after accepting an upload.
     #[arg(long, env = "FLYSCAN_MIN_FREE_BYTES", default_value_t = 1 << 30)]
     pub min_free_bytes: u64,
+    /// Most bytes one project's uploads may hold (active ones by their declared length);
+    /// 0 for no quota.
+    #[arg(long, env = "FLYSCAN_PROJECT_QUOTA_BYTES", default_value_t = 0)]
+    pub project_quota_bytes: u64,
     /// Largest total unpacked size of a capture archive, in bytes.
     #[arg(long, env = "FLYSCAN_MAX_ARCHIVE_BYTES", default_value_t = 64 << 30)]
     pub max_archive_bytes: u64,
     /// Most entries in a capture archive (or files in a capture).
     #[arg(long, env = "FLYSCAN_MAX_CAPTURE_FILES", default_value_t = 100_000)]
     pub max_capture_files: usize,
+    /// Most connections open at once; one more is answered 503 and closed.
+    #[arg(long, env = "FLYSCAN_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Seconds a client has to send a request's headers (and a kept-alive connection may
+    /// sit idle between requests).
+    #[arg(long, env = "FLYSCAN_HEADER_READ_TIMEOUT_S", default_value_t = 10)]
+    pub header_read_timeout_s: u64,
+    /// Seconds requests in flight get to finish after SIGTERM before they are cut off.
+    #[arg(long, env = "FLYSCAN_SHUTDOWN_GRACE_S", default_value_t = 10)]
+    pub shutdown_grace_s: u64,
+    /// Most event streams (`/events`) one token may hold open.
+    #[arg(long, env = "FLYSCAN_MAX_EVENT_STREAMS_PER_TOKEN", default_value_t = 8)]
+    pub max_event_streams_per_token: usize,
+    /// The operator's secret (environment only, never a flag on a command line): creating
+    /// projects and reading `/metrics` need it as the bearer token. Unset: nobody creates
+    /// projects over HTTP (use `flyscan token create`), and `/metrics` leaves out the queue.
+    #[arg(
+        long,
+        env = "FLYSCAN_OPERATOR_TOKEN",
+        hide = true,
+        hide_env_values = true
+    )]
+    pub operator_token: Option<String>,
     /// Origins browsers may call the API from (CORS, for web uploaders such as Uppy or
     /// tus-js-client): `*` for any (the API takes bearer tokens, never cookies), a
     /// comma-separated list, or empty for none.
@@ -68,8 +95,14 @@ impl ServerConfig {
             upload_idle_timeout_s: 60,
             upload_expiry_hours: 24,
             min_free_bytes: 1 << 30,
+            project_quota_bytes: 0,
             max_archive_bytes: 64 << 30,
             max_capture_files: 100_000,
+            max_connections: 1024,
+            header_read_timeout_s: 10,
+            shutdown_grace_s: 10,
+            max_event_streams_per_token: 8,
+            operator_token: None,
             cors_origins: "*".into(),
         }
     }
@@ -83,9 +116,23 @@ impl ServerConfig {
             upload_idle_timeout: Duration::from_secs(self.upload_idle_timeout_s.max(1)),
             upload_expiry: Duration::from_secs(self.upload_expiry_hours.max(1) * 3600),
             min_free_bytes: self.min_free_bytes,
+            project_quota_bytes: Some(self.project_quota_bytes).filter(|&q| q > 0),
             max_archive_bytes: self.max_archive_bytes,
             max_capture_files: self.max_capture_files.max(1),
             part_size: PART_SIZE,
+            max_parts: MAX_PARTS,
+            connections: crate::serve::ConnectionLimits {
+                max_connections: self.max_connections.max(1),
+                header_read_timeout: Duration::from_secs(self.header_read_timeout_s.max(1)),
+                shutdown_grace: Duration::from_secs(self.shutdown_grace_s),
+            },
+            max_event_streams_per_token: self.max_event_streams_per_token.max(1),
+            operator: self
+                .operator_token
+                .as_deref()
+                .map(str::trim)
+                .filter(|t| !t.is_empty())
+                .map(OperatorCredential::new),
             cors_origins: self
                 .cors_origins
                 .split(',')
@@ -100,6 +147,52 @@ impl ServerConfig {
 /// Size of the multipart parts uploads are buffered into: S3's minimum for non-final parts.
 pub const PART_SIZE: usize = 5 << 20;
 
+/// Most parts of one multipart upload (S3's limit).
+pub const MAX_PARTS: u32 = 10_000;
+
+/// The part size of an upload of `length` bytes: at least `configured` and the object
+/// store's `min_part` size, and large enough (in whole MiB) that the upload fits in
+/// `max_parts` parts, so that any length up to `Tus-Max-Size` is reachable. A function of
+/// the upload's length only: every PATCH of an upload, on any server, cuts the same parts.
+pub fn part_size_for(length: u64, configured: usize, min_part: u64, max_parts: u32) -> usize {
+    const MIB: u64 = 1 << 20;
+    let base = (configured as u64).max(min_part).max(1);
+    let max_parts = u64::from(max_parts.max(1));
+    let size = if length.div_ceil(base) <= max_parts {
+        base
+    } else {
+        length.div_ceil(max_parts).div_ceil(MIB).saturating_mul(MIB)
+    };
+    usize::try_from(size).unwrap_or(usize::MAX)
+}
+
+/// The operator's secret, kept as its SHA-256 only.
+#[derive(Clone, PartialEq, Eq)]
+pub struct OperatorCredential([u8; 32]);
+
+impl OperatorCredential {
+    pub fn new(secret: &str) -> Self {
+        use sha2::Digest as _;
+        OperatorCredential(sha2::Sha256::digest(secret.as_bytes()).into())
+    }
+
+    /// Whether `secret` is the operator's (compared in constant time).
+    pub fn matches(&self, secret: &str) -> bool {
+        let other = OperatorCredential::new(secret);
+        self.0
+            .iter()
+            .zip(other.0.iter())
+            .fold(0u8, |acc, (a, b)| acc | (a ^ b))
+            == 0
+    }
+}
+
+impl std::fmt::Debug for OperatorCredential {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("OperatorCredential(..)")
+    }
+}
+
 /// The limits of [`ServerConfig`], as the handlers use them.
 #[derive(Debug, Clone)]
 pub struct Limits {
@@ -109,10 +202,21 @@ pub struct Limits {
     pub upload_idle_timeout: Duration,
     pub upload_expiry: Duration,
     pub min_free_bytes: u64,
+    /// Most bytes one project's uploads may hold; None for no quota.
+    pub project_quota_bytes: Option<u64>,
     pub max_archive_bytes: u64,
     pub max_capture_files: usize,
-    /// Bytes per multipart part (the last part may be smaller).
+    /// Bytes per multipart part at least (the last part may be smaller); larger uploads
+    /// take larger parts ([`part_size_for`]).
     pub part_size: usize,
+    /// Most parts of one upload ([`MAX_PARTS`]; smaller in tests).
+    pub max_parts: u32,
+    /// The accept loop's limits (connections, header-read timeout, shutdown grace).
+    pub connections: crate::serve::ConnectionLimits,
+    /// Most event streams one token may hold open.
+    pub max_event_streams_per_token: usize,
+    /// The operator's credential, if one is configured.
+    pub operator: Option<OperatorCredential>,
     /// Origins allowed by CORS (`*` is any; empty turns CORS off).
     pub cors_origins: Vec<String>,
 }
@@ -154,5 +258,36 @@ mod tests {
         .unwrap();
         assert_eq!(listed.config.limits().cors_origins.len(), 2);
         assert!(Wrapper::try_parse_from(["x", "--listen", "nonsense"]).is_err());
+    }
+
+    #[test]
+    fn part_sizes_reach_the_largest_upload_within_the_part_limit() {
+        const MIB: u64 = 1 << 20;
+        let max = 64u64 << 30;
+        let mut lengths: Vec<u64> = vec![0, 1, 5 * MIB, 48 << 30, 50_000_000_000, max - 1, max];
+        lengths.extend((1..=64).map(|gib: u64| (gib << 30) + 12_345));
+        for length in lengths {
+            let size = part_size_for(length, PART_SIZE, 5 * MIB, MAX_PARTS) as u64;
+            assert!(size >= 5 * MIB, "{length}: {size}");
+            assert_eq!(size % MIB, 0, "{length}: whole MiB");
+            assert!(
+                length.div_ceil(size) <= u64::from(MAX_PARTS),
+                "{length}: {size}"
+            );
+            // Not wastefully large: one MiB less would not fit (or it is the minimum).
+            assert!(size == 5 * MIB || length.div_ceil(size - MIB) > u64::from(MAX_PARTS));
+        }
+        // Up to 50 GiB-ish the parts stay at the minimum, as before.
+        assert_eq!(
+            part_size_for(48 << 30, PART_SIZE, 5 * MIB, MAX_PARTS) as u64,
+            5 * MIB
+        );
+        assert_eq!(
+            part_size_for(max, PART_SIZE, 5 * MIB, MAX_PARTS) as u64,
+            7 * MIB
+        );
+        // A local store takes any size; a test's small parts stay small.
+        assert_eq!(part_size_for(1 << 20, 256 << 10, 1, MAX_PARTS), 256 << 10);
+        assert_eq!(part_size_for(20 * MIB, 0, 5 * MIB, 3) as u64, 7 * MIB);
     }
 }

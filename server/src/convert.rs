@@ -18,6 +18,8 @@ pub fn token(t: store::Token) -> api::TokenInfo {
         role: crate::auth::role_to_api(t.role),
         name: t.label,
         created_at: t.created_at,
+        expires_at: t.expires_at,
+        last_used_at: t.last_used_at,
     }
 }
 

@@ -61,6 +61,17 @@ pub enum ApiError {
     /// Not enough free disk space to accept the upload.
     #[error("{0}")]
     InsufficientStorage(String),
+    /// A limit refused the request; the problem document names it (`limit`).
+    #[error("{detail}")]
+    OverLimit {
+        status: StatusCode,
+        code: &'static str,
+        /// The limit's configuration name.
+        limit: &'static str,
+        value: u64,
+        detail: String,
+        retryable: bool,
+    },
     /// A dependency is temporarily unavailable (logged, retryable).
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -130,6 +141,12 @@ impl ApiError {
                 "insufficient_storage",
                 true,
             ),
+            ApiError::OverLimit {
+                status,
+                code,
+                retryable,
+                ..
+            } => (*status, code, *retryable),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable", true),
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal", false),
         }
@@ -140,7 +157,9 @@ impl ApiError {
         let (status, code, retryable) = self.parts();
         let detail = if status.is_server_error() {
             match self {
-                ApiError::InsufficientStorage(detail) => Some(detail.clone()),
+                ApiError::InsufficientStorage(detail) | ApiError::OverLimit { detail, .. } => {
+                    Some(detail.clone())
+                }
                 _ => Some("the server could not complete the request; see its log".to_owned()),
             }
         } else {
@@ -165,16 +184,91 @@ impl ApiError {
             retryable,
             request_id: None,
             errors,
+            limit: match self {
+                ApiError::OverLimit { limit, value, .. } => Some(flyscan_api::ProblemLimit {
+                    name: (*limit).to_owned(),
+                    value: *value,
+                }),
+                _ => None,
+            },
+        }
+    }
+
+    /// A refusal by a limit named `limit` of value `value`.
+    pub fn over_limit(
+        status: StatusCode,
+        code: &'static str,
+        limit: &'static str,
+        value: u64,
+        detail: impl Into<String>,
+    ) -> Self {
+        ApiError::OverLimit {
+            status,
+            code,
+            limit,
+            value,
+            detail: detail.into(),
+            retryable: status == StatusCode::INSUFFICIENT_STORAGE
+                || status == StatusCode::TOO_MANY_REQUESTS
+                || status == StatusCode::SERVICE_UNAVAILABLE,
         }
     }
 }
 
+/// Whether an error, or any error it wraps, is a full disk (or a file-system quota): the
+/// object store's local backend buries the I/O error a few sources deep.
+pub fn is_storage_full(error: &(dyn std::error::Error + 'static)) -> bool {
+    let mut current = Some(error);
+    while let Some(e) = current {
+        if let Some(io) = e.downcast_ref::<std::io::Error>() {
+            if io.kind() == std::io::ErrorKind::StorageFull
+                || matches!(io.raw_os_error(), Some(ENOSPC | EDQUOT))
+            {
+                return true;
+            }
+            // An I/O error wrapping another: its `source` skips the one it wraps.
+            if let Some(inner) = io.get_ref() {
+                current = Some(inner);
+                continue;
+            }
+        }
+        current = e.source();
+    }
+    false
+}
+
+/// "No space left on device" and "disk quota exceeded" on Linux.
+const ENOSPC: i32 = 28;
+const EDQUOT: i32 = 122;
+
 impl From<StoreError> for ApiError {
     fn from(error: StoreError) -> Self {
+        if is_storage_full(&error) {
+            return ApiError::InsufficientStorage("the server's disk is full".into());
+        }
         match error {
-            StoreError::Io(e) if e.kind() == std::io::ErrorKind::StorageFull => {
-                ApiError::InsufficientStorage(format!("the server's disk is full: {e}"))
-            }
+            StoreError::OverLimit {
+                kind: flyscan_store::LimitKind::ProjectQuota,
+                limit,
+                detail,
+            } => ApiError::over_limit(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "quota_exceeded",
+                "project_quota_bytes",
+                limit,
+                detail,
+            ),
+            StoreError::OverLimit {
+                kind: flyscan_store::LimitKind::DiskSpace,
+                limit,
+                detail,
+            } => ApiError::over_limit(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                "disk_free_bytes",
+                limit,
+                detail,
+            ),
             StoreError::NotFound { what } => ApiError::NotFound(format!("{what} not found")),
             StoreError::Conflict(detail) => ApiError::conflict("conflict", detail),
             StoreError::Invalid(detail) => ApiError::invalid(detail),
@@ -186,8 +280,8 @@ impl From<StoreError> for ApiError {
 
 impl From<std::io::Error> for ApiError {
     fn from(error: std::io::Error) -> Self {
-        if error.kind() == std::io::ErrorKind::StorageFull {
-            return ApiError::InsufficientStorage(format!("the server's disk is full: {error}"));
+        if is_storage_full(&error) {
+            return ApiError::InsufficientStorage("the server's disk is full".into());
         }
         ApiError::Internal(format!("i/o: {error}"))
     }
@@ -278,6 +372,7 @@ pub fn problem_for_status(status: StatusCode, text: &str) -> Problem {
         retryable,
         request_id: None,
         errors: Vec::new(),
+        limit: None,
     }
 }
 
@@ -317,5 +412,53 @@ mod tests {
         assert_eq!(error.problem().status, 409);
         let error: ApiError = StoreError::Io(std::io::Error::other("disk")).into();
         assert_eq!(error.problem().status, 503);
+    }
+
+    #[test]
+    fn a_full_disk_is_507_however_deep_the_io_error_is() {
+        let enospc = || std::io::Error::from_raw_os_error(28);
+        let cases: Vec<StoreError> = vec![
+            StoreError::Io(enospc()),
+            StoreError::Io(std::io::Error::from(std::io::ErrorKind::StorageFull)),
+            StoreError::Blob(object_store::Error::Generic {
+                store: "LocalFileSystem",
+                source: Box::new(enospc()),
+            }),
+            StoreError::Blob(object_store::Error::Generic {
+                store: "LocalFileSystem",
+                source: Box::new(std::io::Error::other(enospc())),
+            }),
+        ];
+        for error in cases {
+            let text = error.to_string();
+            let problem = ApiError::from(error).problem();
+            assert_eq!(
+                (problem.status, problem.code.as_str(), problem.retryable),
+                (507, "insufficient_storage", true),
+                "{text}"
+            );
+        }
+        let problem = ApiError::from(enospc()).problem();
+        assert_eq!(problem.status, 507);
+    }
+
+    #[test]
+    fn limits_are_named_in_the_problem() {
+        let error: ApiError = StoreError::OverLimit {
+            kind: flyscan_store::LimitKind::ProjectQuota,
+            limit: 1000,
+            detail: "over".into(),
+        }
+        .into();
+        let problem = error.problem();
+        assert_eq!(
+            (problem.status, problem.code.as_str()),
+            (413, "quota_exceeded")
+        );
+        let limit = problem.limit.unwrap();
+        assert_eq!(
+            (limit.name.as_str(), limit.value),
+            ("project_quota_bytes", 1000)
+        );
     }
 }

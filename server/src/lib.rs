@@ -12,7 +12,9 @@ pub mod cors;
 pub mod error;
 pub mod metrics;
 pub mod routes;
+pub mod serve;
 pub mod state;
+pub mod streams;
 pub mod unpacker;
 pub mod upload_engine;
 

@@ -22,6 +22,8 @@ pub const QUEUE_DEPTH: &str = "flyscan_queue_depth";
 pub const QUEUE_OLDEST_AGE: &str = "flyscan_queue_oldest_age_seconds";
 /// Stage durations in seconds, labelled `kind` and `stage` (histogram, from the database).
 pub const STAGE_DURATION: &str = "flyscan_stage_duration_seconds";
+/// Connections refused at the connection cap (counter).
+pub const CONNECTIONS_REFUSED: &str = "flyscan_connections_refused_total";
 /// HTTP requests by method, route and status (counter).
 pub const HTTP_REQUESTS: &str = "flyscan_http_requests_total";
 
@@ -72,6 +74,28 @@ pub fn record_queue(stats: &QueueStats) {
     metrics::gauge!(QUEUE_DEPTH).set(stats.ready as f64);
     metrics::gauge!(QUEUE_OLDEST_AGE)
         .set(stats.oldest_ready_age.map_or(0.0, |age| age.as_secs_f64()));
+}
+
+/// The Prometheus text without the queue's series (jobs of every project), for callers who
+/// are not the operator.
+pub fn without_queue(text: &str) -> String {
+    let queue = [JOBS, QUEUE_DEPTH, QUEUE_OLDEST_AGE];
+    let mut out = String::with_capacity(text.len());
+    for line in text.lines() {
+        let series = line
+            .strip_prefix("# HELP ")
+            .or_else(|| line.strip_prefix("# TYPE "))
+            .unwrap_or(line);
+        let name = series
+            .split(|c: char| c == '{' || c == ' ')
+            .next()
+            .unwrap_or("");
+        if !queue.contains(&name) {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    out
 }
 
 /// A label value escaped for the Prometheus text format.

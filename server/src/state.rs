@@ -7,7 +7,7 @@ use std::ops::Deref;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use flyscan_store::{BlobStore, Store, UploadId};
+use flyscan_store::{BlobStore, Store, TokenId, UploadId};
 use metrics_exporter_prometheus::PrometheusHandle;
 
 use crate::config::Limits;
@@ -32,6 +32,10 @@ pub struct Shared {
     /// One lock per upload being written, so two PATCHes of one upload never interleave in
     /// this process (the store's compare-and-set guards across processes).
     upload_locks: Mutex<HashMap<UploadId, Arc<tokio::sync::Mutex<()>>>>,
+    /// Open event streams per token (for the cap on streams per token).
+    event_streams: Mutex<HashMap<TokenId, usize>>,
+    /// Becomes true when the server starts shutting down: event streams end.
+    shutdown: tokio::sync::watch::Sender<bool>,
 }
 
 impl Deref for AppState {
@@ -74,7 +78,42 @@ impl AppState {
             metrics: crate::metrics::handle(),
             unpack_wakeup: tokio::sync::Notify::new(),
             upload_locks: Mutex::new(HashMap::new()),
+            event_streams: Mutex::new(HashMap::new()),
+            shutdown: tokio::sync::watch::Sender::new(false),
         }))
+    }
+
+    /// Tells long-lived responses (event streams) that the server is shutting down.
+    pub fn begin_shutdown(&self) {
+        self.shutdown.send_replace(true);
+    }
+
+    /// Resolves once the server is shutting down (at once if it is).
+    pub fn shutting_down(&self) -> impl std::future::Future<Output = ()> + Send + 'static + use<> {
+        let mut receiver = self.shutdown.subscribe();
+        async move {
+            // An error means the state is gone: the server is gone too.
+            let _ = receiver.wait_for(|down| *down).await;
+        }
+    }
+
+    /// Opens one event stream for `token`, or refuses it when the token has its maximum
+    /// open (each stream polls the database). The permit closes it when dropped.
+    pub fn open_event_stream(&self, token: TokenId) -> Result<EventStreamPermit, usize> {
+        let max = self.limits.max_event_streams_per_token;
+        let mut open = self
+            .event_streams
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        let count = open.entry(token).or_default();
+        if *count >= max {
+            return Err(max);
+        }
+        *count += 1;
+        Ok(EventStreamPermit {
+            state: self.clone(),
+            token,
+        })
     }
 
     /// The lock of one upload (created on first use, dropped when nobody holds it).
@@ -85,5 +124,27 @@ impl AppState {
             .unwrap_or_else(|poisoned| poisoned.into_inner());
         locks.retain(|_, lock| Arc::strong_count(lock) > 1);
         locks.entry(id).or_default().clone()
+    }
+}
+
+/// One open event stream of a token (see [`AppState::open_event_stream`]).
+pub struct EventStreamPermit {
+    state: AppState,
+    token: TokenId,
+}
+
+impl Drop for EventStreamPermit {
+    fn drop(&mut self) {
+        let mut open = self
+            .state
+            .event_streams
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(count) = open.get_mut(&self.token) {
+            *count = count.saturating_sub(1);
+            if *count == 0 {
+                open.remove(&self.token);
+            }
+        }
     }
 }

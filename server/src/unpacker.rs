@@ -11,7 +11,9 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use flyscan_api::ItemProblem;
-use flyscan_store::{Capture, CaptureFileAdd, CaptureReady, StoreError, UploadState};
+use flyscan_store::{
+    Capture, CaptureFileNew, CaptureId, CaptureReady, ProjectId, StoreError, UploadState,
+};
 
 use crate::capture_check::{self, ArchiveLimits};
 use crate::convert;
@@ -162,14 +164,14 @@ async fn unpack(state: &AppState, capture: &Capture) -> Result<(), Failure> {
     };
     let spool_root = state.data_dir.join("spool");
     tokio::fs::create_dir_all(&spool_root).await?;
-    let needed = upload
-        .length
-        .saturating_mul(2)
-        .saturating_add(state.limits.min_free_bytes);
-    if fs4::available_space(&spool_root).unwrap_or(u64::MAX) < needed {
-        return Err(Failure::Transient(ApiError::InsufficientStorage(
-            "not enough free space on the server to unpack the archive".into(),
-        )));
+    // The archive itself first; what it unpacks to is checked once it can be read.
+    let needed = upload.length.saturating_add(state.limits.min_free_bytes);
+    let available = fs4::available_space(&spool_root).unwrap_or(u64::MAX);
+    if available < needed {
+        return Err(Failure::Transient(ApiError::InsufficientStorage(format!(
+            "the server has {available} bytes free: a {}-byte archive does not fit",
+            upload.length
+        ))));
     }
     let spool = tempfile::Builder::new()
         .prefix("archive-")
@@ -184,16 +186,39 @@ async fn unpack(state: &AppState, capture: &Capture) -> Result<(), Failure> {
         max_total_bytes: state.limits.max_archive_bytes,
         max_entries: state.limits.max_capture_files,
     };
+    let kind = match capture_check::sniff_archive(&archive_file)? {
+        Some(kind) => kind,
+        None => {
+            return Err(Failure::Refused(vec![
+                "the archive is neither a zip nor a tar".into(),
+            ]));
+        }
+    };
+    let declared = {
+        let archive_file = archive_file.clone();
+        tokio::task::spawn_blocking(move || capture_check::declared(&archive_file, kind, limits))
+            .await
+            .map_err(|e| ApiError::Internal(format!("listing task: {e}")))?
+            .map_err(|refusal| Failure::Refused(describe(refusal.problems)))?
+    };
+    // The unpacked files sit in the spool and, with a local object store, once more in it.
+    let copies = if state.blobs.local_root().is_some() {
+        2
+    } else {
+        1
+    };
+    let needed = declared
+        .unpacked_bytes
+        .saturating_mul(copies)
+        .saturating_add(state.limits.min_free_bytes);
+    let available = fs4::available_space(&spool_root).unwrap_or(u64::MAX);
+    if available < needed {
+        return Err(Failure::Transient(ApiError::InsufficientStorage(format!(
+            "the archive unpacks to {} bytes; the server has {available} bytes free",
+            declared.unpacked_bytes
+        ))));
+    }
     let unpacked = tokio::task::spawn_blocking(move || {
-        let kind = match capture_check::sniff_archive(&archive_file) {
-            Ok(Some(kind)) => kind,
-            Ok(None) => {
-                return Err(Failure::Refused(vec![
-                    "the archive is neither a zip nor a tar".into(),
-                ]));
-            }
-            Err(error) => return Err(Failure::Transient(error.into())),
-        };
         capture_check::unpack(&archive_file, kind, &out, limits)
             .map_err(|refusal| Failure::Refused(describe(refusal.problems)))
     })
@@ -201,21 +226,19 @@ async fn unpack(state: &AppState, capture: &Capture) -> Result<(), Failure> {
     .map_err(|e| ApiError::Internal(format!("unpacking task: {e}")))??;
 
     let mut sizes = BTreeMap::new();
+    let mut files = Vec::with_capacity(unpacked.len());
     for file in unpacked {
         let object_key = format!("captures/{}/files/{}", capture.id.0.simple(), file.path);
         state.blobs.put_file(&object_key, &file.file).await?;
         sizes.insert(file.path.clone(), file.size);
-        state
-            .store
-            .capture_file_add(CaptureFileAdd {
-                capture_id: capture.id,
-                path: file.path,
-                object_key,
-                size: file.size,
-                sha256: file.sha256,
-            })
-            .await?;
+        files.push(CaptureFileNew {
+            path: file.path,
+            object_key,
+            size: file.size,
+            sha256: file.sha256,
+        });
     }
+    state.store.capture_files_add(capture.id, files).await?;
     drop(spool);
     let problems = capture_check::check_structure(convert::capture_kind(&capture.kind), &sizes);
     if !problems.is_empty() {
@@ -234,17 +257,22 @@ async fn unpack(state: &AppState, capture: &Capture) -> Result<(), Failure> {
     Ok(())
 }
 
-/// Queues the `validate` job of a capture whose files are all there (once: the idempotency
-/// key is the capture).
+/// The `validate` job of a capture (once: the idempotency key is the capture).
+pub fn validation_job(project_id: ProjectId, capture_id: CaptureId) -> flyscan_store::JobCreate {
+    let params = JobParams::Validate(ValidateParams {
+        captures: vec![capture_id.0],
+        capture_id: None,
+    });
+    let mut create = flyscan_store::JobCreate::typed(project_id, &params);
+    create.idempotency_key = Some(format!("validate:{capture_id}"));
+    create
+}
+
+/// Queues the `validate` job of a capture whose files are all there.
 pub async fn queue_validation(
     state: &AppState,
     capture: &Capture,
 ) -> Result<Option<flyscan_store::JobId>, StoreError> {
-    let params = JobParams::Validate(ValidateParams {
-        captures: vec![capture.id.0],
-        capture_id: None,
-    });
-    let mut create = flyscan_store::JobCreate::typed(capture.project_id, &params);
-    create.idempotency_key = Some(format!("validate:{}", capture.id));
+    let create = validation_job(capture.project_id, capture.id);
     Ok(Some(state.store.job_create(create).await?.job.id))
 }

@@ -1,6 +1,7 @@
 //! The tus upload engine: streams PATCH bodies into the object store's multipart upload in
-//! fixed-size parts, never holding more than about one part per upload in memory, and keeps
-//! in the database everything needed to resume after a dropped connection or a server
+//! parts of a size fixed by the upload's length (so that the largest upload fits in the
+//! object store's part limit), never holding more than about one part per upload in memory,
+//! and keeps in the database everything needed to resume after a dropped connection or a server
 //! restart: the offset, each part's number and ETag, and the running SHA-256 state.
 //!
 //! Layout: the file's object is `uploads/<uuid>/data`; bytes received after the last whole
@@ -37,7 +38,7 @@ fn tail_key(prefix: &str, start: u64) -> String {
 
 /// The prefix of an upload's objects, from its data key.
 pub fn prefix_of(object_key: &str) -> &str {
-    object_key.strip_suffix("/data").unwrap_or(object_key)
+    flyscan_store::upload_prefix(object_key).unwrap_or(object_key)
 }
 
 /// The serialised resume state: format version, tail length, SHA-256 state of the parts.
@@ -154,10 +155,12 @@ pub async fn append(
         .ok_or_else(|| ApiError::Internal(format!("upload {} has no multipart id", upload.id)))?;
     let key = upload.object_key.clone();
     let prefix = prefix_of(&key).to_owned();
-    let part_size = state
-        .limits
-        .part_size
-        .max(usize::try_from(state.blobs.min_part_size()).unwrap_or(usize::MAX));
+    let part_size = crate::config::part_size_for(
+        upload.length,
+        state.limits.part_size,
+        state.blobs.min_part_size(),
+        state.limits.max_parts,
+    );
 
     let mut buffer = BytesMut::with_capacity(part_size);
     if resume.tail_len > 0 {

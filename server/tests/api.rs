@@ -837,8 +837,24 @@ async fn events_log_and_artifacts(db: Db) {
         .unwrap_err();
     assert!(matches!(error, ClientError::Checksum { .. }), "{error:?}");
 
-    // Metrics report the queue and the upload bytes.
-    let text = reqwest::get(app.url("/metrics"))
+    // Metrics report the queue and the upload bytes, to the operator only.
+    let anonymous = reqwest::get(app.url("/metrics")).await.unwrap();
+    assert_eq!(anonymous.status(), 401);
+    let as_admin = reqwest::Client::new()
+        .get(app.url("/metrics"))
+        .bearer_auth(&app.admin_token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        as_admin.status(),
+        401,
+        "a project token is not the operator"
+    );
+    let text = reqwest::Client::new()
+        .get(app.url("/metrics"))
+        .bearer_auth(common::OPERATOR_SECRET)
+        .send()
         .await
         .unwrap()
         .text()
@@ -885,19 +901,34 @@ async fn health_and_readiness() {
 }
 
 #[tokio::test]
-async fn projects_are_created_with_an_admin_token() {
+async fn projects_are_created_by_the_operator_with_an_admin_token() {
     let app = spawn(Db::Sqlite).await.unwrap();
-    let created = app.admin().create_project("survey-2027").await.unwrap();
+    let created = app.operator().create_project("survey-2027").await.unwrap();
     let client = Client::new(&app.base, &created.token.token).unwrap();
     let projects = client.projects().await.unwrap();
     assert_eq!(projects[0].name, "survey-2027");
     assert_eq!(
-        as_problem(app.admin().create_project("survey-2027").await.unwrap_err()).status,
+        as_problem(
+            app.operator()
+                .create_project("survey-2027")
+                .await
+                .unwrap_err()
+        )
+        .status,
         409
     );
-    let viewer = app.client_with(Role::Viewer).await;
+    // No project's token creates projects or learns whether a name is taken.
+    for client in [app.admin(), app.client_with(Role::Viewer).await, client] {
+        for name in ["survey-2027", "x"] {
+            assert_eq!(
+                as_problem(client.create_project(name).await.unwrap_err()).status,
+                403
+            );
+        }
+    }
+    let stranger = Client::new(&app.base, "fs_not_a_token").unwrap();
     assert_eq!(
-        as_problem(viewer.create_project("x").await.unwrap_err()).status,
-        403
+        as_problem(stranger.create_project("y").await.unwrap_err()).status,
+        401
     );
 }

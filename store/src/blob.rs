@@ -489,6 +489,16 @@ impl BlobStore {
     }
 }
 
+/// The folder of an upload's objects, from its data key: the server's upload engine keeps an
+/// upload's data (`<prefix>/data`) and its tails (`<prefix>/tail-<offset>`) under one prefix,
+/// so that whoever deletes the upload (termination, expiry in any process) deletes them all.
+/// None for a key of another layout.
+pub fn upload_prefix(object_key: &str) -> Option<&str> {
+    object_key
+        .strip_suffix("/data")
+        .filter(|prefix| !prefix.is_empty())
+}
+
 /// Reading a file as a stream of chunks (tokio-util's ReaderStream does this; a dozen lines
 /// here save a dependency).
 mod tokio_util_like {

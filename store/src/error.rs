@@ -38,6 +38,23 @@ pub enum StoreError {
     /// Stored data does not decode (a bug or a hand-edited database).
     #[error("corrupt record: {0}")]
     Corrupt(String),
+    /// The request would go over a limit (a project's storage quota, the disk's free space).
+    #[error("{detail}")]
+    OverLimit {
+        kind: LimitKind,
+        /// The limit's value (bytes).
+        limit: u64,
+        detail: String,
+    },
+}
+
+/// Which limit refused a request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LimitKind {
+    /// Bytes a project's uploads may hold (active ones by their declared length).
+    ProjectQuota,
+    /// Free bytes on the disk uploads are assembled on, less the other uploads' reservations.
+    DiskSpace,
 }
 
 impl StoreError {
@@ -64,6 +81,8 @@ impl StoreError {
                     | object_store::Error::NotImplemented { .. }
             ),
             StoreError::Io(_) => true,
+            // Space frees up as other uploads complete or expire; a quota does not move.
+            StoreError::OverLimit { kind, .. } => *kind == LimitKind::DiskSpace,
             StoreError::NotFound { .. }
             | StoreError::Conflict(_)
             | StoreError::Fenced { .. }

@@ -11,9 +11,9 @@ pub mod sql;
 pub mod store;
 pub mod types;
 
-pub use blob::{BlobStore, ObjectInfo, S3Config};
+pub use blob::{BlobStore, ObjectInfo, S3Config, upload_prefix};
 pub use clock::{Clock, ManualClock, SystemClock};
-pub use error::{Result, StoreError};
+pub use error::{LimitKind, Result, StoreError};
 pub use notify::Notice;
 pub use sql::postgres::PgStore;
 pub use sql::sqlite::SqliteStore;

@@ -46,6 +46,13 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     // --- uploads (tus) -----------------------------------------------------------------------
 
     async fn upload_create(&self, params: UploadCreate) -> Result<Upload>;
+    /// Creates an upload if it fits the budget (the project's quota, the disk's free space
+    /// less what active uploads reserved); [`crate::StoreError::OverLimit`] otherwise.
+    async fn upload_create_within(
+        &self,
+        params: UploadCreate,
+        budget: UploadBudget,
+    ) -> Result<Upload>;
     async fn upload_get(&self, id: UploadId, project_id: Option<ProjectId>) -> Result<Upload>;
     /// Records acknowledged bytes: moves the offset only from `expected_offset` (Conflict
     /// otherwise, tus 409) and never past the length; stores the finished part, if any.
@@ -65,6 +72,17 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn capture_get(&self, id: CaptureId, project_id: Option<ProjectId>) -> Result<Capture>;
     /// Newest first.
     async fn capture_list(&self, params: CaptureList) -> Result<Page<Capture, CaptureId>>;
+    /// Creates a capture with all its files and queues its validation job, in one
+    /// transaction: a failure (or a caller that goes away) leaves nothing behind. The capture
+    /// is `open` with `validate_job` set. Invalid if two files share a path.
+    async fn capture_create_with_files(&self, params: CaptureCreateWithFiles) -> Result<Capture>;
+    /// Adds (or replaces, by path) files of an open capture in one transaction (the unpacker's
+    /// batch); Conflict once validated.
+    async fn capture_files_add(
+        &self,
+        capture_id: CaptureId,
+        files: Vec<CaptureFileNew>,
+    ) -> Result<()>;
     /// Adds (or replaces, by path) a file of an open capture; Conflict once validated.
     async fn capture_file_add(&self, params: CaptureFileAdd) -> Result<Capture>;
     /// Stores the validation outcome: `valid` if there are no problems, else `invalid`.

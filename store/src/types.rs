@@ -125,6 +125,8 @@ pub struct TokenCreate {
     pub role: Role,
     /// Free text shown in listings ("field laptop 3").
     pub label: String,
+    /// When the token stops working; None for never.
+    pub expires_at: Option<Timestamp>,
 }
 
 /// A token's record; the secret itself is never stored (only its SHA-256).
@@ -136,6 +138,10 @@ pub struct Token {
     pub label: String,
     pub created_at: Timestamp,
     pub revoked_at: Option<Timestamp>,
+    /// After this the token no longer authenticates; None for never.
+    pub expires_at: Option<Timestamp>,
+    /// When it last authenticated a request (to the minute).
+    pub last_used_at: Option<Timestamp>,
 }
 
 /// A token just created, with its secret: shown once, then only its hash exists.
@@ -156,6 +162,22 @@ pub struct Principal {
 
 // ---------------------------------------------------------------------------------------------
 // Uploads (tus)
+
+/// What [`crate::Store::upload_create_within`] checks a new upload against, inside the
+/// transaction that creates it (two uploads created at once cannot both take the last bytes).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct UploadBudget {
+    /// Most bytes a project's uploads may hold: active uploads count with their declared
+    /// length (reserved at creation), completed ones with their size; expired and deleted
+    /// ones not at all.
+    pub project_quota_bytes: Option<u64>,
+    /// Free bytes on the disk uploads are assembled on, above the reserve to keep; None when
+    /// uploads do not take local disk (S3).
+    pub disk_free_bytes: Option<u64>,
+    /// Bytes of disk one byte of an upload takes at its peak (2 for a local store, which
+    /// keeps the parts until the assembled file is written).
+    pub disk_bytes_per_byte: u64,
+}
 
 /// Parameters of [`crate::Store::upload_create`].
 #[derive(Debug, Clone)]
@@ -331,6 +353,30 @@ pub struct CaptureFileAdd {
     pub object_key: String,
     pub size: u64,
     pub sha256: String,
+}
+
+/// One file of a capture being created whole (see [`CaptureCreateWithFiles`]).
+#[derive(Debug, Clone)]
+pub struct CaptureFileNew {
+    pub path: String,
+    pub object_key: String,
+    pub size: u64,
+    pub sha256: String,
+}
+
+/// Parameters of [`crate::Store::capture_create_with_files`]: a capture, all its files and
+/// its validation job, written in one transaction (all or nothing). The caller picks the id,
+/// so that the job's params can name the capture.
+#[derive(Debug, Clone)]
+pub struct CaptureCreateWithFiles {
+    pub capture_id: CaptureId,
+    pub project_id: ProjectId,
+    pub name: String,
+    pub kind: String,
+    /// Distinct paths.
+    pub files: Vec<CaptureFileNew>,
+    /// The `validate` job queued with it (its project must be the capture's).
+    pub validate: JobCreate,
 }
 
 /// Parameters of [`crate::Store::capture_validation_set`]: the outcome of validation.

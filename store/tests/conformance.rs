@@ -36,6 +36,7 @@ macro_rules! conformance {
 
 conformance!(
     projects_and_tokens,
+    tokens_expire_and_record_their_last_use,
     job_create_is_idempotent_per_project,
     job_list_filters_and_pages,
     claim_takes_priority_then_time_and_respects_schedule_and_kinds,
@@ -48,6 +49,7 @@ conformance!(
     artifacts_are_fenced_and_replaced_by_name,
     uploads_move_offsets_by_compare_and_set_and_expire,
     captures_collect_files_and_validation_problems,
+    a_capture_with_thousands_of_files_is_created_whole_or_not_at_all,
     queue_stats_count_by_kind_and_state,
     stage_durations_feed_a_histogram,
     archive_captures_are_unpacked_under_a_lease,
@@ -102,6 +104,7 @@ async fn projects_and_tokens(db: TestDb) {
             project_id: p.id,
             role: Role::Uploader,
             label: "laptop".into(),
+            expires_at: None,
         })
         .await
         .unwrap();
@@ -115,7 +118,10 @@ async fn projects_and_tokens(db: TestDb) {
         Err(StoreError::NotFound { .. })
     ));
     let listed = db.store.token_list(p.id).await.unwrap();
-    assert_eq!(listed, vec![t.token.clone()]);
+    // Authenticating recorded the use (to the minute).
+    let mut used = t.token.clone();
+    used.last_used_at = Some(db.clock.now());
+    assert_eq!(listed, vec![used]);
 
     // Revoking from another project's scope does nothing; from its own, it ends the token.
     let other = project(&db, "beta").await;
@@ -133,6 +139,7 @@ async fn projects_and_tokens(db: TestDb) {
                 project_id: ProjectId::new(),
                 role: Role::Admin,
                 label: String::new(),
+                expires_at: None,
             })
             .await
             .is_err()
@@ -1472,4 +1479,190 @@ async fn a_parent_waits_for_its_children_and_cancels_and_retries_with_them(db: T
         .unwrap();
     assert_eq!(end.state, JobState::Cancelled);
     assert!(end.finished_at.is_some());
+}
+
+fn new_files(n: usize) -> Vec<CaptureFileNew> {
+    (0..n)
+        .map(|i| CaptureFileNew {
+            path: format!("frames/{i:06}.jpg"),
+            object_key: format!("k/{i}"),
+            size: i as u64 + 1,
+            sha256: "00".repeat(32),
+        })
+        .collect()
+}
+
+async fn a_capture_with_thousands_of_files_is_created_whole_or_not_at_all(db: TestDb) {
+    let p = project(&db, "p").await;
+    let capture_id = CaptureId::new();
+    let validate = |capture_id: CaptureId| {
+        let mut job = JobCreate::new(
+            p.id,
+            "validate",
+            json!({"captures": [capture_id.to_string()]}),
+        );
+        job.idempotency_key = Some(format!("validate:{capture_id}"));
+        job
+    };
+    let started = std::time::Instant::now();
+    let c = db
+        .store
+        .capture_create_with_files(CaptureCreateWithFiles {
+            capture_id,
+            project_id: p.id,
+            name: "big".into(),
+            kind: "aerial".into(),
+            files: new_files(3000),
+            validate: validate(capture_id),
+        })
+        .await
+        .unwrap();
+    let took = started.elapsed();
+    assert!(took < Duration::from_secs(5), "3,000 files took {took:?}");
+    assert_eq!(c.id, capture_id);
+    assert_eq!(c.state, CaptureState::Open);
+    assert_eq!(c.files.len(), 3000);
+    assert_eq!(c.files[2999].size, 3000);
+    let job = db
+        .store
+        .job_get(c.validate_job.unwrap(), Some(p.id))
+        .await
+        .unwrap();
+    assert_eq!(
+        (job.kind.as_str(), job.state),
+        ("validate", JobState::Queued)
+    );
+
+    // A failure half-way (a path too long, in the last batch) leaves neither the capture nor
+    // its files nor its job.
+    let broken_id = CaptureId::new();
+    let mut files = new_files(2500);
+    files[2400].path = "x".repeat(5000);
+    let error = db
+        .store
+        .capture_create_with_files(CaptureCreateWithFiles {
+            capture_id: broken_id,
+            project_id: p.id,
+            name: "broken".into(),
+            kind: "aerial".into(),
+            files,
+            validate: validate(broken_id),
+        })
+        .await
+        .unwrap_err();
+    assert!(matches!(error, StoreError::Invalid(_)), "{error:?}");
+    assert!(matches!(
+        db.store.capture_get(broken_id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    // The same path twice is refused before anything is written.
+    let twice_id = CaptureId::new();
+    let mut files = new_files(3);
+    files[2].path = files[0].path.clone();
+    assert!(matches!(
+        db.store
+            .capture_create_with_files(CaptureCreateWithFiles {
+                capture_id: twice_id,
+                project_id: p.id,
+                name: "twice".into(),
+                kind: "aerial".into(),
+                files,
+                validate: validate(twice_id),
+            })
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+    let jobs = db
+        .store
+        .job_list(JobList {
+            project_id: p.id,
+            state: None,
+            kind: None,
+            parent_id: None,
+            limit: 100,
+            before: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(jobs.items.len(), 1, "only the whole capture's job exists");
+
+    // A caller that goes away mid-transaction (the future is dropped) leaves nothing either.
+    let dropped_id = CaptureId::new();
+    let creating = db.store.capture_create_with_files(CaptureCreateWithFiles {
+        capture_id: dropped_id,
+        project_id: p.id,
+        name: "dropped".into(),
+        kind: "aerial".into(),
+        files: new_files(20_000),
+        validate: validate(dropped_id),
+    });
+    let _ = tokio::time::timeout(Duration::from_millis(20), creating).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    match db.store.capture_get(dropped_id, None).await {
+        Err(StoreError::NotFound { .. }) => {}
+        // Finished within the timeout: then whole.
+        Ok(c) => {
+            assert_eq!(c.files.len(), 20_000);
+            assert!(c.validate_job.is_some());
+        }
+        Err(other) => panic!("{other}"),
+    }
+
+    // The unpacker's batch adds to an open capture only.
+    let open = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "open".into(),
+            kind: "static".into(),
+            archive: None,
+        })
+        .await
+        .unwrap();
+    db.store
+        .capture_files_add(open.id, new_files(450))
+        .await
+        .unwrap();
+    assert_eq!(
+        db.store
+            .capture_get(open.id, None)
+            .await
+            .unwrap()
+            .files
+            .len(),
+        450
+    );
+}
+
+async fn tokens_expire_and_record_their_last_use(db: TestDb) {
+    let p = project(&db, "p").await;
+    let expiring = db
+        .store
+        .token_create(TokenCreate {
+            project_id: p.id,
+            role: Role::Viewer,
+            label: "an hour".into(),
+            expires_at: Some(db.clock.now() + chrono::Duration::hours(1)),
+        })
+        .await
+        .unwrap();
+    assert_eq!(expiring.token.last_used_at, None);
+    let first_use = db.clock.now();
+    db.store.token_authenticate(&expiring.secret).await.unwrap();
+    // Used again within the minute: the recorded time does not move (one write a minute).
+    db.clock.advance(Duration::from_secs(30));
+    db.store.token_authenticate(&expiring.secret).await.unwrap();
+    let listed = db.store.token_list(p.id).await.unwrap();
+    assert_eq!(listed[0].last_used_at, Some(first_use));
+    db.clock.advance(Duration::from_secs(31));
+    db.store.token_authenticate(&expiring.secret).await.unwrap();
+    let listed = db.store.token_list(p.id).await.unwrap();
+    assert_eq!(listed[0].last_used_at, Some(db.clock.now()));
+    assert_eq!(listed[0].expires_at, expiring.token.expires_at);
+    // Past its expiry it authenticates nothing.
+    db.clock.advance(Duration::from_secs(3600));
+    assert!(matches!(
+        db.store.token_authenticate(&expiring.secret).await,
+        Err(StoreError::NotFound { .. })
+    ));
 }

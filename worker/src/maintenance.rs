@@ -78,7 +78,8 @@ impl Maintenance {
         Ok(counts)
     }
 
-    /// One pass of upload expiry: drops the records and deletes their bytes.
+    /// One pass of upload expiry: drops the records and deletes their bytes (the multipart
+    /// upload, the data, and the tails).
     pub async fn expire_uploads_once(&self) -> Result<ExpiryCounts, StoreError> {
         let expired = self
             .store
@@ -91,9 +92,12 @@ impl Maintenance {
                 Some(id) => self.blob.multipart_abort(&u.object_key, id).await,
                 None => Ok(()),
             };
-            let deleted = match deleted {
-                Ok(()) => self.blob.delete(&u.object_key).await,
-                Err(e) => Err(e),
+            // The data and every tail of a PATCH cut short (`tail-*`) share the upload's
+            // prefix; a key of another layout is deleted alone.
+            let deleted = match (deleted, flyscan_store::upload_prefix(&u.object_key)) {
+                (Ok(()), Some(prefix)) => self.blob.delete_prefix(prefix).await.map(|_| ()),
+                (Ok(()), None) => self.blob.delete(&u.object_key).await,
+                (Err(e), _) => Err(e),
             };
             if let Err(e) = deleted {
                 counts.delete_errors += 1;

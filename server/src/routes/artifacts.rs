@@ -92,6 +92,7 @@ pub async fn download_artifact(
     let content_type = HeaderValue::from_str(&artifact.content_type)
         .unwrap_or_else(|_| HeaderValue::from_static("application/octet-stream"));
     headers.insert(header::CONTENT_TYPE, content_type);
+    protect(headers, &artifact.name, &artifact.content_type);
     headers.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
     insert(
         headers,
@@ -107,6 +108,65 @@ pub async fn download_artifact(
         );
     }
     Ok(response)
+}
+
+/// A policy under which nothing an artifact holds runs as the API's origin: no scripts, no
+/// plugins, no requests; the document is its own opaque origin (`sandbox`).
+const ARTIFACT_CSP: &str = "sandbox; default-src 'none'; img-src data:; style-src 'unsafe-inline'";
+
+/// Whether a content type is a document a browser would run scripts in.
+fn is_active(content_type: &str) -> bool {
+    let essence = content_type
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    matches!(
+        essence.as_str(),
+        "text/html"
+            | "application/xhtml+xml"
+            | "image/svg+xml"
+            | "text/xml"
+            | "application/xml"
+            | "text/javascript"
+            | "application/javascript"
+    ) || essence.ends_with("+xml")
+}
+
+/// Artifacts are a job's output, written from uploaded input: the browser must neither sniff
+/// them into something else nor run them from the API's origin. Every artifact gets
+/// `nosniff` and a sandboxing policy; HTML, SVG and other active documents are attachments.
+fn protect(headers: &mut HeaderMap, name: &str, content_type: &str) {
+    headers.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    headers.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(ARTIFACT_CSP),
+    );
+    let file = name.rsplit('/').next().unwrap_or(name);
+    let ascii: String = file
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let disposition = if is_active(content_type) {
+        "attachment"
+    } else {
+        "inline"
+    };
+    insert(
+        headers,
+        header::CONTENT_DISPOSITION,
+        format!("{disposition}; filename=\"{ascii}\""),
+    );
 }
 
 fn insert(headers: &mut HeaderMap, name: header::HeaderName, value: String) {
@@ -189,6 +249,27 @@ pub fn parse_range(text: &str, size: u64) -> ApiResult<Option<Range<u64>>> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn active_documents_are_attachments_and_nothing_is_sniffed() {
+        for (name, content_type, disposition) in [
+            ("report.html", "text/html; charset=utf-8", "attachment"),
+            ("plot.svg", "image/svg+xml", "attachment"),
+            ("x.xhtml", "application/xhtml+xml", "attachment"),
+            ("feed", "application/atom+xml", "attachment"),
+            ("scan.e57", "application/octet-stream", "inline"),
+            ("frames/a b\"c.png", "image/png", "inline"),
+        ] {
+            let mut headers = HeaderMap::new();
+            protect(&mut headers, name, content_type);
+            assert_eq!(headers[header::X_CONTENT_TYPE_OPTIONS], "nosniff");
+            let csp = headers[header::CONTENT_SECURITY_POLICY].to_str().unwrap();
+            assert!(csp.starts_with("sandbox"), "{csp}");
+            let value = headers[header::CONTENT_DISPOSITION].to_str().unwrap();
+            assert!(value.starts_with(disposition), "{name}: {value}");
+            assert!(!value[value.find('"').unwrap() + 1..value.len() - 1].contains('"'));
+        }
+    }
 
     #[test]
     fn ranges_parse_per_rfc_9110() {

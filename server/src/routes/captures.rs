@@ -10,9 +10,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use flyscan_api::{Capture, CaptureCreate, CaptureList, ItemProblem, Problem, Role};
-use flyscan_store::{
-    CaptureFileAdd, CaptureId, CaptureReady, StoreError, Upload, UploadId, UploadState,
-};
+use flyscan_store::{CaptureFileNew, CaptureId, StoreError, Upload, UploadId, UploadState};
 use serde::Deserialize;
 use utoipa::IntoParams;
 use utoipa_axum::{router::OpenApiRouter, routes};
@@ -132,34 +130,26 @@ async fn from_files(
             errors: problems,
         });
     }
+    // The capture, its files and its validation job in one transaction: a request that
+    // fails, times out or loses its client half-way leaves nothing behind.
+    let capture_id = CaptureId::new();
     let capture = state
         .store
-        .capture_create(flyscan_store::CaptureCreate {
+        .capture_create_with_files(flyscan_store::CaptureCreateWithFiles {
+            capture_id,
             project_id: caller.project_id,
             name,
             kind: body.kind.as_str().to_owned(),
-            archive: None,
-        })
-        .await?;
-    for entry in entries {
-        state
-            .store
-            .capture_file_add(CaptureFileAdd {
-                capture_id: capture.id,
-                path: entry.path,
-                object_key: entry.object_key,
-                size: entry.size,
-                sha256: entry.sha256,
-            })
-            .await?;
-    }
-    let validate_job = unpacker::queue_validation(state, &capture).await?;
-    let capture = state
-        .store
-        .capture_ready(CaptureReady {
-            capture_id: capture.id,
-            validate_job,
-            problems: Vec::new(),
+            files: entries
+                .into_iter()
+                .map(|e| CaptureFileNew {
+                    path: e.path,
+                    object_key: e.object_key,
+                    size: e.size,
+                    sha256: e.sha256,
+                })
+                .collect(),
+            validate: unpacker::validation_job(caller.project_id, capture_id),
         })
         .await?;
     tracing::info!(capture = %capture.id, files = capture.files.len(), "capture created");
@@ -203,14 +193,14 @@ async fn from_archive(
     let spool_root = state.data_dir.join("spool");
     tokio::fs::create_dir_all(&spool_root).await?;
     let available = fs4::available_space(&spool_root).unwrap_or(u64::MAX);
-    let needed = upload
-        .length
-        .saturating_mul(2)
-        .saturating_add(state.limits.min_free_bytes);
+    // The archive is spooled first; what it unpacks to is checked by the unpacker against
+    // the archive's declared total (unknown until the archive is read).
+    let needed = upload.length.saturating_add(state.limits.min_free_bytes);
     if available < needed {
-        return Err(ApiError::InsufficientStorage(
-            "not enough free space on the server to unpack the archive".into(),
-        ));
+        return Err(ApiError::InsufficientStorage(format!(
+            "the server has {available} bytes free: spooling a {}-byte archive does not fit",
+            upload.length
+        )));
     }
     let capture = state
         .store

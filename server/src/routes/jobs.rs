@@ -146,6 +146,14 @@ pub async fn create_job(
                     message: "the capture's archive is still being unpacked: wait until the capture is open".into(),
                 })
             }
+            Ok(capture)
+                if capture.state == CaptureState::Open && capture.validate_job.is_none() =>
+            {
+                problems.push(flyscan_api::ItemProblem {
+                    path: id.to_string(),
+                    message: "the capture is unfinished (its files are still being added)".into(),
+                })
+            }
             Ok(_) => {}
             Err(StoreError::NotFound { .. }) => problems.push(flyscan_api::ItemProblem {
                 path: id.to_string(),
@@ -346,6 +354,7 @@ pub async fn job_log(
     responses(
         (status = 200, content_type = "text/event-stream", description = "`event: job` with a Job as data, per change; `id` is the job's version"),
         (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
+        (status = 429, body = Problem, content_type = "application/problem+json", description = "The token has its maximum of event streams open (`limit` names it)"),
     ))]
 pub async fn job_events(
     State(state): State<AppState>,
@@ -354,6 +363,8 @@ pub async fn job_events(
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let notices = state.store.subscribe();
     let job = state.store.job_get(JobId(id), caller.scope()).await?;
+    let permit = crate::streams::open(&state, &caller)?;
+    let shutting_down = state.shutting_down();
     let stream = futures_util::stream::unfold(
         EventState {
             state,
@@ -362,9 +373,11 @@ pub async fn job_events(
             last_version: None,
             notices,
             done: false,
+            _permit: permit,
         },
         next_event,
     );
+    let stream = futures_util::StreamExt::take_until(stream, shutting_down);
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
@@ -375,6 +388,8 @@ struct EventState {
     last_version: Option<i64>,
     notices: tokio::sync::broadcast::Receiver<Notice>,
     done: bool,
+    /// Counts this stream against the token's cap until the stream is dropped.
+    _permit: crate::state::EventStreamPermit,
 }
 
 async fn next_event(mut s: EventState) -> Option<(Result<Event, Infallible>, EventState)> {

@@ -10,6 +10,8 @@ use axum::{Extension, Json};
 use flyscan_api::Health;
 use utoipa_axum::{router::OpenApiRouter, routes};
 
+use crate::auth::MaybeOperator;
+use crate::error::ApiError;
 use crate::state::AppState;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -65,11 +67,29 @@ pub async fn readyz(State(state): State<AppState>) -> (StatusCode, Json<Health>)
     (status, Json(health))
 }
 
-/// Prometheus metrics: queue depth, jobs by kind and state, stage durations, upload bytes,
-/// requests.
-#[utoipa::path(get, path = "/metrics", tag = "ops", security(()),
-    responses((status = 200, content_type = "text/plain", description = "Prometheus text format")))]
-pub async fn metrics(State(state): State<AppState>) -> Response {
+/// Prometheus metrics: this process's requests and upload bytes; with the operator
+/// credential as the bearer token also the queue of every project (depth, jobs by kind and
+/// state, stage durations). Without it the answer counts nothing of other tenants; with an
+/// operator credential configured, a request without it is refused.
+#[utoipa::path(get, path = "/metrics", tag = "ops", security((), ("bearer" = [])),
+    responses(
+        (status = 200, content_type = "text/plain", description = "Prometheus text format"),
+        (status = 401, body = flyscan_api::Problem, content_type = "application/problem+json", description = "An operator credential is configured and the request does not carry it"),
+    ))]
+pub async fn metrics(
+    State(state): State<AppState>,
+    MaybeOperator(operator): MaybeOperator,
+) -> Result<Response, ApiError> {
+    if operator.is_none() && state.limits.operator.is_some() {
+        return Err(ApiError::Unauthorized(
+            "/metrics needs the operator credential as the bearer token".into(),
+        ));
+    }
+    if operator.is_none() {
+        // The process's own counters only: the queue gauges an operator's scrape set stay out.
+        let text = crate::metrics::without_queue(&state.metrics.render());
+        return Ok(prometheus_text(text));
+    }
     let stages = match state.store.queue_stats().await {
         Ok(stats) => {
             crate::metrics::record_queue(&stats);
@@ -82,6 +102,10 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
     };
     let mut text = state.metrics.render();
     text.push_str(&stages);
+    Ok(prometheus_text(text))
+}
+
+fn prometheus_text(text: String) -> Response {
     let mut response = text.into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,

@@ -1,5 +1,5 @@
-//! `/v1/projects`: the caller's project, and creating new ones (admin; the answer carries the
-//! new project's first admin token, since the caller's token cannot see it).
+//! `/v1/projects`: the caller's project, and creating new ones (the operator only; the answer
+//! carries the new project's first admin token).
 
 use axum::Json;
 use axum::extract::{Path, State};
@@ -11,7 +11,7 @@ use flyscan_store::{ProjectId, TokenCreate};
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
-use crate::auth::{Caller, role_to_store};
+use crate::auth::{Caller, Operator, role_to_store};
 use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
@@ -35,20 +35,22 @@ pub async fn list_projects(
     }))
 }
 
-/// Creates a project and its first admin token (admin).
+/// Creates a project and its first admin token. Needs the operator credential (the server's
+/// `FLYSCAN_OPERATOR_TOKEN` as the bearer token): a project's token, even an admin's, can
+/// neither create projects nor learn which names other tenants use.
 #[utoipa::path(post, path = "/v1/projects", tag = "projects", request_body = ProjectCreate,
     responses(
         (status = 201, body = ProjectCreated, description = "Created"),
-        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
+        (status = 401, body = Problem, content_type = "application/problem+json", description = "No or unknown token"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "Not the operator credential"),
         (status = 409, body = Problem, content_type = "application/problem+json", description = "The name is taken"),
         (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content"),
     ))]
 pub async fn create_project(
     State(state): State<AppState>,
-    caller: Caller,
+    _operator: Operator,
     Json(body): Json<ProjectCreate>,
 ) -> ApiResult<(StatusCode, Json<ProjectCreated>)> {
-    caller.require(Role::Admin)?;
     let name = body.name.trim();
     if name.is_empty() || name.chars().count() > 100 || name.chars().any(char::is_control) {
         return Err(ApiError::invalid(
@@ -61,10 +63,11 @@ pub async fn create_project(
         .token_create(TokenCreate {
             project_id: project.id,
             role: role_to_store(Role::Admin),
-            label: format!("created by token {}", caller.token_id),
+            label: "created by the operator".into(),
+            expires_at: None,
         })
         .await?;
-    tracing::info!(project = %project.id, by = %caller.project_id, "project created");
+    tracing::info!(project = %project.id, "project created by the operator");
     Ok((
         StatusCode::CREATED,
         Json(ProjectCreated {

@@ -14,6 +14,9 @@ use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
 
+/// Longest lifetime a token can be given (ten years).
+const MAX_TOKEN_LIFETIME_S: u64 = 10 * 366 * 24 * 3600;
+
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(list_tokens, create_token))
@@ -38,7 +41,8 @@ pub async fn list_tokens(
     }))
 }
 
-/// Creates a token in the caller's project (admin); the secret is in this answer only.
+/// Creates a token in the caller's project (admin), optionally expiring; the secret is in
+/// this answer only.
 #[utoipa::path(post, path = "/v1/tokens", tag = "tokens", request_body = TokenCreate,
     responses((status = 201, body = TokenCreated, description = "Created"), (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this")))]
 pub async fn create_token(
@@ -50,12 +54,24 @@ pub async fn create_token(
     if body.name.chars().count() > 200 {
         return Err(ApiError::invalid("a token name has at most 200 characters"));
     }
+    let expires_at = match body.expires_in_s {
+        None => None,
+        Some(seconds) if (1..=MAX_TOKEN_LIFETIME_S).contains(&seconds) => {
+            Some(state.store.now() + chrono::Duration::seconds(seconds as i64))
+        }
+        Some(_) => {
+            return Err(ApiError::invalid(format!(
+                "expires_in_s is 1 to {MAX_TOKEN_LIFETIME_S} seconds"
+            )));
+        }
+    };
     let token = state
         .store
         .token_create(flyscan_store::TokenCreate {
             project_id: caller.project_id,
             role: role_to_store(body.role),
             label: body.name,
+            expires_at,
         })
         .await?;
     tracing::info!(token = %token.token.id, role = body.role.as_str(), "token created");

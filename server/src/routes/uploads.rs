@@ -8,7 +8,7 @@ use axum::http::{HeaderMap, HeaderName, HeaderValue, Method, Request, StatusCode
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use flyscan_api::{Role, UploadInfo, tus};
-use flyscan_store::{Upload, UploadCreate, UploadId, UploadState};
+use flyscan_store::{Upload, UploadBudget, UploadCreate, UploadId, UploadState};
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
@@ -187,27 +187,42 @@ pub async fn create_upload(
             "metadata sha256 must be 64 hex digits",
         ));
     }
-    if metadata.values().map(String::len).sum::<usize>() > 16 << 10 {
-        return Err(ApiError::TooLarge("Upload-Metadata is over 16 KiB".into()));
-    }
-    check_free_space(&state, length)?;
+    check_metadata(&metadata)?;
+    let budget = budget(&state);
 
     let prefix = format!("uploads/{}", Uuid::new_v4().simple());
     let object_key = upload_engine::data_key(&prefix);
     let multipart_id = state.blobs.multipart_create(&object_key).await?;
-    let mut upload = state
+    let created = state
         .store
-        .upload_create(UploadCreate {
-            project_id: caller.project_id,
-            length,
-            metadata,
-            object_key,
-            multipart_id: Some(multipart_id),
-            capture_id: None,
-            file_path: None,
-            expires_at: upload_engine::expiry(&state),
-        })
-        .await?;
+        .upload_create_within(
+            UploadCreate {
+                project_id: caller.project_id,
+                length,
+                metadata,
+                object_key: object_key.clone(),
+                multipart_id: Some(multipart_id.clone()),
+                capture_id: None,
+                file_path: None,
+                expires_at: upload_engine::expiry(&state),
+            },
+            budget,
+        )
+        .await;
+    let mut upload = match created {
+        Ok(upload) => upload,
+        Err(error) => {
+            // Nothing of it exists: drop the multipart upload just started.
+            if let Err(abort) = state
+                .blobs
+                .multipart_abort(&object_key, &multipart_id)
+                .await
+            {
+                tracing::debug!(%abort, "could not abort a refused upload's multipart upload");
+            }
+            return Err(error.into());
+        }
+    };
     tracing::info!(upload = %upload.id, length, "upload created");
     if length == 0 {
         upload = upload_engine::finalize(&state, upload).await?;
@@ -228,31 +243,76 @@ pub async fn create_upload(
     Ok(response)
 }
 
-/// Refuses an upload that would leave less than the configured free space on the data disk.
-fn check_free_space(state: &AppState, length: u64) -> ApiResult<()> {
+/// Most `Upload-Metadata` pairs.
+const MAX_METADATA_PAIRS: usize = 32;
+/// Longest `Upload-Metadata` key.
+const MAX_METADATA_KEY: usize = 64;
+/// Most bytes of `Upload-Metadata`, keys and values together.
+const MAX_METADATA_BYTES: usize = 16 << 10;
+
+/// Bounds what an upload's metadata stores: the number of pairs, each key, and the keys and
+/// values together.
+fn check_metadata(metadata: &std::collections::BTreeMap<String, String>) -> ApiResult<()> {
+    if metadata.len() > MAX_METADATA_PAIRS {
+        return Err(ApiError::over_limit(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            "max_metadata_pairs",
+            MAX_METADATA_PAIRS as u64,
+            format!("Upload-Metadata has more than {MAX_METADATA_PAIRS} keys"),
+        ));
+    }
+    if let Some(key) = metadata.keys().find(|k| k.len() > MAX_METADATA_KEY) {
+        return Err(ApiError::over_limit(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            "max_metadata_key_bytes",
+            MAX_METADATA_KEY as u64,
+            format!(
+                "Upload-Metadata key {:?}… is over {MAX_METADATA_KEY} bytes",
+                key.chars().take(16).collect::<String>()
+            ),
+        ));
+    }
+    let total: usize = metadata.iter().map(|(k, v)| k.len() + v.len()).sum();
+    if total > MAX_METADATA_BYTES {
+        return Err(ApiError::over_limit(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            "max_metadata_bytes",
+            MAX_METADATA_BYTES as u64,
+            "Upload-Metadata is over 16 KiB (keys and values)",
+        ));
+    }
+    Ok(())
+}
+
+/// What a new upload is checked against: the project's quota, and with a local object store
+/// the data disk's free space above the reserve (a local upload takes twice its size at its
+/// peak: the parts, then the assembled file beside them until they are deleted).
+fn budget(state: &AppState) -> UploadBudget {
+    let mut budget = UploadBudget {
+        project_quota_bytes: state.limits.project_quota_bytes,
+        disk_free_bytes: None,
+        disk_bytes_per_byte: 2,
+    };
     let Some(root) = state.blobs.local_root() else {
-        return Ok(());
+        return budget;
     };
     let probe = if root.exists() {
         root
     } else {
         state.data_dir.clone()
     };
-    let available = match fs4::available_space(&probe) {
-        Ok(bytes) => bytes,
+    match fs4::available_space(&probe) {
+        Ok(available) => {
+            budget.disk_free_bytes = Some(available.saturating_sub(state.limits.min_free_bytes));
+        }
         Err(error) => {
             tracing::warn!(%error, path = %probe.display(), "cannot read free space");
-            return Ok(());
         }
-    };
-    let needed = length.saturating_add(state.limits.min_free_bytes);
-    if available < needed {
-        return Err(ApiError::InsufficientStorage(format!(
-            "the server has {available} bytes free and keeps {} in reserve: a {length}-byte upload does not fit",
-            state.limits.min_free_bytes
-        )));
     }
-    Ok(())
+    budget
 }
 
 fn parse_checksum(headers: &HeaderMap) -> ApiResult<Option<(tus::ChecksumAlgorithm, Vec<u8>)>> {

@@ -37,13 +37,18 @@ pub struct TestApp {
     /// A job kind only this app knows: a fake worker claims it without taking other tests'
     /// jobs from a shared PostgreSQL database.
     pub private_kind: String,
-    running: Running,
+    pub running: Running,
 }
 
 impl TestApp {
     /// A client with the project's admin token.
     pub fn admin(&self) -> Client {
         Client::new(&self.base, &self.admin_token).unwrap()
+    }
+
+    /// A client with the operator credential.
+    pub fn operator(&self) -> Client {
+        Client::new(&self.base, OPERATOR_SECRET).unwrap()
     }
 
     /// A client with a new token of `role` in the project.
@@ -55,6 +60,7 @@ impl TestApp {
                 project_id: self.project_id,
                 role,
                 label: "test".into(),
+                expires_at: None,
             })
             .await
             .unwrap();
@@ -86,15 +92,22 @@ pub async fn bootstrap(store: &dyn Store) -> (ProjectId, String) {
             project_id: project.id,
             role: Role::Admin,
             label: "bootstrap".into(),
+            expires_at: None,
         })
         .await
         .unwrap();
     (project.id, token.secret)
 }
 
-/// Test limits: small parts so multi-part paths run on small files.
+/// The operator's secret of every test server.
+pub const OPERATOR_SECRET: &str = "test-operator-secret";
+
+/// Test limits: small parts so multi-part paths run on small files; the operator credential
+/// is [`OPERATOR_SECRET`].
 pub fn test_limits(dir: &std::path::Path) -> Limits {
-    let mut limits = ServerConfig::for_data(dir).limits();
+    let mut config = ServerConfig::for_data(dir);
+    config.operator_token = Some(OPERATOR_SECRET.into());
+    let mut limits = config.limits();
     limits.part_size = 256 << 10;
     limits.min_free_bytes = 0;
     limits
@@ -115,6 +128,18 @@ pub async fn spawn_in(
     limits: Limits,
     reuse: Option<(String, String, ProjectId)>,
 ) -> Option<TestApp> {
+    spawn_with(db, dir, limits, reuse, None, std::future::pending()).await
+}
+
+/// [`spawn_in`] with an object store (default a folder in `dir`) and a shutdown signal.
+pub async fn spawn_with(
+    db: Db,
+    dir: tempfile::TempDir,
+    limits: Limits,
+    reuse: Option<(String, String, ProjectId)>,
+    blobs: Option<BlobStore>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Option<TestApp> {
     let db_url = match (&reuse, db) {
         (Some((url, _, _)), _) => url.clone(),
         (None, Db::Sqlite) => format!("sqlite://{}", dir.path().join("test.db").display()),
@@ -124,7 +149,10 @@ pub async fn spawn_in(
     let store = flyscan_store::connect(&db_url, Arc::new(clock.clone()) as Arc<dyn Clock>)
         .await
         .unwrap();
-    let blobs = BlobStore::local(&dir.path().join("objects")).unwrap();
+    let blobs = match blobs {
+        Some(blobs) => blobs,
+        None => BlobStore::local(&dir.path().join("objects")).unwrap(),
+    };
     let private_kind = format!("test-{}", uuid::Uuid::new_v4().simple());
     let state = AppState::new(
         store,
@@ -140,13 +168,9 @@ pub async fn spawn_in(
             (project, token)
         }
     };
-    let running = flyscan_server::start(
-        "127.0.0.1:0".parse().unwrap(),
-        state.clone(),
-        std::future::pending(),
-    )
-    .await
-    .unwrap();
+    let running = flyscan_server::start("127.0.0.1:0".parse().unwrap(), state.clone(), shutdown)
+        .await
+        .unwrap();
     Some(TestApp {
         base: format!("http://{}", running.addr),
         state,

@@ -3,6 +3,9 @@
 //! `common.rs` for what the type provides), and `impl_store!` answers the `Store` trait with
 //! them.
 
+/// Files per INSERT statement (4 parameters each; well under both databases' limits).
+pub(crate) const FILE_BATCH: usize = 200;
+
 macro_rules! impl_captures {
     ($ty:ty, $conn:ty) => {
         impl $ty {
@@ -130,6 +133,146 @@ macro_rules! impl_captures {
                 let capture = Self::load_capture(&mut tx, &id, None).await?;
                 tx.commit().await?;
                 Ok(capture)
+            }
+
+            /// Inserts files in batches of `FILE_BATCH` rows per statement (replacing by
+            /// path), inside the caller's transaction.
+            async fn insert_files(
+                tx: &mut $conn,
+                capture_id: &str,
+                files: &[CaptureFileNew],
+            ) -> Result<()> {
+                for file in files {
+                    check_name("file path", &file.path, 1000)?;
+                    signed("file size", file.size)?;
+                }
+                for batch in files.chunks($crate::sql::captures::FILE_BATCH) {
+                    let mut sql = String::from(
+                        "INSERT INTO capture_files (capture_id, path, object_key, size, sha256, problems) VALUES ",
+                    );
+                    for i in 0..batch.len() {
+                        if i > 0 {
+                            sql.push_str(", ");
+                        }
+                        let b = i * 4 + 2;
+                        sql.push_str(&format!("($1, ${b}, ${}, ${}, ${}, '[]')", b + 1, b + 2, b + 3));
+                    }
+                    sql.push_str(
+                        " ON CONFLICT (capture_id, path) DO UPDATE SET object_key = excluded.object_key, \
+                           size = excluded.size, sha256 = excluded.sha256, problems = '[]'",
+                    );
+                    // Built from placeholders only: no input reaches the text.
+                    let mut query = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(capture_id);
+                    for file in batch {
+                        query = query
+                            .bind(&file.path)
+                            .bind(&file.object_key)
+                            .bind(signed("file size", file.size)?)
+                            .bind(&file.sha256);
+                    }
+                    query.execute(&mut *tx).await?;
+                }
+                Ok(())
+            }
+
+            pub(crate) async fn sql_capture_create_with_files(
+                &self,
+                params: CaptureCreateWithFiles,
+            ) -> Result<Capture> {
+                check_name("capture name", &params.name, 200)?;
+                check_name("capture kind", &params.kind, 50)?;
+                check_name("job kind", &params.validate.kind, 50)?;
+                if params.validate.project_id != params.project_id {
+                    return Err(StoreError::Invalid(
+                        "a capture's validation job belongs to its project".into(),
+                    ));
+                }
+                let mut paths = std::collections::BTreeSet::new();
+                for file in &params.files {
+                    if !paths.insert(file.path.as_str()) {
+                        return Err(StoreError::Invalid(format!("file {} named twice", file.path)));
+                    }
+                }
+                let id = params.capture_id.to_string();
+                let project = params.project_id.to_string();
+                let job_id = JobId::new().to_string();
+                let now = self.now_ms();
+                let mut tx: Tx = self.begin_write().await?;
+                let res = sqlx::query(
+                    "INSERT INTO captures (id, project_id, name, kind, state, problems, \
+                       created_at, updated_at, validate_job_id) \
+                     VALUES ($1, $2, $3, $4, 'open', '[]', $5, $5, $6)",
+                )
+                .bind(&id)
+                .bind(&project)
+                .bind(&params.name)
+                .bind(&params.kind)
+                .bind(now)
+                .bind(&job_id)
+                .execute(&mut *tx)
+                .await;
+                match res {
+                    Ok(_) => {}
+                    Err(sqlx::Error::Database(d)) if d.is_foreign_key_violation() => {
+                        return Err(StoreError::not_found(format!("project {project}")));
+                    }
+                    Err(e) if is_unique_violation(&e) => {
+                        return Err(StoreError::Conflict(format!("capture {id} exists")));
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+                Self::insert_files(&mut tx, &id, &params.files).await?;
+                let job = &params.validate;
+                sqlx::query(
+                    "INSERT INTO jobs (id, project_id, kind, params, state, priority, attempt, \
+                       max_attempts, idempotency_key, parent_id, cancel_requested, progress, \
+                       created_at, scheduled_at, updated_at, version, log_lines) \
+                     VALUES ($1, $2, $3, $4, 'queued', $5, 0, $6, $7, NULL, FALSE, 0, $8, $8, $8, 1, 0)",
+                )
+                .bind(&job_id)
+                .bind(&project)
+                .bind(&job.kind)
+                .bind(to_json(&job.params))
+                .bind(job.priority)
+                .bind(job.max_attempts.max(1))
+                .bind(&job.idempotency_key)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+                Self::insert_event(&mut tx, &job_id, now, "created", json!({"kind": job.kind})).await?;
+                let capture = Self::load_capture(&mut tx, &id, None).await?;
+                tx.commit().await?;
+                self.publish(vec![Notice::JobQueued { kind: job.kind.clone() }]).await;
+                Ok(capture)
+            }
+
+            pub(crate) async fn sql_capture_files_add(
+                &self,
+                capture_id: CaptureId,
+                files: Vec<CaptureFileNew>,
+            ) -> Result<()> {
+                let id = capture_id.to_string();
+                let now = self.now_ms();
+                let mut tx: Tx = self.begin_write().await?;
+                let done = sqlx::query(
+                    "UPDATE captures SET updated_at = $2 WHERE id = $1 AND state = 'open'",
+                )
+                .bind(&id)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+                if done.rows_affected() == 0 {
+                    let c = Self::load_capture(&mut tx, &id, None).await?;
+                    tx.rollback().await?;
+                    return Err(StoreError::Conflict(format!(
+                        "capture {} is {} and takes no more files",
+                        c.id,
+                        c.state.as_str()
+                    )));
+                }
+                Self::insert_files(&mut tx, &id, &files).await?;
+                tx.commit().await?;
+                Ok(())
             }
 
             pub(crate) async fn sql_capture_validation_set(&self, params: CaptureValidation) -> Result<Capture> {

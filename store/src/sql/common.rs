@@ -80,7 +80,7 @@ pub(crate) fn token_secret() -> String {
 macro_rules! impl_store {
     ($ty:ty, $db:ty, $conn:ty, $backend:literal) => {
         use $crate::clock::{duration_ms, to_ms};
-        use $crate::error::{Result, StoreError};
+        use $crate::error::{LimitKind, Result, StoreError};
         use $crate::sql::common::*;
         use $crate::sql::rows::*;
         use $crate::types::*;
@@ -160,6 +160,9 @@ macro_rules! impl_store {
                 self.sql_upload_create(params).await
             }
 
+            async fn upload_create_within(&self, params: UploadCreate, budget: UploadBudget) -> Result<Upload> {
+                self.sql_upload_create_within(params, budget).await
+            }
             async fn upload_get(&self, id: UploadId, project_id: Option<ProjectId>) -> Result<Upload> {
                 self.sql_upload_get(id, project_id).await
             }
@@ -196,6 +199,12 @@ macro_rules! impl_store {
                 self.sql_capture_list(params).await
             }
 
+            async fn capture_create_with_files(&self, params: CaptureCreateWithFiles) -> Result<Capture> {
+                self.sql_capture_create_with_files(params).await
+            }
+            async fn capture_files_add(&self, capture_id: CaptureId, files: Vec<CaptureFileNew>) -> Result<()> {
+                self.sql_capture_files_add(capture_id, files).await
+            }
             async fn capture_file_add(&self, params: CaptureFileAdd) -> Result<Capture> {
                 self.sql_capture_file_add(params).await
             }

@@ -3,6 +3,9 @@
 //! `common.rs` for what the type provides), and `impl_store!` answers the `Store` trait with
 //! them.
 
+/// How stale a token's `last_used_at` may be (one write per token per minute at most).
+pub(crate) const LAST_USED_RESOLUTION_MS: i64 = 60_000;
+
 macro_rules! impl_projects {
     ($ty:ty, $conn:ty) => {
         impl $ty {
@@ -53,8 +56,8 @@ macro_rules! impl_projects {
                 }
                 let secret = token_secret();
                 let row: std::result::Result<TokenRow, sqlx::Error> = sqlx::query_as(
-                    "INSERT INTO tokens (id, project_id, role, label, hash, created_at) \
-                     VALUES ($1, $2, $3, $4, $5, $6) RETURNING *",
+                    "INSERT INTO tokens (id, project_id, role, label, hash, created_at, expires_at) \
+                     VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING *",
                 )
                 .bind(TokenId::new().to_string())
                 .bind(params.project_id.to_string())
@@ -62,6 +65,7 @@ macro_rules! impl_projects {
                 .bind(&params.label)
                 .bind(token_hash(&secret))
                 .bind(self.now_ms())
+                .bind(params.expires_at.map(to_ms))
                 .fetch_one(&self.pool)
                 .await;
                 match row {
@@ -77,16 +81,33 @@ macro_rules! impl_projects {
             }
 
             pub(crate) async fn sql_token_authenticate(&self, secret: &str) -> Result<Principal> {
+                let now = self.now_ms();
                 let row: Option<PrincipalRow> = sqlx::query_as(
                     "SELECT t.id, t.project_id, p.name AS project_name, t.role \
                      FROM tokens t JOIN projects p ON p.id = t.project_id \
-                     WHERE t.hash = $1 AND t.revoked_at IS NULL",
+                     WHERE t.hash = $1 AND t.revoked_at IS NULL \
+                       AND (t.expires_at IS NULL OR t.expires_at > $2)",
                 )
                 .bind(token_hash(secret))
+                .bind(now)
                 .fetch_optional(&self.pool)
                 .await?;
-                row.ok_or_else(|| StoreError::not_found("token"))?
-                    .into_principal()
+                let principal = row.ok_or_else(|| StoreError::not_found("token"))?.into_principal()?;
+                // The last use, to the minute: at most one write per token and minute, and
+                // a failed write never fails the request it authenticates.
+                let written = sqlx::query(
+                    "UPDATE tokens SET last_used_at = $2 \
+                     WHERE id = $1 AND (last_used_at IS NULL OR last_used_at < $3)",
+                )
+                .bind(principal.token_id.to_string())
+                .bind(now)
+                .bind(now.saturating_sub($crate::sql::projects::LAST_USED_RESOLUTION_MS))
+                .execute(&self.pool)
+                .await;
+                if let Err(error) = written {
+                    tracing::debug!(%error, "could not record a token's last use");
+                }
+                Ok(principal)
             }
 
             pub(crate) async fn sql_token_list(&self, project_id: ProjectId) -> Result<Vec<Token>> {

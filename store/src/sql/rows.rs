@@ -57,6 +57,8 @@ pub(crate) struct TokenRow {
     label: String,
     created_at: i64,
     revoked_at: Option<i64>,
+    expires_at: Option<i64>,
+    last_used_at: Option<i64>,
 }
 
 impl TokenRow {
@@ -68,6 +70,8 @@ impl TokenRow {
             label: self.label,
             created_at: from_ms(self.created_at),
             revoked_at: self.revoked_at.map(from_ms),
+            expires_at: self.expires_at.map(from_ms),
+            last_used_at: self.last_used_at.map(from_ms),
         })
     }
 }

@@ -30,9 +30,79 @@ macro_rules! impl_uploads {
             }
 
             pub(crate) async fn sql_upload_create(&self, params: UploadCreate) -> Result<Upload> {
+                self.sql_upload_create_within(params, UploadBudget::default()).await
+            }
+
+            /// Checks the budget inside the creating transaction: the project's row is
+            /// written first, which serialises uploads created at once in one project on
+            /// PostgreSQL (SQLite has one writer anyway).
+            async fn check_budget(
+                tx: &mut $conn,
+                params: &UploadCreate,
+                budget: &UploadBudget,
+            ) -> Result<()> {
+                let length = signed("upload length", params.length)?;
+                if let Some(quota) = budget.project_quota_bytes {
+                    sqlx::query("UPDATE projects SET name = name WHERE id = $1")
+                        .bind(params.project_id.to_string())
+                        .execute(&mut *tx)
+                        .await?;
+                    let (used,): (i64,) = sqlx::query_as(
+                        "SELECT CAST(COALESCE(SUM(length), 0) AS BIGINT) FROM uploads \
+                         WHERE project_id = $1",
+                    )
+                    .bind(params.project_id.to_string())
+                    .fetch_one(&mut *tx)
+                    .await?;
+                    let used = used.max(0) as u64;
+                    if used.saturating_add(params.length) > quota {
+                        return Err(StoreError::OverLimit {
+                            kind: LimitKind::ProjectQuota,
+                            limit: quota,
+                            detail: format!(
+                                "the project's uploads hold {used} bytes of its {quota}-byte quota: \
+                                 {} more do not fit",
+                                params.length
+                            ),
+                        });
+                    }
+                }
+                if let Some(free) = budget.disk_free_bytes {
+                    let per_byte = budget.disk_bytes_per_byte.max(1) as i64;
+                    let (lengths, offsets): (i64, i64) = sqlx::query_as(
+                        "SELECT CAST(COALESCE(SUM(length), 0) AS BIGINT), \
+                           CAST(COALESCE(SUM(upload_offset), 0) AS BIGINT) \
+                         FROM uploads WHERE state = 'active'",
+                    )
+                    .fetch_one(&mut *tx)
+                    .await?;
+                    // What active uploads still need: their peak less what is on disk already.
+                    let reserved = lengths.saturating_mul(per_byte).saturating_sub(offsets).max(0) as u64;
+                    let needed = (length.saturating_mul(per_byte)) as u64;
+                    if reserved.saturating_add(needed) > free {
+                        return Err(StoreError::OverLimit {
+                            kind: LimitKind::DiskSpace,
+                            limit: free,
+                            detail: format!(
+                                "the server has {free} bytes free for uploads and {reserved} are \
+                                 reserved by uploads under way: a {}-byte upload needs {needed}",
+                                params.length
+                            ),
+                        });
+                    }
+                }
+                Ok(())
+            }
+
+            pub(crate) async fn sql_upload_create_within(
+                &self,
+                params: UploadCreate,
+                budget: UploadBudget,
+            ) -> Result<Upload> {
                 let id = UploadId::new().to_string();
                 let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
+                Self::check_budget(&mut tx, &params, &budget).await?;
                 let res = sqlx::query(
                     "INSERT INTO uploads (id, project_id, state, length, upload_offset, metadata, \
                        object_key, multipart_id, capture_id, file_path, created_at, updated_at, \
