@@ -367,6 +367,8 @@ class Problem:
         detail: Human explanation of this occurrence (never internal details for 5xx).
         errors: Per-item problems (per file of a capture, per field of a request).
         instance: The request path this occurrence belongs to.
+        limit: The limit the request ran into, when a limit refused it (a quota, free disk
+            space, a cap on connections or event streams).
         request_id: The request id, to find the server's log lines for this occurrence.
         retryable: Whether the same request may succeed if sent again later.
         status: The HTTP status code.
@@ -381,8 +383,23 @@ class Problem:
     detail: Optional[str] = None
     errors: List[ItemProblem] = dataclasses.field(default_factory=list)
     instance: Optional[str] = None
+    limit: Optional[ProblemLimit] = None
     request_id: Optional[str] = None
     type: Optional[str] = None
+
+
+@dataclasses.dataclass
+class ProblemLimit:
+    """A limit that refused a request: which one, and its value.
+
+    Attributes:
+        name: The limit's name, as the server's configuration calls it (`project_quota_bytes`,
+            `disk_free_bytes`, `max_connections`, `max_event_streams_per_token`, ...).
+        value: The limit's value, in the unit its name says (bytes, or a count).
+    """
+
+    name: str
+    value: int
 
 
 @dataclasses.dataclass
@@ -482,10 +499,13 @@ class TokenCreate:
     """Body of `POST /v1/tokens`.
 
     Attributes:
+        expires_in_s: Seconds until the token stops working (1 to 10 years' worth); absent for
+            never.
         name: A label for people (who or what uses the token).
     """
 
     role: Role
+    expires_in_s: Optional[int] = None
     name: Optional[str] = None
 
 
@@ -499,13 +519,20 @@ class TokenCreated:
 
 @dataclasses.dataclass
 class TokenInfo:
-    """An API token's public record (the secret is never shown again after creation)."""
+    """An API token's public record (the secret is never shown again after creation).
+
+    Attributes:
+        expires_at: When the token stops working; absent for never.
+        last_used_at: When it last authenticated a request (to the minute); absent if never.
+    """
 
     created_at: datetime.datetime
     id: str
     name: str
     project_id: str
     role: Role
+    expires_at: Optional[datetime.datetime] = None
+    last_used_at: Optional[datetime.datetime] = None
 
 
 @dataclasses.dataclass
@@ -566,6 +593,7 @@ SCHEMAS: Dict[str, type] = {
     'JobState': JobState,
     'LogLine': LogLine,
     'Problem': Problem,
+    'ProblemLimit': ProblemLimit,
     'Project': Project,
     'ProjectCreate': ProjectCreate,
     'ProjectCreated': ProjectCreated,
@@ -618,6 +646,7 @@ __all__ = [
     'JobState',
     'LogLine',
     'Problem',
+    'ProblemLimit',
     'Project',
     'ProjectCreate',
     'ProjectCreated',
