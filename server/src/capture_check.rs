@@ -339,12 +339,15 @@ fn open_zip(
         .map_err(|e| refuse("", format!("not a readable zip: {e}")))
 }
 
+/// A zip entry to unpack: its index, normalised path and declared size.
+type ZipPlanEntry = (usize, String, u64);
+
 /// Checks a zip's central directory: answers what it declares and the files to unpack
 /// (index, path, declared size).
 fn plan_zip(
     archive: &Path,
     limits: ArchiveLimits,
-) -> Result<(Declared, Vec<(usize, String, u64)>), ArchiveRefusal> {
+) -> Result<(Declared, Vec<ZipPlanEntry>), ArchiveRefusal> {
     let mut zip = open_zip(archive)?;
     if zip.len() > limits.max_entries.saturating_mul(2).saturating_add(16) {
         // Directories are not counted, but a directory per file is the most a capture has.

@@ -86,10 +86,7 @@ pub fn without_queue(text: &str) -> String {
             .strip_prefix("# HELP ")
             .or_else(|| line.strip_prefix("# TYPE "))
             .unwrap_or(line);
-        let name = series
-            .split(|c: char| c == '{' || c == ' ')
-            .next()
-            .unwrap_or("");
+        let name = series.split(['{', ' ']).next().unwrap_or("");
         if !queue.contains(&name) {
             out.push_str(line);
             out.push('\n');
