@@ -69,7 +69,10 @@ async fn the_project_quota_is_reserved_at_creation_and_released(db: Db) {
     let expired = flyscan_server::upload_engine::expire_once(&app.state, 1000)
         .await
         .unwrap();
-    assert!(expired >= 2, "the active uploads of both projects expire: {expired}");
+    assert!(
+        expired >= 2,
+        "the active uploads of both projects expire: {expired}"
+    );
     assert!(admin.upload(second).await.is_err());
     admin.create_upload(600, None, None).await.unwrap();
 }
@@ -294,7 +297,10 @@ async fn event_streams_per_token_are_capped() {
     let job = running_job(&app).await;
     let first = events(&app, &app.admin_token, job).send().await.unwrap();
     let second = events(&app, &app.admin_token, job).send().await.unwrap();
-    assert_eq!((first.status().as_u16(), second.status().as_u16()), (200, 200));
+    assert_eq!(
+        (first.status().as_u16(), second.status().as_u16()),
+        (200, 200)
+    );
     let third = events(&app, &app.admin_token, job).send().await.unwrap();
     assert_eq!(third.status(), 429);
     let problem: Problem = third.json().await.unwrap();
