@@ -42,12 +42,15 @@ const MAX_KNOWN: usize = 5000;
     responses(
         (status = 200, content_type = "text/event-stream", description = "`event: job` with a Job as data, per change of any job of the project"),
         (status = 401, body = Problem, content_type = "application/problem+json", description = "No or unknown token"),
+        (status = 429, body = Problem, content_type = "application/problem+json", description = "The token has its maximum of event streams open"),
     ))]
 pub async fn project_events(
     State(state): State<AppState>,
     caller: Caller,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let notices = state.store.subscribe();
+    let permit = crate::streams::open(&state, &caller)?;
+    let shutting_down = state.shutting_down();
     let mut known = HashMap::new();
     // The versions as the stream opens: changes after this point are sent.
     for job in newest_jobs(&state, &caller).await? {
@@ -61,9 +64,11 @@ pub async fn project_events(
             pending: Vec::new(),
             notices,
             next_poll: tokio::time::Instant::now() + EVENT_POLL,
+            _permit: permit,
         },
         next_event,
     );
+    let stream = futures_util::StreamExt::take_until(stream, shutting_down);
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
@@ -94,6 +99,8 @@ struct Watch {
     pending: Vec<flyscan_store::Job>,
     notices: tokio::sync::broadcast::Receiver<Notice>,
     next_poll: tokio::time::Instant,
+    /// This stream's slot among its token's open streams.
+    _permit: crate::state::EventStreamPermit,
 }
 
 impl Watch {
