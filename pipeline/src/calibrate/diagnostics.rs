@@ -46,6 +46,10 @@ pub struct CalibrationDiagnostics {
     pub sigma_translation_m: f64,
     /// Condition number of the information matrix (translation scaled by the median range).
     pub condition: f64,
+    /// The dense search by gradient orientation, when the patches disagreed under the first
+    /// estimate.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gradient_search: Option<super::gradient_orientation::GradientSearch>,
     pub warnings: Vec<String>,
     pub seconds: f64,
 }

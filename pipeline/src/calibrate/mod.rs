@@ -20,7 +20,9 @@
 mod config;
 pub mod dense;
 mod diagnostics;
+pub mod compass;
 pub mod features;
+pub mod gradient_orientation;
 mod output;
 pub mod pictures;
 pub mod pinhole;
@@ -195,57 +197,64 @@ pub fn calibrate_scan_image(
     if init.is_some() {
         first = (first + 1).min(levels.len() - 1);
     }
-    let mut last_solution: Option<(Solution, Vec<Correspondence>)> = None;
-    let total_levels = first + 1;
-    for (step, level) in (0..=first).rev().enumerate() {
-        let (img, cam) = &levels[level];
-        for _ in 0..config.refine_rounds {
-            diag.refine_rounds += 1;
-            let pixel = cam.pixel_rad();
-            let splat_px = (0.6 * spacing_rad / pixel).max(0.7);
-            let mut laser = ReflectanceImage::render(scan, cam, &estimate, splat_px)?;
-            fill_holes(&mut laser, 2);
-            let opts = AlignOptions {
-                pixel_rad: pixel,
-                cell_px: 6,
-                max_shift_px: 4.0,
-                min_ncc: 0.8,
-                relative_score: 0.01,
-            };
-            let (corr, tried) = align_patches(&laser, img, cam, &nadir_c, &opts);
-            let fraction = corr.len() as f64 / tried.max(1) as f64;
-            diag.refine_aligned_fraction = fraction;
-            if corr.len() < config.min_refine_patches || fraction < config.min_aligned_fraction {
-                return Err(Error::Stage(format!(
-                    "refinement aligned only {} of {} patches (need {} and {:.0}%): the laser and camera images do not agree under the estimate",
-                    corr.len(),
-                    tried,
-                    config.min_refine_patches,
-                    100.0 * config.min_aligned_fraction
-                )));
+    let patches = PatchRefinement {
+        scan,
+        levels: &levels,
+        first,
+        spacing_rad,
+        nadir_c: &nadir_c,
+        config,
+        progress,
+    };
+    let (sol, inliers) = match patches.run(&mut estimate, &mut diag)? {
+        Ok(done) => done,
+        // The patches do not agree under the estimate: search it densely by where the two
+        // images have their edges (a wider basin, and no likeness of brightness needed), from
+        // the estimate and, without a given one, from the prior (upright, together); the
+        // better-scoring search is refined again.
+        Err(disagreement) => {
+            let mut coarse_to_fine: Vec<(Plane, Camera)> =
+                levels[first..].iter().rev().cloned().collect();
+            for _ in 0..2 {
+                let (img, cam) = &coarse_to_fine[0];
+                if img.width < 128 {
+                    break;
+                }
+                let coarser = downsample(img, cam);
+                coarse_to_fine.insert(0, coarser);
             }
-            let lm = LmOptions {
-                max_iterations: 30,
-                huber_rad: pixel,
+            let mut starts = vec![estimate];
+            if init.is_none() && matches!(camera, Camera::Equirect { .. }) {
+                starts.push(Isometry3::identity());
+            }
+            let Some((found, search)) = starts
+                .iter()
+                .filter_map(|start| {
+                    gradient_orientation::align_by_gradients(
+                        scan,
+                        &coarse_to_fine,
+                        start,
+                        spacing_rad,
+                    )
+                })
+                .max_by(|a, b| a.1.score_end.total_cmp(&b.1.score_end))
+            else {
+                return Err(disagreement.into_error(config));
             };
-            let (sol, keep) =
-                solve_robust(&estimate, &corr, &lm, 3.0 * pixel).ok_or_else(|| {
-                    Error::Stage("refinement: the normal equations are singular".into())
-                })?;
-            let next = sol.extrinsic_camera_scanner;
-            let moved = next.rotation.angle_to(&estimate.rotation)
-                + (next.translation.vector - estimate.translation.vector).norm() / 10.0;
-            estimate = next;
-            diag.refine_patches = keep.len();
-            last_solution = Some((sol, keep));
-            if moved < 0.05 * pixel {
-                break;
+            tracing::info!(
+                score_start = search.score_start,
+                score_end = search.score_end,
+                moved_deg = search.moved_deg,
+                moved_m = search.moved_m,
+                "patches disagreed: searched by gradient orientation"
+            );
+            estimate = found;
+            diag.gradient_search = Some(search);
+            match patches.run(&mut estimate, &mut diag)? {
+                Ok(done) => done,
+                Err(disagreement) => return Err(disagreement.into_error(config)),
             }
         }
-        progress(0.5 + 0.5 * (step + 1) as f64 / total_levels as f64);
-    }
-    let Some((sol, inliers)) = last_solution else {
-        return Err(Error::Stage("refinement did not run".into()));
     };
     if matches_pic.is_empty() {
         matches_pic = inliers
@@ -308,6 +317,102 @@ pub fn calibrate_scan_image(
         camera_image: image.clone(),
         camera: *camera,
     })
+}
+
+/// The direct refinement by aligned patches, coarse to fine, over the camera image's levels
+/// (`levels[0]` full resolution; `first` the coarsest level refined).
+struct PatchRefinement<'a> {
+    scan: &'a Scan,
+    levels: &'a [(Plane, Camera)],
+    first: usize,
+    spacing_rad: f64,
+    nadir_c: &'a Vector3<f64>,
+    config: &'a CalibrateConfig,
+    progress: &'a dyn Fn(f64),
+}
+
+/// Too few patches aligned under the estimate: the two images do not agree there.
+struct PatchesDisagree {
+    aligned: usize,
+    tried: usize,
+}
+
+impl PatchesDisagree {
+    fn into_error(self, config: &CalibrateConfig) -> Error {
+        Error::Stage(format!(
+            "refinement aligned only {} of {} patches (need {} and {:.0}%): the laser and camera images do not agree under the estimate",
+            self.aligned,
+            self.tried,
+            config.min_refine_patches,
+            100.0 * config.min_aligned_fraction
+        ))
+    }
+}
+
+type Refined = (Solution, Vec<Correspondence>);
+
+impl PatchRefinement<'_> {
+    /// Refines `estimate` in place; the last round's solution and its inliers, or how few
+    /// patches aligned when the images disagree.
+    fn run(
+        &self,
+        estimate: &mut Isometry3<f64>,
+        diag: &mut CalibrationDiagnostics,
+    ) -> Result<std::result::Result<Refined, PatchesDisagree>> {
+        let config = self.config;
+        let mut last_solution: Option<Refined> = None;
+        let total_levels = self.first + 1;
+        for (step, level) in (0..=self.first).rev().enumerate() {
+            let (img, cam) = &self.levels[level];
+            for _ in 0..config.refine_rounds {
+                diag.refine_rounds += 1;
+                let pixel = cam.pixel_rad();
+                let splat_px = (0.6 * self.spacing_rad / pixel).max(0.7);
+                let mut laser = ReflectanceImage::render(self.scan, cam, estimate, splat_px)?;
+                fill_holes(&mut laser, 2);
+                let opts = AlignOptions {
+                    pixel_rad: pixel,
+                    cell_px: 6,
+                    max_shift_px: 4.0,
+                    min_ncc: 0.8,
+                    relative_score: 0.01,
+                };
+                let (corr, tried) = align_patches(&laser, img, cam, self.nadir_c, &opts);
+                let fraction = corr.len() as f64 / tried.max(1) as f64;
+                diag.refine_aligned_fraction = fraction;
+                if corr.len() < config.min_refine_patches
+                    || fraction < config.min_aligned_fraction
+                {
+                    return Ok(Err(PatchesDisagree {
+                        aligned: corr.len(),
+                        tried,
+                    }));
+                }
+                let lm = LmOptions {
+                    max_iterations: 30,
+                    huber_rad: pixel,
+                };
+                let (sol, keep) =
+                    solve_robust(estimate, &corr, &lm, 3.0 * pixel).ok_or_else(|| {
+                        Error::Stage("refinement: the normal equations are singular".into())
+                    })?;
+                let next = sol.extrinsic_camera_scanner;
+                let moved = next.rotation.angle_to(&estimate.rotation)
+                    + (next.translation.vector - estimate.translation.vector).norm() / 10.0;
+                *estimate = next;
+                diag.refine_patches = keep.len();
+                last_solution = Some((sol, keep));
+                if moved < 0.05 * pixel {
+                    break;
+                }
+            }
+            (self.progress)(0.5 + 0.5 * (step + 1) as f64 / total_levels as f64);
+        }
+        match last_solution {
+            Some(done) => Ok(Ok(done)),
+            None => Err(Error::Stage("refinement did not run".into())),
+        }
+    }
 }
 
 /// Solves, drops pairs whose error exceeds `gate_rad`, and solves again on the rest.
