@@ -350,8 +350,15 @@ pub struct StageProgress {
 /// Why a job's last attempt failed.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 pub struct JobError {
-    /// Stable machine code.
+    /// Stable machine code: `invalid_input` (the capture breaks a rule), `invalid_params`,
+    /// `unsupported`, `no_solution` (valid data that admits no answer, see `reason`), `io`,
+    /// `internal`, `cancelled`, `lease_expired`, ...
     pub code: String,
+    /// With `no_solution`: why, as a stable name (`too_few_tracks`, `too_few_solved_frames`,
+    /// `uniform_panorama`, `constant_intensity`, `scans_do_not_overlap`, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// For people: what failed and the numbers behind it.
     pub message: String,
     /// Whether another attempt may succeed.
     pub retryable: bool,

@@ -84,8 +84,9 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
             overwrite: args.overwrite,
         },
         &|phase, f| bars.update(if phase == "load" { "load" } else { "align" }, f),
-    )?;
+    );
     bars.clear();
+    let run = run?.into_result()?;
     let AlignRun {
         inputs,
         alignment,

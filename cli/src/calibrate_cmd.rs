@@ -61,7 +61,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let CalibrationRun {
         calibration: cal,
         diagnostics_dir: dir,
-    } = run?;
+    } = run?.into_result()?;
     let d = &cal.diagnostics;
     for w in &d.warnings {
         tracing::warn!("{w}");

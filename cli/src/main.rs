@@ -6,6 +6,7 @@ mod align_cmd;
 mod calibrate_cmd;
 mod demo_cmd;
 mod eval_cmd;
+mod exit;
 mod progress;
 mod rectify_cmd;
 mod serve_cmd;
@@ -46,7 +47,7 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -54,7 +55,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {
+    let result = match cli.command {
         Command::Serve(args) => serve_cmd::run(args),
         Command::Submit(args) => submit_cmd::run(args),
         Command::Worker(args) => worker_cmd::run(args),
@@ -65,5 +66,9 @@ fn main() -> anyhow::Result<()> {
         Command::Rectify(args) => rectify_cmd::run(args),
         Command::Align(args) => align_cmd::run(args),
         Command::Eval(args) => eval_cmd::run(args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => exit::report(&e),
     }
 }

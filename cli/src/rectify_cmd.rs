@@ -5,13 +5,13 @@ use crate::progress::StageBars;
 use anyhow::{Context as _, bail};
 use clap::Args;
 use clap::builder::PossibleValuesParser;
-use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
-use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::outputs::{OutputRequest, REPORT_FILE, write_no_solution, write_outputs};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_pipeline::rig::Rig;
 use flyscan_pipeline::trajectory::Trajectory;
+use flyscan_pipeline::{Config, Verdict};
 use std::path::PathBuf;
 
 /// Rectify a capture: estimate the rig's motion and move every point by its own pose.
@@ -90,7 +90,19 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
     let bars = StageBars::new();
     let rectification = rectify::run(&request, &config, &|stage, f| bars.stage(stage, f));
     bars.clear();
-    let rectification = rectification?;
+    let rectification = match rectification? {
+        Verdict::Solved(r) => r,
+        Verdict::NoSolution(n) => {
+            // The folder says why there is no result; the exit code says there is none.
+            write_no_solution(&args.output, &capture, &n, &config, args.overwrite)?;
+            eprintln!(
+                "{}: {}",
+                args.output.join(REPORT_FILE).display(),
+                n.explain()
+            );
+            return Err(n.into());
+        }
+    };
     let written = write_outputs(
         &args.output,
         &OutputRequest {
@@ -106,8 +118,10 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         tracing::warn!("{w}");
     }
     for (kind, fitted) in &rectification.baselines {
-        if let Err(e) = fitted {
-            tracing::warn!("baseline {kind} found no solution: {e}");
+        match fitted {
+            Ok(Verdict::Solved(_)) => {}
+            Ok(Verdict::NoSolution(n)) => tracing::warn!("baseline {kind}: {n}"),
+            Err(e) => tracing::warn!("baseline {kind} failed: {e}"),
         }
     }
     let t = &rectification.timings;

@@ -233,35 +233,45 @@ pub(crate) fn associate_observations(
 ) -> Result<Associations> {
     config.validate()?;
     if !(width > 0.0 && height > 0.0) {
-        return Err(Error::Stage(format!(
-            "association: the tracks' image size {width}x{height} is empty"
-        )));
+        return Err(Error::input(
+            "tracks",
+            format!("association: the tracks' image size {width}x{height} is empty"),
+        ));
     }
     let Some(times) = scan.time_s.as_deref() else {
-        return Err(Error::Stage(
-            "association: the scan has no per-point time".into(),
+        return Err(Error::input(
+            "scan",
+            "association: the scan has no per-point time",
         ));
     };
     if scan.first_time_reversal().is_some() {
-        return Err(Error::Stage(
-            "association: scan points are not sorted by time".into(),
+        return Err(Error::input(
+            "scan",
+            "association: scan points are not sorted by time",
         ));
     }
     if frames.len() < 2 {
-        return Err(Error::Stage(format!(
-            "association: {} frame(s); motion needs at least 2",
-            frames.len()
-        )));
+        return Err(Error::input(
+            "frames",
+            format!(
+                "association: {} frame(s); motion needs at least 2",
+                frames.len()
+            ),
+        ));
     }
     let (Some(&s0), Some(&s1)) = (times.first(), times.last()) else {
-        return Err(Error::Stage("association: the scan is empty".into()));
+        return Err(Error::input("scan", "association: the scan is empty"));
     };
     let f0 = frames[0].t_start_s;
     let f1 = frames[frames.len() - 1].t_start_s + frames[frames.len() - 1].exposure_s;
     if f1 < s0 || f0 > s1 {
-        return Err(Error::Stage(format!(
-            "association: frames ({f0:.3}..{f1:.3} s) and scan ({s0:.3}..{s1:.3} s) do not overlap in time"
-        )));
+        return Err(Error::input(
+            "frames and scan",
+            format!(
+                "association: frames ({f0:.3}..{f1:.3} s) and scan ({s0:.3}..{s1:.3} s) do not \
+                 overlap in time"
+            ),
+        ));
     }
     let ctx = Context::new(scan, times, extrinsic, width, height, config);
 

@@ -1,7 +1,9 @@
 //! The one error type of the pipeline crate. Each variant says whose fault a failure is:
-//! the input breaks a format or a rule (`Invalid`), the file system (`Io`), an input we do not
-//! support (`Unsupported`). "No solution" (too few features, no convergence) is not an error:
-//! stages return it as a value their caller handles.
+//! a file breaks a format or a rule (`Invalid`), an input handed over in memory does
+//! (`Input`), the configuration (`Config`), rig.json lacks what a step needs (`RigNeeds`), the
+//! file system (`Io`), an input we do not support (`Unsupported`), a bug (`Internal`).
+//! "No solution" (too few features, no convergence) is not an error: stages return it as a
+//! [`crate::verdict::Verdict`] their caller handles.
 
 use std::path::{Path, PathBuf};
 
@@ -25,10 +27,17 @@ pub enum Error {
     /// The input is well formed but asks for something flyscan does not do.
     #[error("{path}: unsupported: {message}")]
     Unsupported { path: PathBuf, message: String },
-    /// A stage cannot run with what it was given (too few features, no overlap in time, a
-    /// missing extrinsic); the message names the cause.
-    #[error("{0}")]
-    Stage(String),
+    /// An input handed over in memory (a scan, frames, tracks, a trajectory, a request's
+    /// arguments) breaks a rule of the step it is given to; `input` names it, since there may
+    /// be no file to name.
+    #[error("{input}: {message}")]
+    Input {
+        input: &'static str,
+        message: String,
+    },
+    /// A bug: an invariant flyscan keeps itself does not hold. Never the user's fault.
+    #[error("internal error (a bug in flyscan): {0}")]
+    Internal(String),
     /// A setting of the configuration is out of its range or unknown; `section` is the root's
     /// section (`track`, `motion`, ...) so the message says where to look.
     #[error("config {section}: {message}")]
@@ -91,6 +100,19 @@ impl Error {
             field,
             instead: Some(instead.into()),
         }
+    }
+
+    /// An in-memory input (see [`Error::Input`]) breaking a rule.
+    pub fn input(input: &'static str, message: impl Into<String>) -> Self {
+        Error::Input {
+            input,
+            message: message.into(),
+        }
+    }
+
+    /// A broken invariant (see [`Error::Internal`]).
+    pub fn internal(message: impl Into<String>) -> Self {
+        Error::Internal(message.into())
     }
 
     /// A bad setting in the root configuration's `section`.

@@ -19,8 +19,9 @@ use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
 };
-use crate::rectify::{fit_baselines, move_points, track_and_associate};
+use crate::rectify::{BaselineOutcome, fit_baselines, move_points, track_and_associate};
 use crate::trajectory::Trajectory;
+use crate::verdict::Verdict;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -134,10 +135,10 @@ pub fn evaluate_and_plot(request: &EvalRequest<'_>) -> Result<Evaluation> {
 fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     let out_dir = request.out_dir;
     if request.truth_dir.is_none() && request.reference.is_none() {
-        return Err(Error::Stage(
+        return Err(Error::input(
+            "request",
             "eval: nothing to evaluate against: give the capture's truth, a reference ground \
-             scan, or both"
-                .into(),
+             scan, or both",
         ));
     }
     let run = read_run_record(out_dir)?;
@@ -157,7 +158,10 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     if run.given_trajectory.is_none() {
         for (kind, trajectory) in baseline_trajectories(out_dir, &capture, &extrinsic, config)? {
             match trajectory {
-                Ok(t) => trajectories.push((kind.name().to_string(), t)),
+                Ok(Verdict::Solved(t)) => trajectories.push((kind.name().to_string(), t)),
+                Ok(Verdict::NoSolution(n)) => {
+                    baseline_failures.insert(kind.name().to_string(), n.to_string());
+                }
                 Err(e) => {
                     baseline_failures.insert(kind.name().to_string(), e.to_string());
                 }
@@ -447,16 +451,26 @@ fn baseline_trajectories(
     capture: &Capture,
     extrinsic: &Isometry3<f64>,
     config: &Config,
-) -> Result<Vec<(BaselineKind, Result<Trajectory>)>> {
+) -> Result<Vec<(BaselineKind, BaselineOutcome)>> {
     let dir = out_dir.join(BASELINES_DIR);
     let path = |k: BaselineKind| dir.join(format!("{}.tum", k.name()));
     if FITTED_BASELINES.iter().all(|&k| path(k).exists()) {
         return Ok(FITTED_BASELINES
             .iter()
-            .map(|&k| (k, Trajectory::read_tum(&path(k))))
+            .map(|&k| (k, Trajectory::read_tum(&path(k)).map(Verdict::Solved)))
             .collect());
     }
-    let (tracks, associations) = track_and_associate(capture, extrinsic, config, &|_, _| {})?;
+    let (tracks, associations) = match track_and_associate(capture, extrinsic, config, &|_, _| {})?
+    {
+        Verdict::Solved(inputs) => inputs,
+        // No tracks: no baseline has its inputs, each says why.
+        Verdict::NoSolution(n) => {
+            return Ok(FITTED_BASELINES
+                .iter()
+                .map(|&k| (k, Ok(Verdict::NoSolution(n.clone()))))
+                .collect());
+        }
+    };
     let results = fit_baselines(
         capture,
         &tracks,
@@ -466,7 +480,7 @@ fn baseline_trajectories(
     );
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     for (kind, r) in &results {
-        if let Ok(t) = r {
+        if let Ok(Verdict::Solved(t)) = r {
             t.write_tum(&path(*kind))?;
         }
     }

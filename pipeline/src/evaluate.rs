@@ -148,9 +148,12 @@ pub fn evaluate_trajectory_with_errors(
     let times = raw
         .time_s
         .as_ref()
-        .ok_or_else(|| Error::Stage("the scan has no per-point time".into()))?;
+        .ok_or_else(|| Error::input("scan", "the scan has no per-point time"))?;
     let t_scene_world = align_to_truth(t_world_camera, &truth.t_scene_camera).ok_or_else(|| {
-        Error::Stage("the estimated and true trajectories do not overlap in time".into())
+        Error::input(
+            "trajectory",
+            "the estimated and true trajectories do not overlap in time",
+        )
     })?;
     let step = if max_points == 0 {
         1
@@ -170,8 +173,9 @@ pub fn evaluate_trajectory_with_errors(
         })
         .collect();
     if errors.is_empty() {
-        return Err(Error::Stage(
-            "no scan point lies inside both trajectories' time spans".into(),
+        return Err(Error::input(
+            "trajectory",
+            "no scan point lies inside both trajectories' time spans",
         ));
     }
     let mut sq_pos = 0.0;

@@ -104,10 +104,10 @@ pub fn landmarks_with_trajectory(
     associate_config: &AssociateConfig,
 ) -> Result<Vec<Landmark>> {
     if capture.frames.len() < 2 {
-        return Err(Error::Stage(format!(
-            "{}: landmarks need at least 2 frames",
-            capture.dir.display()
-        )));
+        return Err(Error::invalid(
+            &capture.dir,
+            "landmarks need at least 2 frames",
+        ));
     }
     let load = |k: usize| read_panorama_luma(&capture.frame_path(&capture.frames[k]));
     let tracks = track_panoramas(capture.frames.len(), &load, track, &|_| {})?;
@@ -139,10 +139,10 @@ pub fn landmarks_of_static_capture(
 ) -> Result<Vec<Landmark>> {
     let frames = &capture.frames;
     if frames.is_empty() {
-        return Err(Error::Stage(format!(
-            "{}: a static capture needs its frames for landmarks",
-            capture.dir.display()
-        )));
+        return Err(Error::invalid(
+            &capture.dir,
+            "a static capture needs its frames for landmarks",
+        ));
     }
     let n = tracked_frames
         .clamp(2, frames.len().max(2))

@@ -38,6 +38,8 @@ pub mod rigid_fit;
 pub mod scan;
 pub mod track;
 pub mod trajectory;
+pub mod verdict;
 
 pub use config::Config;
 pub use error::{Error, Result, Step};
+pub use verdict::{NoSolution, NoSolutionReason, Verdict};

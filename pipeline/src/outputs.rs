@@ -6,8 +6,9 @@ use crate::capture::Capture;
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, write_atomically, write_scan};
-use crate::rectify::Rectification;
+use crate::rectify::{BaselineOutcome, Rectification};
 use crate::rig::Extrinsic;
+use crate::verdict::{NoSolution, Verdict};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -87,6 +88,67 @@ pub fn write_outputs(
             format!("cannot write {:?}: choose e57, las or ply", request.format),
         ));
     }
+    write_folder(out_dir, overwrite, |staging| write_into(staging, request))
+}
+
+/// Writes the folder of a rectification that found no solution: report.html stating the
+/// verdict in plain words, diagnostics.json with it under `verdict`, and run.json (what was
+/// run on what). No cloud and no trajectory: there are none. Same folder rules as
+/// [`write_outputs`].
+pub fn write_no_solution(
+    out_dir: &Path,
+    capture: &Capture,
+    no_solution: &NoSolution,
+    config: &Config,
+    overwrite: bool,
+) -> Result<Vec<PathBuf>> {
+    write_folder(out_dir, overwrite, |dir| {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        write_json(
+            &dir.join(DIAGNOSTICS_FILE),
+            &serde_json::json!({ "verdict": no_solution }),
+        )?;
+        write_json(
+            &dir.join(RUN_FILE),
+            &run_record(capture, config, None, "e57"),
+        )?;
+        crate::report::write_no_solution_report(dir, "flyscan rectification", no_solution, &[])?;
+        Ok(vec![
+            DIAGNOSTICS_FILE.into(),
+            RUN_FILE.into(),
+            REPORT_FILE.into(),
+        ])
+    })
+}
+
+/// run.json's record of a run on `capture`.
+fn run_record(
+    capture: &Capture,
+    config: &Config,
+    given_trajectory: Option<&Path>,
+    output_format: &str,
+) -> RunRecord {
+    RunRecord {
+        flyscan_version: env!("CARGO_PKG_VERSION").into(),
+        capture: std::fs::canonicalize(&capture.dir).unwrap_or_else(|_| capture.dir.clone()),
+        scan_file: capture
+            .scan_path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        given_trajectory: given_trajectory.map(Path::to_path_buf),
+        output_format: output_format.into(),
+        config: config.clone(),
+    }
+}
+
+/// Fills `out_dir` by `write` into a temporary sibling renamed into place at the end (refused
+/// when `out_dir` is not empty, unless `overwrite`). Returns the paths written.
+fn write_folder(
+    out_dir: &Path,
+    overwrite: bool,
+    write: impl FnOnce(&Path) -> Result<Vec<String>>,
+) -> Result<Vec<PathBuf>> {
     if out_dir.exists() {
         let empty = std::fs::read_dir(out_dir)
             .map_err(|e| Error::io(out_dir, e))?
@@ -100,7 +162,10 @@ pub fn write_outputs(
         }
     }
     let staging = crate::formats::temporary_sibling(out_dir);
-    let names = match write_into(&staging, request) {
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+    }
+    let names = match write(&staging) {
         Ok(names) => names,
         Err(e) => {
             let _ = std::fs::remove_dir_all(&staging);
@@ -146,31 +211,23 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
         names.push(crate::landmarks::LANDMARKS_FILE.into());
     }
 
-    let capture_abs =
-        std::fs::canonicalize(&r.capture.dir).unwrap_or_else(|_| r.capture.dir.clone());
-    let run = RunRecord {
-        flyscan_version: env!("CARGO_PKG_VERSION").into(),
-        capture: capture_abs,
-        scan_file: r
-            .capture
-            .scan_path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        given_trajectory: r.given_trajectory.map(Path::to_path_buf),
-        output_format: cloud.rsplit('.').next().unwrap_or("e57").into(),
-        config: r.config.clone(),
-    };
+    let run = run_record(
+        r.capture,
+        r.config,
+        r.given_trajectory,
+        cloud.rsplit('.').next().unwrap_or("e57"),
+    );
     write_json(&dir.join(RUN_FILE), &run)?;
     names.push(RUN_FILE.into());
 
     // The baselines fitted on the same inputs, for `flyscan eval`; one that found no solution
     // is named in diagnostics.json instead.
-    if r.output.baselines.iter().any(|(_, fitted)| fitted.is_ok()) {
+    let solved = |fitted: &BaselineOutcome| matches!(fitted, Ok(Verdict::Solved(_)));
+    if r.output.baselines.iter().any(|(_, fitted)| solved(fitted)) {
         let folder = dir.join(BASELINES_DIR);
         std::fs::create_dir_all(&folder).map_err(|e| Error::io(&folder, e))?;
         for (kind, fitted) in &r.output.baselines {
-            if let Ok(t) = fitted {
+            if let Ok(Verdict::Solved(t)) = fitted {
                 let name = format!("{BASELINES_DIR}/{}.tum", kind.name());
                 t.write_tum(&dir.join(&name))?;
                 names.push(name);
@@ -268,7 +325,11 @@ pub fn diagnostics_json(output: &Rectification) -> serde_json::Value {
     let baseline_failures: std::collections::BTreeMap<&str, String> = output
         .baselines
         .iter()
-        .filter_map(|(kind, fitted)| fitted.as_ref().err().map(|e| (kind.name(), e.to_string())))
+        .filter_map(|(kind, fitted)| match fitted {
+            Ok(Verdict::Solved(_)) => None,
+            Ok(Verdict::NoSolution(n)) => Some((kind.name(), n.to_string())),
+            Err(e) => Some((kind.name(), e.to_string())),
+        })
         .collect();
     serde_json::json!({
         "timings_s": output.timings,

@@ -30,7 +30,9 @@ fn pdal_moved_scan_is_registered_without_a_guess() {
             .map(|f| load_input(&data(&format!("e57/pdal/{f}.e57")), &options).expect("reads"))
             .collect();
         let clouds: Vec<_> = inputs.iter().map(|i| i.cloud.clone()).collect();
-        let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect("aligned");
+        let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {})
+            .expect("aligned")
+            .expect_solved("aligned");
         let (_, pair) = a.pairs[1].as_ref().expect("registered");
         assert_eq!(pair.route, Route::Geometric);
         // The moved file's frame maps back onto the fixed one by minus the move.
@@ -81,7 +83,9 @@ fn two_parts_of_a_real_room_scan_are_registered_without_a_guess() {
             ..Default::default()
         },
     ];
-    let aligned = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect("aligned");
+    let aligned = align_scans(&clouds, None, &AlignConfig::default(), &|_| {})
+        .expect("aligned")
+        .expect_solved("aligned");
     let (_, pair) = aligned.pairs[1].as_ref().expect("registered");
     assert_eq!(pair.route, Route::Geometric);
     // The moved part maps back by the inverse of the move.

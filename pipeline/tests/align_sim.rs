@@ -19,6 +19,7 @@ use flyscan_pipeline::rectify::{
 };
 use flyscan_pipeline::track::TrackConfig;
 use flyscan_pipeline::trajectory::Trajectory;
+use flyscan_pipeline::verdict::NoSolutionReason;
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
@@ -156,7 +157,9 @@ fn aerial_to_aerial_ten_metres_and_ninety_degrees_apart() {
             route,
             ..AlignConfig::default()
         };
-        let a = align_scans(&clouds, None, &config, &|_| {}).expect("aligned");
+        let a = align_scans(&clouds, None, &config, &|_| {})
+            .expect("aligned")
+            .expect_solved("aligned");
         let (dt, dr) = errors(&a.transforms[1], &truth);
         let (_, pair) = a.pairs[1].as_ref().expect("registered");
         eprintln!(
@@ -191,7 +194,9 @@ fn aerial_to_static_ground_scan_by_landmarks_in_the_hall() {
             .is_some_and(|l| l.len() > 50)
     );
     let clouds = [truly_rectified(&h1), ground.cloud];
-    let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect("aligned");
+    let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {})
+        .expect("aligned")
+        .expect_solved("aligned");
     let (dt, dr) = errors(&a.transforms[1], &truth_between(&h1, &hg));
     let (_, pair) = a.pairs[1].as_ref().expect("registered");
     assert_eq!(pair.route, Route::Landmarks, "{:?}", pair.notes);
@@ -204,7 +209,9 @@ fn aerial_to_static_ground_scan_by_the_geometric_fallback() {
     let (a1, g) = (s.root.join("a1"), s.root.join("g"));
     let ground = load_input(&g, &Config::default()).expect("static capture");
     let clouds = [truly_rectified(&a1), ground.cloud];
-    let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect("aligned");
+    let a = align_scans(&clouds, None, &AlignConfig::default(), &|_| {})
+        .expect("aligned")
+        .expect_solved("aligned");
     let (dt, dr) = errors(&a.transforms[1], &truth_between(&a1, &g));
     let (_, pair) = a.pairs[1].as_ref().expect("registered");
     assert!(
@@ -229,7 +236,9 @@ fn estimated_rectifications_align_through_the_output_folders() {
             trajectory: None,
             baselines: false,
         };
-        let output = rectify::run(&request, &config, &|_, _| {}).expect("rectify");
+        let output = rectify::run(&request, &config, &|_, _| {})
+            .expect("rectify")
+            .expect_solved("rectify");
         let dir = out.path().join(format!("r{name}"));
         write_outputs(
             &dir,
@@ -257,7 +266,9 @@ fn estimated_rectifications_align_through_the_output_folders() {
         .collect();
     assert!(inputs.iter().all(|i| i.landmark_source == "landmarks.bin"));
     let clouds: Vec<AlignCloud> = inputs.iter().map(|i| i.cloud.clone()).collect();
-    let a = align_scans(&clouds, None, &config.align, &|_| {}).expect("aligned");
+    let a = align_scans(&clouds, None, &config.align, &|_| {})
+        .expect("aligned")
+        .expect_solved("aligned");
     let (dt, dr) = errors(
         &a.transforms[1],
         &truth_between(&s.root.join("a1"), &s.root.join("a2")),
@@ -283,7 +294,9 @@ fn estimated_rectifications_align_through_the_output_folders() {
     );
     assert!(image::image_dimensions(result.join("top_view.png")).is_ok());
     // ICP alone from the found transforms reproduces them.
-    let again = align_scans(&clouds, Some(&a.transforms), &config.align, &|_| {}).expect("guess");
+    let again = align_scans(&clouds, Some(&a.transforms), &config.align, &|_| {})
+        .expect("guess")
+        .expect_solved("guess");
     assert_eq!(
         again.pairs[1].as_ref().map(|p| p.1.route),
         Some(Route::Guess)
@@ -294,7 +307,7 @@ fn estimated_rectifications_align_through_the_output_folders() {
 }
 
 #[test]
-fn inputs_that_cannot_be_aligned_are_errors() {
+fn inputs_that_cannot_be_aligned_are_errors_or_no_solution() {
     assert!(align_scans(&[], None, &AlignConfig::default(), &|_| {}).is_err());
     let empty = tempfile::tempdir().expect("tempdir");
     assert!(load_input(empty.path(), &Config::default()).is_err());
@@ -316,7 +329,11 @@ fn inputs_that_cannot_be_aligned_are_errors() {
             ..Default::default()
         },
     ];
-    let err = align_scans(&clouds, None, &AlignConfig::default(), &|_| {}).expect_err("no overlap");
-    assert!(err.to_string().contains("line"), "{err}");
+    let n = align_scans(&clouds, None, &AlignConfig::default(), &|_| {})
+        .expect("valid input: a verdict")
+        .into_result()
+        .expect_err("no overlap");
+    assert_eq!(n.reason, NoSolutionReason::ScansDoNotOverlap, "{n}");
+    assert!(n.detail.contains("line"), "{n}");
     let _ = TrackConfig::default();
 }

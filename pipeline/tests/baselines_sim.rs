@@ -35,7 +35,8 @@ fn baselines_run_and_score_on_a_tiny_balloon_capture() {
     )
     .expect("associate");
     let method = estimate_motion(frames, &tracks, &pairs, &MotionConfig::default(), &|_| {})
-        .expect("motion");
+        .expect("motion")
+        .expect_solved("motion");
     let score = |traj: &flyscan_pipeline::trajectory::Trajectory| {
         evaluate_trajectory(&capture.scan, traj, &extrinsic, &truth, 100_000).expect("evaluate")
     };
@@ -47,7 +48,8 @@ fn baselines_run_and_score_on_a_tiny_balloon_capture() {
     let mut medians = Vec::new();
     for kind in BaselineKind::ALL {
         let r = run_baseline(kind, frames, &tracks, &pairs, &BaselineConfig::default())
-            .unwrap_or_else(|e| panic!("{kind}: {e}"));
+            .unwrap_or_else(|e| panic!("{kind}: {e}"))
+            .expect_solved(kind.name());
         assert_eq!(r.trajectory.len(), frames.len(), "{kind}");
         let b = score(&r.trajectory);
         eprintln!(

@@ -12,6 +12,7 @@ use flyscan_pipeline::frames::FrameInfo;
 use flyscan_pipeline::geometry::equirect_project;
 use flyscan_pipeline::track::{FeatureTrack, TrackDiagnostics, TrackObservation, TrackSet};
 use flyscan_pipeline::trajectory::Trajectory;
+use flyscan_pipeline::verdict::{NoSolutionReason, Stage};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -196,7 +197,8 @@ fn constant_velocity_recovers_a_constant_twist_to_a_millimetre() {
         &s.associations,
         &BaselineConfig::default(),
     )
-    .expect("constant velocity");
+    .expect("constant velocity")
+    .expect_solved("constant velocity");
     let (pos, rot) = errors(&r.trajectory, &constant_velocity_motion);
     assert!(
         pos < 1e-3 && rot < 0.01,
@@ -219,7 +221,9 @@ fn constraint_baselines_follow_only_what_their_models_can() {
     let s = synthesize(&sway, (512, 256), 0.1, 0.0, 2);
     let config = BaselineConfig::default();
     let run = |kind| {
-        run_baseline(kind, &s.frames, &s.tracks, &s.associations, &config).expect("baseline")
+        run_baseline(kind, &s.frames, &s.tracks, &s.associations, &config)
+            .expect("baseline")
+            .expect_solved(kind.name())
     };
     let raw = run(BaselineKind::Raw);
     let cv = run(BaselineKind::ConstantVelocity);
@@ -257,7 +261,8 @@ fn constraint_baselines_follow_only_what_their_models_can() {
         &s.associations,
         &dense,
     )
-    .expect("dense spline");
+    .expect("dense spline")
+    .expect_solved("dense spline");
     let fine_err = errors(&fine.trajectory, &sway);
     assert!(fine_err.0 < 0.01 && fine_err.1 < 0.05, "{fine_err:?}");
 }
@@ -272,7 +277,8 @@ fn visual_odometry_recovers_rotations_to_a_tenth_of_a_degree() {
         &s.associations,
         &BaselineConfig::default(),
     )
-    .expect("visual odometry");
+    .expect("visual odometry")
+    .expect_solved("visual odometry");
     let (pos, rot) = errors(&r.trajectory, &sway);
     let BaselineDetails::VisualOdometry(d) = &r.diagnostics.details else {
         panic!("details of another kind");
@@ -307,24 +313,36 @@ fn no_solution_names_the_cause() {
     // No 2D-3D pairs: the constraint baselines have nothing to fit.
     let empty = Associations::default();
     for kind in [BaselineKind::ConstantVelocity, BaselineKind::SmoothC2] {
-        let e = run_baseline(kind, &s.frames, &s.tracks, &empty, &config).expect_err("no pairs");
-        assert!(e.to_string().contains("bearing constraints"), "{kind}: {e}");
+        let n = run_baseline(kind, &s.frames, &s.tracks, &empty, &config)
+            .expect("valid input")
+            .into_result()
+            .expect_err("no pairs");
+        assert_eq!(
+            n.reason,
+            NoSolutionReason::TooFewCorrespondences,
+            "{kind}: {n}"
+        );
+        assert_eq!(n.stage, Stage::Baseline);
+        assert!(n.detail.contains("bearing constraints"), "{kind}: {n}");
     }
     // Frames that share no features: the odometry breaks and says where.
     let mut cut = s.tracks.clone();
     for t in &mut cut.tracks {
         t.observations.retain(|o| o.frame < 40);
     }
-    let e = run_baseline(
+    let n = run_baseline(
         BaselineKind::VisualOdometry,
         &s.frames,
         &cut,
         &s.associations,
         &config,
     )
+    .expect("valid input")
+    .into_result()
     .expect_err("broken sequence");
-    assert!(e.to_string().contains("frames 39 and 40"), "{e}");
-    // One frame is not a trajectory.
+    assert_eq!(n.reason, NoSolutionReason::TooFewTracks, "{n}");
+    assert!(n.detail.contains("frames 39 and 40"), "{n}");
+    // One frame is not a trajectory: bad input, not an outcome.
     let e = run_baseline(
         BaselineKind::Raw,
         &s.frames[..1],
@@ -333,5 +351,6 @@ fn no_solution_names_the_cause() {
         &config,
     )
     .expect_err("one frame");
+    assert!(matches!(e, flyscan_pipeline::Error::Input { .. }), "{e}");
     assert!(e.to_string().contains("frame"), "{e}");
 }

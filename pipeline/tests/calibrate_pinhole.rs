@@ -4,6 +4,7 @@
 //! how close the calibration comes to it (refinement from a perturbed extrinsic; from scratch
 //! it is reported, not asserted: one frame, a sparse 40-beam lidar).
 
+use flyscan_pipeline::Verdict;
 use flyscan_pipeline::calibrate::pictures::{overlay_picture, save_png};
 use flyscan_pipeline::calibrate::pinhole::{Camera, Pinhole};
 use flyscan_pipeline::calibrate::views::Plane;
@@ -127,7 +128,7 @@ fn real_lidar_over_real_image_and_refinement() {
     let (r0, t0) = errors(&init, &t);
     let refined = calibrate_scan_image(&scan, &image, &cam, None, Some(&init), &config, &|_| {});
     match &refined {
-        Ok(cal) => {
+        Ok(Verdict::Solved(cal)) => {
             let (r1, t1) = errors(&cal.extrinsic_camera_scanner, &t);
             eprintln!(
                 "pjlab refinement: from {r0:.3}° / {t0:.3} m to {r1:.3}° / {t1:.3} m; {:?}",
@@ -143,14 +144,16 @@ fn real_lidar_over_real_image_and_refinement() {
                 "refinement must move the rotation toward the published one"
             );
         }
-        Err(e) => eprintln!("pjlab refinement found no solution: {e}"),
+        Ok(Verdict::NoSolution(n)) => eprintln!("pjlab refinement found no solution: {n}"),
+        Err(e) => panic!("pjlab refinement refused its input: {e}"),
     }
     let scratch = calibrate_scan_image(&scan, &image, &cam, None, None, &config, &|_| {});
     match scratch {
-        Ok(cal) => {
+        Ok(Verdict::Solved(cal)) => {
             let (r, tr) = errors(&cal.extrinsic_camera_scanner, &t);
             eprintln!("pjlab from scratch: {r:.3}° / {tr:.3} m off the published extrinsic");
         }
-        Err(e) => eprintln!("pjlab from scratch: no solution ({e})"),
+        Ok(Verdict::NoSolution(n)) => eprintln!("pjlab from scratch: no solution ({n})"),
+        Err(e) => panic!("pjlab from scratch refused its input: {e}"),
     }
 }

@@ -5,6 +5,7 @@
 use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::rig::Rig;
+use flyscan_pipeline::verdict::{NoSolutionReason, Stage};
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 use std::path::Path;
 
@@ -26,7 +27,9 @@ fn errors(dir: &Path) -> (f64, f64, flyscan_pipeline::calibrate::Calibration) {
         capture.rig.extrinsic.is_none(),
         "the capture must not give the extrinsic away"
     );
-    let cal = calibrate(&capture, None, &CalibrateConfig::default(), &|_| {}).expect("calibrate");
+    let cal = calibrate(&capture, None, &CalibrateConfig::default(), &|_| {})
+        .expect("calibrate")
+        .expect_solved("calibrate");
     let truth = Rig::read(&dir.join("truth/rig.json"))
         .expect("truth")
         .extrinsic
@@ -82,31 +85,41 @@ fn fails_clearly_without_texture_to_match() {
     for f in &capture.frames {
         grey.save(capture.frame_path(f)).expect("overwrite frame");
     }
-    let err =
-        calibrate(&capture, None, &CalibrateConfig::default(), &|_| {}).expect_err("must fail");
-    assert!(matches!(err, flyscan_pipeline::Error::Stage(_)), "{err}");
-    assert!(err.to_string().contains("camera image is uniform"), "{err}");
+    let no_solution = |capture: &Capture| {
+        calibrate(capture, None, &CalibrateConfig::default(), &|_| {})
+            .expect("valid input: a verdict, not an error")
+            .into_result()
+            .expect_err("no calibration can exist")
+    };
+    let n = no_solution(&capture);
+    assert_eq!(n.stage, Stage::Calibrate);
+    assert_eq!(n.reason, NoSolutionReason::UniformPanorama, "{n}");
+    assert!(n.detail.contains("camera image is uniform"), "{n}");
     // A black panorama is named as such.
     let black = image::RgbImage::new(w, h);
     for f in &capture.frames {
         black.save(capture.frame_path(f)).expect("overwrite frame");
     }
-    let err = calibrate(&capture, None, &CalibrateConfig::default(), &|_| {}).expect_err("black");
-    assert!(err.to_string().contains("camera image is black"), "{err}");
-    // A scan without intensity has no reflectance image.
+    let n = no_solution(&capture);
+    assert_eq!(n.reason, NoSolutionReason::UniformPanorama, "{n}");
+    assert!(n.detail.contains("camera image is black"), "{n}");
+    // A scan without intensity is bad input for calibration: it has no reflectance image.
     let capture = Capture::open(&dir).expect("open");
     let mut s = capture.clone();
     s.scan.intensity = None;
     let err = calibrate(&s, None, &CalibrateConfig::default(), &|_| {}).expect_err("no intensity");
-    assert!(err.to_string().contains("intensity"), "{err}");
-    // Nor one whose intensity is the same everywhere (checked before the frames are looked at).
-    let n = s.scan.len();
-    s.scan.intensity = Some(vec![0.4; n]);
-    let err = calibrate(&s, None, &CalibrateConfig::default(), &|_| {}).expect_err("constant");
     assert!(
-        err.to_string().contains("intensity is constant (0.400"),
+        matches!(err, flyscan_pipeline::Error::Input { .. }),
         "{err}"
     );
+    assert!(err.to_string().contains("intensity"), "{err}");
+    // One whose intensity is the same everywhere has nothing to match (checked before the
+    // frames are looked at).
+    let count = s.scan.len();
+    s.scan.intensity = Some(vec![0.4; count]);
+    let n = no_solution(&s);
+    assert_eq!(n.reason, NoSolutionReason::ConstantIntensity, "{n}");
+    assert!(n.detail.contains("intensity is constant (0.400"), "{n}");
 }
 
 #[test]

@@ -90,7 +90,9 @@ fn rectify(capture_dir: &Path, out_dir: &Path) {
         trajectory: None,
         baselines: false,
     };
-    let output = rectify::run(&request, &config, &|_, _| {}).expect("rectify");
+    let output = rectify::run(&request, &config, &|_, _| {})
+        .expect("rectify")
+        .expect_solved("rectify");
     write_outputs(
         out_dir,
         &OutputRequest {

@@ -192,7 +192,8 @@ fn run(
     };
     let assoc = associate(&scan, &frames, &tracks, &extrinsic(), &config).expect("associate");
     let est = estimate_motion(&frames, &tracks, &assoc, &MotionConfig::default(), &|_| {})
-        .expect("motion");
+        .expect("motion")
+        .expect_solved("motion");
     assert_eq!(est.refined.len(), FRAMES);
     if window == AssociationWindow::FrameInterval {
         assert!(

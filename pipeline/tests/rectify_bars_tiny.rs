@@ -36,7 +36,9 @@ fn check(scene: SceneKind, motion: MotionKind, seed: u64) {
         trajectory: None,
         baselines: false,
     };
-    let output = rectify::run(&request, &pipeline, &|_, _| {}).expect("rectify");
+    let output = rectify::run(&request, &pipeline, &|_, _| {})
+        .expect("rectify")
+        .expect_solved("rectify");
     let out_dir = tmp.path().join("out");
     write_outputs(
         &out_dir,

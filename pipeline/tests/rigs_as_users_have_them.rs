@@ -104,8 +104,9 @@ fn a_scan_only_las_is_rectified_with_a_given_trajectory() {
         let tum = tmp.path().join("poses.tum");
         std::fs::write(&tum, trajectory.to_tum()).expect("tum");
         let trajectory = Trajectory::read_tum(&tum).expect("read back");
-        let output =
-            rectify_with(&capture, ExtrinsicSource::Rig, Some(&trajectory)).expect("rectified");
+        let output = rectify_with(&capture, ExtrinsicSource::Rig, Some(&trajectory))
+            .expect("rectified")
+            .expect_solved("rectified");
         assert_eq!(output.rectify.points_out, 110_000);
         // Every point sits where the trajectory at its own time puts it: p_W = T(t) E p_L.
         let times = output.rectified.time_s.as_ref().expect("times kept");
@@ -175,7 +176,9 @@ fn a_scan_that_cannot_be_dated_is_refused_by_rectify_only() {
     };
     // rowIndex 0..1073 and columnIndex 0..344 (tests/data/README.md).
     assert_eq!((grid.rows, grid.profiles), (1074, 345));
-    let out = rectify_with(&capture, identity(), Some(&trajectory)).expect("rectified");
+    let out = rectify_with(&capture, identity(), Some(&trajectory))
+        .expect("rectified")
+        .expect_solved("rectified");
     assert_eq!(out.rectify.points_out, capture.scan.len());
 }
 
@@ -257,7 +260,8 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
         },
         &|_, _| {},
     )
-    .expect("aligned");
+    .expect("aligned")
+    .expect_solved("aligned");
     // Cloud k is E_k M_k⁻¹ p_room; into cloud 0's frame: T_k = E_0 M_0⁻¹ M_k E_k⁻¹.
     let frame = |(m, e): (&Isometry3<f64>, &Option<Isometry3<f64>>)| {
         e.unwrap_or_else(Isometry3::identity) * m.inverse()
@@ -366,7 +370,7 @@ fn rectify_with(
     capture: &Capture,
     extrinsic: ExtrinsicSource<'_>,
     trajectory: Option<&Trajectory>,
-) -> flyscan_pipeline::Result<Rectification> {
+) -> flyscan_pipeline::Result<flyscan_pipeline::Verdict<Rectification>> {
     let request = RectifyRequest {
         capture,
         extrinsic,

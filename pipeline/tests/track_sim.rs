@@ -32,7 +32,7 @@ fn tracks_a_tiny_balloon_capture() {
     let load = |i: usize| {
         image::load_from_memory(&jpegs[i])
             .map(|img| img.into_luma8())
-            .map_err(|e| flyscan_pipeline::Error::Stage(format!("frame {i}: {e}")))
+            .map_err(|e| flyscan_pipeline::Error::invalid(format!("frame {i}"), e.to_string()))
     };
     let cfg = TrackConfig::default();
     let set = track_panoramas(frames.len(), &load, &cfg, &|_| {}).expect("tracking");

@@ -117,6 +117,7 @@ pub fn job(j: store::Job) -> api::Job {
         cancel_requested: j.cancel_requested,
         last_error: j.last_error.map(|e| api::JobError {
             code: e.code,
+            reason: e.reason,
             message: e.message,
             retryable: e.retryable,
         }),

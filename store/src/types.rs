@@ -377,10 +377,13 @@ pub struct Page<T, C> {
 pub use flyscan_api::JobState;
 
 /// Why an attempt failed: a stable machine code, a human message, and whether trying again
-/// may help (I/O hiccup) or not (bad input).
+/// may help (I/O hiccup) or not (bad input). `reason` names why a stage found no solution
+/// (code `no_solution`), as the wire's [`flyscan_api::JobError`] documents.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct JobError {
     pub code: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
     pub message: String,
     pub retryable: bool,
 }

@@ -394,6 +394,7 @@ async fn a_stale_attempt_is_fenced_after_rescue(db: TestDb) {
                 attempt: a1,
                 error: JobError {
                     code: "x".into(),
+                    reason: None,
                     message: "x".into(),
                     retryable: false,
                 },
@@ -427,6 +428,7 @@ async fn retryable_failures_back_off_then_fail_after_max_attempts(db: TestDb) {
     };
     let err = |retryable| JobError {
         code: "io".into(),
+        reason: None,
         message: "disk hiccup".into(),
         retryable,
     };
@@ -1367,6 +1369,7 @@ async fn a_parent_waits_for_its_children_and_cancels_and_retries_with_them(db: T
             attempt: Attempt::of(&cb),
             error: JobError {
                 code: "bad".into(),
+                reason: None,
                 message: "broken".into(),
                 retryable: false,
             },

@@ -16,12 +16,19 @@ use tokio::sync::mpsc;
 /// The code of [`JobFailure::waiting`].
 pub const WAITING: &str = "waiting";
 
+/// The code of a stage whose valid data admits no answer ([`flyscan_pipeline::NoSolution`]);
+/// the failure's `reason` names why.
+pub const NO_SOLUTION: &str = "no_solution";
+
 /// Why a stage failed, and whether another attempt may succeed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{code}: {message}")]
 pub struct JobFailure {
-    /// Stable machine code (`invalid_input`, `io`, `store`, `unknown_kind`, `panic`, ...).
+    /// Stable machine code (`invalid_input`, `no_solution`, `io`, `store`, `unknown_kind`,
+    /// `panic`, ...).
     pub code: String,
+    /// With [`NO_SOLUTION`]: the named reason (`too_few_solved_frames`, ...).
+    pub reason: Option<String>,
     pub message: String,
     pub retryable: bool,
 }
@@ -31,6 +38,7 @@ impl JobFailure {
     pub fn permanent(code: &str, message: impl Into<String>) -> Self {
         JobFailure {
             code: code.into(),
+            reason: None,
             message: message.into(),
             retryable: false,
         }
@@ -40,6 +48,7 @@ impl JobFailure {
     pub fn retryable(code: &str, message: impl Into<String>) -> Self {
         JobFailure {
             code: code.into(),
+            reason: None,
             message: message.into(),
             retryable: true,
         }
@@ -49,11 +58,7 @@ impl JobFailure {
     /// the job (`Store::job_wait`) until one of them ends or [`JobKind::recheck`] passes, then
     /// the stage runs again on whichever worker claims it; no attempt is used up.
     pub fn waiting(message: impl Into<String>) -> Self {
-        JobFailure {
-            code: WAITING.into(),
-            message: message.into(),
-            retryable: true,
-        }
+        JobFailure::retryable(WAITING, message)
     }
 
     /// Whether this is [`JobFailure::waiting`].
@@ -65,6 +70,7 @@ impl JobFailure {
     pub fn to_job_error(&self) -> JobError {
         JobError {
             code: self.code.clone(),
+            reason: self.reason.clone(),
             message: self.message.clone(),
             retryable: self.retryable,
         }
@@ -74,37 +80,55 @@ impl JobFailure {
 impl From<StoreError> for JobFailure {
     fn from(e: StoreError) -> Self {
         let retryable = e.is_retryable();
+        let code = match e {
+            StoreError::NotFound { .. } => "not_found",
+            StoreError::Invalid(_) => "invalid_input",
+            StoreError::Blob(_) => "object_store",
+            StoreError::Io(_) => "io",
+            _ => "store",
+        };
         JobFailure {
-            code: match e {
-                StoreError::NotFound { .. } => "not_found",
-                StoreError::Invalid(_) => "invalid_input",
-                StoreError::Blob(_) => "object_store",
-                StoreError::Io(_) => "io",
-                _ => "store",
-            }
-            .into(),
+            code: code.into(),
+            reason: None,
             message: e.to_string(),
             retryable,
         }
     }
 }
 
+/// The one mapping of the pipeline's errors to job failures: whose fault, and whether another
+/// attempt may help (only I/O may pass).
 impl From<flyscan_pipeline::Error> for JobFailure {
     fn from(e: flyscan_pipeline::Error) -> Self {
         use flyscan_pipeline::Error as E;
         let (code, retryable) = match &e {
             E::Io { .. } => ("io", true),
-            E::Invalid { .. } => ("invalid_input", false),
+            // The capture (a file, or what it holds) breaks a rule: the user's to fix.
+            E::Invalid { .. } | E::Input { .. } => ("invalid_input", false),
             E::Unsupported { .. } => ("unsupported", false),
-            E::Stage(_) => ("stage", false),
             E::Config { .. } => ("invalid_params", false),
             // The capture's rig.json lacks what the step needs: the user's to fix.
             E::RigNeeds { .. } => ("invalid_input", false),
+            E::Internal(_) => ("internal", false),
         };
         JobFailure {
             code: code.into(),
+            reason: None,
             message: e.to_string(),
             retryable,
+        }
+    }
+}
+
+/// The one mapping of a pipeline verdict without solution to a job failure: code
+/// [`NO_SOLUTION`], the reason by name, permanent (the same data gives the same verdict).
+impl From<flyscan_pipeline::NoSolution> for JobFailure {
+    fn from(n: flyscan_pipeline::NoSolution) -> Self {
+        JobFailure {
+            code: NO_SOLUTION.into(),
+            reason: Some(n.reason.as_str().into()),
+            message: n.to_string(),
+            retryable: false,
         }
     }
 }

@@ -364,6 +364,7 @@ async fn retryable_failures_back_off_and_permanent_ones_fail(env: Env) {
         failed.last_error,
         Some(JobError {
             code: "invalid_input".into(),
+            reason: None,
             message: "bad scan".into(),
             retryable: false,
         })

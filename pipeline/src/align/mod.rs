@@ -347,16 +347,16 @@ pub fn register_pair(
 
 /// Aligns every scan into the first one's frame. Each scan is registered to the first; one
 /// that does not overlap it is tried against the scans already placed. `guesses[k]`, when
-/// given, is an initial `t_first_scan` for scan k (ICP alone). Scans that no route places are
-/// an error naming them.
+/// given, is an initial `t_first_scan` for scan k (ICP alone). Scans that no route places
+/// are no solution (`scans_do_not_overlap`), naming them.
 pub fn align_scans(
     clouds: &[AlignCloud],
     guesses: Option<&[Isometry3<f64>]>,
     config: &AlignConfig,
     progress: &dyn Fn(f64),
-) -> crate::Result<Alignment> {
+) -> crate::Result<crate::Verdict<Alignment>> {
     if clouds.is_empty() {
-        return Err(crate::Error::Stage("align: no scans given".into()));
+        return Err(crate::Error::input("scans", "align: no scans given"));
     }
     let mut transforms = vec![Isometry3::identity(); clouds.len()];
     let mut pairs: Vec<Option<(usize, PairRegistration)>> = vec![None; clouds.len()];
@@ -409,16 +409,18 @@ pub fn align_scans(
     }
     progress(1.0);
     if !failed.is_empty() {
-        return Err(crate::Error::Stage(format!(
-            "align: no route registered {} (too little overlap, or nothing to match: give \
-             --guess or check that the scans show the same site)",
+        crate::verdict::no_solution!(
+            Align,
+            ScansDoNotOverlap,
+            "no route registered {} (too little overlap, or nothing to match: give --guess or \
+             check that the scans show the same site)",
             failed.join(", ")
-        )));
+        );
     }
-    Ok(Alignment {
+    Ok(crate::Verdict::Solved(Alignment {
         transforms,
         pairs,
         prepare_s,
         prepare_cpu_s,
-    })
+    }))
 }

@@ -59,7 +59,7 @@ pub fn top_view_png(clouds: &[&[[f64; 3]]], size_px: u32) -> Result<Vec<u8>> {
     }
     let mut bytes = Vec::new();
     img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
-        .map_err(|e| Error::Stage(format!("encoding the top view: {e}")))?;
+        .map_err(|e| Error::internal(format!("encoding the top view: {e}")))?;
     Ok(bytes)
 }
 

@@ -7,6 +7,7 @@ use super::output::{diagnostics_json, write_alignment};
 use super::{Alignment, align_scans};
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::verdict::{Verdict, solved};
 use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,29 +41,39 @@ pub struct AlignRun {
 }
 
 /// Loads, aligns and writes. `progress(phase, fraction)` reports `load` then `align`.
-pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) -> Result<AlignRun> {
+pub fn run(
+    request: &AlignRequest<'_>,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<Verdict<AlignRun>> {
     request.config.validate()?;
     if request.inputs.len() < 2 {
-        return Err(Error::Stage(format!(
-            "align needs at least two inputs, got {}",
-            request.inputs.len()
-        )));
+        return Err(Error::input(
+            "request",
+            format!(
+                "align needs at least two inputs, got {}",
+                request.inputs.len()
+            ),
+        ));
     }
     if let Some(v) = request.voxel_m
         && !(v.is_finite() && v > 0.0)
     {
-        return Err(Error::Stage(format!(
-            "the voxel must be a positive length in metres, got {v}"
-        )));
+        return Err(Error::input(
+            "request",
+            format!("the voxel must be a positive length in metres, got {v}"),
+        ));
     }
     if let Some(g) = request.guesses
         && g.len() != request.inputs.len()
     {
-        return Err(Error::Stage(format!(
-            "{} initial transforms for {} inputs",
-            g.len(),
-            request.inputs.len()
-        )));
+        return Err(Error::input(
+            "request",
+            format!(
+                "{} initial transforms for {} inputs",
+                g.len(),
+                request.inputs.len()
+            ),
+        ));
     }
     let started = Instant::now();
     let mut inputs = Vec::with_capacity(request.inputs.len());
@@ -78,9 +89,12 @@ pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) ->
     let load_s = started.elapsed().as_secs_f64();
     let clouds: Vec<_> = inputs.iter().map(|i| i.cloud.clone()).collect();
     let started = Instant::now();
-    let alignment = align_scans(&clouds, request.guesses, &request.config.align, &|f| {
-        progress("align", f)
-    })?;
+    let alignment = solved!(align_scans(
+        &clouds,
+        request.guesses,
+        &request.config.align,
+        &|f| progress("align", f)
+    )?);
     let align_s = started.elapsed().as_secs_f64();
     let mut diagnostics = diagnostics_json(&inputs, &alignment);
     if let Some(obj) = diagnostics.as_object_mut() {
@@ -98,11 +112,11 @@ pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) ->
         &diagnostics,
         request.overwrite,
     )?;
-    Ok(AlignRun {
+    Ok(Verdict::Solved(AlignRun {
         inputs,
         alignment,
         load_s,
         align_s,
         files,
-    })
+    }))
 }

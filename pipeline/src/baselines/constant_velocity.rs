@@ -3,9 +3,10 @@
 //! method's own 2D-3D constraints. What a rectification that assumes steady motion can do.
 
 use super::fit::{FitOptions, FitReport, PoseJacobian, PoseModel, Res, fit};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::motion::Problem;
 use crate::motion::spline::left_jacobian;
+use crate::verdict::{Verdict, no_solution};
 use nalgebra::{DVector, Isometry3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// The SE(3) exponential of a twist `[ω, v]` (body frame): `R = exp(ω)`, `t = V(ω) v`.
@@ -70,24 +71,36 @@ pub(crate) fn fit_constant_velocity(
     problem: &Problem,
     res: Vec<Res>,
     options: &FitOptions,
-) -> Result<(Vector6<f64>, Vec<Isometry3<f64>>, FitReport)> {
+) -> Result<Verdict<(Vector6<f64>, Vec<Isometry3<f64>>, FitReport)>> {
     if res.len() < 12 {
-        return Err(Error::Stage(format!(
-            "constant_velocity: {} bearing constraints from the 2D-3D pairs; at least 12 are needed",
+        no_solution!(
+            Baseline,
+            TooFewCorrespondences,
+            "constant_velocity: {} bearing constraints from the 2D-3D pairs; at least 12 are \
+             needed",
             res.len()
-        )));
+        );
     }
     let model = ConstantTwist {
         t0: problem.times[0],
     };
-    let (params, report) = fit(problem, res, &model, DVector::zeros(6), options)
-        .ok_or_else(|| Error::Stage("constant_velocity: the fit's cost is not finite".into()))?;
+    let Some((params, report)) = fit(problem, res, &model, DVector::zeros(6), options) else {
+        no_solution!(
+            Baseline,
+            DidNotConverge,
+            "constant_velocity: the fit's cost is not finite"
+        );
+    };
     let xi = twist_of(&params);
     if !xi.iter().all(|v| v.is_finite()) {
-        return Err(Error::Stage("constant_velocity: the fit diverged".into()));
+        no_solution!(
+            Baseline,
+            DidNotConverge,
+            "constant_velocity: the fit diverged"
+        );
     }
     let poses = problem.times.iter().map(|&t| model.at(&xi, t)).collect();
-    Ok((xi, poses, report))
+    Ok(Verdict::Solved((xi, poses, report)))
 }
 
 #[cfg(test)]

@@ -24,6 +24,7 @@ use crate::frames::FrameInfo;
 use crate::motion::Problem;
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
+use crate::verdict::{Verdict, no_solution, solved};
 use fit::{FitOptions, FitReport, all_residuals, score};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
@@ -243,26 +244,28 @@ pub struct BaselineResult {
 }
 
 /// Runs one baseline on the method's inputs. "No solution" (too few constraints, frames that
-/// share too few features, no scale) is an [`Error::Stage`] naming the cause.
+/// share too few features, no scale) is a [`Verdict::NoSolution`] naming the cause.
 pub fn run_baseline(
     kind: BaselineKind,
     frames: &[FrameInfo],
     tracks: &TrackSet,
     associations: &Associations,
     config: &BaselineConfig,
-) -> Result<BaselineResult> {
+) -> Result<Verdict<BaselineResult>> {
     config.validate()?;
     let started = Instant::now();
     let obs = track_observations(frames, tracks);
     let size = (f64::from(tracks.width), f64::from(tracks.height));
     if !(size.0 > 0.0 && size.1 > 0.0) {
-        return Err(Error::Stage(format!(
-            "{kind}: the track set has no panorama size ({}x{})",
-            tracks.width, tracks.height
-        )));
+        return Err(Error::input(
+            "tracks",
+            format!(
+                "{kind}: the track set has no panorama size ({}x{})",
+                tracks.width, tracks.height
+            ),
+        ));
     }
-    let problem = Problem::new(frames, &obs, size, associations)
-        .map_err(|e| Error::Stage(format!("{kind}: {e}")))?;
+    let problem = Problem::new(frames, &obs, size, associations)?;
     let res = all_residuals(&problem, config.max_observations_per_pair);
     let options = config.fit_options();
     let times = problem.times.clone();
@@ -275,8 +278,11 @@ pub fn run_baseline(
             (constant_pose_trajectory(&traj).poses, BaselineDetails::Raw)
         }
         BaselineKind::ConstantVelocity => {
-            let (xi, poses, report) =
-                constant_velocity::fit_constant_velocity(&problem, res.clone(), &options)?;
+            let (xi, poses, report) = solved!(constant_velocity::fit_constant_velocity(
+                &problem,
+                res.clone(),
+                &options
+            )?);
             (
                 poses,
                 BaselineDetails::ConstantVelocity {
@@ -286,8 +292,12 @@ pub fn run_baseline(
             )
         }
         BaselineKind::SmoothC2 => {
-            let (poses, m, report) =
-                smooth_c2::fit_smooth_c2(&problem, res.clone(), &options, &config.smooth_c2)?;
+            let (poses, m, report) = solved!(smooth_c2::fit_smooth_c2(
+                &problem,
+                res.clone(),
+                &options,
+                &config.smooth_c2
+            )?);
             (
                 poses,
                 BaselineDetails::SmoothC2 {
@@ -298,19 +308,26 @@ pub fn run_baseline(
             )
         }
         BaselineKind::VisualOdometry => {
-            let (poses, d) = visual_odometry::run(&problem, &obs, size, &config.visual_odometry)?;
+            let (poses, d) = solved!(visual_odometry::run(
+                &problem,
+                &obs,
+                size,
+                &config.visual_odometry
+            )?);
             (poses, BaselineDetails::VisualOdometry(d))
         }
     };
     let trajectory =
-        Trajectory::new(times, poses).map_err(|m| Error::Stage(format!("{kind}: {m}")))?;
+        Trajectory::new(times, poses).map_err(|m| Error::internal(format!("{kind}: {m}")))?;
     if let Some(i) = trajectory.poses.iter().position(|p| {
         !(p.translation.vector.iter().all(|v| v.is_finite())
             && p.rotation.coords.iter().all(|v| v.is_finite()))
     }) {
-        return Err(Error::Stage(format!(
+        no_solution!(
+            Baseline,
+            DidNotConverge,
             "{kind}: the estimate is not finite at frame slot {i}"
-        )));
+        );
     }
     let (pair_rms_px, pair_inlier_fraction) = score(&problem, &res, config.inlier_px, &|t| {
         trajectory
@@ -319,7 +336,7 @@ pub fn run_baseline(
     });
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!(baseline = %kind, pair_rms_px, seconds, "baseline done");
-    Ok(BaselineResult {
+    Ok(Verdict::Solved(BaselineResult {
         kind,
         trajectory,
         diagnostics: BaselineDiagnostics {
@@ -329,7 +346,7 @@ pub fn run_baseline(
             seconds,
             details,
         },
-    })
+    }))
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@ use super::fit::{FitOptions, FitReport, PoseJacobian, PoseModel, Res, fit};
 use crate::error::{Error, Result};
 use crate::motion::Problem;
 use crate::motion::spline::{PoseSpline, basis, left_jacobian};
+use crate::verdict::{Verdict, no_solution, solved};
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
@@ -146,7 +147,7 @@ pub(crate) fn fit_smooth_c2(
     res: Vec<Res>,
     options: &FitOptions,
     config: &SmoothC2Config,
-) -> Result<(Vec<Isometry3<f64>>, usize, FitReport)> {
+) -> Result<Verdict<(Vec<Isometry3<f64>>, usize, FitReport)>> {
     // The settings were checked with the others (`BaselineConfig::validate`).
     let times = &problem.times;
     let t_lo = problem
@@ -161,20 +162,25 @@ pub(crate) fn fit_smooth_c2(
         .fold(times[times.len() - 1], f64::max);
     let m = PoseSpline::control_count(t_lo, t_hi, config.knot_spacing_s);
     if m > 2000 {
-        return Err(Error::Stage(format!(
-            "smooth_c2: {m} control points ({:.1} s at {} s spacing); raise knot_spacing_s",
-            t_hi - t_lo,
-            config.knot_spacing_s
-        )));
+        return Err(Error::config(
+            "baselines",
+            format!(
+                "smooth_c2: {m} control points ({:.1} s at {} s spacing); raise knot_spacing_s",
+                t_hi - t_lo,
+                config.knot_spacing_s
+            ),
+        ));
     }
     if res.len() < 6 * m {
-        return Err(Error::Stage(format!(
+        no_solution!(
+            Baseline,
+            TooFewCorrespondences,
             "smooth_c2: {} bearing constraints for {m} control points; at least {} are needed",
             res.len(),
             6 * m
-        )));
+        );
     }
-    let (_, cv_poses, _) = fit_constant_velocity(problem, res.clone(), options)?;
+    let (_, cv_poses, _) = solved!(fit_constant_velocity(problem, res.clone(), options)?);
     let samples: Vec<(f64, Isometry3<f64>)> = times.iter().copied().zip(cv_poses).collect();
     let init = PoseSpline::fit(t_lo, t_hi, config.knot_spacing_s, &samples, 1e-6);
     let init = DVector::from_iterator(6 * m, init.coeffs.iter().flat_map(|c| c.iter().copied()));
@@ -187,17 +193,22 @@ pub(crate) fn fit_smooth_c2(
         weight_translation: w(config.acceleration_sigma_m_s2),
         gauge_time: times[0],
     };
-    let (params, report) = fit(problem, res, &model, init, options)
-        .ok_or_else(|| Error::Stage("smooth_c2: the fit's cost is not finite".into()))?;
+    let Some((params, report)) = fit(problem, res, &model, init, options) else {
+        no_solution!(
+            Baseline,
+            DidNotConverge,
+            "smooth_c2: the fit's cost is not finite"
+        );
+    };
     if !params.iter().all(|v| v.is_finite()) {
-        return Err(Error::Stage("smooth_c2: the fit diverged".into()));
+        no_solution!(Baseline, DidNotConverge, "smooth_c2: the fit diverged");
     }
     let base = model.pose(&params, times[0]).inverse();
     let poses = times
         .iter()
         .map(|&t| base * model.pose(&params, t))
         .collect();
-    Ok((poses, m, report))
+    Ok(Verdict::Solved((poses, m, report)))
 }
 
 #[cfg(test)]

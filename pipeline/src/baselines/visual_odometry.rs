@@ -15,12 +15,13 @@
 //!    over the range of its feature triangulated by the odometry.
 
 use crate::associate::Obs2d;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::estimate::{
     Damping, LeastSquares, LmSettings, Normal, Shrink, SplitMix64, Stop, huber, minimise,
 };
 use crate::geometry::equirect_unproject;
 use crate::motion::Problem;
+use crate::verdict::{Verdict, no_solution};
 use nalgebra::{
     Isometry3, Matrix3, Rotation3, SMatrix, SymmetricEigen, Translation3, UnitQuaternion, Vector3,
 };
@@ -503,7 +504,7 @@ pub(crate) fn run(
     obs: &[Vec<Obs2d>],
     size: (f64, f64),
     config: &VisualOdometryConfig,
-) -> Result<(Vec<Isometry3<f64>>, VisualOdometryDiagnostics)> {
+) -> Result<Verdict<(Vec<Isometry3<f64>>, VisualOdometryDiagnostics)>> {
     // The settings were checked with the others (`BaselineConfig::validate`).
     let n = problem.times.len();
     let rad = problem.rad_per_px;
@@ -518,21 +519,26 @@ pub(crate) fn run(
     for i in 0..n - 1 {
         let sh = shared(&per_slot[i], &per_slot[i + 1]);
         if sh.len() < config.min_shared_features {
-            return Err(Error::Stage(format!(
+            no_solution!(
+                Baseline,
+                TooFewTracks,
                 "visual_odometry: frames {i} and {} share {} tracked features (needs {})",
                 i + 1,
                 sh.len(),
                 config.min_shared_features
-            )));
+            );
         }
         let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = sh.iter().map(|s| (s.1, s.2)).collect();
-        let (r, _, frac) = relative_pose(&pairs, threshold, config.ransac_iterations, &mut rng)
-            .ok_or_else(|| {
-                Error::Stage(format!(
-                    "visual_odometry: no essential matrix between frames {i} and {}",
-                    i + 1
-                ))
-            })?;
+        let Some((r, _, frac)) =
+            relative_pose(&pairs, threshold, config.ransac_iterations, &mut rng)
+        else {
+            no_solution!(
+                Baseline,
+                NoRelativePose,
+                "visual_odometry: no essential matrix between frames {i} and {}",
+                i + 1
+            );
+        };
         r_wc[i + 1] = r_wc[i] * r;
         inlier_sum += frac;
     }
@@ -593,13 +599,15 @@ pub(crate) fn run(
         let sh = shared(&per_slot[a], &per_slot[b]);
         let r_ab = r_wc[a].inverse() * r_wc[b];
         let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = sh.iter().map(|s| (s.1, s.2)).collect();
-        let (t_ab, inliers) =
+        let Some((t_ab, inliers)) =
             translation_direction(&pairs, &r_ab, threshold, config.ransac_iterations, &mut rng)
-                .ok_or_else(|| {
-                    Error::Stage(format!(
-                        "visual_odometry: no translation between keyframes {a} and {b}"
-                    ))
-                })?;
+        else {
+            no_solution!(
+                Baseline,
+                NoRelativePose,
+                "visual_odometry: no translation between keyframes {a} and {b}"
+            );
+        };
         let mut step = Step {
             t_w: r_wc[a] * t_ab,
             range_at_end: Vec::new(),
@@ -700,14 +708,14 @@ pub(crate) fn run(
         }
     }
     diag.scale_samples = ratios.len();
-    let scale = median(ratios)
-        .filter(|s| s.is_finite() && *s > 0.0)
-        .ok_or_else(|| {
-            Error::Stage(
-                "visual_odometry: no triangulated feature has a 2D-3D pair; the scale cannot be taken from the scan"
-                    .into(),
-            )
-        })?;
+    let Some(scale) = median(ratios).filter(|s| s.is_finite() && *s > 0.0) else {
+        no_solution!(
+            Baseline,
+            NoScale,
+            "visual_odometry: no triangulated feature has a 2D-3D pair; the scale cannot be \
+             taken from the scan"
+        );
+    };
     diag.scale = scale;
     diag.keyframes = keyframes.iter().map(|&k| k as u32).collect();
     let poses: Vec<Isometry3<f64>> = unit_poses
@@ -716,7 +724,7 @@ pub(crate) fn run(
             Isometry3::from_parts(Translation3::from(scale * p.translation.vector), p.rotation)
         })
         .collect();
-    Ok((poses, diag))
+    Ok(Verdict::Solved((poses, diag)))
 }
 
 #[cfg(test)]

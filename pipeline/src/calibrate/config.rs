@@ -80,6 +80,9 @@ impl CalibrateConfig {
         if !(self.ransac_threshold_deg > 0.0 && self.ransac_threshold_deg < 30.0) {
             return bad("ransac_threshold_deg must be in (0, 30)");
         }
+        if self.refine_rounds == 0 {
+            return bad("refine_rounds must be at least 1");
+        }
         if self.min_matches < 6 || self.min_refine_patches < 6 {
             return bad("min_matches and min_refine_patches must be at least 6");
         }

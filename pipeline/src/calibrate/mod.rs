@@ -11,8 +11,8 @@
 //!    patches aligned to the image, Eq. 2 again, coarse to fine, until it stops moving.
 //!
 //! Works for an equirectangular panorama and for a pinhole camera with distortion
-//! ([`pinhole`]). "No solution" (too few matches, ill-conditioned) is an `Error::Stage` that
-//! names the cause, never a wrong answer.
+//! ([`pinhole`]). "No solution" (too few matches, ill-conditioned) is a
+//! [`Verdict::NoSolution`] with its reason, never a wrong answer; errors are for bad input.
 //!
 //! The settings are in `config.rs`, the result and its diagnostics in `diagnostics.rs`, the
 //! file I/O in `output.rs`; all are re-exported here.
@@ -33,6 +33,7 @@ pub mod yaw;
 use crate::capture::Capture;
 use crate::error::{Error, Result, Step};
 use crate::scan::Scan;
+use crate::verdict::{Verdict, no_solution, solved};
 use dense::{AlignOptions, align_patches, downsample};
 use features::{DetectOptions, Feature, detect_on_views, match_global, match_guided};
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
@@ -54,13 +55,13 @@ pub fn calibrate(
     init: Option<&Isometry3<f64>>,
     config: &CalibrateConfig,
     progress: &dyn Fn(f64),
-) -> Result<Calibration> {
+) -> Result<Verdict<Calibration>> {
     config.validate()?;
     if capture.frames.is_empty() {
-        return Err(Error::Stage(format!(
-            "{}: calibration needs camera frames, and the capture has none",
-            capture.dir.display()
-        )));
+        return Err(Error::invalid(
+            &capture.dir,
+            "calibration needs camera frames, and the capture has none",
+        ));
     }
     let camera = Camera::from_model(capture.camera(Step::Calibrate)?);
     let n = config.frames_to_average.min(capture.frames.len());
@@ -76,7 +77,7 @@ pub fn calibrate(
         .scanner
         .as_ref()
         .and_then(|s| s.sample_spacing_deg());
-    let mut cal = calibrate_scan_image(
+    let mut cal = solved!(calibrate_scan_image(
         &capture.scan,
         &image,
         &camera,
@@ -84,9 +85,9 @@ pub fn calibrate(
         init,
         config,
         progress,
-    )?;
+    )?);
     cal.diagnostics.frames_averaged = n;
-    Ok(cal)
+    Ok(Verdict::Solved(cal))
 }
 
 /// [`calibrate`] on its parts: a scan in L, a grey camera image in [0, 1] and its camera.
@@ -99,23 +100,29 @@ pub fn calibrate_scan_image(
     init: Option<&Isometry3<f64>>,
     config: &CalibrateConfig,
     progress: &dyn Fn(f64),
-) -> Result<Calibration> {
+) -> Result<Verdict<Calibration>> {
     config.validate()?;
     let start = Instant::now();
     if scan.len() < 100 {
-        return Err(Error::Stage(format!(
-            "calibration needs a scan, this one has {} points",
-            scan.len()
-        )));
+        return Err(Error::input(
+            "scan",
+            format!(
+                "calibration needs a scan, this one has {} points",
+                scan.len()
+            ),
+        ));
     }
     let (cw, ch) = camera.size();
     if (image.width, image.height) != (cw as usize, ch as usize) {
-        return Err(Error::Stage(format!(
-            "camera image is {}x{}, the camera model says {cw}x{ch}",
-            image.width, image.height
-        )));
+        return Err(Error::input(
+            "camera image",
+            format!(
+                "the image is {}x{}, the camera model says {cw}x{ch}",
+                image.width, image.height
+            ),
+        ));
     }
-    check_has_texture(scan, image)?;
+    solved!(check_has_texture(scan, image)?);
     let mut diag = CalibrationDiagnostics {
         camera_model: match camera {
             Camera::Equirect { .. } => "equirectangular".into(),
@@ -144,10 +151,12 @@ pub fn calibrate_scan_image(
     let mut pano = ReflectanceImage::render(scan, &pano_cam, &Isometry3::identity(), splat)?;
     fill_holes(&mut pano, 2);
     if pano.coverage() < 1000 {
-        return Err(Error::Stage(format!(
+        no_solution!(
+            Calibrate,
+            TooFewLaserReturns,
             "the reflectance panorama covers only {} pixels: too few laser returns",
             pano.coverage()
-        )));
+        );
     }
     progress(0.15);
     let nadir_l = -Vector3::z();
@@ -159,7 +168,7 @@ pub fn calibrate_scan_image(
     let mut estimate = match init {
         Some(t) => *t,
         None => {
-            let (t, pics) = feature_solution(
+            let (t, pics) = solved!(feature_solution(
                 &pano,
                 image,
                 camera,
@@ -168,7 +177,7 @@ pub fn calibrate_scan_image(
                 &nadir_c,
                 config,
                 &mut diag,
-            )?;
+            )?);
             matches_pic = pics;
             t
         }
@@ -216,22 +225,28 @@ pub fn calibrate_scan_image(
             let fraction = corr.len() as f64 / tried.max(1) as f64;
             diag.refine_aligned_fraction = fraction;
             if corr.len() < config.min_refine_patches || fraction < config.min_aligned_fraction {
-                return Err(Error::Stage(format!(
-                    "refinement aligned only {} of {} patches (need {} and {:.0}%): the laser and camera images do not agree under the estimate",
+                no_solution!(
+                    Calibrate,
+                    ImagesDisagree,
+                    "refinement aligned only {} of {} patches (need {} and {:.0}%): the laser \
+                     and camera images do not agree under the estimate",
                     corr.len(),
                     tried,
                     config.min_refine_patches,
                     100.0 * config.min_aligned_fraction
-                )));
+                );
             }
             let lm = LmOptions {
                 max_iterations: 30,
                 huber_rad: pixel,
             };
-            let (sol, keep) =
-                solve_robust(&estimate, &corr, &lm, 3.0 * pixel).ok_or_else(|| {
-                    Error::Stage("refinement: the normal equations are singular".into())
-                })?;
+            let Some((sol, keep)) = solve_robust(&estimate, &corr, &lm, 3.0 * pixel) else {
+                no_solution!(
+                    Calibrate,
+                    IllConditioned,
+                    "refinement: the normal equations are singular"
+                );
+            };
             let next = sol.extrinsic_camera_scanner;
             let moved = next.rotation.angle_to(&estimate.rotation)
                 + (next.translation.vector - estimate.translation.vector).norm() / 10.0;
@@ -245,7 +260,8 @@ pub fn calibrate_scan_image(
         progress(0.5 + 0.5 * (step + 1) as f64 / total_levels as f64);
     }
     let Some((sol, inliers)) = last_solution else {
-        return Err(Error::Stage("refinement did not run".into()));
+        // The loop runs at least once (refine_rounds >= 1, checked by the config).
+        return Err(Error::internal("calibration: the refinement did not run"));
     };
     if matches_pic.is_empty() {
         matches_pic = inliers
@@ -276,21 +292,26 @@ pub fn calibrate_scan_image(
         || diag.sigma_rotation_deg > config.max_sigma_rotation_deg
         || diag.sigma_translation_m > config.max_sigma_translation_m
     {
-        return Err(Error::Stage(format!(
-            "the solution is ill-conditioned: 1σ rotation {:.3}° (limit {}), translation {:.3} m (limit {}), condition {:.3e}",
+        no_solution!(
+            Calibrate,
+            IllConditioned,
+            "the solution is ill-conditioned: 1σ rotation {:.3}° (limit {}), translation {:.3} m \
+             (limit {}), condition {:.3e}",
             diag.sigma_rotation_deg,
             config.max_sigma_rotation_deg,
             diag.sigma_translation_m,
             config.max_sigma_translation_m,
             diag.condition
-        )));
+        );
     }
     let baseline = t.translation.vector.norm();
     if baseline > config.max_baseline_m {
-        return Err(Error::Stage(format!(
-            "the solution puts the sensors {baseline:.2} m apart, beyond the {} m prior: no trustworthy solution",
+        no_solution!(
+            Calibrate,
+            ImplausibleSolution,
+            "the solution puts the sensors {baseline:.2} m apart, beyond the {} m prior",
             config.max_baseline_m
-        )));
+        );
     }
     tracing::info!(
         rotation_sigma_deg = diag.sigma_rotation_deg,
@@ -299,7 +320,7 @@ pub fn calibrate_scan_image(
         "calibrated"
     );
     progress(1.0);
-    Ok(Calibration {
+    Ok(Verdict::Solved(Calibration {
         extrinsic_camera_scanner: t,
         covariance: sol.covariance,
         diagnostics: diag,
@@ -307,7 +328,7 @@ pub fn calibrate_scan_image(
         reflectance_panorama: pano.intensity,
         camera_image: image.clone(),
         camera: *camera,
-    })
+    }))
 }
 
 /// Solves, drops pairs whose error exceeds `gate_rad`, and solves again on the rest.
@@ -340,7 +361,7 @@ fn feature_solution(
     nadir_c: &Vector3<f64>,
     config: &CalibrateConfig,
     diag: &mut CalibrationDiagnostics,
-) -> Result<(Isometry3<f64>, Vec<MatchPicture>)> {
+) -> Result<Verdict<(Isometry3<f64>, Vec<MatchPicture>)>> {
     let fov = config.view_fov_deg.to_radians();
     let opts = DetectOptions {
         cell_px: 8,
@@ -405,9 +426,11 @@ fn feature_solution(
         15f64.to_radians(),
     );
     if yaws.is_empty() {
-        return Err(Error::Stage(
-            "the laser and camera panoramas do not overlap".into(),
-        ));
+        no_solution!(
+            Calibrate,
+            PanoramasDoNotOverlap,
+            "the laser and camera panoramas correlate under no yaw"
+        );
     }
     let mut best: Option<YawCandidate> = None;
     // Each yaw candidate, and global matching without any yaw prior (for scenes whose
@@ -458,23 +481,28 @@ fn feature_solution(
         }
     }
     let Some((yaw_rad, yaw_score, putative, corr, rotation, inliers)) = best else {
-        return Err(Error::Stage(format!(
-            "too few cross-modal matches to calibrate: {} laser and {} camera features gave no consistent rotation",
+        no_solution!(
+            Calibrate,
+            TooFewMatches,
+            "too few cross-modal matches to calibrate: {} laser and {} camera features gave no \
+             consistent rotation",
             laser.len(),
             camf.len()
-        )));
+        );
     };
     diag.yaw_deg = yaw_rad.to_degrees();
     diag.yaw_score = yaw_score;
     diag.matches_before_ransac = putative.len();
     diag.matches_after_ransac = inliers.len();
     if inliers.len() < config.min_matches {
-        return Err(Error::Stage(format!(
+        no_solution!(
+            Calibrate,
+            TooFewMatches,
             "too few consistent matches to calibrate: {} RANSAC inliers of {} putative (need {})",
             inliers.len(),
             putative.len(),
             config.min_matches
-        )));
+        );
     }
     let mut estimate = Isometry3::from_parts(Default::default(), rotation);
     let mut current: Vec<Correspondence> = inliers.iter().map(|&k| corr[k]).collect();
@@ -484,8 +512,13 @@ fn feature_solution(
             max_iterations: 50,
             huber_rad: pixel,
         };
-        let sol = solve_lm(&estimate, &current, &lm)
-            .ok_or_else(|| Error::Stage("feature solve: singular normal equations".into()))?;
+        let Some(sol) = solve_lm(&estimate, &current, &lm) else {
+            no_solution!(
+                Calibrate,
+                IllConditioned,
+                "feature solve: singular normal equations"
+            );
+        };
         estimate = sol.extrinsic_camera_scanner;
         if round == 2 {
             break;
@@ -535,7 +568,7 @@ fn feature_solution(
             })
         })
         .collect();
-    Ok((estimate, pics))
+    Ok(Verdict::Solved((estimate, pics)))
 }
 
 /// One yaw hypothesis of the feature stage: yaw, its correlation, the matches it predicts,
@@ -601,13 +634,14 @@ fn fill_holes(img: &mut ReflectanceImage, passes: usize) {
 /// camera image's grey levels, that can carry features: below it the picture is uniform.
 pub const MIN_TEXTURE_SPREAD: f32 = 2.0 / 255.0;
 
-/// The verdict on inputs with nothing to match: a scan without intensity or with one
-/// intensity everywhere, a camera image that is black or uniform. Without it these end as
-/// "too few matches", which hides the cause.
-fn check_has_texture(scan: &Scan, image: &Plane) -> Result<()> {
+/// The verdict on inputs with nothing to match: a scan with one intensity everywhere, a
+/// camera image that is black or uniform (no solution), a scan without intensity (bad input).
+/// Without it these end as "too few matches", which hides the cause.
+fn check_has_texture(scan: &Scan, image: &Plane) -> Result<Verdict<()>> {
     let Some(intensity) = scan.intensity.as_deref() else {
-        return Err(Error::Stage(
-            "calibration needs laser intensity, and the scan has none".into(),
+        return Err(Error::input(
+            "scan",
+            "calibration needs laser intensity, and the scan has none",
         ));
     };
     let spread = |values: &[f32]| -> Option<(f32, f32, f32)> {
@@ -628,30 +662,40 @@ fn check_has_texture(scan: &Scan, image: &Plane) -> Result<()> {
     match spread(intensity) {
         Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => {}
         Some((_, mid, _)) => {
-            return Err(Error::Stage(format!(
+            no_solution!(
+                Calibrate,
+                ConstantIntensity,
                 "the scan's intensity is constant ({mid:.3} on 98% of the points): the \
                  reflectance panorama has no texture to match against the camera"
-            )));
+            );
         }
         None => {
-            return Err(Error::Stage(
-                "the scan's intensity holds no finite value".into(),
-            ));
+            no_solution!(
+                Calibrate,
+                ConstantIntensity,
+                "the scan's intensity holds no finite value"
+            );
         }
     }
     match spread(&image.data) {
-        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => Ok(()),
-        Some((_, mid, _)) if mid < 1.0 / 255.0 => Err(Error::Stage(
-            "the camera image is black: nothing to match the laser's reflectance against".into(),
-        )),
-        Some((_, mid, _)) => Err(Error::Stage(format!(
+        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => Ok(Verdict::Solved(())),
+        Some((_, mid, _)) if mid < 1.0 / 255.0 => no_solution!(
+            Calibrate,
+            UniformPanorama,
+            "the camera image is black: nothing to match the laser's reflectance against"
+        ),
+        Some((_, mid, _)) => no_solution!(
+            Calibrate,
+            UniformPanorama,
             "the camera image is uniform (grey {:.0} of 255 on 98% of its pixels): nothing to \
              match the laser's reflectance against",
             mid * 255.0
-        ))),
-        None => Err(Error::Stage(
-            "the camera image holds no finite value".into(),
-        )),
+        ),
+        None => no_solution!(
+            Calibrate,
+            UniformPanorama,
+            "the camera image holds no finite value"
+        ),
     }
 }
 

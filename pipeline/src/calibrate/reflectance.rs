@@ -43,13 +43,15 @@ impl ReflectanceImage {
         splat_px: f64,
     ) -> Result<ReflectanceImage> {
         let Some(intensity) = scan.intensity.as_ref() else {
-            return Err(Error::Stage(
-                "calibration needs laser intensity, and the scan has none".into(),
+            return Err(Error::input(
+                "scan",
+                "calibration needs laser intensity, and the scan has none",
             ));
         };
         if intensity.len() != scan.points.len() {
-            return Err(Error::Stage(
-                "scan intensity and points differ in count".into(),
+            return Err(Error::input(
+                "scan",
+                "scan intensity and points differ in count",
             ));
         }
         let (w, h) = camera.size();

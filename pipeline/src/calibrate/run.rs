@@ -1,11 +1,13 @@
 //! `flyscan calibrate` as one library call, shared by the command and the service's
 //! `calibrate` job: check the configuration, calibrate (Eq. 2), and write the rig with its
-//! diagnostics and pictures beside it.
+//! diagnostics and pictures beside it; when the data admits no calibration, nothing is
+//! written and the verdict says why.
 
 use super::{Calibration, calibrate, write_calibration};
 use crate::capture::Capture;
 use crate::config::Config;
 use crate::error::Result;
+use crate::verdict::{Verdict, solved};
 use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 
@@ -33,10 +35,15 @@ pub fn run(
     request: &CalibrateRequest<'_>,
     config: &Config,
     progress: &dyn Fn(f64),
-) -> Result<CalibrationRun> {
+) -> Result<Verdict<CalibrationRun>> {
     config.validate()?;
     let capture = request.capture;
-    let calibration = calibrate(capture, request.init, &config.calibrate, progress)?;
+    let calibration = solved!(calibrate(
+        capture,
+        request.init,
+        &config.calibrate,
+        progress
+    )?);
     let diagnostics_dir = write_calibration(
         request.output,
         &capture.rig,
@@ -44,8 +51,8 @@ pub fn run(
         &capture.scan,
         config,
     )?;
-    Ok(CalibrationRun {
+    Ok(Verdict::Solved(CalibrationRun {
         calibration,
         diagnostics_dir,
-    })
+    }))
 }

@@ -108,7 +108,7 @@ pub fn distance_map_png(
     }
     let mut bytes = Vec::new();
     img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
-        .map_err(|e| Error::Stage(format!("distance picture: {e}")))?;
+        .map_err(|e| Error::internal(format!("encoding the distance picture: {e}")))?;
     Ok(bytes)
 }
 

@@ -25,6 +25,7 @@ use crate::frames::FrameInfo;
 use crate::geometry::equirect_unproject;
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
+use crate::verdict::{Verdict, no_solution};
 use nalgebra::{Isometry3, Matrix2x3, Matrix2x6, Matrix3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -205,13 +206,16 @@ impl Problem {
     ) -> Result<Problem> {
         let times: Vec<f64> = frames.iter().map(FrameInfo::t_mid_s).collect();
         if times.len() < 2 {
-            return Err(Error::Stage(format!(
-                "motion: {} frame(s); at least 2 are needed",
-                times.len()
-            )));
+            return Err(Error::input(
+                "frames",
+                format!("motion: {} frame(s); at least 2 are needed", times.len()),
+            ));
         }
         if times.windows(2).any(|w| w[1] <= w[0]) {
-            return Err(Error::Stage("motion: frame times do not increase".into()));
+            return Err(Error::input(
+                "frames",
+                "motion: frame times do not increase",
+            ));
         }
         let tracks: Vec<Vec<Obs>> = obs
             .iter()
@@ -228,11 +232,14 @@ impl Problem {
             let k = p.track as usize;
             let x = Vector3::from(p.point_camera);
             if k >= tracks.len() || !p.time_s.is_finite() || !x.iter().all(|c| c.is_finite()) {
-                return Err(Error::Stage(format!(
-                    "motion: a 2D-3D pair refers to track {} of {} or is not finite",
-                    p.track,
-                    tracks.len()
-                )));
+                return Err(Error::input(
+                    "associations",
+                    format!(
+                        "motion: a 2D-3D pair refers to track {} of {} or is not finite",
+                        p.track,
+                        tracks.len()
+                    ),
+                ));
             }
             let hi = times.partition_point(|&t| t <= p.time_s).clamp(1, n - 1);
             let lo = hi - 1;
@@ -359,7 +366,7 @@ pub fn estimate_motion(
     associations: &Associations,
     config: &MotionConfig,
     progress: &dyn Fn(f64),
-) -> Result<MotionEstimate> {
+) -> Result<Verdict<MotionEstimate>> {
     let obs = track_observations(frames, tracks);
     estimate_motion_observations(
         frames,
@@ -379,15 +386,18 @@ pub(crate) fn estimate_motion_observations(
     associations: &Associations,
     config: &MotionConfig,
     progress: &dyn Fn(f64),
-) -> Result<MotionEstimate> {
+) -> Result<Verdict<MotionEstimate>> {
     config.validate()?;
     let mut problem = Problem::new(frames, obs, size, associations)?;
     problem.drift_rel_per_s = config.track_drift_px2_per_s / config.track_noise_px.powi(2);
     problem.max_span_s = config.max_observation_span_s;
     if problem.anchors.is_empty() {
-        return Err(Error::Stage(
-            "motion: no 2D-3D pairs (too few tracked features near scan points, or frames and scan do not overlap in time)".into(),
-        ));
+        no_solution!(
+            Motion,
+            TooFewCorrespondences,
+            "no 2D-3D pairs (too few tracked features near scan points, or frames and scan do \
+             not overlap in time)"
+        );
     }
     let started = std::time::Instant::now();
     let seq = sequential::run(&problem, config, &|f| progress(0.5 * f));
@@ -403,10 +413,12 @@ pub(crate) fn estimate_motion_observations(
     let solved = n - failed.len();
     if solved < 2 || (failed.len() as f64) > config.max_failed_fraction * n as f64 {
         let first_failed = failed.first().copied().unwrap_or(0);
-        return Err(Error::Stage(format!(
-            "motion: only {solved} of {n} frames could be solved (first unsolved frame {first_failed}); \
+        no_solution!(
+            Motion,
+            TooFewSolvedFrames,
+            "only {solved} of {n} frames could be solved (first unsolved frame {first_failed}); \
              too few tracked features with 2D-3D pairs, or frames that stop before the scan ends"
-        )));
+        );
     }
     let started = std::time::Instant::now();
     let refined = refine::run(&problem, &seq.poses, config, &|f| progress(0.5 + 0.5 * f))?;
@@ -422,7 +434,7 @@ pub(crate) fn estimate_motion_observations(
         .map(|&t| base * refined.spline.pose(t))
         .collect();
     let refined_traj = Trajectory::new(problem.times.clone(), refined_poses)
-        .map_err(|m| Error::Stage(format!("motion: {m}")))?;
+        .map_err(|m| Error::internal(format!("motion: {m}")))?;
     let seq_base = match seq.poses[0] {
         Some(p) => p.inverse(),
         None => base,
@@ -434,14 +446,14 @@ pub(crate) fn estimate_motion_observations(
         .filter_map(|(i, p)| p.map(|p| (problem.times[i], seq_base * p)))
         .unzip();
     let sequential_traj =
-        Trajectory::new(st, sp).map_err(|m| Error::Stage(format!("motion: {m}")))?;
+        Trajectory::new(st, sp).map_err(|m| Error::internal(format!("motion: {m}")))?;
 
     let mut frames_diag = seq.frames;
     for (d, rms) in frames_diag.iter_mut().zip(&refined.per_frame_rms_px) {
         d.refined_rms_px = *rms;
     }
     progress(1.0);
-    Ok(MotionEstimate {
+    Ok(Verdict::Solved(MotionEstimate {
         sequential: sequential_traj,
         refined: refined_traj,
         spline: refined.spline.rebased(&base),
@@ -456,7 +468,7 @@ pub(crate) fn estimate_motion_observations(
             seconds_sequential,
             seconds_refine,
         },
-    })
+    }))
 }
 
 impl MotionConfig {

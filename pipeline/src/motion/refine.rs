@@ -298,11 +298,14 @@ fn initial_spline(
         .fold(problem.times[problem.times.len() - 1], f64::max);
     let m = PoseSpline::control_count(t_lo, t_hi, rc.knot_spacing_s);
     if m > 4000 {
-        return Err(Error::Stage(format!(
-            "motion: {m} spline control points ({:.1} s at {} s spacing); raise knot_spacing_s",
-            t_hi - t_lo,
-            rc.knot_spacing_s
-        )));
+        return Err(Error::config(
+            "motion",
+            format!(
+                "{m} spline control points ({:.1} s at {} s spacing); raise knot_spacing_s",
+                t_hi - t_lo,
+                rc.knot_spacing_s
+            ),
+        ));
     }
     let spline = PoseSpline::fit(t_lo, t_hi, rc.knot_spacing_s, &samples, 1e-6);
     let gauge_time = samples.first().map_or(problem.times[0], |s| s.0);

@@ -64,11 +64,14 @@ pub fn check_rectifiable(capture: &Capture) -> Result<()> {
 /// frames at least), spanning the scan.
 pub fn check_estimable(capture: &Capture) -> Result<()> {
     if capture.frames.len() < 3 {
-        return Err(Error::Stage(format!(
-            "the capture has {} frames: motion estimation needs the panoramic video \
-             (at least 3 frames), or give a trajectory",
-            capture.frames.len()
-        )));
+        return Err(Error::invalid(
+            &capture.dir,
+            format!(
+                "the capture has {} frames: motion estimation needs the panoramic video \
+                 (at least 3 frames), or give a trajectory",
+                capture.frames.len()
+            ),
+        ));
     }
     check_video_covers_scan(capture)
 }
@@ -88,15 +91,18 @@ fn check_video_covers_scan(capture: &Capture) -> Result<()> {
     if v0 > s0 || v1 < s1 {
         let times = capture.scan.time_s.as_deref().unwrap_or(&[]);
         let outside = times.iter().filter(|&&t| t < v0 || t > v1).count();
-        return Err(Error::Stage(format!(
-            "the frames span {:.3}..{:.3} s but the scan runs {s0:.3}..{s1:.3} s: {outside} of {} \
-             points ({:.0}%) were measured with no frame near them (frames that stop early, or \
-             clocks that disagree: check camera_time_offset_s)",
-            first.t_start_s,
-            last.t_start_s + last.exposure_s,
-            times.len(),
-            100.0 * outside as f64 / times.len().max(1) as f64
-        )));
+        return Err(Error::invalid(
+            &capture.dir,
+            format!(
+                "the frames span {:.3}..{:.3} s but the scan runs {s0:.3}..{s1:.3} s: {outside} \
+                 of {} points ({:.0}%) were measured with no frame near them (frames that stop \
+                 early, or clocks that disagree: check camera_time_offset_s)",
+                first.t_start_s,
+                last.t_start_s + last.exposure_s,
+                times.len(),
+                100.0 * outside as f64 / times.len().max(1) as f64
+            ),
+        ));
     }
     Ok(())
 }

@@ -5,7 +5,9 @@
 //! time, and fit the baselines on the same inputs when asked. [`run`] is that sequence; the
 //! CLI's `rectify` and the worker's `rectify` kind are adapters over it and [`crate::outputs`].
 //! With a given trajectory (GNSS/INS, or another sensor) the estimation steps are skipped and
-//! frames are optional.
+//! frames are optional. A capture that breaks a rule is an error before any step runs; a step
+//! whose data admits no answer (no feature tracked, too few frames solved, no calibration)
+//! ends the run with its [`Verdict::NoSolution`].
 
 mod checks;
 pub mod points;
@@ -25,6 +27,7 @@ use crate::rig::Extrinsic;
 use crate::scan::Scan;
 use crate::track::{TrackSet, track_panoramas};
 use crate::trajectory::Trajectory;
+use crate::verdict::{NoSolution, NoSolutionReason, Verdict, solved};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -124,23 +127,28 @@ pub struct Rectification {
     pub estimation: Option<Estimation>,
     pub rectify: RectifyDiagnostics,
     /// Each fitted baseline's trajectory (`t_world_camera`), or why it found none.
-    pub baselines: Vec<(BaselineKind, Result<Trajectory>)>,
+    pub baselines: Vec<(BaselineKind, BaselineOutcome)>,
     pub timings: StageTimings,
     /// Things a person should know that did not stop the run.
     pub warnings: Vec<String>,
 }
 
+/// One fitted baseline's outcome: its trajectory, no solution, or an error of its own (a
+/// setting that does not fit the data); each baseline stands or falls alone.
+pub type BaselineOutcome = Result<Verdict<Trajectory>>;
+
 /// Rate at which the refined continuous-time trajectory is sampled for rectification; linear
 /// interpolation between samples then errs by micrometres for the motions of a hanging rig.
 pub const DENSE_TRAJECTORY_HZ: f64 = 400.0;
 
-/// Rectifies a capture: the paper's pipeline, every step one call. The whole configuration is
-/// checked before the first step runs.
+/// Rectifies a capture: the paper's pipeline, every step one call. The whole configuration and
+/// the capture are checked before the first step runs; a step that finds no solution ends the
+/// run with its verdict.
 pub fn run(
     request: &RectifyRequest<'_>,
     config: &Config,
     progress: Progress<'_>,
-) -> Result<Rectification> {
+) -> Result<Verdict<Rectification>> {
     config.validate()?;
     let capture = request.capture;
     check_rectifiable(capture)?;
@@ -152,19 +160,22 @@ pub fn run(
         check_estimable(capture)?;
     }
     let mut timings = StageTimings::default();
-    let (extrinsic, calibration_source, calibration) = timed(&mut timings.calibrate_s, || {
-        resolve_extrinsic(request, &config.calibrate, progress)
-    })?;
+    let (extrinsic, calibration_source, calibration) = solved!(timed(
+        &mut timings.calibrate_s,
+        || resolve_extrinsic(request, &config.calibrate, progress)
+    )?);
     let extrinsic = extrinsic.camera_from_scanner();
 
     let (trajectory, dense, estimation) = match request.trajectory {
         Some(given) => given_trajectory(given)?,
         None => {
-            let tracks = timed(&mut timings.track_s, || track(capture, config, progress))?;
+            let tracks = solved!(timed(&mut timings.track_s, || track(
+                capture, config, progress
+            ))?);
             let associations = timed(&mut timings.associate_s, || {
                 associate_tracks(capture, &tracks, &extrinsic, config, progress)
             })?;
-            let motion = timed(&mut timings.motion_s, || {
+            let motion = solved!(timed(&mut timings.motion_s, || {
                 estimate_motion(
                     &capture.frames,
                     &tracks,
@@ -172,7 +183,7 @@ pub fn run(
                     &config.motion,
                     &|f| progress(Stage::Motion, f),
                 )
-            })?;
+            })?);
             let dense = sample_densely(&motion, &capture.scan, &capture.frames)?;
             let estimation = Estimation {
                 tracks,
@@ -207,7 +218,7 @@ pub fn run(
         _ => Vec::new(),
     };
     let warnings = warnings_of(capture, estimation.as_ref(), &diagnostics);
-    Ok(Rectification {
+    Ok(Verdict::Solved(Rectification {
         rectified,
         trajectory,
         extrinsic_camera_scanner: extrinsic,
@@ -218,7 +229,7 @@ pub fn run(
         baselines,
         timings,
         warnings,
-    })
+    }))
 }
 
 /// Runs `step`, adding its wall time to `slot`.
@@ -235,24 +246,30 @@ fn resolve_extrinsic(
     request: &RectifyRequest<'_>,
     config: &CalibrateConfig,
     progress: Progress<'_>,
-) -> Result<(Extrinsic, String, Option<CalibrationDiagnostics>)> {
+) -> Result<Verdict<(Extrinsic, String, Option<CalibrationDiagnostics>)>> {
     match &request.extrinsic {
         ExtrinsicSource::Rig => {
             let (e, source) = rig_extrinsic(request.capture, request.trajectory.is_some())?;
-            Ok((Extrinsic::from_isometry(&e), source.to_string(), None))
+            Ok(Verdict::Solved((
+                Extrinsic::from_isometry(&e),
+                source.to_string(),
+                None,
+            )))
         }
-        ExtrinsicSource::Given { extrinsic, source } => Ok((*extrinsic, source.clone(), None)),
+        ExtrinsicSource::Given { extrinsic, source } => {
+            Ok(Verdict::Solved((*extrinsic, source.clone(), None)))
+        }
         ExtrinsicSource::Calibrate(static_capture) => {
             let init = static_capture
                 .rig
                 .extrinsic
                 .map(|e| e.camera_from_scanner());
-            let cal = calibrate(static_capture, init.as_ref(), config, &|f| {
+            let cal = solved!(calibrate(static_capture, init.as_ref(), config, &|f| {
                 progress(Stage::Calibrate, f)
-            })?;
+            })?);
             let source = format!("calibrated from {}", static_capture.dir.display());
             let extrinsic = Extrinsic::from_isometry(&cal.extrinsic_camera_scanner);
-            Ok((extrinsic, source, Some(cal.diagnostics)))
+            Ok(Verdict::Solved((extrinsic, source, Some(cal.diagnostics))))
         }
     }
 }
@@ -260,24 +277,34 @@ fn resolve_extrinsic(
 /// A given trajectory as the rectification's (and its dense one): nothing was estimated.
 fn given_trajectory(given: &Trajectory) -> Result<(Trajectory, Trajectory, Option<Estimation>)> {
     if given.is_empty() {
-        return Err(Error::Stage("the given trajectory is empty".into()));
+        return Err(Error::input("trajectory", "the given trajectory is empty"));
     }
     Ok((given.clone(), given.clone(), None))
 }
 
-/// §3.3.1, 2D feature tracking: KLT tracks over the panoramas.
-pub fn track(capture: &Capture, config: &Config, progress: Progress<'_>) -> Result<TrackSet> {
+/// §3.3.1, 2D feature tracking: KLT tracks over the panoramas; no solution when no feature
+/// could be followed.
+pub fn track(
+    capture: &Capture,
+    config: &Config,
+    progress: Progress<'_>,
+) -> Result<Verdict<TrackSet>> {
     let frames = &capture.frames;
     let load = |k: usize| read_panorama_luma(&capture.frame_path(&frames[k]));
     let tracks = track_panoramas(frames.len(), &load, &config.track, &|f| {
         progress(Stage::Track, f)
     })?;
     if tracks.tracks.is_empty() {
-        return Err(Error::Stage(
-            "no feature could be tracked through the frames (too little texture?)".into(),
-        ));
+        return Ok(Verdict::NoSolution(NoSolution::new(
+            crate::verdict::Stage::Track,
+            NoSolutionReason::TooFewTracks,
+            format!(
+                "no feature could be tracked through the {} frames (too little texture?)",
+                frames.len()
+            ),
+        )));
     }
-    Ok(tracks)
+    Ok(Verdict::Solved(tracks))
 }
 
 /// Eq. 3 and the outlier removal: each feature anchored to the scan point measured nearest
@@ -308,12 +335,12 @@ pub fn track_and_associate(
     extrinsic_camera_scanner: &Isometry3<f64>,
     config: &Config,
     progress: Progress<'_>,
-) -> Result<(TrackSet, Associations)> {
+) -> Result<Verdict<(TrackSet, Associations)>> {
     check_estimable(capture)?;
-    let tracks = track(capture, config, progress)?;
+    let tracks = solved!(track(capture, config, progress)?);
     let associations =
         associate_tracks(capture, &tracks, extrinsic_camera_scanner, config, progress)?;
-    Ok((tracks, associations))
+    Ok(Verdict::Solved((tracks, associations)))
 }
 
 /// Every point coloured from the frame of its time.
@@ -337,7 +364,7 @@ pub fn fit_baselines(
     associations: &Associations,
     config: &BaselineConfig,
     progress: Progress<'_>,
-) -> Vec<(BaselineKind, Result<Trajectory>)> {
+) -> Vec<(BaselineKind, BaselineOutcome)> {
     let n = FITTED_BASELINES.len();
     FITTED_BASELINES
         .iter()
@@ -345,7 +372,7 @@ pub fn fit_baselines(
         .map(|(i, &kind)| {
             progress(Stage::Baselines, i as f64 / n as f64);
             let fitted = run_baseline(kind, &capture.frames, tracks, associations, config)
-                .map(|b| b.trajectory);
+                .map(|v| v.map(|b| b.trajectory));
             progress(Stage::Baselines, (i + 1) as f64 / n as f64);
             (kind, fitted)
         })
@@ -387,7 +414,7 @@ fn sample_densely(
     let (f0, f1) = motion
         .refined
         .time_range()
-        .ok_or_else(|| Error::Stage("motion estimation returned no pose".into()))?;
+        .ok_or_else(|| Error::internal("motion estimation returned no pose"))?;
     let (s0, s1) = scan.time_range().unwrap_or((f0, f1));
     let first = frames.first().map_or(f0, |f| f.t_start_s);
     let last = frames.last().map_or(f1, |f| f.t_start_s + f.exposure_s);
@@ -403,5 +430,5 @@ fn sample_densely(
         .map(|i| t0 + (t1 - t0) * i as f64 / n as f64)
         .collect();
     let poses = times.iter().map(|&t| motion.spline.pose(t)).collect();
-    Trajectory::new(times, poses).map_err(Error::Stage)
+    Trajectory::new(times, poses).map_err(Error::internal)
 }

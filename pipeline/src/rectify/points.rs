@@ -54,11 +54,14 @@ pub fn move_points(
     config: &RectifyConfig,
 ) -> Result<(Scan, RectifyDiagnostics)> {
     let times = raw.time_s.as_ref().ok_or_else(|| {
-        Error::Stage("the scan has no per-point time: it cannot be rectified".into())
+        Error::input(
+            "scan",
+            "the scan has no per-point time: it cannot be rectified",
+        )
     })?;
     let (lo, hi) = t_world_camera
         .time_range()
-        .ok_or_else(|| Error::Stage("the trajectory is empty".into()))?;
+        .ok_or_else(|| Error::input("trajectory", "the trajectory is empty"))?;
     let moved: Vec<Option<([f64; 3], bool)>> = raw
         .points
         .par_iter()
@@ -81,11 +84,15 @@ pub fn move_points(
         ..Default::default()
     };
     if diagnostics.dropped_outside_trajectory == raw.len() && !raw.is_empty() {
-        return Err(Error::Stage(format!(
-            "the scan's times ({:.3}..{:.3} s) do not overlap the trajectory ({lo:.3}..{hi:.3} s)",
-            raw.time_range().map_or(f64::NAN, |r| r.0),
-            raw.time_range().map_or(f64::NAN, |r| r.1)
-        )));
+        return Err(Error::input(
+            "trajectory",
+            format!(
+                "the scan's times ({:.3}..{:.3} s) do not overlap the trajectory \
+                 ({lo:.3}..{hi:.3} s)",
+                raw.time_range().map_or(f64::NAN, |r| r.0),
+                raw.time_range().map_or(f64::NAN, |r| r.1)
+            ),
+        ));
     }
     fn filter<T: Copy>(values: &Option<Vec<T>>, keep: &[bool]) -> Option<Vec<T>> {
         values.as_ref().map(|v| select(v, keep))
@@ -126,8 +133,9 @@ pub fn colorize(
     progress: &(dyn Fn(f64) + Sync),
 ) -> Result<usize> {
     let Some(times) = scan_w.time_s.as_ref() else {
-        return Err(Error::Stage(
-            "the scan has no per-point time: it cannot be coloured".into(),
+        return Err(Error::input(
+            "scan",
+            "the scan has no per-point time: it cannot be coloured",
         ));
     };
     if frames.is_empty() {

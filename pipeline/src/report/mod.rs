@@ -10,12 +10,14 @@
 
 pub mod html;
 pub mod plots;
+pub mod verdict;
 
 pub use html::{ReportSection, write_report_html, write_report_page};
 pub use plots::{
     Figure, TrajectorySeries, plot_error_histograms, plot_per_frame, plot_top_and_side_views,
     plot_trajectory,
 };
+pub use verdict::{no_solution_section, write_no_solution_report};
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -77,8 +77,9 @@ fn stem_with(stem: &Path, ext: &str) -> PathBuf {
 /// Draws a picture into `<stem>.png` and `<stem>.svg`.
 fn render(stem: &Path, picture: &impl Draw, style: Style) -> Result<Figure> {
     let (w, h) = picture.size();
-    let fail =
-        |what: &str, e: String| Error::Stage(format!("report: {what} {}: {e}", stem.display()));
+    let fail = |what: &str, e: String| {
+        Error::io(stem, std::io::Error::other(format!("report: {what}: {e}")))
+    };
     let mut pixels = vec![0u8; w as usize * h as usize * 3];
     {
         let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
@@ -346,12 +347,15 @@ pub fn plot_trajectory(
 ) -> Result<Figure> {
     for s in std::iter::once(&estimate).chain(truth.as_ref()) {
         if s.times_s.len() != s.positions_m.len() || s.times_s.len() != s.rotations_deg.len() {
-            return Err(Error::Stage(format!(
-                "report: trajectory series of {} times, {} positions and {} rotations",
-                s.times_s.len(),
-                s.positions_m.len(),
-                s.rotations_deg.len()
-            )));
+            return Err(Error::input(
+                "trajectory series",
+                format!(
+                    "report: {} times, {} positions and {} rotations",
+                    s.times_s.len(),
+                    s.positions_m.len(),
+                    s.rotations_deg.len()
+                ),
+            ));
         }
     }
     render(
@@ -587,7 +591,7 @@ pub fn plot_error_histograms(
     x_label: &str,
 ) -> Result<Figure> {
     if series.is_empty() {
-        return Err(Error::Stage("report: no error series to draw".into()));
+        return Err(Error::input("error series", "report: none to draw"));
     }
     render(path_stem, &Histograms { series, x_label }, default_style())
 }

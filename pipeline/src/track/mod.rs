@@ -351,23 +351,33 @@ pub fn track_panoramas(
     config.validate()?;
     let started = Instant::now();
     if n_frames == 0 {
-        return Err(Error::Stage("tracking: no frames".into()));
+        return Err(Error::input(
+            "frames",
+            "tracking needs frames, none were given",
+        ));
     }
-    let n_frames_u32 = u32::try_from(n_frames)
-        .map_err(|_| Error::Stage(format!("tracking: {n_frames} frames are too many")))?;
+    let n_frames_u32 = u32::try_from(n_frames).map_err(|_| {
+        Error::unsupported(
+            "frames",
+            format!("tracking: {n_frames} frames are too many"),
+        )
+    })?;
     let r = config.window_radius_px as usize;
     let load = |index: usize, size: (u32, u32)| -> Result<BuiltFrame> {
         let t = Instant::now();
         let img = load_frame(index)?;
         let decode_ms = ms_since(t);
         if (img.width(), img.height()) != size {
-            return Err(Error::Stage(format!(
-                "tracking: frame {index} is {}x{}, frame 0 is {}x{}",
-                img.width(),
-                img.height(),
-                size.0,
-                size.1
-            )));
+            return Err(Error::input(
+                "frames",
+                format!(
+                    "tracking: frame {index} is {}x{}, frame 0 is {}x{}",
+                    img.width(),
+                    img.height(),
+                    size.0,
+                    size.1
+                ),
+            ));
         }
         let t = Instant::now();
         let pyramid = config.build_pyramid(&img);
@@ -385,12 +395,15 @@ pub fn track_panoramas(
     let (w, h) = (first.width(), first.height());
     let min_h = (4 * r + 4) as u32;
     if w % 2 != 0 || h < min_h || w < 2 * min_h {
-        return Err(Error::Stage(format!(
-            "tracking: frame 0 is {w}x{h}: need an even width and at least {}x{min_h} pixels \
-             for a {}-pixel window",
-            2 * min_h,
-            2 * r + 1
-        )));
+        return Err(Error::input(
+            "frames",
+            format!(
+                "tracking: frame 0 is {w}x{h}: need an even width and at least {}x{min_h} \
+                 pixels for a {}-pixel window",
+                2 * min_h,
+                2 * r + 1
+            ),
+        ));
     }
     let size = (w, h);
     let t = Instant::now();
@@ -741,7 +754,7 @@ mod tests {
             if i == 0 {
                 Ok(image::GrayImage::new(256, 128))
             } else {
-                Err(Error::Stage("frame 1 does not decode".into()))
+                Err(Error::invalid("frame 1", "does not decode"))
             }
         };
         let e = track_panoramas(3, &failing, &cfg, &|_| {})

@@ -39,6 +39,7 @@ macro_rules! impl_queue {
                 let delay = duration_ms(backoff.delay(attempt, rand::random::<f64>()));
                 let error = JobError {
                     code: "lease_expired".into(),
+                    reason: None,
                     message: format!(
                         "the worker running attempt {attempt} stopped renewing its lease"
                     ),

@@ -81,7 +81,8 @@ pub(crate) async fn align_folders(
                     };
                     progress(start + (1.0 - start) * (a + (b - a) * f.clamp(0.0, 1.0)))
                 },
-            )?;
+            )?
+            .into_result()?;
             let scans: Vec<serde_json::Value> = run
                 .inputs
                 .iter()

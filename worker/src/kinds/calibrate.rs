@@ -71,6 +71,7 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                 let cal = calibrate::run(&request, &config, &|f| {
                     progress(0.1 + 0.85 * f.clamp(0.0, 1.0))
                 })?
+                .into_result()?
                 .calibration;
                 if cancelled.load(Ordering::Relaxed) {
                     return Err(kinds::cancelled());

@@ -4,17 +4,19 @@
 //! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
 //! pool and writes the output folder exactly as `flyscan rectify` does; stage `publish` uploads
 //! every output file as an artifact. Both are idempotent: a rerun replaces what an earlier
-//! attempt left.
+//! attempt left. When the capture admits no solution, stage `rectify` publishes the folder
+//! that says so (report.html with the verdict, diagnostics.json) and fails the job with code
+//! `no_solution` and the reason.
 
 use crate::kinds;
 use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::RectifyParams;
-use flyscan_pipeline::Config;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
-use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::outputs::{OutputRequest, write_no_solution, write_outputs};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
+use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::CaptureId;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
@@ -55,9 +57,12 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .await?
         .require_clean()?;
     let out = out_dir(ctx);
+    let written = out.clone();
     let summary = ctx
         .run_blocking(
-            move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
+            move |progress,
+                  cancelled|
+                  -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
                 let capture = Capture::open(&root)?;
                 let request = RectifyRequest {
                     capture: &capture,
@@ -65,10 +70,17 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     trajectory: None,
                     baselines,
                 };
-                let output = rectify::run(&request, &config, &|stage, f| {
+                let verdict = rectify::run(&request, &config, &|stage, f| {
                     let (start, end) = stage_span(stage);
                     progress(start + (end - start) * f.clamp(0.0, 1.0));
                 })?;
+                let output = match verdict {
+                    Verdict::Solved(output) => output,
+                    Verdict::NoSolution(n) => {
+                        write_no_solution(&out, &capture, &n, &config, true)?;
+                        return Ok(Err(n));
+                    }
+                };
                 if cancelled.load(Ordering::Relaxed) {
                     return Err(kinds::cancelled());
                 }
@@ -83,15 +95,23 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     },
                     true,
                 )?;
-                Ok(serde_json::json!({
+                Ok(Ok(serde_json::json!({
                     "points_in": output.rectify.points_in,
                     "points_out": output.rectify.points_out,
                     "timings_s": output.timings,
                     "warnings": output.warnings,
-                }))
+                })))
             },
         )
         .await??;
+    let summary = match summary {
+        Ok(summary) => summary,
+        Err(no_solution) => {
+            ctx.log(format!("no solution: {no_solution}"));
+            kinds::publish_dir(ctx, &written).await?;
+            return Err(no_solution.into());
+        }
+    };
     ctx.progress(1.0);
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
 }

@@ -157,13 +157,16 @@ async fn wait(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         } else {
             "child_cancelled"
         };
-        return Err(JobFailure::permanent(
+        let mut failure = JobFailure::permanent(
             code,
             format!(
                 "the rectification of capture {} (job {}) {}: {why}",
                 child.capture, job.id, job.state
             ),
-        ));
+        );
+        // A child without solution: the survey has none either, for the child's reason.
+        failure.reason = job.last_error.as_ref().and_then(|e| e.reason.clone());
+        return Err(failure);
     }
     let done = jobs
         .iter()
