@@ -45,7 +45,13 @@ pub fn code_of(err: &anyhow::Error) -> u8 {
 pub fn report(err: &anyhow::Error) -> ExitCode {
     let code = code_of(err);
     match err.chain().find_map(|c| c.downcast_ref::<NoSolution>()) {
-        Some(n) => eprintln!("no solution ({}): {}", n.reason, n.explain()),
+        Some(n) => {
+            eprintln!("no solution ({}): {}", n.reason, n.explain());
+            // Context around the verdict (where its report went, what was being run).
+            if err.chain().count() > 1 {
+                eprintln!("{err}");
+            }
+        }
         None => eprintln!("Error: {err:#}"),
     }
     ExitCode::from(code)

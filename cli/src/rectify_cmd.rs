@@ -95,12 +95,8 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         Verdict::NoSolution(n) => {
             // The folder says why there is no result; the exit code says there is none.
             write_no_solution(&args.output, &capture, &n, &config, args.overwrite)?;
-            eprintln!(
-                "{}: {}",
-                args.output.join(REPORT_FILE).display(),
-                n.explain()
-            );
-            return Err(n.into());
+            let report = args.output.join(REPORT_FILE);
+            return Err(anyhow::Error::new(n).context(format!("{} says why", report.display())));
         }
     };
     let written = write_outputs(

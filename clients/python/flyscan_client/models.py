@@ -294,13 +294,20 @@ class JobError:
     """Why a job's last attempt failed.
 
     Attributes:
-        code: Stable machine code.
+        code: Stable machine code: `invalid_input` (the capture breaks a rule),
+            `invalid_params`, `unsupported`, `no_solution` (valid data that admits no answer,
+            see `reason`), `io`, `internal`, `cancelled`, `lease_expired`, ...
+        message: For people: what failed and the numbers behind it.
+        reason: With `no_solution`: why, as a stable name (`too_few_tracks`,
+            `too_few_solved_frames`, `uniform_panorama`, `constant_intensity`,
+            `scans_do_not_overlap`, ...).
         retryable: Whether another attempt may succeed.
     """
 
     code: str
     message: str
     retryable: bool
+    reason: Optional[str] = None
 
 
 @dataclasses.dataclass

@@ -299,7 +299,7 @@ pub fn track(
             crate::verdict::Stage::Track,
             NoSolutionReason::TooFewTracks,
             format!(
-                "no feature could be tracked through the {} frames (too little texture?)",
+                "no feature could be tracked through the {} frames",
                 frames.len()
             ),
         )));
