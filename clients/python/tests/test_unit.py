@@ -78,7 +78,12 @@ def _job_json(**overrides):
         "attempts": 1,
         "max_attempts": 3,
         "cancel_requested": False,
-        "last_error": {"code": "stage", "message": "no extrinsic", "retryable": False},
+        "last_error": {
+            "code": "no_solution",
+            "reason": "too_few_solved_frames",
+            "message": "motion: no solution (too_few_solved_frames): only 2 of 80 frames",
+            "retryable": False,
+        },
         "log_lines": 4,
         "created_at": "2026-12-20T19:36:02.1Z",
         "scheduled_at": "2026-12-20T19:36:02.1Z",
@@ -92,7 +97,8 @@ def _job_json(**overrides):
 def test_models_decode_typed_and_tolerate_a_newer_server():
     job = _codec.from_json(Job, _job_json())
     assert job.state is JobState.FAILED
-    assert job.last_error is not None and job.last_error.code == "stage"
+    assert job.last_error is not None and job.last_error.code == "no_solution"
+    assert job.last_error.reason == "too_few_solved_frames"
     assert job.created_at.tzinfo is not None
     assert job.stage is None and job.result is None
     unknown = _codec.from_json(Job, _job_json(state="paused"))
