@@ -285,7 +285,7 @@ macro_rules! no_solution {
         return Ok($crate::verdict::Verdict::NoSolution($crate::verdict::NoSolution::new(
             $crate::verdict::Stage::$stage,
             $crate::verdict::NoSolutionReason::$reason,
-            format!($($detail)+),
+            ::std::fmt::format(::std::format_args!($($detail)+)),
         )))
     };
 }

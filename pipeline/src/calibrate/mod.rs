@@ -678,7 +678,7 @@ fn check_has_texture(scan: &Scan, image: &Plane) -> Result<Verdict<()>> {
         }
     }
     match spread(&image.data) {
-        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => Ok(Verdict::Solved(())),
+        Some((lo, _, hi)) if hi - lo >= MIN_TEXTURE_SPREAD => {}
         Some((_, mid, _)) if mid < 1.0 / 255.0 => no_solution!(
             Calibrate,
             UniformPanorama,
@@ -697,6 +697,7 @@ fn check_has_texture(scan: &Scan, image: &Plane) -> Result<Verdict<()>> {
             "the camera image holds no finite value"
         ),
     }
+    Ok(Verdict::Solved(()))
 }
 
 /// Median angle between each of a sample of points and its nearest neighbour in bearing.
