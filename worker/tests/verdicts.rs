@@ -290,5 +290,9 @@ async fn scans_that_share_nothing_fail_align_with_no_solution() {
     let posts = upload(&env, "posts", "static").await;
     let job = run(&env, &w, "align", json!({"captures": [floor.id, posts.id]})).await;
     let error = failed_with(&job, "no_solution", Some("scans_do_not_overlap"));
-    assert!(error.message.contains("posts"), "{error:?}");
+    // The scan is named by its input folder (the second capture's).
+    assert!(
+        error.message.contains(&format!("capture-{}", posts.id)),
+        "{error:?}"
+    );
 }
