@@ -129,7 +129,10 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
     );
     let config = AlignConfig::default();
     let started = std::time::Instant::now();
-    let a = align_multiway(&clouds, None, &config, &|_| {}).expect("aligned");
+    let a = align_multiway(&clouds, None, &config, &|_| {})
+        .expect("aligned")
+        .into_result()
+        .expect("a solution");
     let seconds = started.elapsed().as_secs_f64();
     let m = a.multiway.as_ref().expect("a multiway report");
     for p in &m.pairs {
@@ -185,7 +188,10 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
     }
     assert!(a.pairs[0].is_none() && a.pairs[1..].iter().all(Option::is_some));
     // Registering each scan onto the first only (the sequential path) for comparison.
-    let sequential = align_scans(&clouds, None, &config, &|_| {}).expect("aligned");
+    let sequential = align_scans(&clouds, None, &config, &|_| {})
+        .expect("aligned")
+        .into_result()
+        .expect("a solution");
     let seq_worst = (1..5).fold((0.0f64, 0.0f64), |w, k| {
         let (dt, dr) = errors(&sequential.transforms[k], &truth[k]);
         (w.0.max(dt), w.1.max(dr))

@@ -101,7 +101,9 @@ fn the_pump_room_calibrates_from_its_intensity_against_its_colour() {
             &CalibrateConfig::default(),
             &|_| {},
         )
-        .unwrap_or_else(|e| panic!("trial {trial}: no calibration: {e}"));
+        .unwrap_or_else(|e| panic!("trial {trial}: calibration failed: {e}"))
+        .into_result()
+        .unwrap_or_else(|n| panic!("trial {trial}: no calibration: {n}"));
         let e = cal.extrinsic_camera_scanner;
         let rot = e.rotation.angle_to(&truth.rotation).to_degrees();
         let tr = (e.translation.vector - truth.translation.vector).norm();

@@ -223,10 +223,10 @@ pub fn align_multiway(
     guesses: Option<&[Isometry3<f64>]>,
     config: &AlignConfig,
     progress: &dyn Fn(f64),
-) -> crate::Result<Alignment> {
+) -> crate::Result<crate::Verdict<Alignment>> {
     let n = clouds.len();
     if n == 0 {
-        return Err(crate::Error::Stage("align: no scans given".into()));
+        return Err(crate::Error::input("scans", "align: no scans given"));
     }
     let mw = &config.multiway;
     let mut prepare_s = vec![0.0; n];
@@ -302,11 +302,13 @@ pub fn align_multiway(
         .map(|k| clouds[k].name.clone())
         .collect();
     if !missing.is_empty() {
-        return Err(crate::Error::Stage(format!(
-            "align: no route registered {} (too little overlap, or nothing to match: give \
-             --guess or check that the scans show the same site)",
+        crate::verdict::no_solution!(
+            Align,
+            ScansDoNotOverlap,
+            "no route registered {} (too little overlap, or nothing to match: give --guess or \
+             check that the scans show the same site)",
             missing.join(", ")
-        )));
+        );
     }
     let mut anchored: Vec<Isometry3<f64>> = tree.into_iter().flatten().collect();
     {
@@ -614,7 +616,7 @@ pub fn align_multiway(
         joint_rounds,
         "multiway alignment solved"
     );
-    Ok(Alignment {
+    Ok(crate::Verdict::Solved(Alignment {
         transforms,
         pairs: alignment_pairs,
         prepare_s,
@@ -630,7 +632,7 @@ pub fn align_multiway(
             pairs: pair_reports,
             scans: scan_reports,
         }),
-    })
+    }))
 }
 
 fn matrix_rows(m: &Matrix6<f64>) -> [[f64; 6]; 6] {

@@ -8,6 +8,7 @@ use super::output::{diagnostics_json, write_alignment};
 use super::{Alignment, align_multiway, align_scans};
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::verdict::{Verdict, solved};
 use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -41,29 +42,39 @@ pub struct AlignRun {
 }
 
 /// Loads, aligns and writes. `progress(phase, fraction)` reports `load` then `align`.
-pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) -> Result<AlignRun> {
+pub fn run(
+    request: &AlignRequest<'_>,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<Verdict<AlignRun>> {
     request.config.validate()?;
     if request.inputs.len() < 2 {
-        return Err(Error::Stage(format!(
-            "align needs at least two inputs, got {}",
-            request.inputs.len()
-        )));
+        return Err(Error::input(
+            "request",
+            format!(
+                "align needs at least two inputs, got {}",
+                request.inputs.len()
+            ),
+        ));
     }
     if let Some(v) = request.voxel_m
         && !(v.is_finite() && v > 0.0)
     {
-        return Err(Error::Stage(format!(
-            "the voxel must be a positive length in metres, got {v}"
-        )));
+        return Err(Error::input(
+            "request",
+            format!("the voxel must be a positive length in metres, got {v}"),
+        ));
     }
     if let Some(g) = request.guesses
         && g.len() != request.inputs.len()
     {
-        return Err(Error::Stage(format!(
-            "{} initial transforms for {} inputs",
-            g.len(),
-            request.inputs.len()
-        )));
+        return Err(Error::input(
+            "request",
+            format!(
+                "{} initial transforms for {} inputs",
+                g.len(),
+                request.inputs.len()
+            ),
+        ));
     }
     let started = Instant::now();
     let mut inputs = Vec::with_capacity(request.inputs.len());
@@ -85,9 +96,12 @@ pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) ->
     } else {
         align_scans
     };
-    let alignment = align(&clouds, request.guesses, &request.config.align, &|f| {
-        progress("align", f)
-    })?;
+    let alignment = solved!(align(
+        &clouds,
+        request.guesses,
+        &request.config.align,
+        &|f| { progress("align", f) }
+    )?);
     let align_s = started.elapsed().as_secs_f64();
     let mut diagnostics = diagnostics_json(&inputs, &alignment);
     if let Some(obj) = diagnostics.as_object_mut() {
@@ -105,11 +119,11 @@ pub fn run(request: &AlignRequest<'_>, progress: &(dyn Fn(&str, f64) + Sync)) ->
         &diagnostics,
         request.overwrite,
     )?;
-    Ok(AlignRun {
+    Ok(Verdict::Solved(AlignRun {
         inputs,
         alignment,
         load_s,
         align_s,
         files,
-    })
+    }))
 }
