@@ -10,6 +10,7 @@
 //! the two poses' increments is a central difference of `P`, one 6 x 12 per pair.
 
 use super::icp::IcpLoss;
+use super::pose_graph::{add_edge_block, retract_all_but_first};
 use crate::estimate::lm::{Damping, LeastSquares, LmSettings, Normal, Stop, minimise};
 use crate::geometry::apply_increment;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix6, SMatrix, Vector3, Vector6};
@@ -151,51 +152,13 @@ impl LeastSquares for JointPlanes<'_> {
             let a = chain(poses, e);
             let hh = a.transpose() * he * a;
             let gg = a.transpose() * ge;
-            let nodes = [e.target, e.source];
-            for (x, &nx) in nodes.iter().enumerate() {
-                if nx == 0 {
-                    continue;
-                }
-                let rx = 6 * (nx - 1);
-                for k in 0..6 {
-                    g[rx + k] += gg[6 * x + k];
-                }
-                for (y, &ny) in nodes.iter().enumerate() {
-                    if ny == 0 {
-                        continue;
-                    }
-                    let ry = 6 * (ny - 1);
-                    for r in 0..6 {
-                        for c in 0..6 {
-                            h[(rx + r, ry + c)] += hh[(6 * x + r, 6 * y + c)];
-                        }
-                    }
-                }
-            }
+            add_edge_block(&mut h, &mut g, [e.target, e.source], &hh, &gg);
         }
         Normal { h, g }
     }
 
     fn retract(&self, poses: &Vec<Isometry3<f64>>, step: &DVector<f64>) -> Vec<Isometry3<f64>> {
-        poses
-            .iter()
-            .enumerate()
-            .map(|(k, p)| {
-                if k == 0 {
-                    return *p;
-                }
-                let s = 6 * (k - 1);
-                let d = [
-                    step[s],
-                    step[s + 1],
-                    step[s + 2],
-                    step[s + 3],
-                    step[s + 4],
-                    step[s + 5],
-                ];
-                apply_increment(p, &d)
-            })
-            .collect()
+        retract_all_but_first(poses, step)
     }
 }
 

@@ -187,54 +187,73 @@ impl LeastSquares for PoseGraph<'_> {
             let jt_l = j.transpose() * edge.point_information;
             let hh = w * jt_l * j;
             let gg = w * jt_l * e;
-            let nodes = [edge.target, edge.source];
-            for (a, &na) in nodes.iter().enumerate() {
-                if na == 0 {
-                    continue;
-                }
-                let ra = 6 * (na - 1);
-                for k in 0..6 {
-                    g[ra + k] += gg[6 * a + k];
-                }
-                for (b, &nb) in nodes.iter().enumerate() {
-                    if nb == 0 {
-                        continue;
-                    }
-                    let rb = 6 * (nb - 1);
-                    for r in 0..6 {
-                        for c in 0..6 {
-                            h[(ra + r, rb + c)] += hh[(6 * a + r, 6 * b + c)];
-                        }
-                    }
-                }
-            }
+            add_edge_block(&mut h, &mut g, [edge.target, edge.source], &hh, &gg);
         }
         Normal { h, g }
     }
 
     fn retract(&self, poses: &Vec<Isometry3<f64>>, step: &DVector<f64>) -> Vec<Isometry3<f64>> {
-        poses
-            .iter()
-            .enumerate()
-            .map(|(k, p)| {
-                if k == 0 {
-                    return *p;
-                }
-                let s = 6 * (k - 1);
-                apply_increment(
-                    p,
-                    &[
-                        step[s],
-                        step[s + 1],
-                        step[s + 2],
-                        step[s + 3],
-                        step[s + 4],
-                        step[s + 5],
-                    ],
-                )
-            })
-            .collect()
+        retract_all_but_first(poses, step)
     }
+}
+
+/// Adds one edge's 12x12 block (`hh`, `gg`, over `[target, source]`) to the normal equations
+/// of every pose but the first (the gauge, which has no unknowns).
+pub(crate) fn add_edge_block(
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    nodes: [usize; 2],
+    hh: &SMatrix<f64, 12, 12>,
+    gg: &SMatrix<f64, 12, 1>,
+) {
+    for (a, &na) in nodes.iter().enumerate() {
+        if na == 0 {
+            continue;
+        }
+        let ra = 6 * (na - 1);
+        for k in 0..6 {
+            g[ra + k] += gg[6 * a + k];
+        }
+        for (b, &nb) in nodes.iter().enumerate() {
+            if nb == 0 {
+                continue;
+            }
+            let rb = 6 * (nb - 1);
+            for r in 0..6 {
+                for c in 0..6 {
+                    h[(ra + r, rb + c)] += hh[(6 * a + r, 6 * b + c)];
+                }
+            }
+        }
+    }
+}
+
+/// Applies a step over every pose but the first (six unknowns per pose, the gauge fixed).
+pub(crate) fn retract_all_but_first(
+    poses: &[Isometry3<f64>],
+    step: &DVector<f64>,
+) -> Vec<Isometry3<f64>> {
+    poses
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            if k == 0 {
+                return *p;
+            }
+            let s = 6 * (k - 1);
+            apply_increment(
+                p,
+                &[
+                    step[s],
+                    step[s + 1],
+                    step[s + 2],
+                    step[s + 3],
+                    step[s + 4],
+                    step[s + 5],
+                ],
+            )
+        })
+        .collect()
 }
 
 /// Why an edge was kept or cut.
