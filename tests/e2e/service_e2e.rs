@@ -128,6 +128,7 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
             .env("FLYSCAN_STORE_URL", &store_url)
             .env("AWS_ENDPOINT", &endpoint)
             .env("AWS_ALLOW_HTTP", "true")
+            .env("FLYSCAN_OPERATOR_TOKEN", OPERATOR_SECRET)
             .env_remove("FLYSCAN_WORKERS");
     };
 
@@ -243,11 +244,19 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
     assert_same(service, local);
 }
 
-/// The body of a plain HTTP/1.0 GET (no client library needed for one scrape).
+/// The operator credential the scale-out servers are started with: the queue's figures in
+/// /metrics are the operator's (they count every project's jobs).
+const OPERATOR_SECRET: &str = "e2e-operator-secret";
+
+/// The body of a plain HTTP/1.0 GET as the operator (no client library needed for one scrape).
 fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
     use std::io::{Read, Write};
     let mut stream = std::net::TcpStream::connect(addr).expect("connect");
-    write!(stream, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").expect("send");
+    write!(
+        stream,
+        "GET {path} HTTP/1.0\r\nHost: {addr}\r\nAuthorization: Bearer {OPERATOR_SECRET}\r\n\r\n"
+    )
+    .expect("send");
     let mut text = String::new();
     stream.read_to_string(&mut text).expect("read");
     let (head, body) = text.split_once("\r\n\r\n").expect("an HTTP answer");
