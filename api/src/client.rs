@@ -468,30 +468,19 @@ impl Client {
 
     /// The job's live events: one `Job` snapshot per change, ending after a terminal state.
     pub async fn job_events(&self, id: Uuid) -> Result<impl Stream<Item = Result<Job>> + use<>> {
-        let response = self
-            .request(Method::GET, &format!("/v1/jobs/{id}/events"))
-            .header(header::ACCEPT, "text/event-stream")
-            .send()
-            .await?;
-        let response = check(response).await?;
-        let events = crate::sse::events(Box::pin(response.bytes_stream()));
-        Ok(events.filter_map(|event| async move {
-            match event {
-                Err(error) => Some(Err(ClientError::Protocol(format!("event stream: {error}")))),
-                Ok(event) if event.event == "job" => Some(
-                    serde_json::from_str::<Job>(&event.data)
-                        .map_err(|error| ClientError::Protocol(format!("bad job event: {error}"))),
-                ),
-                Ok(_) => None,
-            }
-        }))
+        self.job_stream(&format!("/v1/jobs/{id}/events")).await
     }
 
     /// The project's live job changes (`GET /v1/events`): a `Job` snapshot each time any job
     /// of the token's project is created or changes. Never ends by itself.
     pub async fn events(&self) -> Result<impl Stream<Item = Result<Job>> + use<>> {
+        self.job_stream("/v1/events").await
+    }
+
+    /// An SSE stream of `job` events at `path`, each decoded as a `Job`.
+    async fn job_stream(&self, path: &str) -> Result<impl Stream<Item = Result<Job>> + use<>> {
         let response = self
-            .request(Method::GET, "/v1/events")
+            .request(Method::GET, path)
             .header(header::ACCEPT, "text/event-stream")
             .send()
             .await?;

@@ -9,6 +9,27 @@ pub(crate) const FILE_BATCH: usize = 200;
 macro_rules! impl_captures {
     ($ty:ty, $conn:ty) => {
         impl $ty {
+            /// Marks an open capture as changed at `now`; a capture that is no longer open takes
+            /// no more files (a conflict, the caller's transaction then rolls back on drop).
+            async fn touch_open_capture(conn: &mut $conn, id: &str, now: i64) -> Result<()> {
+                let done = sqlx::query(
+                    "UPDATE captures SET updated_at = $2 WHERE id = $1 AND state = 'open'",
+                )
+                .bind(id)
+                .bind(now)
+                .execute(&mut *conn)
+                .await?;
+                if done.rows_affected() == 0 {
+                    let c = Self::load_capture(conn, id, None).await?;
+                    return Err(StoreError::Conflict(format!(
+                        "capture {} is {} and takes no more files",
+                        c.id,
+                        c.state.as_str()
+                    )));
+                }
+                Ok(())
+            }
+
             async fn load_capture(
                 conn: &mut $conn,
                 id: &str,
@@ -101,22 +122,7 @@ macro_rules! impl_captures {
                 let id = params.capture_id.to_string();
                 let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
-                let done = sqlx::query(
-                    "UPDATE captures SET updated_at = $2 WHERE id = $1 AND state = 'open'",
-                )
-                .bind(&id)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?;
-                if done.rows_affected() == 0 {
-                    let c = Self::load_capture(&mut tx, &id, None).await?;
-                    tx.rollback().await?;
-                    return Err(StoreError::Conflict(format!(
-                        "capture {} is {} and takes no more files",
-                        c.id,
-                        c.state.as_str()
-                    )));
-                }
+                Self::touch_open_capture(&mut tx, &id, now).await?;
                 sqlx::query(
                     "INSERT INTO capture_files (capture_id, path, object_key, size, sha256, problems) \
                      VALUES ($1, $2, $3, $4, $5, '[]') \
@@ -254,22 +260,7 @@ macro_rules! impl_captures {
                 let id = capture_id.to_string();
                 let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
-                let done = sqlx::query(
-                    "UPDATE captures SET updated_at = $2 WHERE id = $1 AND state = 'open'",
-                )
-                .bind(&id)
-                .bind(now)
-                .execute(&mut *tx)
-                .await?;
-                if done.rows_affected() == 0 {
-                    let c = Self::load_capture(&mut tx, &id, None).await?;
-                    tx.rollback().await?;
-                    return Err(StoreError::Conflict(format!(
-                        "capture {} is {} and takes no more files",
-                        c.id,
-                        c.state.as_str()
-                    )));
-                }
+                Self::touch_open_capture(&mut tx, &id, now).await?;
                 Self::insert_files(&mut tx, &id, &files).await?;
                 tx.commit().await?;
                 Ok(())
