@@ -460,6 +460,27 @@ impl Client {
             .await
     }
 
+    /// Deletes a finished job with its artifacts and its children (admin).
+    pub async fn delete_job(&self, id: Uuid) -> Result<()> {
+        let response = self
+            .request(Method::DELETE, &format!("/v1/jobs/{id}"))
+            .send()
+            .await?;
+        check(response).await?;
+        Ok(())
+    }
+
+    /// Deletes a capture with its files and uploads (admin); a 409 problem while a job that
+    /// has not finished uses it.
+    pub async fn delete_capture(&self, id: Uuid) -> Result<()> {
+        let response = self
+            .request(Method::DELETE, &format!("/v1/captures/{id}"))
+            .send()
+            .await?;
+        check(response).await?;
+        Ok(())
+    }
+
     /// Queues a failed or cancelled job again.
     pub async fn retry_job(&self, id: Uuid) -> Result<Job> {
         self.json(self.request(Method::POST, &format!("/v1/jobs/{id}/retry")))

@@ -30,7 +30,7 @@ pub fn code_of(err: &anyhow::Error) -> u8 {
                 | Error::Unsupported { .. }
                 | Error::Config { .. }
                 | Error::RigNeeds { .. } => BAD_INPUT,
-                Error::Internal(_) => FAILED,
+                Error::Internal(_) | Error::Cancelled => FAILED,
             };
         }
         if cause.downcast_ref::<std::io::Error>().is_some() {

@@ -9,6 +9,7 @@ mod eval_cmd;
 mod exit;
 mod progress;
 mod rectify_cmd;
+mod retention_args;
 mod serve_cmd;
 mod sim_cmd;
 mod submit_cmd;

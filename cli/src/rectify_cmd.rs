@@ -8,6 +8,7 @@ use clap::builder::PossibleValuesParser;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, REPORT_FILE, write_no_solution, write_outputs};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_pipeline::rig::Rig;
 use flyscan_pipeline::trajectory::Trajectory;
@@ -88,7 +89,10 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         baselines: args.baselines,
     };
     let bars = StageBars::new();
-    let rectification = rectify::run(&request, &config, &|stage, f| bars.stage(stage, f));
+    let rectification = rectify::run(&request, &config, &|stage, f| {
+        bars.stage(stage, f);
+        GO_ON
+    });
     bars.clear();
     let rectification = match rectification? {
         Verdict::Solved(r) => r,

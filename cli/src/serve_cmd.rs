@@ -18,6 +18,8 @@ pub struct ServeArgs {
     /// Workers run inside this process (0: queue only, for scale-out with `flyscan worker`).
     #[arg(long, env = "FLYSCAN_WORKERS", default_value_t = 1)]
     workers: usize,
+    #[command(flatten)]
+    retention: crate::retention_args::RetentionArgs,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -47,11 +49,15 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         tasks.spawn(async move { worker.run(rx).await });
     }
     if args.workers > 0 {
-        // Lease rescue: a job whose in-process worker died is queued again.
+        // Lease rescue (a job whose in-process worker died is queued again), upload expiry
+        // and retention.
         let maintenance = Maintenance::new(
             state.store.clone(),
             state.blobs.clone(),
-            MaintenanceConfig::default(),
+            MaintenanceConfig {
+                retention: args.retention.policy(),
+                ..MaintenanceConfig::default()
+            },
         );
         let rx = stop_rx.clone();
         tasks.spawn(async move { maintenance.run(rx).await });

@@ -22,9 +22,11 @@ pub struct WorkerArgs {
     /// Jobs this process runs at once.
     #[arg(long, env = "FLYSCAN_WORKER_CONCURRENCY", default_value_t = 1)]
     concurrency: usize,
-    /// Do not run lease rescue and upload expiry in this process.
+    /// Do not run lease rescue, upload expiry and retention in this process.
     #[arg(long)]
     no_maintenance: bool,
+    #[command(flatten)]
+    retention: crate::retention_args::RetentionArgs,
 }
 
 pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
@@ -70,8 +72,14 @@ async fn serve_jobs(args: WorkerArgs) -> anyhow::Result<()> {
         tasks.spawn(async move { worker.run(rx).await });
     }
     if !args.no_maintenance {
-        let maintenance =
-            Maintenance::new(store.clone(), blob.clone(), MaintenanceConfig::default());
+        let maintenance = Maintenance::new(
+            store.clone(),
+            blob.clone(),
+            MaintenanceConfig {
+                retention: args.retention.policy(),
+                ..MaintenanceConfig::default()
+            },
+        );
         let rx = stop_rx.clone();
         tasks.spawn(async move { maintenance.run(rx).await });
     }

@@ -1,7 +1,8 @@
 //! The one error type of the pipeline crate. Each variant says whose fault a failure is:
 //! a file breaks a format or a rule (`Invalid`), an input handed over in memory does
 //! (`Input`), the configuration (`Config`), rig.json lacks what a step needs (`RigNeeds`), the
-//! file system (`Io`), an input we do not support (`Unsupported`), a bug (`Internal`).
+//! file system (`Io`), an input we do not support (`Unsupported`), a bug (`Internal`), or
+//! nobody's: the caller asked the step to stop (`Cancelled`, see [`crate::progress`]).
 //! "No solution" (too few features, no convergence) is not an error: stages return it as a
 //! [`crate::verdict::Verdict`] their caller handles.
 
@@ -54,6 +55,10 @@ pub enum Error {
         field: &'static str,
         instead: Option<String>,
     },
+    /// The caller's progress sink asked the step to stop ([`crate::progress::Flow`]); nothing
+    /// is wrong with the input, and the step left no result.
+    #[error("stopped: the caller asked the step to stop")]
+    Cancelled,
 }
 
 /// The steps that read a capture, for messages saying which one needs what.

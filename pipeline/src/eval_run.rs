@@ -19,6 +19,7 @@ use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
 };
+use crate::progress::GO_ON;
 use crate::rectify::{BaselineOutcome, fit_baselines, move_points, track_and_associate};
 use crate::trajectory::Trajectory;
 use crate::verdict::Verdict;
@@ -460,23 +461,23 @@ fn baseline_trajectories(
             .map(|&k| (k, Trajectory::read_tum(&path(k)).map(Verdict::Solved)))
             .collect());
     }
-    let (tracks, associations) = match track_and_associate(capture, extrinsic, config, &|_, _| {})?
-    {
-        Verdict::Solved(inputs) => inputs,
-        // No tracks: no baseline has its inputs, each says why.
-        Verdict::NoSolution(n) => {
-            return Ok(FITTED_BASELINES
-                .iter()
-                .map(|&k| (k, Ok(Verdict::NoSolution(n.clone()))))
-                .collect());
-        }
-    };
+    let (tracks, associations) =
+        match track_and_associate(capture, extrinsic, config, &|_, _| GO_ON)? {
+            Verdict::Solved(inputs) => inputs,
+            // No tracks: no baseline has its inputs, each says why.
+            Verdict::NoSolution(n) => {
+                return Ok(FITTED_BASELINES
+                    .iter()
+                    .map(|&k| (k, Ok(Verdict::NoSolution(n.clone()))))
+                    .collect());
+            }
+        };
     let results = fit_baselines(
         capture,
         &tracks,
         &associations,
         &config.baselines,
-        &|_, _| {},
+        &|_, _| GO_ON,
     );
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     for (kind, r) in &results {

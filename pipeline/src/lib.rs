@@ -31,6 +31,7 @@ pub mod geometry;
 pub mod landmarks;
 pub mod motion;
 pub mod outputs;
+pub mod progress;
 pub mod rectify;
 pub mod report;
 pub mod rig;

@@ -14,6 +14,7 @@ use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::landmarks::landmarks_with_trajectory;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{
     self, ExtrinsicSource, RectifyConfig, RectifyRequest, move_points,
 };
@@ -236,7 +237,7 @@ fn estimated_rectifications_align_through_the_output_folders() {
             trajectory: None,
             baselines: false,
         };
-        let output = rectify::run(&request, &config, &|_, _| {})
+        let output = rectify::run(&request, &config, &|_, _| GO_ON)
             .expect("rectify")
             .expect_solved("rectify");
         let dir = out.path().join(format!("r{name}"));

@@ -9,6 +9,7 @@ use flyscan_pipeline::calibrate::{self, CalibrateRequest};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::{ScanFormat, read_single_scan, write_scan};
 use flyscan_pipeline::outputs::{DIAGNOSTICS_FILE, REPORT_FILE, write_no_solution};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_pipeline::scan::Scan;
 use flyscan_pipeline::verdict::{NoSolution, NoSolutionReason, Stage};
@@ -51,7 +52,7 @@ fn rectify_capture(
         trajectory: None,
         baselines: false,
     };
-    rectify::run(&request, &Config::default(), &|_, _| {})
+    rectify::run(&request, &Config::default(), &|_, _| GO_ON)
 }
 
 fn no_solution<T: std::fmt::Debug>(

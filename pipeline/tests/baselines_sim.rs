@@ -34,9 +34,11 @@ fn baselines_run_and_score_on_a_tiny_balloon_capture() {
         &AssociateConfig::default(),
     )
     .expect("associate");
-    let method = estimate_motion(frames, &tracks, &pairs, &MotionConfig::default(), &|_| {})
-        .expect("motion")
-        .expect_solved("motion");
+    let method = estimate_motion(frames, &tracks, &pairs, &MotionConfig::default(), &|_| {
+        flyscan_pipeline::progress::GO_ON
+    })
+    .expect("motion")
+    .expect_solved("motion");
     let score = |traj: &flyscan_pipeline::trajectory::Trajectory| {
         evaluate_trajectory(&capture.scan, traj, &extrinsic, &truth, 100_000).expect("evaluate")
     };

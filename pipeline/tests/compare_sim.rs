@@ -16,6 +16,7 @@ use flyscan_pipeline::eval_run::{
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 use std::path::{Path, PathBuf};
@@ -90,7 +91,7 @@ fn rectify(capture_dir: &Path, out_dir: &Path) {
         trajectory: None,
         baselines: false,
     };
-    let output = rectify::run(&request, &config, &|_, _| {})
+    let output = rectify::run(&request, &config, &|_, _| GO_ON)
         .expect("rectify")
         .expect_solved("rectify");
     write_outputs(

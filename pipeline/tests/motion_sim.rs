@@ -130,9 +130,11 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
         .ok()
         .and_then(|c| serde_json::from_str(&c).ok())
         .unwrap_or_default();
-    let est = estimate_motion(&capture.frames, &tracks, &assoc, &config, &|_| {})
-        .expect("motion")
-        .expect_solved("motion");
+    let est = estimate_motion(&capture.frames, &tracks, &assoc, &config, &|_| {
+        flyscan_pipeline::progress::GO_ON
+    })
+    .expect("motion")
+    .expect_solved("motion");
     let motion_s = started.elapsed().as_secs_f64();
     // The truth on the estimate's constraints, in W = C at the first frame.
     let t0 = capture.frames[0].t_mid_s();

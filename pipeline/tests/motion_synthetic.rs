@@ -191,9 +191,11 @@ fn run(
         ..Default::default()
     };
     let assoc = associate(&scan, &frames, &tracks, &extrinsic(), &config).expect("associate");
-    let est = estimate_motion(&frames, &tracks, &assoc, &MotionConfig::default(), &|_| {})
-        .expect("motion")
-        .expect_solved("motion");
+    let est = estimate_motion(&frames, &tracks, &assoc, &MotionConfig::default(), &|_| {
+        flyscan_pipeline::progress::GO_ON
+    })
+    .expect("motion")
+    .expect_solved("motion");
     assert_eq!(est.refined.len(), FRAMES);
     if window == AssociationWindow::FrameInterval {
         assert!(

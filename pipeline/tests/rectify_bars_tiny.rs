@@ -9,6 +9,7 @@ use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::eval_run::evaluate_output;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
 
@@ -36,7 +37,7 @@ fn check(scene: SceneKind, motion: MotionKind, seed: u64) {
         trajectory: None,
         baselines: false,
     };
-    let output = rectify::run(&request, &pipeline, &|_, _| {})
+    let output = rectify::run(&request, &pipeline, &|_, _| GO_ON)
         .expect("rectify")
         .expect_solved("rectify");
     let out_dir = tmp.path().join("out");

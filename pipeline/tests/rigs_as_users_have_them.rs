@@ -15,6 +15,7 @@ use flyscan_pipeline::capture::{Capture, PointTimes};
 use flyscan_pipeline::formats::{ScanFormat, read_single_scan, write_scan};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{
     self, ExtrinsicSource, Rectification, RectifyRequest, SCANNER_ONLY_SOURCE, rig_extrinsic,
 };
@@ -377,7 +378,7 @@ fn rectify_with(
         trajectory,
         baselines: false,
     };
-    rectify::run(&request, &Config::default(), &|_, _| {})
+    rectify::run(&request, &Config::default(), &|_, _| GO_ON)
 }
 
 /// The identity extrinsic: a scanner alone, its trajectory its own pose.

@@ -93,6 +93,9 @@ impl FromRequestParts<AppState> for Caller {
             }
             Err(other) => return Err(other.into()),
         };
+        if let Some(limit) = &state.rate_limit {
+            limit.check(principal.token_id)?;
+        }
         Ok(Caller {
             token_id: principal.token_id,
             project_id: principal.project_id,

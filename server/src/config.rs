@@ -63,6 +63,27 @@ pub struct ServerConfig {
     /// Most event streams (`/events`) one token may hold open.
     #[arg(long, env = "FLYSCAN_MAX_EVENT_STREAMS_PER_TOKEN", default_value_t = 8)]
     pub max_event_streams_per_token: usize,
+    /// Requests one token may make per minute (a burst of a tenth of it at once, at least
+    /// ten); over it, 429 with `Retry-After`. 0 for no limit.
+    #[arg(
+        long,
+        env = "FLYSCAN_REQUESTS_PER_MINUTE_PER_TOKEN",
+        default_value_t = 60_000
+    )]
+    pub requests_per_minute_per_token: u32,
+    /// Jobs one project may have queued or running at once (survey children included;
+    /// creating one more is a 429). 0 for no limit.
+    #[arg(
+        long,
+        env = "FLYSCAN_MAX_ACTIVE_JOBS_PER_PROJECT",
+        default_value_t = 1000
+    )]
+    pub max_active_jobs_per_project: u32,
+    /// Seconds between an open event stream's checks that its token is still valid: a token
+    /// revoked through another server ends its streams here within this long (one revoked
+    /// through this server, or expiring, ends them at once).
+    #[arg(long, env = "FLYSCAN_TOKEN_RECHECK_S", default_value_t = 5)]
+    pub token_recheck_s: u64,
     /// The operator's secret (environment only, never a flag on a command line): creating
     /// projects and reading `/metrics` need it as the bearer token. Unset: nobody creates
     /// projects over HTTP (use `flyscan token create`), and `/metrics` leaves out the queue.
@@ -102,6 +123,9 @@ impl ServerConfig {
             header_read_timeout_s: 10,
             shutdown_grace_s: 10,
             max_event_streams_per_token: 8,
+            token_recheck_s: 5,
+            requests_per_minute_per_token: 60_000,
+            max_active_jobs_per_project: 1000,
             operator_token: None,
             cors_origins: "*".into(),
         }
@@ -127,6 +151,11 @@ impl ServerConfig {
                 shutdown_grace: Duration::from_secs(self.shutdown_grace_s),
             },
             max_event_streams_per_token: self.max_event_streams_per_token.max(1),
+            token_recheck: Duration::from_secs(self.token_recheck_s.max(1)),
+            requests_per_minute_per_token: std::num::NonZeroU32::new(
+                self.requests_per_minute_per_token,
+            ),
+            max_active_jobs_per_project: Some(self.max_active_jobs_per_project).filter(|&n| n > 0),
             operator: self
                 .operator_token
                 .as_deref()
@@ -215,6 +244,12 @@ pub struct Limits {
     pub connections: crate::serve::ConnectionLimits,
     /// Most event streams one token may hold open.
     pub max_event_streams_per_token: usize,
+    /// How often an open event stream checks its token in the database.
+    pub token_recheck: Duration,
+    /// Requests per minute per token; None for no limit.
+    pub requests_per_minute_per_token: Option<std::num::NonZeroU32>,
+    /// Jobs queued or running per project; None for no limit.
+    pub max_active_jobs_per_project: Option<u32>,
     /// The operator's credential, if one is configured.
     pub operator: Option<OperatorCredential>,
     /// Origins allowed by CORS (`*` is any; empty turns CORS off).

@@ -71,6 +71,8 @@ pub enum ApiError {
         value: u64,
         detail: String,
         retryable: bool,
+        /// Seconds after which a retry may pass (sent as `Retry-After`).
+        retry_after_s: Option<u64>,
     },
     /// A dependency is temporarily unavailable (logged, retryable).
     #[error("unavailable: {0}")]
@@ -211,6 +213,39 @@ impl ApiError {
             retryable: status == StatusCode::INSUFFICIENT_STORAGE
                 || status == StatusCode::TOO_MANY_REQUESTS
                 || status == StatusCode::SERVICE_UNAVAILABLE,
+            retry_after_s: None,
+        }
+    }
+
+    /// [`Self::over_limit`] with the seconds after which a retry may pass (`Retry-After`).
+    pub fn over_limit_for(
+        status: StatusCode,
+        code: &'static str,
+        limit: &'static str,
+        value: u64,
+        retry_after: std::time::Duration,
+        detail: impl Into<String>,
+    ) -> Self {
+        match Self::over_limit(status, code, limit, value, detail) {
+            ApiError::OverLimit {
+                status,
+                code,
+                limit,
+                value,
+                detail,
+                retryable,
+                ..
+            } => ApiError::OverLimit {
+                status,
+                code,
+                limit,
+                value,
+                detail,
+                retryable,
+                // Whole seconds, rounded up: a client that waits that long passes.
+                retry_after_s: Some(retry_after.as_secs_f64().ceil().max(1.0) as u64),
+            },
+            other => other,
         }
     }
 }
@@ -255,6 +290,17 @@ impl From<StoreError> for ApiError {
                 StatusCode::PAYLOAD_TOO_LARGE,
                 "quota_exceeded",
                 "project_quota_bytes",
+                limit,
+                detail,
+            ),
+            StoreError::OverLimit {
+                kind: flyscan_store::LimitKind::ActiveJobs,
+                limit,
+                detail,
+            } => ApiError::over_limit(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too_many_jobs",
+                "max_active_jobs_per_project",
                 limit,
                 detail,
             ),
@@ -314,6 +360,14 @@ impl IntoResponse for ApiError {
                 response
                     .headers_mut()
                     .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            ApiError::OverLimit {
+                retry_after_s: Some(seconds),
+                ..
+            } => {
+                response
+                    .headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from(*seconds));
             }
             _ => {}
         }

@@ -11,6 +11,7 @@ pub mod convert;
 pub mod cors;
 pub mod error;
 pub mod metrics;
+pub mod rate_limit;
 pub mod routes;
 pub mod serve;
 pub mod state;

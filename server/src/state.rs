@@ -36,6 +36,10 @@ pub struct Shared {
     event_streams: Mutex<HashMap<TokenId, usize>>,
     /// Becomes true when the server starts shutting down: event streams end.
     shutdown: tokio::sync::watch::Sender<bool>,
+    /// Tokens revoked through this server: their event streams end at once.
+    revocations: tokio::sync::broadcast::Sender<TokenId>,
+    /// Requests per token (None: no limit).
+    pub rate_limit: Option<crate::rate_limit::RateLimit>,
 }
 
 impl Deref for AppState {
@@ -69,7 +73,11 @@ impl AppState {
             .into_iter()
             .filter(|k| !flyscan_api::JobParams::is_kind(k))
             .collect();
+        let rate_limit = limits
+            .requests_per_minute_per_token
+            .map(crate::rate_limit::RateLimit::new);
         AppState(Arc::new(Shared {
+            rate_limit,
             store,
             blobs,
             limits,
@@ -80,7 +88,19 @@ impl AppState {
             upload_locks: Mutex::new(HashMap::new()),
             event_streams: Mutex::new(HashMap::new()),
             shutdown: tokio::sync::watch::Sender::new(false),
+            revocations: tokio::sync::broadcast::Sender::new(64),
         }))
+    }
+
+    /// Tells this server's open event streams of `token` that it was revoked.
+    pub fn token_revoked(&self, token: TokenId) {
+        // No receiver (no stream open) is fine.
+        let _ = self.revocations.send(token);
+    }
+
+    /// Revocations announced by [`Self::token_revoked`] from now on.
+    pub fn revocations(&self) -> tokio::sync::broadcast::Receiver<TokenId> {
+        self.revocations.subscribe()
     }
 
     /// Tells long-lived responses (event streams) that the server is shutting down.

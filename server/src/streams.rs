@@ -1,8 +1,14 @@
 //! Long-lived responses (Server-Sent Events): the cap on open streams per token, answered
-//! with a problem document naming the limit. Each stream also ends when the server shuts
-//! down ([`crate::AppState::shutting_down`]), so that a stream never holds a shutdown up.
+//! with a problem document naming the limit, and when a stream ends: the server shutting down
+//! ([`crate::AppState::shutting_down`]), so that a stream never holds a shutdown up, or its
+//! token becoming invalid (revoked, expired), so that a revoked token stops reading at once
+//! rather than when its client leaves.
+
+use std::time::Duration;
 
 use axum::http::StatusCode;
+use flyscan_store::{ProjectId, Store, TokenId};
+use tokio::sync::broadcast::error::RecvError;
 
 use crate::auth::Caller;
 use crate::error::ApiError;
@@ -20,4 +26,71 @@ pub fn open(state: &AppState, caller: &Caller) -> Result<EventStreamPermit, ApiE
             format!("this token has its maximum of {max} event streams open; close one first"),
         )
     })
+}
+
+/// Resolves when a stream of `caller` must end: the server shuts down; its token is revoked
+/// through this server (at once), or through another (at the next check, every
+/// `limits.token_recheck`); or the token expires (at its expiry time).
+pub fn ended(
+    state: &AppState,
+    caller: &Caller,
+) -> impl std::future::Future<Output = ()> + Send + 'static + use<> {
+    let shutdown = state.shutting_down();
+    let mut revocations = state.revocations();
+    let store = state.store.clone();
+    let (token, project) = (caller.token_id, caller.project_id);
+    let every = state.limits.token_recheck;
+    async move {
+        let revoked_here = async {
+            loop {
+                match revocations.recv().await {
+                    Ok(revoked) if revoked == token => return,
+                    Ok(_) => {}
+                    // Missed announcements: the database check below decides.
+                    Err(RecvError::Lagged(_)) => {}
+                    Err(RecvError::Closed) => std::future::pending::<()>().await,
+                }
+            }
+        };
+        let invalid = async {
+            loop {
+                match token_valid_for(&*store, project, token).await {
+                    Some(left) => tokio::time::sleep(left.min(every)).await,
+                    None => return,
+                }
+            }
+        };
+        tokio::select! {
+            _ = shutdown => {}
+            _ = revoked_here => {}
+            _ = invalid => {}
+        }
+    }
+}
+
+/// How much longer the token is valid (`Duration::MAX` without expiry); None once it is
+/// revoked, expired or gone. A database error counts as valid (the next check decides).
+async fn token_valid_for(
+    store: &dyn Store,
+    project: ProjectId,
+    token: TokenId,
+) -> Option<Duration> {
+    let tokens = match store.token_list(project).await {
+        Ok(tokens) => tokens,
+        Err(error) => {
+            tracing::warn!(%error, "an event stream could not check its token");
+            return Some(Duration::MAX);
+        }
+    };
+    let t = tokens.into_iter().find(|t| t.id == token)?;
+    if t.revoked_at.is_some() {
+        return None;
+    }
+    match t.expires_at {
+        None => Some(Duration::MAX),
+        Some(at) => {
+            let left = (at - store.now()).to_std().ok()?;
+            (!left.is_zero()).then_some(left)
+        }
+    }
 }

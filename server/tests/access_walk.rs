@@ -70,9 +70,11 @@ const TABLE: &[(&str, &str, Access, Other)] = {
         ("get", "/v1/captures", V, OwnProject),
         ("post", "/v1/captures", U, Status(422)),
         ("get", "/v1/captures/{id}", V, Status(404)),
+        ("delete", "/v1/captures/{id}", A, Status(404)),
         ("get", "/v1/jobs", V, OwnProject),
         ("post", "/v1/jobs", U, Status(422)),
         ("get", "/v1/jobs/{id}", V, Status(404)),
+        ("delete", "/v1/jobs/{id}", A, Status(404)),
         ("get", "/v1/jobs/{id}/log", V, Status(404)),
         ("get", "/v1/jobs/{id}/events", V, Status(404)),
         ("post", "/v1/jobs/{id}/cancel", U, Status(404)),
@@ -93,7 +95,9 @@ struct Fixture {
     upload_active: String,
     upload_disposable: String,
     capture: String,
+    capture_disposable: String,
     job: String,
+    job_disposable: String,
     artifact: String,
     token_disposable: String,
     viewer: String,
@@ -110,7 +114,9 @@ impl Fixture {
             &self.upload_active,
             &self.upload_disposable,
             &self.capture,
+            &self.capture_disposable,
             &self.job,
+            &self.job_disposable,
             &self.token_disposable,
         ]
     }
@@ -193,6 +199,36 @@ async fn fixture(app: &TestApp) -> Fixture {
         })
         .await
         .unwrap();
+    // What the deletes delete: a capture of its own upload, and a finished job.
+    let disposable_upload = admin.create_upload(3, None, None).await.unwrap();
+    admin
+        .upload_chunk(disposable_upload, 0, bytes::Bytes::from_static(b"ply"))
+        .await
+        .unwrap();
+    let capture_disposable = admin
+        .create_capture(&flyscan_api::CaptureCreate {
+            name: "walk-disposable".into(),
+            kind: flyscan_api::CaptureKind::Static,
+            files: vec![flyscan_api::CaptureFileRef {
+                path: "scan.ply".into(),
+                upload_id: disposable_upload,
+            }],
+            archive: None,
+        })
+        .await
+        .unwrap();
+    let job_disposable = admin
+        .create_job(
+            &flyscan_api::JobCreate {
+                kind: app.private_kind.clone(),
+                captures: vec![],
+                params: json!({}),
+            },
+            None,
+        )
+        .await
+        .unwrap();
+    admin.cancel_job(job_disposable.id).await.unwrap();
     let (token_disposable, _) = token(app, Role::Viewer).await;
     let (_, viewer) = token(app, Role::Viewer).await;
     let (_, uploader) = token(app, Role::Uploader).await;
@@ -203,7 +239,9 @@ async fn fixture(app: &TestApp) -> Fixture {
         upload_active: active.to_string(),
         upload_disposable: disposable.to_string(),
         capture: capture.id.to_string(),
+        capture_disposable: capture_disposable.id.to_string(),
         job: job.id.to_string(),
+        job_disposable: job_disposable.id.to_string(),
         artifact: "out.txt".into(),
         token_disposable,
         viewer,
@@ -225,7 +263,12 @@ fn concrete(method: &str, path: &str, f: &Fixture) -> String {
             _ => &f.upload_complete,
         }
     } else if path.starts_with("/v1/captures/") {
-        &f.capture
+        match method {
+            "delete" => &f.capture_disposable,
+            _ => &f.capture,
+        }
+    } else if method == "delete" {
+        &f.job_disposable
     } else {
         &f.job
     };

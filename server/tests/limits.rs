@@ -1,8 +1,9 @@
 //! Limits, each refused with a problem document that names it: a project's storage quota and
 //! the disk's free space (reserved when an upload is created, released when it is deleted or
 //! expires), `Upload-Metadata` keys, the connection cap, the header-read timeout, the cap on
-//! event streams per token; and shutdown within its grace with event streams open. On SQLite
-//! and PostgreSQL where the database takes part.
+//! event streams per token, requests per token (with `Retry-After`), jobs queued or running
+//! per project; and shutdown within its grace with event streams open. On SQLite and
+//! PostgreSQL where the database takes part.
 
 #![allow(clippy::unwrap_used)]
 mod common;
@@ -377,4 +378,92 @@ async fn shutdown_ends_event_streams_within_the_grace_sqlite() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_ends_event_streams_within_the_grace_postgres() {
     shutdown_ends_event_streams_within_the_grace(Db::Postgres).await;
+}
+
+#[tokio::test]
+async fn requests_over_a_tokens_rate_are_refused_with_retry_after() {
+    // 60 a minute: a burst of 10, then one a second.
+    let app = app_with(Db::Sqlite, |l| {
+        l.requests_per_minute_per_token = std::num::NonZeroU32::new(60)
+    })
+    .await
+    .unwrap();
+    let me = |token: &str| {
+        reqwest::Client::new()
+            .get(app.url("/v1/me"))
+            .bearer_auth(token.to_owned())
+            .send()
+    };
+    for _ in 0..10 {
+        assert_eq!(me(&app.admin_token).await.unwrap().status(), 200);
+    }
+    let refused = me(&app.admin_token).await.unwrap();
+    assert_eq!(refused.status(), 429);
+    let retry_after: u64 = refused.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=2).contains(&retry_after), "{retry_after}");
+    let problem: Problem = refused.json().await.unwrap();
+    assert_eq!(problem.code, "rate_limited");
+    assert!(problem.retryable);
+    assert_eq!(limit_of(&problem), ("requests_per_minute_per_token", 60));
+    // Another token is not held back; the first passes again after Retry-After.
+    let viewer = app
+        .state
+        .store
+        .token_create(flyscan_store::TokenCreate {
+            project_id: app.project_id,
+            role: flyscan_store::Role::Viewer,
+            label: "other".into(),
+            expires_at: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(me(&viewer.secret).await.unwrap().status(), 200);
+    tokio::time::sleep(Duration::from_secs(retry_after)).await;
+    assert_eq!(me(&app.admin_token).await.unwrap().status(), 200);
+}
+
+async fn jobs_over_the_projects_cap_are_refused(db: Db) {
+    let Some(app) = app_with(db, |l| l.max_active_jobs_per_project = Some(2)).await else {
+        return;
+    };
+    let admin = app.admin();
+    let job = flyscan_api::JobCreate {
+        kind: app.private_kind.clone(),
+        captures: vec![],
+        params: serde_json::json!({}),
+    };
+    let first = admin.create_job(&job, Some("first")).await.unwrap();
+    admin.create_job(&job, None).await.unwrap();
+    let refused = problem(admin.create_job(&job, None).await.unwrap_err());
+    assert_eq!(
+        (refused.status, refused.code.as_str()),
+        (429, "too_many_jobs")
+    );
+    assert!(refused.retryable);
+    assert_eq!(limit_of(&refused), ("max_active_jobs_per_project", 2));
+    // Repeating a request creates nothing, so the cap does not refuse it.
+    assert_eq!(
+        admin.create_job(&job, Some("first")).await.unwrap().id,
+        first.id
+    );
+    // Another project has its own cap.
+    let (_, other) = app.other_project().await;
+    other.create_job(&job, None).await.unwrap();
+    // A finished job frees its slot.
+    admin.cancel_job(first.id).await.unwrap();
+    admin.create_job(&job, None).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_over_the_projects_cap_are_refused_sqlite() {
+    jobs_over_the_projects_cap_are_refused(Db::Sqlite).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_over_the_projects_cap_are_refused_postgres() {
+    jobs_over_the_projects_cap_are_refused(Db::Postgres).await;
 }

@@ -55,6 +55,8 @@ pub enum LimitKind {
     ProjectQuota,
     /// Free bytes on the disk uploads are assembled on, less the other uploads' reservations.
     DiskSpace,
+    /// Jobs of one project queued or running at once.
+    ActiveJobs,
 }
 
 impl StoreError {
@@ -81,8 +83,11 @@ impl StoreError {
                     | object_store::Error::NotImplemented { .. }
             ),
             StoreError::Io(_) => true,
-            // Space frees up as other uploads complete or expire; a quota does not move.
-            StoreError::OverLimit { kind, .. } => *kind == LimitKind::DiskSpace,
+            // Space frees up as other uploads complete or expire, and slots as jobs end; a
+            // quota does not move.
+            StoreError::OverLimit { kind, .. } => {
+                matches!(kind, LimitKind::DiskSpace | LimitKind::ActiveJobs)
+            }
             StoreError::NotFound { .. }
             | StoreError::Conflict(_)
             | StoreError::Fenced { .. }

@@ -7,6 +7,7 @@ pub mod clock;
 pub mod config;
 pub mod error;
 pub mod notify;
+pub mod purge;
 pub mod sql;
 pub mod store;
 pub mod types;

@@ -163,4 +163,40 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn artifact_get(&self, job_id: JobId, name: &str) -> Result<Artifact>;
     /// Jobs per kind and state, claimable count and age, stage durations (for `/metrics`).
     async fn queue_stats(&self) -> Result<QueueStats>;
+
+    // --- deleting and retention (the caller deletes the objects named) ------------------------
+
+    /// Deletes a capture with its files' records, its uploads and its validation job; answers
+    /// the objects to delete. Conflict while it is unpacked or validated, or while a job that
+    /// has not finished names it.
+    async fn capture_delete(
+        &self,
+        id: CaptureId,
+        project_id: Option<ProjectId>,
+    ) -> Result<CaptureDeleted>;
+    /// Deletes a finished job and its descendants (stages, logs, events, artifacts); answers
+    /// their ids, whose `jobs/<id>/` objects the caller deletes. Conflict while it, a child or
+    /// its parent has not finished, or a job that has not finished names it.
+    async fn job_delete(&self, id: JobId, project_id: Option<ProjectId>) -> Result<Vec<JobId>>;
+    /// Marks up to `limit` jobs that finished before `finished_before` as swept (once each;
+    /// a retry makes a job sweepable again) and forgets their checkpoints; answers which
+    /// objects each keeps (its artifacts'): the rest under `jobs/<id>/` may go.
+    async fn job_sweep_finished(
+        &self,
+        finished_before: Timestamp,
+        limit: u32,
+    ) -> Result<Vec<SweptJob>>;
+    /// Top-level jobs that finished before `finished_before`, oldest first (to delete).
+    async fn job_list_finished_before(
+        &self,
+        finished_before: Timestamp,
+        limit: u32,
+    ) -> Result<Vec<JobId>>;
+    /// Removes up to `limit` completed uploads last changed before `completed_before` that no
+    /// capture uses, and returns them so the caller can delete their bytes.
+    async fn upload_expire_completed(
+        &self,
+        completed_before: Timestamp,
+        limit: u32,
+    ) -> Result<Vec<Upload>>;
 }

@@ -516,6 +516,10 @@ pub struct JobCreate {
     pub parent_id: Option<JobId>,
     /// Not before (defaults to now).
     pub scheduled_at: Option<Timestamp>,
+    /// Refuse ([`crate::StoreError::OverLimit`], [`crate::LimitKind::ActiveJobs`]) when the
+    /// project already has this many jobs queued or running; None for no cap (a survey's
+    /// children, which their parent creates).
+    pub max_active_in_project: Option<u32>,
 }
 
 impl JobCreate {
@@ -530,6 +534,7 @@ impl JobCreate {
             idempotency_key: None,
             parent_id: None,
             scheduled_at: None,
+            max_active_in_project: None,
         }
     }
 
@@ -831,4 +836,27 @@ mod tests {
         }
         assert!("root".parse::<Role>().is_err());
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Deleting and retention
+
+/// What [`crate::Store::capture_delete`] removed, and the objects the caller deletes.
+#[derive(Debug, Clone)]
+pub struct CaptureDeleted {
+    pub capture_id: CaptureId,
+    /// The capture's files.
+    pub object_keys: Vec<String>,
+    /// Its uploads (their objects, multipart uploads and tails go too).
+    pub uploads: Vec<Upload>,
+    /// Its validation job (whose `jobs/<id>/` objects go too).
+    pub jobs: Vec<JobId>,
+}
+
+/// A finished job swept by [`crate::Store::job_sweep_finished`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SweptJob {
+    pub job_id: JobId,
+    /// Object keys its artifacts use: everything else under `jobs/<id>/` may go.
+    pub keep: Vec<String>,
 }

@@ -57,6 +57,9 @@ conformance!(
     a_subscriber_hears_a_new_job_quickly,
     records_of_another_project_are_not_found,
     a_parent_waits_for_its_children_and_cancels_and_retries_with_them,
+    disk_reservations_of_different_projects_never_overcommit,
+    captures_and_jobs_are_deleted_with_what_belongs_to_them,
+    retention_sweeps_finished_jobs_and_forgets_unused_uploads,
 );
 
 const LEASE: Duration = Duration::from_secs(30);
@@ -1666,6 +1669,418 @@ async fn tokens_expire_and_record_their_last_use(db: TestDb) {
     db.clock.advance(Duration::from_secs(3600));
     assert!(matches!(
         db.store.token_authenticate(&expiring.secret).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+/// Uploads of every project draw on one disk: created at once from two projects, those
+/// accepted never reserve more than the free space, and exactly as many are accepted as fit.
+async fn disk_reservations_of_different_projects_never_overcommit(db: TestDb) {
+    let projects = [project(&db, "disk-a").await, project(&db, "disk-b").await];
+    const LENGTH: u64 = 1000;
+    const FITS: u64 = 7;
+    let budget = UploadBudget {
+        project_quota_bytes: None,
+        disk_free_bytes: Some(2 * LENGTH * FITS + LENGTH / 2),
+        disk_bytes_per_byte: 2,
+    };
+    let expires_at = db.store.now() + chrono::Duration::hours(1);
+    let mut tasks = Vec::new();
+    for i in 0..40u64 {
+        let store = db.store.clone();
+        let project_id = projects[(i % 2) as usize].id;
+        tasks.push(tokio::spawn(async move {
+            store
+                .upload_create_within(
+                    UploadCreate {
+                        project_id,
+                        length: LENGTH,
+                        metadata: BTreeMap::new(),
+                        object_key: format!("uploads/race-{i}"),
+                        multipart_id: None,
+                        capture_id: None,
+                        file_path: None,
+                        expires_at,
+                    },
+                    budget,
+                )
+                .await
+        }));
+    }
+    let mut accepted = [0u64; 2];
+    for (i, t) in tasks.into_iter().enumerate() {
+        match t.await.unwrap() {
+            Ok(_) => accepted[i % 2] += 1,
+            Err(StoreError::OverLimit {
+                kind: LimitKind::DiskSpace,
+                ..
+            }) => {}
+            Err(other) => panic!("{other:?}"),
+        }
+    }
+    let total = accepted[0] + accepted[1];
+    assert_eq!(total, FITS, "accepted per project {accepted:?}");
+    assert!(2 * LENGTH * total <= budget.disk_free_bytes.unwrap());
+}
+
+/// A completed upload of `length` bytes in project `p` (for capture `capture`).
+async fn completed_upload(
+    db: &TestDb,
+    p: &Project,
+    key: &str,
+    capture: Option<CaptureId>,
+) -> Upload {
+    let u = db
+        .store
+        .upload_create(UploadCreate {
+            project_id: p.id,
+            length: 3,
+            metadata: BTreeMap::new(),
+            object_key: key.into(),
+            multipart_id: None,
+            capture_id: capture,
+            file_path: None,
+            expires_at: db.store.now() + chrono::Duration::hours(24),
+        })
+        .await
+        .unwrap();
+    db.store
+        .upload_append_progress(UploadAppend {
+            id: u.id,
+            expected_offset: 0,
+            new_offset: 3,
+            part: None,
+            checksum_state: None,
+            expires_at: db.store.now() + chrono::Duration::hours(24),
+        })
+        .await
+        .unwrap();
+    db.store
+        .upload_complete(UploadComplete {
+            id: u.id,
+            sha256: "ab".repeat(32),
+        })
+        .await
+        .unwrap()
+}
+
+async fn cancel(db: &TestDb, id: JobId) {
+    db.store
+        .job_cancel(JobCancel {
+            job_id: id,
+            project_id: None,
+            reason: "test".into(),
+        })
+        .await
+        .unwrap();
+}
+
+fn conflict<T: std::fmt::Debug>(r: Result<T>) -> bool {
+    matches!(r, Err(StoreError::Conflict(_)))
+}
+
+async fn captures_and_jobs_are_deleted_with_what_belongs_to_them(db: TestDb) {
+    let p = project(&db, "p").await;
+    let q = project(&db, "q").await;
+    let c = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "c".into(),
+            kind: "aerial".into(),
+            archive: None,
+        })
+        .await
+        .unwrap();
+    let u = completed_upload(&db, &p, "uploads/c1/data", Some(c.id)).await;
+    db.store
+        .capture_file_add(CaptureFileAdd {
+            capture_id: c.id,
+            path: "scan.e57".into(),
+            object_key: u.object_key.clone(),
+            size: 3,
+            sha256: "ab".repeat(32),
+        })
+        .await
+        .unwrap();
+    // In use by a job that has not run: refused; another project does not see it.
+    let user = db
+        .store
+        .job_create(JobCreate::new(p.id, "rectify", json!({"captures": [c.id]})))
+        .await
+        .unwrap()
+        .job;
+    assert!(conflict(db.store.capture_delete(c.id, Some(p.id)).await));
+    assert!(matches!(
+        db.store.capture_delete(c.id, Some(q.id)).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    cancel(&db, user.id).await;
+    let deleted = db.store.capture_delete(c.id, Some(p.id)).await.unwrap();
+    assert_eq!(deleted.object_keys, vec![u.object_key.clone()]);
+    assert_eq!(
+        deleted.uploads.iter().map(|u| u.id).collect::<Vec<_>>(),
+        vec![u.id]
+    );
+    assert!(matches!(
+        db.store.capture_get(c.id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(matches!(
+        db.store.upload_get(u.id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(matches!(
+        db.store.capture_delete(c.id, Some(p.id)).await,
+        Err(StoreError::NotFound { .. })
+    ));
+
+    // A job: not while queued or running; once finished, with its artifacts.
+    let j = queue(&db, &p, "del").await;
+    assert!(conflict(db.store.job_delete(j.id, Some(p.id)).await));
+    let running = db.store.job_claim(claim("del")).await.unwrap().unwrap();
+    assert!(conflict(db.store.job_delete(j.id, Some(p.id)).await));
+    db.store
+        .artifact_put(ArtifactPut {
+            attempt: Attempt::of(&running),
+            name: "out.txt".into(),
+            size: 3,
+            sha256: "ab".repeat(32),
+            object_key: format!("jobs/{}/a1/artifacts/out.txt", j.id),
+            content_type: "text/plain".into(),
+        })
+        .await
+        .unwrap();
+    db.store
+        .job_complete(Attempt::of(&running), json!({}))
+        .await
+        .unwrap();
+    // An input of a job not finished yet (an evaluation of it): refused.
+    let reader = db
+        .store
+        .job_create(JobCreate::new(p.id, "evaluate", json!({"job": j.id})))
+        .await
+        .unwrap()
+        .job;
+    assert!(conflict(db.store.job_delete(j.id, Some(p.id)).await));
+    assert!(matches!(
+        db.store.job_delete(j.id, Some(q.id)).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    cancel(&db, reader.id).await;
+    assert_eq!(
+        db.store.job_delete(j.id, Some(p.id)).await.unwrap(),
+        vec![j.id]
+    );
+    assert!(matches!(
+        db.store.job_get(j.id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(db.store.artifact_list(j.id).await.unwrap().is_empty());
+
+    // A parent goes with its children, and a child not while its parent runs on.
+    let parent = queue(&db, &p, "parent").await;
+    let kid = child(&db, &p, parent.id, 1).await;
+    cancel(&db, kid.id).await;
+    assert!(conflict(db.store.job_delete(kid.id, Some(p.id)).await));
+    cancel(&db, parent.id).await;
+    let mut gone = db.store.job_delete(parent.id, Some(p.id)).await.unwrap();
+    gone.sort_by_key(|id| id.0);
+    let mut expected = vec![parent.id, kid.id];
+    expected.sort_by_key(|id| id.0);
+    assert_eq!(gone, expected);
+    assert!(matches!(
+        db.store.job_get(kid.id, None).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+async fn retention_sweeps_finished_jobs_and_forgets_unused_uploads(db: TestDb) {
+    let p = project(&db, "p").await;
+    let hour = chrono::Duration::hours(1);
+    // A job that checkpointed a stage and published an artifact.
+    let j = queue(&db, &p, "ret").await;
+    let running = db.store.job_claim(claim("ret")).await.unwrap().unwrap();
+    let a = Attempt::of(&running);
+    db.store
+        .job_checkpoint_stage(JobCheckpoint {
+            attempt: a,
+            stage: "s".into(),
+            checkpoint_key: format!("jobs/{}/a1/checkpoints/s", j.id),
+            duration: Duration::from_millis(5),
+        })
+        .await
+        .unwrap();
+    let artifact_key = format!("jobs/{}/a1/artifacts/out.txt", j.id);
+    db.store
+        .artifact_put(ArtifactPut {
+            attempt: a,
+            name: "out.txt".into(),
+            size: 3,
+            sha256: "ab".repeat(32),
+            object_key: artifact_key.clone(),
+            content_type: "text/plain".into(),
+        })
+        .await
+        .unwrap();
+    db.store.job_complete(a, json!({})).await.unwrap();
+    // A job still queued is never swept.
+    let queued = queue(&db, &p, "other").await;
+
+    // Not yet old enough.
+    assert!(
+        db.store
+            .job_sweep_finished(db.store.now() - hour, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    db.clock.advance(Duration::from_secs(2 * 3600));
+    let swept = db
+        .store
+        .job_sweep_finished(db.store.now() - hour, 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        swept,
+        vec![SweptJob {
+            job_id: j.id,
+            keep: vec![artifact_key]
+        }]
+    );
+    let after = db.store.job_get(j.id, None).await.unwrap();
+    assert!(after.stages.iter().all(|s| s.checkpoint_key.is_none()));
+    // Once per job.
+    assert!(
+        db.store
+            .job_sweep_finished(db.store.now() - hour, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    assert_eq!(
+        db.store
+            .job_list_finished_before(db.store.now() - hour, 10)
+            .await
+            .unwrap(),
+        vec![j.id]
+    );
+    assert!(
+        db.store
+            .job_list_finished_before(db.store.now() - hour * 3, 10)
+            .await
+            .unwrap()
+            .iter()
+            .all(|id| *id != queued.id)
+    );
+
+    // A retried job is swept again after it ends again.
+    let f = queue(&db, &p, "retry").await;
+    let running = db.store.job_claim(claim("retry")).await.unwrap().unwrap();
+    let fail = |attempt| JobFail {
+        attempt,
+        error: JobError {
+            code: "x".into(),
+            reason: None,
+            message: "x".into(),
+            retryable: false,
+        },
+        backoff: Backoff::default(),
+    };
+    db.store
+        .job_fail(fail(Attempt::of(&running)))
+        .await
+        .unwrap();
+    db.clock.advance(Duration::from_secs(2 * 3600));
+    let swept = db
+        .store
+        .job_sweep_finished(db.store.now() - hour, 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        swept.iter().map(|s| s.job_id).collect::<Vec<_>>(),
+        vec![f.id]
+    );
+    db.store
+        .job_retry(JobRetry {
+            job_id: f.id,
+            project_id: None,
+            extra_attempts: None,
+        })
+        .await
+        .unwrap();
+    let again = db.store.job_claim(claim("retry")).await.unwrap().unwrap();
+    db.store.job_fail(fail(Attempt::of(&again))).await.unwrap();
+    db.clock.advance(Duration::from_secs(2 * 3600));
+    let swept = db
+        .store
+        .job_sweep_finished(db.store.now() - hour, 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        swept.iter().map(|s| s.job_id).collect::<Vec<_>>(),
+        vec![f.id]
+    );
+
+    // Completed uploads: the unused one goes; one a capture's file uses, and an active one,
+    // stay.
+    let unused = completed_upload(&db, &p, "uploads/unused/data", None).await;
+    let used = completed_upload(&db, &p, "uploads/used/data", None).await;
+    let c = db
+        .store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: "c".into(),
+            kind: "aerial".into(),
+            archive: None,
+        })
+        .await
+        .unwrap();
+    db.store
+        .capture_file_add(CaptureFileAdd {
+            capture_id: c.id,
+            path: "scan.e57".into(),
+            object_key: used.object_key.clone(),
+            size: 3,
+            sha256: "ab".repeat(32),
+        })
+        .await
+        .unwrap();
+    let active = db
+        .store
+        .upload_create(UploadCreate {
+            project_id: p.id,
+            length: 10,
+            metadata: BTreeMap::new(),
+            object_key: "uploads/active/data".into(),
+            multipart_id: None,
+            capture_id: None,
+            file_path: None,
+            expires_at: db.store.now() + chrono::Duration::hours(100),
+        })
+        .await
+        .unwrap();
+    assert!(
+        db.store
+            .upload_expire_completed(db.store.now() - hour, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    db.clock.advance(Duration::from_secs(2 * 3600));
+    let expired = db
+        .store
+        .upload_expire_completed(db.store.now() - hour, 10)
+        .await
+        .unwrap();
+    assert_eq!(
+        expired.iter().map(|u| u.id).collect::<Vec<_>>(),
+        vec![unused.id]
+    );
+    assert!(db.store.upload_get(used.id, None).await.is_ok());
+    assert!(db.store.upload_get(active.id, None).await.is_ok());
+    assert!(matches!(
+        db.store.upload_get(unused.id, None).await,
         Err(StoreError::NotFound { .. })
     ));
 }

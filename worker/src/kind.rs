@@ -110,6 +110,8 @@ impl From<flyscan_pipeline::Error> for JobFailure {
             // The capture's rig.json lacks what the step needs: the user's to fix.
             E::RigNeeds { .. } => ("invalid_input", false),
             E::Internal(_) => ("internal", false),
+            // The stage heard the job's cancel (or its lost lease) and stopped early.
+            E::Cancelled => return crate::kinds::cancelled(),
         };
         JobFailure {
             code: code.into(),
@@ -288,6 +290,18 @@ pub fn artifact_key(job: &Job, name: &str) -> String {
     format!("jobs/{}/a{}/artifacts/{name}", job.id, job.attempt)
 }
 
+/// An output file in object storage, not yet an artifact ([`StageContext::stage_file`]).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct StagedFile {
+    /// The artifact's name (its path in the output folder).
+    pub name: String,
+    /// Where the bytes are (the staging attempt's artifact key).
+    pub object_key: String,
+    pub size: u64,
+    pub sha256: String,
+    pub content_type: String,
+}
+
 /// What a stage sees of its job and the world.
 pub struct StageContext {
     pub job: ClaimedJob,
@@ -300,6 +314,9 @@ pub struct StageContext {
     pub(crate) cancelled: Arc<AtomicBool>,
     /// Checkpoint keys of stages finished by this or an earlier attempt.
     pub(crate) checkpoints: std::sync::Mutex<BTreeMap<String, String>>,
+    /// The worker's CPU slot: held by blocking code for as long as it runs, also after the
+    /// attempt gave up on it (a cancel), so the worker claims no other job meanwhile.
+    pub(crate) cpu: Arc<tokio::sync::Semaphore>,
 }
 
 impl std::fmt::Debug for StageContext {
@@ -370,7 +387,10 @@ impl StageContext {
     }
 
     /// Runs CPU-bound synchronous code (a pipeline stage) on the blocking pool, with a
-    /// progress callback for the current stage and the cancel flag.
+    /// progress callback for the current stage and the cancel flag. The code holds the
+    /// worker's CPU slot until it returns: on a cancel the runner stops waiting for it at once,
+    /// but claims its next job only when this thread is free (so `f` should look at the flag,
+    /// as the pipeline does through its progress sink).
     pub async fn run_blocking<T, F>(&self, f: F) -> Result<T, JobFailure>
     where
         T: Send + 'static,
@@ -379,7 +399,14 @@ impl StageContext {
         let reports = self.reports.clone();
         let stage = self.stage();
         let cancelled = self.cancelled.clone();
+        let slot = self
+            .cpu
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| JobFailure::retryable("aborted", "the worker is stopping"))?;
         tokio::task::spawn_blocking(move || {
+            let _slot = slot;
             let reports = std::sync::Mutex::new(reports);
             let progress = |f: f64| {
                 if let Ok(r) = reports.lock() {
@@ -427,11 +454,42 @@ impl StageContext {
         content_type: &str,
         path: &Path,
     ) -> Result<Artifact, JobFailure> {
+        let staged = self.stage_file(name, content_type, path).await?;
+        self.publish_staged(&staged).await
+    }
+
+    /// Uploads a local file under this attempt's artifact key without making it an artifact
+    /// yet: a compute stage stages its outputs so that its checkpoint holds them, and a
+    /// `publish` resumed on another worker records them ([`Self::publish_staged`]) instead of
+    /// computing them again.
+    pub async fn stage_file(
+        &self,
+        name: &str,
+        content_type: &str,
+        path: &Path,
+    ) -> Result<StagedFile, JobFailure> {
         let sha256 = sha256_file(path).await?;
-        let key = artifact_key(&self.job, name);
-        let size = self.blob.put_file(&key, path).await?;
-        self.record_artifact(name, content_type, size, sha256, key)
-            .await
+        let object_key = artifact_key(&self.job, name);
+        let size = self.blob.put_file(&object_key, path).await?;
+        Ok(StagedFile {
+            name: name.to_string(),
+            object_key,
+            size,
+            sha256,
+            content_type: content_type.to_string(),
+        })
+    }
+
+    /// Makes a staged file (of this or an earlier attempt) an artifact of the job.
+    pub async fn publish_staged(&self, staged: &StagedFile) -> Result<Artifact, JobFailure> {
+        self.record_artifact(
+            &staged.name,
+            &staged.content_type,
+            staged.size,
+            staged.sha256.clone(),
+            staged.object_key.clone(),
+        )
+        .await
     }
 
     async fn record_artifact(

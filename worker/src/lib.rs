@@ -10,8 +10,11 @@ pub mod maintenance;
 pub mod runner;
 
 pub use kind::{
-    ClaimedJob, JobFailure, JobKind, Registry, StageContext, WAITING, artifact_key, checkpoint_key,
+    ClaimedJob, JobFailure, JobKind, Registry, StageContext, StagedFile, WAITING, artifact_key,
+    checkpoint_key,
 };
 pub use kinds::default_registry;
-pub use maintenance::{ExpiryCounts, Maintenance, MaintenanceConfig};
+pub use maintenance::{
+    ExpiryCounts, Maintenance, MaintenanceConfig, MaintenanceCounts, Retention, RetentionCounts,
+};
 pub use runner::{Outcome, RunReport, Worker, WorkerConfig, default_worker_id};

@@ -1,8 +1,12 @@
 //! Maintenance of the queue and the uploads: requeue jobs whose worker vanished (lease
-//! rescue) and delete uploads that stopped before completing (tus expiration). Each is a
-//! `*_once` pass that returns counts (tests call it directly) inside a thin loop.
-//! Running it in several processes at once is safe: every change is a conditional update.
+//! rescue), delete uploads that stopped before completing (tus expiration), and apply the
+//! retention policy (finished jobs' per-attempt objects, completed uploads no capture uses,
+//! and, when configured, whole finished jobs). Each is a `*_once` pass that returns counts
+//! (tests call it directly, [`Maintenance::run_once`] runs them all) inside a thin loop; time
+//! is the store's clock, so tests move it. Running it in several processes at once is safe:
+//! every change is a conditional update, and deletes of objects are idempotent.
 
+use flyscan_store::purge;
 use flyscan_store::{Backoff, BlobStore, JobRescue, RescueCounts, Store, StoreError};
 use std::sync::Arc;
 use std::time::Duration;
@@ -21,6 +25,59 @@ pub struct MaintenanceConfig {
     pub expiry_interval: Duration,
     /// Uploads expired per pass at most.
     pub expiry_limit: u32,
+    /// What is kept how long after it is done with.
+    pub retention: Retention,
+}
+
+/// The retention policy: how long after a job finished (or an upload completed) its data is
+/// kept; None keeps it for ever.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Retention {
+    /// A finished job's objects other than its artifacts (checkpoints, staged outputs of
+    /// earlier attempts); a retry of the job then starts over.
+    pub attempt_objects: Option<Duration>,
+    /// A completed upload that no capture uses (its record and bytes).
+    pub completed_uploads: Option<Duration>,
+    /// A whole finished job, artifacts included (its children with it).
+    pub jobs: Option<Duration>,
+    /// How often the policy is applied.
+    pub interval: Duration,
+    /// Records handled per kind and pass at most.
+    pub limit: u32,
+}
+
+impl Default for Retention {
+    fn default() -> Self {
+        Retention {
+            attempt_objects: Some(Duration::from_secs(7 * 24 * 3600)),
+            completed_uploads: Some(Duration::from_secs(7 * 24 * 3600)),
+            jobs: None,
+            interval: Duration::from_secs(600),
+            limit: 100,
+        }
+    }
+}
+
+/// What one retention pass did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RetentionCounts {
+    /// Finished jobs whose per-attempt objects were swept, and objects deleted by that.
+    pub jobs_swept: u64,
+    pub objects_swept: u64,
+    /// Completed uploads removed.
+    pub uploads_removed: u64,
+    /// Whole jobs deleted (children included).
+    pub jobs_deleted: u64,
+    /// Objects that could not be deleted (logged; the records are gone).
+    pub delete_errors: u64,
+}
+
+/// What one [`Maintenance::run_once`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MaintenanceCounts {
+    pub rescued: RescueCounts,
+    pub expired: ExpiryCounts,
+    pub retention: RetentionCounts,
 }
 
 impl Default for MaintenanceConfig {
@@ -34,6 +91,7 @@ impl Default for MaintenanceConfig {
             },
             expiry_interval: Duration::from_secs(60),
             expiry_limit: 100,
+            retention: Retention::default(),
         }
     }
 }
@@ -88,18 +146,7 @@ impl Maintenance {
         let mut counts = ExpiryCounts::default();
         for u in expired {
             counts.expired += 1;
-            let deleted = match &u.multipart_id {
-                Some(id) => self.blob.multipart_abort(&u.object_key, id).await,
-                None => Ok(()),
-            };
-            // The data and every tail of a PATCH cut short (`tail-*`) share the upload's
-            // prefix; a key of another layout is deleted alone.
-            let deleted = match (deleted, flyscan_store::upload_prefix(&u.object_key)) {
-                (Ok(()), Some(prefix)) => self.blob.delete_prefix(prefix).await.map(|_| ()),
-                (Ok(()), None) => self.blob.delete(&u.object_key).await,
-                (Err(e), _) => Err(e),
-            };
-            if let Err(e) = deleted {
+            if let Err(e) = purge::purge_upload(&self.blob, &u).await {
                 counts.delete_errors += 1;
                 tracing::warn!(upload = %u.id, error = %e, "could not delete an expired upload's bytes");
             }
@@ -110,12 +157,86 @@ impl Maintenance {
         Ok(counts)
     }
 
-    /// Runs both passes at their intervals until `shutdown` becomes true.
+    /// One pass of the retention policy, by the store's clock.
+    pub async fn retention_once(&self) -> Result<RetentionCounts, StoreError> {
+        let policy = self.config.retention;
+        let now = self.store.now();
+        let before =
+            |age: Duration| now - chrono::Duration::from_std(age).unwrap_or(chrono::Duration::MAX);
+        let mut counts = RetentionCounts::default();
+        if let Some(age) = policy.jobs {
+            for id in self
+                .store
+                .job_list_finished_before(before(age), policy.limit)
+                .await?
+            {
+                let ids = match self.store.job_delete(id, None).await {
+                    Ok(ids) => ids,
+                    // Still an input of a job under way (or gone meanwhile): a later pass.
+                    Err(StoreError::Conflict(_) | StoreError::NotFound { .. }) => continue,
+                    Err(e) => return Err(e),
+                };
+                for job in ids {
+                    counts.jobs_deleted += 1;
+                    if let Err(e) = purge::purge_job(&self.blob, job).await {
+                        counts.delete_errors += 1;
+                        tracing::warn!(%job, error = %e, "could not delete a deleted job's objects");
+                    }
+                }
+            }
+        }
+        if let Some(age) = policy.attempt_objects {
+            for swept in self
+                .store
+                .job_sweep_finished(before(age), policy.limit)
+                .await?
+            {
+                counts.jobs_swept += 1;
+                match purge::sweep_job(&self.blob, &swept).await {
+                    Ok(n) => counts.objects_swept += n as u64,
+                    Err(e) => {
+                        counts.delete_errors += 1;
+                        tracing::warn!(job = %swept.job_id, error = %e, "could not sweep a job's objects");
+                    }
+                }
+            }
+        }
+        if let Some(age) = policy.completed_uploads {
+            for u in self
+                .store
+                .upload_expire_completed(before(age), policy.limit)
+                .await?
+            {
+                counts.uploads_removed += 1;
+                if let Err(e) = purge::purge_upload(&self.blob, &u).await {
+                    counts.delete_errors += 1;
+                    tracing::warn!(upload = %u.id, error = %e, "could not delete a completed upload's bytes");
+                }
+            }
+        }
+        if counts != RetentionCounts::default() {
+            tracing::info!(?counts, "applied the retention policy");
+        }
+        Ok(counts)
+    }
+
+    /// Every pass once: lease rescue, upload expiry, retention.
+    pub async fn run_once(&self) -> Result<MaintenanceCounts, StoreError> {
+        Ok(MaintenanceCounts {
+            rescued: self.rescue_once().await?,
+            expired: self.expire_uploads_once().await?,
+            retention: self.retention_once().await?,
+        })
+    }
+
+    /// Runs the passes at their intervals until `shutdown` becomes true.
     pub async fn run(&self, mut shutdown: watch::Receiver<bool>) {
         let mut rescue = tokio::time::interval(self.config.rescue_interval);
         let mut expiry = tokio::time::interval(self.config.expiry_interval);
+        let mut retention = tokio::time::interval(self.config.retention.interval);
         rescue.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         expiry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        retention.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         while !*shutdown.borrow() {
             tokio::select! {
                 _ = rescue.tick() => {
@@ -126,6 +247,11 @@ impl Maintenance {
                 _ = expiry.tick() => {
                     if let Err(e) = self.expire_uploads_once().await {
                         tracing::warn!(error = %e, "upload expiry failed");
+                    }
+                }
+                _ = retention.tick() => {
+                    if let Err(e) = self.retention_once().await {
+                        tracing::warn!(error = %e, "retention failed");
                     }
                 }
                 _ = shutdown.changed() => {}

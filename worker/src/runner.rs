@@ -106,13 +106,16 @@ enum Stop {
     Lost(String),
 }
 
-/// A job runner over a store and a blob store.
+/// A job runner over a store and a blob store. It runs one job at a time, and its stages'
+/// blocking code on one CPU slot (shared by its clones).
 #[derive(Debug, Clone)]
 pub struct Worker {
     store: Arc<dyn Store>,
     blob: BlobStore,
     registry: Arc<Registry>,
     config: WorkerConfig,
+    /// One permit: held by a stage's blocking code (see [`StageContext::run_blocking`]).
+    cpu: Arc<tokio::sync::Semaphore>,
 }
 
 impl Worker {
@@ -127,7 +130,15 @@ impl Worker {
             blob,
             registry,
             config,
+            cpu: Arc::new(tokio::sync::Semaphore::new(1)),
         }
+    }
+
+    /// Waits until no blocking code of this worker runs, as after a cancel until the stopped
+    /// stage's thread has returned. `run_once` waits for this before it claims.
+    pub async fn cpu_free(&self) {
+        // The semaphore is never closed, so acquiring only fails never.
+        let _ = self.cpu.acquire().await;
     }
 
     pub fn config(&self) -> &WorkerConfig {
@@ -138,6 +149,8 @@ impl Worker {
     /// `Ok(None)`: nothing was claimable. Errors are the claim's only (a job's own failures
     /// are in the report).
     pub async fn run_once(&self) -> Result<Option<RunReport>, StoreError> {
+        // A cancelled job's thread may still be unwinding: claim only with a free CPU slot.
+        self.cpu_free().await;
         let claimed = self
             .store
             .job_claim(JobClaim {
@@ -223,6 +236,7 @@ impl Worker {
             reports: reports_tx,
             cancelled: cancelled.clone(),
             checkpoints: std::sync::Mutex::new(checkpoints.clone()),
+            cpu: self.cpu.clone(),
         });
         let (stop_tx, mut stop_rx) = watch::channel(Stop::Running);
         let (done_tx, done_rx) = oneshot::channel();

@@ -661,3 +661,170 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
         assert!(names.iter().any(|n| n == f), "{f} missing from {names:?}");
     }
 }
+
+/// Polls the job until `cond` holds (at most 5 minutes).
+async fn wait_for_job(env: &Env, id: JobId, what: &str, cond: impl Fn(&Job) -> bool) -> Job {
+    let start = Instant::now();
+    loop {
+        let job = env.db.store.job_get(id, None).await.unwrap();
+        if cond(&job) {
+            return job;
+        }
+        assert!(
+            !job.state.is_terminal() && start.elapsed() < Duration::from_secs(300),
+            "waiting for {what}: {job:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_rectify_frees_its_cpu_thread_within_seconds_and_the_next_job_runs() {
+    let env = env("cancel-rectify").await;
+    let capture = upload(&env, "a1").await;
+    let w = worker(&env, default_registry(), "w");
+    let job = create(&env, "rectify", json!({"captures": [capture.id]})).await;
+    let running = {
+        let w = w.clone();
+        tokio::spawn(async move { w.run_once().await })
+    };
+    // Tracking has begun (the download is the stage's first tenth, of two stages).
+    wait_for_job(&env, job.id, "tracking", |j| j.progress > 0.06).await;
+    let started = Instant::now();
+    env.db
+        .store
+        .job_cancel(JobCancel {
+            job_id: job.id,
+            project_id: Some(env.project.id),
+            reason: "resubmitting".into(),
+        })
+        .await
+        .unwrap();
+    let report = running.await.unwrap().unwrap().unwrap();
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    // The pipeline's thread stops at its next check point and gives the CPU slot back.
+    w.cpu_free().await;
+    let freed = started.elapsed();
+    eprintln!("cancel to free CPU slot: {freed:?}");
+    assert!(
+        freed < Duration::from_secs(5),
+        "the thread ran on for {freed:?}"
+    );
+    let cancelled = env.db.store.job_get(job.id, None).await.unwrap();
+    assert_eq!(cancelled.state, JobState::Cancelled);
+    assert!(cancelled.progress < 0.4, "{}", cancelled.progress);
+
+    // The next job is claimed and runs to its end.
+    let next = create(&env, "validate", json!({"captures": [capture.id]})).await;
+    let done = run_until_done(&env, &w, next.id).await;
+    assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
+}
+
+/// The service's `rectify`, except that its worker dies in stage `publish` (the stage hangs
+/// until the test aborts the worker's task).
+struct DiesAtPublish;
+
+#[async_trait::async_trait]
+impl JobKind for DiesAtPublish {
+    fn name(&self) -> &'static str {
+        "rectify"
+    }
+    fn stages(&self, job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
+        flyscan_worker::kinds::rectify::Rectify.stages(job)
+    }
+    async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<bytes::Bytes, JobFailure> {
+        if stage == "publish" {
+            std::future::pending::<()>().await;
+        }
+        flyscan_worker::kinds::rectify::Rectify
+            .run_stage(stage, ctx)
+            .await
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_publish_resumed_on_another_worker_publishes_the_checkpointed_output() {
+    let env = env("resume-publish").await;
+    let capture = upload(&env, "a1").await;
+    let job = create(&env, "rectify", json!({"captures": [capture.id]})).await;
+    let mut dying = Registry::new();
+    dying.register(DiesAtPublish);
+    let w1 = Worker::new(
+        env.db.store.clone(),
+        env.blob.blob.clone(),
+        Arc::new(dying),
+        WorkerConfig {
+            lease: Duration::from_secs(2),
+            ..config("w1")
+        },
+    );
+    let task = tokio::spawn(async move { w1.run_once().await });
+    let checkpointed = wait_for_job(&env, job.id, "the rectify checkpoint", |j| {
+        j.stages
+            .iter()
+            .any(|s| s.name == "rectify" && s.checkpoint_key.is_some())
+    })
+    .await;
+    assert_eq!(checkpointed.state, JobState::Running);
+    // The worker dies in `publish`, its scratch folder with it.
+    task.abort();
+    let _ = task.await;
+    // Were the compute stage run again, it would find no capture to download.
+    for f in &capture.files {
+        env.blob.blob.delete(&f.object_key).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let maintenance = Maintenance::new(
+        env.db.store.clone(),
+        env.blob.blob.clone(),
+        MaintenanceConfig {
+            rescue_backoff: Backoff {
+                base: Duration::ZERO,
+                max: Duration::ZERO,
+            },
+            ..MaintenanceConfig::default()
+        },
+    );
+    assert_eq!(maintenance.rescue_once().await.unwrap().requeued, 1);
+
+    let w2 = worker(&env, default_registry(), "w2");
+    let report = loop {
+        if let Some(r) = w2.run_once().await.unwrap() {
+            break r;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(report.outcome, Outcome::Succeeded, "{report:?}");
+    assert_eq!(report.attempt, 2);
+    assert_eq!(report.stages_skipped, vec!["rectify".to_string()]);
+    assert_eq!(report.stages_run, vec!["publish".to_string()]);
+    let artifacts = env.db.store.artifact_list(job.id).await.unwrap();
+    let names = artifact_names(&artifacts);
+    for f in [
+        "rectified.e57",
+        "trajectory.tum",
+        "calibration.json",
+        "diagnostics.json",
+    ] {
+        assert!(names.contains(&f), "{f} missing from {names:?}");
+    }
+    for a in &artifacts {
+        // Attempt 1 computed and staged every file; attempt 2 only recorded them.
+        assert!(a.object_key.contains("/a1/"), "{}", a.object_key);
+        artifact_bytes(&env, job.id, &a.name).await;
+    }
+    let log = env.db.store.job_log_read(job.id, 0, 1000).await.unwrap();
+    let second: Vec<&str> = log
+        .lines
+        .iter()
+        .filter(|l| l.attempt == 2)
+        .map(|l| l.line.as_str())
+        .collect();
+    assert!(
+        !second.iter().any(|l| l.contains("downloaded")),
+        "{second:?}"
+    );
+    let done = env.db.store.job_get(job.id, None).await.unwrap();
+    assert_eq!(done.state, JobState::Succeeded);
+    assert!(done.result.unwrap()["points_out"].as_u64().unwrap() > 0);
+}

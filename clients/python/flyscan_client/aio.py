@@ -658,6 +658,16 @@ class AsyncClient:
         """Queues a failed or cancelled job again."""
         return await self._json(Job, "POST", f"/v1/jobs/{job_id}/retry")
 
+    async def delete_job(self, job_id: str) -> None:
+        """Deletes a finished job with its artifacts and child jobs (admin). A job that has
+        not finished, or that one not yet finished reads, raises a 409 (code ``in_use``)."""
+        await self._send("DELETE", f"/v1/jobs/{job_id}")
+
+    async def delete_capture(self, capture_id: str) -> None:
+        """Deletes a capture with its files and uploads (admin). A capture that a job not
+        yet finished uses raises a 409 (code ``in_use``)."""
+        await self._send("DELETE", f"/v1/captures/{capture_id}")
+
     async def job_events(self, job_id: str) -> AsyncIterator[Job]:
         """A job's live status over one SSE connection: a snapshot at once and after every
         change, ending after a terminal state. A dropped connection raises

@@ -195,6 +195,8 @@ class Client:
     iter_log = _sync_iter(AsyncClient.iter_log)
     cancel_job = _sync(AsyncClient.cancel_job)
     retry_job = _sync(AsyncClient.retry_job)
+    delete_job = _sync(AsyncClient.delete_job)
+    delete_capture = _sync(AsyncClient.delete_capture)
     job_events = _sync_iter(AsyncClient.job_events)
     wait_job = _sync(AsyncClient.wait_job)
 

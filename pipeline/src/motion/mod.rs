@@ -23,6 +23,7 @@ use crate::associate::{Associations, Obs2d, track_observations};
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::equirect_unproject;
+use crate::progress::Flow;
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
 use crate::verdict::{Verdict, no_solution};
@@ -359,13 +360,14 @@ pub(crate) fn bearing_residual_jacobians(
 }
 
 /// Estimates the rig's motion (Algorithm 1, then the global refinement). `progress` receives
-/// the completed fraction in [0, 1].
+/// the completed fraction in [0, 1] after every frame added and every refinement iteration;
+/// when it answers [`crate::progress::STOP`] the estimation ends with [`Error::Cancelled`].
 pub fn estimate_motion(
     frames: &[FrameInfo],
     tracks: &TrackSet,
     associations: &Associations,
     config: &MotionConfig,
-    progress: &dyn Fn(f64),
+    progress: &dyn Fn(f64) -> Flow,
 ) -> Result<Verdict<MotionEstimate>> {
     let obs = track_observations(frames, tracks);
     estimate_motion_observations(
@@ -385,7 +387,7 @@ pub(crate) fn estimate_motion_observations(
     size: (f64, f64),
     associations: &Associations,
     config: &MotionConfig,
-    progress: &dyn Fn(f64),
+    progress: &dyn Fn(f64) -> Flow,
 ) -> Result<Verdict<MotionEstimate>> {
     config.validate()?;
     let mut problem = Problem::new(frames, obs, size, associations)?;
@@ -400,7 +402,7 @@ pub(crate) fn estimate_motion_observations(
         );
     }
     let started = std::time::Instant::now();
-    let seq = sequential::run(&problem, config, &|f| progress(0.5 * f));
+    let seq = sequential::run(&problem, config, &|f| progress(0.5 * f))?;
     let seconds_sequential = started.elapsed().as_secs_f64();
     let n = frames.len();
     let failed: Vec<u32> = seq
@@ -452,7 +454,7 @@ pub(crate) fn estimate_motion_observations(
     for (d, rms) in frames_diag.iter_mut().zip(&refined.per_frame_rms_px) {
         d.refined_rms_px = *rms;
     }
-    progress(1.0);
+    let _ = progress(1.0);
     Ok(Verdict::Solved(MotionEstimate {
         sequential: sequential_traj,
         refined: refined_traj,

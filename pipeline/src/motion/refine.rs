@@ -15,6 +15,7 @@ use super::spline::{PoseSpline, left_jacobian};
 use super::{MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
 use crate::estimate::{Damping, LeastSquares, Lm, Shrink, Stop, cauchy, huber};
+use crate::progress::{Flow, check};
 use nalgebra::{
     DVector, Isometry3, Matrix2x3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6,
 };
@@ -208,7 +209,7 @@ pub(crate) fn run(
     problem: &Problem,
     sequential: &[Option<Isometry3<f64>>],
     config: &MotionConfig,
-    progress: &dyn Fn(f64),
+    progress: &dyn Fn(f64) -> Flow,
 ) -> Result<RefineResult> {
     let rc = &config.refine;
     let (mut spline, gauge_time) = initial_spline(problem, sequential, rc)?;
@@ -238,7 +239,9 @@ pub(crate) fn run(
             refinement.update_points(&spline);
             current = refinement.cost(&spline);
             let step = lm.step(&refinement, &mut spline, &mut current);
-            progress((iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0));
+            check(progress(
+                (iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0),
+            ))?;
             converged = step.is_none() || stop.cost_converged(before, current);
             if converged {
                 break;
@@ -942,7 +945,7 @@ mod tests {
         let times = problem.times.clone();
         let mut config = MotionConfig::default();
         config.refine.point_lateral_px = point_lateral_px;
-        let spline = run(&problem, &start, &config, &|_| {})
+        let spline = run(&problem, &start, &config, &|_| crate::progress::GO_ON)
             .expect("refine")
             .spline;
         let (base_est, base_true) = (spline.pose(times[0]).inverse(), truth(times[0]).inverse());

@@ -8,7 +8,9 @@
 
 use super::solver::{LmOptions, solve_pose};
 use super::{Anchor, FrameDiagnostics, MotionConfig, Obs, Problem, pair_residual};
+use crate::error::Result;
 use crate::geometry::interpolate_pose;
+use crate::progress::{Flow, check};
 use nalgebra::{Isometry3, Matrix2x6, Vector2};
 
 /// Poses per frame slot (`None`: not solved), in the start frame's coordinates.
@@ -59,12 +61,12 @@ fn pose_of(
     }
 }
 
-/// Runs Algorithm 1.
+/// Runs Algorithm 1; checks `progress`'s answer after every frame it adds.
 pub(crate) fn run(
     problem: &Problem,
     config: &MotionConfig,
-    progress: &dyn Fn(f64),
-) -> SequentialResult {
+    progress: &dyn Fn(f64) -> Flow,
+) -> Result<SequentialResult> {
     let n_frames = problem.times.len();
     let mut pairs_per_frame = vec![0u32; n_frames];
     let mut anchors_at: Vec<Vec<u32>> = vec![Vec::new(); n_frames];
@@ -284,13 +286,13 @@ pub(crate) fn run(
                 ));
             }
         }
-        progress(order as f64 / n_frames as f64);
+        check(progress(order as f64 / n_frames as f64))?;
     }
-    SequentialResult {
+    Ok(SequentialResult {
         poses,
         frames,
         start,
-    }
+    })
 }
 
 /// The pose of the nearest solved frame; between two solved neighbours, their interpolation;

@@ -7,7 +7,9 @@
 //! With a given trajectory (GNSS/INS, or another sensor) the estimation steps are skipped and
 //! frames are optional. A capture that breaks a rule is an error before any step runs; a step
 //! whose data admits no answer (no feature tracked, too few frames solved, no calibration)
-//! ends the run with its [`Verdict::NoSolution`].
+//! ends the run with its [`Verdict::NoSolution`]. The progress sink may ask the run to stop
+//! ([`crate::progress`]): it is checked at every frame tracked, added or coloured, every
+//! refinement iteration and between steps, and the run then ends with [`Error::Cancelled`].
 
 mod checks;
 pub mod points;
@@ -23,6 +25,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::frames::{read_panorama_luma, read_panorama_rgb};
 use crate::motion::{MotionEstimate, estimate_motion};
+use crate::progress::{Flow, check};
 use crate::rig::Extrinsic;
 use crate::scan::Scan;
 use crate::track::{TrackSet, track_panoramas};
@@ -60,8 +63,9 @@ impl Stage {
     }
 }
 
-/// The progress callback: a stage and its fraction done (0–1).
-pub type Progress<'a> = &'a (dyn Fn(Stage, f64) + Sync);
+/// The progress callback: a stage and its fraction done (0–1); its answer says whether the
+/// run goes on ([`crate::progress::GO_ON`]) or stops at the next check point.
+pub type Progress<'a> = &'a (dyn Fn(Stage, f64) -> Flow + Sync);
 
 /// Seconds spent per stage (zero for a stage that did not run).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -195,10 +199,10 @@ pub fn run(
     };
 
     let (mut rectified, mut diagnostics) = timed(&mut timings.rectify_s, || {
-        progress(Stage::Rectify, 0.0);
-        let moved = move_points(&capture.scan, &dense, &extrinsic, &config.rectify);
-        progress(Stage::Rectify, 1.0);
-        moved
+        check(progress(Stage::Rectify, 0.0))?;
+        let moved = move_points(&capture.scan, &dense, &extrinsic, &config.rectify)?;
+        check(progress(Stage::Rectify, 1.0))?;
+        Ok(moved)
     })?;
     if !capture.frames.is_empty() {
         diagnostics.coloured = timed(&mut timings.colour_s, || {
@@ -207,6 +211,7 @@ pub fn run(
     }
     let baselines = match (&estimation, request.baselines) {
         (Some(e), true) => timed(&mut timings.baselines_s, || {
+            check(progress(Stage::Baselines, 0.0))?;
             Ok(fit_baselines(
                 capture,
                 &e.tracks,
@@ -265,8 +270,9 @@ fn resolve_extrinsic(
                 .extrinsic
                 .map(|e| e.camera_from_scanner());
             let cal = solved!(calibrate(static_capture, init.as_ref(), config, &|f| {
-                progress(Stage::Calibrate, f)
+                let _ = progress(Stage::Calibrate, f);
             })?);
+            check(progress(Stage::Calibrate, 1.0))?;
             let source = format!("calibrated from {}", static_capture.dir.display());
             let extrinsic = Extrinsic::from_isometry(&cal.extrinsic_camera_scanner);
             Ok(Verdict::Solved((extrinsic, source, Some(cal.diagnostics))))
@@ -283,16 +289,20 @@ fn given_trajectory(given: &Trajectory) -> Result<(Trajectory, Trajectory, Optio
 }
 
 /// §3.3.1, 2D feature tracking: KLT tracks over the panoramas; no solution when no feature
-/// could be followed.
+/// could be followed. A stop asked by `progress` ends tracking at the next frame it loads.
 pub fn track(
     capture: &Capture,
     config: &Config,
     progress: Progress<'_>,
 ) -> Result<Verdict<TrackSet>> {
     let frames = &capture.frames;
-    let load = |k: usize| read_panorama_luma(&capture.frame_path(&frames[k]));
+    let stop = StopLatch::default();
+    let load = |k: usize| -> Result<_> {
+        stop.check()?;
+        read_panorama_luma(&capture.frame_path(&frames[k]))
+    };
     let tracks = track_panoramas(frames.len(), &load, &config.track, &|f| {
-        progress(Stage::Track, f)
+        stop.hear(progress(Stage::Track, f))
     })?;
     if tracks.tracks.is_empty() {
         return Ok(Verdict::NoSolution(NoSolution::new(
@@ -316,7 +326,7 @@ pub fn associate_tracks(
     config: &Config,
     progress: Progress<'_>,
 ) -> Result<Associations> {
-    progress(Stage::Associate, 0.0);
+    check(progress(Stage::Associate, 0.0))?;
     let associations = associate(
         &capture.scan,
         &capture.frames,
@@ -324,7 +334,7 @@ pub fn associate_tracks(
         extrinsic_camera_scanner,
         &config.associate,
     )?;
-    progress(Stage::Associate, 1.0);
+    check(progress(Stage::Associate, 1.0))?;
     Ok(associations)
 }
 
@@ -343,7 +353,8 @@ pub fn track_and_associate(
     Ok(Verdict::Solved((tracks, associations)))
 }
 
-/// Every point coloured from the frame of its time.
+/// Every point coloured from the frame of its time. A stop asked by `progress` ends the
+/// colouring at the next frame it loads.
 fn colour(
     capture: &Capture,
     rectified: &mut Scan,
@@ -351,10 +362,36 @@ fn colour(
     progress: Progress<'_>,
 ) -> Result<usize> {
     let frames = &capture.frames;
-    let load = |k: usize| read_panorama_rgb(&capture.frame_path(&frames[k]));
+    let stop = StopLatch::default();
+    let load = |k: usize| -> Result<_> {
+        stop.check()?;
+        read_panorama_rgb(&capture.frame_path(&frames[k]))
+    };
     colorize(rectified, frames, t_world_camera, &load, &|f| {
-        progress(Stage::Colour, f)
+        stop.hear(progress(Stage::Colour, f))
     })
+}
+
+/// Remembers a stop asked through a progress report, for a step whose frame loader is its
+/// check point (tracking, colouring: each loads one frame at a time, on any thread).
+#[derive(Default)]
+struct StopLatch(std::sync::atomic::AtomicBool);
+
+impl StopLatch {
+    /// Records the sink's answer.
+    fn hear(&self, flow: Flow) {
+        if flow.is_break() {
+            self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+
+    /// `Err(Error::Cancelled)` once a stop was heard.
+    fn check(&self) -> Result<()> {
+        if self.0.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(Error::Cancelled);
+        }
+        Ok(())
+    }
 }
 
 /// Every fitted baseline on the method's tracks and pairs; each may fail on its own.
@@ -370,10 +407,10 @@ pub fn fit_baselines(
         .iter()
         .enumerate()
         .map(|(i, &kind)| {
-            progress(Stage::Baselines, i as f64 / n as f64);
+            let _ = progress(Stage::Baselines, i as f64 / n as f64);
             let fitted = run_baseline(kind, &capture.frames, tracks, associations, config)
                 .map(|v| v.map(|b| b.trajectory));
-            progress(Stage::Baselines, (i + 1) as f64 / n as f64);
+            let _ = progress(Stage::Baselines, (i + 1) as f64 / n as f64);
             (kind, fitted)
         })
         .collect()

@@ -26,7 +26,7 @@ use crate::unpacker;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_capture, list_captures))
-        .routes(routes!(get_capture))
+        .routes(routes!(get_capture, delete_capture))
 }
 
 /// A file going into a new capture.
@@ -273,4 +273,37 @@ pub async fn get_capture(
         .capture_get(CaptureId(id), caller.scope())
         .await?;
     Ok(Json(convert::capture(capture)))
+}
+
+/// Deletes a capture (admin) with its files, the uploads it was made of and its validation
+/// job. A capture that a job not yet finished uses (or that is being unpacked or validated)
+/// is a 409: cancel the job, or wait for it.
+#[utoipa::path(delete, path = "/v1/captures/{id}", tag = "captures", params(("id" = Uuid, Path)),
+    responses(
+        (status = 204, description = "Deleted, with its files"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
+        (status = 409, body = Problem, content_type = "application/problem+json", description = "In use by a job that has not finished (code `in_use`)"),
+    ))]
+pub async fn delete_capture(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<StatusCode> {
+    caller.require(Role::Admin)?;
+    let deleted = match state
+        .store
+        .capture_delete(CaptureId(id), caller.scope())
+        .await
+    {
+        Ok(deleted) => deleted,
+        Err(StoreError::Conflict(detail)) => return Err(ApiError::conflict("in_use", detail)),
+        Err(other) => return Err(other.into()),
+    };
+    // The records are gone; objects a failed delete leaves are unreachable.
+    if let Err(error) = flyscan_store::purge::purge_capture(&state.blobs, &deleted).await {
+        tracing::warn!(capture = %id, %error, "could not delete every object of a deleted capture");
+    }
+    tracing::info!(capture = %id, files = deleted.object_keys.len(), "capture deleted");
+    Ok(StatusCode::NO_CONTENT)
 }

@@ -50,7 +50,7 @@ pub async fn project_events(
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let notices = state.store.subscribe();
     let permit = crate::streams::open(&state, &caller)?;
-    let shutting_down = state.shutting_down();
+    let ended = crate::streams::ended(&state, &caller);
     let mut known = HashMap::new();
     // The versions as the stream opens: changes after this point are sent.
     for job in newest_jobs(&state, &caller).await? {
@@ -68,7 +68,7 @@ pub async fn project_events(
         },
         next_event,
     );
-    let stream = futures_util::StreamExt::take_until(stream, shutting_down);
+    let stream = futures_util::StreamExt::take_until(stream, ended);
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 

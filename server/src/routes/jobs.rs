@@ -28,7 +28,7 @@ use crate::state::AppState;
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_job, list_jobs))
-        .routes(routes!(get_job))
+        .routes(routes!(get_job, delete_job))
         .routes(routes!(job_log))
         .routes(routes!(job_events))
         .routes(routes!(cancel_job))
@@ -51,6 +51,7 @@ const EVENT_POLL: Duration = Duration::from_millis(500);
         (status = 200, body = Job, description = "The job an earlier request with this Idempotency-Key created"),
         (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
         (status = 422, body = Problem, content_type = "application/problem+json", description = "Unacceptable content: code `invalid_params` when the params do not fit the kind (see the `*Params` schemas), `invalid` for unknown kinds and unusable captures"),
+        (status = 429, body = Problem, content_type = "application/problem+json", description = "The project has its maximum of jobs queued or running (code `too_many_jobs`, `limit` `max_active_jobs_per_project`), or the token its maximum of requests a minute (`rate_limited`, with `Retry-After`)"),
     ))]
 pub async fn create_job(
     State(state): State<AppState>,
@@ -176,6 +177,7 @@ pub async fn create_job(
     let mut create =
         flyscan_store::JobCreate::new(caller.project_id, body.kind.clone(), params.into());
     create.idempotency_key = key;
+    create.max_active_in_project = state.limits.max_active_jobs_per_project;
     let created = state.store.job_create(create).await?;
     if !created.created && !created.same_request {
         return Err(ApiError::invalid(
@@ -344,7 +346,7 @@ pub async fn job_events(
     let notices = state.store.subscribe();
     let job = state.store.job_get(JobId(id), caller.scope()).await?;
     let permit = crate::streams::open(&state, &caller)?;
-    let shutting_down = state.shutting_down();
+    let ended = crate::streams::ended(&state, &caller);
     let stream = futures_util::stream::unfold(
         EventState {
             state,
@@ -357,7 +359,7 @@ pub async fn job_events(
         },
         next_event,
     );
-    let stream = futures_util::StreamExt::take_until(stream, shutting_down);
+    let stream = futures_util::StreamExt::take_until(stream, ended);
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
@@ -463,4 +465,36 @@ pub async fn retry_job(
         })
         .await?;
     Ok(Json(convert::job(job)))
+}
+
+/// Deletes a finished job (admin) with its artifacts, checkpoints, logs and every object its
+/// attempts wrote, and its child jobs with theirs. A job that has not finished, or that a job
+/// not yet finished reads, is a 409.
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = Uuid, Path)),
+    responses(
+        (status = 204, description = "Deleted, with its artifacts"),
+        (status = 403, body = Problem, content_type = "application/problem+json", description = "The role does not allow this"),
+        (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project"),
+        (status = 409, body = Problem, content_type = "application/problem+json", description = "Not finished, or in use by a job that has not finished (code `in_use`)"),
+    ))]
+pub async fn delete_job(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<Uuid>,
+) -> ApiResult<StatusCode> {
+    caller.require(Role::Admin)?;
+    let deleted = match state.store.job_delete(JobId(id), caller.scope()).await {
+        Ok(deleted) => deleted,
+        Err(flyscan_store::StoreError::Conflict(detail)) => {
+            return Err(ApiError::conflict("in_use", detail));
+        }
+        Err(other) => return Err(other.into()),
+    };
+    for job in &deleted {
+        if let Err(error) = flyscan_store::purge::purge_job(&state.blobs, *job).await {
+            tracing::warn!(%job, %error, "could not delete every object of a deleted job");
+        }
+    }
+    tracing::info!(job = %id, jobs = deleted.len(), "job deleted");
+    Ok(StatusCode::NO_CONTENT)
 }

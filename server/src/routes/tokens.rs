@@ -84,7 +84,7 @@ pub async fn create_token(
     ))
 }
 
-/// Revokes a token of the caller's project (admin).
+/// Revokes a token of the caller's project (admin); its open event streams end.
 #[utoipa::path(delete, path = "/v1/tokens/{id}", tag = "tokens", params(("id" = Uuid, Path)),
     responses((status = 204, description = "Revoked"), (status = 404, body = Problem, content_type = "application/problem+json", description = "Not found in the caller's project")))]
 pub async fn revoke_token(
@@ -97,5 +97,6 @@ pub async fn revoke_token(
         .store
         .token_revoke(TokenId(id), caller.scope())
         .await?;
+    state.token_revoked(TokenId(id));
     Ok(StatusCode::NO_CONTENT)
 }

@@ -108,6 +108,7 @@ macro_rules! impl_store {
         $crate::sql::jobs::impl_jobs!($ty, $conn);
         $crate::sql::queue::impl_queue!($ty, $conn);
         $crate::sql::artifacts::impl_artifacts!($ty, $conn);
+        $crate::sql::retention::impl_retention!($ty, $conn);
 
         #[async_trait::async_trait]
         impl $crate::Store for $ty {
@@ -154,6 +155,42 @@ macro_rules! impl_store {
 
             async fn token_revoke(&self, id: TokenId, project_id: Option<ProjectId>) -> Result<()> {
                 self.sql_token_revoke(id, project_id).await
+            }
+
+            async fn capture_delete(
+                &self,
+                id: CaptureId,
+                project_id: Option<ProjectId>,
+            ) -> Result<CaptureDeleted> {
+                self.sql_capture_delete(id, project_id).await
+            }
+
+            async fn job_delete(&self, id: JobId, project_id: Option<ProjectId>) -> Result<Vec<JobId>> {
+                self.sql_job_delete(id, project_id).await
+            }
+
+            async fn job_sweep_finished(
+                &self,
+                finished_before: Timestamp,
+                limit: u32,
+            ) -> Result<Vec<SweptJob>> {
+                self.sql_job_sweep_finished(finished_before, limit).await
+            }
+
+            async fn job_list_finished_before(
+                &self,
+                finished_before: Timestamp,
+                limit: u32,
+            ) -> Result<Vec<JobId>> {
+                self.sql_job_list_finished_before(finished_before, limit).await
+            }
+
+            async fn upload_expire_completed(
+                &self,
+                completed_before: Timestamp,
+                limit: u32,
+            ) -> Result<Vec<Upload>> {
+                self.sql_upload_expire_completed(completed_before, limit).await
             }
 
             async fn upload_create(&self, params: UploadCreate) -> Result<Upload> {

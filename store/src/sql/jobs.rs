@@ -76,6 +76,48 @@ macro_rules! impl_jobs {
                 Ok(notices)
             }
 
+            /// The cap on a project's jobs queued or running, checked inside the creating
+            /// transaction after the project's row is written (which serialises creations in
+            /// one project on PostgreSQL; SQLite has one writer). A repeated request (its
+            /// idempotency key used) is never refused: it creates nothing.
+            async fn check_active_jobs(tx: &mut $conn, params: &JobCreate, max: u32) -> Result<()> {
+                let project = params.project_id.to_string();
+                sqlx::query("UPDATE projects SET name = name WHERE id = $1")
+                    .bind(&project)
+                    .execute(&mut *tx)
+                    .await?;
+                if let Some(key) = &params.idempotency_key {
+                    let existing: Option<(String,)> = sqlx::query_as(
+                        "SELECT id FROM jobs WHERE project_id = $1 AND idempotency_key = $2",
+                    )
+                    .bind(&project)
+                    .bind(key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                    if existing.is_some() {
+                        return Ok(());
+                    }
+                }
+                let (active,): (i64,) = sqlx::query_as(
+                    "SELECT CAST(COUNT(*) AS BIGINT) FROM jobs \
+                     WHERE project_id = $1 AND state IN ('queued', 'running')",
+                )
+                .bind(&project)
+                .fetch_one(&mut *tx)
+                .await?;
+                if active >= i64::from(max) {
+                    return Err(StoreError::OverLimit {
+                        kind: LimitKind::ActiveJobs,
+                        limit: u64::from(max),
+                        detail: format!(
+                            "the project has {active} jobs queued or running, its maximum is \
+                             {max}: wait for some to finish"
+                        ),
+                    });
+                }
+                Ok(())
+            }
+
             pub(crate) async fn sql_job_create(&self, params: JobCreate) -> Result<JobCreated> {
                 check_name("job kind", &params.kind, 50)?;
                 if params.max_attempts < 1 {
@@ -88,6 +130,9 @@ macro_rules! impl_jobs {
                 let id = JobId::new().to_string();
                 let params_json = to_json(&params.params);
                 let mut tx: Tx = self.begin_write().await?;
+                if let Some(max) = params.max_active_in_project {
+                    Self::check_active_jobs(&mut tx, &params, max).await?;
+                }
                 let res: std::result::Result<Option<JobRow>, sqlx::Error> = sqlx::query_as(
                     "INSERT INTO jobs (id, project_id, kind, params, state, priority, attempt, \
                        max_attempts, idempotency_key, parent_id, cancel_requested, progress, \
@@ -279,7 +324,7 @@ macro_rules! impl_jobs {
                 let mut tx: Tx = self.begin_write().await?;
                 let row: Option<JobRow> = sqlx::query_as(
                     "UPDATE jobs SET state = 'queued', max_attempts = attempt + $3, \
-                       cancel_requested = FALSE, scheduled_at = $4, finished_at = NULL, \
+                       cancel_requested = FALSE, scheduled_at = $4, finished_at = NULL, swept_at = NULL, \
                        updated_at = $4, version = version + 1 \
                      WHERE id = $1 AND ($2 IS NULL OR project_id = $2) \
                        AND state IN ('failed', 'cancelled') RETURNING *",
@@ -303,7 +348,7 @@ macro_rules! impl_jobs {
                 // Failed or cancelled children are retried with their parent.
                 let children: Vec<(String, String)> = sqlx::query_as(
                     "UPDATE jobs SET state = 'queued', max_attempts = attempt + $2, \
-                       cancel_requested = FALSE, scheduled_at = $3, finished_at = NULL, \
+                       cancel_requested = FALSE, scheduled_at = $3, finished_at = NULL, swept_at = NULL, \
                        updated_at = $3, version = version + 1 \
                      WHERE parent_id = $1 AND state IN ('failed', 'cancelled') \
                      RETURNING id, kind",

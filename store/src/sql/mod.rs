@@ -10,6 +10,7 @@ pub(crate) mod jobs;
 pub mod postgres;
 pub(crate) mod projects;
 pub(crate) mod queue;
+pub(crate) mod retention;
 pub(crate) mod rows;
 pub mod sqlite;
 pub(crate) mod uploads;

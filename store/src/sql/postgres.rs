@@ -72,6 +72,17 @@ impl PgStore {
         Ok(self.pool.begin().await?)
     }
 
+    /// Serialises reservations against the machine's free disk: uploads of every project
+    /// draw on one disk, so two transactions must not both read the same sum of reservations
+    /// (a transaction-scoped advisory lock, released at commit or rollback).
+    async fn lock_disk_budget(tx: &mut sqlx::PgConnection) -> crate::Result<()> {
+        sqlx::query("SELECT pg_advisory_xact_lock($1)")
+            .bind(DISK_BUDGET_LOCK)
+            .execute(&mut *tx)
+            .await?;
+        Ok(())
+    }
+
     async fn publish(&self, notices: Vec<Notice>) {
         for n in notices {
             let sent = sqlx::query("SELECT pg_notify($1, $2)")
@@ -110,5 +121,8 @@ impl PgStore {
         .await?)
     }
 }
+
+/// The advisory lock key of disk reservations ("flyscan" and 1).
+const DISK_BUDGET_LOCK: i64 = 0x666c_7973_6361_6e01;
 
 impl_store!(PgStore, sqlx::Postgres, sqlx::PgConnection, "postgres");

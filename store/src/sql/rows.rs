@@ -14,6 +14,11 @@ where
         .map_err(|e| StoreError::Corrupt(format!("{what} {s:?}: {e}")))
 }
 
+/// A UUID column (an id) read back.
+pub(crate) fn parse_id(s: &str) -> Result<uuid::Uuid> {
+    parse("id", s)
+}
+
 fn json<T: serde::de::DeserializeOwned>(what: &str, s: &str) -> Result<T> {
     serde_json::from_str(s).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
 }

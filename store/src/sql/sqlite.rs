@@ -69,6 +69,12 @@ impl SqliteStore {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
     }
 
+    /// Reservations against the free disk need no lock of their own: every write
+    /// transaction holds the database's one write lock.
+    async fn lock_disk_budget(_tx: &mut sqlx::SqliteConnection) -> crate::Result<()> {
+        Ok(())
+    }
+
     async fn publish(&self, notices: Vec<Notice>) {
         for n in notices {
             self.notifier.send(n);

@@ -35,7 +35,8 @@ macro_rules! impl_uploads {
 
             /// Checks the budget inside the creating transaction: the project's row is
             /// written first, which serialises uploads created at once in one project on
-            /// PostgreSQL (SQLite has one writer anyway).
+            /// PostgreSQL, and the disk's reservations take one lock for the whole database
+            /// (every project's uploads share the disk); SQLite has one writer anyway.
             async fn check_budget(
                 tx: &mut $conn,
                 params: &UploadCreate,
@@ -68,6 +69,7 @@ macro_rules! impl_uploads {
                     }
                 }
                 if let Some(free) = budget.disk_free_bytes {
+                    Self::lock_disk_budget(&mut *tx).await?;
                     let per_byte = budget.disk_bytes_per_byte.max(1) as i64;
                     let (lengths, offsets): (i64, i64) = sqlx::query_as(
                         "SELECT CAST(COALESCE(SUM(length), 0) AS BIGINT), \

@@ -136,8 +136,9 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         folders.push(dir);
     }
     let summary = align_folders(ctx, folders, &p.settings(), &out_dir(ctx), 0.2).await?;
+    let checkpoint = kinds::stage_outputs(ctx, &out_dir(ctx), None, summary).await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&summary)?))
+    Ok(checkpoint)
 }
 
 #[async_trait::async_trait]
@@ -154,7 +155,7 @@ impl JobKind for Align {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "align" => run(ctx).await,
-            "publish" => kinds::publish_output(ctx, &out_dir(ctx), run(ctx)).await,
+            "publish" => kinds::publish_staged(ctx, "align").await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("align has no stage {other:?}"),
@@ -163,6 +164,6 @@ impl JobKind for Align {
     }
 
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
-        kinds::checkpoint_json(ctx, "align").await
+        kinds::staged_summary(ctx, "align").await
     }
 }

@@ -3,8 +3,8 @@
 //! `{"captures": ["<id>"], "config"?: {...}, "refine"?: bool}` (`refine`: start from the
 //! extrinsic in the capture's rig.json, `flyscan calibrate --init`). Stage `calibrate`
 //! downloads the capture and runs [`flyscan_pipeline::calibrate::run`], which writes `rig.json`
-//! with `rig.calibration/` (diagnostics.json, matches.png, overlay.png) beside it; stage
-//! `publish` makes them artifacts.
+//! with `rig.calibration/` (diagnostics.json, matches.png, overlay.png) beside it and stages
+//! them in object storage; stage `publish` makes them artifacts.
 //! The rig.json is what a later upload of aerial captures carries.
 
 use crate::kinds;
@@ -90,8 +90,9 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             },
         )
         .await??;
+    let checkpoint = kinds::stage_outputs(ctx, &out_dir(ctx), None, summary).await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&summary)?))
+    Ok(checkpoint)
 }
 
 #[async_trait::async_trait]
@@ -108,7 +109,7 @@ impl JobKind for Calibrate {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "calibrate" => run(ctx).await,
-            "publish" => kinds::publish_output(ctx, &out_dir(ctx), run(ctx)).await,
+            "publish" => kinds::publish_staged(ctx, "calibrate").await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("calibrate has no stage {other:?}"),
@@ -117,6 +118,6 @@ impl JobKind for Calibrate {
     }
 
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
-        kinds::checkpoint_json(ctx, "calibrate").await
+        kinds::staged_summary(ctx, "calibrate").await
     }
 }

@@ -40,7 +40,8 @@ fn results_dir(ctx: &StageContext) -> PathBuf {
     ctx.workdir.join("results")
 }
 
-/// The checkpoint of stage `evaluate`: the metrics and the files to publish.
+/// What stage `evaluate` computed: the metrics and the files to publish (its checkpoint
+/// stages them, with the metrics as the summary).
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
 struct Done {
     metrics: serde_json::Value,
@@ -110,8 +111,15 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             })
         })
         .await??;
+    let checkpoint = kinds::stage_outputs(
+        ctx,
+        &results_dir(ctx),
+        Some(done.files.as_slice()),
+        done.metrics,
+    )
+    .await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&done)?))
+    Ok(checkpoint)
 }
 
 #[async_trait::async_trait]
@@ -128,14 +136,7 @@ impl JobKind for Evaluate {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "evaluate" => run(ctx).await,
-            "publish" => {
-                let dir = results_dir(ctx);
-                if !dir.exists() {
-                    run(ctx).await?;
-                }
-                let done: Done = kinds::checkpoint_json(ctx, "evaluate").await?;
-                kinds::publish_files(ctx, &dir, &done.files).await
-            }
+            "publish" => kinds::publish_staged(ctx, "evaluate").await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("evaluate has no stage {other:?}"),
@@ -144,7 +145,6 @@ impl JobKind for Evaluate {
     }
 
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
-        let done: Done = kinds::checkpoint_json(ctx, "evaluate").await?;
-        Ok(done.metrics)
+        kinds::staged_summary(ctx, "evaluate").await
     }
 }

@@ -5,9 +5,11 @@
 //! artifacts into the scratch folder, and publishing an output folder as artifacts.
 //!
 //! Every pipeline kind has a compute stage (download, run on the blocking pool, write the
-//! output folder in the scratch folder; its checkpoint is a JSON summary) and a `publish`
-//! stage (every output file becomes an artifact). The scratch folder lives for one attempt,
-//! so a `publish` resumed on another worker runs the compute stage again first.
+//! output folder in the scratch folder, upload its files as staged objects; its checkpoint is
+//! a [`Staged`]: a JSON summary and the staged files) and a `publish` stage (every staged file
+//! becomes an artifact). The scratch folder lives for one attempt, but the checkpoint holds
+//! the outputs, so a `publish` resumed on another worker publishes them without computing
+//! anything again.
 
 pub mod align;
 pub mod calibrate;
@@ -16,7 +18,7 @@ pub mod rectify;
 pub mod survey;
 pub mod validate;
 
-use crate::{ClaimedJob, JobFailure, JobKind, Registry, StageContext};
+use crate::{ClaimedJob, JobFailure, JobKind, Registry, StageContext, StagedFile};
 use bytes::Bytes;
 use flyscan_api::{
     AlignParams, CalibrateParams, EvaluateParams, JobParams, RectifyParams, SurveyParams,
@@ -288,18 +290,81 @@ pub(crate) async fn publish_files(
     Ok(Bytes::from(serde_json::to_vec(&published)?))
 }
 
-/// The `publish` stage of a kind whose compute stage writes the folder `out`: `compute` (a
-/// future, so it runs only when awaited) rebuilds the folder when this worker lacks it, as
-/// after a resume on another worker; then every file in it is published.
-pub(crate) async fn publish_output(
+/// The checkpoint of a compute stage: its summary and its output files, already in object
+/// storage, so that `publish` needs neither the scratch folder nor the computation.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub(crate) struct Staged<T> {
+    pub summary: T,
+    pub outputs: Vec<StagedFile>,
+}
+
+/// Ends a compute stage: uploads the given files of `dir` (every file under it when `None`)
+/// as staged objects and answers the checkpoint holding them with `summary`.
+pub(crate) async fn stage_outputs<T: serde::Serialize>(
     ctx: &StageContext,
-    out: &Path,
-    compute: impl Future<Output = Result<Bytes, JobFailure>>,
+    dir: &Path,
+    files: Option<&[String]>,
+    summary: T,
 ) -> Result<Bytes, JobFailure> {
-    if !out.exists() {
-        compute.await?;
+    let files = match files {
+        Some(files) => files.to_vec(),
+        None => list_files(dir)?,
+    };
+    let mut outputs = Vec::with_capacity(files.len());
+    for rel in &files {
+        if ctx.is_cancelled() {
+            return Err(cancelled());
+        }
+        outputs.push(
+            ctx.stage_file(rel, content_type(rel), &dir.join(rel))
+                .await?,
+        );
     }
-    publish_dir(ctx, out).await
+    ctx.log(format!("staged {} output files", outputs.len()));
+    Ok(Bytes::from(serde_json::to_vec(&Staged {
+        summary,
+        outputs,
+    })?))
+}
+
+/// The `publish` stage of a kind whose compute stage `stage` ended with [`stage_outputs`]:
+/// every staged file becomes an artifact, on whichever worker runs it. The checkpoint is the
+/// list of artifacts.
+pub(crate) async fn publish_staged(ctx: &StageContext, stage: &str) -> Result<Bytes, JobFailure> {
+    publish_stages(ctx, &[stage], Vec::new()).await
+}
+
+/// [`publish_staged`] over the staged files of several stages, after artifacts the stage
+/// published itself (`published`).
+pub(crate) async fn publish_stages(
+    ctx: &StageContext,
+    stages: &[&str],
+    mut published: Vec<flyscan_store::Artifact>,
+) -> Result<Bytes, JobFailure> {
+    let mut outputs = Vec::new();
+    for stage in stages {
+        let staged: Staged<serde::de::IgnoredAny> = checkpoint_json(ctx, stage).await?;
+        outputs.extend(staged.outputs);
+    }
+    let total = outputs.len().max(1);
+    for (i, file) in outputs.iter().enumerate() {
+        if ctx.is_cancelled() {
+            return Err(cancelled());
+        }
+        published.push(ctx.publish_staged(file).await?);
+        ctx.progress((i + 1) as f64 / total as f64);
+    }
+    ctx.log(format!("published {} artifacts", published.len()));
+    Ok(Bytes::from(serde_json::to_vec(&published)?))
+}
+
+/// The summary in the checkpoint of a compute stage that ended with [`stage_outputs`].
+pub(crate) async fn staged_summary<T: DeserializeOwned>(
+    ctx: &StageContext,
+    stage: &str,
+) -> Result<T, JobFailure> {
+    let staged: Staged<T> = checkpoint_json(ctx, stage).await?;
+    Ok(staged.summary)
 }
 
 /// Publishes every file under `dir`.

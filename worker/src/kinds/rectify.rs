@@ -2,8 +2,9 @@
 //! Params `{"captures": ["<id>"]}`, optionally `"config"` (the configuration root, as
 //! `flyscan rectify --config` reads it) and `"baselines": true`. Stage `rectify` downloads the
 //! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
-//! pool and writes the output folder exactly as `flyscan rectify` does; stage `publish` uploads
-//! every output file as an artifact. Both are idempotent: a rerun replaces what an earlier
+//! pool, writes the output folder exactly as `flyscan rectify` does and stages its files in
+//! object storage; stage `publish` makes every staged file an artifact (on any worker, without
+//! the scratch folder). Both are idempotent: a rerun replaces what an earlier
 //! attempt left. When the capture admits no solution, stage `rectify` publishes the folder
 //! that says so (report.html with the verdict, diagnostics.json) and fails the job with code
 //! `no_solution` and the reason.
@@ -15,6 +16,7 @@ use flyscan_api::RectifyParams;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_no_solution, write_outputs};
+use flyscan_pipeline::progress::{GO_ON, STOP};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
 use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::CaptureId;
@@ -70,9 +72,16 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     trajectory: None,
                     baselines,
                 };
+                // The pipeline stops at its next check point once the job is cancelled, so
+                // a cancel frees this thread within about one frame's work.
                 let verdict = rectify::run(&request, &config, &|stage, f| {
                     let (start, end) = stage_span(stage);
                     progress(start + (end - start) * f.clamp(0.0, 1.0));
+                    if cancelled.load(Ordering::Relaxed) {
+                        STOP
+                    } else {
+                        GO_ON
+                    }
                 })?;
                 let output = match verdict {
                     Verdict::Solved(output) => output,
@@ -112,8 +121,9 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             return Err(no_solution.into());
         }
     };
+    let checkpoint = kinds::stage_outputs(ctx, &written, None, summary).await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&summary)?))
+    Ok(checkpoint)
 }
 
 #[async_trait::async_trait]
@@ -130,8 +140,8 @@ impl JobKind for Rectify {
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
         match stage {
             "rectify" => rectify(ctx).await,
-            // Another worker may have run `rectify` (its scratch folder is gone): run it again.
-            "publish" => kinds::publish_output(ctx, &out_dir(ctx), rectify(ctx)).await,
+            // The outputs are in `rectify`'s checkpoint, whichever worker ran it.
+            "publish" => kinds::publish_staged(ctx, "rectify").await,
             other => Err(JobFailure::permanent(
                 "internal",
                 format!("rectify has no stage {other:?}"),
@@ -140,7 +150,6 @@ impl JobKind for Rectify {
     }
 
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
-        let summary: serde_json::Value = serde_json::from_slice(&ctx.checkpoint("rectify").await?)?;
-        Ok(summary)
+        kinds::staged_summary(ctx, "rectify").await
     }
 }

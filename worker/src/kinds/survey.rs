@@ -227,15 +227,22 @@ async fn align(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     }
     let out = kinds::align::out_dir(ctx);
     let summary = kinds::align::align_folders(ctx, folders, &p.align, &out, 0.2).await?;
+    // Only the alignment's files: the evaluations land in the same folder later.
+    let files: Vec<String> = kinds::list_files(&out)?
+        .into_iter()
+        .filter(|f| !f.starts_with(&format!("{EVALUATION_DIR}/")))
+        .collect();
+    let checkpoint = kinds::stage_outputs(ctx, &out, Some(files.as_slice()), summary).await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&summary)?))
+    Ok(checkpoint)
 }
 
 /// The folder of the evaluations among the survey's outputs.
 const EVALUATION_DIR: &str = "evaluation";
 
 /// Each rectified capture against each static one; checkpoint: one entry per pair with the
-/// registration's verdict and the method's figures, and the files written.
+/// registration's verdict and the method's figures, and the files written (staged). Resumed
+/// on another worker, it runs `align` again for the inputs it compares.
 async fn evaluate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
     let out = kinds::align::out_dir(ctx);
@@ -258,9 +265,8 @@ async fn evaluate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .cloned()
         .collect();
     if statics.is_empty() {
-        return Ok(Bytes::from(serde_json::to_vec(&serde_json::json!({
-            "pairs": [], "files": []
-        }))?));
+        let none = serde_json::json!({ "pairs": [], "files": [] });
+        return kinds::stage_outputs(ctx, &out, Some(&[]), none).await;
     }
     ctx.log(format!(
         "comparing {} rectified captures with {} static ones",
@@ -303,8 +309,10 @@ async fn evaluate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             },
         )
         .await??;
+    let files: Vec<String> = serde_json::from_value(done["files"].clone())?;
+    let checkpoint = kinds::stage_outputs(ctx, &out, Some(files.as_slice()), done).await?;
     ctx.progress(1.0);
-    Ok(Bytes::from(serde_json::to_vec(&done)?))
+    Ok(checkpoint)
 }
 
 /// A capture name as one safe path component.
@@ -326,25 +334,20 @@ fn sanitize(name: &str) -> String {
 /// The file naming the survey's children among its artifacts.
 pub const SURVEY_FILE: &str = "survey.json";
 
+/// survey.json, then the files `align` and `evaluate` staged (on any worker: nothing is
+/// computed again).
 async fn publish(ctx: &StageContext) -> Result<Bytes, JobFailure> {
-    let out = kinds::align::out_dir(ctx);
-    if !out.exists() {
-        align(ctx).await?;
-    }
-    let evaluations: serde_json::Value = kinds::checkpoint_json(ctx, "evaluate").await?;
-    if !evaluations["pairs"].as_array().is_none_or(Vec::is_empty)
-        && !out.join(EVALUATION_DIR).exists()
-    {
-        evaluate(ctx).await?;
-    }
+    let evaluations: serde_json::Value = kinds::staged_summary(ctx, "evaluate").await?;
     let children = ctx.checkpoint("wait").await?;
     let doc: serde_json::Value = serde_json::from_slice(&children)?;
     let text = serde_json::to_vec_pretty(&serde_json::json!({
         "children": doc,
         "evaluations": evaluations["pairs"],
     }))?;
-    tokio::fs::write(out.join(SURVEY_FILE), text).await?;
-    kinds::publish_dir(ctx, &out).await
+    let survey = ctx
+        .publish_bytes(SURVEY_FILE, "application/json", Bytes::from(text))
+        .await?;
+    kinds::publish_stages(ctx, &["align", "evaluate"], vec![survey]).await
 }
 
 #[async_trait::async_trait]
@@ -380,8 +383,8 @@ impl JobKind for Survey {
 
     async fn finish(&self, ctx: &StageContext) -> Result<serde_json::Value, JobFailure> {
         let children: serde_json::Value = kinds::checkpoint_json(ctx, "wait").await?;
-        let alignment: serde_json::Value = kinds::checkpoint_json(ctx, "align").await?;
-        let evaluations: serde_json::Value = kinds::checkpoint_json(ctx, "evaluate").await?;
+        let alignment: serde_json::Value = kinds::staged_summary(ctx, "align").await?;
+        let evaluations: serde_json::Value = kinds::staged_summary(ctx, "evaluate").await?;
         Ok(serde_json::json!({
             "children": children,
             "alignment": alignment,

@@ -76,7 +76,9 @@ fn locate(err: &flyscan_pipeline::Error, root: &Path) -> (Option<String>, String
         E::Io { path, .. } | E::Invalid { path, .. } | E::Unsupported { path, .. } => {
             Some(path.as_path())
         }
-        E::Input { .. } | E::Internal(_) | E::RigNeeds { .. } | E::Config { .. } => None,
+        E::Input { .. } | E::Internal(_) | E::RigNeeds { .. } | E::Config { .. } | E::Cancelled => {
+            None
+        }
     };
     let rel = path
         .and_then(|p| p.strip_prefix(root).ok())

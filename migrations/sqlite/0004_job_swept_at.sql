@@ -1,0 +1,2 @@
+-- Finished jobs whose per-attempt objects the retention sweep removed (a retry clears it).
+ALTER TABLE jobs ADD COLUMN swept_at INTEGER;
