@@ -155,11 +155,24 @@ macro_rules! impl_retention {
                         Err(e) => return Err(e),
                     }
                 }
+                // Its uploads: those made for it, its archive, and those its files were
+                // made of; an object another capture's file also uses stays.
                 let upload_ids: Vec<(String,)> = sqlx::query_as(
-                    "SELECT id FROM uploads WHERE capture_id = $1 OR id = $2",
+                    "SELECT u.id FROM uploads u WHERE (u.capture_id = $1 OR u.id = $2 \
+                       OR u.object_key IN (SELECT object_key FROM capture_files WHERE capture_id = $1)) \
+                       AND NOT EXISTS (SELECT 1 FROM capture_files f \
+                         WHERE f.object_key = u.object_key AND f.capture_id <> $1)",
                 )
                 .bind(&sid)
                 .bind(opt_id(capture.archive_upload))
+                .fetch_all(&mut *tx)
+                .await?;
+                let shared: Vec<(String,)> = sqlx::query_as(
+                    "SELECT DISTINCT f.object_key FROM capture_files f \
+                     JOIN capture_files g ON g.object_key = f.object_key AND g.capture_id <> f.capture_id \
+                     WHERE f.capture_id = $1",
+                )
+                .bind(&sid)
                 .fetch_all(&mut *tx)
                 .await?;
                 let mut uploads = Vec::with_capacity(upload_ids.len());
@@ -176,8 +189,12 @@ macro_rules! impl_retention {
                     .execute(&mut *tx)
                     .await?;
                 tx.commit().await?;
-                let mut object_keys: Vec<String> =
-                    capture.files.iter().map(|f| f.object_key.clone()).collect();
+                let mut object_keys: Vec<String> = capture
+                    .files
+                    .iter()
+                    .map(|f| f.object_key.clone())
+                    .filter(|k| !shared.iter().any(|(s,)| s == k))
+                    .collect();
                 object_keys.sort();
                 object_keys.dedup();
                 Ok(CaptureDeleted {
