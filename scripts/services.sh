@@ -7,10 +7,16 @@
 #               repository)                            -> FLYSCAN_TEST_TUS_JS
 #   browser:    Debian's chromium and chromium-driver (apt) for the dashboard's browser test
 #                                                      -> FLYSCAN_TEST_CHROMEDRIVER, _CHROMIUM
+#   initdb:     PostgreSQL's server tools (initdb, pg_ctl) for the fault tests' private
+#               cluster, which they stop and start  -> FLYSCAN_TEST_PG_BIN
+#   tmpfs:      whether this run may mount a small tmpfs (root or CAP_SYS_ADMIN), the fault
+#               tests' full disk                     -> FLYSCAN_TEST_TMPFS=1
+#   deploy-validators: kubernetes-validate and check-jsonschema (pip, offline schemas) for
+#               deploy/'s manifests and compose file  -> on PATH
 # Services already given (the variables set beforehand) are used as they are. A service that
 # cannot be started makes the sourcing fail (after trying the others), unless the run opts
-# out of it by name: FLYSCAN_TEST_SKIP=postgres,s3,openapi-validator,tuspy,tus-js,browser
-# (or all).
+# out of it by name: FLYSCAN_TEST_SKIP=postgres,s3,openapi-validator,tuspy,tus-js,browser,
+# initdb,tmpfs,deploy-validators (or all).
 # An opted-out service is not started, and the tests needing it skip and record themselves
 # (tests/testenv: the one rule), so that scripts/test can count them on its last line.
 
@@ -172,6 +178,51 @@ if [ -z "${FLYSCAN_TEST_CHROMEDRIVER:-}" ] && _fs_wanted browser; then
     else
         _fs_unavailable browser "chromium or chromedriver unavailable"
     fi
+fi
+
+# Schema validators of deploy/ (tests/e2e/deploy_config.rs): Kubernetes' schemas ship inside
+# kubernetes-validate, the Compose specification inside check-jsonschema (no network at test time).
+if ! { command -v kubernetes-validate && command -v check-jsonschema; } >/dev/null 2>&1 &&
+    _fs_wanted deploy-validators; then
+    _fs_log "installing kubernetes-validate and check-jsonschema (pip)"
+    pip install -q kubernetes-validate check-jsonschema >/dev/null 2>&1 && hash -r ||
+        _fs_unavailable deploy-validators "could not install kubernetes-validate and check-jsonschema"
+fi
+
+# PostgreSQL's server tools for a private cluster (tests/e2e/faults: stopped and started
+# while the service runs, never the shared one); Debian's postgresql package has them.
+_fs_find_pg_bin() {
+    local bin
+    bin=$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n1)
+    if [ -z "$bin" ] && command -v pg_ctl >/dev/null 2>&1; then
+        bin=$(dirname "$(command -v pg_ctl)")
+    fi
+    [ -n "$bin" ] && [ -x "$bin/initdb" ] && [ -x "$bin/pg_ctl" ] && echo "$bin"
+}
+if [ -z "${FLYSCAN_TEST_PG_BIN:-}" ] && _fs_wanted initdb; then
+    if ! _fs_find_pg_bin >/dev/null; then
+        _fs_log "installing PostgreSQL's server tools (apt)"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql) \
+            >/dev/null 2>&1 || _fs_log "could not install PostgreSQL"
+    fi
+    if _fs_pg_bin=$(_fs_find_pg_bin); then
+        export FLYSCAN_TEST_PG_BIN="$_fs_pg_bin"
+        _fs_log "PostgreSQL server tools in $_fs_pg_bin"
+    else
+        _fs_unavailable initdb "initdb and pg_ctl not found"
+    fi
+fi
+# A size-limited tmpfs for the full-disk test: probed by mounting one (root or CAP_SYS_ADMIN).
+if [ -z "${FLYSCAN_TEST_TMPFS:-}" ] && _fs_wanted tmpfs; then
+    _fs_probe=$(mktemp -d)
+    if mount -t tmpfs -o size=1m tmpfs "$_fs_probe" 2>/dev/null; then
+        umount "$_fs_probe"
+        export FLYSCAN_TEST_TMPFS=1
+        _fs_log "tmpfs mounts allowed (full-disk test)"
+    else
+        _fs_unavailable tmpfs "this run cannot mount a tmpfs (needs root or CAP_SYS_ADMIN)"
+    fi
+    rmdir "$_fs_probe"
 fi
 
 if [ "${#_FS_FAILED[@]}" -gt 0 ]; then
