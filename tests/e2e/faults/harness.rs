@@ -205,7 +205,8 @@ pub fn simulate(dir: &Path, seed: u32) -> PathBuf {
     out
 }
 
-/// The files of a capture folder as capture paths (`frames/000000.jpg`), `truth/` left out.
+/// The files of a capture folder as capture paths (`frames/000000.jpg`), `truth/` and
+/// `preview.png` left out.
 pub fn capture_files(root: &Path) -> Vec<(String, PathBuf)> {
     fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, PathBuf)>) {
         let mut entries: Vec<_> = std::fs::read_dir(dir)
@@ -219,7 +220,8 @@ pub fn capture_files(root: &Path) -> Vec<(String, PathBuf)> {
                 .expect("inside")
                 .to_string_lossy()
                 .replace('\\', "/");
-            if rel == "truth" || rel.ends_with(".png") {
+            // The simulator's extras: the truth and a preview picture.
+            if rel == "truth" || rel == "preview.png" {
                 continue;
             }
             if path.is_dir() {

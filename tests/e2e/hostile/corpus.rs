@@ -30,7 +30,8 @@ pub struct Case {
     pub expect: Expect,
 }
 
-/// A copy of the base capture in `dir/<file>`, then `spoil` run on it.
+/// A copy of the base capture (its first [`FRAMES`] frames) in `dir/<name>`, then `spoil`
+/// run on it.
 fn variant(
     base: &Path,
     dir: &Path,
@@ -38,12 +39,24 @@ fn variant(
     expect: Expect,
     spoil: impl FnOnce(&Path),
 ) -> Case {
+    variant_with_frames(base, dir, name, expect, FRAMES, spoil)
+}
+
+/// [`variant`] keeping `frames` frames.
+fn variant_with_frames(
+    base: &Path,
+    dir: &Path,
+    name: &'static str,
+    expect: Expect,
+    frames: usize,
+    spoil: impl FnOnce(&Path),
+) -> Case {
     let folder: String = name
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
         .collect();
     let out = dir.join(folder);
-    copy_capture(base, &out);
+    copy_capture(base, &out, frames);
     spoil(&out);
     Case {
         name,
@@ -55,8 +68,9 @@ fn variant(
 /// Frames kept from the simulated capture (enough to validate, few to upload).
 pub const FRAMES: usize = 4;
 
-/// The simulated capture cut down to rig.json, scan.e57, frames.csv and its first frames.
-pub fn copy_capture(base: &Path, out: &Path) {
+/// The simulated capture cut down to rig.json, scan.e57, frames.csv and its first `frames`
+/// frames.
+pub fn copy_capture(base: &Path, out: &Path, frames: usize) {
     std::fs::create_dir_all(out.join("frames")).expect("mkdir");
     for f in ["rig.json", "scan.e57"] {
         std::fs::copy(base.join(f), out.join(f)).expect("copy");
@@ -64,7 +78,7 @@ pub fn copy_capture(base: &Path, out: &Path) {
     let csv = std::fs::read_to_string(base.join("frames.csv")).expect("frames.csv");
     let mut lines = csv.lines();
     let mut kept = vec![lines.next().expect("a header").to_owned()];
-    for line in lines.take(FRAMES) {
+    for line in lines.take(frames) {
         let file = line.split(',').nth(1).expect("a file column");
         std::fs::copy(base.join(file), out.join(file)).expect("copy a frame");
         kept.push(line.to_owned());
@@ -281,18 +295,26 @@ pub fn folder_cases(base: &Path, dir: &Path) -> Vec<Case> {
     cases.push(variant(
         base,
         dir,
-        "ply: NaN and Inf coordinates",
+        "ply: NaN and Inf coordinates (binary)",
         Refused,
         |d| {
             let (t0, t1) = frame_span(d);
-            let b = ascii_ply(200, |i| {
+            let n = 300;
+            let mut b = format!(
+                "ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty double x\n\
+                 property double y\nproperty double z\nproperty double time\nend_header\n"
+            )
+            .into_bytes();
+            for i in 0..n {
                 let x = match i % 3 {
-                    0 => "nan".to_owned(),
-                    1 => "inf".to_owned(),
-                    _ => format!("{}", i as f64 * 0.01),
+                    0 => f64::NAN,
+                    1 => f64::INFINITY,
+                    _ => i as f64 * 0.01,
                 };
-                format!("{x} 1 2 {}", t0 + (t1 - t0) * i as f64 / 200.0)
-            });
+                for v in [x, 1.0, 2.0, t0 + (t1 - t0) * i as f64 / n as f64] {
+                    b.extend_from_slice(&v.to_le_bytes());
+                }
+            }
             replace_scan(d, "scan.ply", &b)
         },
     ));
@@ -341,11 +363,13 @@ pub fn folder_cases(base: &Path, dir: &Path) -> Vec<Case> {
             replace_scan(d, "scan.ptx", b.as_bytes())
         },
     ));
-    cases.push(variant(
+    // All the frames, so that they span the scan and a rectification gets to decode them.
+    cases.push(variant_with_frames(
         base,
         dir,
         "jpeg frames claim 65000x32500 (rig without camera)",
         Accepted,
+        usize::MAX,
         |d| {
             // Without a camera in rig.json the panorama's size is read from the frames:
             // every header agrees on a 2:1 size of 2.1 G pixels, which only decoding refuses.
@@ -401,8 +425,14 @@ pub fn folder_cases(base: &Path, dir: &Path) -> Vec<Case> {
         "frames.csv names missing files",
         Refused,
         |d| {
+            // A row after the last, in time, for a file that was never uploaded.
             let (mut csv, _) = first_frame(d);
-            csv.push_str("99,frames/999999.jpg,1000.0,0.01\n");
+            let last: f64 = csv
+                .lines()
+                .last()
+                .and_then(|row| row.split(',').nth(2)?.trim().parse().ok())
+                .expect("a time");
+            csv.push_str(&format!("99,frames/999999.jpg,{},0.01\n", last + 0.0625));
             std::fs::write(d.join("frames.csv"), csv).expect("write")
         },
     ));
@@ -458,7 +488,7 @@ fn tar_with(path: &Path, files: &[(String, Vec<u8>)], tail: &[u8]) {
 pub fn archive_cases(base: &Path, dir: &Path) -> Vec<Case> {
     use Expect::*;
     let small = dir.join("archive-base");
-    copy_capture(base, &small);
+    copy_capture(base, &small, FRAMES);
     let files = capture_entries(&small);
     let with = |extra: Vec<(String, Vec<u8>)>| {
         let mut all = files.clone();

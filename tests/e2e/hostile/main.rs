@@ -217,7 +217,7 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
         let mut rectified = String::new();
         if case.expect == Expect::Accepted
             && !outcome.refused()
-            && !case.name.starts_with("control")
+            && !case.name.contains("control")
             && let Some(capture) = &capture
         {
             // The readers accept it: a rectification must still end cleanly.
