@@ -74,6 +74,23 @@ fn random_file(path: &Path, len: usize, seed: u64) {
     std::fs::write(path, bytes).expect("write the file");
 }
 
+/// The server's offset of an upload (tus HEAD), asked again after a network error: a server
+/// that refused a PATCH before reading its body closes that connection, and the client may
+/// try to reuse it once.
+async fn offset_of(client: &Client, id: uuid::Uuid) -> u64 {
+    let mut tries = 0;
+    loop {
+        match client.upload_offset(id).await {
+            Ok(offset) => return offset,
+            Err(e) if e.is_network() && tries < 5 => {
+                tries += 1;
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            Err(e) => panic!("HEAD of upload {id}: {e}"),
+        }
+    }
+}
+
 fn rectify(capture: uuid::Uuid) -> JobCreate {
     JobCreate {
         kind: "rectify".into(),
@@ -129,6 +146,7 @@ async fn a_worker_killed_mid_job_is_replaced_and_the_result_is_unchanged() {
     .await;
     assert_eq!(running.attempts, 1, "{running:#?}");
     first.kill9();
+    let killed = std::time::Instant::now();
     let second = start_worker(&setup, &dir.path().join("w2"), None, &logs, "worker2");
     let done = wait_job(&client, job.id, Duration::from_secs(240), ended).await;
     assert_eq!(
@@ -140,6 +158,12 @@ async fn a_worker_killed_mid_job_is_replaced_and_the_result_is_unchanged() {
     assert_eq!(
         done.attempts, 2,
         "one attempt killed, one finished: {done:#?}"
+    );
+    eprintln!(
+        "worker killed at {:.0}% of the job; succeeded {:.1} s later on attempt {}",
+        running.progress * 100.0,
+        killed.elapsed().as_secs_f64(),
+        done.attempts
     );
     let disturbed = artifacts(&client, job.id, &dir.path().join("disturbed")).await;
 
@@ -256,10 +280,7 @@ async fn server_killed_mid_upload(setup: Setup, dir: &Path) {
     );
 
     let server = start_server(&setup, addr, &data, &logs, "server-restarted");
-    let after = client
-        .upload_offset(id)
-        .await
-        .expect("HEAD after the restart");
+    let after = offset_of(&client, id).await;
     assert!(
         after >= before && after as usize <= sent,
         "offset {after} after the restart, {before} acknowledged before, {sent} sent\n{}",
@@ -340,32 +361,36 @@ async fn postgres_restarted_mid_job_the_service_recovers_by_itself() {
     .await;
 
     pg.stop_now();
-    // Meanwhile: the server stays up and answers 503 (retryable), readiness included.
+    let stopped = std::time::Instant::now();
+    // Meanwhile: the server stays up and answers 503 (retryable), readiness included (each
+    // answer waits out the pool's 10 s acquire timeout: asked at once).
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let ready = client.ready().await;
+    let (ready, refused, listed) = tokio::join!(
+        client.ready(),
+        client.create_upload(10, Some("late.bin"), None),
+        client.job(job.id)
+    );
     assert_eq!(
         ready.as_ref().err().and_then(status_of),
         Some(503),
         "readyz with the database down: {ready:?}"
     );
-    let refused = client.create_upload(10, Some("late.bin"), None).await;
     match &refused {
         Err(ClientError::Problem(p)) => {
             assert_eq!((p.status, p.retryable), (503, true), "{p:?}")
         }
         other => panic!("an upload with the database down: {other:?}"),
     }
-    let listed = client.job(job.id).await;
     assert_eq!(
         listed.as_ref().err().and_then(status_of),
         Some(503),
         "{listed:?}"
     );
-    tokio::time::sleep(Duration::from_secs(2)).await;
     assert!(server.alive(), "the server survived\n{}", server.tail());
     assert!(worker.alive(), "the worker survived\n{}", worker.tail());
 
     pg.start_again();
+    let outage = stopped.elapsed();
     // It recovers by itself: ready again, uploads accepted, the job completes.
     let deadline = std::time::Instant::now() + Duration::from_secs(30);
     while client.ready().await.is_err() {
@@ -376,6 +401,11 @@ async fn postgres_restarted_mid_job_the_service_recovers_by_itself() {
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
+    eprintln!(
+        "PostgreSQL down {:.1} s; the server ready again {:.1} s after its restart",
+        outage.as_secs_f64(),
+        (stopped.elapsed() - outage).as_secs_f64()
+    );
     let late_dir = dir.path().join("late");
     std::fs::create_dir_all(&late_dir).expect("dir");
     let late = late_dir.join("late.bin");
@@ -403,6 +433,10 @@ async fn postgres_restarted_mid_job_the_service_recovers_by_itself() {
     .await;
     assert_eq!(validated.state, JobState::Succeeded, "{validated:#?}");
     assert!(server.alive() && worker.alive(), "no process restarted");
+    eprintln!(
+        "the job succeeded on attempt {} of {}",
+        done.attempts, done.max_attempts
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -551,7 +585,7 @@ async fn a_full_disk_answers_507_fails_the_attempt_and_recovers() {
         "a write into a full disk: {full:?}\n{}",
         server.tail()
     );
-    let offset = client.upload_offset(id).await.expect("HEAD");
+    let offset = offset_of(&client, id).await;
     assert_eq!(offset, 0, "nothing of the refused PATCH is acknowledged");
     std::fs::remove_file(&filler).expect("give the space back");
     let info = client
@@ -596,4 +630,8 @@ async fn a_full_disk_answers_507_fails_the_attempt_and_recovers() {
         tails(&[&server, &worker])
     );
     assert!(done.attempts >= 2, "{done:#?}");
+    eprintln!(
+        "full scratch disk: attempt 1 failed `{}` ({}); succeeded on attempt {}",
+        error.code, error.message, done.attempts
+    );
 }
