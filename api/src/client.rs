@@ -294,13 +294,26 @@ impl Client {
             }
         };
         let mut file = tokio::fs::File::open(path).await.map_err(io)?;
-        let mut offset = match options.resume {
-            Some(id) => self.upload_offset(id).await?,
-            None => 0,
-        };
-        progress(offset, length);
         let chunk_size = options.chunk_size.max(1);
         let mut failures = 0u32;
+        // Resuming starts from the server's offset, asked again after a failure like any
+        // chunk (the server may be restarting, or have closed a connection the pool reuses).
+        let mut offset = match options.resume {
+            Some(id) => loop {
+                match self.upload_offset(id).await {
+                    Ok(offset) => break offset,
+                    Err(error) if failures < options.max_retries && resumable(&error) => {
+                        failures += 1;
+                        tracing::warn!(%error, "upload offset unknown; asking again");
+                        tokio::time::sleep(retry_delay(options, failures)).await;
+                    }
+                    Err(error) => return Err(error),
+                }
+            },
+            None => 0,
+        };
+        failures = 0;
+        progress(offset, length);
         while offset < length {
             let want =
                 usize::try_from((length - offset).min(chunk_size as u64)).unwrap_or(chunk_size);
@@ -322,10 +335,7 @@ impl Client {
                 }
                 Err(error) if failures < options.max_retries && resumable(&error) => {
                     failures += 1;
-                    let delay = options
-                        .retry_delay
-                        .saturating_mul(1 << failures.min(5))
-                        .min(Duration::from_secs(10));
+                    let delay = retry_delay(options, failures);
                     tracing::warn!(%error, ?delay, offset, "upload chunk failed; resuming");
                     tokio::time::sleep(delay).await;
                     // The server may have stored part of the chunk: go on from its offset.
@@ -668,6 +678,14 @@ impl Client {
         self.json(self.http.get(format!("{}/readyz", self.base)))
             .await
     }
+}
+
+/// The wait before retry number `failures` of an upload: `retry_delay` doubling, at most 10 s.
+fn retry_delay(options: &UploadOptions, failures: u32) -> Duration {
+    options
+        .retry_delay
+        .saturating_mul(1 << failures.min(5))
+        .min(Duration::from_secs(10))
 }
 
 /// Whether an upload failure is worth resuming after (network, 5xx, offset conflict,
