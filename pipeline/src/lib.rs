@@ -29,6 +29,7 @@ pub mod formats;
 pub mod frames;
 pub mod geometry;
 pub mod landmarks;
+pub mod lod;
 pub mod motion;
 pub mod outputs;
 pub mod rectify;

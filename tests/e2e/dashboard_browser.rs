@@ -3,7 +3,10 @@
 //! uploads a tiny simulated capture through the page (an archive, with tus), starts its
 //! rectification and watches it reach `succeeded` live, the stage changing on screen without
 //! a reload; the results (files, pictures) appear; a viewer sees the jobs but no upload or
-//! cancel control; another project's token sees none of them. Screenshots of every page are
+//! cancel control; another project's token sees none of them. The 3D viewer opens the job's
+//! rectified cloud from its level-of-detail files (a node fetched by HTTP Range is exactly its
+//! bytes of the file), draws points on a WebGL canvas, toggles to the raw cloud and another
+//! colour, and a click on a drawn point shows its coordinates. Screenshots of every page are
 //! written under the target folder (`CARGO_TARGET_TMPDIR/dashboard/`).
 //!
 //! Needs chromedriver and Chromium (`scripts/services.sh` installs Debian's `chromium` and
@@ -15,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use fantoccini::actions::{InputSource, MOUSE_BUTTON_LEFT, MouseActions, PointerAction};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::json;
 
@@ -142,6 +146,158 @@ async fn sign_in(client: &Client, base: &str, secret: &str) {
     );
     let cookies = eval(client, "return document.cookie;").await;
     assert_eq!(cookies, json!(""), "no cookie is set");
+}
+
+/// The share of the viewer's canvas that is not background, and the mean colour of the rest.
+const CANVAS_PIXELS: &str = r#"
+const c = document.getElementById('viewer-canvas');
+const t = document.createElement('canvas');
+t.width = c.width; t.height = c.height;
+const g = t.getContext('2d');
+g.drawImage(c, 0, 0);
+const d = g.getImageData(0, 0, t.width, t.height).data;
+let lit = 0, r = 0, gr = 0, b = 0;
+for (let i = 0; i < d.length; i += 4) {
+  if (Math.abs(d[i] - 16) + Math.abs(d[i + 1] - 22) + Math.abs(d[i + 2] - 29) > 24) {
+    lit += 1; r += d[i]; gr += d[i + 1]; b += d[i + 2];
+  }
+}
+return [lit / (d.length / 4), [r / Math.max(lit, 1), gr / Math.max(lit, 1), b / Math.max(lit, 1)]];
+"#;
+
+/// Fetches the cloud's index, the whole data file and one node by a Range request, as the
+/// viewer does: [status, content-range, node bytes equal to the file's span, point counts add
+/// up, node spans tile the file].
+const RANGE_CHECK: &str = r#"
+const done = arguments[arguments.length - 1];
+const job = arguments[0];
+(async () => {
+  const h = { Authorization: 'Bearer ' + sessionStorage.getItem('flyscan.token') };
+  const base = `/v1/jobs/${job}/artifacts/viewer%2Frectified.lod`;
+  const index = await (await fetch(base + '.json', { headers: h })).json();
+  const whole = new Uint8Array(await (await fetch(base + '.bin', { headers: h })).arrayBuffer());
+  const n = index.nodes[index.nodes.length - 1];
+  const r = await fetch(base + '.bin', { headers: { ...h, Range: `bytes=${n.offset}-${n.offset + n.length - 1}` } });
+  const part = new Uint8Array(await r.arrayBuffer());
+  const same = part.length === n.length && part.every((v, i) => v === whole[n.offset + i]);
+  const points = index.nodes.reduce((s, x) => s + x.points, 0) === index.points;
+  const tiles = index.nodes.reduce((s, x) => s + x.length, 0) === whole.length;
+  return [r.status, r.headers.get('content-range'), same, points, tiles, index.nodes.length];
+})().then(done, (e) => done(String(e)));
+"#;
+
+/// The viewer on the job's results: opens, draws, toggles, picks (about ten seconds).
+async fn viewer(client: &Client, job_id: &str, shots: &Path) {
+    let started = Instant::now();
+    let range = client
+        .execute_async(RANGE_CHECK, vec![json!(job_id)])
+        .await
+        .expect("the range check runs");
+    let expected_range = json!([206, range[1].clone(), true, true, true, range[5].clone()]);
+    assert_eq!(range, expected_range, "a node's Range request: {range}");
+    assert!(
+        range[1].as_str().is_some_and(|r| r.starts_with("bytes ")),
+        "{range}"
+    );
+    wait_for(
+        client,
+        "return !!document.getElementById('view-3d');",
+        Duration::from_secs(10),
+        "the View in 3D link",
+    )
+    .await;
+    eval(client, "document.getElementById('view-3d').click(); return true;").await;
+    let complete = "const s = document.getElementById('viewer-status'); return !!s && s.dataset.state === 'complete' && Number(s.dataset.points) > 0;";
+    wait_for(client, complete, Duration::from_secs(30), "the rectified cloud drawn").await;
+    // Let the last frame land on the canvas.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let rectified = eval(client, CANVAS_PIXELS).await;
+    let share = rectified[0].as_f64().unwrap_or(0.0);
+    assert!(share > 0.03, "only {share} of the canvas shows points");
+    assert_eq!(
+        eval(client, "return document.getElementById('viewer-mode-error').disabled;").await,
+        json!(true),
+        "a cloud without per-point error greys that colour out"
+    );
+    screenshot(client, shots, "10-viewer-rectified").await;
+
+    // The raw cloud, coloured by time.
+    eval(client, "document.getElementById('viewer-cloud-raw').click(); return true;").await;
+    wait_for(
+        client,
+        &format!("return document.getElementById('viewer-cloud-raw').checked && document.getElementById('viewer-status').textContent.includes(' of ') && (() => {{ {complete} }})();"),
+        Duration::from_secs(30),
+        "the raw cloud drawn",
+    )
+    .await;
+    let before = eval(client, CANVAS_PIXELS).await;
+    eval(client, "document.getElementById('viewer-mode-time').click(); return true;").await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let after = eval(client, CANVAS_PIXELS).await;
+    assert!(after[0].as_f64().unwrap_or(0.0) > 0.03, "raw: {after}");
+    let colour_moved: f64 = (0..3)
+        .map(|k| (before[1][k].as_f64().unwrap_or(0.0) - after[1][k].as_f64().unwrap_or(0.0)).abs())
+        .sum();
+    assert!(colour_moved > 10.0, "colouring by time changed nothing: {before} {after}");
+    screenshot(client, shots, "11-viewer-raw-time").await;
+
+    // A click on a drawn point (the lit pixel nearest the canvas's centre) shows it.
+    let spot = eval(
+        client,
+        r#"
+const c = document.getElementById('viewer-canvas');
+c.scrollIntoView({ block: 'center' });
+const g = c.getContext('webgl2') || c.getContext('webgl');
+const w = g.drawingBufferWidth, h = g.drawingBufferHeight;
+const d = new Uint8Array(w * h * 4);
+g.readPixels(0, 0, w, h, g.RGBA, g.UNSIGNED_BYTE, d);
+let best = null;
+for (let y = 0; y < h; y += 1) for (let x = 0; x < w; x += 1) {
+  const i = 4 * (y * w + x);
+  if (Math.abs(d[i] - 16) + Math.abs(d[i + 1] - 22) + Math.abs(d[i + 2] - 29) <= 24) continue;
+  const dist = Math.hypot(x - w / 2, y - h / 2);
+  if (!best || dist < best[2]) best = [x, h - 1 - y, dist];
+}
+const r = c.getBoundingClientRect();
+return best && [r.left + best[0] * r.width / w, r.top + best[1] * r.height / h];
+"#,
+    )
+    .await;
+    let (x, y) = (
+        spot[0].as_f64().expect("a lit pixel"),
+        spot[1].as_f64().expect("a lit pixel"),
+    );
+    let click = MouseActions::new("mouse".into())
+        .then(PointerAction::MoveTo {
+            duration: None,
+            x: x.round(),
+            y: y.round(),
+        })
+        .then(PointerAction::Down {
+            button: MOUSE_BUTTON_LEFT,
+        })
+        .then(PointerAction::Up {
+            button: MOUSE_BUTTON_LEFT,
+        });
+    client.perform_actions(click).await.expect("click the point");
+    wait_for(
+        client,
+        "return !!document.getElementById('viewer-pick').dataset.picked;",
+        Duration::from_secs(5),
+        "the picked point's coordinates",
+    )
+    .await;
+    let picked = eval(
+        client,
+        "return [JSON.parse(document.getElementById('viewer-pick').dataset.picked), document.getElementById('viewer-pick').textContent];",
+    )
+    .await;
+    let xyz: Vec<f64> = serde_json::from_value(picked[0].clone()).expect("three coordinates");
+    assert!(xyz.len() == 3 && xyz.iter().all(|v| v.is_finite()), "{picked}");
+    let text = picked[1].as_str().unwrap_or_default();
+    assert!(text.contains(&format!("x {:.3} m", xyz[0])), "{text}");
+    screenshot(client, shots, "12-viewer-picked").await;
+    eprintln!("viewer checks: {:.1} s", started.elapsed().as_secs_f64());
 }
 
 fn chromium() -> Option<(String, String)> {
@@ -413,6 +569,7 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
         .await;
     }
     screenshot(&client, &shots, "05-job-succeeded").await;
+    viewer(&client, &job_id, &shots).await;
     client
         .goto(&format!("{base}/#/jobs"))
         .await

@@ -1,7 +1,8 @@
 //! The service end to end, across processes, as a survey company runs it: `flyscan demo` on
 //! the embedded default (SQLite + local folder), and the scale-out shape — `flyscan serve
 //! --workers 0`, two `flyscan worker` processes, PostgreSQL and S3 (moto) — each compared
-//! with `flyscan rectify` run locally on the same capture: the same metrics.
+//! with `flyscan rectify` run locally on the same capture: the same metrics; there, the 3D
+//! viewer's files of the rectified and raw clouds are served node by node by Range requests.
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -239,9 +240,92 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
         finished("validate") > 0,
         "no validate stage durations in\n{metrics}"
     );
+    viewer_nodes_by_range(addr, &token, &results);
     let service = medians(&results, &capture);
     let local = rectify_locally(&capture, &dir.path().join("local"));
     assert_same(service, local);
+}
+
+/// A plain HTTP/1.0 GET with `token` and extra header lines: the status line and headers, and
+/// the body's bytes.
+fn http_get_bytes(
+    addr: std::net::SocketAddr,
+    path: &str,
+    token: &str,
+    extra: &str,
+) -> (String, Vec<u8>) {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).expect("connect");
+    write!(
+        stream,
+        "GET {path} HTTP/1.0\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\n{extra}\r\n"
+    )
+    .expect("send");
+    let mut bytes = Vec::new();
+    stream.read_to_end(&mut bytes).expect("read");
+    let split = bytes
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("an HTTP answer");
+    let head = String::from_utf8_lossy(&bytes[..split]).into_owned();
+    (head, bytes[split + 4..].to_vec())
+}
+
+/// The rectify job's viewer files (downloaded by `submit` into `results/viewer/`) decode as
+/// the octree of the whole cloud, and a Range request for a node returns exactly its bytes of
+/// the data file, from the object store behind the server (S3 here).
+fn viewer_nodes_by_range(addr: std::net::SocketAddr, token: &str, results: &Path) {
+    use flyscan_pipeline::lod::{LodIndex, decode_node};
+    let (head, body) = http_get_bytes(addr, "/v1/jobs?kind=rectify", token, "");
+    assert!(head.contains(" 200 "), "{head}");
+    let list: serde_json::Value = serde_json::from_slice(&body).expect("a job list");
+    let job = list["jobs"][0]["id"].as_str().expect("the rectify job");
+    let points_out = list["jobs"][0]["result"]["points_out"].as_u64();
+    for cloud in ["rectified", "raw"] {
+        let index: LodIndex = serde_json::from_slice(
+            &std::fs::read(results.join(format!("viewer/{cloud}.lod.json"))).expect("the index"),
+        )
+        .expect("a viewer index");
+        let data = std::fs::read(results.join("viewer").join(&index.data)).expect("the data");
+        assert_eq!(
+            index.nodes.iter().map(|n| n.points).sum::<u64>(),
+            index.points
+        );
+        if cloud == "rectified" {
+            assert_eq!(Some(index.points), points_out, "every rectified point once");
+        }
+        let mut decoded = 0;
+        for (k, node) in index.nodes.iter().enumerate() {
+            let span = &data[node.offset as usize..(node.offset + node.length) as usize];
+            let record = decode_node(&index, node, span).expect("a node decodes");
+            decoded += record.points.len() as u64;
+            // The first, a middle and the last node through the API by Range.
+            if k == 0 || k == index.nodes.len() / 2 || k + 1 == index.nodes.len() {
+                let (head, body) = http_get_bytes(
+                    addr,
+                    &format!("/v1/jobs/{job}/artifacts/viewer%2F{cloud}.lod.bin"),
+                    token,
+                    &format!(
+                        "Range: bytes={}-{}\r\n",
+                        node.offset,
+                        node.offset + node.length - 1
+                    ),
+                );
+                assert!(head.contains(" 206 "), "{head}");
+                assert!(
+                    head.to_ascii_lowercase().contains(&format!(
+                        "content-range: bytes {}-{}/{}",
+                        node.offset,
+                        node.offset + node.length - 1,
+                        data.len()
+                    )),
+                    "{head}"
+                );
+                assert!(body == span, "node {k} of {cloud}: the range is not its bytes");
+            }
+        }
+        assert_eq!(decoded, index.points);
+    }
 }
 
 /// The operator credential the scale-out servers are started with: the queue's figures in

@@ -1,12 +1,13 @@
 // The dashboard's shell: signing in (the token is checked with GET /v1/me, which also gives
 // the role that decides which controls are shown), the hash routes (#/jobs, #/jobs/<id>,
-// #/upload) and the live-stream indicator.
+// #/upload, #/view/<job id>) and the live-stream indicator.
 
 import { ApiError, json, setToken, token } from "./api.js";
 import * as events from "./events.js";
 import { showJobs } from "./jobs.js";
 import { showJob } from "./job.js";
 import { showUpload } from "./upload.js";
+import { showViewer } from "./viewer.js";
 import { session } from "./session.js";
 
 const $ = (id) => document.getElementById(id);
@@ -64,6 +65,7 @@ function route() {
     link.toggleAttribute("aria-current", link.dataset.nav === (page || "jobs"));
   }
   if (page === "jobs" && id) teardown = showJob(view, id);
+  else if (page === "view" && id) teardown = showViewer(view, id);
   else if (page === "upload") teardown = showUpload(view);
   else teardown = showJobs(view);
 }

@@ -8,6 +8,7 @@ import * as events from "./events.js";
 import { captureNames } from "./captures.js";
 import { collectWarnings, duration, el, percent, progressBar, shortId, stateBadge, time } from "./format.js";
 import { showResults } from "./results.js";
+import { addViewerLink } from "./viewer.js";
 import { session } from "./session.js";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
@@ -35,6 +36,7 @@ export function showJob(view, id) {
   );
   const log = el("pre", { class: "log", id: "job-log", tabindex: "0", "aria-label": "Job log" });
   const follow = el("input", { type: "checkbox", id: "log-follow", checked: true });
+  const viewerLink = el("div", { id: "job-viewer-link" });
   const results = el("div", { id: "job-results" });
 
   view.append(
@@ -51,6 +53,7 @@ export function showJob(view, id) {
     ),
     warningsCard,
     childrenCard,
+    viewerLink,
     results,
     el(
       "section",
@@ -124,6 +127,7 @@ export function showJob(view, id) {
     setWarnings(found);
     if (job.state === "succeeded" && !resultsShown) {
       resultsShown = true;
+      addViewerLink(viewerLink, job);
       showResults(results, job, setWarnings);
     }
   }

@@ -5,6 +5,8 @@
 //! survey holding a static ground capture aligns it with the rectified one and measures the
 //! rectification against it, and `evaluate` does the same without a truth; a failed child
 //! fails its survey with the child's reason, and cancelling a survey cancels its children.
+//! Each rectification publishes the 3D viewer's files of its raw and rectified cloud, the
+//! survey those of its merged cloud.
 #![allow(clippy::unwrap_used)]
 
 use flyscan_pipeline::capture::Capture as PipelineCapture;
@@ -207,6 +209,27 @@ async fn artifact_bytes(env: &Env, job: JobId, name: &str) -> Vec<u8> {
     bytes.to_vec()
 }
 
+/// A job's viewer files of `cloud` are published, and every node of the index decodes from
+/// its span of the data file (with `points` in all, when given).
+async fn viewer_files(env: &Env, job: JobId, cloud: &str, points: Option<u64>) {
+    use flyscan_pipeline::lod::{LodIndex, decode_node};
+    let index: LodIndex = serde_json::from_slice(
+        &artifact_bytes(env, job, &format!("viewer/{cloud}.lod.json")).await,
+    )
+    .unwrap();
+    let data = artifact_bytes(env, job, &format!("viewer/{}", index.data)).await;
+    let mut decoded = 0u64;
+    for node in &index.nodes {
+        let span = &data[node.offset as usize..(node.offset + node.length) as usize];
+        decoded += decode_node(&index, node, span).unwrap().points.len() as u64;
+    }
+    assert_eq!(decoded, index.points, "{cloud} of {job}");
+    assert!(index.points > 1000, "{cloud}: {} points", index.points);
+    if let Some(points) = points {
+        assert_eq!(index.points, points, "{cloud}: every point once");
+    }
+}
+
 fn artifact_names(artifacts: &[Artifact]) -> Vec<&str> {
     artifacts.iter().map(|a| a.name.as_str()).collect()
 }
@@ -368,6 +391,13 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
         "survey.json",
     ] {
         assert!(names.contains(&f), "{f} missing from {names:?}");
+    }
+    // The 3D viewer's files: the merged cloud's, and each rectification's raw and rectified.
+    viewer_files(&env, survey.id, "merged", None).await;
+    for child in &children {
+        let points_out = child.result.as_ref().unwrap()["points_out"].as_u64();
+        viewer_files(&env, child.id, "rectified", points_out).await;
+        viewer_files(&env, child.id, "raw", None).await;
     }
     let truth = truth_between(&sims().root.join("a1"), &sims().root.join("a2"));
     let found = second_transform(&artifact_bytes(&env, survey.id, "transforms.json").await);

@@ -4,7 +4,8 @@
 //! `{"captures": [static capture ids], "jobs": [succeeded rectify job ids], "voxel"?, "route"?,
 //! "config"?}`; the inputs are the captures then the jobs, the first is the frame. Stage
 //! `align` downloads every input into the scratch folder and writes merged.e57,
-//! transforms.json, diagnostics.json and top_view.png; stage `publish` makes them artifacts.
+//! transforms.json, diagnostics.json, top_view.png and the 3D viewer's files of the merged
+//! cloud (`viewer/merged.lod.*`); stage `publish` makes them artifacts.
 //! [`align_folders`] is shared with the last step of a `survey`.
 
 use crate::kinds;
@@ -83,6 +84,9 @@ pub(crate) async fn align_folders(
                 },
             )?
             .into_result()?;
+            let merged = align::output::merged_scan(&run.inputs, &run.alignment, voxel);
+            kinds::write_views(&out, &[("merged", &merged)])?;
+            drop(merged);
             let scans: Vec<serde_json::Value> = run
                 .inputs
                 .iter()

@@ -308,6 +308,26 @@ pub(crate) async fn publish_dir(ctx: &StageContext, dir: &Path) -> Result<Bytes,
     publish_files(ctx, dir, &files).await
 }
 
+/// The folder of an output folder that holds the 3D viewer's level-of-detail files
+/// (`viewer/<cloud>.lod.json` and `.lod.bin`, [`flyscan_pipeline::lod`]).
+pub(crate) const VIEWER_DIR: &str = "viewer";
+
+/// Writes the viewer's files of each named cloud into `out/viewer/`, so the dashboard opens
+/// them by HTTP Range without downloading a whole cloud.
+pub(crate) fn write_views(
+    out: &Path,
+    clouds: &[(&str, &flyscan_pipeline::scan::Scan)],
+) -> Result<(), JobFailure> {
+    let config = flyscan_pipeline::lod::LodConfig::default();
+    for (stem, scan) in clouds {
+        if scan.is_empty() {
+            continue;
+        }
+        flyscan_pipeline::lod::write_lod_files(&out.join(VIEWER_DIR), stem, scan, None, &config)?;
+    }
+    Ok(())
+}
+
 /// A stage's checkpoint read back as JSON.
 pub(crate) async fn checkpoint_json<T: DeserializeOwned>(
     ctx: &StageContext,

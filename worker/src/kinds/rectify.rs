@@ -3,7 +3,8 @@
 //! `flyscan rectify --config` reads it) and `"baselines": true`. Stage `rectify` downloads the
 //! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
 //! pool and writes the output folder exactly as `flyscan rectify` does; stage `publish` uploads
-//! every output file as an artifact. Both are idempotent: a rerun replaces what an earlier
+//! every output file as an artifact, with the 3D viewer's level-of-detail files of the raw and
+//! the rectified cloud (`viewer/raw.lod.*`, `viewer/rectified.lod.*`). Both are idempotent: a rerun replaces what an earlier
 //! attempt left. When the capture admits no solution, stage `rectify` publishes the folder
 //! that says so (report.html with the verdict, diagnostics.json) and fails the job with code
 //! `no_solution` and the reason.
@@ -95,6 +96,11 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     },
                     true,
                 )?;
+                let raw = flyscan_pipeline::lod::raw_view(
+                    &capture.scan,
+                    &output.extrinsic_camera_scanner,
+                );
+                kinds::write_views(&out, &[("rectified", &output.rectified), ("raw", &raw)])?;
                 Ok(Ok(serde_json::json!({
                     "points_in": output.rectify.points_in,
                     "points_out": output.rectify.points_out,
