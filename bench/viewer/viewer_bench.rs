@@ -103,7 +103,10 @@ async fn publish(data: &Path, dir: &Path, files: &[&str]) -> (String, String) {
         let bytes = std::fs::read(&path).expect("read an output");
         use sha2::Digest;
         let sha256 = hex::encode(sha2::Sha256::digest(&bytes));
-        let key = format!("jobs/{}/a{}/artifacts/viewer/{name}", job.id, attempt.attempt);
+        let key = format!(
+            "jobs/{}/a{}/artifacts/viewer/{name}",
+            job.id, attempt.attempt
+        );
         blobs.put_file(&key, &path).await.expect("put");
         store
             .artifact_put(ArtifactPut {
@@ -187,7 +190,9 @@ async fn main() {
     let index = write_lod_files(&out, "rectified", &cloud, None, &LodConfig::default())
         .expect("the LOD files");
     let build_s = built.elapsed().as_secs_f64();
-    let data_bytes = std::fs::metadata(out.join(&index.data)).expect("data").len();
+    let data_bytes = std::fs::metadata(out.join(&index.data))
+        .expect("data")
+        .len();
     let depth = index.nodes.iter().map(|n| n.level).max().unwrap_or(0);
     drop(cloud);
 
@@ -196,7 +201,14 @@ async fn main() {
     let port = free_port();
     let mut children = Kill(vec![
         Command::new(flyscan_bin())
-            .args(["serve", "--workers", "0", "--listen", &format!("127.0.0.1:{port}"), "--data"])
+            .args([
+                "serve",
+                "--workers",
+                "0",
+                "--listen",
+                &format!("127.0.0.1:{port}"),
+                "--data",
+            ])
             .arg(&data)
             .env("RUST_LOG", "warn")
             .env_remove("DATABASE_URL")
@@ -207,8 +219,10 @@ async fn main() {
     ]);
     wait_listening(port);
     let driver_port = free_port();
-    let driver = std::env::var("FLYSCAN_TEST_CHROMEDRIVER").unwrap_or_else(|_| "chromedriver".into());
-    let chromium = std::env::var("FLYSCAN_TEST_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
+    let driver =
+        std::env::var("FLYSCAN_TEST_CHROMEDRIVER").unwrap_or_else(|_| "chromedriver".into());
+    let chromium =
+        std::env::var("FLYSCAN_TEST_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
     children.0.push(
         Command::new(driver)
             .arg(format!("--port={driver_port}"))
@@ -230,7 +244,10 @@ async fn main() {
         .expect("sign in");
     let mut rows = Vec::new();
     for run in 0..runs {
-        client.goto(&format!("{base}/#/view/{job}")).await.expect("the viewer");
+        client
+            .goto(&format!("{base}/#/view/{job}"))
+            .await
+            .expect("the viewer");
         // A page load of its own, so the page's clock starts at this load.
         client.refresh().await.expect("reload");
         let deadline = Instant::now() + Duration::from_secs(300);
@@ -252,7 +269,9 @@ async fn main() {
         let first = marks[1].as_f64().unwrap_or(f64::NAN) / 1000.0;
         let complete = marks[2].as_f64().unwrap_or(f64::NAN) / 1000.0;
         let drawn = marks[3].as_u64().unwrap_or(0);
-        eprintln!("run {run}: first frame {first:.2} s, full detail in view {complete:.2} s, {drawn} points drawn");
+        eprintln!(
+            "run {run}: first frame {first:.2} s, full detail in view {complete:.2} s, {drawn} points drawn"
+        );
         rows.push((first, complete, drawn));
     }
     let png = client.screenshot().await.expect("a screenshot");

@@ -206,23 +206,41 @@ async fn viewer(client: &Client, job_id: &str, shots: &Path) {
         "the View in 3D link",
     )
     .await;
-    eval(client, "document.getElementById('view-3d').click(); return true;").await;
+    eval(
+        client,
+        "document.getElementById('view-3d').click(); return true;",
+    )
+    .await;
     let complete = "const s = document.getElementById('viewer-status'); return !!s && s.dataset.state === 'complete' && Number(s.dataset.points) > 0;";
-    wait_for(client, complete, Duration::from_secs(30), "the rectified cloud drawn").await;
+    wait_for(
+        client,
+        complete,
+        Duration::from_secs(30),
+        "the rectified cloud drawn",
+    )
+    .await;
     // Let the last frame land on the canvas.
     tokio::time::sleep(Duration::from_millis(300)).await;
     let rectified = eval(client, CANVAS_PIXELS).await;
     let share = rectified[0].as_f64().unwrap_or(0.0);
     assert!(share > 0.03, "only {share} of the canvas shows points");
     assert_eq!(
-        eval(client, "return document.getElementById('viewer-mode-error').disabled;").await,
+        eval(
+            client,
+            "return document.getElementById('viewer-mode-error').disabled;"
+        )
+        .await,
         json!(true),
         "a cloud without per-point error greys that colour out"
     );
     screenshot(client, shots, "10-viewer-rectified").await;
 
     // The raw cloud, coloured by time.
-    eval(client, "document.getElementById('viewer-cloud-raw').click(); return true;").await;
+    eval(
+        client,
+        "document.getElementById('viewer-cloud-raw').click(); return true;",
+    )
+    .await;
     wait_for(
         client,
         &format!("return document.getElementById('viewer-cloud-raw').checked && document.getElementById('viewer-status').textContent.includes(' of ') && (() => {{ {complete} }})();"),
@@ -231,14 +249,21 @@ async fn viewer(client: &Client, job_id: &str, shots: &Path) {
     )
     .await;
     let before = eval(client, CANVAS_PIXELS).await;
-    eval(client, "document.getElementById('viewer-mode-time').click(); return true;").await;
+    eval(
+        client,
+        "document.getElementById('viewer-mode-time').click(); return true;",
+    )
+    .await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let after = eval(client, CANVAS_PIXELS).await;
     assert!(after[0].as_f64().unwrap_or(0.0) > 0.03, "raw: {after}");
     let colour_moved: f64 = (0..3)
         .map(|k| (before[1][k].as_f64().unwrap_or(0.0) - after[1][k].as_f64().unwrap_or(0.0)).abs())
         .sum();
-    assert!(colour_moved > 10.0, "colouring by time changed nothing: {before} {after}");
+    assert!(
+        colour_moved > 10.0,
+        "colouring by time changed nothing: {before} {after}"
+    );
     screenshot(client, shots, "11-viewer-raw-time").await;
 
     // A click on a drawn point (the lit pixel nearest the canvas's centre) shows it.
@@ -279,7 +304,10 @@ return best && [r.left + best[0] * r.width / w, r.top + best[1] * r.height / h];
         .then(PointerAction::Up {
             button: MOUSE_BUTTON_LEFT,
         });
-    client.perform_actions(click).await.expect("click the point");
+    client
+        .perform_actions(click)
+        .await
+        .expect("click the point");
     wait_for(
         client,
         "return !!document.getElementById('viewer-pick').dataset.picked;",
@@ -293,7 +321,10 @@ return best && [r.left + best[0] * r.width / w, r.top + best[1] * r.height / h];
     )
     .await;
     let xyz: Vec<f64> = serde_json::from_value(picked[0].clone()).expect("three coordinates");
-    assert!(xyz.len() == 3 && xyz.iter().all(|v| v.is_finite()), "{picked}");
+    assert!(
+        xyz.len() == 3 && xyz.iter().all(|v| v.is_finite()),
+        "{picked}"
+    );
     let text = picked[1].as_str().unwrap_or_default();
     assert!(text.contains(&format!("x {:.3} m", xyz[0])), "{text}");
     screenshot(client, shots, "12-viewer-picked").await;

@@ -321,7 +321,10 @@ fn viewer_nodes_by_range(addr: std::net::SocketAddr, token: &str, results: &Path
                     )),
                     "{head}"
                 );
-                assert!(body == span, "node {k} of {cloud}: the range is not its bytes");
+                assert!(
+                    body == span,
+                    "node {k} of {cloud}: the range is not its bytes"
+                );
             }
         }
         assert_eq!(decoded, index.points);

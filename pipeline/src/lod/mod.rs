@@ -169,7 +169,10 @@ pub fn build(points: &[[f64; 3]], config: &LodConfig) -> Result<Octree> {
     if u32::try_from(points.len()).is_err() {
         return Err(Error::input(
             "scan",
-            format!("{} points are more than a viewer octree holds", points.len()),
+            format!(
+                "{} points are more than a viewer octree holds",
+                points.len()
+            ),
         ));
     }
     if let Some(i) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
@@ -341,7 +344,10 @@ mod tests {
                 seen[i as usize] += 1;
             }
         }
-        assert!(seen.iter().all(|&c| c == 1), "a point is missing or repeated");
+        assert!(
+            seen.iter().all(|&c| c == 1),
+            "a point is missing or repeated"
+        );
         assert_eq!(tree.point_count(), points.len());
         let keys: HashSet<NodeKey> = tree.nodes.iter().map(|n| n.key).collect();
         assert_eq!(keys.len(), tree.nodes.len(), "node keys are unique");

@@ -162,7 +162,15 @@ pub fn pack(
     let mut nodes = Vec::with_capacity(tree.nodes.len());
     for node in &tree.nodes {
         let offset = data.len() as u64;
-        encode_node(&tree, node.key, &node.points, scan, error_m, &attributes, &mut data);
+        encode_node(
+            &tree,
+            node.key,
+            &node.points,
+            scan,
+            error_m,
+            &attributes,
+            &mut data,
+        );
         let (min, size) = tree.node_bounds(node.key);
         nodes.push(LodNodeEntry {
             level: node.key.level,
@@ -233,7 +241,11 @@ fn encode_node(
     }
     if let Some(intensity) = &scan.intensity {
         for &i in indices {
-            out.push((f64::from(intensity[i as usize]) * 255.0).round().clamp(0.0, 255.0) as u8);
+            out.push(
+                (f64::from(intensity[i as usize]) * 255.0)
+                    .round()
+                    .clamp(0.0, 255.0) as u8,
+            );
         }
     }
     if let Some(color) = &scan.color {
@@ -270,7 +282,9 @@ pub fn decode_node(index: &LodIndex, node: &LodNodeEntry, bytes: &[u8]) -> Resul
     }
     let mut at = 3 * n;
     if let Some([lo, hi]) = a.time_s {
-        record.time_s = (0..n).map(|i| lo + u16_at(at + i) / Q16 * (hi - lo)).collect();
+        record.time_s = (0..n)
+            .map(|i| lo + u16_at(at + i) / Q16 * (hi - lo))
+            .collect();
         at += n;
     }
     if let Some([_, hi]) = a.error_m {
@@ -382,13 +396,12 @@ mod tests {
                 .collect(),
             true,
         );
-        let index = write_lod_files(dir.path(), "rectified", &scan, None, &LodConfig::default())
-            .unwrap();
+        let index =
+            write_lod_files(dir.path(), "rectified", &scan, None, &LodConfig::default()).unwrap();
         let data = std::fs::read(dir.path().join("rectified.lod.bin")).unwrap();
-        let json: LodIndex = serde_json::from_slice(
-            &std::fs::read(dir.path().join("rectified.lod.json")).unwrap(),
-        )
-        .unwrap();
+        let json: LodIndex =
+            serde_json::from_slice(&std::fs::read(dir.path().join("rectified.lod.json")).unwrap())
+                .unwrap();
         assert_eq!(json, index);
         assert_eq!(json.format, LOD_FORMAT);
         assert_eq!(json.attributes.error_m, None);
