@@ -187,7 +187,7 @@ const job = arguments[0];
 "#;
 
 /// The viewer on the job's results: opens, draws, toggles, picks (about ten seconds).
-async fn viewer(client: &Client, job_id: &str, shots: &Path) {
+async fn view_in_3d(client: &Client, job_id: &str, shots: &Path) {
     let started = Instant::now();
     let range = client
         .execute_async(RANGE_CHECK, vec![json!(job_id)])
@@ -600,7 +600,7 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
         .await;
     }
     screenshot(&client, &shots, "05-job-succeeded").await;
-    viewer(&client, &job_id, &shots).await;
+    view_in_3d(&client, &job_id, &shots).await;
     client
         .goto(&format!("{base}/#/jobs"))
         .await
