@@ -63,6 +63,7 @@ fn flyscan_bin() -> PathBuf {
 /// Publishes every file of `dir` as an artifact of a new succeeded rectify job; returns the
 /// job's id and a viewer token.
 async fn publish(data: &Path, dir: &Path, files: &[&str]) -> (String, String) {
+    std::fs::create_dir_all(data).expect("the data folder");
     let url = flyscan_store::config::default_database_url(data);
     let store = flyscan_store::connect(&url, Arc::new(SystemClock))
         .await
