@@ -40,24 +40,6 @@ impl Caller {
     }
 }
 
-/// Maps the store's role to the wire's.
-pub fn role_to_api(role: flyscan_store::Role) -> Role {
-    match role {
-        flyscan_store::Role::Viewer => Role::Viewer,
-        flyscan_store::Role::Uploader => Role::Uploader,
-        flyscan_store::Role::Admin => Role::Admin,
-    }
-}
-
-/// Maps the wire's role to the store's.
-pub fn role_to_store(role: Role) -> flyscan_store::Role {
-    match role {
-        Role::Viewer => flyscan_store::Role::Viewer,
-        Role::Uploader => flyscan_store::Role::Uploader,
-        Role::Admin => flyscan_store::Role::Admin,
-    }
-}
-
 /// The bearer secret of a request (401 when there is none).
 fn bearer(parts: &Parts) -> Result<&str, ApiError> {
     let value = parts
@@ -97,7 +79,7 @@ impl FromRequestParts<AppState> for Caller {
             token_id: principal.token_id,
             project_id: principal.project_id,
             project_name: principal.project_name,
-            role: role_to_api(principal.role),
+            role: principal.role,
         })
     }
 }

@@ -15,7 +15,7 @@ pub fn token(t: store::Token) -> api::TokenInfo {
     api::TokenInfo {
         id: t.id.0,
         project_id: t.project_id.0,
-        role: crate::auth::role_to_api(t.role),
+        role: t.role,
         name: t.label,
         created_at: t.created_at,
         expires_at: t.expires_at,

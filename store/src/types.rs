@@ -75,48 +75,9 @@ pub struct Project {
     pub created_at: Timestamp,
 }
 
-/// What a token may do inside its project.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Role {
-    /// Uploads captures and submits jobs; reads them too.
-    Uploader,
-    /// Reads captures, jobs and artifacts.
-    Viewer,
-    /// Everything, including tokens.
-    Admin,
-}
-
-impl Role {
-    /// The role's name as stored and shown.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Role::Uploader => "uploader",
-            Role::Viewer => "viewer",
-            Role::Admin => "admin",
-        }
-    }
-}
-
-impl fmt::Display for Role {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for Role {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "uploader" => Ok(Role::Uploader),
-            "viewer" => Ok(Role::Viewer),
-            "admin" => Ok(Role::Admin),
-            other => Err(format!(
-                "unknown role {other:?} (expected uploader, viewer or admin)"
-            )),
-        }
-    }
-}
+/// What a token may do inside its project: the wire's [`flyscan_api::Role`] (one definition,
+/// stored by its name).
+pub use flyscan_api::Role;
 
 /// Parameters of [`crate::Store::token_create`].
 #[derive(Debug, Clone)]

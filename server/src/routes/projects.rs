@@ -11,7 +11,7 @@ use flyscan_store::{ProjectId, TokenCreate};
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
-use crate::auth::{Caller, Operator, role_to_store};
+use crate::auth::{Caller, Operator};
 use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
@@ -62,7 +62,7 @@ pub async fn create_project(
         .store
         .token_create(TokenCreate {
             project_id: project.id,
-            role: role_to_store(Role::Admin),
+            role: Role::Admin,
             label: "created by the operator".into(),
             expires_at: None,
         })

@@ -9,7 +9,7 @@ use flyscan_store::TokenId;
 use utoipa_axum::{router::OpenApiRouter, routes};
 use uuid::Uuid;
 
-use crate::auth::{Caller, role_to_store};
+use crate::auth::Caller;
 use crate::convert;
 use crate::error::{ApiError, ApiResult};
 use crate::state::AppState;
@@ -69,7 +69,7 @@ pub async fn create_token(
         .store
         .token_create(flyscan_store::TokenCreate {
             project_id: caller.project_id,
-            role: role_to_store(body.role),
+            role: body.role,
             label: body.name,
             expires_at,
         })
