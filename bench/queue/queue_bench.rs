@@ -5,32 +5,10 @@
 
 use flyscan_store::testkit::{BlobBackend, DbBackend, test_blob, test_db};
 use flyscan_store::{JobClaim, JobCreate, JobState, Store};
-use flyscan_worker::{
-    ClaimedJob, JobFailure, JobKind, Registry, StageContext, Worker, WorkerConfig,
-};
+use flyscan_worker::testkit::Noop;
+use flyscan_worker::{Registry, Worker, WorkerConfig};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// `noop`: one stage that does nothing, so a job costs what the queue costs (a kind of this
-/// benchmark only).
-struct Noop;
-
-#[async_trait::async_trait]
-impl JobKind for Noop {
-    fn name(&self) -> &'static str {
-        "noop"
-    }
-    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
-        Ok(vec!["run".into()])
-    }
-    async fn run_stage(
-        &self,
-        _stage: &str,
-        _ctx: &StageContext,
-    ) -> Result<bytes::Bytes, JobFailure> {
-        Ok(bytes::Bytes::new())
-    }
-}
 
 const DRAIN_JOBS: usize = 1000;
 const WORKERS: usize = 4;

@@ -8,6 +8,8 @@ pub mod kind;
 pub mod kinds;
 pub mod maintenance;
 pub mod runner;
+#[cfg(feature = "testkit")]
+pub mod testkit;
 
 pub use kind::{
     ClaimedJob, JobFailure, JobKind, Registry, StageContext, WAITING, artifact_key, checkpoint_key,

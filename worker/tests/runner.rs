@@ -7,6 +7,7 @@
 use bytes::Bytes;
 use flyscan_store::testkit::{BlobBackend, DbBackend, TestBlob, TestDb, test_blob, test_db};
 use flyscan_store::*;
+use flyscan_worker::testkit::Noop;
 use flyscan_worker::*;
 use serde_json::json;
 use std::collections::{BTreeMap, HashMap};
@@ -500,23 +501,6 @@ async fn four_workers_run_each_job_exactly_once(env: Env) {
     for id in ids {
         let j = env.db.store.job_get(id, None).await.unwrap();
         assert_eq!((j.state, j.attempt), (JobState::Succeeded, 1));
-    }
-}
-
-/// `noop`: one stage that does nothing, a kind of these tests only (no production worker or
-/// server knows it).
-struct Noop;
-
-#[async_trait::async_trait]
-impl JobKind for Noop {
-    fn name(&self) -> &'static str {
-        "noop"
-    }
-    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
-        Ok(vec!["run".into()])
-    }
-    async fn run_stage(&self, _stage: &str, _ctx: &StageContext) -> Result<Bytes, JobFailure> {
-        Ok(Bytes::new())
     }
 }
 
