@@ -42,27 +42,9 @@ pub struct CalibrateParams {
     pub refine: bool,
 }
 
-/// Global registration route of an alignment (`flyscan align --route`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum AlignRoute {
-    /// Landmarks first, the geometric route as the fallback.
-    #[default]
-    Auto,
-    Landmarks,
-    Geometric,
-}
-
-impl AlignRoute {
-    /// The wire name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            AlignRoute::Auto => "auto",
-            AlignRoute::Landmarks => "landmarks",
-            AlignRoute::Geometric => "geometric",
-        }
-    }
-}
+/// Global registration route of an alignment: one definition, shared with the pipeline's
+/// settings and the command line.
+pub use flyscan_layout::AlignRoute;
 
 /// How an alignment runs (shared by `align` and the last step of `survey`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -5,12 +5,11 @@
 use crate::progress::StageBars;
 use anyhow::bail;
 use clap::Args;
-use clap::builder::PossibleValuesParser;
-use flyscan_pipeline::Config;
-use flyscan_pipeline::align::RouteChoice;
+use flyscan_pipeline::align::AlignRoute;
 use flyscan_pipeline::align::output::TransformsFile;
 use flyscan_pipeline::align::{self, AlignRequest, AlignRun};
-use flyscan_pipeline::geometry::isometry_to_wxyz;
+use flyscan_pipeline::outputs::REPORT_FILE;
+use flyscan_pipeline::{Config, Verdict};
 use std::path::PathBuf;
 
 /// Align scans into the first one's frame, with no initial guess needed.
@@ -30,8 +29,8 @@ pub struct AlignArgs {
     #[arg(long)]
     guess: Option<PathBuf>,
     /// Global registration: landmarks first with the geometric fallback, or one of them.
-    #[arg(long, default_value = "auto", value_parser = PossibleValuesParser::new(["auto", "landmarks", "geometric"]))]
-    route: String,
+    #[arg(long, value_enum, default_value_t = AlignRoute::Auto)]
+    route: AlignRoute,
     /// A JSON file of settings, every stage's section under one root (the `config` of a
     /// diagnostics.json; alignment reads `align`, and `track` / `associate` for inputs without
     /// stored landmarks); missing keys take defaults, unknown ones are refused.
@@ -48,11 +47,7 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         Some(path) => Config::read(path)?,
         None => Config::default(),
     };
-    config.align.route = match args.route.as_str() {
-        "landmarks" => RouteChoice::Landmarks,
-        "geometric" => RouteChoice::Geometric,
-        _ => RouteChoice::Auto,
-    };
+    config.align.route = args.route;
     if let Some(v) = args.voxel
         && !(v.is_finite() && v > 0.0)
     {
@@ -69,7 +64,7 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
                     args.scans.len()
                 );
             }
-            Some(file.isometries())
+            Some(file.poses())
         }
         None => None,
     };
@@ -86,7 +81,14 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         &|phase, f| bars.update(if phase == "load" { "load" } else { "align" }, f),
     );
     bars.clear();
-    let run = run?.into_result()?;
+    let run = match run? {
+        Verdict::Solved(run) => run,
+        Verdict::NoSolution(n) => {
+            // The folder says why there is no result; the exit code says there is none.
+            let report = args.output.join(REPORT_FILE);
+            return Err(anyhow::Error::new(n).context(format!("{} says why", report.display())));
+        }
+    };
     let AlignRun {
         inputs,
         alignment,
@@ -99,7 +101,7 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         "scan", "route", "matches", "inliers", "overlap", "rmse mm"
     );
     for (k, input) in inputs.iter().enumerate() {
-        let (q, t) = isometry_to_wxyz(&alignment.transforms[k]);
+        let (q, t) = alignment.transforms[k].to_wxyz();
         let (route, matches, inliers, overlap, rmse) = match alignment.pairs[k].as_ref() {
             Some((_, r)) => {
                 let (m, i) = match (&r.geometric, &r.landmarks) {

@@ -3,10 +3,11 @@
 
 use anyhow::bail;
 use clap::Args;
-use flyscan_pipeline::Config;
 use flyscan_pipeline::calibrate::{self, CalibrateRequest, CalibrationRun};
 use flyscan_pipeline::capture::Capture;
+use flyscan_pipeline::outputs::REPORT_FILE;
 use flyscan_pipeline::rig::Rig;
+use flyscan_pipeline::{Config, Verdict};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
@@ -61,12 +62,19 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let CalibrationRun {
         calibration: cal,
         diagnostics_dir: dir,
-    } = run?.into_result()?;
+    } = match run? {
+        Verdict::Solved(run) => run,
+        Verdict::NoSolution(n) => {
+            // No rig: the diagnostics folder beside it says why; the exit code says there is none.
+            let report = calibrate::diagnostics_dir(&args.output).join(REPORT_FILE);
+            return Err(anyhow::Error::new(n).context(format!("{} says why", report.display())));
+        }
+    };
     let d = &cal.diagnostics;
     for w in &d.warnings {
         tracing::warn!("{w}");
     }
-    let (q, t) = flyscan_pipeline::geometry::isometry_to_wxyz(&cal.extrinsic_camera_scanner);
+    let (q, t) = cal.extrinsic_camera_scanner.to_wxyz();
     println!(
         "wrote {} (diagnostics in {}): rotation wxyz [{:.6}, {:.6}, {:.6}, {:.6}], translation [{:.4}, {:.4}, {:.4}] m; \
          1σ {:.3}° / {:.4} m; matches {} → {} after RANSAC, {} patches refined, residual rms {:.3}°",

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use flyscan_pipeline::formats::{e57 as e57_format, las as las_format, pcd as pcd_format};
 use flyscan_pipeline::formats::{ply as ply_format, ptx as ptx_format};
+use flyscan_pipeline::pose::{Camera, World};
 use flyscan_pipeline::trajectory::Trajectory;
 
 /// A target's name (as cargo-fuzz lists it) and its body.
@@ -77,7 +78,7 @@ pub fn tum(data: &[u8]) {
     let Ok(text) = std::str::from_utf8(data) else {
         return;
     };
-    if let Ok(trajectory) = Trajectory::parse_tum(text, Path::new("fuzz.tum"))
+    if let Ok(trajectory) = Trajectory::<World, Camera>::parse_tum(text, Path::new("fuzz.tum"))
         && let Some((t0, t1)) = trajectory.time_range()
     {
         let _ = trajectory.pose_at(0.5 * (t0 + t1));

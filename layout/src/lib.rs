@@ -1,7 +1,13 @@
 //! flyscan-layout: the layout of a capture folder (DESIGN §3), defined once for every crate
 //! that touches one: the server checks an upload's structure against it (it never runs the
 //! pipeline), the worker downloads a capture into it, and the pipeline opens it (and
-//! re-exports these names). No dependencies beyond std, so that each can depend on it.
+//! re-exports these names). Also the few names the pipeline and the service share beyond a
+//! capture's files ([`AlignRoute`]). No dependencies beyond std by default, so that each can
+//! depend on it; `serde`, `utoipa` and `clap` add those derives for the crates that want them.
+
+mod align_route;
+
+pub use align_route::AlignRoute;
 
 use std::path::PathBuf;
 

@@ -15,6 +15,7 @@
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::{equirect_project, equirect_unproject};
+use crate::pose::{Camera, Pose, Scanner};
 use crate::scan::Scan;
 use crate::track::TrackSet;
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -161,14 +162,14 @@ pub fn associate(
     scan: &Scan,
     frames: &[FrameInfo],
     tracks: &TrackSet,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     config: &AssociateConfig,
 ) -> Result<Associations> {
     associate_tracks(
         scan,
         frames,
         tracks,
-        extrinsic_camera_scanner,
+        extrinsic_camera_scanner.isometry(),
         config,
         Exec::Parallel,
     )
@@ -179,14 +180,14 @@ pub fn associate_serial(
     scan: &Scan,
     frames: &[FrameInfo],
     tracks: &TrackSet,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     config: &AssociateConfig,
 ) -> Result<Associations> {
     associate_tracks(
         scan,
         frames,
         tracks,
-        extrinsic_camera_scanner,
+        extrinsic_camera_scanner.isometry(),
         config,
         Exec::Serial,
     )

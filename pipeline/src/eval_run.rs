@@ -19,10 +19,10 @@ use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
     write_json,
 };
+use crate::pose::{Camera, Pose, Scanner};
 use crate::rectify::{BaselineOutcome, fit_baselines, move_points, track_and_associate};
 use crate::trajectory::Trajectory;
 use crate::verdict::Verdict;
-use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -449,7 +449,7 @@ fn write_evaluation_page(
 fn baseline_trajectories(
     out_dir: &Path,
     capture: &Capture,
-    extrinsic: &Isometry3<f64>,
+    extrinsic: &Pose<Camera, Scanner>,
     config: &Config,
 ) -> Result<Vec<(BaselineKind, BaselineOutcome)>> {
     let dir = out_dir.join(BASELINES_DIR);

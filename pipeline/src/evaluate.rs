@@ -3,11 +3,12 @@
 //! and cloud-to-cloud distance to a reference scan.
 
 use crate::error::{Error, Result};
+use crate::pose::{Camera, Pose, Scanner, Scene, World};
 use crate::rig::Rig;
 use crate::rigid_fit::umeyama;
 use crate::scan::Scan;
 use crate::trajectory::Trajectory;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -15,8 +16,8 @@ use std::path::Path;
 /// A simulated capture's truth: the true `T_SC(t)` (camera in the scene frame) and extrinsic.
 #[derive(Debug, Clone)]
 pub struct Truth {
-    pub t_scene_camera: Trajectory,
-    pub extrinsic_camera_scanner: Isometry3<f64>,
+    pub t_scene_camera: Trajectory<Scene, Camera>,
+    pub extrinsic_camera_scanner: Pose<Camera, Scanner>,
 }
 
 impl Truth {
@@ -90,8 +91,8 @@ pub const ALIGNMENT_AXIS_M: f64 = 10.0;
 /// alone, this is well posed when the rig barely moves (a static or crane capture).
 pub fn align_to_truth(
     t_world_camera: &Trajectory,
-    t_scene_camera: &Trajectory,
-) -> Option<Isometry3<f64>> {
+    t_scene_camera: &Trajectory<Scene, Camera>,
+) -> Option<Pose<Scene, World>> {
     let mut src = Vec::new();
     let mut dst = Vec::new();
     for (t, est) in t_world_camera.times_s.iter().zip(&t_world_camera.poses) {
@@ -103,7 +104,7 @@ pub fn align_to_truth(
             dst.push((truth * tip).coords);
         }
     }
-    umeyama(&src, &dst)
+    umeyama(&src, &dst).map(Pose::from_isometry_unchecked)
 }
 
 fn axis_tips() -> [Point3<f64>; 4] {
@@ -122,7 +123,7 @@ fn axis_tips() -> [Point3<f64>; 4] {
 pub fn evaluate_trajectory(
     raw: &Scan,
     t_world_camera: &Trajectory,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     truth: &Truth,
     max_points: usize,
 ) -> Result<TrajectoryMetrics> {
@@ -141,7 +142,7 @@ pub fn evaluate_trajectory(
 pub fn evaluate_trajectory_with_errors(
     raw: &Scan,
     t_world_camera: &Trajectory,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     truth: &Truth,
     max_points: usize,
 ) -> Result<(TrajectoryMetrics, Vec<f64>)> {
@@ -186,8 +187,8 @@ pub fn evaluate_trajectory_with_errors(
             continue;
         };
         let aligned = t_scene_world * est;
-        sq_pos += (aligned.translation.vector - truth_pose.translation.vector).norm_squared();
-        sq_rot += aligned.rotation.angle_to(&truth_pose.rotation).powi(2);
+        sq_pos += (aligned.translation() - truth_pose.translation()).norm_squared();
+        sq_rot += aligned.rotation().angle_to(truth_pose.rotation()).powi(2);
         n += 1;
     }
     let n_f = n.max(1) as f64;
@@ -204,7 +205,7 @@ pub fn evaluate_trajectory_with_errors(
 pub fn constant_pose_trajectory(t_world_camera: &Trajectory) -> Trajectory {
     Trajectory {
         times_s: t_world_camera.times_s.clone(),
-        poses: vec![Isometry3::identity(); t_world_camera.len()],
+        poses: vec![Pose::identity(); t_world_camera.len()],
     }
 }
 
@@ -220,12 +221,13 @@ pub fn centroid(points: &[[f64; 3]]) -> Vector3<f64> {
 mod tests {
     use super::*;
     use crate::geometry::apply_increment;
+    use nalgebra::Isometry3;
 
     fn truth_and_scan() -> (Truth, Scan, Trajectory) {
         let times: Vec<f64> = (0..=100).map(|i| 100.0 + f64::from(i) * 0.05).collect();
         let sway = |t: f64| {
             let s = (t - 100.0) * 1.3;
-            apply_increment(
+            Pose::from_isometry_unchecked(apply_increment(
                 &Isometry3::identity(),
                 &[
                     0.02 * s.sin(),
@@ -235,13 +237,15 @@ mod tests {
                     0.3 * s.cos(),
                     20.0,
                 ],
-            )
+            ))
         };
-        let t_scene_camera =
+        let t_scene_camera: Trajectory<Scene, Camera> =
             Trajectory::new(times.clone(), times.iter().map(|&t| sway(t)).collect())
                 .expect("valid");
-        let extrinsic =
-            apply_increment(&Isometry3::identity(), &[0.01, -0.02, 0.03, 0.2, 0.0, -0.1]);
+        let extrinsic = Pose::from_isometry_unchecked(apply_increment(
+            &Isometry3::identity(),
+            &[0.01, -0.02, 0.03, 0.2, 0.0, -0.1],
+        ));
         let truth = Truth {
             t_scene_camera: t_scene_camera.clone(),
             extrinsic_camera_scanner: extrinsic,
@@ -262,7 +266,7 @@ mod tests {
             ..Default::default()
         };
         // The estimate lives in W = C at the first time: T_WC = T_SC(t0)^-1 T_SC(t).
-        let first = t_scene_camera.poses[0].inverse();
+        let first = Pose::<World, Scene>::world_at(&t_scene_camera.poses[0]);
         let est = Trajectory::new(
             times,
             t_scene_camera.poses.iter().map(|p| first * p).collect(),

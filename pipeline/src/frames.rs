@@ -21,13 +21,6 @@ impl FrameInfo {
     }
 }
 
-/// The one definition of the world frame's time: W is the camera frame C at the first frame's
-/// exposure midpoint (the instant its panorama stands for), so every estimated trajectory is
-/// the identity there. None without frames (W is then a given trajectory's own frame).
-pub fn world_frame_time(frames: &[FrameInfo]) -> Option<f64> {
-    frames.first().map(FrameInfo::t_mid_s)
-}
-
 /// Parses frames.csv; `default_exposure_s` fills an empty exposure column.
 pub fn parse_frames_csv(
     text: &str,

@@ -15,6 +15,7 @@ use crate::associate::{AssociateConfig, Associations, associate};
 use crate::capture::Capture;
 use crate::error::{Error, Result};
 use crate::frames::read_panorama_luma;
+use crate::pose::{Camera, Pose, Scanner};
 use crate::track::descriptor::DESCRIPTOR_BYTES;
 use crate::track::{FeatureTrack, TrackConfig, TrackObservation, TrackSet, track_panoramas};
 use crate::trajectory::Trajectory;
@@ -98,7 +99,7 @@ pub fn landmarks_of_output(output: &crate::rectify::Rectification) -> Option<Vec
 /// (`t_world_camera`, e.g. the one a rectification used).
 pub fn landmarks_with_trajectory(
     capture: &Capture,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     t_world_camera: &Trajectory,
     track: &TrackConfig,
     associate_config: &AssociateConfig,
@@ -119,7 +120,7 @@ pub fn landmarks_with_trajectory(
         associate_config,
     )?;
     Ok(landmarks_from_pairs(&tracks, &associations, &|t| {
-        t_world_camera.pose_at_clamped(t)
+        t_world_camera.pose_at_clamped(t).map(|p| *p.isometry())
     }))
 }
 
@@ -132,7 +133,7 @@ pub fn landmarks_with_trajectory(
 /// any.
 pub fn landmarks_of_static_capture(
     capture: &Capture,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     tracked_frames: usize,
     track: &TrackConfig,
     associate_config: &AssociateConfig,

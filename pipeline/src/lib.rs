@@ -6,11 +6,12 @@
 //!
 //! Conventions (DESIGN §2), written down once:
 //! - metres, radians, seconds; timestamps are absolute f64 seconds on one timeline;
-//! - transforms are named by their frames: `t_world_camera` maps camera coordinates into the
-//!   world (`p_W = t_world_camera * p_C`); the extrinsic `extrinsic_camera_scanner` maps
-//!   scanner coordinates into the camera (`p_C = R p_L + T`);
+//! - transforms are typed by their frames ([`pose::Pose`]): `t_world_camera: Pose<World,
+//!   Camera>` maps camera coordinates into the world (`p_W = t_world_camera * p_C`); the
+//!   extrinsic `extrinsic_camera_scanner: Pose<Camera, Scanner>` maps scanner coordinates into
+//!   the camera (`p_C = R p_L + T`), and only poses whose frames chain compose;
 //! - the world frame W is the camera frame at the first frame's exposure midpoint
-//!   ([`frames::world_frame_time`]);
+//!   ([`pose::world_frame_time`], [`pose::World`]);
 //! - a 6-vector pose increment is `[ωx, ωy, ωz, vx, vy, vz]`: a rotation vector first, then a
 //!   translation; see [`geometry::apply_increment`].
 
@@ -31,6 +32,7 @@ pub mod geometry;
 pub mod landmarks;
 pub mod motion;
 pub mod outputs;
+pub mod pose;
 pub mod rectify;
 pub mod report;
 pub mod rig;

@@ -104,21 +104,36 @@ pub fn write_no_solution(
 ) -> Result<Vec<PathBuf>> {
     write_folder(out_dir, overwrite, |dir| {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        write_json(
-            &dir.join(DIAGNOSTICS_FILE),
-            &serde_json::json!({ "verdict": no_solution }),
-        )?;
+        let mut names = write_no_solution_files(dir, "flyscan rectification", no_solution, None)?;
         write_json(
             &dir.join(RUN_FILE),
             &run_record(capture, config, None, "e57"),
         )?;
-        crate::report::write_no_solution_report(dir, "flyscan rectification", no_solution, &[])?;
-        Ok(vec![
-            DIAGNOSTICS_FILE.into(),
-            RUN_FILE.into(),
-            REPORT_FILE.into(),
-        ])
+        names.insert(1, RUN_FILE.into());
+        Ok(names)
     })
+}
+
+/// Writes into the folder `dir` the files of any run that found no solution: diagnostics.json
+/// with the verdict (and the diagnostics it carries) under `verdict` and, when given, the whole
+/// configuration under `config`; and report.html (titled `title`) stating the verdict in plain
+/// words. Returns the names written.
+pub fn write_no_solution_files(
+    dir: &Path,
+    title: &str,
+    no_solution: &NoSolution,
+    config: Option<&Config>,
+) -> Result<Vec<String>> {
+    let mut doc = serde_json::json!({ "verdict": no_solution });
+    if let (Some(config), Some(obj)) = (config, doc.as_object_mut()) {
+        obj.insert(
+            "config".into(),
+            serde_json::to_value(config).unwrap_or_default(),
+        );
+    }
+    write_json(&dir.join(DIAGNOSTICS_FILE), &doc)?;
+    crate::report::write_no_solution_report(dir, title, no_solution, &[])?;
+    Ok(vec![DIAGNOSTICS_FILE.into(), REPORT_FILE.into()])
 }
 
 /// run.json's record of a run on `capture`.
@@ -144,7 +159,7 @@ fn run_record(
 
 /// Fills `out_dir` by `write` into a temporary sibling renamed into place at the end (refused
 /// when `out_dir` is not empty, unless `overwrite`). Returns the paths written.
-fn write_folder(
+pub(crate) fn write_folder(
     out_dir: &Path,
     overwrite: bool,
     write: impl FnOnce(&Path) -> Result<Vec<String>>,
@@ -193,7 +208,7 @@ fn write_into(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
     names.push(TRAJECTORY_FILE.into());
 
     let calibration = CalibrationRecord {
-        extrinsic: Extrinsic::from_isometry(&r.output.extrinsic_camera_scanner),
+        extrinsic: Extrinsic::from_pose(&r.output.extrinsic_camera_scanner),
         source: r.output.calibration_source.clone(),
     };
     write_json(&dir.join(CALIBRATION_FILE), &calibration)?;
@@ -253,7 +268,7 @@ fn write_report(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
         .scan
         .points
         .iter()
-        .map(|p| crate::geometry::transform_point(&out.extrinsic_camera_scanner, p))
+        .map(|p| out.extrinsic_camera_scanner.transform_array(p))
         .collect();
     let mut figures = vec![plot_top_and_side_views(
         &raw,
@@ -264,12 +279,12 @@ fn write_report(dir: &Path, r: &OutputRequest<'_>) -> Result<Vec<String>> {
     let positions: Vec<[f64; 3]> = traj
         .poses
         .iter()
-        .map(|p| p.translation.vector.into())
+        .map(|p| (*p.translation()).into())
         .collect();
     let rotations: Vec<[f64; 3]> = traj
         .poses
         .iter()
-        .map(|p| (p.rotation.scaled_axis() * (180.0 / std::f64::consts::PI)).into())
+        .map(|p| (p.rotation().scaled_axis() * (180.0 / std::f64::consts::PI)).into())
         .collect();
     let series = TrajectorySeries {
         times_s: &traj.times_s,

@@ -2,8 +2,7 @@
 //! offset and exposure. Parsed and validated once; every stage reads this typed form.
 
 use crate::error::{Error, Result};
-use crate::geometry::{isometry_from_wxyz, isometry_to_wxyz};
-use nalgebra::Isometry3;
+use crate::pose::{Camera, Pose, Scanner};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -18,13 +17,13 @@ pub struct Extrinsic {
 
 impl Extrinsic {
     /// The transform from the scanner frame L into the camera frame C.
-    pub fn camera_from_scanner(&self) -> Isometry3<f64> {
-        isometry_from_wxyz(self.rotation_wxyz, self.translation_m)
+    pub fn camera_from_scanner(&self) -> Pose<Camera, Scanner> {
+        Pose::from_wxyz(self.rotation_wxyz, self.translation_m)
     }
 
     /// The on-disk form of a transform from L into C.
-    pub fn from_isometry(extrinsic_camera_scanner: &Isometry3<f64>) -> Self {
-        let (rotation_wxyz, translation_m) = isometry_to_wxyz(extrinsic_camera_scanner);
+    pub fn from_pose(extrinsic_camera_scanner: &Pose<Camera, Scanner>) -> Self {
+        let (rotation_wxyz, translation_m) = extrinsic_camera_scanner.to_wxyz();
         Extrinsic {
             rotation_wxyz,
             translation_m,

@@ -2,22 +2,22 @@
 //! interpolation between poses (linear in translation, slerp in rotation).
 
 use crate::error::{Error, Result};
-use crate::geometry::interpolate_pose;
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use crate::pose::{Camera, Frame, Pose, World};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use std::fmt::Write as _;
 use std::path::Path;
 
-/// Poses sorted by strictly increasing time. What the poses map is the caller's naming: an
-/// estimated trajectory holds `t_world_camera`, the simulator's truth `t_scene_camera`.
+/// Poses `T_To,From(t)` sorted by strictly increasing time: an estimated trajectory holds
+/// `t_world_camera` (the default), the simulator's truth `Trajectory<Scene, Camera>`.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct Trajectory {
+pub struct Trajectory<To: Frame = World, From: Frame = Camera> {
     pub times_s: Vec<f64>,
-    pub poses: Vec<Isometry3<f64>>,
+    pub poses: Vec<Pose<To, From>>,
 }
 
-impl Trajectory {
+impl<To: Frame, From: Frame> Trajectory<To, From> {
     /// Builds a trajectory, checking that times are finite and strictly increasing.
-    pub fn new(times_s: Vec<f64>, poses: Vec<Isometry3<f64>>) -> std::result::Result<Self, String> {
+    pub fn new(times_s: Vec<f64>, poses: Vec<Pose<To, From>>) -> std::result::Result<Self, String> {
         if times_s.len() != poses.len() {
             return Err(format!("{} times for {} poses", times_s.len(), poses.len()));
         }
@@ -52,7 +52,7 @@ impl Trajectory {
 
     /// The pose at time `t`, interpolated between its neighbours; `None` outside the covered
     /// span (extrapolation is the caller's decision, not a silent default).
-    pub fn pose_at(&self, t: f64) -> Option<Isometry3<f64>> {
+    pub fn pose_at(&self, t: f64) -> Option<Pose<To, From>> {
         let (lo, hi) = self.time_range()?;
         if !(lo..=hi).contains(&t) {
             return None;
@@ -63,21 +63,30 @@ impl Trajectory {
         }
         let k = k.max(1);
         let (t0, t1) = (self.times_s[k - 1], self.times_s[k]);
-        Some(interpolate_pose(
-            &self.poses[k - 1],
-            &self.poses[k],
-            (t - t0) / (t1 - t0),
-        ))
+        Some(self.poses[k - 1].interpolate(&self.poses[k], (t - t0) / (t1 - t0)))
     }
 
     /// The pose at `t`, clamped to the first or last pose outside the covered span.
-    pub fn pose_at_clamped(&self, t: f64) -> Option<Isometry3<f64>> {
+    pub fn pose_at_clamped(&self, t: f64) -> Option<Pose<To, From>> {
         let (lo, hi) = self.time_range()?;
         self.pose_at(t.clamp(lo, hi))
     }
 
-    /// Parses TUM text; `name` is used in error messages.
-    pub fn parse_tum(text: &str, name: &Path) -> Result<Trajectory> {
+    /// The same poses said to map other frames (see [`Pose::relabel_unchecked`]).
+    pub fn relabel_unchecked<To2: Frame, From2: Frame>(self) -> Trajectory<To2, From2> {
+        Trajectory {
+            times_s: self.times_s,
+            poses: self
+                .poses
+                .into_iter()
+                .map(Pose::relabel_unchecked)
+                .collect(),
+        }
+    }
+
+    /// Parses TUM text; `name` is used in error messages. The file does not say its frames:
+    /// the type the caller asks for does.
+    pub fn parse_tum(text: &str, name: &Path) -> Result<Self> {
         let mut times = Vec::new();
         let mut poses = Vec::new();
         for (lineno, line) in text.lines().enumerate() {
@@ -113,8 +122,8 @@ impl Trajectory {
                 ));
             }
             times.push(vals[0]);
-            poses.push(Isometry3::from_parts(
-                Translation3::new(vals[1], vals[2], vals[3]),
+            poses.push(Pose::from_parts(
+                Vector3::new(vals[1], vals[2], vals[3]),
                 UnitQuaternion::from_quaternion(q),
             ));
         }
@@ -122,7 +131,7 @@ impl Trajectory {
     }
 
     /// Reads a TUM file.
-    pub fn read_tum(path: &Path) -> Result<Trajectory> {
+    pub fn read_tum(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         Self::parse_tum(&text, path)
     }
@@ -132,8 +141,8 @@ impl Trajectory {
         let mut out = String::with_capacity(self.len() * 96);
         out.push_str("# timestamp tx ty tz qx qy qz qw\n");
         for (t, p) in self.times_s.iter().zip(&self.poses) {
-            let v = p.translation.vector;
-            let mut q = *p.rotation.quaternion();
+            let v = p.translation();
+            let mut q = *p.rotation().quaternion();
             if q.w < 0.0 {
                 q = -q;
             }
@@ -156,26 +165,33 @@ impl Trajectory {
 mod tests {
     use super::*;
     use crate::geometry::apply_increment;
+    use nalgebra::Isometry3;
 
     #[test]
     fn tum_round_trip_and_interpolation() {
         let p0 = Isometry3::identity();
         let p1 = apply_increment(&p0, &[0.0, 0.0, 0.2, 1.0, 0.0, 0.0]);
         let t0 = 1_765_584_000.25;
-        let traj = Trajectory::new(vec![t0, t0 + 1.0], vec![p0, p1]).expect("valid");
-        let back = Trajectory::parse_tum(&traj.to_tum(), Path::new("x.tum")).expect("parse");
+        let poses = vec![
+            Pose::from_isometry_unchecked(p0),
+            Pose::from_isometry_unchecked(p1),
+        ];
+        let traj: Trajectory = Trajectory::new(vec![t0, t0 + 1.0], poses).expect("valid");
+        let back: Trajectory =
+            Trajectory::parse_tum(&traj.to_tum(), Path::new("x.tum")).expect("parse");
         assert!((back.times_s[0] - t0).abs() < 1e-6);
         let mid = back.pose_at(t0 + 0.5).expect("inside");
-        assert!((mid.translation.vector.x - 0.5).abs() < 1e-9);
-        assert!((mid.rotation.angle() - 0.1).abs() < 1e-9);
+        assert!((mid.translation().x - 0.5).abs() < 1e-9);
+        assert!((mid.rotation().angle() - 0.1).abs() < 1e-9);
         assert!(back.pose_at(t0 + 2.0).is_none());
     }
 
     #[test]
     fn rejects_bad_tum() {
-        let e = Trajectory::parse_tum("1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n", Path::new("b.tum"));
+        let e: Result<Trajectory> =
+            Trajectory::parse_tum("1 0 0 0 0 0 0 1\n0.5 0 0 0 0 0 0 1\n", Path::new("b.tum"));
         assert!(e.unwrap_err().to_string().contains("does not increase"));
-        let e = Trajectory::parse_tum("1 0 0 0 0 0 1\n", Path::new("b.tum"));
+        let e: Result<Trajectory> = Trajectory::parse_tum("1 0 0 0 0 0 1\n", Path::new("b.tum"));
         assert!(e.unwrap_err().to_string().contains("expected 8 values"));
     }
 }

@@ -155,14 +155,18 @@ impl std::fmt::Display for NoSolutionReason {
     }
 }
 
-/// A stage's statement that its data admits no answer: which stage, the named reason, and the
-/// numbers behind it (`detail`, for people).
+/// A stage's statement that its data admits no answer: which stage, the named reason, the
+/// numbers behind it (`detail`, for people) and, where the stage had gathered them, its
+/// diagnostics up to the stop (`diagnostics`, for reports and programs).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, thiserror::Error)]
 #[error("{stage}: no solution ({reason}): {detail}")]
 pub struct NoSolution {
     pub stage: Stage,
     pub reason: NoSolutionReason,
     pub detail: String,
+    /// The stage's diagnostics as far as it got (its own diagnostics type, as JSON).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diagnostics: Option<serde_json::Value>,
 }
 
 impl NoSolution {
@@ -171,6 +175,15 @@ impl NoSolution {
             stage,
             reason,
             detail: detail.into(),
+            diagnostics: None,
+        }
+    }
+
+    /// The same verdict carrying the diagnostics gathered before the stop.
+    pub fn with_diagnostics(self, diagnostics: &impl Serialize) -> Self {
+        NoSolution {
+            diagnostics: serde_json::to_value(diagnostics).ok(),
+            ..self
         }
     }
 
@@ -248,6 +261,17 @@ impl<T> Verdict<T> {
             Verdict::NoSolution(n) => Verdict::NoSolution(n),
         }
     }
+
+    /// A no solution carrying `diagnostics` (the caller's, gathered before the stop) when it
+    /// carries none of its own; an answer unchanged.
+    pub fn or_diagnostics(self, diagnostics: &impl Serialize) -> Self {
+        match self {
+            Verdict::NoSolution(n) if n.diagnostics.is_none() => {
+                Verdict::NoSolution(n.with_diagnostics(diagnostics))
+            }
+            v => v,
+        }
+    }
 }
 
 impl<T> From<NoSolution> for Verdict<T> {
@@ -266,8 +290,17 @@ impl<T> From<Result<T, NoSolution>> for Verdict<T> {
 }
 
 /// The answer of a `Verdict`, or an early `return Ok(Verdict::NoSolution(..))` from the
-/// enclosing function (which returns `Result<Verdict<_>>`): `?` for verdicts.
+/// enclosing function (which returns `Result<Verdict<_>>`): `?` for verdicts. A trailing
+/// `diagnostics = expr` attaches what the caller had gathered to a verdict without its own.
 macro_rules! solved {
+    ($verdict:expr, diagnostics = $diagnostics:expr) => {
+        match $verdict.or_diagnostics($diagnostics) {
+            $crate::verdict::Verdict::Solved(v) => v,
+            $crate::verdict::Verdict::NoSolution(n) => {
+                return Ok($crate::verdict::Verdict::NoSolution(n));
+            }
+        }
+    };
     ($verdict:expr) => {
         match $verdict {
             $crate::verdict::Verdict::Solved(v) => v,
@@ -279,8 +312,19 @@ macro_rules! solved {
 }
 pub(crate) use solved;
 
-/// Ends the enclosing function (returning `Result<Verdict<_>>`) with no solution.
+/// Ends the enclosing function (returning `Result<Verdict<_>>`) with no solution; a leading
+/// `diagnostics = expr;` attaches what the stage had gathered.
 macro_rules! no_solution {
+    (diagnostics = $diagnostics:expr; $stage:ident, $reason:ident, $($detail:tt)+) => {
+        return Ok($crate::verdict::Verdict::NoSolution(
+            $crate::verdict::NoSolution::new(
+                $crate::verdict::Stage::$stage,
+                $crate::verdict::NoSolutionReason::$reason,
+                ::std::fmt::format(::std::format_args!($($detail)+)),
+            )
+            .with_diagnostics($diagnostics),
+        ))
+    };
     ($stage:ident, $reason:ident, $($detail:tt)+) => {
         return Ok($crate::verdict::Verdict::NoSolution($crate::verdict::NoSolution::new(
             $crate::verdict::Stage::$stage,

@@ -15,11 +15,10 @@ use flyscan_pipeline::align::pose_graph::EdgeVerdict;
 use flyscan_pipeline::align::{AlignCloud, AlignConfig, align_multiway, align_scans};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::evaluate::Truth;
-use flyscan_pipeline::geometry::transform_point;
+use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, Scene, World};
 use flyscan_pipeline::rectify::{RectifyConfig, move_points};
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
-use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 
 /// (name, motion, origin in S, heading in degrees, seed).
@@ -51,7 +50,7 @@ fn simulate(root: &Path) -> Vec<PathBuf> {
     dirs
 }
 
-fn world_of(capture: &Path) -> Isometry3<f64> {
+fn world_of(capture: &Path) -> Pose<Scene, Camera> {
     let c = Capture::open(capture).expect("capture");
     let truth = Truth::read(&capture.join("truth")).expect("truth");
     truth
@@ -67,7 +66,7 @@ fn cloud_of(capture: &Path, aerial: bool) -> AlignCloud {
     let extrinsic = c.rig.extrinsic.expect("given").camera_from_scanner();
     let points = if aerial {
         let truth = Truth::read(&capture.join("truth")).expect("truth");
-        let w_inv = world_of(capture).inverse();
+        let w_inv = Pose::<World, Scene>::world_at(&world_of(capture));
         let poses = truth
             .t_scene_camera
             .poses
@@ -84,7 +83,7 @@ fn cloud_of(capture: &Path, aerial: bool) -> AlignCloud {
         c.scan
             .points
             .iter()
-            .map(|p| transform_point(&extrinsic, p))
+            .map(|p| extrinsic.transform_array(p))
             .collect()
     };
     AlignCloud {
@@ -97,16 +96,22 @@ fn cloud_of(capture: &Path, aerial: bool) -> AlignCloud {
         viewpoint: if aerial {
             [0.0; 3]
         } else {
-            extrinsic.translation.vector.into()
+            (*extrinsic.translation()).into()
         },
     }
 }
 
-fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+fn errors<A, B>(estimate: &Pose<A, B>, truth: &Pose<A, B>) -> (f64, f64) {
     (
-        (estimate.translation.vector - truth.translation.vector).norm(),
-        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+        (estimate.translation() - truth.translation()).norm(),
+        estimate.rotation().angle_to(truth.rotation()).to_degrees(),
     )
+}
+
+/// `t_first_other`: the first capture's W is the alignment's frame, the other's its input frame.
+fn truth_between(first: &Path, other: &Path) -> Pose<Reference, Input> {
+    let t: Pose<World, Camera> = Pose::world_at(&world_of(first)) * world_of(other);
+    t.relabel_unchecked()
 }
 
 #[test]
@@ -118,11 +123,9 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         .zip(&SURVEY)
         .map(|(d, s)| cloud_of(d, s.1 != MotionKind::Static))
         .collect();
-    let truth: Vec<Isometry3<f64>> = dirs
-        .iter()
-        .map(|d| world_of(&dirs[0]).inverse() * world_of(d))
-        .collect();
-    let far = truth[4].translation.vector.norm();
+    let truth: Vec<Pose<Reference, Input>> =
+        dirs.iter().map(|d| truth_between(&dirs[0], d)).collect();
+    let far = truth[4].translation().norm();
     assert!(
         far > 25.0 && far < 31.0,
         "the last capture is {far:.1} m from the first"

@@ -36,11 +36,11 @@ fn pdal_moved_scan_is_registered_without_a_guess() {
         let (_, pair) = a.pairs[1].as_ref().expect("registered");
         assert_eq!(pair.route, Route::Geometric);
         // The moved file's frame maps back onto the fixed one by minus the move.
-        let t = a.transforms[1].translation.vector;
+        let t = a.transforms[1].translation();
         for k in 0..3 {
             assert!((t[k] + A_MOVED_BY_M[k]).abs() < 1e-4, "{fixed}: {t:?}");
         }
-        assert!(a.transforms[1].rotation.angle() < 1e-5);
+        assert!(a.transforms[1].rotation().angle() < 1e-5);
         assert_eq!(pair.icp.pairs, 4, "the four points of scan A agree");
     }
 }
@@ -89,7 +89,7 @@ fn two_parts_of_a_real_room_scan_are_registered_without_a_guess() {
     let (_, pair) = aligned.pairs[1].as_ref().expect("registered");
     assert_eq!(pair.route, Route::Geometric);
     // The moved part maps back by the inverse of the move.
-    let error = aligned.transforms[1] * moved;
+    let error = aligned.transforms[1].isometry() * moved;
     let (t, r) = (
         error.translation.vector.norm(),
         error.rotation.angle().to_degrees(),

@@ -9,11 +9,12 @@
 use flyscan_pipeline::Config;
 use flyscan_pipeline::align::inputs::load_input;
 use flyscan_pipeline::align::output::{TransformsFile, diagnostics_json, write_alignment};
-use flyscan_pipeline::align::{AlignCloud, AlignConfig, Route, RouteChoice, align_scans};
+use flyscan_pipeline::align::{AlignCloud, AlignConfig, AlignRoute, Route, align_scans};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::landmarks::landmarks_with_trajectory;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, Scene, World};
 use flyscan_pipeline::rectify::{
     self, ExtrinsicSource, RectifyConfig, RectifyRequest, move_points,
 };
@@ -21,7 +22,6 @@ use flyscan_pipeline::track::TrackConfig;
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_pipeline::verdict::NoSolutionReason;
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
-use nalgebra::Isometry3;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -82,7 +82,7 @@ fn sims() -> &'static Sims {
     })
 }
 
-fn world_of(capture: &Path) -> Isometry3<f64> {
+fn world_of(capture: &Path) -> Pose<Scene, Camera> {
     let c = Capture::open(capture).expect("capture");
     let truth = Truth::read(&capture.join("truth")).expect("truth");
     truth
@@ -91,15 +91,10 @@ fn world_of(capture: &Path) -> Isometry3<f64> {
         .expect("truth covers the first frame")
 }
 
-/// `T_W1_W2` from the truth.
-fn truth_between(first: &Path, second: &Path) -> Isometry3<f64> {
-    world_of(first).inverse() * world_of(second)
-}
-
 /// The true `t_world_camera` of a capture.
 fn true_trajectory(capture: &Path) -> Trajectory {
     let truth = Truth::read(&capture.join("truth")).expect("truth");
-    let w_inv = world_of(capture).inverse();
+    let w_inv = Pose::<World, Scene>::world_at(&world_of(capture));
     let poses = truth
         .t_scene_camera
         .poses
@@ -134,11 +129,17 @@ fn truly_rectified(capture: &Path) -> AlignCloud {
 }
 
 /// Translation (m) and rotation (deg) error of `estimate` against `truth`.
-fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+fn errors<A, B>(estimate: &Pose<A, B>, truth: &Pose<A, B>) -> (f64, f64) {
     (
-        (estimate.translation.vector - truth.translation.vector).norm(),
-        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+        (estimate.translation() - truth.translation()).norm(),
+        estimate.rotation().angle_to(truth.rotation()).to_degrees(),
     )
+}
+
+/// `t_first_other`: the first capture's W is the alignment's frame, the other's its input frame.
+fn truth_between(first: &Path, other: &Path) -> Pose<Reference, Input> {
+    let t: Pose<World, Camera> = Pose::world_at(&world_of(first)) * world_of(other);
+    t.relabel_unchecked()
 }
 
 #[test]
@@ -147,11 +148,11 @@ fn aerial_to_aerial_ten_metres_and_ninety_degrees_apart() {
     let (a1, a2) = (s.root.join("a1"), s.root.join("a2"));
     let clouds = [truly_rectified(&a1), truly_rectified(&a2)];
     let truth = truth_between(&a1, &a2);
-    assert!((truth.translation.vector.norm() - 10.0).abs() < 1.5);
+    assert!((truth.translation().norm() - 10.0).abs() < 1.5);
     for route in [
-        RouteChoice::Auto,
-        RouteChoice::Landmarks,
-        RouteChoice::Geometric,
+        AlignRoute::Auto,
+        AlignRoute::Landmarks,
+        AlignRoute::Geometric,
     ] {
         let config = AlignConfig {
             route,
@@ -174,9 +175,9 @@ fn aerial_to_aerial_ten_metres_and_ninety_degrees_apart() {
             dt * 1e3
         );
         match route {
-            RouteChoice::Landmarks => assert_eq!(pair.route, Route::Landmarks),
-            RouteChoice::Geometric => assert_eq!(pair.route, Route::Geometric),
-            RouteChoice::Auto => {}
+            AlignRoute::Landmarks => assert_eq!(pair.route, Route::Landmarks),
+            AlignRoute::Geometric => assert_eq!(pair.route, Route::Geometric),
+            AlignRoute::Auto => {}
         }
     }
 }
@@ -282,7 +283,7 @@ fn estimated_rectifications_align_through_the_output_folders() {
     write_alignment(&result, &inputs, &a, &config, Some(0.2), &diag, false).expect("write");
     let file = TransformsFile::read(&result.join("transforms.json")).expect("transforms");
     assert_eq!(file.scans.len(), 2);
-    let back = file.isometries();
+    let back = file.poses();
     assert!(errors(&back[1], &a.transforms[1]).0 < 1e-9);
     let merged =
         flyscan_pipeline::formats::read_single_scan(&result.join("merged.e57")).expect("merged");

@@ -10,6 +10,7 @@ use flyscan_pipeline::baselines::{
 };
 use flyscan_pipeline::frames::FrameInfo;
 use flyscan_pipeline::geometry::equirect_project;
+use flyscan_pipeline::pose::{Camera, Frame, Pose, Scene};
 use flyscan_pipeline::track::{FeatureTrack, TrackDiagnostics, TrackObservation, TrackSet};
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_pipeline::verdict::{NoSolutionReason, Stage};
@@ -156,8 +157,8 @@ fn errors(traj: &Trajectory, motion: &dyn Fn(f64) -> Isometry3<f64>) -> (f64, f6
     let (mut sq, mut worst) = (0.0f64, 0.0f64);
     for (t, p) in traj.times_s.iter().zip(&traj.poses) {
         let truth = base * motion(*t);
-        sq += (p.translation.vector - truth.translation.vector).norm_squared();
-        worst = worst.max(p.rotation.angle_to(&truth.rotation).to_degrees());
+        sq += (p.translation() - truth.translation.vector).norm_squared();
+        worst = worst.max(p.rotation().angle_to(&truth.rotation).to_degrees());
     }
     ((sq / traj.len().max(1) as f64).sqrt(), worst)
 }
@@ -213,7 +214,7 @@ fn constant_velocity_recovers_a_constant_twist_to_a_millimetre() {
     }
     assert!(fit.inliers > 0 && fit.rms_final_px < 0.3, "{fit:?}");
     assert_eq!(r.trajectory.len(), FRAMES);
-    assert!(r.trajectory.poses[0].translation.vector.norm() < 1e-12);
+    assert!(r.trajectory.poses[0].translation().norm() < 1e-12);
 }
 
 #[test]
@@ -287,15 +288,17 @@ fn visual_odometry_recovers_rotations_to_a_tenth_of_a_degree() {
     assert!(rot < 0.1, "rotation error {rot}°");
     // Scale from the scan: the path length agrees with the truth within a few tens of percent
     // (monocular translation between close frames is weak by nature).
-    let length = |traj: &Trajectory| {
+    fn length<A: Frame, B: Frame>(traj: &Trajectory<A, B>) -> f64 {
         traj.poses
             .windows(2)
-            .map(|w| (w[1].translation.vector - w[0].translation.vector).norm())
+            .map(|w| (w[1].translation() - w[0].translation()).norm())
             .sum::<f64>()
-    };
-    let truth = Trajectory::new(
+    }
+    let truth: Trajectory<Scene, Camera> = Trajectory::new(
         s.frames.iter().map(FrameInfo::t_mid_s).collect(),
-        (0..FRAMES).map(|i| sway(t_mid(i))).collect(),
+        (0..FRAMES)
+            .map(|i| Pose::from_isometry_unchecked(sway(t_mid(i))))
+            .collect(),
     )
     .expect("truth");
     let ratio = length(&r.trajectory) / length(&truth);

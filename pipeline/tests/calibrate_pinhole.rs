@@ -9,7 +9,7 @@ use flyscan_pipeline::calibrate::pictures::{overlay_picture, save_png};
 use flyscan_pipeline::calibrate::pinhole::{Camera, Pinhole};
 use flyscan_pipeline::calibrate::views::Plane;
 use flyscan_pipeline::calibrate::{CalibrateConfig, calibrate_scan_image};
-use flyscan_pipeline::geometry::apply_increment;
+use flyscan_pipeline::pose::{Camera as PoseCamera, Pose, Scanner};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -59,20 +59,23 @@ fn camera(path: &Path, width: u32, height: u32) -> (Pinhole, Option<String>) {
     (cam, warning)
 }
 
-fn extrinsic(path: &Path) -> Isometry3<f64> {
+fn extrinsic(path: &Path) -> Pose<PoseCamera, Scanner> {
     let v: Value =
         serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json");
     let m = &v["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"];
     let g = |i: usize, j: usize| m[i][j].as_f64().expect("number");
     let r = Matrix3::from_fn(&g);
     let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
-    Isometry3::from_parts(Translation3::new(g(0, 3), g(1, 3), g(2, 3)), rot)
+    Pose::from_isometry_unchecked(Isometry3::from_parts(
+        Translation3::new(g(0, 3), g(1, 3), g(2, 3)),
+        rot,
+    ))
 }
 
-fn errors(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+fn errors(a: &Pose<PoseCamera, Scanner>, b: &Pose<PoseCamera, Scanner>) -> (f64, f64) {
     (
-        a.rotation.angle_to(&b.rotation).to_degrees(),
-        (a.translation.vector - b.translation.vector).norm(),
+        a.rotation().angle_to(b.rotation()).to_degrees(),
+        (a.translation() - b.translation()).norm(),
     )
 }
 
@@ -124,7 +127,7 @@ fn real_lidar_over_real_image_and_refinement() {
         min_aligned_fraction: 0.1,
         ..CalibrateConfig::default()
     };
-    let init = apply_increment(&t, &[0.006, -0.005, 0.007, 0.05, -0.04, 0.05]);
+    let init = t.apply_increment(&[0.006, -0.005, 0.007, 0.05, -0.04, 0.05]);
     let (r0, t0) = errors(&init, &t);
     let refined = calibrate_scan_image(&scan, &image, &cam, None, Some(&init), &config, &|_| {});
     match &refined {

@@ -105,8 +105,8 @@ fn the_pump_room_calibrates_from_its_intensity_against_its_colour() {
         .into_result()
         .unwrap_or_else(|n| panic!("trial {trial}: no calibration: {n}"));
         let e = cal.extrinsic_camera_scanner;
-        let rot = e.rotation.angle_to(&truth.rotation).to_degrees();
-        let tr = (e.translation.vector - truth.translation.vector).norm();
+        let rot = e.rotation().angle_to(&truth.rotation).to_degrees();
+        let tr = (e.translation() - truth.translation.vector).norm();
         eprintln!(
             "trial {trial}: displaced {:.2} deg {:.3} m; error {rot:.4} deg {tr:.4} m; {:?}",
             truth.rotation.angle().to_degrees(),

@@ -36,8 +36,8 @@ fn errors(dir: &Path) -> (f64, f64, flyscan_pipeline::calibrate::Calibration) {
         .expect("true extrinsic");
     let t = truth.camera_from_scanner();
     let e = cal.extrinsic_camera_scanner;
-    let rot = e.rotation.angle_to(&t.rotation).to_degrees();
-    let tr = (e.translation.vector - t.translation.vector).norm();
+    let rot = e.rotation().angle_to(t.rotation()).to_degrees();
+    let tr = (e.translation() - t.translation()).norm();
     eprintln!(
         "{}: rotation error {rot:.4} deg, translation error {:.4} m, diag {:?}",
         dir.display(),

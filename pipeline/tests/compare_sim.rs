@@ -166,7 +166,7 @@ fn check_scene(scene: &str) {
             .pose_at(c.frames[0].t_mid_s())
             .expect("pose")
     };
-    let expected = truth_pose(&ground).inverse() * truth_pose(&capture);
+    let expected = *(truth_pose(&ground).inverse() * truth_pose(&capture)).isometry();
     let found = r.registration.t_reference_cloud;
     let dt = (found.translation.vector - expected.translation.vector).norm();
     let dr = found.rotation.angle_to(&expected.rotation).to_degrees();

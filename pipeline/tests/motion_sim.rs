@@ -11,6 +11,7 @@ use flyscan_pipeline::evaluate::{Truth, evaluate_trajectory};
 use flyscan_pipeline::frames::read_panorama_luma;
 use flyscan_pipeline::geometry::equirect_unproject;
 use flyscan_pipeline::motion::{MotionConfig, estimate_motion, trajectory_residuals};
+use flyscan_pipeline::pose::{Pose, Scene, World};
 use flyscan_pipeline::track::{TrackConfig, TrackSet, track_panoramas};
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
@@ -136,11 +137,12 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
     let motion_s = started.elapsed().as_secs_f64();
     // The truth on the estimate's constraints, in W = C at the first frame.
     let t0 = capture.frames[0].t_mid_s();
-    let base = truth
-        .t_scene_camera
-        .pose_at(t0)
-        .expect("truth covers frames")
-        .inverse();
+    let base = Pose::<World, Scene>::world_at(
+        &truth
+            .t_scene_camera
+            .pose_at(t0)
+            .expect("truth covers frames"),
+    );
     let truth_w = Trajectory::new(
         truth.t_scene_camera.times_s.clone(),
         truth
@@ -173,7 +175,7 @@ fn measure(dir: &Path, cache: Option<PathBuf>) -> Measured {
             capture.frames[0].t_mid_s(),
             capture.frames[capture.frames.len() - 1].t_mid_s(),
         ],
-        vec![nalgebra::Isometry3::identity(); 2],
+        vec![Pose::identity(); 2],
     )
     .expect("raw");
     let m = Measured {

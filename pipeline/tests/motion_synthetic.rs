@@ -7,8 +7,9 @@ use flyscan_pipeline::associate::{
     AssociateConfig, AssociationWindow, associate, associate_serial,
 };
 use flyscan_pipeline::frames::FrameInfo;
-use flyscan_pipeline::geometry::{apply_increment, equirect_project, scanner_beam};
+use flyscan_pipeline::geometry::{equirect_project, scanner_beam};
 use flyscan_pipeline::motion::{MotionConfig, estimate_motion};
+use flyscan_pipeline::pose::{Camera, Pose, Scanner, Scene, World};
 use flyscan_pipeline::scan::Scan;
 use flyscan_pipeline::track::{FeatureTrack, TrackDiagnostics, TrackObservation, TrackSet};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -24,9 +25,9 @@ const ROOM_MIN: [f64; 3] = [-14.0, -11.0, -4.0];
 const ROOM_MAX: [f64; 3] = [16.0, 9.0, 10.0];
 
 /// True camera pose in the scene at time t: decimetres of sway, degrees of tilt, yaw drift.
-fn t_scene_camera(t: f64) -> Isometry3<f64> {
+fn t_scene_camera(t: f64) -> Pose<Scene, Camera> {
     let s = t - T0;
-    Isometry3::from_parts(
+    Pose::from_isometry_unchecked(Isometry3::from_parts(
         Translation3::new(
             0.35 * (0.9 * s).sin() + 0.04 * s,
             0.25 * (1.3 * s + 1.0).sin(),
@@ -37,14 +38,11 @@ fn t_scene_camera(t: f64) -> Isometry3<f64> {
             0.025 * (0.7 * s).sin(),
             0.3 + 0.02 * s + 0.01 * (1.7 * s).sin(),
         ),
-    )
+    ))
 }
 
-fn extrinsic() -> Isometry3<f64> {
-    apply_increment(
-        &Isometry3::identity(),
-        &[0.01, -0.02, 0.5, 0.05, -0.12, -0.25],
-    )
+fn extrinsic() -> Pose<Camera, Scanner> {
+    Pose::identity().apply_increment(&[0.01, -0.02, 0.5, 0.05, -0.12, -0.25])
 }
 
 /// Distance along a ray from inside the room to its walls.
@@ -90,8 +88,8 @@ fn scan(rng: &mut ChaCha8Rng, range_noise_m: f64) -> Scan {
             let azimuth = std::f64::consts::PI * phase / f64::from(profiles);
             let d_l = scanner_beam(mirror, azimuth);
             let t_sl = t_scene_camera(t) * t_cl;
-            let o = t_sl.translation.vector;
-            let d = t_sl.rotation * d_l;
+            let o = *t_sl.translation();
+            let d = t_sl.rotation() * d_l;
             let range = hit_room(&o, &d) + range_noise_m * rng.random_range(-1.0..1.0);
             let p = d_l * range;
             s.points.push([p.x, p.y, p.z]);
@@ -159,12 +157,12 @@ fn tracks(rng: &mut ChaCha8Rng, count: usize, noise_px: f64, frames: &[FrameInfo
 /// RMS and largest translation (m) and rotation (deg) errors of an estimate against the truth,
 /// both with W = C at the first frame's exposure midpoint.
 fn pose_errors(est: &flyscan_pipeline::trajectory::Trajectory, frames: &[FrameInfo]) -> [f64; 4] {
-    let base = t_scene_camera(frames[0].t_mid_s()).inverse();
+    let base = Pose::<World, Scene>::world_at(&t_scene_camera(frames[0].t_mid_s()));
     let (mut st, mut sr, mut mt, mut mr) = (0.0, 0.0, 0.0f64, 0.0f64);
     for (t, p) in est.times_s.iter().zip(&est.poses) {
         let truth = base * t_scene_camera(*t);
-        let et = (truth.translation.vector - p.translation.vector).norm();
-        let er = truth.rotation.angle_to(&p.rotation).to_degrees();
+        let et = (truth.translation() - p.translation()).norm();
+        let er = truth.rotation().angle_to(p.rotation()).to_degrees();
         st += et * et;
         sr += er * er;
         mt = mt.max(et);
@@ -273,8 +271,8 @@ fn association_anchors_lie_on_the_truth() {
             );
             reprojection_px.push(q.coords.angle(&b) / (std::f64::consts::PI / f64::from(H)));
         }
-        let d = pose.rotation * x.coords.normalize();
-        range_m.push((hit_room(&pose.translation.vector, &d) - x.coords.norm()).abs());
+        let d = pose.rotation() * x.coords.normalize();
+        range_m.push((hit_room(&pose.translation(), &d) - x.coords.norm()).abs());
     }
     let q = |v: &mut Vec<f64>, f: f64| {
         v.sort_by(f64::total_cmp);

@@ -8,13 +8,14 @@
 //! - bare scan files of every extension flyscan reads accepted where a static capture is.
 
 use flyscan_pipeline::Config;
-use flyscan_pipeline::align::RouteChoice;
+use flyscan_pipeline::align::AlignRoute;
 use flyscan_pipeline::align::inputs::{InputKind, load_input};
 use flyscan_pipeline::align::{self, AlignRequest};
 use flyscan_pipeline::capture::{Capture, PointTimes};
 use flyscan_pipeline::formats::{ScanFormat, read_single_scan, write_scan};
 use flyscan_pipeline::geometry::isometry_to_wxyz;
 use flyscan_pipeline::outputs::{OutputRequest, write_outputs};
+use flyscan_pipeline::pose::Pose;
 use flyscan_pipeline::rectify::{
     self, ExtrinsicSource, Rectification, RectifyRequest, SCANNER_ONLY_SOURCE, rig_extrinsic,
 };
@@ -50,7 +51,10 @@ fn moving_trajectory(t0: f64, t1: f64) -> Trajectory {
     };
     let n = ((t1 - t0 + 2.0) * 50.0).ceil() as usize;
     let times: Vec<f64> = (0..=n).map(|i| t0 - 1.0 + i as f64 / 50.0).collect();
-    let poses = times.iter().map(|&t| pose(t)).collect();
+    let poses = times
+        .iter()
+        .map(|&t| Pose::from_isometry_unchecked(pose(t)))
+        .collect();
     Trajectory::new(times, poses).expect("trajectory")
 }
 
@@ -93,11 +97,11 @@ fn a_scan_only_las_is_rectified_with_a_given_trajectory() {
         match given {
             None => {
                 assert_eq!(source, SCANNER_ONLY_SOURCE);
-                assert_eq!(ex, Isometry3::identity());
+                assert_eq!(ex, Pose::identity());
             }
             Some(g) => {
                 assert_eq!(source, "rig.json");
-                assert!((ex.translation.vector - g.translation.vector).norm() < 1e-12);
+                assert!((ex.translation() - g.translation.vector).norm() < 1e-12);
             }
         }
         let trajectory = moving_trajectory(t0, t1);
@@ -247,7 +251,7 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
         folders.push(dir);
     }
     let mut config = Config::default();
-    config.align.route = RouteChoice::Auto;
+    config.align.route = AlignRoute::Auto;
     let out = tmp.path().join("aligned");
     let run = align::run(
         &AlignRequest {
@@ -269,7 +273,7 @@ fn three_static_folders_with_empty_and_extrinsic_only_rigs_are_aligned() {
     let f0 = frame((&placements[0].1, &placements[0].2));
     for (k, (_, m, e)) in placements.iter().enumerate().skip(1) {
         let truth = f0 * frame((m, e)).inverse();
-        let error = run.alignment.transforms[k].inverse() * truth;
+        let error = run.alignment.transforms[k].isometry().inverse() * truth;
         let (t, r) = (
             error.translation.vector.norm(),
             error.rotation.angle().to_degrees(),
@@ -383,7 +387,7 @@ fn rectify_with(
 /// The identity extrinsic: a scanner alone, its trajectory its own pose.
 fn identity() -> ExtrinsicSource<'static> {
     ExtrinsicSource::Given {
-        extrinsic: flyscan_pipeline::rig::Extrinsic::from_isometry(&Isometry3::identity()),
+        extrinsic: flyscan_pipeline::rig::Extrinsic::from_pose(&Pose::identity()),
         source: "identity".into(),
     }
 }

@@ -45,8 +45,8 @@ fn tracks_a_tiny_balloon_capture() {
         let pa = sim.t_scene_camera(frames[a.frame as usize].t_mid_s());
         let pb = sim.t_scene_camera(frames[b.frame as usize].t_mid_s());
         let rel = pb.inverse() * pa; // camera a into camera b
-        let baseline = rel.translation.vector;
-        let ba = rel.rotation * equirect_unproject(a.u, a.v, w, h);
+        let baseline = rel.translation();
+        let ba = rel.rotation() * equirect_unproject(a.u, a.v, w, h);
         let normal = baseline.cross(&ba);
         if baseline.norm() < 0.02 || normal.norm() < 0.2 * baseline.norm() {
             return None;

@@ -34,6 +34,7 @@ pub use scene::{Scene, SceneKind};
 pub use write::{Summary, TRUTH_RATE_HZ, simulate};
 
 use flyscan_pipeline::frames::FrameInfo;
+use flyscan_pipeline::pose::{Camera, Pose, Scanner, Scene as SceneFrame};
 use flyscan_pipeline::rig::{CameraModel, Extrinsic, RIG_FORMAT, Rig, ScannerModel};
 use flyscan_pipeline::scan::Scan;
 use flyscan_pipeline::trajectory::Trajectory;
@@ -160,7 +161,7 @@ pub struct Simulation {
     pub scene: Scene,
     pub motion: Motion,
     /// The true extrinsic (R, T): `p_C = R p_L + T`.
-    pub extrinsic_camera_scanner: Isometry3<f64>,
+    pub extrinsic_camera_scanner: Pose<Camera, Scanner>,
     /// Time of the first point (and of the first frame's exposure start), absolute seconds.
     pub t0_s: f64,
     pub pattern: ScanPattern,
@@ -168,7 +169,7 @@ pub struct Simulation {
 
 /// The true extrinsic for a seed: the camera beside the scanner on one board, tens of
 /// centimetres away and turned by a few degrees. It depends on the seed only.
-pub fn extrinsic_for_seed(seed: u64) -> Isometry3<f64> {
+pub fn extrinsic_for_seed(seed: u64) -> Pose<Camera, Scanner> {
     let mut rng = rng::stream(seed, rng::Purpose::Extrinsic, 0);
     let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
     let t = Translation3::new(
@@ -181,7 +182,7 @@ pub fn extrinsic_for_seed(seed: u64) -> Isometry3<f64> {
         rng.random_range(-2.0f64..2.0).to_radians(),
         rng.random_range(-5.0f64..5.0).to_radians(),
     );
-    Isometry3::from_parts(t, r)
+    Pose::from_isometry_unchecked(Isometry3::from_parts(t, r))
 }
 
 impl Simulation {
@@ -257,8 +258,7 @@ impl Simulation {
                 mirror_limit_deg: Some(self.pattern.mirror_limit_deg),
                 head_sweep_deg: Some(self.pattern.head_sweep_deg),
             }),
-            extrinsic: with_extrinsic
-                .then(|| Extrinsic::from_isometry(&self.extrinsic_camera_scanner)),
+            extrinsic: with_extrinsic.then(|| Extrinsic::from_pose(&self.extrinsic_camera_scanner)),
             camera_time_offset_s: 0.0,
             exposure_s: Some(EXPOSURE_S),
         }
@@ -281,13 +281,13 @@ impl Simulation {
     }
 
     /// The true camera pose `T_SC(t)`.
-    pub fn t_scene_camera(&self, t: f64) -> Isometry3<f64> {
-        self.motion.t_scene_camera(t)
+    pub fn t_scene_camera(&self, t: f64) -> Pose<SceneFrame, Camera> {
+        Pose::from_isometry_unchecked(self.motion.t_scene_camera(t))
     }
 
     /// The true scanner pose `T_SL(t) = T_SC(t) · (R, T)`.
-    pub fn t_scene_scanner(&self, t: f64) -> Isometry3<f64> {
-        self.motion.t_scene_camera(t) * self.extrinsic_camera_scanner
+    pub fn t_scene_scanner(&self, t: f64) -> Pose<SceneFrame, Scanner> {
+        self.t_scene_camera(t) * self.extrinsic_camera_scanner
     }
 
     /// The raw scan (points in L, with time, intensity, row, column).
@@ -295,7 +295,7 @@ impl Simulation {
         scanner::scan(
             &self.scene,
             &self.motion,
-            &self.extrinsic_camera_scanner,
+            self.extrinsic_camera_scanner.isometry(),
             &self.pattern,
             self.t0_s,
             self.config.seed,
@@ -307,7 +307,7 @@ impl Simulation {
     pub fn render_frame(&self, frame: &FrameInfo) -> image::RgbImage {
         camera::render(
             &self.scene,
-            &self.t_scene_camera(frame.t_mid_s()),
+            self.t_scene_camera(frame.t_mid_s()).isometry(),
             self.spec.width,
             self.spec.height,
             self.config.seed,
@@ -326,7 +326,7 @@ impl Simulation {
     }
 
     /// The true trajectory `T_SC` sampled at [`TRUTH_RATE_HZ`] over [`Self::truth_span`].
-    pub fn truth_trajectory(&self) -> Trajectory {
+    pub fn truth_trajectory(&self) -> Trajectory<SceneFrame, Camera> {
         let (a, b) = self.truth_span();
         let n = ((b - a) * TRUTH_RATE_HZ).ceil() as usize + 1;
         let times: Vec<f64> = (0..n).map(|k| a + k as f64 / TRUTH_RATE_HZ).collect();
@@ -366,9 +366,9 @@ mod tests {
     fn extrinsic_is_realistic_and_seed_only() {
         for seed in 0..20 {
             let e = extrinsic_for_seed(seed);
-            let t = e.translation.vector.norm();
+            let t = e.translation().norm();
             assert!((0.2..0.5).contains(&t), "{t}");
-            let a = e.rotation.angle().to_degrees();
+            let a = e.rotation().angle().to_degrees();
             assert!((0.0..6.0).contains(&a), "{a}");
             assert_eq!(e, extrinsic_for_seed(seed));
         }
@@ -411,7 +411,7 @@ mod tests {
         let t = sim.t0_s + 1.2345;
         let d = sim.t_scene_camera(t);
         let i = traj.pose_at(t).expect("inside");
-        assert!((d.translation.vector - i.translation.vector).norm() < 1e-4);
-        assert!(d.rotation.angle_to(&i.rotation) < 1e-5);
+        assert!((d.translation() - i.translation()).norm() < 1e-4);
+        assert!(d.rotation().angle_to(i.rotation()) < 1e-5);
     }
 }

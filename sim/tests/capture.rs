@@ -3,6 +3,7 @@
 
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::geometry::equirect_project;
+use flyscan_pipeline::pose::{Camera, Scene as SceneFrame};
 use flyscan_pipeline::rig::Rig;
 use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_sim::scanner::{RANGE_NOISE_M, RANGE_NOISE_PER_M};
@@ -51,7 +52,8 @@ fn points_in_scene(dir: &Path, raw: bool) -> Vec<(Vector3<f64>, f64)> {
         .extrinsic
         .expect("truth has the extrinsic")
         .camera_from_scanner();
-    let traj = Trajectory::read_tum(&dir.join("truth/trajectory.tum")).expect("truth tum");
+    let traj: Trajectory<SceneFrame, Camera> =
+        Trajectory::read_tum(&dir.join("truth/trajectory.tum")).expect("truth tum");
     let times = cap.scan.time_s.as_ref().expect("times");
     let t_first = times[0];
     cap.scan

@@ -3,6 +3,7 @@
 //! --workers 0`, two `flyscan worker` processes, PostgreSQL and S3 (moto) — each compared
 //! with `flyscan rectify` run locally on the same capture: the same metrics.
 
+use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, World};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -268,7 +269,7 @@ fn http_get(addr: std::net::SocketAddr, path: &str) -> String {
 }
 
 /// `T_W1_W2` from the truth: W = the camera at a capture's first frame exposure midpoint.
-fn truth_between(first: &Path, second: &Path) -> nalgebra::Isometry3<f64> {
+fn truth_between(first: &Path, second: &Path) -> Pose<Reference, Input> {
     let world = |dir: &Path| {
         let c = flyscan_pipeline::capture::Capture::open(dir).expect("capture");
         flyscan_pipeline::evaluate::Truth::read(&dir.join("truth"))
@@ -277,7 +278,9 @@ fn truth_between(first: &Path, second: &Path) -> nalgebra::Isometry3<f64> {
             .pose_at(c.frames[0].t_mid_s())
             .expect("truth covers the first frame")
     };
-    world(first).inverse() * world(second)
+    // The first capture's W is the alignment's frame; the second's camera there is its W.
+    let t: Pose<World, Camera> = Pose::world_at(&world(first)) * world(second);
+    t.relabel_unchecked()
 }
 
 #[test]
@@ -377,11 +380,11 @@ fn a_survey_of_two_captures_on_the_embedded_default_aligns_them() {
     let transforms =
         flyscan_pipeline::align::output::TransformsFile::read(&results.join("transforms.json"))
             .expect("transforms.json");
-    let found = transforms.isometries();
+    let found = transforms.poses();
     assert_eq!(found.len(), 2);
     let truth = truth_between(&dir.path().join("north"), &dir.path().join("east"));
-    let dt = (found[1].translation.vector - truth.translation.vector).norm();
-    let dr = found[1].rotation.angle_to(&truth.rotation).to_degrees();
+    let dt = (found[1].translation() - truth.translation()).norm();
+    let dr = found[1].rotation().angle_to(truth.rotation()).to_degrees();
     assert!(
         dt < 0.15 && dr < 0.6,
         "east in north's frame is {dt:.3} m / {dr:.3}° off the truth"

@@ -9,10 +9,10 @@
 
 use flyscan_pipeline::capture::Capture as PipelineCapture;
 use flyscan_pipeline::evaluate::Truth;
+use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, World};
 use flyscan_store::testkit::{BlobBackend, TestBlob, test_blob};
 use flyscan_store::*;
 use flyscan_worker::*;
-use nalgebra::Isometry3;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
@@ -212,7 +212,7 @@ fn artifact_names(artifacts: &[Artifact]) -> Vec<&str> {
 }
 
 /// `T_W1_W2` from the truth: W = the camera at a capture's first frame exposure midpoint.
-fn truth_between(first: &Path, second: &Path) -> Isometry3<f64> {
+fn truth_between(first: &Path, second: &Path) -> Pose<Reference, Input> {
     let world = |dir: &Path| {
         let c = PipelineCapture::open(dir).unwrap();
         Truth::read(&dir.join("truth"))
@@ -221,23 +221,25 @@ fn truth_between(first: &Path, second: &Path) -> Isometry3<f64> {
             .pose_at(c.frames[0].t_mid_s())
             .unwrap()
     };
-    world(first).inverse() * world(second)
+    // The first capture's W is the alignment's frame; the second's camera there is its W.
+    let t: Pose<World, Camera> = Pose::world_at(&world(first)) * world(second);
+    t.relabel_unchecked()
 }
 
 /// The second scan's transform in a transforms.json.
-fn second_transform(bytes: &[u8]) -> Isometry3<f64> {
+fn second_transform(bytes: &[u8]) -> Pose<Reference, Input> {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("transforms.json");
     std::fs::write(&path, bytes).unwrap();
     let file = flyscan_pipeline::align::output::TransformsFile::read(&path).unwrap();
     assert_eq!(file.scans.len(), 2);
-    file.isometries()[1]
+    file.poses()[1]
 }
 
-fn errors(estimate: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+fn errors<A, B>(estimate: &Pose<A, B>, truth: &Pose<A, B>) -> (f64, f64) {
     (
-        (estimate.translation.vector - truth.translation.vector).norm(),
-        estimate.rotation.angle_to(&truth.rotation).to_degrees(),
+        (estimate.translation() - truth.translation()).norm(),
+        estimate.rotation().angle_to(truth.rotation()).to_degrees(),
     )
 }
 

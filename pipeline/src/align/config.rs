@@ -1,4 +1,4 @@
-//! The alignment stage's settings: which global route to take ([`RouteChoice`]), the
+//! The alignment stage's settings: which global route to take ([`AlignRoute`]), the
 //! geometric fallback's settings ([`GeometricConfig`]) and the whole [`AlignConfig`], with
 //! their defaults and checks.
 
@@ -10,18 +10,9 @@ use crate::config::Rules;
 use crate::error::Result;
 use serde::{Deserialize, Serialize};
 
-/// Which global registration to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RouteChoice {
-    /// Landmarks first; the geometric fallback when they do not give a good overlap.
-    #[default]
-    Auto,
-    /// Landmarks only (the paper).
-    Landmarks,
-    /// FPFH + RANSAC only.
-    Geometric,
-}
+/// Which global registration to use (one definition, shared with the wire and the command
+/// line).
+pub use flyscan_layout::AlignRoute;
 
 /// Settings of the geometric fallback (the lengths follow Open3D's global-registration
 /// recipe: normals at 2, features at 5, inliers at 1.5 voxels).
@@ -68,7 +59,7 @@ impl Default for GeometricConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AlignConfig {
-    pub route: RouteChoice,
+    pub route: AlignRoute,
     /// Voxel the clouds are thinned to for ICP (0 = every point).
     pub icp_voxel_m: f64,
     /// Normals of the ICP target: at most this many neighbours…
@@ -105,7 +96,7 @@ pub struct AlignConfig {
 impl Default for AlignConfig {
     fn default() -> Self {
         AlignConfig {
-            route: RouteChoice::Auto,
+            route: AlignRoute::Auto,
             icp_voxel_m: 0.05,
             normal_neighbours: 20,
             normal_radius_m: 1.0,

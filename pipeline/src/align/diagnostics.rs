@@ -5,6 +5,7 @@
 
 use super::icp::IcpResult;
 use super::pose_graph::EdgeVerdict;
+use crate::pose::{Input, Pose, Reference};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
@@ -92,7 +93,7 @@ pub struct PairRegistration {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Alignment {
     /// `t_first_scan`: maps scan k's frame into the first scan's frame (identity for k = 0).
-    pub transforms: Vec<Isometry3<f64>>,
+    pub transforms: Vec<Pose<Reference, Input>>,
     /// The registration of scan k (k ≥ 1) and the scan it was registered to.
     pub pairs: Vec<Option<(usize, PairRegistration)>>,
     /// Seconds spent preparing each scan as a target (thinning, normals); 0 if never one.

@@ -158,7 +158,7 @@ fn load_static_capture(dir: &Path, config: &Config) -> Result<LoadedScan> {
     scan.points = scan
         .points
         .iter()
-        .map(|p| transform_point(&extrinsic, p))
+        .map(|p| extrinsic.transform_array(p))
         .collect();
     scan.pose = Isometry3::identity();
     let panoramic = matches!(

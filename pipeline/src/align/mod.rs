@@ -42,7 +42,7 @@ mod routes;
 pub mod run;
 pub mod voxel;
 
-pub use config::{AlignConfig, GeometricConfig, RouteChoice};
+pub use config::{AlignConfig, AlignRoute, GeometricConfig};
 pub use diagnostics::{
     Alignment, GeometricRouteDiagnostics, LandmarkRouteDiagnostics, MultiwayDiagnostics,
     MultiwayPair, MultiwayScan, PairRegistration, Route,
@@ -51,6 +51,7 @@ pub use multiway::{MultiwayConfig, align_multiway};
 pub use run::{AlignRequest, AlignRun, run};
 
 use crate::landmarks::Landmark;
+use crate::pose::{Input, Pose, Reference};
 use icp::{IcpConfig, IcpResult, IcpTarget, icp_point_to_plane, tight_share};
 use knn::PointIndex;
 use nalgebra::Isometry3;
@@ -262,7 +263,7 @@ pub fn register_pair(
     let mut notes = Vec::new();
     let mut best: Option<PairRegistration> = None;
     let mut landmark_diag = None;
-    if config.route != RouteChoice::Geometric && can_icp {
+    if config.route != AlignRoute::Geometric && can_icp {
         match (&source.landmarks, &target.landmarks) {
             (Some(s), Some(t)) => {
                 let clock = Stopwatch::start();
@@ -287,8 +288,7 @@ pub fn register_pair(
     }
     let good =
         |r: &Option<PairRegistration>| r.as_ref().is_some_and(|r| r.score >= config.min_score);
-    if config.route == RouteChoice::Geometric || (config.route == RouteChoice::Auto && !good(&best))
-    {
+    if config.route == AlignRoute::Geometric || (config.route == AlignRoute::Auto && !good(&best)) {
         let clock = Stopwatch::start();
         let (found, diag) = geometric_route(source, target, target_points, config);
         let (global_s, global_cpu_s) = (clock.wall_s(), clock.cpu_s());
@@ -360,13 +360,16 @@ pub fn register_pair(
 /// are no solution (`scans_do_not_overlap`), naming them.
 pub fn align_scans(
     clouds: &[AlignCloud],
-    guesses: Option<&[Isometry3<f64>]>,
+    guesses: Option<&[Pose<Reference, Input>]>,
     config: &AlignConfig,
     progress: &dyn Fn(f64),
 ) -> crate::Result<crate::Verdict<Alignment>> {
     if clouds.is_empty() {
         return Err(crate::Error::input("scans", "align: no scans given"));
     }
+    let guesses: Option<Vec<Isometry3<f64>>> =
+        guesses.map(|g| g.iter().map(|p| *p.isometry()).collect());
+    let guesses = guesses.as_deref();
     let mut transforms = vec![Isometry3::identity(); clouds.len()];
     let mut pairs: Vec<Option<(usize, PairRegistration)>> = vec![None; clouds.len()];
     let mut placed = vec![false; clouds.len()];
@@ -419,6 +422,11 @@ pub fn align_scans(
     progress(1.0);
     if !failed.is_empty() {
         crate::verdict::no_solution!(
+            diagnostics = &serde_json::json!({
+                "pairs": pairs,
+                "prepare_s": prepare_s,
+                "prepare_cpu_s": prepare_cpu_s,
+            });
             Align,
             ScansDoNotOverlap,
             "no route registered {} (too little overlap, or nothing to match: give --guess or \
@@ -427,7 +435,10 @@ pub fn align_scans(
         );
     }
     Ok(crate::Verdict::Solved(Alignment {
-        transforms,
+        transforms: transforms
+            .into_iter()
+            .map(Pose::from_isometry_unchecked)
+            .collect(),
         pairs,
         prepare_s,
         prepare_cpu_s,

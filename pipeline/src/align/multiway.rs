@@ -32,6 +32,7 @@ use super::{
     prepare_target, register_pair, resolved_icp, voxel,
 };
 use crate::geometry::isometry_to_wxyz;
+use crate::pose::{Input, Pose, Reference};
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
@@ -220,7 +221,7 @@ fn plane_pairs(
 /// alone from it. Scans that no pair places are an error naming them.
 pub fn align_multiway(
     clouds: &[AlignCloud],
-    guesses: Option<&[Isometry3<f64>]>,
+    guesses: Option<&[Pose<Reference, Input>]>,
     config: &AlignConfig,
     progress: &dyn Fn(f64),
 ) -> crate::Result<crate::Verdict<Alignment>> {
@@ -228,6 +229,9 @@ pub fn align_multiway(
     if n == 0 {
         return Err(crate::Error::input("scans", "align: no scans given"));
     }
+    let guesses: Option<Vec<Isometry3<f64>>> =
+        guesses.map(|g| g.iter().map(|p| *p.isometry()).collect());
+    let guesses = guesses.as_deref();
     let mw = &config.multiway;
     let mut prepare_s = vec![0.0; n];
     let mut prepare_cpu_s = vec![None; n];
@@ -303,6 +307,18 @@ pub fn align_multiway(
         .collect();
     if !missing.is_empty() {
         crate::verdict::no_solution!(
+            diagnostics = &serde_json::json!({
+                "candidate_pairs": candidates.len(),
+                "registered_pairs": registered.len(),
+                "unregistered_pairs": unregistered
+                    .iter()
+                    .map(|(i, j, why)| serde_json::json!({
+                        "scans": [&clouds[*i].name, &clouds[*j].name],
+                        "why": why,
+                    }))
+                    .collect::<Vec<_>>(),
+                "unplaced": missing,
+            });
             Align,
             ScansDoNotOverlap,
             "no route registered {} (too little overlap, or nothing to match: give --guess or \
@@ -617,7 +633,10 @@ pub fn align_multiway(
         "multiway alignment solved"
     );
     Ok(crate::Verdict::Solved(Alignment {
-        transforms,
+        transforms: transforms
+            .into_iter()
+            .map(Pose::from_isometry_unchecked)
+            .collect(),
         pairs: alignment_pairs,
         prepare_s,
         prepare_cpu_s,

@@ -8,8 +8,8 @@ use super::{Alignment, voxel};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::formats::{ScanFormat, temporary_sibling, write_scan};
-use crate::geometry::{isometry_to_wxyz, transform_point};
 use crate::outputs::write_json;
+use crate::pose::{Input, Pose, Reference};
 use crate::scan::Scan;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
@@ -45,13 +45,13 @@ pub struct TransformsFile {
 
 impl TransformsFile {
     /// The file's entries for scans and their transforms.
-    pub fn new(names: &[String], transforms: &[Isometry3<f64>]) -> Self {
+    pub fn new(names: &[String], transforms: &[Pose<Reference, Input>]) -> Self {
         TransformsFile {
             scans: names
                 .iter()
                 .zip(transforms)
                 .map(|(name, t)| {
-                    let (rotation_wxyz, translation_m) = isometry_to_wxyz(t);
+                    let (rotation_wxyz, translation_m) = t.to_wxyz();
                     ScanTransform {
                         name: name.clone(),
                         rotation_wxyz,
@@ -81,11 +81,11 @@ impl TransformsFile {
         Ok(file)
     }
 
-    /// The transforms as isometries, in order.
-    pub fn isometries(&self) -> Vec<Isometry3<f64>> {
+    /// The transforms (`t_first_scan`), in order.
+    pub fn poses(&self) -> Vec<Pose<Reference, Input>> {
         self.scans
             .iter()
-            .map(|s| crate::geometry::isometry_from_wxyz(s.rotation_wxyz, s.translation_m))
+            .map(|s| Pose::from_wxyz(s.rotation_wxyz, s.translation_m))
             .collect()
     }
 }
@@ -141,7 +141,7 @@ pub fn merged_scan(inputs: &[LoadedScan], alignment: &Alignment, voxel_m: Option
         .zip(&alignment.transforms)
         .map(|(input, t)| {
             let mut s = input.scan.clone();
-            s.points = s.points.iter().map(|p| transform_point(t, p)).collect();
+            s.points = s.points.iter().map(|p| t.transform_array(p)).collect();
             s
         })
         .collect();
@@ -207,7 +207,7 @@ pub fn write_alignment(
                     .points
                     .iter()
                     .step_by(step)
-                    .map(|p| transform_point(t, p))
+                    .map(|p| t.transform_array(p))
                     .collect()
             })
             .collect();

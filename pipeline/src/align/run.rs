@@ -8,8 +8,9 @@ use super::output::{diagnostics_json, write_alignment};
 use super::{Alignment, align_multiway, align_scans};
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::verdict::{Verdict, solved};
-use nalgebra::Isometry3;
+use crate::outputs::{write_folder, write_no_solution_files};
+use crate::pose::{Input, Pose, Reference};
+use crate::verdict::{NoSolution, Verdict};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -19,7 +20,7 @@ pub struct AlignRequest<'a> {
     /// Rectify output folders, static capture folders or scan files; the first is the frame.
     pub inputs: &'a [PathBuf],
     /// An initial transform per input (into the first one's frame): ICP alone refines them.
-    pub guesses: Option<&'a [Isometry3<f64>]>,
+    pub guesses: Option<&'a [Pose<Reference, Input>]>,
     /// The whole configuration: `align`, and `track` / `associate` for inputs without
     /// stored landmarks.
     pub config: &'a Config,
@@ -96,12 +97,19 @@ pub fn run(
     } else {
         align_scans
     };
-    let alignment = solved!(align(
-        &clouds,
-        request.guesses,
-        &request.config.align,
-        &|f| { progress("align", f) }
-    )?);
+    let alignment = match align(&clouds, request.guesses, &request.config.align, &|f| {
+        progress("align", f)
+    })? {
+        Verdict::Solved(a) => a,
+        Verdict::NoSolution(n) => {
+            let n = with_inputs(n, &inputs, load_s);
+            write_folder(request.output, request.overwrite, |dir| {
+                std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+                write_no_solution_files(dir, "flyscan alignment", &n, Some(request.config))
+            })?;
+            return Ok(Verdict::NoSolution(n));
+        }
+    };
     let align_s = started.elapsed().as_secs_f64();
     let mut diagnostics = diagnostics_json(&inputs, &alignment);
     if let Some(obj) = diagnostics.as_object_mut() {
@@ -126,4 +134,27 @@ pub fn run(
         align_s,
         files,
     }))
+}
+
+/// A no solution's diagnostics with what was loaded: every input's name, kind, points and
+/// landmarks, the load time, and the alignment's own diagnostics under `align`.
+fn with_inputs(n: NoSolution, inputs: &[LoadedScan], load_s: f64) -> NoSolution {
+    let scans: Vec<serde_json::Value> = inputs
+        .iter()
+        .map(|input| {
+            serde_json::json!({
+                "name": input.cloud.name,
+                "kind": input.kind,
+                "points": input.scan.points.len(),
+                "landmarks": input.cloud.landmarks.as_ref().map(Vec::len),
+                "landmark_source": input.landmark_source,
+            })
+        })
+        .collect();
+    let doc = serde_json::json!({
+        "scans": scans,
+        "timings_s": { "load": load_s },
+        "align": n.diagnostics,
+    });
+    n.with_diagnostics(&doc)
 }

@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 use crate::evaluate::constant_pose_trajectory;
 use crate::frames::FrameInfo;
 use crate::motion::Problem;
+use crate::pose::Pose;
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
 use crate::verdict::{Verdict, no_solution, solved};
@@ -273,9 +274,13 @@ pub fn run_baseline(
         BaselineKind::Raw => {
             let traj = Trajectory {
                 times_s: times.clone(),
-                poses: vec![Isometry3::identity(); times.len()],
+                poses: vec![Pose::identity(); times.len()],
             };
-            (constant_pose_trajectory(&traj).poses, BaselineDetails::Raw)
+            let held = constant_pose_trajectory(&traj).poses;
+            (
+                held.iter().map(|p| *p.isometry()).collect(),
+                BaselineDetails::Raw,
+            )
         }
         BaselineKind::ConstantVelocity => {
             let (xi, poses, report) = solved!(constant_velocity::fit_constant_velocity(
@@ -317,12 +322,14 @@ pub fn run_baseline(
             (poses, BaselineDetails::VisualOdometry(d))
         }
     };
-    let trajectory =
+    // The fits hold the first frame at the identity: their frame is W.
+    let poses = poses
+        .into_iter()
+        .map(Pose::from_isometry_unchecked)
+        .collect();
+    let trajectory: Trajectory =
         Trajectory::new(times, poses).map_err(|m| Error::internal(format!("{kind}: {m}")))?;
-    if let Some(i) = trajectory.poses.iter().position(|p| {
-        !(p.translation.vector.iter().all(|v| v.is_finite())
-            && p.rotation.coords.iter().all(|v| v.is_finite()))
-    }) {
+    if let Some(i) = trajectory.poses.iter().position(|p| !p.is_finite()) {
         no_solution!(
             Baseline,
             DidNotConverge,
@@ -332,7 +339,7 @@ pub fn run_baseline(
     let (pair_rms_px, pair_inlier_fraction) = score(&problem, &res, config.inlier_px, &|t| {
         trajectory
             .pose_at_clamped(t)
-            .unwrap_or_else(Isometry3::identity)
+            .map_or_else(Isometry3::identity, |p| *p.isometry())
     });
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!(baseline = %kind, pair_rms_px, seconds, "baseline done");

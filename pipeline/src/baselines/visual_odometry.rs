@@ -688,15 +688,21 @@ pub(crate) fn run(
             )
         })
         .collect();
-    let unit_traj = crate::trajectory::Trajectory {
+    // Up to scale: W with unit baseline, as a typed trajectory only for its interpolation.
+    let unit_traj: crate::trajectory::Trajectory = crate::trajectory::Trajectory {
         times_s: problem.times.clone(),
-        poses: unit_poses.clone(),
+        poses: unit_poses
+            .iter()
+            .copied()
+            .map(crate::pose::Pose::from_isometry_unchecked)
+            .collect(),
     };
     let mut ratios = Vec::new();
     for a in &problem.anchors {
         let Some(pose) = unit_traj.pose_at_clamped(a.time_s) else {
             continue;
         };
+        let pose = pose.isometry();
         let lo = landmarks.partition_point(|l| l.track < a.track);
         for l in landmarks[lo..].iter().take_while(|l| l.track == a.track) {
             let predicted = l.point_w - pose.translation.vector;

@@ -4,7 +4,7 @@
 
 use super::pinhole::Camera;
 use super::views::Plane;
-use nalgebra::Isometry3;
+use crate::pose::{self, Pose};
 use serde::Serialize;
 
 /// A match drawn in the pictures: positions on the laser panorama (in L) and the camera image.
@@ -58,7 +58,7 @@ pub struct CalibrationDiagnostics {
 #[derive(Debug, Clone)]
 pub struct Calibration {
     /// `p_C = R p_L + T`.
-    pub extrinsic_camera_scanner: Isometry3<f64>,
+    pub extrinsic_camera_scanner: Pose<pose::Camera, pose::Scanner>,
     /// 6x6 covariance of `[ω, v]` (rad², m²).
     pub covariance: nalgebra::Matrix6<f64>,
     pub diagnostics: CalibrationDiagnostics,

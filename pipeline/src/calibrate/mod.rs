@@ -34,6 +34,7 @@ pub mod yaw;
 
 use crate::capture::Capture;
 use crate::error::{Error, Result, Step};
+use crate::pose::{self, Pose};
 use crate::scan::Scan;
 use crate::verdict::{NoSolutionReason, Verdict, no_solution, solved};
 use dense::{AlignOptions, align_patches, downsample};
@@ -47,14 +48,14 @@ use views::{Plane, View, view_set};
 
 pub use config::CalibrateConfig;
 pub use diagnostics::{Calibration, CalibrationDiagnostics, MatchPicture};
-pub use output::{average_frames, diagnostics_dir, model_name, write_calibration};
+pub use output::{average_frames, diagnostics_dir, write_calibration};
 pub use run::{CalibrateRequest, CalibrationRun, run};
 
 /// Calibrates the rig from a static capture: `init` refines a given extrinsic; without it, the
 /// only prior is that the sensors are within about a metre and roughly upright.
 pub fn calibrate(
     capture: &Capture,
-    init: Option<&Isometry3<f64>>,
+    init: Option<&Pose<pose::Camera, pose::Scanner>>,
     config: &CalibrateConfig,
     progress: &dyn Fn(f64),
 ) -> Result<Verdict<Calibration>> {
@@ -99,11 +100,12 @@ pub fn calibrate_scan_image(
     image: &Plane,
     camera: &Camera,
     laser_spacing_deg: Option<f64>,
-    init: Option<&Isometry3<f64>>,
+    init: Option<&Pose<pose::Camera, pose::Scanner>>,
     config: &CalibrateConfig,
     progress: &dyn Fn(f64),
 ) -> Result<Verdict<Calibration>> {
     config.validate()?;
+    let init = init.map(Pose::isometry);
     let start = Instant::now();
     if scan.len() < 100 {
         return Err(Error::input(
@@ -154,6 +156,7 @@ pub fn calibrate_scan_image(
     fill_holes(&mut pano, 2);
     if pano.coverage() < 1000 {
         no_solution!(
+            diagnostics = &diag;
             Calibrate,
             TooFewLaserReturns,
             "the reflectance panorama covers only {} pixels: too few laser returns",
@@ -170,16 +173,19 @@ pub fn calibrate_scan_image(
     let mut estimate = match init {
         Some(t) => *t,
         None => {
-            let (t, pics) = solved!(feature_solution(
-                &pano,
-                image,
-                camera,
-                feature_pixel,
-                &nadir_l,
-                &nadir_c,
-                config,
-                &mut diag,
-            )?);
+            let (t, pics) = solved!(
+                feature_solution(
+                    &pano,
+                    image,
+                    camera,
+                    feature_pixel,
+                    &nadir_l,
+                    &nadir_c,
+                    config,
+                    &mut diag,
+                )?,
+                diagnostics = &diag
+            );
             matches_pic = pics;
             t
         }
@@ -250,7 +256,7 @@ pub fn calibrate_scan_image(
                 })
                 .max_by(|a, b| a.1.score_end.total_cmp(&b.1.score_end))
             else {
-                return Ok(Verdict::NoSolution(disagreement));
+                return Ok(Verdict::NoSolution(disagreement).or_diagnostics(&diag));
             };
             tracing::info!(
                 score_start = search.score_start,
@@ -261,9 +267,11 @@ pub fn calibrate_scan_image(
             );
             estimate = found;
             diag.gradient_search = Some(search);
-            solved!(patches.run(&mut estimate, &mut diag)?)
+            solved!(patches.run(&mut estimate, &mut diag)?, diagnostics = &diag)
         }
-        Verdict::NoSolution(other) => return Ok(Verdict::NoSolution(other)),
+        Verdict::NoSolution(other) => {
+            return Ok(Verdict::NoSolution(other).or_diagnostics(&diag));
+        }
     };
     if matches_pic.is_empty() {
         matches_pic = inliers
@@ -295,6 +303,7 @@ pub fn calibrate_scan_image(
         || diag.sigma_translation_m > config.max_sigma_translation_m
     {
         no_solution!(
+            diagnostics = &diag;
             Calibrate,
             IllConditioned,
             "the solution is ill-conditioned: 1σ rotation {:.3}° (limit {}), translation {:.3} m \
@@ -307,8 +316,10 @@ pub fn calibrate_scan_image(
         );
     }
     let baseline = t.translation.vector.norm();
+    let t = Pose::from_isometry_unchecked(t);
     if baseline > config.max_baseline_m {
         no_solution!(
+            diagnostics = &diag;
             Calibrate,
             ImplausibleSolution,
             "the solution puts the sensors {baseline:.2} m apart, beyond the {} m prior",

@@ -5,7 +5,7 @@ use super::Calibration;
 use super::pictures;
 use super::views::Plane;
 use crate::error::{Error, Result};
-use crate::rig::{CameraModel, Extrinsic};
+use crate::rig::Extrinsic;
 use crate::scan::Scan;
 use std::path::Path;
 
@@ -40,14 +40,6 @@ pub fn average_frames(paths: &[std::path::PathBuf], size: (u32, u32)) -> Result<
     Ok(acc)
 }
 
-/// The camera model's name for messages.
-pub fn model_name(model: &CameraModel) -> &'static str {
-    match model {
-        CameraModel::Equirectangular { .. } => "equirectangular",
-        CameraModel::Pinhole { .. } => "pinhole",
-    }
-}
-
 /// The folder beside an output rig file that holds its calibration's diagnostics and pictures:
 /// `rig.json` → `rig.calibration/`.
 pub fn diagnostics_dir(rig_path: &Path) -> std::path::PathBuf {
@@ -69,7 +61,7 @@ pub fn write_calibration(
     config: &crate::config::Config,
 ) -> Result<std::path::PathBuf> {
     let mut rig = capture_rig.clone();
-    rig.extrinsic = Some(Extrinsic::from_isometry(&cal.extrinsic_camera_scanner));
+    rig.extrinsic = Some(Extrinsic::from_pose(&cal.extrinsic_camera_scanner));
     let dir = diagnostics_dir(rig_path);
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
     let cov: Vec<Vec<f64>> = (0..6)

@@ -5,9 +5,10 @@ use super::pinhole::Camera;
 use super::views::Plane;
 use super::{Calibration, MatchPicture};
 use crate::error::{Error, Result};
+use crate::pose::{self, Pose};
 use crate::scan::Scan;
 use image::{Rgb, RgbImage};
-use nalgebra::{Isometry3, Point3};
+use nalgebra::Point3;
 use std::path::Path;
 
 fn gray_rgb(p: &Plane) -> RgbImage {
@@ -88,7 +89,7 @@ pub fn overlay_picture(
     scan: &Scan,
     camera: &Camera,
     camera_image: &Plane,
-    t_cs: &Isometry3<f64>,
+    t_cs: &Pose<pose::Camera, pose::Scanner>,
 ) -> RgbImage {
     let mut img = gray_rgb(camera_image);
     let step = (scan.len() / 300_000).max(1);

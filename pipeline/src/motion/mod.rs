@@ -23,6 +23,7 @@ use crate::associate::{Associations, Obs2d, track_observations};
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::equirect_unproject;
+use crate::pose::{Camera, Pose, World};
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
 use crate::verdict::{Verdict, no_solution};
@@ -414,6 +415,7 @@ pub(crate) fn estimate_motion_observations(
     if solved < 2 || (failed.len() as f64) > config.max_failed_fraction * n as f64 {
         let first_failed = failed.first().copied().unwrap_or(0);
         no_solution!(
+            diagnostics = &serde_json::json!({ "frames": seq.frames });
             Motion,
             TooFewSolvedFrames,
             "only {solved} of {n} frames could be solved (first unsolved frame {first_failed}); \
@@ -426,12 +428,12 @@ pub(crate) fn estimate_motion_observations(
 
     // W = C at the first frame's exposure midpoint: re-base both results on the refined pose
     // there.
-    let w_time = crate::frames::world_frame_time(frames).unwrap_or(problem.times[0]);
+    let w_time = crate::pose::world_frame_time(frames).unwrap_or(problem.times[0]);
     let base = refined.spline.pose(w_time).inverse();
-    let refined_poses: Vec<Isometry3<f64>> = problem
+    let refined_poses: Vec<Pose<World, Camera>> = problem
         .times
         .iter()
-        .map(|&t| base * refined.spline.pose(t))
+        .map(|&t| Pose::from_isometry_unchecked(base * refined.spline.pose(t)))
         .collect();
     let refined_traj = Trajectory::new(problem.times.clone(), refined_poses)
         .map_err(|m| Error::internal(format!("motion: {m}")))?;
@@ -439,11 +441,18 @@ pub(crate) fn estimate_motion_observations(
         Some(p) => p.inverse(),
         None => base,
     };
-    let (st, sp): (Vec<f64>, Vec<Isometry3<f64>>) = seq
+    let (st, sp): (Vec<f64>, Vec<Pose<World, Camera>>) = seq
         .poses
         .iter()
         .enumerate()
-        .filter_map(|(i, p)| p.map(|p| (problem.times[i], seq_base * p)))
+        .filter_map(|(i, p)| {
+            p.map(|p| {
+                (
+                    problem.times[i],
+                    Pose::from_isometry_unchecked(seq_base * p),
+                )
+            })
+        })
         .unzip();
     let sequential_traj =
         Trajectory::new(st, sp).map_err(|m| Error::internal(format!("motion: {m}")))?;
@@ -539,7 +548,7 @@ pub fn trajectory_residuals(
                 continue;
             };
             total += 1;
-            if let Some((r, _, _)) = pair_residual(&to, &ta, &a.point, o) {
+            if let Some((r, _, _)) = pair_residual(to.isometry(), ta.isometry(), &a.point, o) {
                 let px = r.norm() / problem.rad_per_px;
                 if px < inlier_px {
                     sum += px * px;

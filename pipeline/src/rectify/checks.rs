@@ -4,8 +4,8 @@
 
 use crate::capture::Capture;
 use crate::error::{Error, Result, Step};
+use crate::pose::{Camera, Pose, Scanner};
 use crate::rig::CameraModel;
-use nalgebra::Isometry3;
 
 /// The calibration source recorded for a scanner without camera rectified by a given
 /// trajectory: the extrinsic is the identity, so the trajectory is the scanner's pose (C = L).
@@ -18,11 +18,11 @@ pub const SCANNER_ONLY_SOURCE: &str =
 pub fn rig_extrinsic(
     capture: &Capture,
     trajectory_given: bool,
-) -> Result<(Isometry3<f64>, &'static str)> {
+) -> Result<(Pose<Camera, Scanner>, &'static str)> {
     match capture.rig.extrinsic {
         Some(e) => Ok((e.camera_from_scanner(), "rig.json")),
         None if trajectory_given && capture.frames.is_empty() => {
-            Ok((Isometry3::identity(), SCANNER_ONLY_SOURCE))
+            Ok((Pose::identity(), SCANNER_ONLY_SOURCE))
         }
         None if trajectory_given => Err(Error::rig_needs(
             Step::Rectify,

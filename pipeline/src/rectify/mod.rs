@@ -23,12 +23,12 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::frames::{read_panorama_luma, read_panorama_rgb};
 use crate::motion::{MotionEstimate, estimate_motion};
+use crate::pose::{Camera, Pose, Scanner};
 use crate::rig::Extrinsic;
 use crate::scan::Scan;
 use crate::track::{TrackSet, track_panoramas};
 use crate::trajectory::Trajectory;
 use crate::verdict::{NoSolution, NoSolutionReason, Verdict, solved};
-use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -119,7 +119,7 @@ pub struct Rectification {
     /// `t_world_camera` at every frame's exposure midpoint (or the given trajectory).
     pub trajectory: Trajectory,
     /// The extrinsic the rectification used, and where it came from.
-    pub extrinsic_camera_scanner: Isometry3<f64>,
+    pub extrinsic_camera_scanner: Pose<Camera, Scanner>,
     pub calibration_source: String,
     /// Present when this run calibrated the rig.
     pub calibration: Option<CalibrationDiagnostics>,
@@ -251,7 +251,7 @@ fn resolve_extrinsic(
         ExtrinsicSource::Rig => {
             let (e, source) = rig_extrinsic(request.capture, request.trajectory.is_some())?;
             Ok(Verdict::Solved((
-                Extrinsic::from_isometry(&e),
+                Extrinsic::from_pose(&e),
                 source.to_string(),
                 None,
             )))
@@ -268,7 +268,7 @@ fn resolve_extrinsic(
                 progress(Stage::Calibrate, f)
             })?);
             let source = format!("calibrated from {}", static_capture.dir.display());
-            let extrinsic = Extrinsic::from_isometry(&cal.extrinsic_camera_scanner);
+            let extrinsic = Extrinsic::from_pose(&cal.extrinsic_camera_scanner);
             Ok(Verdict::Solved((extrinsic, source, Some(cal.diagnostics))))
         }
     }
@@ -312,7 +312,7 @@ pub fn track(
 pub fn associate_tracks(
     capture: &Capture,
     tracks: &TrackSet,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     config: &Config,
     progress: Progress<'_>,
 ) -> Result<Associations> {
@@ -332,7 +332,7 @@ pub fn associate_tracks(
 /// baselines of an evaluation whose rectification did not save them).
 pub fn track_and_associate(
     capture: &Capture,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     config: &Config,
     progress: Progress<'_>,
 ) -> Result<Verdict<(TrackSet, Associations)>> {
@@ -429,6 +429,9 @@ fn sample_densely(
     let times: Vec<f64> = (0..=n)
         .map(|i| t0 + (t1 - t0) * i as f64 / n as f64)
         .collect();
-    let poses = times.iter().map(|&t| motion.spline.pose(t)).collect();
+    let poses = times
+        .iter()
+        .map(|&t| Pose::from_isometry_unchecked(motion.spline.pose(t)))
+        .collect();
     Trajectory::new(times, poses).map_err(Error::internal)
 }

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::equirect_project;
+use crate::pose::{Camera, Pose, Scanner};
 use crate::scan::Scan;
 use crate::trajectory::Trajectory;
 use nalgebra::{Isometry3, Point3};
@@ -50,7 +51,7 @@ pub struct RectifyDiagnostics {
 pub fn move_points(
     raw: &Scan,
     t_world_camera: &Trajectory,
-    extrinsic_camera_scanner: &Isometry3<f64>,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
     config: &RectifyConfig,
 ) -> Result<(Scan, RectifyDiagnostics)> {
     let times = raw.time_s.as_ref().ok_or_else(|| {
@@ -201,11 +202,17 @@ mod tests {
     fn moves_each_point_by_its_own_pose() {
         let t0 = 1000.0;
         let poses = vec![
-            Isometry3::identity(),
-            apply_increment(&Isometry3::identity(), &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]),
+            Pose::identity(),
+            Pose::from_isometry_unchecked(apply_increment(
+                &Isometry3::identity(),
+                &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            )),
         ];
         let traj = Trajectory::new(vec![t0, t0 + 1.0], poses).expect("valid");
-        let extrinsic = apply_increment(&Isometry3::identity(), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.5]);
+        let extrinsic = Pose::from_isometry_unchecked(apply_increment(
+            &Isometry3::identity(),
+            &[0.0, 0.0, 0.0, 0.0, 0.0, 0.5],
+        ));
         let raw = Scan {
             points: vec![[1.0, 0.0, 0.0]; 3],
             time_s: Some(vec![t0, t0 + 0.5, t0 + 5.0]),
@@ -220,18 +227,13 @@ mod tests {
 
     #[test]
     fn refuses_a_scan_outside_the_trajectory() {
-        let traj = Trajectory::new(vec![0.0, 1.0], vec![Isometry3::identity(); 2]).expect("valid");
+        let traj = Trajectory::new(vec![0.0, 1.0], vec![Pose::identity(); 2]).expect("valid");
         let raw = Scan {
             points: vec![[1.0, 0.0, 0.0]],
             time_s: Some(vec![50.0]),
             ..Default::default()
         };
-        let e = move_points(
-            &raw,
-            &traj,
-            &Isometry3::identity(),
-            &RectifyConfig::default(),
-        );
+        let e = move_points(&raw, &traj, &Pose::identity(), &RectifyConfig::default());
         assert!(e.unwrap_err().to_string().contains("do not overlap"));
     }
 }

@@ -14,8 +14,25 @@ pub fn no_solution_section(no_solution: &NoSolution) -> ReportSection {
         title: "No solution".into(),
         text: Some(no_solution.explain()),
         images: Vec::new(),
-        table: serde_json::to_value(no_solution).ok(),
+        table: Some(serde_json::json!({
+            "stage": no_solution.stage,
+            "reason": no_solution.reason,
+            "detail": no_solution.detail,
+        })),
     }
+}
+
+/// The section of what the stage had measured before it stopped, when the verdict carries it.
+pub fn measured_before_the_stop_section(no_solution: &NoSolution) -> Option<ReportSection> {
+    Some(ReportSection {
+        title: "Measured before the stop".into(),
+        text: Some(format!(
+            "The {} step's diagnostics as far as it got.",
+            no_solution.stage
+        )),
+        images: Vec::new(),
+        table: Some(no_solution.diagnostics.clone()?),
+    })
 }
 
 /// Writes `out_dir/report.html` for a run (titled `title`) that found no solution, with
@@ -27,6 +44,7 @@ pub fn write_no_solution_report(
     sections: &[ReportSection],
 ) -> Result<PathBuf> {
     let mut all = vec![no_solution_section(no_solution)];
+    all.extend(measured_before_the_stop_section(no_solution));
     all.extend_from_slice(sections);
     write_report_html(out_dir, title, &all)
 }

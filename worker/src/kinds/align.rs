@@ -10,11 +10,9 @@
 use crate::kinds;
 use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
-use flyscan_api::{AlignParams, AlignRoute, AlignSettings};
-use flyscan_pipeline::Config;
-use flyscan_pipeline::align::RouteChoice;
+use flyscan_api::{AlignParams, AlignSettings};
 use flyscan_pipeline::align::{self, AlignRequest};
-use flyscan_pipeline::geometry::isometry_to_wxyz;
+use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::{CaptureId, JobId};
 use std::path::{Path, PathBuf};
 
@@ -37,11 +35,7 @@ fn params(job: &ClaimedJob) -> Result<AlignParams, JobFailure> {
 /// The pipeline's settings for a request's.
 fn align_config(settings: &AlignSettings) -> Result<Config, JobFailure> {
     let mut config = kinds::config(&settings.config)?;
-    config.align.route = match settings.route {
-        AlignRoute::Auto => RouteChoice::Auto,
-        AlignRoute::Landmarks => RouteChoice::Landmarks,
-        AlignRoute::Geometric => RouteChoice::Geometric,
-    };
+    config.align.route = settings.route;
     Ok(config)
 }
 
@@ -60,59 +54,75 @@ pub(crate) async fn align_folders(
 ) -> Result<serde_json::Value, JobFailure> {
     let config = align_config(settings)?;
     let voxel = settings.voxel;
+    let written = out.to_path_buf();
     let out = out.to_path_buf();
     ctx.log(format!("aligning {} inputs", folders.len()));
-    ctx.run_blocking(
-        move |progress, _cancelled| -> Result<serde_json::Value, JobFailure> {
-            let run = align::run(
-                &AlignRequest {
-                    inputs: &folders,
-                    guesses: None,
-                    config: &config,
-                    voxel_m: voxel,
-                    output: &out,
-                    overwrite: true,
-                },
-                &|phase, f| {
-                    let (a, b) = if phase == "load" {
-                        (0.0, 0.3)
-                    } else {
-                        (0.3, 0.95)
-                    };
-                    progress(start + (1.0 - start) * (a + (b - a) * f.clamp(0.0, 1.0)))
-                },
-            )?
-            .into_result()?;
-            let scans: Vec<serde_json::Value> = run
-                .inputs
-                .iter()
-                .enumerate()
-                .map(|(k, input)| {
-                    let (q, t) = isometry_to_wxyz(&run.alignment.transforms[k]);
-                    let pair = run.alignment.pairs[k].as_ref().map(|(_, r)| {
+    let summary = ctx
+        .run_blocking(
+            move |progress,
+                  _cancelled|
+                  -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
+                let verdict = align::run(
+                    &AlignRequest {
+                        inputs: &folders,
+                        guesses: None,
+                        config: &config,
+                        voxel_m: voxel,
+                        output: &out,
+                        overwrite: true,
+                    },
+                    &|phase, f| {
+                        let (a, b) = if phase == "load" {
+                            (0.0, 0.3)
+                        } else {
+                            (0.3, 0.95)
+                        };
+                        progress(start + (1.0 - start) * (a + (b - a) * f.clamp(0.0, 1.0)))
+                    },
+                )?;
+                // No solution: the folder holds the report saying why.
+                let run = match verdict {
+                    Verdict::Solved(run) => run,
+                    Verdict::NoSolution(n) => return Ok(Err(n)),
+                };
+                let scans: Vec<serde_json::Value> = run
+                    .inputs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, input)| {
+                        let (q, t) = run.alignment.transforms[k].to_wxyz();
+                        let pair = run.alignment.pairs[k].as_ref().map(|(_, r)| {
+                            serde_json::json!({
+                                "route": format!("{:?}", r.route).to_lowercase(),
+                                "overlap": r.icp.overlap,
+                                "rmse_m": r.icp.rmse_m,
+                            })
+                        });
                         serde_json::json!({
-                            "route": format!("{:?}", r.route).to_lowercase(),
-                            "overlap": r.icp.overlap,
-                            "rmse_m": r.icp.rmse_m,
+                            "name": input.cloud.name,
+                            "kind": input.kind,
+                            "points": input.scan.points.len(),
+                            "rotation_wxyz": q,
+                            "translation_m": t,
+                            "registration": pair,
                         })
-                    });
-                    serde_json::json!({
-                        "name": input.cloud.name,
-                        "kind": input.kind,
-                        "points": input.scan.points.len(),
-                        "rotation_wxyz": q,
-                        "translation_m": t,
-                        "registration": pair,
                     })
-                })
-                .collect();
-            Ok(serde_json::json!({
-                "scans": scans,
-                "timings_s": {"load": run.load_s, "align": run.align_s},
-            }))
-        },
-    )
-    .await?
+                    .collect();
+                Ok(Ok(serde_json::json!({
+                    "scans": scans,
+                    "timings_s": {"load": run.load_s, "align": run.align_s},
+                })))
+            },
+        )
+        .await??;
+    match summary {
+        Ok(summary) => Ok(summary),
+        Err(no_solution) => {
+            ctx.log(format!("no solution: {no_solution}"));
+            kinds::publish_dir(ctx, &written).await?;
+            Err(no_solution.into())
+        }
+    }
 }
 
 async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {

@@ -11,10 +11,9 @@ use crate::kinds;
 use crate::{ClaimedJob, JobFailure, JobKind, StageContext};
 use bytes::Bytes;
 use flyscan_api::CalibrateParams;
-use flyscan_pipeline::Config;
 use flyscan_pipeline::calibrate::{self, CalibrateRequest};
 use flyscan_pipeline::capture::Capture;
-use flyscan_pipeline::geometry::isometry_to_wxyz;
+use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::CaptureId;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
@@ -44,9 +43,12 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         .await?
         .require_clean()?;
     let out = out_dir(ctx);
+    let written = out.clone();
     let summary = ctx
         .run_blocking(
-            move |progress, cancelled| -> Result<serde_json::Value, JobFailure> {
+            move |progress,
+                  cancelled|
+                  -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
                 let capture = Capture::open(&root)?;
                 let init = match (refine, capture.rig.extrinsic) {
                     (false, _) => None,
@@ -68,17 +70,20 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     init: init.as_ref(),
                     output: &rig,
                 };
-                let cal = calibrate::run(&request, &config, &|f| {
+                let verdict = calibrate::run(&request, &config, &|f| {
                     progress(0.1 + 0.85 * f.clamp(0.0, 1.0))
-                })?
-                .into_result()?
-                .calibration;
+                })?;
+                // No solution: the diagnostics folder beside the rig says why.
+                let cal = match verdict {
+                    Verdict::Solved(run) => run.calibration,
+                    Verdict::NoSolution(n) => return Ok(Err(n)),
+                };
                 if cancelled.load(Ordering::Relaxed) {
                     return Err(kinds::cancelled());
                 }
-                let (q, t) = isometry_to_wxyz(&cal.extrinsic_camera_scanner);
+                let (q, t) = cal.extrinsic_camera_scanner.to_wxyz();
                 let d = &cal.diagnostics;
-                Ok(serde_json::json!({
+                Ok(Ok(serde_json::json!({
                     "rotation_wxyz": q,
                     "translation_m": t,
                     "sigma_rotation_deg": d.sigma_rotation_deg,
@@ -86,10 +91,18 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     "matches_after_ransac": d.matches_after_ransac,
                     "residual_rms_deg": d.residual_rms_deg,
                     "warnings": d.warnings,
-                }))
+                })))
             },
         )
         .await??;
+    let summary = match summary {
+        Ok(summary) => summary,
+        Err(no_solution) => {
+            ctx.log(format!("no solution: {no_solution}"));
+            kinds::publish_dir(ctx, &written).await?;
+            return Err(no_solution.into());
+        }
+    };
     ctx.progress(1.0);
     Ok(Bytes::from(serde_json::to_vec(&summary)?))
 }
