@@ -1,6 +1,7 @@
 //! Frames, sensor projections and pose arithmetic shared by every stage (DESIGN §2).
 //!
-//! Rigid transforms are `nalgebra::Isometry3<f64>` named by their frames (`t_world_camera`).
+//! The numeric core works on bare `nalgebra::Isometry3<f64>` named by their frames
+//! (`t_world_camera`); the public API carries them typed ([`crate::pose::Pose`]).
 //! Bearings are unit vectors in the camera frame C (z up, x to the panorama's centre column,
 //! y to the left).
 

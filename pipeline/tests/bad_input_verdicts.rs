@@ -1,8 +1,8 @@
 //! Issue 14's bad input, each on a tiny simulated capture made here: a scan whose frames were
 //! taken at another time is refused as bad input before any step runs; panoramas that are
 //! uniform or black, a scan of one intensity and scans that share nothing are valid data that
-//! admit no answer, so each ends in a typed verdict (stage and reason), and a rectification's
-//! folder then says so in plain words.
+//! admit no answer, so each ends in a typed verdict (stage and reason), and the folder of a
+//! rectification, a calibration or an alignment then says so in plain words.
 
 use flyscan_pipeline::align::{self, AlignRequest};
 use flyscan_pipeline::calibrate::{self, CalibrateRequest};
@@ -131,7 +131,7 @@ fn uniform_and_black_panoramas_end_in_no_solution_and_the_folder_says_why() {
 }
 
 #[test]
-fn a_scan_of_one_intensity_ends_in_no_solution_and_writes_no_rig() {
+fn a_scan_of_one_intensity_ends_in_no_solution_and_writes_no_rig_but_the_report() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path().join("flat");
     simulate(MotionKind::Static, &dir);
@@ -153,10 +153,29 @@ fn a_scan_of_one_intensity_ends_in_no_solution_and_writes_no_rig() {
         "{n}"
     );
     assert!(!rig.exists(), "no rig may be written without a solution");
+    // Beside where it would be, the diagnostics folder says why, with the configuration.
+    let dir = calibrate::diagnostics_dir(&rig);
+    let page = std::fs::read_to_string(dir.join(REPORT_FILE)).expect("report");
+    assert!(
+        page.contains("The calibrate step found no solution"),
+        "{page}"
+    );
+    assert!(page.contains("constant_intensity"), "{page}");
+    let diagnostics = read_json(&dir.join(DIAGNOSTICS_FILE));
+    assert_eq!(diagnostics["verdict"]["reason"], "constant_intensity");
+    assert!(
+        diagnostics["config"]["calibrate"].is_object(),
+        "{diagnostics}"
+    );
+    assert!(!dir.join("overlay.png").exists());
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json")
 }
 
 #[test]
-fn scans_that_share_nothing_end_in_no_solution_and_write_nothing() {
+fn scans_that_share_nothing_end_in_no_solution_and_write_the_report_only() {
     let tmp = tempfile::tempdir().expect("tempdir");
     // A floor and, far away, a row of posts: no part of one is in the other.
     let floor = Scan {
@@ -203,5 +222,24 @@ fn scans_that_share_nothing_end_in_no_solution_and_write_nothing() {
         "{n}"
     );
     assert!(n.detail.contains("posts"), "{n}");
-    assert!(!out.exists(), "nothing may be written without an alignment");
+    // What the alignment had measured comes with the verdict: the inputs and their pairs.
+    let measured = n.diagnostics.as_ref().expect("diagnostics");
+    let second = measured["scans"][1]["name"].as_str().unwrap_or_default();
+    assert!(second.contains("posts"), "{measured}");
+    assert_eq!(measured["scans"][0]["points"], 2500, "{measured}");
+    assert!(measured["align"]["pairs"].is_array(), "{measured}");
+    // The folder holds the report and the diagnostics, no cloud and no transforms.
+    let mut names: Vec<String> = std::fs::read_dir(&out)
+        .expect("the output folder")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, [DIAGNOSTICS_FILE, REPORT_FILE]);
+    let page = std::fs::read_to_string(out.join(REPORT_FILE)).expect("report");
+    assert!(page.contains("The align step found no solution"), "{page}");
+    assert!(page.contains("Measured before the stop"), "{page}");
+    let diagnostics = read_json(&out.join(DIAGNOSTICS_FILE));
+    assert_eq!(diagnostics["verdict"]["reason"], "scans_do_not_overlap");
+    assert_eq!(diagnostics["verdict"]["diagnostics"], *measured);
+    assert!(diagnostics["config"]["align"].is_object(), "{diagnostics}");
 }

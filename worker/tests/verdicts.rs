@@ -262,14 +262,37 @@ async fn a_grey_video_fails_rectify_with_no_solution_and_publishes_why() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_black_panorama_fails_calibrate_with_no_solution() {
+async fn a_black_panorama_fails_calibrate_with_no_solution_and_publishes_why() {
     let env = env("verdict-black").await;
     let w = worker(&env);
     let capture = upload(&env, "black", "static").await;
     let job = run(&env, &w, "calibrate", json!({"captures": [capture.id]})).await;
     let error = failed_with(&job, "no_solution", Some("uniform_panorama"));
     assert!(error.message.contains("black"), "{error:?}");
-    assert!(env.store.artifact_list(job.id).await.unwrap().is_empty());
+    // No rig: the diagnostics folder beside it, with the report of the verdict.
+    let names = artifact_names(&env, job.id).await;
+    assert_eq!(
+        names,
+        [
+            "rig.calibration/diagnostics.json",
+            "rig.calibration/report.html"
+        ],
+        "{names:?}"
+    );
+}
+
+/// A job's artifact names, sorted.
+async fn artifact_names(env: &Env, job: JobId) -> Vec<String> {
+    let mut names: Vec<String> = env
+        .store
+        .artifact_list(job)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|a| a.name)
+        .collect();
+    names.sort();
+    names
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -294,5 +317,20 @@ async fn scans_that_share_nothing_fail_align_with_no_solution() {
     assert!(
         error.message.contains(&format!("capture-{}", posts.id)),
         "{error:?}"
+    );
+    // The report and the diagnostics (with what was measured) are the job's artifacts.
+    let names = artifact_names(&env, job.id).await;
+    assert_eq!(names, ["diagnostics.json", "report.html"], "{names:?}");
+    let doc = env
+        .store
+        .artifact_get(job.id, "diagnostics.json")
+        .await
+        .unwrap();
+    let doc = env.blob.blob.get(&doc.object_key).await.unwrap();
+    let doc: serde_json::Value = serde_json::from_slice(&doc).unwrap();
+    assert_eq!(doc["verdict"]["reason"], "scans_do_not_overlap");
+    assert_eq!(
+        doc["verdict"]["diagnostics"]["scans"][0]["points"], 2500,
+        "{doc}"
     );
 }

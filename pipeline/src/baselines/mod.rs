@@ -1,6 +1,7 @@
 //! The baselines every evaluation reports beside the method (DESIGN §4): honest alternatives
 //! run on the same capture and the same inputs (frames, feature tracks, 2D-3D pairs), each
-//! giving `t_world_camera` at the frames' exposure midpoints with W = C at the first frame.
+//! giving `t_world_camera` at the frames' exposure midpoints with W = C at the first frame
+//! ([`crate::pose::World`]).
 //!
 //! - `raw`: no correction, the rig held still ([`crate::evaluate::constant_pose_trajectory`]);
 //! - `constant_velocity`: one twist for the whole scan ([`constant_velocity`]);

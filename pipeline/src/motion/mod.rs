@@ -11,7 +11,8 @@
 //!    feature is a point of its own, tied to its scan point by a prior, since the scan point's
 //!    offset from the feature is one error shared by all the track's observations.
 //!
-//! The world frame W is the camera frame at the first frame's exposure midpoint.
+//! The world frame W is the camera frame at the first frame's exposure midpoint
+//! ([`crate::pose::world_frame_time`]).
 
 pub(crate) mod banded;
 pub mod refine;
