@@ -272,7 +272,7 @@ fn association_anchors_lie_on_the_truth() {
             reprojection_px.push(q.coords.angle(&b) / (std::f64::consts::PI / f64::from(H)));
         }
         let d = pose.rotation() * x.coords.normalize();
-        range_m.push((hit_room(&pose.translation(), &d) - x.coords.norm()).abs());
+        range_m.push((hit_room(pose.translation(), &d) - x.coords.norm()).abs());
     }
     let q = |v: &mut Vec<f64>, f: f64| {
         v.sort_by(f64::total_cmp);
