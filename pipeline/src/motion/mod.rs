@@ -11,7 +11,8 @@
 //!    feature is a point of its own, tied to its scan point by a prior, since the scan point's
 //!    offset from the feature is one error shared by all the track's observations.
 //!
-//! The world frame W is the camera frame at the first frame's exposure midpoint.
+//! The world frame W is the camera frame at the first frame's exposure midpoint
+//! ([`crate::pose::world_frame_time`]).
 
 pub(crate) mod banded;
 pub mod refine;
@@ -23,6 +24,7 @@ use crate::associate::{Associations, Obs2d, track_observations};
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::equirect_unproject;
+use crate::pose::{Camera, Pose, World};
 use crate::progress::Flow;
 use crate::track::TrackSet;
 use crate::trajectory::Trajectory;
@@ -416,6 +418,7 @@ pub(crate) fn estimate_motion_observations(
     if solved < 2 || (failed.len() as f64) > config.max_failed_fraction * n as f64 {
         let first_failed = failed.first().copied().unwrap_or(0);
         no_solution!(
+            diagnostics = &serde_json::json!({ "frames": seq.frames });
             Motion,
             TooFewSolvedFrames,
             "only {solved} of {n} frames could be solved (first unsolved frame {first_failed}); \
@@ -428,12 +431,12 @@ pub(crate) fn estimate_motion_observations(
 
     // W = C at the first frame's exposure midpoint: re-base both results on the refined pose
     // there.
-    let w_time = crate::frames::world_frame_time(frames).unwrap_or(problem.times[0]);
+    let w_time = crate::pose::world_frame_time(frames).unwrap_or(problem.times[0]);
     let base = refined.spline.pose(w_time).inverse();
-    let refined_poses: Vec<Isometry3<f64>> = problem
+    let refined_poses: Vec<Pose<World, Camera>> = problem
         .times
         .iter()
-        .map(|&t| base * refined.spline.pose(t))
+        .map(|&t| Pose::from_isometry_unchecked(base * refined.spline.pose(t)))
         .collect();
     let refined_traj = Trajectory::new(problem.times.clone(), refined_poses)
         .map_err(|m| Error::internal(format!("motion: {m}")))?;
@@ -441,11 +444,18 @@ pub(crate) fn estimate_motion_observations(
         Some(p) => p.inverse(),
         None => base,
     };
-    let (st, sp): (Vec<f64>, Vec<Isometry3<f64>>) = seq
+    let (st, sp): (Vec<f64>, Vec<Pose<World, Camera>>) = seq
         .poses
         .iter()
         .enumerate()
-        .filter_map(|(i, p)| p.map(|p| (problem.times[i], seq_base * p)))
+        .filter_map(|(i, p)| {
+            p.map(|p| {
+                (
+                    problem.times[i],
+                    Pose::from_isometry_unchecked(seq_base * p),
+                )
+            })
+        })
         .unzip();
     let sequential_traj =
         Trajectory::new(st, sp).map_err(|m| Error::internal(format!("motion: {m}")))?;
@@ -541,7 +551,7 @@ pub fn trajectory_residuals(
                 continue;
             };
             total += 1;
-            if let Some((r, _, _)) = pair_residual(&to, &ta, &a.point, o) {
+            if let Some((r, _, _)) = pair_residual(to.isometry(), ta.isometry(), &a.point, o) {
                 let px = r.norm() / problem.rad_per_px;
                 if px < inlier_px {
                     sum += px * px;
