@@ -13,7 +13,6 @@ use super::compass::{CompassSearch, compass_search};
 use super::pinhole::Camera;
 use super::reflectance::ReflectanceImage;
 use super::views::Plane;
-use crate::geometry::apply_increment;
 use crate::scan::Scan;
 use nalgebra::Isometry3;
 use serde::Serialize;
@@ -79,64 +78,6 @@ fn measure(
         n += 1;
     }
     (n >= MIN_PIXELS && norms > 0.0).then(|| dot / norms)
-}
-
-/// The rotations worth searching from: a grid of `±span_rad` in `steps` per axis about each of
-/// `centres`, judged by the measure on `level` (the coarsest), and the `keep` best that are at
-/// least a grid step apart, best first. A compass search narrows to the nearest optimum of the
-/// measure, and a room's repeated edges (tiles, shelves, pipes) put optima a few degrees apart;
-/// a first look over a wider set of rotations picks the basins worth descending into.
-pub fn rotation_starts(
-    scan: &Scan,
-    level: &(Plane, Camera),
-    centres: &[Isometry3<f64>],
-    spacing_rad: f64,
-    span_rad: f64,
-    steps: usize,
-    keep: usize,
-) -> Vec<Isometry3<f64>> {
-    let (image, camera) = level;
-    let g = gradients(image, camera.wraps());
-    let splat = (0.6 * spacing_rad / camera.pixel_rad()).max(0.7);
-    let offsets: Vec<f64> = if steps < 2 {
-        vec![0.0]
-    } else {
-        (0..steps)
-            .map(|k| span_rad * (2.0 * k as f64 / (steps - 1) as f64 - 1.0))
-            .collect()
-    };
-    let grid_step = if steps < 2 {
-        0.0
-    } else {
-        2.0 * span_rad / (steps - 1) as f64
-    };
-    let mut scored: Vec<(f64, Isometry3<f64>)> = Vec::new();
-    for centre in centres {
-        for &a in &offsets {
-            for &b in &offsets {
-                for &c in &offsets {
-                    let pose = apply_increment(centre, &[a, b, c, 0.0, 0.0, 0.0]);
-                    if let Some(score) = measure(scan, camera, &g, &pose, splat) {
-                        scored.push((score, pose));
-                    }
-                }
-            }
-        }
-    }
-    scored.sort_by(|x, y| y.0.total_cmp(&x.0));
-    let mut kept: Vec<Isometry3<f64>> = Vec::new();
-    for (_, pose) in scored {
-        if kept.len() >= keep {
-            break;
-        }
-        if kept
-            .iter()
-            .all(|k| k.rotation.angle_to(&pose.rotation) >= 0.99 * grid_step)
-        {
-            kept.push(pose);
-        }
-    }
-    kept
 }
 
 /// Searches the extrinsic whose drawing of the scan's intensity has its edges where the camera

@@ -46,12 +46,6 @@ use solve::{Correspondence, LmOptions, Solution, angular_error, ransac_rotation,
 use std::time::Instant;
 use views::{Plane, View, view_set};
 
-/// The dense search's first look: rotations within this many degrees of each start, on a grid
-/// of this many steps per axis, judged on the coarsest level; the best few are searched.
-const GRID_SPAN_DEG: f64 = 6.0;
-const GRID_STEPS: usize = 5;
-const GRID_KEEP: usize = 3;
-
 pub use config::CalibrateConfig;
 pub use diagnostics::{Calibration, CalibrationDiagnostics, MatchPicture};
 pub use output::{average_frames, diagnostics_dir, write_calibration};
@@ -231,9 +225,8 @@ pub fn calibrate_scan_image(
         Verdict::Solved(done) => done,
         // The patches do not agree under the estimate: search it densely by where the two
         // images have their edges (a wider basin, and no likeness of brightness needed), from
-        // the estimate and, without a given one, from the prior (upright, together): the best
-        // rotations of a grid around both on the coarsest level are each searched, and the
-        // best-scoring search is refined again.
+        // the estimate and, without a given one, from the prior (upright, together); the
+        // better-scoring search is refined again.
         Verdict::NoSolution(disagreement)
             if disagreement.reason == NoSolutionReason::ImagesDisagree =>
         {
@@ -247,19 +240,10 @@ pub fn calibrate_scan_image(
                 let coarser = downsample(img, cam);
                 coarse_to_fine.insert(0, coarser);
             }
-            let mut centres = vec![estimate];
+            let mut starts = vec![estimate];
             if init.is_none() && matches!(camera, Camera::Equirect { .. }) {
-                centres.push(Isometry3::identity());
+                starts.push(Isometry3::identity());
             }
-            let starts = gradient_orientation::rotation_starts(
-                scan,
-                &coarse_to_fine[0],
-                &centres,
-                spacing_rad,
-                GRID_SPAN_DEG.to_radians(),
-                GRID_STEPS,
-                GRID_KEEP,
-            );
             let Some((found, search)) = starts
                 .iter()
                 .filter_map(|start| {
