@@ -5,6 +5,7 @@
 
 import { artifactPath, blob, json } from "./api.js";
 import { bytes, collectWarnings, el } from "./format.js";
+import { showReference } from "./reference.js";
 
 const PICTURE = /^image\/(png|svg\+xml|jpeg)$/;
 const MAX_PICTURES = 24;
@@ -35,6 +36,9 @@ export async function showResults(container, job, addWarnings) {
       }
     }
   }
+
+  // Comparisons with a reference ground scan: their own cards (reference.js).
+  await showReference(container, job, artifacts);
 
   if (pictures.length) {
     const grid = el("div", { class: "pictures" });
@@ -154,19 +158,7 @@ function metricsTable(name, data) {
   if (failures.length) {
     parts.push(el("ul", { class: "muted" }, failures.map(([k, why]) => el("li", {}, `${k} could not run: ${why}`))));
   }
-  if (data.reference) {
-    const verdict = data.reference.registration?.verdict;
-    parts.push(
-      el(
-        "p",
-        {},
-        "Against the reference scan: ",
-        verdict && verdict !== "trusted" && typeof verdict === "object"
-          ? `not compared (${verdict.refused?.detail || JSON.stringify(verdict)})`
-          : "registration trusted; see the distance pictures and histograms.",
-      ),
-    );
-  }
-  if (!series.length) parts.push(el("p", { class: "muted" }, "No series in this file."));
+  if (data.reference) parts.push(el("p", { class: "muted" }, "Against the reference scan: see its card below."));
+  else if (!series.length) parts.push(el("p", { class: "muted" }, "No series in this file."));
   return el("div", { class: "metrics-block" }, parts);
 }
