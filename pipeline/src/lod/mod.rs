@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::pose::{Camera, Pose, Scanner};
 use crate::scan::Scan;
 
 /// How the octree thins.
@@ -286,7 +287,7 @@ impl Builder<'_> {
 /// The raw scan as a viewer shows it beside the rectified one: every point moved by the
 /// extrinsic alone (no motion correction, the `raw` baseline), into the camera frame at the
 /// first frame, which is the rectified cloud's frame W. Attributes travel with their points.
-pub fn raw_view(raw: &Scan, extrinsic_camera_scanner: &Isometry3<f64>) -> Scan {
+pub fn raw_view(raw: &Scan, extrinsic_camera_scanner: &Pose<Camera, Scanner>) -> Scan {
     let points = raw
         .points
         .par_iter()
