@@ -7,6 +7,7 @@ mod calibrate_cmd;
 mod demo_cmd;
 mod eval_cmd;
 mod exit;
+mod lease_arg;
 mod progress;
 mod rectify_cmd;
 mod serve_cmd;

@@ -18,6 +18,8 @@ pub struct ServeArgs {
     /// Workers run inside this process (0: queue only, for scale-out with `flyscan worker`).
     #[arg(long, env = "FLYSCAN_WORKERS", default_value_t = 1)]
     workers: usize,
+    #[command(flatten)]
+    lease: crate::lease_arg::LeaseArg,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -35,7 +37,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     for index in 0..args.workers {
         let config = WorkerConfig {
             worker_id: format!("{}-{index}", default_worker_id()),
-            ..WorkerConfig::default()
+            ..WorkerConfig::with_lease(args.lease.lease())
         };
         let worker = Worker::new(
             state.store.clone(),

@@ -22,6 +22,8 @@ pub struct WorkerArgs {
     /// Jobs this process runs at once.
     #[arg(long, env = "FLYSCAN_WORKER_CONCURRENCY", default_value_t = 1)]
     concurrency: usize,
+    #[command(flatten)]
+    lease: crate::lease_arg::LeaseArg,
     /// Do not run lease rescue and upload expiry in this process.
     #[arg(long)]
     no_maintenance: bool,
@@ -54,6 +56,7 @@ async fn serve_jobs(args: WorkerArgs) -> anyhow::Result<()> {
         objects = %blob.describe(),
         kinds = ?registry.names(),
         concurrency = args.concurrency,
+        lease_s = args.lease.lease().as_secs(),
         "worker started"
     );
 
@@ -64,7 +67,7 @@ async fn serve_jobs(args: WorkerArgs) -> anyhow::Result<()> {
             store.clone(),
             blob.clone(),
             registry.clone(),
-            WorkerConfig::default(),
+            WorkerConfig::with_lease(args.lease.lease()),
         );
         let rx = stop_rx.clone();
         tasks.spawn(async move { worker.run(rx).await });

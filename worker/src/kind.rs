@@ -20,6 +20,10 @@ pub const WAITING: &str = "waiting";
 /// the failure's `reason` names why.
 pub const NO_SOLUTION: &str = "no_solution";
 
+/// The folder inside an attempt's scratch folder where a kind puts the capture it reads: the
+/// root that the failures' paths are named relative to.
+pub const CAPTURE_DIR: &str = "capture";
+
 /// Why a stage failed, and whether another attempt may succeed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{code}: {message}")]
@@ -66,6 +70,15 @@ impl JobFailure {
         self.code == WAITING
     }
 
+    /// The failure with every path under the attempt's scratch folder named as the job's
+    /// user knows it: relative to the capture (`frames/0001.jpg`), or else to the scratch
+    /// folder (`out/rectified.e57`). The scratch folder is a detail of one worker host that
+    /// must not reach the API. Both the folder's given and canonical spellings are replaced.
+    pub fn relative_to_scratch(mut self, scratch: &Path) -> Self {
+        self.message = relative_to_scratch(&self.message, scratch);
+        self
+    }
+
     /// The form the store keeps.
     pub fn to_job_error(&self) -> JobError {
         JobError {
@@ -75,6 +88,32 @@ impl JobFailure {
             retryable: self.retryable,
         }
     }
+}
+
+/// `text` with the scratch folder's paths made relative (see
+/// [`JobFailure::relative_to_scratch`]).
+pub(crate) fn relative_to_scratch(text: &str, scratch: &Path) -> String {
+    let mut roots = vec![scratch.to_path_buf()];
+    if let Ok(canonical) = scratch.canonicalize()
+        && canonical != scratch
+    {
+        roots.push(canonical);
+    }
+    let mut out = text.to_owned();
+    for root in roots {
+        let root = root.to_string_lossy();
+        let root = root.trim_end_matches('/');
+        if root.is_empty() {
+            continue;
+        }
+        // The longest spelling first: inside the capture, then inside the scratch folder,
+        // then the folder itself.
+        out = out
+            .replace(&format!("{root}/{CAPTURE_DIR}/"), "")
+            .replace(&format!("{root}/"), "")
+            .replace(root, ".");
+    }
+    out
 }
 
 impl From<StoreError> for JobFailure {
@@ -339,7 +378,8 @@ impl StageContext {
 
     /// Appends a line to the job's log; cheap, batched by the runner.
     pub fn log(&self, line: impl Into<String>) {
-        let _ = self.reports.send(Report::Log(line.into()));
+        let line = relative_to_scratch(&line.into(), &self.workdir);
+        let _ = self.reports.send(Report::Log(line));
     }
 
     /// Whether the job was cancelled or the attempt lost its lease: long loops check this and
@@ -476,4 +516,46 @@ pub async fn sha256_file(path: &Path) -> Result<String, JobFailure> {
     .await
     .map_err(|_| JobFailure::permanent("panic", "hashing panicked"))?
     .map_err(JobFailure::from)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scratch_paths_are_named_relative_to_the_capture() {
+        let scratch = Path::new("/tmp/flyscan-job-AbC123");
+        let failure = JobFailure::permanent(
+            "invalid_input",
+            "/tmp/flyscan-job-AbC123/capture/frames/0001.jpg: image does not decode; \
+             /tmp/flyscan-job-AbC123/capture: frames span 2 s; \
+             wrote /tmp/flyscan-job-AbC123/out/rectified.e57 in /tmp/flyscan-job-AbC123",
+        )
+        .relative_to_scratch(scratch);
+        assert_eq!(
+            failure.message,
+            "frames/0001.jpg: image does not decode; capture: frames span 2 s; \
+             wrote out/rectified.e57 in ."
+        );
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn the_canonical_spelling_of_the_scratch_folder_is_replaced_too() {
+        let base = tempfile::tempdir().expect("tempdir");
+        let real = base.path().join("real");
+        std::fs::create_dir_all(real.join(CAPTURE_DIR)).expect("dir");
+        let link = base.path().join("link");
+        std::os::unix::fs::symlink(&real, &link).expect("symlink");
+        let canonical = real.canonicalize().expect("canonical");
+        let text = format!("{}/capture/scan.ply: truncated", canonical.display());
+        assert_eq!(relative_to_scratch(&text, &link), "scan.ply: truncated");
+    }
+
+    #[test]
+    fn messages_without_scratch_paths_are_unchanged() {
+        let scratch = Path::new("/tmp/flyscan-job-x");
+        let text = "frames.csv names frames/0009.jpg, which is missing";
+        assert_eq!(relative_to_scratch(text, scratch), text);
+    }
 }

@@ -47,6 +47,18 @@ impl Default for WorkerConfig {
     }
 }
 
+impl WorkerConfig {
+    /// The defaults with another lease, and a heartbeat well inside it (a fifth of the lease,
+    /// at most the default's second) so that a slow renewal or two never lose the claim.
+    pub fn with_lease(lease: Duration) -> Self {
+        WorkerConfig {
+            lease,
+            heartbeat: (lease / 5).min(Duration::from_secs(1)),
+            ..WorkerConfig::default()
+        }
+    }
+}
+
 /// `<hostname>-<pid>-<n>`: unique per worker in a process.
 pub fn default_worker_id() -> String {
     use std::sync::atomic::AtomicU32;
@@ -247,6 +259,13 @@ impl Worker {
                 &mut report,
             )
             .await;
+        // The one place a stage's failure becomes the job's: no scratch path reaches the API.
+        let result = match result {
+            Err(StageEnd::Failed(failure)) => Err(StageEnd::Failed(
+                failure.relative_to_scratch(workdir.path()),
+            )),
+            other => other,
+        };
         // Let the reporter write what is pending, then end the attempt.
         let _ = done_tx.send(());
         let _ = reporter.await;
@@ -564,5 +583,21 @@ impl Pending {
             )?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod lease_tests {
+    use super::*;
+
+    #[test]
+    fn the_heartbeat_stays_well_inside_any_lease() {
+        assert_eq!(
+            WorkerConfig::with_lease(Duration::from_secs(30)).heartbeat,
+            WorkerConfig::default().heartbeat
+        );
+        let short = WorkerConfig::with_lease(Duration::from_secs(2));
+        assert_eq!(short.lease, Duration::from_secs(2));
+        assert_eq!(short.heartbeat, Duration::from_millis(400));
     }
 }

@@ -44,6 +44,7 @@ both_databases!(
     an_idle_worker_wakes_on_a_new_job,
     validate_checks_a_simulated_capture,
     maintenance_expires_stale_uploads_and_their_parts,
+    failures_name_files_relative_to_the_capture,
 );
 
 struct Env {
@@ -781,4 +782,41 @@ async fn maintenance_expires_stale_uploads_and_their_parts(env: Env) {
     );
     assert!(blob.list("").await.unwrap().is_empty());
     assert!(env.db.store.upload_get(upload.id, None).await.is_err());
+}
+
+/// Fails as a pipeline reader does: naming the file it read, inside the scratch folder.
+struct BadFrame;
+
+#[async_trait::async_trait]
+impl JobKind for BadFrame {
+    fn name(&self) -> &'static str {
+        "bad-frame"
+    }
+    fn stages(&self, _job: &ClaimedJob) -> Result<Vec<String>, JobFailure> {
+        Ok(vec!["read".into()])
+    }
+    async fn run_stage(&self, _stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure> {
+        let frame = ctx.workdir.join(kind::CAPTURE_DIR).join("frames/0001.jpg");
+        Err(flyscan_pipeline::Error::Invalid {
+            path: frame,
+            message: "image does not decode".into(),
+        }
+        .into())
+    }
+}
+
+async fn failures_name_files_relative_to_the_capture(env: Env) {
+    let w = worker(&env, &registry(BadFrame), config("w"));
+    let job = create(&env, "bad-frame", json!({})).await;
+    let report = w.run_once().await.unwrap().unwrap();
+    assert!(matches!(report.outcome, Outcome::Failed(_)), "{report:?}");
+    let failed = env.db.store.job_get(job.id, None).await.unwrap();
+    let error = failed.last_error.unwrap();
+    assert_eq!(error.message, "frames/0001.jpg: image does not decode");
+    let scratch = std::env::temp_dir();
+    assert!(
+        !error.message.contains(&*scratch.to_string_lossy())
+            && !error.message.contains("flyscan-job-"),
+        "{error:?}"
+    );
 }

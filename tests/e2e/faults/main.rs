@@ -110,6 +110,11 @@ fn quick_options() -> UploadOptions {
 /// names, not equal bytes, between two runs.
 const TIMED_ARTIFACTS: &[&str] = &["diagnostics.json", "run.json", "report.html"];
 
+/// The job lease of the tests that wait for one to run out (`--lease-s`): long enough that
+/// a worker on the busy test machine keeps renewing it (every second), short enough that
+/// waiting for it costs little.
+const SHORT_LEASE_S: &str = "5";
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_killed_mid_job_is_replaced_and_the_result_is_unchanged() {
     let Some(db_base) = service_var("postgres", "FLYSCAN_TEST_DATABASE_URL") else {
@@ -117,7 +122,9 @@ async fn a_worker_killed_mid_job_is_replaced_and_the_result_is_unchanged() {
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let logs = dir.path().join("logs");
+    // A short lease: the killed worker's job is taken up again seconds after, not 30 s.
     let setup = Setup::default()
+        .with("FLYSCAN_LEASE_S", SHORT_LEASE_S)
         .with(
             "DATABASE_URL",
             own_schema(&db_base, &format!("faultkill{}", std::process::id())),
@@ -339,10 +346,15 @@ async fn postgres_restarted_mid_job_the_service_recovers_by_itself() {
     let pg = private_pg::PrivatePg::start(Path::new(&bin));
     let dir = tempfile::tempdir().expect("tempdir");
     let logs = dir.path().join("logs");
-    let setup = Setup::default().with("DATABASE_URL", pg.url()).with(
-        "FLYSCAN_STORE_URL",
-        dir.path().join("objects").to_string_lossy(),
-    );
+    // A short lease: an attempt whose writes failed during the outage is taken up again
+    // seconds after the database returns, not 30 s.
+    let setup = Setup::default()
+        .with("FLYSCAN_LEASE_S", SHORT_LEASE_S)
+        .with("DATABASE_URL", pg.url())
+        .with(
+            "FLYSCAN_STORE_URL",
+            dir.path().join("objects").to_string_lossy(),
+        );
     let capture = simulate(dir.path(), 5);
     let data = dir.path().join("server");
     let token = setup.admin_token(&data, "faults");

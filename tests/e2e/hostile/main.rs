@@ -75,6 +75,23 @@ impl Outcome {
     }
 }
 
+/// The host path a message names, if any: the worker's scratch folder (`flyscan-job-…`), the
+/// temporary folder, or this test's own folder (where the server keeps its data). Messages
+/// that reach the API name files relative to the capture.
+fn host_path_in(text: &str, test_dir: &std::path::Path) -> Option<String> {
+    let tmp = std::env::temp_dir();
+    let tmp = tmp.to_string_lossy();
+    let test_dir = test_dir.to_string_lossy();
+    [
+        "flyscan-job-",
+        tmp.trim_end_matches('/'),
+        test_dir.trim_end_matches('/'),
+    ]
+    .into_iter()
+    .find(|needle| !needle.is_empty() && text.contains(needle))
+    .map(str::to_owned)
+}
+
 /// A 4xx answer as an outcome; anything else is a test failure.
 fn rejected(what: &str, error: ClientError) -> Outcome {
     match error {
@@ -235,6 +252,12 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
             let job = wait_job(&client, job.id, Duration::from_secs(240), ended).await;
             rectified = match &job.last_error {
                 Some(e) if job.state == JobState::Failed => {
+                    if let Some(leak) = host_path_in(&e.message, dir.path()) {
+                        failures.push(format!(
+                            "{}: the rectify error names the host path {leak}: {}",
+                            case.name, e.message
+                        ));
+                    }
                     if CRASH_CODES.contains(&e.code.as_str()) {
                         failures.push(format!("{}: rectify crashed: {e:?}", case.name));
                     }
@@ -262,6 +285,18 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
         {
             failures.push(format!(
                 "{}: the validate job crashed: {outcome:?}",
+                case.name
+            ));
+        }
+        let said = match &outcome {
+            Outcome::Rejected { detail, .. } => detail.as_str(),
+            Outcome::Invalid(why) => why.as_str(),
+            Outcome::JobFailed { message, .. } => message.as_str(),
+            Outcome::Valid => "",
+        };
+        if let Some(leak) = host_path_in(said, dir.path()) {
+            failures.push(format!(
+                "{}: the answer names the host path {leak}: {said}",
                 case.name
             ));
         }

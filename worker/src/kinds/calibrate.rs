@@ -39,7 +39,7 @@ fn out_dir(ctx: &StageContext) -> PathBuf {
 
 async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let (capture_id, config, refine) = params(&ctx.job)?;
-    let root = ctx.workdir.join("capture");
+    let root = ctx.workdir.join(crate::kind::CAPTURE_DIR);
     kinds::download_capture(ctx, capture_id, &root, (0.0, 0.1))
         .await?
         .require_clean()?;

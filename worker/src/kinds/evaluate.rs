@@ -62,7 +62,7 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
         Some(id) => *id,
         None => kinds::one(&theirs.captures, "rectify", "capture")?,
     };
-    let capture = ctx.workdir.join("capture");
+    let capture = ctx.workdir.join(crate::kind::CAPTURE_DIR);
     kinds::download_capture(ctx, CaptureId(capture_id), &capture, (0.3, 0.6))
         .await?
         .require_clean()?;

@@ -52,7 +52,7 @@ fn out_dir(ctx: &StageContext) -> PathBuf {
 
 async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let (capture_id, config, baselines) = params(&ctx.job)?;
-    let root = ctx.workdir.join("capture");
+    let root = ctx.workdir.join(crate::kind::CAPTURE_DIR);
     kinds::download_capture(ctx, capture_id, &root, (0.0, 0.1))
         .await?
         .require_clean()?;

@@ -134,7 +134,7 @@ impl JobKind for Validate {
 async fn validate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let started = std::time::Instant::now();
     let p = params(&ctx.job)?;
-    let root = ctx.workdir.join("capture");
+    let root = ctx.workdir.join(crate::kind::CAPTURE_DIR);
     // Downloading is the first half of the stage.
     let Downloaded {
         capture,
