@@ -20,6 +20,8 @@ pub struct ServeArgs {
     workers: usize,
     #[command(flatten)]
     retention: crate::retention_args::RetentionArgs,
+    #[command(flatten)]
+    lease: crate::lease_arg::LeaseArg,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -37,7 +39,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     for index in 0..args.workers {
         let config = WorkerConfig {
             worker_id: format!("{}-{index}", default_worker_id()),
-            ..WorkerConfig::default()
+            ..WorkerConfig::with_lease(args.lease.lease())
         };
         let worker = Worker::new(
             state.store.clone(),
