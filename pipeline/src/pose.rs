@@ -306,8 +306,9 @@ mod tests {
         let typed = serde_json::to_string(&p).expect("serialise");
         let bare = serde_json::to_string(p.isometry()).expect("serialise");
         assert_eq!(typed, bare);
+        // serde_json reads floats back to within a unit of the last digit.
         let back: Pose<Reference, Input> = serde_json::from_str(&typed).expect("parse");
-        assert_eq!(back, p);
+        assert!((back.isometry().to_homogeneous() - p.isometry().to_homogeneous()).norm() < 1e-15);
     }
 
     #[test]
