@@ -175,14 +175,7 @@ macro_rules! impl_retention {
                 .bind(&sid)
                 .fetch_all(&mut *tx)
                 .await?;
-                let mut uploads = Vec::with_capacity(upload_ids.len());
-                for (upload,) in upload_ids {
-                    uploads.push(Self::load_upload(&mut tx, &upload, None).await?);
-                    sqlx::query("DELETE FROM uploads WHERE id = $1")
-                        .bind(&upload)
-                        .execute(&mut *tx)
-                        .await?;
-                }
+                let uploads = Self::take_uploads(&mut tx, &upload_ids).await?;
                 Self::delete_job_rows(&mut tx, &jobs).await?;
                 sqlx::query("DELETE FROM captures WHERE id = $1")
                     .bind(&sid)
@@ -279,14 +272,7 @@ macro_rules! impl_retention {
                 .bind(clamp_limit(limit))
                 .fetch_all(&mut *tx)
                 .await?;
-                let mut expired = Vec::with_capacity(ids.len());
-                for (id,) in ids {
-                    expired.push(Self::load_upload(&mut tx, &id, None).await?);
-                    sqlx::query("DELETE FROM uploads WHERE id = $1")
-                        .bind(&id)
-                        .execute(&mut *tx)
-                        .await?;
-                }
+                let expired = Self::take_uploads(&mut tx, &ids).await?;
                 tx.commit().await?;
                 Ok(expired)
             }

@@ -29,6 +29,20 @@ macro_rules! impl_uploads {
                 row.into_upload(parts)
             }
 
+            /// Deletes the uploads `ids`, returning each as it
+            /// was, so that the caller can remove its objects once the transaction commits.
+            async fn take_uploads(conn: &mut $conn, ids: &[(String,)]) -> Result<Vec<Upload>> {
+                let mut taken = Vec::with_capacity(ids.len());
+                for (id,) in ids {
+                    taken.push(Self::load_upload(&mut *conn, id, None).await?);
+                    sqlx::query("DELETE FROM uploads WHERE id = $1")
+                        .bind(id)
+                        .execute(&mut *conn)
+                        .await?;
+                }
+                Ok(taken)
+            }
+
             pub(crate) async fn sql_upload_create(&self, params: UploadCreate) -> Result<Upload> {
                 self.sql_upload_create_within(params, UploadBudget::default()).await
             }
@@ -251,14 +265,7 @@ macro_rules! impl_uploads {
                 .bind(clamp_limit(limit))
                 .fetch_all(&mut *tx)
                 .await?;
-                let mut expired = Vec::with_capacity(ids.len());
-                for (id,) in ids {
-                    expired.push(Self::load_upload(&mut tx, &id, None).await?);
-                    sqlx::query("DELETE FROM uploads WHERE id = $1")
-                        .bind(&id)
-                        .execute(&mut *tx)
-                        .await?;
-                }
+                let expired = Self::take_uploads(&mut tx, &ids).await?;
                 tx.commit().await?;
                 Ok(expired)
             }

@@ -119,14 +119,7 @@ pub(crate) async fn align_folders(
             },
         )
         .await??;
-    match summary {
-        Ok(summary) => Ok(summary),
-        Err(no_solution) => {
-            ctx.log(format!("no solution: {no_solution}"));
-            kinds::publish_dir(ctx, &written).await?;
-            Err(no_solution.into())
-        }
-    }
+    kinds::summary_or_no_solution(ctx, &written, summary).await
 }
 
 async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {

@@ -367,6 +367,23 @@ pub(crate) async fn staged_summary<T: DeserializeOwned>(
     Ok(staged.summary)
 }
 
+/// A compute stage's summary, or its no solution: then the folder `written` (the report saying
+/// why) is published at once and the job fails with the verdict's reason.
+pub(crate) async fn summary_or_no_solution(
+    ctx: &StageContext,
+    written: &Path,
+    summary: Result<serde_json::Value, flyscan_pipeline::NoSolution>,
+) -> Result<serde_json::Value, JobFailure> {
+    match summary {
+        Ok(summary) => Ok(summary),
+        Err(no_solution) => {
+            ctx.log(format!("no solution: {no_solution}"));
+            publish_dir(ctx, written).await?;
+            Err(no_solution.into())
+        }
+    }
+}
+
 /// Publishes every file under `dir`.
 pub(crate) async fn publish_dir(ctx: &StageContext, dir: &Path) -> Result<Bytes, JobFailure> {
     let files = list_files(dir)?;

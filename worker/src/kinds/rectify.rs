@@ -120,14 +120,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             },
         )
         .await??;
-    let summary = match summary {
-        Ok(summary) => summary,
-        Err(no_solution) => {
-            ctx.log(format!("no solution: {no_solution}"));
-            kinds::publish_dir(ctx, &written).await?;
-            return Err(no_solution.into());
-        }
-    };
+    let summary = kinds::summary_or_no_solution(ctx, &written, summary).await?;
     let checkpoint = kinds::stage_outputs(ctx, &written, None, summary).await?;
     ctx.progress(1.0);
     Ok(checkpoint)
