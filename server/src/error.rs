@@ -226,27 +226,12 @@ impl ApiError {
         retry_after: std::time::Duration,
         detail: impl Into<String>,
     ) -> Self {
-        match Self::over_limit(status, code, limit, value, detail) {
-            ApiError::OverLimit {
-                status,
-                code,
-                limit,
-                value,
-                detail,
-                retryable,
-                ..
-            } => ApiError::OverLimit {
-                status,
-                code,
-                limit,
-                value,
-                detail,
-                retryable,
-                // Whole seconds, rounded up: a client that waits that long passes.
-                retry_after_s: Some(retry_after.as_secs_f64().ceil().max(1.0) as u64),
-            },
-            other => other,
+        let mut error = Self::over_limit(status, code, limit, value, detail);
+        if let ApiError::OverLimit { retry_after_s, .. } = &mut error {
+            // Whole seconds, rounded up: a client that waits that long passes.
+            *retry_after_s = Some(retry_after.as_secs_f64().ceil().max(1.0) as u64);
         }
+        error
     }
 }
 
