@@ -322,8 +322,13 @@ mod tests {
         fn any_line_is_found(a in -5.0f64..5.0, b in -10.0f64..10.0, seed in 0u64..1000) {
             let data = Line(line_data(seed, a, b));
             let c = ransac(&data, &settings(Stream::PerHypothesis, Refit::WhileNoLoss { rounds: 2 })).expect("a line");
-            // Within the inlier band of the true line wherever the data lie.
-            prop_assert!(10.0 * (c.model.0 - a).abs() + (c.model.1 - b).abs() < 0.05, "{c:?}");
+            // Within the inlier band of the true line wherever the true inliers lie: the
+            // threshold (0.05) plus their noise (±0.005). A refit that would lose inliers is
+            // not kept, so the model may be a minimal sample's, tilted up to the band's edge.
+            let worst = data.0.iter().enumerate().filter(|(k, _)| k % 5 < 2)
+                .map(|(_, &(x, _))| ((c.model.0 - a) * x + c.model.1 - b).abs())
+                .fold(0.0, f64::max);
+            prop_assert!(worst < 0.055, "{worst} {c:?}");
             prop_assert!(c.inliers.len() >= 80);
         }
     }
