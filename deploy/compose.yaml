@@ -1,8 +1,9 @@
 # flyscan scale-out on one host: PostgreSQL, MinIO (S3), the API server and two workers.
 #   docker compose -f deploy/compose.yaml up -d --build
 #   docker compose -f deploy/compose.yaml run --rm server token create --project demo --role admin
-# Every process applies the database migrations when it connects (sqlx takes an advisory lock,
-# so concurrent starts are safe); the server starts first and the workers wait for it.
+# The one-shot `migrate` service applies the database migrations once; the server and the
+# workers start after it succeeded (they refuse a database whose schema is behind), and the
+# workers wait for the server.
 # Change the passwords and FLYSCAN_OPERATOR_TOKEN below before exposing anything (see README.md).
 
 x-flyscan: &flyscan
@@ -61,11 +62,21 @@ services:
         mc mb --ignore-existing local/flyscan
     restart: "no"
 
-  server:
+  # Applies the database migrations and exits (non-zero, with the reason, if it cannot):
+  # once per `up`, before any server or worker connects.
+  migrate:
     <<: *flyscan
     build:
       context: ..
       dockerfile: deploy/Dockerfile
+    command: ["migrate"]
+    restart: "no"
+    depends_on:
+      postgres:
+        condition: service_healthy
+
+  server:
+    <<: *flyscan
     command: ["serve", "--workers", "0", "--listen", "0.0.0.0:8080"]
     environment:
       <<: *flyscan-env
@@ -76,8 +87,8 @@ services:
     volumes:
       - server-data:/var/lib/flyscan
     depends_on:
-      postgres:
-        condition: service_healthy
+      migrate:
+        condition: service_completed_successfully
       bucket:
         condition: service_completed_successfully
     # /readyz answers 200 when the database and the object store do (bash's /dev/tcp: the
@@ -99,6 +110,8 @@ services:
     # Scratch files of the job in hand go to TMPDIR (/tmp in the container).
     command: ["worker", "--concurrency", "1"]
     depends_on:
+      migrate:
+        condition: service_completed_successfully
       server:
         condition: service_healthy
     deploy:

@@ -393,6 +393,63 @@ impl JobParams {
 /// The key of a job's params that holds the captures it reads.
 pub const CAPTURES: &str = "captures";
 
+/// What a stored job reads: the captures and the other jobs (their results) it names. The
+/// store keeps these as rows beside the job, so "is this capture or job still in use" is a
+/// lookup by id, not a search of the params' text.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct JobInputs {
+    pub captures: Vec<Uuid>,
+    pub jobs: Vec<Uuid>,
+}
+
+impl JobInputs {
+    /// The inputs of a stored job: its kind's typed references (every capture, an
+    /// `evaluate`'s reference capture, an `align`'s and an `evaluate`'s jobs); for a kind of
+    /// a deployment's or test's own, or params that do not fit their kind, the UUIDs of the
+    /// params' `captures` list (the server stores every request's captures there).
+    pub fn of_stored(kind: &str, params: &serde_json::Value) -> JobInputs {
+        let mut inputs = match JobParams::from_stored(kind, params) {
+            Some(Ok(typed)) => typed.inputs(),
+            _ => JobInputs {
+                captures: params
+                    .get(CAPTURES)
+                    .and_then(serde_json::Value::as_array)
+                    .map(|items| {
+                        items
+                            .iter()
+                            .filter_map(|v| v.as_str().and_then(|s| s.parse().ok()))
+                            .collect()
+                    })
+                    .unwrap_or_default(),
+                jobs: Vec::new(),
+            },
+        };
+        for list in [&mut inputs.captures, &mut inputs.jobs] {
+            list.sort();
+            list.dedup();
+        }
+        inputs
+    }
+}
+
+impl JobParams {
+    /// The captures and jobs these params name.
+    pub fn inputs(&self) -> JobInputs {
+        let mut captures = self.captures().to_vec();
+        let mut jobs = Vec::new();
+        match self {
+            JobParams::Align(p) => jobs.extend(&p.jobs),
+            JobParams::Evaluate(p) => {
+                jobs.push(p.job);
+                captures.extend(p.reference);
+            }
+            JobParams::Validate(p) => captures.extend(p.capture_id),
+            JobParams::Rectify(_) | JobParams::Calibrate(_) | JobParams::Survey(_) => {}
+        }
+        JobInputs { captures, jobs }
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -475,6 +532,34 @@ mod tests {
             .unwrap()
             .unwrap_err();
         assert!(e.to_string().contains("confg"), "{e}");
+    }
+
+    #[test]
+    fn inputs_name_every_capture_and_job_a_stored_job_reads() {
+        let job = Uuid::from_u128(9);
+        let reference = Uuid::from_u128(7);
+        let e = JobInputs::of_stored(
+            "evaluate",
+            &json!({"captures": ids(1), "job": job, "reference": reference}),
+        );
+        assert_eq!(e.captures, vec![Uuid::from_u128(1), reference]);
+        assert_eq!(e.jobs, vec![job]);
+        let a = JobInputs::of_stored("align", &json!({"captures": ids(2), "jobs": [job, job]}));
+        assert_eq!((a.captures, a.jobs), (ids(2), vec![job]));
+        let v = JobInputs::of_stored("validate", &json!({"capture_id": reference}));
+        assert_eq!(v.captures, vec![reference]);
+        // A kind of its own: the UUIDs of its captures list, nothing else it mentions.
+        let own = JobInputs::of_stored(
+            "noop",
+            &json!({"captures": [Uuid::from_u128(3), "not-an-id", 4], "note": job}),
+        );
+        assert_eq!(own, JobInputs { captures: vec![Uuid::from_u128(3)], jobs: vec![] });
+        // A mention in free text is not a use.
+        let r = JobInputs::of_stored(
+            "rectify",
+            &json!({"captures": ids(1), "config": {"motion": {"note": job.to_string()}}}),
+        );
+        assert!(r.jobs.is_empty());
     }
 
     #[test]

@@ -8,6 +8,7 @@ mod demo_cmd;
 mod eval_cmd;
 mod exit;
 mod lease_arg;
+mod migrate_cmd;
 mod progress;
 mod rectify_cmd;
 mod retention_args;
@@ -33,6 +34,9 @@ enum Command {
     Submit(submit_cmd::SubmitArgs),
     /// Run jobs from the queue (the processing half of the service).
     Worker(worker_cmd::WorkerArgs),
+    /// Apply the database's pending migrations and exit (once per deployment and upgrade,
+    /// before the servers and workers start).
+    Migrate(migrate_cmd::MigrateArgs),
     /// Manage API tokens (`token create` prints a new token once).
     Token(token_cmd::TokenArgs),
     /// Simulate a capture with ground truth.
@@ -61,6 +65,7 @@ fn main() -> std::process::ExitCode {
         Command::Serve(args) => serve_cmd::run(args),
         Command::Submit(args) => submit_cmd::run(args),
         Command::Worker(args) => worker_cmd::run(args),
+        Command::Migrate(args) => migrate_cmd::run(args),
         Command::Token(args) => token_cmd::run(args),
         Command::Sim(args) => sim_cmd::run(args),
         Command::Calibrate(args) => calibrate_cmd::run(args),

@@ -24,6 +24,11 @@ pub struct WorkerArgs {
     concurrency: usize,
     #[command(flatten)]
     lease: crate::lease_arg::LeaseArg,
+    /// Apply the database's pending migrations at start. Without it a configured database
+    /// whose schema is behind is refused (run `flyscan migrate` once, before the workers);
+    /// the embedded default SQLite file is always migrated.
+    #[arg(long, env = "FLYSCAN_MIGRATE")]
+    migrate: bool,
     /// Do not run lease rescue, upload expiry and retention in this process.
     #[arg(long)]
     no_maintenance: bool,
@@ -39,15 +44,17 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
 async fn serve_jobs(args: WorkerArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.data)
         .with_context(|| format!("create the data folder {}", args.data.display()))?;
+    let schema = config::schema_policy(args.migrate, args.database_url.as_deref());
     let database_url = args
         .database_url
         .clone()
+        .filter(|u| !u.trim().is_empty())
         .unwrap_or_else(|| config::default_database_url(&args.data));
     let store_url = args
         .store_url
         .clone()
         .unwrap_or_else(|| config::default_store_url(&args.data));
-    let store = flyscan_store::connect(&database_url, Arc::new(SystemClock))
+    let store = flyscan_store::connect_with(&database_url, Arc::new(SystemClock), schema)
         .await
         .with_context(|| format!("open the database {}", config::redact_url(&database_url)))?;
     let blob = BlobStore::from_url(&store_url)

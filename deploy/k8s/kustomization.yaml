@@ -5,6 +5,7 @@ resources:
   - namespace.yaml
   - config.yaml
   - secret.yaml
+  - migrate-job.yaml
   - server.yaml
   - worker.yaml
   - pdb.yaml

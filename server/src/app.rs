@@ -172,10 +172,13 @@ pub enum StartError {
 }
 
 /// Opens the database and the object store named by the configuration (defaults: a SQLite
-/// file and a folder in the data folder) and builds the state. The server accepts the job
+/// file and a folder in the data folder) and builds the state; a configured database whose
+/// schema is behind is refused unless `migrate` is set ([`flyscan_store::config::schema_policy`]). The server accepts the job
 /// kinds of [`flyscan_api::JobParams`] and no others.
 pub async fn open_state(config: &ServerConfig) -> Result<AppState, StartError> {
     tokio::fs::create_dir_all(&config.data).await?;
+    let schema =
+        flyscan_store::config::schema_policy(config.migrate, config.database_url.as_deref());
     let database_url = config
         .database_url
         .clone()
@@ -186,7 +189,9 @@ pub async fn open_state(config: &ServerConfig) -> Result<AppState, StartError> {
         .clone()
         .filter(|u| !u.trim().is_empty())
         .unwrap_or_else(|| flyscan_store::config::default_store_url(&config.data));
-    let store = flyscan_store::connect(&database_url, Arc::new(flyscan_store::SystemClock)).await?;
+    let store =
+        flyscan_store::connect_with(&database_url, Arc::new(flyscan_store::SystemClock), schema)
+            .await?;
     let blobs = BlobStore::from_url(&store_url)?;
     tracing::info!(
         database = %flyscan_store::config::redact_url(&database_url),

@@ -21,6 +21,11 @@ pub struct ServerConfig {
     /// Object store: a local path or `s3://bucket/prefix`; default `<data>/objects`.
     #[arg(long, env = "FLYSCAN_STORE_URL")]
     pub store_url: Option<String>,
+    /// Apply the database's pending migrations at start. Without it a configured database
+    /// whose schema is behind is refused (run `flyscan migrate` once, before the servers and
+    /// workers); the embedded default SQLite file is always migrated.
+    #[arg(long, env = "FLYSCAN_MIGRATE")]
+    pub migrate: bool,
     /// Largest file one upload may declare, in bytes.
     #[arg(long, env = "FLYSCAN_MAX_UPLOAD_BYTES", default_value_t = 64 << 30)]
     pub max_upload_bytes: u64,
@@ -110,6 +115,7 @@ impl ServerConfig {
             data: data.into(),
             database_url: None,
             store_url: None,
+            migrate: false,
             max_upload_bytes: 64 << 30,
             max_body_bytes: 1 << 20,
             request_timeout_s: 30,

@@ -429,18 +429,11 @@ pub async fn finalize(state: &AppState, upload: Upload) -> Result<Upload, ApiErr
     Ok(done)
 }
 
-/// Deletes an upload's bytes: the multipart upload, its tail and its object.
-pub async fn discard(state: &AppState, upload: &Upload) -> Result<(), ApiError> {
-    if let Some(id) = &upload.multipart_id
-        && upload.state == UploadState::Active
-    {
-        state.blobs.multipart_abort(&upload.object_key, id).await?;
-    }
-    state
-        .blobs
-        .delete_prefix(prefix_of(&upload.object_key))
-        .await?;
-    Ok(())
+/// Deletes a forgotten upload's bytes: the multipart upload, its tails and its object (what
+/// fails is recorded and retried by the maintenance).
+pub async fn discard(state: &AppState, upload: &Upload) {
+    let targets = flyscan_store::purge::upload_targets(upload);
+    flyscan_store::purge::purge(state.store.as_ref(), &state.blobs, &targets).await;
 }
 
 /// One pass of upload expiry: deletes stale incomplete uploads (records and bytes) and
@@ -448,9 +441,7 @@ pub async fn discard(state: &AppState, upload: &Upload) -> Result<(), ApiError> 
 pub async fn expire_once(state: &AppState, limit: u32) -> Result<usize, ApiError> {
     let stale = state.store.upload_expire_stale(limit).await?;
     for upload in &stale {
-        if let Err(error) = discard(state, upload).await {
-            tracing::warn!(upload = %upload.id, %error, "could not delete an expired upload's bytes");
-        }
+        discard(state, upload).await;
     }
     if !stale.is_empty() {
         tracing::info!(count = stale.len(), "expired stale uploads");

@@ -155,6 +155,19 @@ impl BlobStore {
         }
     }
 
+    /// The same store whose deletes fail while `failing` is true (tests of failed deletes;
+    /// on S3 a multipart abort still goes through).
+    #[cfg(feature = "testkit")]
+    pub fn with_failing_deletes(&self, failing: Arc<std::sync::atomic::AtomicBool>) -> BlobStore {
+        BlobStore {
+            inner: Arc::new(crate::testkit::FailingDeletes::wrap(
+                self.inner.clone(),
+                failing,
+            )),
+            ..self.clone()
+        }
+    }
+
     /// `local:<folder>` or `s3://bucket/prefix`, for logs.
     pub fn describe(&self) -> String {
         match &self.backend {

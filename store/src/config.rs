@@ -32,6 +32,18 @@ fn non_empty_var(name: &str) -> Option<String> {
     std::env::var(name).ok().filter(|v| !v.trim().is_empty())
 }
 
+/// What a server or worker does about the schema on start: migrate when told to
+/// (`--migrate`), or when its database is the embedded default (`configured_url` None: a
+/// single machine's own SQLite file, so `flyscan serve` needs no extra step); otherwise a
+/// database whose schema is behind is refused (a deployment runs `flyscan migrate` once).
+pub fn schema_policy(migrate: bool, configured_url: Option<&str>) -> crate::SchemaPolicy {
+    if migrate || configured_url.is_none_or(|u| u.trim().is_empty()) {
+        crate::SchemaPolicy::Migrate
+    } else {
+        crate::SchemaPolicy::RequireCurrent
+    }
+}
+
 /// Hides the password of a database URL, for logs.
 pub fn redact_url(url: &str) -> String {
     match url::Url::parse(url) {
@@ -52,6 +64,16 @@ mod tests {
         let d = Path::new("/srv/flyscan");
         assert_eq!(default_database_url(d), "sqlite:///srv/flyscan/flyscan.db");
         assert_eq!(default_store_url(d), "/srv/flyscan/objects");
+    }
+
+    #[test]
+    fn only_a_configured_database_must_be_migrated_beforehand() {
+        use crate::SchemaPolicy::*;
+        assert_eq!(schema_policy(false, None), Migrate);
+        assert_eq!(schema_policy(false, Some(" ")), Migrate);
+        assert_eq!(schema_policy(false, Some("postgres://db/x")), RequireCurrent);
+        assert_eq!(schema_policy(false, Some("sqlite:///srv/f.db")), RequireCurrent);
+        assert_eq!(schema_policy(true, Some("postgres://db/x")), Migrate);
     }
 
     #[test]

@@ -29,6 +29,17 @@ pub enum StoreError {
     /// Applying migrations failed.
     #[error("migrations: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The database lacks migrations this build needs, and this process was not told to
+    /// apply them.
+    #[error(
+        "the database schema is behind this flyscan (at version {}, missing {pending:?}): \
+         run `flyscan migrate` (or start with --migrate / FLYSCAN_MIGRATE=true)",
+        applied.map_or_else(|| "none".to_string(), |v| v.to_string())
+    )]
+    SchemaBehind {
+        applied: Option<i64>,
+        pending: Vec<i64>,
+    },
     /// The object store failed.
     #[error("object store: {0}")]
     Blob(#[from] object_store::Error),
@@ -93,6 +104,7 @@ impl StoreError {
             | StoreError::Fenced { .. }
             | StoreError::Invalid(_)
             | StoreError::Migrate(_)
+            | StoreError::SchemaBehind { .. }
             | StoreError::Corrupt(_) => false,
         }
     }

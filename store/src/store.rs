@@ -59,8 +59,8 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn upload_append_progress(&self, params: UploadAppend) -> Result<Upload>;
     /// Marks an upload whose offset reached its length as completed with its SHA-256.
     async fn upload_complete(&self, params: UploadComplete) -> Result<Upload>;
-    /// Deletes the record (tus termination). The caller deletes the object / aborts the
-    /// multipart upload.
+    /// Deletes the record (tus termination), recording its objects' deletion. The caller
+    /// deletes the object / aborts the multipart upload (`purge::upload_targets`).
     async fn upload_delete(&self, id: UploadId, project_id: Option<ProjectId>) -> Result<()>;
     /// Removes active uploads whose `expires_at` has passed, at most `limit`, and returns them
     /// so the caller can delete their bytes.
@@ -164,7 +164,9 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     /// Jobs per kind and state, claimable count and age, stage durations (for `/metrics`).
     async fn queue_stats(&self) -> Result<QueueStats>;
 
-    // --- deleting and retention (the caller deletes the objects named) ------------------------
+    // --- deleting and retention ---------------------------------------------------------------
+    // The caller deletes the objects named (crate::purge); the same transaction recorded them
+    // in `object_deletes`, so what a failed delete leaves is retried (object_deletes_due).
 
     /// Deletes a capture with its files' records, its uploads and its validation job; answers
     /// the objects to delete. Conflict while it is unpacked or validated, or while a job that
@@ -192,6 +194,16 @@ pub trait Store: Send + Sync + std::fmt::Debug {
         finished_before: Timestamp,
         limit: u32,
     ) -> Result<Vec<JobId>>;
+    /// Up to `limit` object deletes whose time has come (left by a failed delete or a process
+    /// that died before deleting, [`DELETE_GRACE`] after their record went), each then put off
+    /// by [`delete_retry_after`] so that concurrent passes do not share them.
+    async fn object_deletes_due(&self, limit: u32) -> Result<Vec<PendingDelete>>;
+    /// Every object delete not done yet, oldest first (operators, tests).
+    async fn object_deletes_pending(&self, limit: u32) -> Result<Vec<PendingDelete>>;
+    /// Forgets deletes that succeeded.
+    async fn object_deletes_done(&self, targets: &[DeleteTarget]) -> Result<()>;
+    /// Records a failed delete (recording it if it was not), to be tried again later.
+    async fn object_delete_failed(&self, target: &DeleteTarget, error: &str) -> Result<()>;
     /// Removes up to `limit` completed uploads last changed before `completed_before` that no
     /// capture uses, and returns them so the caller can delete their bytes.
     async fn upload_expire_completed(

@@ -50,24 +50,24 @@ fn with_search_path(url: &str, schema: &str) -> String {
     format!("{url}{sep}options[search_path]={schema}")
 }
 
-/// A fresh, migrated store on `backend` with a manual clock; None if the backend is not
-/// available here (see [`service_var`]).
+/// An empty database for one test (a SQLite file not yet created, or a fresh PostgreSQL
+/// schema), not migrated: for tests of the migrations themselves.
+pub struct EmptyDb {
+    pub url: String,
+    _dir: Option<tempfile::TempDir>,
+}
+
+/// A fresh empty database on `backend`; None if the backend is not available here (see
+/// [`service_var`]).
 ///
 /// # Panics
-/// When the database cannot be opened (a broken test machine).
-pub async fn test_db(backend: DbBackend, test: &str) -> Option<TestDb> {
-    let clock = ManualClock::starting_now();
-    let dyn_clock: Arc<dyn Clock> = Arc::new(clock.clone());
+/// When the database server cannot be reached although configured (a broken test machine).
+pub async fn empty_db(backend: DbBackend, test: &str) -> Option<EmptyDb> {
     match backend {
         DbBackend::Sqlite => {
             let dir = tempfile::tempdir().ok()?;
             let url = format!("sqlite://{}", dir.path().join("test.db").display());
-            let store = crate::connect(&url, dyn_clock)
-                .await
-                .unwrap_or_else(|e| panic!("open {url}: {e}"));
-            Some(TestDb {
-                store,
-                clock,
+            Some(EmptyDb {
                 url,
                 _dir: Some(dir),
             })
@@ -83,18 +83,32 @@ pub async fn test_db(backend: DbBackend, test: &str) -> Option<TestDb> {
                 .await
                 .unwrap_or_else(|e| panic!("create schema: {e}"));
             admin.close().await;
-            let url = with_search_path(&base, &schema);
-            let store = crate::connect(&url, dyn_clock)
-                .await
-                .unwrap_or_else(|e| panic!("open the test schema: {e}"));
-            Some(TestDb {
-                store,
-                clock,
-                url,
+            Some(EmptyDb {
+                url: with_search_path(&base, &schema),
                 _dir: None,
             })
         }
     }
+}
+
+/// A fresh, migrated store on `backend` with a manual clock; None if the backend is not
+/// available here (see [`service_var`]).
+///
+/// # Panics
+/// When the database cannot be opened (a broken test machine).
+pub async fn test_db(backend: DbBackend, test: &str) -> Option<TestDb> {
+    let clock = ManualClock::starting_now();
+    let dyn_clock: Arc<dyn Clock> = Arc::new(clock.clone());
+    let empty = empty_db(backend, test).await?;
+    let store = crate::connect(&empty.url, dyn_clock)
+        .await
+        .unwrap_or_else(|e| panic!("open {}: {e}", empty.url));
+    Some(TestDb {
+        store,
+        clock,
+        url: empty.url,
+        _dir: empty._dir,
+    })
 }
 
 /// A blob store for one test; the TempDir (local) must outlive it.
@@ -136,6 +150,105 @@ pub fn test_blob(backend: BlobBackend, test: &str) -> Option<TestBlob> {
             let blob = BlobStore::s3(&config).unwrap_or_else(|e| panic!("s3 store: {e}"));
             Some(TestBlob { blob, _dir: None })
         }
+    }
+}
+
+/// An object store whose deletes fail while its switch is on (everything else passes
+/// through): the "object storage refuses to delete" fault, for tests of what a failed delete
+/// leaves and how it is retried. Build one with [`BlobStore::with_failing_deletes`].
+#[derive(Debug)]
+pub struct FailingDeletes {
+    inner: Arc<dyn object_store::ObjectStore>,
+    failing: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl FailingDeletes {
+    pub(crate) fn wrap(
+        inner: Arc<dyn object_store::ObjectStore>,
+        failing: Arc<std::sync::atomic::AtomicBool>,
+    ) -> Self {
+        FailingDeletes { inner, failing }
+    }
+}
+
+impl std::fmt::Display for FailingDeletes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "FailingDeletes({})", self.inner)
+    }
+}
+
+#[async_trait::async_trait]
+impl object_store::ObjectStore for FailingDeletes {
+    async fn put_opts(
+        &self,
+        location: &object_store::path::Path,
+        payload: object_store::PutPayload,
+        opts: object_store::PutOptions,
+    ) -> object_store::Result<object_store::PutResult> {
+        self.inner.put_opts(location, payload, opts).await
+    }
+
+    async fn put_multipart_opts(
+        &self,
+        location: &object_store::path::Path,
+        opts: object_store::PutMultipartOptions,
+    ) -> object_store::Result<Box<dyn object_store::MultipartUpload>> {
+        self.inner.put_multipart_opts(location, opts).await
+    }
+
+    async fn get_opts(
+        &self,
+        location: &object_store::path::Path,
+        options: object_store::GetOptions,
+    ) -> object_store::Result<object_store::GetResult> {
+        self.inner.get_opts(location, options).await
+    }
+
+    fn delete_stream(
+        &self,
+        locations: futures_util::stream::BoxStream<
+            'static,
+            object_store::Result<object_store::path::Path>,
+        >,
+    ) -> futures_util::stream::BoxStream<'static, object_store::Result<object_store::path::Path>>
+    {
+        use futures_util::StreamExt;
+        if self.failing.load(std::sync::atomic::Ordering::SeqCst) {
+            locations
+                .map(|location| {
+                    Err(object_store::Error::Generic {
+                        store: "FailingDeletes",
+                        source: format!("injected delete failure ({location:?})").into(),
+                    })
+                })
+                .boxed()
+        } else {
+            self.inner.delete_stream(locations)
+        }
+    }
+
+    fn list(
+        &self,
+        prefix: Option<&object_store::path::Path>,
+    ) -> futures_util::stream::BoxStream<'static, object_store::Result<object_store::ObjectMeta>>
+    {
+        self.inner.list(prefix)
+    }
+
+    async fn list_with_delimiter(
+        &self,
+        prefix: Option<&object_store::path::Path>,
+    ) -> object_store::Result<object_store::ListResult> {
+        self.inner.list_with_delimiter(prefix).await
+    }
+
+    async fn copy_opts(
+        &self,
+        from: &object_store::path::Path,
+        to: &object_store::path::Path,
+        options: object_store::CopyOptions,
+    ) -> object_store::Result<()> {
+        self.inner.copy_opts(from, to, options).await
     }
 }
 

@@ -821,3 +821,67 @@ pub struct SweptJob {
     /// Object keys its artifacts use: everything else under `jobs/<id>/` may go.
     pub keep: Vec<String>,
 }
+
+/// Objects a forgotten record leaves behind, as [`crate::purge`] deletes them: one object,
+/// every object under a prefix, or a multipart upload to abort. The transaction that forgets
+/// the record also writes these (`object_deletes`), so a delete that fails, or a process that
+/// dies before it, leaves a row the maintenance retries until the objects are gone.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum DeleteTarget {
+    Object(String),
+    Prefix(String),
+    Multipart { key: String, upload_id: String },
+}
+
+impl DeleteTarget {
+    /// The row's `(kind, object_key, multipart_id)`.
+    pub(crate) fn columns(&self) -> (&'static str, &str, &str) {
+        match self {
+            DeleteTarget::Object(key) => ("object", key, ""),
+            DeleteTarget::Prefix(prefix) => ("prefix", prefix, ""),
+            DeleteTarget::Multipart { key, upload_id } => ("multipart", key, upload_id),
+        }
+    }
+
+    /// Back from a row's columns.
+    pub(crate) fn from_columns(kind: &str, key: String, upload_id: String) -> Option<Self> {
+        match kind {
+            "object" => Some(DeleteTarget::Object(key)),
+            "prefix" => Some(DeleteTarget::Prefix(key)),
+            "multipart" => Some(DeleteTarget::Multipart { key, upload_id }),
+            _ => None,
+        }
+    }
+}
+
+impl fmt::Display for DeleteTarget {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DeleteTarget::Object(key) => write!(f, "object {key}"),
+            DeleteTarget::Prefix(prefix) => write!(f, "objects under {prefix}"),
+            DeleteTarget::Multipart { key, upload_id } => {
+                write!(f, "multipart upload {upload_id} of {key}")
+            }
+        }
+    }
+}
+
+/// An object delete not done yet ([`crate::Store::object_deletes_due`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PendingDelete {
+    pub target: DeleteTarget,
+    /// Tries that failed so far.
+    pub attempts: i32,
+    pub last_error: Option<String>,
+    pub created_at: Timestamp,
+}
+
+/// How long after its record is forgotten a delete is left to the process that forgot it,
+/// before the maintenance takes it up (the process normally deletes at once).
+pub const DELETE_GRACE: Duration = Duration::from_secs(5 * 60);
+
+/// When a failed delete is tried again: a minute, doubling per failure, at most an hour.
+pub fn delete_retry_after(attempts: i32) -> Duration {
+    let doublings = attempts.clamp(0, 6) as u32;
+    Duration::from_secs(60 * 2u64.pow(doublings)).min(Duration::from_secs(3600))
+}

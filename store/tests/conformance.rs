@@ -60,6 +60,8 @@ conformance!(
     disk_reservations_of_different_projects_never_overcommit,
     captures_and_jobs_are_deleted_with_what_belongs_to_them,
     retention_sweeps_finished_jobs_and_forgets_unused_uploads,
+    a_job_uses_what_its_params_reference_not_what_they_mention,
+    deletes_are_recorded_with_the_forgetting_and_retried_later,
 );
 
 const LEASE: Duration = Duration::from_secs(30);
@@ -2083,4 +2085,126 @@ async fn retention_sweeps_finished_jobs_and_forgets_unused_uploads(db: TestDb) {
         db.store.upload_get(unused.id, None).await,
         Err(StoreError::NotFound { .. })
     ));
+}
+
+async fn open_capture(db: &TestDb, p: &Project, name: &str) -> Capture {
+    db.store
+        .capture_create(CaptureCreate {
+            project_id: p.id,
+            name: name.into(),
+            kind: "aerial".into(),
+            archive: None,
+        })
+        .await
+        .unwrap()
+}
+
+async fn finished(db: &TestDb, p: &Project, kind: &str) -> Job {
+    let j = queue(db, p, kind).await;
+    let running = db.store.job_claim(claim(kind)).await.unwrap().unwrap();
+    assert_eq!(running.id, j.id);
+    db.store
+        .job_complete(Attempt::of(&running), json!({}))
+        .await
+        .unwrap()
+}
+
+async fn a_job_uses_what_its_params_reference_not_what_they_mention(db: TestDb) {
+    let p = project(&db, "p").await;
+    let [used, reference, mentioned] = [
+        open_capture(&db, &p, "used").await,
+        open_capture(&db, &p, "reference").await,
+        open_capture(&db, &p, "mentioned").await,
+    ];
+    let scored = finished(&db, &p, "scored").await;
+    let aligned = finished(&db, &p, "aligned").await;
+    let noted = finished(&db, &p, "noted").await;
+    // Unfinished jobs: an evaluation naming a job and a reference capture, an alignment of a
+    // job and a capture, and a job of its own kind whose params mention ids in free text.
+    db.store
+        .job_create(JobCreate::new(
+            p.id,
+            "evaluate",
+            json!({"captures": [], "job": scored.id, "reference": reference.id}),
+        ))
+        .await
+        .unwrap();
+    db.store
+        .job_create(JobCreate::new(
+            p.id,
+            "align",
+            json!({"captures": [used.id], "jobs": [aligned.id]}),
+        ))
+        .await
+        .unwrap();
+    db.store
+        .job_create(JobCreate::new(
+            p.id,
+            "noop",
+            json!({"note": format!("compare {} with {}", mentioned.id, noted.id),
+                   "config": {"captures": [mentioned.id]}}),
+        ))
+        .await
+        .unwrap();
+    // What is referenced is in use; what is only mentioned is not.
+    for c in [&used, &reference] {
+        let r = db.store.capture_delete(c.id, Some(p.id)).await;
+        assert!(conflict(r), "capture {} should be in use", c.name);
+    }
+    for j in [&scored, &aligned] {
+        assert!(conflict(db.store.job_delete(j.id, Some(p.id)).await));
+    }
+    db.store.capture_delete(mentioned.id, Some(p.id)).await.unwrap();
+    assert_eq!(
+        db.store.job_delete(noted.id, Some(p.id)).await.unwrap(),
+        vec![noted.id]
+    );
+    // An own kind's captures list is a reference too; an idempotent repeat adds nothing.
+    let own = open_capture(&db, &p, "own").await;
+    let mut create = JobCreate::new(p.id, "noop", json!({"captures": [own.id]}));
+    create.idempotency_key = Some("k".into());
+    let first = db.store.job_create(create.clone()).await.unwrap().job;
+    assert!(!db.store.job_create(create).await.unwrap().created);
+    assert!(conflict(db.store.capture_delete(own.id, Some(p.id)).await));
+    cancel(&db, first.id).await;
+    db.store.capture_delete(own.id, Some(p.id)).await.unwrap();
+}
+
+async fn deletes_are_recorded_with_the_forgetting_and_retried_later(db: TestDb) {
+    let p = project(&db, "p").await;
+    let job = finished(&db, &p, "gone").await;
+    assert!(db.store.object_deletes_pending(10).await.unwrap().is_empty());
+    db.store.job_delete(job.id, Some(p.id)).await.unwrap();
+    let prefix = DeleteTarget::Prefix(format!("jobs/{}/", job.id));
+    let pending = db.store.object_deletes_pending(10).await.unwrap();
+    assert_eq!(pending.len(), 1);
+    assert_eq!(pending[0].target, prefix);
+    assert_eq!((pending[0].attempts, pending[0].last_error.clone()), (0, None));
+    // The deleting process has the grace to delete it itself.
+    assert!(db.store.object_deletes_due(10).await.unwrap().is_empty());
+    db.clock.advance(DELETE_GRACE);
+    let due = db.store.object_deletes_due(10).await.unwrap();
+    assert_eq!(due.iter().map(|d| &d.target).collect::<Vec<_>>(), vec![&prefix]);
+    // Taken: a concurrent pass does not get it too.
+    assert!(db.store.object_deletes_due(10).await.unwrap().is_empty());
+    // It fails: recorded, put off by the retry delay, then due again.
+    db.store.object_delete_failed(&prefix, "refused").await.unwrap();
+    let pending = db.store.object_deletes_pending(10).await.unwrap();
+    assert_eq!(pending[0].attempts, 1);
+    assert_eq!(pending[0].last_error.as_deref(), Some("refused"));
+    assert!(db.store.object_deletes_due(10).await.unwrap().is_empty());
+    db.clock.advance(delete_retry_after(1));
+    assert_eq!(db.store.object_deletes_due(10).await.unwrap().len(), 1);
+    // A failure of a delete nobody recorded is recorded too.
+    let stray = DeleteTarget::Multipart {
+        key: "uploads/x/data".into(),
+        upload_id: "m1".into(),
+    };
+    db.store.object_delete_failed(&stray, "timeout").await.unwrap();
+    assert_eq!(db.store.object_deletes_pending(10).await.unwrap().len(), 2);
+    db.store
+        .object_deletes_done(&[prefix, stray])
+        .await
+        .unwrap();
+    assert!(db.store.object_deletes_pending(10).await.unwrap().is_empty());
 }

@@ -140,7 +140,9 @@ fn command_lines(text: &str) -> Vec<Vec<String>> {
         })
         .filter(|args| {
             args.first()
-                .is_some_and(|a| ["serve", "worker", "token", "submit"].contains(&a.as_str()))
+                .is_some_and(|a| {
+                    ["serve", "worker", "migrate", "token", "submit"].contains(&a.as_str())
+                })
         })
         .collect()
 }
@@ -168,8 +170,8 @@ fn every_command_line_in_deploy_parses_with_the_binary() {
         }
     }
     assert!(
-        seen.contains("serve") && seen.contains("worker"),
-        "the deploy files run the server and the worker: {seen:?}"
+        seen.contains("serve") && seen.contains("worker") && seen.contains("migrate"),
+        "the deploy files run the migrations, the server and the worker: {seen:?}"
     );
     let dockerfile = read(&repo().join("deploy/Dockerfile"));
     assert!(
@@ -198,6 +200,59 @@ fn the_kustomization_lists_every_manifest() {
         assert!(
             kustomization.contains(&format!("- {name}")),
             "kustomization.yaml does not list {name}"
+        );
+    }
+}
+
+/// The lines of a top-level compose service (`  name:` up to the next service).
+fn compose_service<'a>(compose: &'a str, name: &str) -> Vec<&'a str> {
+    let header = format!("  {name}:");
+    compose
+        .lines()
+        .skip_while(|l| *l != header)
+        .skip(1)
+        .take_while(|l| l.is_empty() || l.starts_with("   ") || l.starts_with("  #"))
+        .collect()
+}
+
+#[test]
+fn migrations_run_once_before_the_servers_and_workers() {
+    let compose = read(&repo().join("deploy/compose.yaml"));
+    let migrate = compose_service(&compose, "migrate");
+    assert!(
+        migrate.iter().any(|l| l.contains(r#"command: ["migrate"]"#))
+            && migrate.iter().any(|l| l.contains(r#"restart: "no""#)),
+        "a one-shot migrate service: {migrate:?}"
+    );
+    for service in ["server", "worker"] {
+        let lines = compose_service(&compose, service);
+        let after_migrate = lines.windows(2).any(|w| {
+            w[0].trim() == "migrate:"
+                && w[1].trim() == "condition: service_completed_successfully"
+        });
+        assert!(
+            after_migrate,
+            "{service} waits for the migrations to succeed: {lines:?}"
+        );
+        assert!(
+            !lines.iter().any(|l| l.contains("--migrate") || l.contains("FLYSCAN_MIGRATE")),
+            "{service} does not migrate itself"
+        );
+    }
+    let jobs: Vec<PathBuf> = manifests()
+        .into_iter()
+        .filter(|p| {
+            let text = read(p);
+            text.contains("\nkind: Job\n") && text.contains(r#"args: ["migrate"]"#)
+        })
+        .collect();
+    assert_eq!(jobs.len(), 1, "one migrations Job in deploy/k8s");
+    for file in manifests() {
+        let text = read(&file);
+        assert!(
+            !text.contains("--migrate") && !text.contains("FLYSCAN_MIGRATE"),
+            "{}: only the Job migrates",
+            file.display()
         );
     }
 }
@@ -248,4 +303,33 @@ fn manifests_and_the_compose_file_validate_against_their_schemas() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// `flyscan migrate` on SQLite (PostgreSQL's is service_e2e's first step): applies the
+/// migrations, then has nothing left to do; a database it cannot use is a non-zero exit that
+/// names it and the reason.
+#[test]
+fn flyscan_migrate_applies_once_and_fails_with_the_reason() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let url = format!("sqlite://{}", dir.path().join("flyscan.db").display());
+    let migrate = |url: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_flyscan"))
+            .args(["migrate", "--database-url", url])
+            .env_clear()
+            .env("RUST_LOG", "warn")
+            .output()
+            .expect("flyscan runs");
+        (out.status, String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (status, said) = migrate(&url);
+    assert!(status.success() && said.contains("applied migrations"), "{said}");
+    let (status, said) = migrate(&url);
+    assert!(status.success() && said.contains("already current"), "{said}");
+    for bad in ["mysql://db/flyscan", "sqlite:///proc/no-such-folder/flyscan.db"] {
+        let (status, said) = migrate(bad);
+        assert!(
+            !status.success() && said.contains("migrate the database"),
+            "{bad}: {status:?} {said}"
+        );
+    }
 }

@@ -156,6 +156,45 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
     let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
     let addr = listener.local_addr().expect("addr");
     drop(listener);
+    // Migrations run once, by `flyscan migrate`: before it, a server and a worker refuse the
+    // empty database and say what to run; the second `migrate` has nothing left to do.
+    for refused in [
+        vec!["serve", "--workers", "0", "--listen", "127.0.0.1:0"],
+        vec!["worker"],
+    ] {
+        let mut cmd = exe();
+        env(&mut cmd);
+        let out = cmd
+            .args(&refused)
+            .arg("--data")
+            .arg(dir.path().join("refused"))
+            .stdin(Stdio::null())
+            .output()
+            .expect("flyscan runs");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("flyscan migrate"),
+            "flyscan {} on an unmigrated database: {:?}\n{stderr}",
+            refused[0],
+            out.status
+        );
+    }
+    let mut migrate = exe();
+    env(&mut migrate);
+    let out = migrate.arg("migrate").output().expect("flyscan runs");
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && said.contains("applied migrations"),
+        "flyscan migrate: {said}"
+    );
+    let mut again = exe();
+    env(&mut again);
+    let out = again.arg("migrate").output().expect("flyscan runs");
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && said.contains("already current"),
+        "flyscan migrate again: {said}"
+    );
     let mut serve = exe();
     env(&mut serve);
     serve

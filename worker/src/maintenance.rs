@@ -1,7 +1,8 @@
 //! Maintenance of the queue and the uploads: requeue jobs whose worker vanished (lease
 //! rescue), delete uploads that stopped before completing (tus expiration), and apply the
 //! retention policy (finished jobs' per-attempt objects, completed uploads no capture uses,
-//! and, when configured, whole finished jobs). Each is a `*_once` pass that returns counts
+//! and, when configured, whole finished jobs), and retry object deletes that failed (or that
+//! a process died before doing) until the objects are gone. Each is a `*_once` pass that returns counts
 //! (tests call it directly, [`Maintenance::run_once`] runs them all) inside a thin loop; time
 //! is the store's clock, so tests move it. Running it in several processes at once is safe:
 //! every change is a conditional update, and deletes of objects are idempotent.
@@ -68,8 +69,19 @@ pub struct RetentionCounts {
     pub uploads_removed: u64,
     /// Whole jobs deleted (children included).
     pub jobs_deleted: u64,
-    /// Objects that could not be deleted (logged; the records are gone).
+    /// Deletes that failed (recorded; the maintenance tries them again).
     pub delete_errors: u64,
+}
+
+/// What one pass over the recorded object deletes did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeleteRetryCounts {
+    /// Recorded deletes that were due and tried.
+    pub tried: u64,
+    /// Of those, the ones that went (their rows are forgotten).
+    pub done: u64,
+    /// Objects deleted by them.
+    pub objects: u64,
 }
 
 /// What one [`Maintenance::run_once`] did.
@@ -78,6 +90,7 @@ pub struct MaintenanceCounts {
     pub rescued: RescueCounts,
     pub expired: ExpiryCounts,
     pub retention: RetentionCounts,
+    pub deletes: DeleteRetryCounts,
 }
 
 impl Default for MaintenanceConfig {
@@ -100,7 +113,7 @@ impl Default for MaintenanceConfig {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ExpiryCounts {
     pub expired: u64,
-    /// Uploads whose bytes could not be deleted (logged; the record is gone).
+    /// Deletes of their bytes that failed (recorded; tried again later).
     pub delete_errors: u64,
 }
 
@@ -146,10 +159,7 @@ impl Maintenance {
         let mut counts = ExpiryCounts::default();
         for u in expired {
             counts.expired += 1;
-            if let Err(e) = purge::purge_upload(&self.blob, &u).await {
-                counts.delete_errors += 1;
-                tracing::warn!(upload = %u.id, error = %e, "could not delete an expired upload's bytes");
-            }
+            counts.delete_errors += self.purge(&purge::upload_targets(&u)).await;
         }
         if counts.expired > 0 {
             tracing::info!(?counts, "expired stale uploads");
@@ -178,10 +188,7 @@ impl Maintenance {
                 };
                 for job in ids {
                     counts.jobs_deleted += 1;
-                    if let Err(e) = purge::purge_job(&self.blob, job).await {
-                        counts.delete_errors += 1;
-                        tracing::warn!(%job, error = %e, "could not delete a deleted job's objects");
-                    }
+                    counts.delete_errors += self.purge(&purge::job_targets(job)).await;
                 }
             }
         }
@@ -208,10 +215,7 @@ impl Maintenance {
                 .await?
             {
                 counts.uploads_removed += 1;
-                if let Err(e) = purge::purge_upload(&self.blob, &u).await {
-                    counts.delete_errors += 1;
-                    tracing::warn!(upload = %u.id, error = %e, "could not delete a completed upload's bytes");
-                }
+                counts.delete_errors += self.purge(&purge::upload_targets(&u)).await;
             }
         }
         if counts != RetentionCounts::default() {
@@ -220,12 +224,39 @@ impl Maintenance {
         Ok(counts)
     }
 
-    /// Every pass once: lease rescue, upload expiry, retention.
+    /// Deletes `targets` now; answers how many failed (recorded for a retry).
+    async fn purge(&self, targets: &[flyscan_store::DeleteTarget]) -> u64 {
+        let report = purge::purge(self.store.as_ref(), &self.blob, targets).await;
+        report.failed.len() as u64
+    }
+
+    /// One pass over the recorded object deletes that are due: each is tried again, and
+    /// forgotten once it succeeds (a failure puts it off longer).
+    pub async fn retry_deletes_once(&self) -> Result<DeleteRetryCounts, StoreError> {
+        let due = self
+            .store
+            .object_deletes_due(self.config.expiry_limit)
+            .await?;
+        let targets: Vec<_> = due.into_iter().map(|d| d.target).collect();
+        let report = purge::purge(self.store.as_ref(), &self.blob, &targets).await;
+        let counts = DeleteRetryCounts {
+            tried: targets.len() as u64,
+            done: (targets.len() - report.failed.len()) as u64,
+            objects: report.deleted as u64,
+        };
+        if counts.tried > 0 {
+            tracing::info!(?counts, "retried recorded object deletes");
+        }
+        Ok(counts)
+    }
+
+    /// Every pass once: lease rescue, upload expiry, retention, recorded deletes.
     pub async fn run_once(&self) -> Result<MaintenanceCounts, StoreError> {
         Ok(MaintenanceCounts {
             rescued: self.rescue_once().await?,
             expired: self.expire_uploads_once().await?,
             retention: self.retention_once().await?,
+            deletes: self.retry_deletes_once().await?,
         })
     }
 
@@ -247,6 +278,9 @@ impl Maintenance {
                 _ = expiry.tick() => {
                     if let Err(e) = self.expire_uploads_once().await {
                         tracing::warn!(error = %e, "upload expiry failed");
+                    }
+                    if let Err(e) = self.retry_deletes_once().await {
+                        tracing::warn!(error = %e, "retrying object deletes failed");
                     }
                 }
                 _ = retention.tick() => {

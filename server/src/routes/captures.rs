@@ -300,10 +300,9 @@ pub async fn delete_capture(
         Err(StoreError::Conflict(detail)) => return Err(ApiError::conflict("in_use", detail)),
         Err(other) => return Err(other.into()),
     };
-    // The records are gone; objects a failed delete leaves are unreachable.
-    if let Err(error) = flyscan_store::purge::purge_capture(&state.blobs, &deleted).await {
-        tracing::warn!(capture = %id, %error, "could not delete every object of a deleted capture");
-    }
+    // The records are gone; a delete that fails is recorded and retried by the maintenance.
+    let targets = flyscan_store::purge::capture_targets(&deleted);
+    flyscan_store::purge::purge(state.store.as_ref(), &state.blobs, &targets).await;
     tracing::info!(capture = %id, files = deleted.object_keys.len(), "capture deleted");
     Ok(StatusCode::NO_CONTENT)
 }

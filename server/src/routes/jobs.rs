@@ -490,11 +490,12 @@ pub async fn delete_job(
         }
         Err(other) => return Err(other.into()),
     };
-    for job in &deleted {
-        if let Err(error) = flyscan_store::purge::purge_job(&state.blobs, *job).await {
-            tracing::warn!(%job, %error, "could not delete every object of a deleted job");
-        }
-    }
+    // A delete that fails is recorded and retried by the maintenance.
+    let targets: Vec<_> = deleted
+        .iter()
+        .flat_map(|job| flyscan_store::purge::job_targets(*job))
+        .collect();
+    flyscan_store::purge::purge(state.store.as_ref(), &state.blobs, &targets).await;
     tracing::info!(job = %id, jobs = deleted.len(), "job deleted");
     Ok(StatusCode::NO_CONTENT)
 }

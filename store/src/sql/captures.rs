@@ -245,6 +245,7 @@ macro_rules! impl_captures {
                 .bind(now)
                 .execute(&mut *tx)
                 .await?;
+                Self::insert_inputs(&mut tx, &job_id, &job.kind, &job.params).await?;
                 Self::insert_event(&mut tx, &job_id, now, "created", json!({"kind": job.kind})).await?;
                 let capture = Self::load_capture(&mut tx, &id, None).await?;
                 tx.commit().await?;

@@ -109,6 +109,7 @@ macro_rules! impl_store {
         $crate::sql::queue::impl_queue!($ty, $conn);
         $crate::sql::artifacts::impl_artifacts!($ty, $conn);
         $crate::sql::retention::impl_retention!($ty, $conn);
+        $crate::sql::deletes::impl_deletes!($ty, $conn);
 
         #[async_trait::async_trait]
         impl $crate::Store for $ty {
@@ -191,6 +192,22 @@ macro_rules! impl_store {
                 limit: u32,
             ) -> Result<Vec<Upload>> {
                 self.sql_upload_expire_completed(completed_before, limit).await
+            }
+
+            async fn object_deletes_due(&self, limit: u32) -> Result<Vec<PendingDelete>> {
+                self.sql_object_deletes_due(limit).await
+            }
+
+            async fn object_deletes_pending(&self, limit: u32) -> Result<Vec<PendingDelete>> {
+                self.sql_object_deletes_pending(limit).await
+            }
+
+            async fn object_deletes_done(&self, targets: &[DeleteTarget]) -> Result<()> {
+                self.sql_object_deletes_done(targets).await
+            }
+
+            async fn object_delete_failed(&self, target: &DeleteTarget, error: &str) -> Result<()> {
+                self.sql_object_delete_failed(target, error).await
             }
 
             async fn upload_create(&self, params: UploadCreate) -> Result<Upload> {

@@ -25,6 +25,34 @@ macro_rules! impl_jobs {
                 Ok(())
             }
 
+            /// Records what a new job reads (its captures and jobs, [`flyscan_api::JobInputs`])
+            /// as rows, in the creating transaction: "in use" is then a lookup by id.
+            async fn insert_inputs(
+                tx: &mut $conn,
+                job_id: &str,
+                kind: &str,
+                params: &serde_json::Value,
+            ) -> Result<()> {
+                let inputs = flyscan_api::JobInputs::of_stored(kind, params);
+                let rows = inputs
+                    .captures
+                    .iter()
+                    .map(|id| ("capture", id))
+                    .chain(inputs.jobs.iter().map(|id| ("job", id)));
+                for (input_kind, input_id) in rows {
+                    sqlx::query(
+                        "INSERT INTO job_inputs (job_id, input_kind, input_id) VALUES ($1, $2, $3) \
+                         ON CONFLICT DO NOTHING",
+                    )
+                    .bind(job_id)
+                    .bind(input_kind)
+                    .bind(input_id.to_string())
+                    .execute(&mut *tx)
+                    .await?;
+                }
+                Ok(())
+            }
+
             async fn load_job(
                 conn: &mut $conn,
                 id: &str,
@@ -161,6 +189,7 @@ macro_rules! impl_jobs {
                 };
                 match row {
                     Some(row) => {
+                        Self::insert_inputs(&mut tx, &id, &params.kind, &params.params).await?;
                         Self::insert_event(
                             &mut tx,
                             &id,

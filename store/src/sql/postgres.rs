@@ -4,6 +4,7 @@
 
 use crate::clock::Clock;
 use crate::notify::{Notice, Notifier, PG_CHANNEL};
+use crate::schema::{self, SchemaPolicy, SchemaStatus};
 use crate::sql::common::impl_store;
 use sqlx::postgres::{PgListener, PgPoolOptions};
 use std::sync::Arc;
@@ -28,12 +29,42 @@ impl PgStore {
     /// Connects to `url` (`postgres://…`), applies the migrations in `migrations/postgres`
     /// and starts listening for notices.
     pub async fn connect(url: &str, clock: Arc<dyn Clock>) -> crate::Result<PgStore> {
+        Self::open(url, clock, SchemaPolicy::Migrate).await
+    }
+
+    /// Applies the migrations the database at `url` lacks (sqlx takes an advisory lock, so
+    /// two at once take turns); answers where it stood before.
+    pub async fn migrate(url: &str) -> crate::Result<SchemaStatus> {
+        let pool = PgPoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect(url)
+            .await?;
+        let before = SchemaStatus::of(&schema::POSTGRES, schema::postgres_applied(&pool).await?);
+        schema::POSTGRES.run(&pool).await?;
+        pool.close().await;
+        Ok(before)
+    }
+
+    /// Connects to `url`, migrating or requiring a current schema as `policy` says, and starts
+    /// listening for notices.
+    pub async fn open(
+        url: &str,
+        clock: Arc<dyn Clock>,
+        policy: SchemaPolicy,
+    ) -> crate::Result<PgStore> {
         let pool = PgPoolOptions::new()
             .max_connections(16)
             .acquire_timeout(Duration::from_secs(10))
             .connect(url)
             .await?;
-        sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+        match policy {
+            SchemaPolicy::Migrate => schema::POSTGRES.run(&pool).await?,
+            SchemaPolicy::RequireCurrent => {
+                SchemaStatus::of(&schema::POSTGRES, schema::postgres_applied(&pool).await?)
+                    .require_current()?
+            }
+        }
         let notifier = Notifier::default();
         let mut listener = PgListener::connect_with(&pool).await?;
         listener.listen(PG_CHANNEL).await?;

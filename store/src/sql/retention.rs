@@ -1,37 +1,45 @@
 //! Deleting and retention: a capture or a job deleted with what belongs to it (refused while a
 //! job that has not finished uses it), finished jobs' per-attempt objects swept, completed
 //! uploads no capture uses expired, and old finished jobs listed for deletion. The database
-//! forgets first, in one transaction, and answers which objects to delete; the caller deletes
-//! them (an object left by a failed delete is unreachable, never half-visible). The SQL of both
+//! forgets first, in one transaction that also records the objects to delete
+//! (`object_deletes`), and answers them; the caller deletes them (an object left by a failed
+//! delete is unreachable, never half-visible, and its row makes the maintenance retry it).
+//! A sweep's leftovers are not recorded: they stay under the job's prefix, which goes with
+//! the job. The SQL of both
 //! backends, written once: `impl_retention!` adds these methods to a backend type (see
 //! `common.rs`), and `impl_store!` answers the `Store` trait with them.
 
 macro_rules! impl_retention {
     ($ty:ty, $conn:ty) => {
         impl $ty {
-            /// Ids of the project's jobs not finished yet whose params name `id` (a capture or a
-            /// job they read): ids are UUIDs, so a mention is a use.
+            /// Ids of the project's jobs not finished yet that read `id` (a capture or a job,
+            /// as `input_kind` says) by their `job_inputs` rows.
             async fn unfinished_users(
                 conn: &mut $conn,
                 project_id: &str,
+                input_kind: &str,
                 id: &str,
             ) -> Result<Vec<String>> {
                 let rows: Vec<(String,)> = sqlx::query_as(
-                    "SELECT id FROM jobs WHERE project_id = $1 AND state IN ('queued', 'running') \
-                       AND params LIKE $2 AND id <> $3 ORDER BY id LIMIT 10",
+                    "SELECT j.id FROM job_inputs i JOIN jobs j ON j.id = i.job_id \
+                     WHERE i.input_id = $1 AND i.input_kind = $2 AND j.project_id = $3 \
+                       AND j.state IN ('queued', 'running') AND j.id <> $1 \
+                     ORDER BY j.id LIMIT 10",
                 )
-                .bind(project_id)
-                .bind(format!("%{id}%"))
                 .bind(id)
+                .bind(input_kind)
+                .bind(project_id)
                 .fetch_all(&mut *conn)
                 .await?;
                 Ok(rows.into_iter().map(|(id,)| id).collect())
             }
 
-            /// Deletes finished jobs (rows, stages, logs, events, artifacts); the caller has
-            /// checked they may go.
-            async fn delete_job_rows(conn: &mut $conn, ids: &[String]) -> Result<()> {
+            /// Deletes finished jobs (rows, stages, logs, events, artifacts) and schedules their
+            /// objects' deletion; the caller has checked they may go.
+            async fn delete_job_rows(conn: &mut $conn, ids: &[String], now: i64) -> Result<()> {
                 for id in ids {
+                    Self::schedule_deletes(conn, &crate::purge::job_targets(JobId(parse_id(id)?)), now)
+                        .await?;
                     sqlx::query("UPDATE captures SET validate_job_id = NULL WHERE validate_job_id = $1")
                         .bind(id)
                         .execute(&mut *conn)
@@ -92,7 +100,7 @@ macro_rules! impl_retention {
                     }
                 }
                 for j in &all {
-                    let users = Self::unfinished_users(conn, &project, j).await?;
+                    let users = Self::unfinished_users(conn, &project, "job", j).await?;
                     if !users.is_empty() {
                         return Err(StoreError::Conflict(format!(
                             "job {j} is an input of jobs that have not finished: {}",
@@ -108,9 +116,10 @@ macro_rules! impl_retention {
                 id: JobId,
                 project_id: Option<ProjectId>,
             ) -> Result<Vec<JobId>> {
+                let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
                 let ids = Self::deletable_jobs(&mut tx, &id.to_string(), opt_id(project_id)).await?;
-                Self::delete_job_rows(&mut tx, &ids).await?;
+                Self::delete_job_rows(&mut tx, &ids, now).await?;
                 tx.commit().await?;
                 ids.iter().map(|i| parse_id(i).map(JobId)).collect()
             }
@@ -121,6 +130,7 @@ macro_rules! impl_retention {
                 project_id: Option<ProjectId>,
             ) -> Result<CaptureDeleted> {
                 let sid = id.to_string();
+                let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
                 let capture = Self::load_capture(&mut tx, &sid, opt_id(project_id)).await?;
                 if capture.state == CaptureState::Unpacking {
@@ -129,7 +139,7 @@ macro_rules! impl_retention {
                     )));
                 }
                 let project = capture.project_id.to_string();
-                let users: Vec<String> = Self::unfinished_users(&mut tx, &project, &sid)
+                let users: Vec<String> = Self::unfinished_users(&mut tx, &project, "capture", &sid)
                     .await?
                     .into_iter()
                     .filter(|j| capture.validate_job.is_none_or(|v| v.to_string() != *j))
@@ -175,13 +185,12 @@ macro_rules! impl_retention {
                 .bind(&sid)
                 .fetch_all(&mut *tx)
                 .await?;
-                let uploads = Self::take_uploads(&mut tx, &upload_ids).await?;
-                Self::delete_job_rows(&mut tx, &jobs).await?;
+                let uploads = Self::take_uploads(&mut tx, &upload_ids, now).await?;
+                Self::delete_job_rows(&mut tx, &jobs, now).await?;
                 sqlx::query("DELETE FROM captures WHERE id = $1")
                     .bind(&sid)
                     .execute(&mut *tx)
                     .await?;
-                tx.commit().await?;
                 let mut object_keys: Vec<String> = capture
                     .files
                     .iter()
@@ -190,6 +199,10 @@ macro_rules! impl_retention {
                     .collect();
                 object_keys.sort();
                 object_keys.dedup();
+                let files: Vec<DeleteTarget> =
+                    object_keys.iter().cloned().map(DeleteTarget::Object).collect();
+                Self::schedule_deletes(&mut tx, &files, now).await?;
+                tx.commit().await?;
                 Ok(CaptureDeleted {
                     capture_id: id,
                     object_keys,
@@ -260,6 +273,7 @@ macro_rules! impl_retention {
                 completed_before: Timestamp,
                 limit: u32,
             ) -> Result<Vec<Upload>> {
+                let now = self.now_ms();
                 let mut tx: Tx = self.begin_write().await?;
                 let ids: Vec<(String,)> = sqlx::query_as(
                     "SELECT u.id FROM uploads u WHERE u.state = 'completed' \
@@ -272,7 +286,7 @@ macro_rules! impl_retention {
                 .bind(clamp_limit(limit))
                 .fetch_all(&mut *tx)
                 .await?;
-                let expired = Self::take_uploads(&mut tx, &ids).await?;
+                let expired = Self::take_uploads(&mut tx, &ids, now).await?;
                 tx.commit().await?;
                 Ok(expired)
             }

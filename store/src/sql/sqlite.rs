@@ -4,6 +4,7 @@
 
 use crate::clock::Clock;
 use crate::notify::{Notice, Notifier};
+use crate::schema::{self, SchemaPolicy, SchemaStatus};
 use crate::sql::common::impl_store;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use std::str::FromStr;
@@ -25,6 +26,40 @@ impl SqliteStore {
     /// Opens (creating if missing) the database at `url` (`sqlite://path`, `sqlite::memory:`)
     /// and applies the migrations in `migrations/sqlite`.
     pub async fn connect(url: &str, clock: Arc<dyn Clock>) -> crate::Result<SqliteStore> {
+        Self::open(url, clock, SchemaPolicy::Migrate).await
+    }
+
+    /// Applies the migrations the database at `url` lacks; answers where it stood before.
+    pub async fn migrate(url: &str) -> crate::Result<SchemaStatus> {
+        let pool = Self::pool_for(url).await?;
+        let before = SchemaStatus::of(&schema::SQLITE, schema::sqlite_applied(&pool).await?);
+        schema::SQLITE.run(&pool).await?;
+        pool.close().await;
+        Ok(before)
+    }
+
+    /// Opens the database at `url`, migrating it or requiring it current as `policy` says.
+    pub async fn open(
+        url: &str,
+        clock: Arc<dyn Clock>,
+        policy: SchemaPolicy,
+    ) -> crate::Result<SqliteStore> {
+        let pool = Self::pool_for(url).await?;
+        match policy {
+            SchemaPolicy::Migrate => schema::SQLITE.run(&pool).await?,
+            SchemaPolicy::RequireCurrent => {
+                SchemaStatus::of(&schema::SQLITE, schema::sqlite_applied(&pool).await?)
+                    .require_current()?
+            }
+        }
+        Ok(SqliteStore {
+            pool,
+            clock,
+            notifier: Notifier::default(),
+        })
+    }
+
+    async fn pool_for(url: &str) -> crate::Result<sqlx::SqlitePool> {
         let memory = url.contains(":memory:") || url.contains("mode=memory");
         let options = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
@@ -52,12 +87,7 @@ impl SqliteStore {
             })
             .connect_with(options)
             .await?;
-        sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
-        Ok(SqliteStore {
-            pool,
-            clock,
-            notifier: Notifier::default(),
-        })
+        Ok(pool)
     }
 
     /// The pool, for tests and benchmarks that check the database directly.

@@ -31,10 +31,12 @@ macro_rules! impl_uploads {
 
             /// Deletes the uploads `ids`, returning each as it
             /// was, so that the caller can remove its objects once the transaction commits.
-            async fn take_uploads(conn: &mut $conn, ids: &[(String,)]) -> Result<Vec<Upload>> {
+            async fn take_uploads(conn: &mut $conn, ids: &[(String,)], now: i64) -> Result<Vec<Upload>> {
                 let mut taken = Vec::with_capacity(ids.len());
                 for (id,) in ids {
-                    taken.push(Self::load_upload(&mut *conn, id, None).await?);
+                    let upload = Self::load_upload(&mut *conn, id, None).await?;
+                    Self::schedule_deletes(conn, &crate::purge::upload_targets(&upload), now).await?;
+                    taken.push(upload);
                     sqlx::query("DELETE FROM uploads WHERE id = $1")
                         .bind(id)
                         .execute(&mut *conn)
@@ -241,16 +243,20 @@ macro_rules! impl_uploads {
             }
 
             pub(crate) async fn sql_upload_delete(&self, id: UploadId, project_id: Option<ProjectId>) -> Result<()> {
-                let done = sqlx::query(
-                    "DELETE FROM uploads WHERE id = $1 AND ($2 IS NULL OR project_id = $2)",
+                let now = self.now_ms();
+                let mut tx: Tx = self.begin_write().await?;
+                let owned: Option<(String,)> = sqlx::query_as(
+                    "SELECT id FROM uploads WHERE id = $1 AND ($2 IS NULL OR project_id = $2)",
                 )
                 .bind(id.to_string())
                 .bind(opt_id(project_id))
-                .execute(&self.pool)
+                .fetch_optional(&mut *tx)
                 .await?;
-                if done.rows_affected() == 0 {
+                let Some(owned) = owned else {
                     return Err(StoreError::not_found(format!("upload {id}")));
-                }
+                };
+                Self::take_uploads(&mut tx, &[owned], now).await?;
+                tx.commit().await?;
                 Ok(())
             }
 
@@ -265,7 +271,7 @@ macro_rules! impl_uploads {
                 .bind(clamp_limit(limit))
                 .fetch_all(&mut *tx)
                 .await?;
-                let expired = Self::take_uploads(&mut tx, &ids).await?;
+                let expired = Self::take_uploads(&mut tx, &ids, now).await?;
                 tx.commit().await?;
                 Ok(expired)
             }
