@@ -4,6 +4,7 @@
 //! client that the CLI and the tests use.
 
 pub mod params;
+pub mod range;
 pub mod tus;
 pub mod types;
 

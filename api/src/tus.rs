@@ -32,6 +32,16 @@ pub const META_SHA256: &str = "sha256";
 /// The metadata key carrying the file name.
 pub const META_FILENAME: &str = "filename";
 
+/// Parses `Upload-Length` or `Upload-Offset`: a non-negative integer in decimal digits (no
+/// sign, no spaces inside; surrounding whitespace is ignored), at most `u64::MAX`.
+pub fn parse_byte_count(header: &str) -> Option<u64> {
+    let digits = header.trim();
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
 /// Encodes `Upload-Metadata`: comma-separated `key base64(value)` pairs.
 pub fn encode_metadata<'a>(pairs: impl IntoIterator<Item = (&'a str, &'a str)>) -> String {
     pairs
@@ -135,6 +145,16 @@ pub fn format_checksum(algorithm: ChecksumAlgorithm, digest: &[u8]) -> String {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn byte_counts_are_plain_decimal_digits() {
+        assert_eq!(parse_byte_count("0"), Some(0));
+        assert_eq!(parse_byte_count(" 68719476736 "), Some(68_719_476_736));
+        assert_eq!(parse_byte_count("18446744073709551615"), Some(u64::MAX));
+        for bad in ["", " ", "+5", "-1", "1 2", "0x10", "1e3", "18446744073709551616", "٣"] {
+            assert_eq!(parse_byte_count(bad), None, "{bad:?}");
+        }
+    }
 
     #[test]
     fn metadata_round_trips() {

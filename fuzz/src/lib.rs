@@ -25,6 +25,9 @@ pub const TARGETS: &[Target] = &[
     ("rig_json", rig_json),
     ("frames_csv", frames_csv),
     ("tum", tum),
+    ("archive", archive),
+    ("tus_headers", tus_headers),
+    ("range", range),
 ];
 
 /// The E57 reader on arbitrary bytes.
@@ -83,6 +86,87 @@ pub fn tum(data: &[u8]) {
     {
         let _ = trajectory.pose_at(0.5 * (t0 + t1));
         let _ = trajectory.pose_at_clamped(t1 + 1.0);
+    }
+}
+
+/// Limits of the archive target: small, so a bomb is refused quickly.
+const ARCHIVE_LIMITS: flyscan_capture_check::ArchiveLimits = flyscan_capture_check::ArchiveLimits {
+    max_total_bytes: 8 << 20,
+    max_entries: 256,
+};
+
+/// The server's archive checks (flyscan-capture-check) on arbitrary bytes, read as a zip and
+/// as a tar whatever their magic: list (`declared`), and unpack what is accepted. What is
+/// unpacked must be regular files inside the output folder, within the limits and no larger
+/// than declared; anything else panics (a bug).
+pub fn archive(data: &[u8]) {
+    use flyscan_capture_check::{ArchiveKind, declared, sniff_archive, unpack};
+    let Ok(dir) = tempfile::tempdir() else {
+        return;
+    };
+    let file = dir.path().join("archive");
+    let out = dir.path().join("out");
+    if std::fs::write(&file, data).is_err() || std::fs::create_dir(&out).is_err() {
+        return;
+    }
+    let _ = sniff_archive(&file);
+    for kind in [ArchiveKind::Zip, ArchiveKind::Tar] {
+        let Ok(plan) = declared(&file, kind, ARCHIVE_LIMITS) else {
+            continue;
+        };
+        assert!(plan.entries <= ARCHIVE_LIMITS.max_entries);
+        assert!(plan.unpacked_bytes <= ARCHIVE_LIMITS.max_total_bytes);
+        let Ok(files) = unpack(&file, kind, &out, ARCHIVE_LIMITS) else {
+            continue;
+        };
+        let total: u64 = files.iter().map(|f| f.size).sum();
+        assert!(total <= plan.unpacked_bytes, "{total} > declared {}", plan.unpacked_bytes);
+        for f in &files {
+            assert!(f.file.starts_with(&out), "{} escapes", f.file.display());
+            assert!(flyscan_layout::check_path(&f.path).is_ok(), "{:?}", f.path);
+            let meta = std::fs::symlink_metadata(&f.file).expect("an unpacked file exists");
+            assert!(meta.is_file(), "{} is not a regular file", f.file.display());
+        }
+        let _ = std::fs::remove_dir_all(&out);
+        let _ = std::fs::create_dir(&out);
+    }
+}
+
+/// The tus headers the server reads from any client: `Upload-Metadata` (decoded, and what
+/// decodes must encode and decode back to itself), `Upload-Length` / `Upload-Offset`, and
+/// `Upload-Checksum`; each line of the input is one header value.
+pub fn tus_headers(data: &[u8]) {
+    use flyscan_api::tus;
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    for line in std::iter::once(text).chain(text.lines()) {
+        if let Ok(pairs) = tus::decode_metadata(line) {
+            let again = tus::encode_metadata(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())));
+            assert_eq!(tus::decode_metadata(&again).as_ref(), Ok(&pairs), "{line:?}");
+        }
+        if tus::parse_byte_count(line).is_some() {
+            assert!(line.trim().bytes().all(|b| b.is_ascii_digit()), "{line:?}");
+        }
+        let _ = tus::parse_checksum(line);
+    }
+}
+
+/// `Range` headers of downloads: the first 8 bytes are the resource's size (little-endian;
+/// shorter inputs use their length), the rest the header. A span must be non-empty and
+/// inside the resource.
+pub fn range(data: &[u8]) {
+    let (size, header) = match data.split_first_chunk::<8>() {
+        Some((head, rest)) => (u64::from_le_bytes(*head), rest),
+        None => (data.len() as u64, data),
+    };
+    let Ok(text) = std::str::from_utf8(header) else {
+        return;
+    };
+    for size in [size, size % 1024, 0] {
+        if let Ok(Some(span)) = flyscan_api::range::parse_byte_range(text, size) {
+            assert!(span.start < span.end && span.end <= size, "{text:?} of {size}: {span:?}");
+        }
     }
 }
 

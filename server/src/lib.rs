@@ -5,7 +5,8 @@
 
 pub mod app;
 pub mod auth;
-pub mod capture_check;
+/// Capture structure and archive checks (a crate of their own, for the fuzz targets).
+pub use flyscan_capture_check as capture_check;
 pub mod config;
 pub mod convert;
 pub mod cors;

@@ -199,50 +199,11 @@ fn range_stream(
     })
 }
 
-/// Parses a `Range` header for a resource of `size` bytes into a byte span. Multiple ranges
-/// and other units are ignored (the whole file is served, as RFC 9110 allows); a range
-/// starting past the end is a 416.
+/// Parses a `Range` header for a resource of `size` bytes into a byte span
+/// ([`flyscan_api::range::parse_byte_range`]); a range it cannot satisfy is a 416.
 pub fn parse_range(text: &str, size: u64) -> ApiResult<Option<Range<u64>>> {
-    let Some(spec) = text.trim().strip_prefix("bytes=") else {
-        return Ok(None);
-    };
-    if spec.contains(',') {
-        return Ok(None);
-    }
-    let Some((start, end)) = spec.trim().split_once('-') else {
-        return Ok(None);
-    };
-    let unsatisfiable = ApiError::RangeNotSatisfiable { size };
-    let span = match (start.trim(), end.trim()) {
-        ("", "") => return Ok(None),
-        ("", suffix) => {
-            let Ok(n) = suffix.parse::<u64>() else {
-                return Ok(None);
-            };
-            if n == 0 {
-                return Err(unsatisfiable);
-            }
-            size.saturating_sub(n)..size
-        }
-        (start, end) => {
-            let Ok(first) = start.parse::<u64>() else {
-                return Ok(None);
-            };
-            let last = if end.is_empty() {
-                size.saturating_sub(1)
-            } else {
-                match end.parse::<u64>() {
-                    Ok(last) if last >= first => last.min(size.saturating_sub(1)),
-                    _ => return Ok(None),
-                }
-            };
-            if first >= size {
-                return Err(unsatisfiable);
-            }
-            first..last + 1
-        }
-    };
-    Ok(Some(span))
+    flyscan_api::range::parse_byte_range(text, size)
+        .map_err(|e| ApiError::RangeNotSatisfiable { size: e.size })
 }
 
 #[cfg(test)]
@@ -272,17 +233,11 @@ mod tests {
     }
 
     #[test]
-    fn ranges_parse_per_rfc_9110() {
+    fn an_unsatisfiable_range_is_a_416() {
         assert_eq!(parse_range("bytes=0-9", 100).unwrap(), Some(0..10));
-        assert_eq!(parse_range("bytes=90-", 100).unwrap(), Some(90..100));
-        assert_eq!(parse_range("bytes=-10", 100).unwrap(), Some(90..100));
-        assert_eq!(parse_range("bytes=-500", 100).unwrap(), Some(0..100));
-        assert_eq!(parse_range("bytes=95-200", 100).unwrap(), Some(95..100));
-        assert!(parse_range("bytes=100-", 100).is_err());
-        assert!(parse_range("bytes=-0", 100).is_err());
-        assert_eq!(parse_range("bytes=5-2", 100).unwrap(), None);
-        assert_eq!(parse_range("bytes=0-1,5-6", 100).unwrap(), None);
-        assert_eq!(parse_range("items=0-1", 100).unwrap(), None);
-        assert_eq!(parse_range("bytes=x-y", 100).unwrap(), None);
+        assert!(matches!(
+            parse_range("bytes=100-", 100),
+            Err(ApiError::RangeNotSatisfiable { size: 100 })
+        ));
     }
 }

@@ -160,11 +160,11 @@ pub async fn create_upload(
         ));
     }
     let length: u64 = header_str(&headers, tus::UPLOAD_LENGTH)
-        .ok_or_else(|| ApiError::bad_request("missing_length", "Upload-Length is required"))?
-        .trim()
-        .parse()
-        .map_err(|_| {
-            ApiError::bad_request("bad_length", "Upload-Length must be a non-negative integer")
+        .ok_or_else(|| ApiError::bad_request("missing_length", "Upload-Length is required"))
+        .and_then(|text| {
+            tus::parse_byte_count(text).ok_or_else(|| {
+                ApiError::bad_request("bad_length", "Upload-Length must be a non-negative integer")
+            })
         })?;
     if length > state.limits.max_upload_bytes {
         return Err(ApiError::TooLarge(format!(
@@ -332,7 +332,14 @@ fn parse_checksum(headers: &HeaderMap) -> ApiResult<Option<(tus::ChecksumAlgorit
     }
 }
 
-/// The upload's offset (tus HEAD).
+/// How long a HEAD waits for a PATCH of the same upload still in progress on this server
+/// (typically one whose client has just gone away, whose received bytes are being kept).
+const HEAD_WAITS_FOR_PATCH: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// The upload's offset (tus HEAD). A PATCH of the upload still in progress here is waited
+/// for (up to [`HEAD_WAITS_FOR_PATCH`]): a client that lost its connection mid-PATCH and asks
+/// where to resume learns the offset including what that PATCH kept, so its next PATCH
+/// neither meets the upload still locked nor sends a stale offset (both a 409).
 #[utoipa::path(
     head, path = "/v1/uploads/{id}", tag = "uploads",
     params(("id" = Uuid, Path), ("Tus-Resumable" = String, Header, description = "1.0.0")),
@@ -348,10 +355,15 @@ pub async fn head_upload(
     Path(id): Path<Uuid>,
 ) -> ApiResult<Response> {
     let mut upload = load_active(&state, &caller, id).await?;
-    if upload.state == UploadState::Active && upload.offset == upload.length {
+    if upload.state == UploadState::Active {
         let lock = state.upload_lock(upload.id);
-        let _held = lock.lock().await;
-        upload = upload_engine::finalize(&state, upload).await?;
+        let held = tokio::time::timeout(HEAD_WAITS_FOR_PATCH, lock.lock()).await;
+        // Read again: a PATCH that was in progress may have moved it.
+        upload = load_active(&state, &caller, id).await?;
+        if held.is_ok() && upload.state == UploadState::Active && upload.offset == upload.length
+        {
+            upload = upload_engine::finalize(&state, upload).await?;
+        }
     }
     let mut response = StatusCode::OK.into_response();
     upload_headers(&mut response, &upload);
@@ -401,11 +413,11 @@ pub async fn patch_upload(
         )));
     }
     let sent: u64 = header_str(&headers, tus::UPLOAD_OFFSET)
-        .ok_or_else(|| ApiError::bad_request("missing_offset", "Upload-Offset is required"))?
-        .trim()
-        .parse()
-        .map_err(|_| {
-            ApiError::bad_request("bad_offset", "Upload-Offset must be a non-negative integer")
+        .ok_or_else(|| ApiError::bad_request("missing_offset", "Upload-Offset is required"))
+        .and_then(|text| {
+            tus::parse_byte_count(text).ok_or_else(|| {
+                ApiError::bad_request("bad_offset", "Upload-Offset must be a non-negative integer")
+            })
         })?;
     let checksum = parse_checksum(&headers)?;
     let lock = state.upload_lock(UploadId(id));
@@ -464,7 +476,7 @@ pub async fn delete_upload(
         ));
     }
     state.store.upload_delete(upload.id, caller.scope()).await?;
-    upload_engine::discard(&state, &upload).await?;
+    upload_engine::discard(&state, &upload).await;
     tracing::info!(upload = %upload.id, "upload terminated");
     Ok(StatusCode::NO_CONTENT.into_response())
 }

@@ -1,8 +1,10 @@
-//! Structure checks of a capture (DESIGN §3) that need no pipeline: file paths are safe and
-//! unique, the required files are there, sizes are plausible; and archive safety: listing a
-//! .zip/.tar without trusting it (no path traversal, no links, bounded count, size and
-//! compression ratio) and unpacking it file by file. Content validation (parsing the scan,
-//! decoding frames) is the worker's `validate` job.
+//! flyscan-capture-check: structure checks of a capture (DESIGN §3) that need no pipeline:
+//! file paths are safe and unique, the required files are there, sizes are plausible; and
+//! archive safety: listing a .zip/.tar without trusting it (no path traversal, no links,
+//! bounded count, size and compression ratio) and unpacking it file by file. Content
+//! validation (parsing the scan, decoding frames) is the worker's `validate` job. A crate of
+//! its own (the server's `capture_check`) so that the fuzz targets (fuzz/) reach the archive
+//! readers without the service's dependencies.
 
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
