@@ -15,6 +15,13 @@ workers) on one database, driven over loopback through the HTTP API.
    attempt and was claimed exactly once, no job left queued or running, no upload left
    incomplete.
 
+Two latencies of the jobs: queue wait (`started_at - created_at`: mostly the backlog ahead of
+a job) and claim latency, the time from the moment a job was claimable *and* a worker slot
+free until the claim (see `claim_latencies`).
+
+The database is migrated once by `flyscan migrate` before the processes start (as deployed:
+they refuse a database whose schema is behind).
+
 Prints the figures as a Markdown table row (and the details above it). Started by
 bench/load/run.sh, which builds the binary and provides PostgreSQL.
 """
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import hashlib
+import heapq
 import os
 import random
 import shutil
@@ -85,6 +93,11 @@ class Service:
         )
         self.procs.append((name, proc))
         return proc
+
+    def migrate(self) -> str:
+        out = subprocess.run([self.binary, "migrate"], env=self.env, check=True,
+                             capture_output=True, text=True)
+        return out.stderr.strip()
 
     def token(self) -> str:
         out = subprocess.run(
@@ -249,6 +262,29 @@ async def uploads(client: aio.AsyncClient, base: str, token: str, work: Path, n:
 # ---- jobs -------------------------------------------------------------------------------
 
 
+def claim_latencies(jobs: List[Tuple[float, float, float]], slots: int) -> List[float]:
+    """Claim latency of each job from its (created, claimed, finished) times (seconds, one
+    attempt each): the time from the moment the job was claimable and a worker slot was free
+    until the claim. The `slots` slots (worker processes x concurrency) are free from the
+    first creation; a job's finish frees its slot again. Slots are alike, so claims, in time
+    order, take the slot freed earliest (first in, first out): a claim's latency is
+    `claimed - max(created, slot free)`. With a backlog this is the worker's own turnaround
+    (finish, record, claim the next); with an idle worker it is notice + claim. Queue wait
+    (`claimed - created`) adds the time the job waited for a slot."""
+    if not jobs:
+        return []
+    start = min(created for created, _, _ in jobs)
+    free = [start] * slots
+    heapq.heapify(free)
+    out = []
+    for created, claimed, finished in sorted(jobs, key=lambda j: j[1]):
+        slot_free = heapq.heappop(free)
+        out.append(max(0.0, claimed - max(created, slot_free)))
+        heapq.heappush(free, finished)
+    return out
+
+
+
 async def jobs(client: aio.AsyncClient, service: Service, capture_id: str, n: int, timeout: float,
                errors_seen: Counter) -> Dict[str, object]:
     url = service.env["DATABASE_URL"]
@@ -285,7 +321,7 @@ async def jobs(client: aio.AsyncClient, service: Service, capture_id: str, n: in
     drained_in = time.monotonic() - started
 
     # Timings from the server's own timestamps.
-    wait, e2e, states = [], [], Counter()
+    wait, e2e, states, timeline = [], [], Counter(), []
     first_created, last_finished = None, None
     for job_id in created:
         job = await client.job(job_id)
@@ -294,10 +330,13 @@ async def jobs(client: aio.AsyncClient, service: Service, capture_id: str, n: in
             errors_seen[f"job {job.state.value}: {job.last_error}"] += 1
             continue
         wait.append((job.started_at - job.created_at).total_seconds())
+        timeline.append((job.created_at.timestamp(), job.started_at.timestamp(),
+                         job.finished_at.timestamp()))
         e2e.append((job.finished_at - job.created_at).total_seconds())
         first_created = min(first_created or job.created_at, job.created_at)
         last_finished = max(last_finished or job.finished_at, job.finished_at)
     span = (last_finished - first_created).total_seconds() if e2e else float("nan")
+    claim = claim_latencies(timeline, service.workers * service.concurrency)
 
     # Exactly once, in the database.
     once = int(sql(url, f"SELECT COUNT(*) FROM jobs WHERE id IN ({ids}) "
@@ -318,6 +357,9 @@ async def jobs(client: aio.AsyncClient, service: Service, capture_id: str, n: in
         "jobs_s": len(e2e) / span if e2e else float("nan"),
         "wait_p50": percentile(wait, 50) if wait else float("nan"),
         "wait_p95": percentile(wait, 95) if wait else float("nan"),
+        "claim_p50": percentile(claim, 50) if claim else float("nan"),
+        "claim_p95": percentile(claim, 95) if claim else float("nan"),
+        "claim_max": max(claim) if claim else float("nan"),
         "e2e_p50": percentile(e2e, 50) if e2e else float("nan"),
         "e2e_p95": percentile(e2e, 95) if e2e else float("nan"),
         "e2e_max": max(e2e) if e2e else float("nan"),
@@ -374,6 +416,7 @@ async def main() -> int:
                       args.worker_concurrency)
     errors_seen: Counter = Counter()
     try:
+        print(f"migrate: {service.migrate()}")
         token = service.token()
         service.start()
         async with aio.AsyncClient(service.url, token, timeout=120) as client:
@@ -396,11 +439,14 @@ async def main() -> int:
     print(f"errors: {dict(errors_seen) or 'none'}")
     print()
     print("| backend | uploads (cut mid-body) | upload MiB/s | upload p50 / p95 / max s "
-          "| jobs | jobs/s | queue wait p50 / p95 s | end-to-end p50 / p95 / max s "
+          "| jobs | jobs/s | claim latency p50 / p95 / max ms | queue wait p50 / p95 s "
+          "| end-to-end p50 / p95 / max s "
           "| errors | lost |")
     print(f"| {args.backend} | {up['verified']}/{up['n']} verified ({up['cut']}) "
           f"| {up['mib_s']:.1f} | {up['p50']:.2f} / {up['p95']:.2f} / {up['max']:.2f} "
           f"| {jb['once']}/{jb['n']} once | {jb['jobs_s']:.1f} "
+          f"| {jb['claim_p50'] * 1000:.0f} / {jb['claim_p95'] * 1000:.0f} / "
+          f"{jb['claim_max'] * 1000:.0f} "
           f"| {jb['wait_p50']:.1f} / {jb['wait_p95']:.1f} "
           f"| {jb['e2e_p50']:.1f} / {jb['e2e_p95']:.1f} / {jb['e2e_max']:.1f} "
           f"| {sum(v for k, v in errors_seen.items() if 'injected' not in k)} | {lost} |")

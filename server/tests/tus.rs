@@ -345,6 +345,60 @@ async fn dropped_connection_keeps_what_arrived_and_resumes() {
     assert_eq!(stored_object(&app, &url).await, data);
 }
 
+/// A PATCH whose client goes away after `sent` bytes of `body` (the body stream breaks).
+async fn dropped_patch(app: &common::TestApp, url: &str, offset: usize, sent: &[u8]) {
+    let pieces: Vec<Result<bytes::Bytes, std::io::Error>> = sent
+        .chunks(50_000)
+        .map(|c| Ok(bytes::Bytes::copy_from_slice(c)))
+        .chain(std::iter::once(Err(std::io::Error::other("cable pulled"))))
+        .collect();
+    let result = http()
+        .patch(url)
+        .bearer_auth(&app.admin_token)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Content-Type", "application/offset+octet-stream")
+        .header("Upload-Offset", offset.to_string())
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(pieces)))
+        .send()
+        .await;
+    assert!(result.is_err(), "the body error should fail the request");
+}
+
+/// Resuming at once after a dropped PATCH, as a client does (HEAD, then PATCH from the
+/// offset it answered), while the server may still be keeping the dropped PATCH's bytes: the
+/// HEAD waits for that PATCH, so the resumed PATCH is never a 409. Four cuts in a row.
+async fn resume_right_after_a_drop(db: Db) {
+    let Some(app) = spawn(db).await else {
+        return;
+    };
+    let data = bytes(1_200_000, 5);
+    let url = create(&app, data.len(), Some(&sha256_hex(&data))).await;
+    let mut offset = 0usize;
+    for cut in 1..=4 {
+        let end = (offset + 200_000).min(data.len());
+        dropped_patch(&app, &url, offset, &data[offset..end]).await;
+        let now = head_offset(&app, &url).await as usize;
+        assert!(now >= offset && now <= end, "cut {cut}: offset {now}");
+        let next = (now + 50_000).min(data.len());
+        let response = patch(&app, &url, now, data[now..next].to_vec(), None).await;
+        assert_eq!(response.status(), 204, "cut {cut}: the resumed PATCH at {now}");
+        offset = next;
+    }
+    let response = patch(&app, &url, offset, data[offset..].to_vec(), None).await;
+    assert_eq!(response.status(), 204);
+    assert_eq!(stored_object(&app, &url).await, data);
+}
+
+#[tokio::test]
+async fn resume_right_after_a_drop_sqlite() {
+    resume_right_after_a_drop(Db::Sqlite).await;
+}
+
+#[tokio::test]
+async fn resume_right_after_a_drop_postgres() {
+    resume_right_after_a_drop(Db::Postgres).await;
+}
+
 #[tokio::test]
 async fn checksum_mismatch_is_460_and_keeps_nothing() {
     let app = spawn(Db::Sqlite).await.unwrap();
