@@ -5,9 +5,11 @@
 //! server). Each must end in a clean refusal — a 4xx with a problem document, an invalid
 //! capture with its reason, or a failed job with a code that is not a crash — or, for the
 //! cases the readers accept, a rectify job that ends cleanly; both processes stay up, and
-//! the peak resident memory of each during the case stays under [`PEAK_RSS_BOUND`]. The
-//! table of input, outcome and peak memory is written to the target folder's
-//! `tmp/hostile-corpus.md` (and printed).
+//! the peak resident memory of each during the case stays under [`PEAK_RSS_BOUND`]. Meanwhile
+//! another client (a project of its own) polls `GET /v1/jobs` and `GET /readyz` all along:
+//! every answer must succeed, and its p95 latency stay under [`BYSTANDER_P95_BOUND`]. The
+//! table of input, outcome and peak memory, and the bystander's figures, are written to the
+//! target folder's `tmp/hostile-corpus.md` (and printed).
 
 #[path = "../faults/harness.rs"]
 mod harness;
@@ -25,6 +27,73 @@ use harness::*;
 /// The most resident memory the server or the worker may reach on one case (either is
 /// about 30–60 MiB at rest).
 const PEAK_RSS_BOUND: u64 = 512 << 20;
+
+/// The most the other client's p95 latency may reach while the cases run (a request takes a
+/// few milliseconds at rest; generous, for a loaded machine).
+const BYSTANDER_P95_BOUND: Duration = Duration::from_secs(2);
+
+/// How often the other client asks.
+const BYSTANDER_EVERY: Duration = Duration::from_millis(100);
+
+/// What the other client saw: each request's latency, by route, and the failures.
+#[derive(Debug, Default)]
+struct Bystander {
+    jobs: Vec<Duration>,
+    ready: Vec<Duration>,
+    failures: Vec<String>,
+}
+
+impl Bystander {
+    /// Polls both routes until `stop` turns true.
+    async fn watch(client: Client, stop: tokio::sync::watch::Receiver<bool>) -> Bystander {
+        let mut seen = Bystander::default();
+        let mut tick = tokio::time::interval(BYSTANDER_EVERY);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        while !*stop.borrow() {
+            tick.tick().await;
+            let started = Instant::now();
+            match client.jobs(&flyscan_api::JobListQuery::default()).await {
+                Ok(_) => seen.jobs.push(started.elapsed()),
+                Err(e) => seen.failures.push(format!("GET /v1/jobs: {e}")),
+            }
+            let started = Instant::now();
+            match client.ready().await {
+                Ok(_) => seen.ready.push(started.elapsed()),
+                Err(e) => seen.failures.push(format!("GET /readyz: {e}")),
+            }
+        }
+        seen
+    }
+
+    /// Nearest-rank percentile `p` (0–100) of `values`, milliseconds.
+    fn percentile_ms(values: &[Duration], p: f64) -> f64 {
+        let mut sorted = values.to_vec();
+        sorted.sort();
+        if sorted.is_empty() {
+            return f64::NAN;
+        }
+        let rank = ((p / 100.0 * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+        sorted[rank - 1].as_secs_f64() * 1000.0
+    }
+
+    fn table(&self) -> String {
+        let row = |route: &str, v: &[Duration]| {
+            format!(
+                "| {route} | {} | {:.1} | {:.1} | {:.1} |",
+                v.len(),
+                Self::percentile_ms(v, 50.0),
+                Self::percentile_ms(v, 95.0),
+                Self::percentile_ms(v, 100.0)
+            )
+        };
+        format!(
+            "| other client's route | answers | p50 ms | p95 ms | max ms |\n|---|---|---|---|---|\n{}\n{}\nfailed: {}\n",
+            row("GET /v1/jobs", &self.jobs),
+            row("GET /readyz", &self.ready),
+            self.failures.len()
+        )
+    }
+}
 
 /// Job failure codes that mean a crash rather than a refusal.
 const CRASH_CODES: &[&str] = &["panic", "internal", "aborted"];
@@ -223,6 +292,13 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
     let mut server = start_server(&setup, addr, &data, &logs, "server");
     let mut worker = start_worker(&setup, &data, None, &logs, "worker");
     let client = Client::new(&format!("http://{addr}"), &token).expect("client");
+    let other = Client::new(
+        &format!("http://{addr}"),
+        &setup.admin_token(&data, "bystander"),
+    )
+    .expect("the other client");
+    let (stop_bystander, stop) = tokio::sync::watch::channel(false);
+    let bystander = tokio::spawn(Bystander::watch(other, stop));
 
     let mut rows = Vec::new();
     let mut failures = Vec::new();
@@ -329,9 +405,25 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
             seconds
         ));
     }
+    stop_bystander.send(true).expect("the other client listens");
+    let bystander = bystander.await.expect("the other client");
+    let p95 = |v: &[Duration]| Bystander::percentile_ms(v, 95.0);
+    for (route, latencies) in [("GET /v1/jobs", &bystander.jobs), ("GET /readyz", &bystander.ready)] {
+        if latencies.len() < 10 {
+            failures.push(format!("the other client got only {} answers from {route}", latencies.len()));
+        } else if p95(latencies) > BYSTANDER_P95_BOUND.as_secs_f64() * 1000.0 {
+            failures.push(format!(
+                "the other client's {route} p95 was {:.0} ms (bound {} ms)",
+                p95(latencies),
+                BYSTANDER_P95_BOUND.as_millis()
+            ));
+        }
+    }
+    failures.extend(bystander.failures.iter().take(5).map(|f| format!("the other client: {f}")));
     let table = format!(
-        "| input | outcome | server peak RSS MiB | worker peak RSS MiB | s |\n|---|---|---|---|---|\n{}\n",
-        rows.join("\n")
+        "| input | outcome | server peak RSS MiB | worker peak RSS MiB | s |\n|---|---|---|---|---|\n{}\n\n{}",
+        rows.join("\n"),
+        bystander.table()
     );
     let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("hostile-corpus.md");
     std::fs::write(&out, &table).expect("write the table");
