@@ -233,6 +233,14 @@ pub trait JobKind: Send + Sync + 'static {
     /// [`StageContext::checkpoint`].
     async fn run_stage(&self, stage: &str, ctx: &StageContext) -> Result<Bytes, JobFailure>;
 
+    /// The format of this kind's checkpoints: bump it when what a stage returns changes
+    /// meaning, so that a job resumed by the new code runs again from the first stage whose
+    /// checkpoint an older build wrote, instead of failing to read it
+    /// ([`checkpoint_envelope`]).
+    fn checkpoint_version(&self) -> u32 {
+        1
+    }
+
     /// Longest a job parked by a [`JobFailure::waiting`] stage stays parked before the stage
     /// looks again (the end of a child job wakes it sooner).
     fn recheck(&self) -> std::time::Duration {
@@ -316,6 +324,33 @@ pub(crate) enum Report {
     Progress { stage: String, fraction: f64 },
     Log(String),
 }
+
+/// The first line of every checkpoint object: the kind and its [`JobKind::checkpoint_version`]
+/// (`flyscan-checkpoint <kind> v<n>`). A checkpoint without it was written before versions
+/// were (version 0).
+pub fn checkpoint_envelope(kind: &str, version: u32) -> String {
+    format!("flyscan-checkpoint {kind} v{version}\n")
+}
+
+/// The version of a checkpoint from its first bytes (0 without the envelope, None if the
+/// envelope names another kind) and where the stage's own bytes start.
+pub fn checkpoint_version_of(kind: &str, head: &[u8]) -> (Option<u32>, usize) {
+    let Some(rest) = head.strip_prefix(b"flyscan-checkpoint ") else {
+        return (Some(0), 0);
+    };
+    let Some(end) = rest.iter().position(|b| *b == b'\n') else {
+        return (None, 0);
+    };
+    let line = String::from_utf8_lossy(&rest[..end]);
+    let version = line
+        .strip_prefix(kind)
+        .and_then(|v| v.strip_prefix(" v"))
+        .and_then(|v| v.parse().ok());
+    (version, "flyscan-checkpoint ".len() + end + 1)
+}
+
+/// How many bytes of a checkpoint hold its envelope at most.
+pub(crate) const CHECKPOINT_HEAD_BYTES: u64 = 128;
 
 /// Object key of a stage checkpoint written by the job's current attempt. Keys differ per
 /// attempt so that a stale attempt (its lease lost, still running somewhere) can never
@@ -410,7 +445,8 @@ impl StageContext {
         self.cancelled.clone()
     }
 
-    /// The output of an earlier finished stage of this job.
+    /// The output of an earlier finished stage of this job (without its envelope: the runner
+    /// checked its version before skipping the stage).
     pub async fn checkpoint(&self, stage: &str) -> Result<Bytes, JobFailure> {
         let key = self
             .checkpoints
@@ -423,7 +459,9 @@ impl StageContext {
                     format!("stage {stage:?} has no checkpoint (not finished yet?)"),
                 )
             })?;
-        Ok(self.blob.get(&key).await?)
+        let bytes = self.blob.get(&key).await?;
+        let (_, start) = checkpoint_version_of(&self.job.kind, &bytes);
+        Ok(bytes.slice(start..))
     }
 
     /// Runs CPU-bound synchronous code (a pipeline stage) on the blocking pool, with a
@@ -615,5 +653,16 @@ mod tests {
         let scratch = Path::new("/tmp/flyscan-job-x");
         let text = "frames.csv names frames/0009.jpg, which is missing";
         assert_eq!(relative_to_scratch(text, scratch), text);
+    }
+
+    #[test]
+    fn a_checkpoint_envelope_names_its_kind_and_version() {
+        let envelope = checkpoint_envelope("survey", 3);
+        let mut bytes = envelope.clone().into_bytes();
+        bytes.extend_from_slice(b"{}");
+        assert_eq!(checkpoint_version_of("survey", &bytes), (Some(3), envelope.len()));
+        assert_eq!(checkpoint_version_of("rectify", &bytes).0, None);
+        assert_eq!(checkpoint_version_of("survey", b"{\"summary\": 1}"), (Some(0), 0));
+        assert_eq!(checkpoint_version_of("survey", b"flyscan-checkpoint survey v"), (None, 0));
     }
 }

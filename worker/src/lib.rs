@@ -13,10 +13,11 @@ pub mod testkit;
 
 pub use kind::{
     ClaimedJob, JobFailure, JobKind, Registry, StageContext, StagedFile, WAITING, artifact_key,
-    checkpoint_key,
+    checkpoint_envelope, checkpoint_key, checkpoint_version_of,
 };
 pub use kinds::default_registry;
 pub use maintenance::{
-    ExpiryCounts, Maintenance, MaintenanceConfig, MaintenanceCounts, Retention, RetentionCounts,
+    DeleteRetryCounts, ExpiryCounts, Maintenance, MaintenanceConfig, MaintenanceCounts, Retention,
+    RetentionCounts,
 };
 pub use runner::{Outcome, RunReport, Worker, WorkerConfig, default_worker_id};

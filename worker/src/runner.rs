@@ -10,6 +10,7 @@ use flyscan_store::{
     Attempt, Backoff, BlobStore, Job, JobClaim, JobFail, JobId, JobProgress, JobState, JobWait,
     Notice, Store, StoreError,
 };
+use bytes::Bytes;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -357,6 +358,53 @@ impl Worker {
         }
     }
 
+    /// The stages an earlier attempt finished whose checkpoints this build reads: from the
+    /// first one written in another format (an older build's, see
+    /// [`JobKind::checkpoint_version`]), that stage and the ones after it run again, which
+    /// the log says.
+    async fn readable_checkpoints(
+        &self,
+        kind: &Arc<dyn JobKind>,
+        stages: &[String],
+        ctx: &StageContext,
+        finished: &BTreeMap<String, String>,
+    ) -> Result<BTreeMap<String, String>, StageEnd> {
+        let want = kind.checkpoint_version();
+        let mut readable = BTreeMap::new();
+        for stage in stages {
+            let Some(key) = finished.get(stage) else {
+                break;
+            };
+            let head = match self.blob.head(key).await {
+                Ok(Some(info)) => self
+                    .blob
+                    .get_range(key, 0..info.size.min(crate::kind::CHECKPOINT_HEAD_BYTES))
+                    .await
+                    .map(Some),
+                Ok(None) => Ok(None),
+                Err(e) => Err(e),
+            }
+            .map_err(|e| StageEnd::Failed(e.into()))?;
+            let version = head
+                .as_deref()
+                .and_then(|h| crate::kind::checkpoint_version_of(&ctx.job.kind, h).0);
+            if version != Some(want) {
+                let found = match (head.is_some(), version) {
+                    (false, _) => "is missing".to_string(),
+                    (true, Some(v)) => format!("is in format v{v}"),
+                    (true, None) => "names another kind".to_string(),
+                };
+                ctx.log(format!(
+                    "the checkpoint of stage {stage} {found}, this build reads v{want}: running \
+                     {stage} and the stages after it again"
+                ));
+                break;
+            }
+            readable.insert(stage.clone(), key.clone());
+        }
+        Ok(readable)
+    }
+
     async fn run_stages(
         &self,
         kind: &Arc<dyn JobKind>,
@@ -366,6 +414,12 @@ impl Worker {
         stop: &mut watch::Receiver<Stop>,
         report: &mut RunReport,
     ) -> Result<serde_json::Value, StageEnd> {
+        let finished = self
+            .readable_checkpoints(kind, stages, ctx, finished)
+            .await?;
+        if let Ok(mut c) = ctx.checkpoints.lock() {
+            c.clone_from(&finished);
+        }
         for stage in stages {
             if finished.contains_key(stage) {
                 report.stages_skipped.push(stage.clone());
@@ -385,8 +439,12 @@ impl Worker {
             let bytes = until_stopped(task, stop).await?;
             let duration = started.elapsed();
             let key = checkpoint_key(&ctx.job, stage);
+            let envelope = crate::kind::checkpoint_envelope(&ctx.job.kind, kind.checkpoint_version());
+            let mut object = Vec::with_capacity(envelope.len() + bytes.len());
+            object.extend_from_slice(envelope.as_bytes());
+            object.extend_from_slice(&bytes);
             self.blob
-                .put(&key, bytes)
+                .put(&key, Bytes::from(object))
                 .await
                 .map_err(|e| StageEnd::Failed(e.into()))?;
             match self

@@ -46,6 +46,7 @@ both_databases!(
     validate_checks_a_simulated_capture,
     maintenance_expires_stale_uploads_and_their_parts,
     failures_name_files_relative_to_the_capture,
+    a_checkpoint_an_older_build_wrote_runs_its_stage_again,
 );
 
 struct Env {
@@ -259,6 +260,87 @@ async fn a_dead_workers_job_resumes_from_its_last_checkpoint(env: Env) {
         "{lines:?}"
     );
     assert!(log.lines.windows(2).all(|w| w[0].attempt <= w[1].attempt));
+}
+
+/// A `steps` job whose first attempt checkpointed stage `a` as `bytes` (an envelope or not)
+/// and then failed, queued again.
+async fn checkpointed_then_failed(env: &Env, bytes: Vec<u8>) -> Job {
+    let job = create(env, "steps", json!({})).await;
+    let claimed = env
+        .db
+        .store
+        .job_claim(JobClaim {
+            worker_id: "old".into(),
+            kinds: vec!["steps".into()],
+            lease: Duration::from_secs(30),
+        })
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(claimed.id, job.id);
+    let key = checkpoint_key(&claimed, "a");
+    env.blob.blob.put(&key, Bytes::from(bytes)).await.unwrap();
+    env.db
+        .store
+        .job_checkpoint_stage(JobCheckpoint {
+            attempt: Attempt::of(&claimed),
+            stage: "a".into(),
+            checkpoint_key: key,
+            duration: Duration::from_millis(1),
+        })
+        .await
+        .unwrap();
+    env.db
+        .store
+        .job_fail(JobFail {
+            attempt: Attempt::of(&claimed),
+            error: JobError {
+                code: "io".into(),
+                reason: None,
+                message: "the old worker went away".into(),
+                retryable: true,
+            },
+            backoff: Backoff {
+                base: Duration::ZERO,
+                max: Duration::ZERO,
+            },
+        })
+        .await
+        .unwrap();
+    job
+}
+
+async fn a_checkpoint_an_older_build_wrote_runs_its_stage_again(env: Env) {
+    let steps = Steps::default();
+    let reg = registry(steps.clone());
+    let w = worker(&env, &reg, config("w"));
+    // Written before checkpoints had versions: stage a runs again, with a log line.
+    let old = checkpointed_then_failed(&env, b"a-in-the-old-format".to_vec()).await;
+    env.db.clock.advance(Duration::from_secs(1));
+    let report = w.run_once().await.unwrap().unwrap();
+    assert_eq!(report.outcome, Outcome::Succeeded, "{report:?}");
+    assert!(report.stages_skipped.is_empty());
+    assert_eq!(report.stages_run, vec!["a", "b", "c"]);
+    let done = env.db.store.job_get(old.id, None).await.unwrap();
+    assert_eq!(done.result, Some(json!({"c": "a@2+b@2"})));
+    let log = env.db.store.job_log_read(old.id, 0, 100).await.unwrap();
+    assert!(
+        log.lines.iter().any(|l| l.line.contains("checkpoint of stage a is in format v0")
+            && l.line.contains("running a and the stages after it again")),
+        "{:?}",
+        log.lines
+    );
+    // This build's own format is read, the envelope left out.
+    let mut current = checkpoint_envelope("steps", 1).into_bytes();
+    current.extend_from_slice(b"a@1");
+    let resumed = checkpointed_then_failed(&env, current).await;
+    env.db.clock.advance(Duration::from_secs(1));
+    let report = w.run_once().await.unwrap().unwrap();
+    assert_eq!(report.outcome, Outcome::Succeeded, "{report:?}");
+    assert_eq!(report.stages_skipped, vec!["a"]);
+    assert_eq!(report.stages_run, vec!["b", "c"]);
+    let done = env.db.store.job_get(resumed.id, None).await.unwrap();
+    assert_eq!(done.result, Some(json!({"c": "a@1+b@2"})));
 }
 
 async fn a_stale_attempt_cannot_overwrite_its_successor(env: Env) {

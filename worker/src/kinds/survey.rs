@@ -205,26 +205,41 @@ async fn capture_name(ctx: &StageContext, capture: uuid::Uuid) -> String {
     }
 }
 
-async fn align(ctx: &StageContext) -> Result<Bytes, JobFailure> {
-    let p = params(&ctx.job)?;
-    let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
+/// The survey's inputs in this worker's scratch folder, in the order of the captures: each
+/// child's rectified results and each static capture, downloaded unless already there (a
+/// stage resumed on another worker finds none), reporting progress over `0..share` of the
+/// stage.
+async fn fetch_inputs(
+    ctx: &StageContext,
+    children: &[Child],
+    share: f64,
+) -> Result<Vec<std::path::PathBuf>, JobFailure> {
     let n = children.len().max(1) as f64;
     let mut folders = Vec::new();
     for (i, c) in children.iter().enumerate() {
         let dir = input_dir(ctx, i, &capture_name(ctx, c.capture).await);
-        let span = (0.2 * i as f64 / n, 0.2 * (i + 1) as f64 / n);
-        match c.job {
-            Some(job) => {
-                kinds::download_results(ctx, job, &dir, span).await?;
-            }
-            None => {
-                kinds::download_capture(ctx, flyscan_store::CaptureId(c.capture), &dir, span)
-                    .await?
-                    .require_clean()?;
+        let span = (share * i as f64 / n, share * (i + 1) as f64 / n);
+        if !dir.exists() {
+            match c.job {
+                Some(job) => {
+                    kinds::download_results(ctx, job, &dir, span).await?;
+                }
+                None => {
+                    kinds::download_capture(ctx, flyscan_store::CaptureId(c.capture), &dir, span)
+                        .await?
+                        .require_clean()?;
+                }
             }
         }
         folders.push(dir);
     }
+    Ok(folders)
+}
+
+async fn align(ctx: &StageContext) -> Result<Bytes, JobFailure> {
+    let p = params(&ctx.job)?;
+    let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
+    let folders = fetch_inputs(ctx, &children, 0.2).await?;
     let out = kinds::align::out_dir(ctx);
     let summary = kinds::align::align_folders(ctx, folders, &p.align, &out, 0.2).await?;
     // Only the alignment's files: the evaluations land in the same folder later.
@@ -241,14 +256,14 @@ async fn align(ctx: &StageContext) -> Result<Bytes, JobFailure> {
 const EVALUATION_DIR: &str = "evaluation";
 
 /// Each rectified capture against each static one; checkpoint: one entry per pair with the
-/// registration's verdict and the method's figures, and the files written (staged). Resumed
-/// on another worker, it runs `align` again for the inputs it compares.
+/// registration's verdict and the method's figures, and the files written (staged). It
+/// compares the inputs themselves, not the alignment (whose outputs are `align`'s checkpoint):
+/// resumed on another worker it downloads the inputs it compares and never aligns again.
 async fn evaluate(ctx: &StageContext) -> Result<Bytes, JobFailure> {
     let children: Vec<Child> = kinds::checkpoint_json(ctx, "fanout").await?;
     let out = kinds::align::out_dir(ctx);
-    if !out.exists() {
-        align(ctx).await?;
-    }
+    std::fs::create_dir_all(&out)?;
+    fetch_inputs(ctx, &children, 0.0).await?;
     let mut named = Vec::new();
     for (i, c) in children.iter().enumerate() {
         let name = capture_name(ctx, c.capture).await;
