@@ -553,7 +553,13 @@ mod tests {
             "noop",
             &json!({"captures": [Uuid::from_u128(3), "not-an-id", 4], "note": job}),
         );
-        assert_eq!(own, JobInputs { captures: vec![Uuid::from_u128(3)], jobs: vec![] });
+        assert_eq!(
+            own,
+            JobInputs {
+                captures: vec![Uuid::from_u128(3)],
+                jobs: vec![]
+            }
+        );
         // A mention in free text is not a use.
         let r = JobInputs::of_stored(
             "rectify",

@@ -75,7 +75,10 @@ mod tests {
         assert_eq!(parse_byte_range("bytes=90-", 100).unwrap(), Some(90..100));
         assert_eq!(parse_byte_range("bytes=-10", 100).unwrap(), Some(90..100));
         assert_eq!(parse_byte_range("bytes=-500", 100).unwrap(), Some(0..100));
-        assert_eq!(parse_byte_range("bytes=95-200", 100).unwrap(), Some(95..100));
+        assert_eq!(
+            parse_byte_range("bytes=95-200", 100).unwrap(),
+            Some(95..100)
+        );
         assert!(parse_byte_range("bytes=100-", 100).is_err());
         assert!(parse_byte_range("bytes=-0", 100).is_err());
         assert!(parse_byte_range("bytes=0-0", 0).is_err());
@@ -97,11 +100,18 @@ mod tests {
     fn a_span_is_never_empty_and_stays_inside_the_resource() {
         for size in [0u64, 1, 2, 100, u64::MAX] {
             for text in [
-                "bytes=0-", "bytes=-1", "bytes=1-1", "bytes=0-0", "bytes=-99999999999999999999",
+                "bytes=0-",
+                "bytes=-1",
+                "bytes=1-1",
+                "bytes=0-0",
+                "bytes=-99999999999999999999",
                 "bytes=18446744073709551614-",
             ] {
                 if let Ok(Some(span)) = parse_byte_range(text, size) {
-                    assert!(span.start < span.end && span.end <= size, "{text} {size}: {span:?}");
+                    assert!(
+                        span.start < span.end && span.end <= size,
+                        "{text} {size}: {span:?}"
+                    );
                 }
             }
         }

@@ -151,7 +151,17 @@ mod tests {
         assert_eq!(parse_byte_count("0"), Some(0));
         assert_eq!(parse_byte_count(" 68719476736 "), Some(68_719_476_736));
         assert_eq!(parse_byte_count("18446744073709551615"), Some(u64::MAX));
-        for bad in ["", " ", "+5", "-1", "1 2", "0x10", "1e3", "18446744073709551616", "٣"] {
+        for bad in [
+            "",
+            " ",
+            "+5",
+            "-1",
+            "1 2",
+            "0x10",
+            "1e3",
+            "18446744073709551616",
+            "٣",
+        ] {
             assert_eq!(parse_byte_count(bad), None, "{bad:?}");
         }
     }

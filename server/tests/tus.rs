@@ -358,7 +358,9 @@ async fn dropped_patch(app: &common::TestApp, url: &str, offset: usize, sent: &[
         .header("Tus-Resumable", "1.0.0")
         .header("Content-Type", "application/offset+octet-stream")
         .header("Upload-Offset", offset.to_string())
-        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(pieces)))
+        .body(reqwest::Body::wrap_stream(futures_util::stream::iter(
+            pieces,
+        )))
         .send()
         .await;
     assert!(result.is_err(), "the body error should fail the request");
@@ -381,7 +383,11 @@ async fn resume_right_after_a_drop(db: Db) {
         assert!(now >= offset && now <= end, "cut {cut}: offset {now}");
         let next = (now + 50_000).min(data.len());
         let response = patch(&app, &url, now, data[now..next].to_vec(), None).await;
-        assert_eq!(response.status(), 204, "cut {cut}: the resumed PATCH at {now}");
+        assert_eq!(
+            response.status(),
+            204,
+            "cut {cut}: the resumed PATCH at {now}"
+        );
         offset = next;
     }
     let response = patch(&app, &url, offset, data[offset..].to_vec(), None).await;

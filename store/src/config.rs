@@ -71,8 +71,14 @@ mod tests {
         use crate::SchemaPolicy::*;
         assert_eq!(schema_policy(false, None), Migrate);
         assert_eq!(schema_policy(false, Some(" ")), Migrate);
-        assert_eq!(schema_policy(false, Some("postgres://db/x")), RequireCurrent);
-        assert_eq!(schema_policy(false, Some("sqlite:///srv/f.db")), RequireCurrent);
+        assert_eq!(
+            schema_policy(false, Some("postgres://db/x")),
+            RequireCurrent
+        );
+        assert_eq!(
+            schema_policy(false, Some("sqlite:///srv/f.db")),
+            RequireCurrent
+        );
         assert_eq!(schema_policy(true, Some("postgres://db/x")), Migrate);
     }
 

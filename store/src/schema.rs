@@ -74,10 +74,9 @@ pub(crate) async fn sqlite_applied(pool: &sqlx::SqlitePool) -> Result<Vec<i64>> 
 
 /// Versions applied in a PostgreSQL database's schema (none without a migrations table).
 pub(crate) async fn postgres_applied(pool: &sqlx::PgPool) -> Result<Vec<i64>> {
-    let (exists,): (bool,) =
-        sqlx::query_as("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
-            .fetch_one(pool)
-            .await?;
+    let (exists,): (bool,) = sqlx::query_as("SELECT to_regclass('_sqlx_migrations') IS NOT NULL")
+        .fetch_one(pool)
+        .await?;
     if !exists {
         return Ok(Vec::new());
     }

@@ -2154,7 +2154,10 @@ async fn a_job_uses_what_its_params_reference_not_what_they_mention(db: TestDb) 
     for j in [&scored, &aligned] {
         assert!(conflict(db.store.job_delete(j.id, Some(p.id)).await));
     }
-    db.store.capture_delete(mentioned.id, Some(p.id)).await.unwrap();
+    db.store
+        .capture_delete(mentioned.id, Some(p.id))
+        .await
+        .unwrap();
     assert_eq!(
         db.store.job_delete(noted.id, Some(p.id)).await.unwrap(),
         vec![noted.id]
@@ -2173,22 +2176,37 @@ async fn a_job_uses_what_its_params_reference_not_what_they_mention(db: TestDb) 
 async fn deletes_are_recorded_with_the_forgetting_and_retried_later(db: TestDb) {
     let p = project(&db, "p").await;
     let job = finished(&db, &p, "gone").await;
-    assert!(db.store.object_deletes_pending(10).await.unwrap().is_empty());
+    assert!(
+        db.store
+            .object_deletes_pending(10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
     db.store.job_delete(job.id, Some(p.id)).await.unwrap();
     let prefix = DeleteTarget::Prefix(format!("jobs/{}/", job.id));
     let pending = db.store.object_deletes_pending(10).await.unwrap();
     assert_eq!(pending.len(), 1);
     assert_eq!(pending[0].target, prefix);
-    assert_eq!((pending[0].attempts, pending[0].last_error.clone()), (0, None));
+    assert_eq!(
+        (pending[0].attempts, pending[0].last_error.clone()),
+        (0, None)
+    );
     // The deleting process has the grace to delete it itself.
     assert!(db.store.object_deletes_due(10).await.unwrap().is_empty());
     db.clock.advance(DELETE_GRACE);
     let due = db.store.object_deletes_due(10).await.unwrap();
-    assert_eq!(due.iter().map(|d| &d.target).collect::<Vec<_>>(), vec![&prefix]);
+    assert_eq!(
+        due.iter().map(|d| &d.target).collect::<Vec<_>>(),
+        vec![&prefix]
+    );
     // Taken: a concurrent pass does not get it too.
     assert!(db.store.object_deletes_due(10).await.unwrap().is_empty());
     // It fails: recorded, put off by the retry delay, then due again.
-    db.store.object_delete_failed(&prefix, "refused").await.unwrap();
+    db.store
+        .object_delete_failed(&prefix, "refused")
+        .await
+        .unwrap();
     let pending = db.store.object_deletes_pending(10).await.unwrap();
     assert_eq!(pending[0].attempts, 1);
     assert_eq!(pending[0].last_error.as_deref(), Some("refused"));
@@ -2200,11 +2218,20 @@ async fn deletes_are_recorded_with_the_forgetting_and_retried_later(db: TestDb) 
         key: "uploads/x/data".into(),
         upload_id: "m1".into(),
     };
-    db.store.object_delete_failed(&stray, "timeout").await.unwrap();
+    db.store
+        .object_delete_failed(&stray, "timeout")
+        .await
+        .unwrap();
     assert_eq!(db.store.object_deletes_pending(10).await.unwrap().len(), 2);
     db.store
         .object_deletes_done(&[prefix, stray])
         .await
         .unwrap();
-    assert!(db.store.object_deletes_pending(10).await.unwrap().is_empty());
+    assert!(
+        db.store
+            .object_deletes_pending(10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
 }

@@ -45,10 +45,16 @@ impl Pool {
     async fn exec(&self, sql: String) {
         match self {
             Pool::Sqlite(p) => {
-                sqlx::query(sqlx::AssertSqlSafe(sql)).execute(p).await.unwrap();
+                sqlx::query(sqlx::AssertSqlSafe(sql))
+                    .execute(p)
+                    .await
+                    .unwrap();
             }
             Pool::Postgres(p) => {
-                sqlx::query(sqlx::AssertSqlSafe(sql)).execute(p).await.unwrap();
+                sqlx::query(sqlx::AssertSqlSafe(sql))
+                    .execute(p)
+                    .await
+                    .unwrap();
             }
         }
     }

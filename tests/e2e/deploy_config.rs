@@ -139,10 +139,9 @@ fn command_lines(text: &str) -> Vec<Vec<String>> {
             serde_json::from_str::<Vec<String>>(&line[start..=end]).ok()
         })
         .filter(|args| {
-            args.first()
-                .is_some_and(|a| {
-                    ["serve", "worker", "migrate", "token", "submit"].contains(&a.as_str())
-                })
+            args.first().is_some_and(|a| {
+                ["serve", "worker", "migrate", "token", "submit"].contains(&a.as_str())
+            })
         })
         .collect()
 }
@@ -220,22 +219,25 @@ fn migrations_run_once_before_the_servers_and_workers() {
     let compose = read(&repo().join("deploy/compose.yaml"));
     let migrate = compose_service(&compose, "migrate");
     assert!(
-        migrate.iter().any(|l| l.contains(r#"command: ["migrate"]"#))
+        migrate
+            .iter()
+            .any(|l| l.contains(r#"command: ["migrate"]"#))
             && migrate.iter().any(|l| l.contains(r#"restart: "no""#)),
         "a one-shot migrate service: {migrate:?}"
     );
     for service in ["server", "worker"] {
         let lines = compose_service(&compose, service);
         let after_migrate = lines.windows(2).any(|w| {
-            w[0].trim() == "migrate:"
-                && w[1].trim() == "condition: service_completed_successfully"
+            w[0].trim() == "migrate:" && w[1].trim() == "condition: service_completed_successfully"
         });
         assert!(
             after_migrate,
             "{service} waits for the migrations to succeed: {lines:?}"
         );
         assert!(
-            !lines.iter().any(|l| l.contains("--migrate") || l.contains("FLYSCAN_MIGRATE")),
+            !lines
+                .iter()
+                .any(|l| l.contains("--migrate") || l.contains("FLYSCAN_MIGRATE")),
             "{service} does not migrate itself"
         );
     }
@@ -319,13 +321,25 @@ fn flyscan_migrate_applies_once_and_fails_with_the_reason() {
             .env("RUST_LOG", "warn")
             .output()
             .expect("flyscan runs");
-        (out.status, String::from_utf8_lossy(&out.stderr).into_owned())
+        (
+            out.status,
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     };
     let (status, said) = migrate(&url);
-    assert!(status.success() && said.contains("applied migrations"), "{said}");
+    assert!(
+        status.success() && said.contains("applied migrations"),
+        "{said}"
+    );
     let (status, said) = migrate(&url);
-    assert!(status.success() && said.contains("already current"), "{said}");
-    for bad in ["mysql://db/flyscan", "sqlite:///proc/no-such-folder/flyscan.db"] {
+    assert!(
+        status.success() && said.contains("already current"),
+        "{said}"
+    );
+    for bad in [
+        "mysql://db/flyscan",
+        "sqlite:///proc/no-such-folder/flyscan.db",
+    ] {
         let (status, said) = migrate(bad);
         assert!(
             !status.success() && said.contains("migrate the database"),

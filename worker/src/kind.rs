@@ -660,9 +660,18 @@ mod tests {
         let envelope = checkpoint_envelope("survey", 3);
         let mut bytes = envelope.clone().into_bytes();
         bytes.extend_from_slice(b"{}");
-        assert_eq!(checkpoint_version_of("survey", &bytes), (Some(3), envelope.len()));
+        assert_eq!(
+            checkpoint_version_of("survey", &bytes),
+            (Some(3), envelope.len())
+        );
         assert_eq!(checkpoint_version_of("rectify", &bytes).0, None);
-        assert_eq!(checkpoint_version_of("survey", b"{\"summary\": 1}"), (Some(0), 0));
-        assert_eq!(checkpoint_version_of("survey", b"flyscan-checkpoint survey v"), (None, 0));
+        assert_eq!(
+            checkpoint_version_of("survey", b"{\"summary\": 1}"),
+            (Some(0), 0)
+        );
+        assert_eq!(
+            checkpoint_version_of("survey", b"flyscan-checkpoint survey v"),
+            (None, 0)
+        );
     }
 }

@@ -6,11 +6,11 @@
 use crate::kind::{
     ClaimedJob, JobFailure, JobKind, Registry, Report, StageContext, checkpoint_key,
 };
+use bytes::Bytes;
 use flyscan_store::{
     Attempt, Backoff, BlobStore, Job, JobClaim, JobFail, JobId, JobProgress, JobState, JobWait,
     Notice, Store, StoreError,
 };
-use bytes::Bytes;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -439,7 +439,8 @@ impl Worker {
             let bytes = until_stopped(task, stop).await?;
             let duration = started.elapsed();
             let key = checkpoint_key(&ctx.job, stage);
-            let envelope = crate::kind::checkpoint_envelope(&ctx.job.kind, kind.checkpoint_version());
+            let envelope =
+                crate::kind::checkpoint_envelope(&ctx.job.kind, kind.checkpoint_version());
             let mut object = Vec::with_capacity(envelope.len() + bytes.len());
             object.extend_from_slice(envelope.as_bytes());
             object.extend_from_slice(&bytes);

@@ -21,11 +21,8 @@ async fn sqlite() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn postgres() {
-    failed_deletes_are_retried_until_the_objects_go(
-        DbBackend::Postgres,
-        "failed_deletes_postgres",
-    )
-    .await;
+    failed_deletes_are_retried_until_the_objects_go(DbBackend::Postgres, "failed_deletes_postgres")
+        .await;
 }
 
 const HOUR: Duration = Duration::from_secs(3600);
@@ -153,7 +150,9 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
     let pending = store.object_deletes_pending(100).await.unwrap();
     assert!(
         pending.iter().any(|d| d.attempts == 1
-            && d.last_error.as_deref().is_some_and(|e| e.contains("injected"))),
+            && d.last_error
+                .as_deref()
+                .is_some_and(|e| e.contains("injected"))),
         "{pending:?}"
     );
     // The dying process: the job's record goes, its delete never runs.
@@ -201,7 +200,10 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
         DeleteTarget::Prefix(purge::job_prefix(aged.id)),
         DeleteTarget::Prefix(purge::job_prefix(orphaned.id)),
     ] {
-        assert!(targets.contains(&expected), "{expected:?} not in {targets:?}");
+        assert!(
+            targets.contains(&expected),
+            "{expected:?} not in {targets:?}"
+        );
     }
 
     // The store recovers: the next passes delete everything and forget the rows.

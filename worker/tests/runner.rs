@@ -325,8 +325,10 @@ async fn a_checkpoint_an_older_build_wrote_runs_its_stage_again(env: Env) {
     assert_eq!(done.result, Some(json!({"c": "a@2+b@2"})));
     let log = env.db.store.job_log_read(old.id, 0, 100).await.unwrap();
     assert!(
-        log.lines.iter().any(|l| l.line.contains("checkpoint of stage a is in format v0")
-            && l.line.contains("running a and the stages after it again")),
+        log.lines
+            .iter()
+            .any(|l| l.line.contains("checkpoint of stage a is in format v0")
+                && l.line.contains("running a and the stages after it again")),
         "{:?}",
         log.lines
     );

@@ -360,8 +360,7 @@ pub async fn head_upload(
         let held = tokio::time::timeout(HEAD_WAITS_FOR_PATCH, lock.lock()).await;
         // Read again: a PATCH that was in progress may have moved it.
         upload = load_active(&state, &caller, id).await?;
-        if held.is_ok() && upload.state == UploadState::Active && upload.offset == upload.length
-        {
+        if held.is_ok() && upload.state == UploadState::Active && upload.offset == upload.length {
             upload = upload_engine::finalize(&state, upload).await?;
         }
     }

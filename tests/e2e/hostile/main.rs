@@ -408,9 +408,15 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
     stop_bystander.send(true).expect("the other client listens");
     let bystander = bystander.await.expect("the other client");
     let p95 = |v: &[Duration]| Bystander::percentile_ms(v, 95.0);
-    for (route, latencies) in [("GET /v1/jobs", &bystander.jobs), ("GET /readyz", &bystander.ready)] {
+    for (route, latencies) in [
+        ("GET /v1/jobs", &bystander.jobs),
+        ("GET /readyz", &bystander.ready),
+    ] {
         if latencies.len() < 10 {
-            failures.push(format!("the other client got only {} answers from {route}", latencies.len()));
+            failures.push(format!(
+                "the other client got only {} answers from {route}",
+                latencies.len()
+            ));
         } else if p95(latencies) > BYSTANDER_P95_BOUND.as_secs_f64() * 1000.0 {
             failures.push(format!(
                 "the other client's {route} p95 was {:.0} ms (bound {} ms)",
@@ -419,7 +425,13 @@ async fn hostile_inputs_are_refused_cleanly_with_bounded_memory() {
             ));
         }
     }
-    failures.extend(bystander.failures.iter().take(5).map(|f| format!("the other client: {f}")));
+    failures.extend(
+        bystander
+            .failures
+            .iter()
+            .take(5)
+            .map(|f| format!("the other client: {f}")),
+    );
     let table = format!(
         "| input | outcome | server peak RSS MiB | worker peak RSS MiB | s |\n|---|---|---|---|---|\n{}\n\n{}",
         rows.join("\n"),
