@@ -120,7 +120,11 @@ pub fn archive(data: &[u8]) {
             continue;
         };
         let total: u64 = files.iter().map(|f| f.size).sum();
-        assert!(total <= plan.unpacked_bytes, "{total} > declared {}", plan.unpacked_bytes);
+        assert!(
+            total <= plan.unpacked_bytes,
+            "{total} > declared {}",
+            plan.unpacked_bytes
+        );
         for f in &files {
             assert!(f.file.starts_with(&out), "{} escapes", f.file.display());
             assert!(flyscan_layout::check_path(&f.path).is_ok(), "{:?}", f.path);
@@ -143,7 +147,11 @@ pub fn tus_headers(data: &[u8]) {
     for line in std::iter::once(text).chain(text.lines()) {
         if let Ok(pairs) = tus::decode_metadata(line) {
             let again = tus::encode_metadata(pairs.iter().map(|(k, v)| (k.as_str(), v.as_str())));
-            assert_eq!(tus::decode_metadata(&again).as_ref(), Ok(&pairs), "{line:?}");
+            assert_eq!(
+                tus::decode_metadata(&again).as_ref(),
+                Ok(&pairs),
+                "{line:?}"
+            );
         }
         if tus::parse_byte_count(line).is_some() {
             assert!(line.trim().bytes().all(|b| b.is_ascii_digit()), "{line:?}");
@@ -165,7 +173,10 @@ pub fn range(data: &[u8]) {
     };
     for size in [size, size % 1024, 0] {
         if let Ok(Some(span)) = flyscan_api::range::parse_byte_range(text, size) {
-            assert!(span.start < span.end && span.end <= size, "{text:?} of {size}: {span:?}");
+            assert!(
+                span.start < span.end && span.end <= size,
+                "{text:?} of {size}: {span:?}"
+            );
         }
     }
 }
