@@ -112,6 +112,17 @@ pub struct NewToken {
     pub secret: String,
 }
 
+/// Most live sign-in codes one token holds at once.
+pub const MAX_SIGNIN_CODES_PER_TOKEN: u32 = 20;
+
+/// A one-time sign-in code just issued ([`crate::Store::signin_code_issue`]): the code itself
+/// exists only here (the database keeps a hash of it).
+#[derive(Debug, Clone)]
+pub struct SignInCodeIssued {
+    pub code: String,
+    pub expires_at: Timestamp,
+}
+
 /// Who a request is: the result of [`crate::Store::token_authenticate`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Principal {
@@ -526,9 +537,32 @@ pub struct JobList {
     pub state: Option<JobState>,
     pub kind: Option<String>,
     pub parent_id: Option<JobId>,
+    /// Only jobs whose params' `captures` name this capture.
+    pub capture: Option<CaptureId>,
+    /// Only jobs created at or after this instant.
+    pub created_after: Option<Timestamp>,
+    /// Only jobs created before this instant.
+    pub created_before: Option<Timestamp>,
     pub limit: u32,
     /// Cursor: the last id of the previous page.
     pub before: Option<JobId>,
+}
+
+impl JobList {
+    /// The newest `limit` jobs of a project, unfiltered.
+    pub fn of_project(project_id: ProjectId, limit: u32) -> Self {
+        Self {
+            project_id,
+            state: None,
+            kind: None,
+            parent_id: None,
+            capture: None,
+            created_after: None,
+            created_before: None,
+            limit,
+            before: None,
+        }
+    }
 }
 
 /// Parameters of [`crate::Store::job_claim`].

@@ -367,12 +367,8 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
         .db
         .store
         .job_list(JobList {
-            project_id: env.project.id,
-            state: None,
-            kind: None,
             parent_id: Some(survey.id),
-            limit: 10,
-            before: None,
+            ..JobList::of_project(env.project.id, 10)
         })
         .await
         .unwrap()
@@ -490,12 +486,8 @@ async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
         async move {
             store
                 .job_list(JobList {
-                    project_id: project,
-                    state: None,
-                    kind: None,
                     parent_id: Some(parent),
-                    limit: 10,
-                    before: None,
+                    ..JobList::of_project(project, 10)
                 })
                 .await
                 .unwrap()
@@ -605,12 +597,8 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
         .db
         .store
         .job_list(JobList {
-            project_id: env.project.id,
-            state: None,
-            kind: None,
             parent_id: Some(survey.id),
-            limit: 10,
-            before: None,
+            ..JobList::of_project(env.project.id, 10)
         })
         .await
         .unwrap()

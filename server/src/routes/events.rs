@@ -78,14 +78,10 @@ async fn newest_jobs(
 ) -> Result<Vec<flyscan_store::Job>, StoreError> {
     let page = state
         .store
-        .job_list(flyscan_store::JobList {
-            project_id: caller.project_id,
-            state: None,
-            kind: None,
-            parent_id: None,
-            limit: POLL_WINDOW,
-            before: None,
-        })
+        .job_list(flyscan_store::JobList::of_project(
+            caller.project_id,
+            POLL_WINDOW,
+        ))
         .await?;
     Ok(page.items)
 }

@@ -249,8 +249,7 @@ fn is_rectify(job: &flyscan_store::Job) -> bool {
 }
 
 /// Jobs of the project, newest first, filtered by state, kind, parent, a capture they read
-/// and when they were created; `next_cursor` pages on (a filtered page may be short: read on
-/// while there is a cursor).
+/// and when they were created (every filter applied by the database); `next_cursor` pages on.
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobListQuery),
     responses((status = 200, body = JobList, description = "OK"), (status = 400, body = Problem, content_type = "application/problem+json", description = "Bad request")))]
 pub async fn list_jobs(

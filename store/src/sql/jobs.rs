@@ -212,20 +212,28 @@ macro_rules! impl_jobs {
             pub(crate) async fn sql_job_list(&self, params: JobList) -> Result<Page<Job, JobId>> {
                 let limit = clamp_limit(params.limit);
                 let mut conn = self.pool.acquire().await?;
-                let rows: Vec<JobRow> = sqlx::query_as(
+                let sql = format!(
                     "SELECT * FROM jobs WHERE project_id = $1 \
                        AND ($2 IS NULL OR state = $2) AND ($3 IS NULL OR kind = $3) \
                        AND ($4 IS NULL OR parent_id = $4) AND ($5 IS NULL OR id < $5) \
+                       AND ($7 IS NULL OR {}) \
+                       AND ($8 IS NULL OR created_at >= $8) AND ($9 IS NULL OR created_at < $9) \
                      ORDER BY id DESC LIMIT $6",
-                )
-                .bind(params.project_id.to_string())
-                .bind(params.state.map(|s| s.as_str()))
-                .bind(&params.kind)
-                .bind(opt_id(params.parent_id))
-                .bind(opt_id(params.before))
-                .bind(limit + 1)
-                .fetch_all(&mut *conn)
-                .await?;
+                    Self::PARAMS_CAPTURES_HOLD_7
+                );
+                // The one dynamic part is the backend's own constant.
+                let rows: Vec<JobRow> = sqlx::query_as(sqlx::AssertSqlSafe(sql))
+                    .bind(params.project_id.to_string())
+                    .bind(params.state.map(|s| s.as_str()))
+                    .bind(&params.kind)
+                    .bind(opt_id(params.parent_id))
+                    .bind(opt_id(params.before))
+                    .bind(limit + 1)
+                    .bind(params.capture.map(|c| c.to_string()))
+                    .bind(params.created_after.map(to_ms))
+                    .bind(params.created_before.map(to_ms))
+                    .fetch_all(&mut *conn)
+                    .await?;
                 let more = rows.len() as i64 > limit;
                 let mut items = Vec::new();
                 for row in rows.into_iter().take(limit as usize) {

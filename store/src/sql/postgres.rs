@@ -68,6 +68,11 @@ impl PgStore {
         &self.pool
     }
 
+    /// The job list's condition "the job's params' `captures` name the capture bound as
+    /// `$7`" (JSONB containment: an array contains a string it holds).
+    const PARAMS_CAPTURES_HOLD_7: &'static str =
+        "(jobs.params::jsonb -> 'captures') @> to_jsonb($7::text)";
+
     async fn begin_write(&self) -> crate::Result<sqlx::Transaction<'static, sqlx::Postgres>> {
         Ok(self.pool.begin().await?)
     }

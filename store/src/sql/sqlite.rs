@@ -65,6 +65,11 @@ impl SqliteStore {
         &self.pool
     }
 
+    /// The job list's condition "the job's params' `captures` name the capture bound as
+    /// `$7`" (SQLite's JSON table function).
+    const PARAMS_CAPTURES_HOLD_7: &'static str =
+        "EXISTS (SELECT 1 FROM json_each(jobs.params, '$.captures') WHERE value = $7)";
+
     async fn begin_write(&self) -> crate::Result<sqlx::Transaction<'static, sqlx::Sqlite>> {
         Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
     }
