@@ -301,3 +301,77 @@ async fn a_sign_in_code_is_traded_once_for_the_token_that_asked_for_it() {
     let anonymous = http.post(app.url("/v1/signin-codes")).send().await.unwrap();
     assert_eq!(anonymous.status(), 401);
 }
+
+/// Two servers on one database (a scaled-out deployment): a code asked of one is traded at
+/// the other; of many requests trading it at once on both, exactly one gets the token; and
+/// a code's expiry is the store's clock of the server that trades it.
+async fn a_code_asked_of_one_server_is_traded_once_at_any(db: Db) {
+    let Some(first) = spawn(db).await else {
+        return;
+    };
+    let second = common::spawn_in(
+        db,
+        tempfile::tempdir().unwrap(),
+        common::test_limits(first.dir.path()),
+        Some((
+            first.db_url.clone(),
+            first.admin_token.clone(),
+            first.project_id,
+        )),
+    )
+    .await
+    .unwrap();
+    let viewer = first.client_with(Role::Viewer).await;
+    let http = reqwest::Client::new();
+    let trade = |app: &TestApp, code: &str| {
+        http.post(app.url(&format!("/v1/signin-codes/{code}")))
+            .send()
+    };
+
+    let code = viewer.sign_in_code().await.unwrap().code;
+    let answer = trade(&second, &code).await.unwrap();
+    assert_eq!(answer.status(), 200, "traded at the other server");
+    let token: flyscan_api::SignInToken = answer.json().await.unwrap();
+    let me = Client::new(&second.base, &token.token)
+        .unwrap()
+        .me()
+        .await
+        .unwrap();
+    assert_eq!(me.role, Role::Viewer);
+    assert_eq!(trade(&first, &code).await.unwrap().status(), 404);
+
+    // A race: eight requests on each server at once.
+    let code = viewer.sign_in_code().await.unwrap().code;
+    let attempts = (0..16).map(|i| trade(if i % 2 == 0 { &first } else { &second }, &code));
+    let statuses: Vec<u16> = futures_util::future::join_all(attempts)
+        .await
+        .into_iter()
+        .map(|r| r.unwrap().status().as_u16())
+        .collect();
+    assert_eq!(
+        statuses.iter().filter(|&&s| s == 200).count(),
+        1,
+        "exactly one trade wins: {statuses:?}"
+    );
+    assert!(statuses.iter().all(|&s| s == 200 || s == 404), "{statuses:?}");
+
+    // Expiry by the clock of the store that trades it: eleven minutes on at the second server.
+    let code = viewer.sign_in_code().await.unwrap().code;
+    second.clock.advance(Duration::from_secs(11 * 60));
+    assert_eq!(trade(&second, &code).await.unwrap().status(), 404);
+    assert_eq!(
+        trade(&first, &code).await.unwrap().status(),
+        404,
+        "an expired code is used up too"
+    );
+}
+
+#[tokio::test]
+async fn a_code_asked_of_one_server_is_traded_once_at_any_sqlite() {
+    a_code_asked_of_one_server_is_traded_once_at_any(Db::Sqlite).await;
+}
+
+#[tokio::test]
+async fn a_code_asked_of_one_server_is_traded_once_at_any_postgres() {
+    a_code_asked_of_one_server_is_traded_once_at_any(Db::Postgres).await;
+}

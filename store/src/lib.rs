@@ -8,6 +8,7 @@ pub mod config;
 pub mod error;
 pub mod notify;
 pub mod purge;
+mod signin;
 pub mod sql;
 pub mod store;
 pub mod types;

@@ -43,6 +43,22 @@ pub trait Store: Send + Sync + std::fmt::Debug {
     async fn token_list(&self, project_id: ProjectId) -> Result<Vec<Token>>;
     async fn token_revoke(&self, id: TokenId, project_id: Option<ProjectId>) -> Result<()>;
 
+    /// Issues a one-time code that stands for the live token `secret`, usable for `lifetime`
+    /// by the store's clock, by any server on this database (a token's oldest codes beyond
+    /// [`crate::MAX_SIGNIN_CODES_PER_TOKEN`] are dropped); NotFound for an unknown, revoked
+    /// or expired token.
+    async fn signin_code_issue(
+        &self,
+        secret: &str,
+        lifetime: std::time::Duration,
+    ) -> Result<SignInCodeIssued>;
+    /// The token secret a live code stands for; the code is used up by this call (of any
+    /// number of callers trading the same code at once, exactly one gets it). NotFound for
+    /// an unknown, used or expired code.
+    async fn signin_code_redeem(&self, code: &str) -> Result<String>;
+    /// Deletes expired codes, at most `limit`, and says how many.
+    async fn signin_code_sweep(&self, limit: u32) -> Result<u64>;
+
     // --- uploads (tus) -----------------------------------------------------------------------
 
     async fn upload_create(&self, params: UploadCreate) -> Result<Upload>;

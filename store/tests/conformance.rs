@@ -37,8 +37,10 @@ macro_rules! conformance {
 conformance!(
     projects_and_tokens,
     tokens_expire_and_record_their_last_use,
+    signin_codes_are_traded_once_by_any_store_on_the_database_and_expire,
     job_create_is_idempotent_per_project,
     job_list_filters_and_pages,
+    job_list_filters_by_capture_and_creation_time_in_the_database,
     claim_takes_priority_then_time_and_respects_schedule_and_kinds,
     concurrent_claimers_never_share_a_job,
     a_stale_attempt_is_fenced_after_rescue,
@@ -196,12 +198,10 @@ async fn job_list_filters_and_pages(db: TestDb) {
     }
     let running = db.store.job_claim(claim("align")).await.unwrap().unwrap();
     let list = |state, kind: Option<&str>, before, limit| JobList {
-        project_id: p.id,
         state,
         kind: kind.map(String::from),
-        parent_id: None,
-        limit,
         before,
+        ..JobList::of_project(p.id, limit)
     };
     let page1 = db.store.job_list(list(None, None, None, 2)).await.unwrap();
     assert_eq!(
@@ -251,6 +251,106 @@ async fn job_list_filters_and_pages(db: TestDb) {
     assert_eq!(
         children.items.iter().map(|j| j.id).collect::<Vec<_>>(),
         vec![c.id]
+    );
+}
+
+/// The capture and time filters are the query's own: a page is full (not a short page of a
+/// bounded scan) and its cursor reads on among the matches only, however many jobs of other
+/// captures lie between them.
+async fn job_list_filters_by_capture_and_creation_time_in_the_database(db: TestDb) {
+    let p = project(&db, "p").await;
+    let other = project(&db, "other").await;
+    let (a, b) = (CaptureId::new(), CaptureId::new());
+    let mut of_a = Vec::new();
+    let mut times = Vec::new();
+    for i in 0..12 {
+        // Jobs reading `a` are few among many reading `b`; one reads both.
+        let captures = match i {
+            3 | 7 | 10 => json!([a.to_string()]),
+            5 => json!([b.to_string(), a.to_string()]),
+            _ => json!([b.to_string()]),
+        };
+        let job = db
+            .store
+            .job_create(JobCreate::new(
+                p.id,
+                "rectify",
+                json!({"captures": captures, "reference": a.to_string()}),
+            ))
+            .await
+            .unwrap()
+            .job;
+        if matches!(i, 3 | 5 | 7 | 10) {
+            of_a.push(job.id);
+        }
+        times.push(job.created_at);
+        db.clock.advance(Duration::from_secs(60));
+    }
+    // Another project's job reading `a` is never listed.
+    db.store
+        .job_create(JobCreate::new(
+            other.id,
+            "rectify",
+            json!({"captures": [a.to_string()]}),
+        ))
+        .await
+        .unwrap();
+    of_a.reverse();
+    let by_capture = |before, limit| JobList {
+        capture: Some(a),
+        before,
+        ..JobList::of_project(p.id, limit)
+    };
+    let first = db.store.job_list(by_capture(None, 2)).await.unwrap();
+    assert_eq!(
+        first.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        of_a[..2]
+    );
+    let second = db.store.job_list(by_capture(first.next, 2)).await.unwrap();
+    assert_eq!(
+        second.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        of_a[2..]
+    );
+    assert_eq!(second.next, None, "nothing of capture a is left");
+    // A capture named elsewhere in the params (here `reference`) does not match.
+    let none = db
+        .store
+        .job_list(JobList {
+            capture: Some(CaptureId::new()),
+            ..JobList::of_project(p.id, 50)
+        })
+        .await
+        .unwrap();
+    assert!(none.items.is_empty());
+
+    // The window [times[4], times[8]): jobs 4..=7, at-or-after and strictly before.
+    let window = db
+        .store
+        .job_list(JobList {
+            created_after: Some(times[4]),
+            created_before: Some(times[8]),
+            ..JobList::of_project(p.id, 50)
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        window.items.iter().map(|j| j.created_at).collect::<Vec<_>>(),
+        times[4..8].iter().rev().copied().collect::<Vec<_>>()
+    );
+    // Both at once: capture a within the window holds jobs 5 and 7.
+    let both = db
+        .store
+        .job_list(JobList {
+            capture: Some(a),
+            created_after: Some(times[4]),
+            created_before: Some(times[8]),
+            ..JobList::of_project(p.id, 50)
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        both.items.iter().map(|j| j.id).collect::<Vec<_>>(),
+        of_a[1..3]
     );
 }
 
@@ -1111,14 +1211,7 @@ async fn records_of_another_project_are_not_found(db: TestDb) {
     assert!(db.store.capture_get(c.id, Some(q.id)).await.is_err());
     let listed = db
         .store
-        .job_list(JobList {
-            project_id: q.id,
-            state: None,
-            kind: None,
-            parent_id: None,
-            limit: 10,
-            before: None,
-        })
+        .job_list(JobList::of_project(q.id, 10))
         .await
         .unwrap();
     assert!(listed.items.is_empty());
@@ -1312,12 +1405,8 @@ async fn a_parent_waits_for_its_children_and_cancels_and_retries_with_them(db: T
     let page = db
         .store
         .job_list(JobList {
-            project_id: p.id,
-            state: None,
-            kind: None,
             parent_id: Some(parent.id),
-            limit: 10,
-            before: None,
+            ..JobList::of_project(p.id, 10)
         })
         .await
         .unwrap();
@@ -1580,14 +1669,7 @@ async fn a_capture_with_thousands_of_files_is_created_whole_or_not_at_all(db: Te
     ));
     let jobs = db
         .store
-        .job_list(JobList {
-            project_id: p.id,
-            state: None,
-            kind: None,
-            parent_id: None,
-            limit: 100,
-            before: None,
-        })
+        .job_list(JobList::of_project(p.id, 100))
         .await
         .unwrap();
     assert_eq!(jobs.items.len(), 1, "only the whole capture's job exists");
@@ -1671,6 +1753,137 @@ async fn tokens_expire_and_record_their_last_use(db: TestDb) {
         db.store.token_authenticate(&expiring.secret).await,
         Err(StoreError::NotFound { .. })
     ));
+}
+
+/// A sign-in code stands for a live token's secret, is traded once (of many trading it at
+/// once through two stores on the same database, exactly one wins), expires by the store's
+/// clock, is swept once expired, and a token's oldest codes beyond the cap are dropped. The
+/// database holds neither the code nor the secret.
+async fn signin_codes_are_traded_once_by_any_store_on_the_database_and_expire(db: TestDb) {
+    let p = project(&db, "p").await;
+    let token = db
+        .store
+        .token_create(TokenCreate {
+            project_id: p.id,
+            role: Role::Viewer,
+            label: "signin".into(),
+            expires_at: None,
+        })
+        .await
+        .unwrap();
+    let other = flyscan_store::connect(&db.url, Arc::new(db.clock.clone()))
+        .await
+        .unwrap();
+    let lifetime = Duration::from_secs(600);
+    let issued = db
+        .store
+        .signin_code_issue(&token.secret, lifetime)
+        .await
+        .unwrap();
+    assert_eq!(issued.expires_at, db.clock.now() + chrono::Duration::minutes(10));
+    assert_eq!(
+        other.signin_code_redeem(&issued.code).await.unwrap(),
+        token.secret
+    );
+    let not_found = |r: Result<String>| matches!(r, Err(StoreError::NotFound { .. }));
+    assert!(not_found(db.store.signin_code_redeem(&issued.code).await));
+    assert!(not_found(db.store.signin_code_redeem("not a code").await));
+
+    // A race over two stores.
+    let issued = db
+        .store
+        .signin_code_issue(&token.secret, lifetime)
+        .await
+        .unwrap();
+    let mut tasks = Vec::new();
+    for i in 0..16 {
+        let store = if i % 2 == 0 { db.store.clone() } else { other.clone() };
+        let code = issued.code.clone();
+        tasks.push(tokio::spawn(async move { store.signin_code_redeem(&code).await }));
+    }
+    let mut won = 0;
+    for t in tasks {
+        match t.await.unwrap() {
+            Ok(secret) => {
+                assert_eq!(secret, token.secret);
+                won += 1;
+            }
+            Err(StoreError::NotFound { .. }) => {}
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert_eq!(won, 1, "exactly one trade wins");
+
+    // Expiry and the sweep: one code expired, one live.
+    let expiring = db
+        .store
+        .signin_code_issue(&token.secret, Duration::from_secs(60))
+        .await
+        .unwrap();
+    let live = db
+        .store
+        .signin_code_issue(&token.secret, lifetime)
+        .await
+        .unwrap();
+    db.clock.advance(Duration::from_secs(61));
+    assert_eq!(db.store.signin_code_sweep(100).await.unwrap(), 1);
+    assert_eq!(db.store.signin_code_sweep(100).await.unwrap(), 0);
+    assert!(not_found(db.store.signin_code_redeem(&expiring.code).await));
+    // Expired but not yet swept: not traded, and used up.
+    db.clock.advance(Duration::from_secs(600));
+    assert!(not_found(db.store.signin_code_redeem(&live.code).await));
+
+    // The cap: the oldest codes of a token go first.
+    let mut codes = Vec::new();
+    for _ in 0..MAX_SIGNIN_CODES_PER_TOKEN + 3 {
+        codes.push(
+            db.store
+                .signin_code_issue(&token.secret, lifetime)
+                .await
+                .unwrap()
+                .code,
+        );
+        db.clock.advance(Duration::from_millis(1));
+    }
+    for (i, code) in codes.iter().enumerate() {
+        let traded = db.store.signin_code_redeem(code).await;
+        assert_eq!(traded.is_ok(), i >= 3, "code {i}: {traded:?}");
+    }
+
+    // Nothing in the database signs anybody in without the code.
+    let code = db
+        .store
+        .signin_code_issue(&token.secret, lifetime)
+        .await
+        .unwrap()
+        .code;
+    let dump: Vec<(String, String)> = if db.url.starts_with("sqlite:") {
+        let pool = sqlx::SqlitePool::connect(&db.url).await.unwrap();
+        sqlx::query_as("SELECT lookup, sealed FROM signin_codes")
+            .fetch_all(&pool)
+            .await
+            .unwrap()
+    } else {
+        let pool = sqlx::PgPool::connect(&db.url).await.unwrap();
+        sqlx::query_as("SELECT lookup, sealed FROM signin_codes")
+            .fetch_all(&pool)
+            .await
+            .unwrap()
+    };
+    assert_eq!(dump.len(), 1);
+    let (lookup, sealed) = &dump[0];
+    for stored in [lookup, sealed] {
+        assert!(!stored.contains(&code) && !stored.contains(&token.secret));
+        assert!(!stored.contains(&hex::encode(&token.secret)));
+    }
+
+    // A revoked token gets no code, and its codes trade for nothing.
+    db.store.token_revoke(token.token.id, None).await.unwrap();
+    assert!(matches!(
+        db.store.signin_code_issue(&token.secret, lifetime).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(not_found(db.store.signin_code_redeem(&code).await));
 }
 
 /// Uploads of every project draw on one disk: created at once from two projects, those

@@ -1,5 +1,6 @@
 //! Maintenance of the queue and the uploads: requeue jobs whose worker vanished (lease
-//! rescue), delete uploads that stopped before completing (tus expiration), and apply the
+//! rescue), delete uploads that stopped before completing (tus expiration) and sign-in codes
+//! nobody used in time, and apply the
 //! retention policy (finished jobs' per-attempt objects, completed uploads no capture uses,
 //! and, when configured, whole finished jobs). Each is a `*_once` pass that returns counts
 //! (tests call it directly, [`Maintenance::run_once`] runs them all) inside a thin loop; time
@@ -77,6 +78,8 @@ pub struct RetentionCounts {
 pub struct MaintenanceCounts {
     pub rescued: RescueCounts,
     pub expired: ExpiryCounts,
+    /// Sign-in codes deleted unused after their expiry.
+    pub signin_codes_expired: u64,
     pub retention: RetentionCounts,
 }
 
@@ -157,6 +160,19 @@ impl Maintenance {
         Ok(counts)
     }
 
+    /// Deletes sign-in codes past their expiry (by the store's clock), at most the expiry
+    /// limit per pass.
+    pub async fn expire_signin_codes_once(&self) -> Result<u64, StoreError> {
+        let n = self
+            .store
+            .signin_code_sweep(self.config.expiry_limit)
+            .await?;
+        if n > 0 {
+            tracing::info!(codes = n, "deleted expired sign-in codes");
+        }
+        Ok(n)
+    }
+
     /// One pass of the retention policy, by the store's clock.
     pub async fn retention_once(&self) -> Result<RetentionCounts, StoreError> {
         let policy = self.config.retention;
@@ -220,11 +236,12 @@ impl Maintenance {
         Ok(counts)
     }
 
-    /// Every pass once: lease rescue, upload expiry, retention.
+    /// Every pass once: lease rescue, upload and sign-in code expiry, retention.
     pub async fn run_once(&self) -> Result<MaintenanceCounts, StoreError> {
         Ok(MaintenanceCounts {
             rescued: self.rescue_once().await?,
             expired: self.expire_uploads_once().await?,
+            signin_codes_expired: self.expire_signin_codes_once().await?,
             retention: self.retention_once().await?,
         })
     }
@@ -247,6 +264,9 @@ impl Maintenance {
                 _ = expiry.tick() => {
                     if let Err(e) = self.expire_uploads_once().await {
                         tracing::warn!(error = %e, "upload expiry failed");
+                    }
+                    if let Err(e) = self.expire_signin_codes_once().await {
+                        tracing::warn!(error = %e, "sign-in code expiry failed");
                     }
                 }
                 _ = retention.tick() => {

@@ -45,6 +45,7 @@ both_databases!(
     an_idle_worker_wakes_on_a_new_job,
     validate_checks_a_simulated_capture,
     maintenance_expires_stale_uploads_and_their_parts,
+    maintenance_sweeps_expired_signin_codes,
     failures_name_files_relative_to_the_capture,
 );
 
@@ -766,6 +767,43 @@ async fn maintenance_expires_stale_uploads_and_their_parts(env: Env) {
     );
     assert!(blob.list("").await.unwrap().is_empty());
     assert!(env.db.store.upload_get(upload.id, None).await.is_err());
+}
+
+async fn maintenance_sweeps_expired_signin_codes(env: Env) {
+    let token = env
+        .db
+        .store
+        .token_create(TokenCreate {
+            project_id: env.project.id,
+            role: Role::Viewer,
+            label: "signin".into(),
+            expires_at: None,
+        })
+        .await
+        .unwrap();
+    let store = &env.db.store;
+    let short = store
+        .signin_code_issue(&token.secret, Duration::from_secs(60))
+        .await
+        .unwrap();
+    let long = store
+        .signin_code_issue(&token.secret, Duration::from_secs(600))
+        .await
+        .unwrap();
+    let m = Maintenance::new(
+        store.clone(),
+        env.blob.blob.clone(),
+        MaintenanceConfig::default(),
+    );
+    assert_eq!(m.run_once().await.unwrap().signin_codes_expired, 0);
+    env.db.clock.advance(Duration::from_secs(61));
+    assert_eq!(m.run_once().await.unwrap().signin_codes_expired, 1);
+    assert!(store.signin_code_redeem(&short.code).await.is_err());
+    assert_eq!(
+        store.signin_code_redeem(&long.code).await.unwrap(),
+        token.secret,
+        "a live code is left alone"
+    );
 }
 
 /// Fails as a pipeline reader does: naming the file it read, inside the scratch folder.

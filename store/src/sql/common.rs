@@ -79,7 +79,7 @@ pub(crate) fn token_secret() -> String {
 
 macro_rules! impl_store {
     ($ty:ty, $db:ty, $conn:ty, $backend:literal) => {
-        use $crate::clock::{duration_ms, to_ms};
+        use $crate::clock::{duration_ms, from_ms, to_ms};
         use $crate::error::{LimitKind, Result, StoreError};
         use $crate::sql::common::*;
         use $crate::sql::rows::*;
@@ -155,6 +155,22 @@ macro_rules! impl_store {
 
             async fn token_revoke(&self, id: TokenId, project_id: Option<ProjectId>) -> Result<()> {
                 self.sql_token_revoke(id, project_id).await
+            }
+
+            async fn signin_code_issue(
+                &self,
+                secret: &str,
+                lifetime: std::time::Duration,
+            ) -> Result<SignInCodeIssued> {
+                self.sql_signin_code_issue(secret, lifetime).await
+            }
+
+            async fn signin_code_redeem(&self, code: &str) -> Result<String> {
+                self.sql_signin_code_redeem(code).await
+            }
+
+            async fn signin_code_sweep(&self, limit: u32) -> Result<u64> {
+                self.sql_signin_code_sweep(limit).await
             }
 
             async fn capture_delete(

@@ -136,7 +136,87 @@ macro_rules! impl_projects {
                 if done.rows_affected() == 0 {
                     return Err(StoreError::not_found(format!("token {id}")));
                 }
+                // Its sign-in codes stand for nothing now (trading one also checks the token).
+                sqlx::query("DELETE FROM signin_codes WHERE token_id = $1")
+                    .bind(id.to_string())
+                    .execute(&self.pool)
+                    .await?;
                 Ok(())
+            }
+
+            pub(crate) async fn sql_signin_code_issue(
+                &self,
+                secret: &str,
+                lifetime: std::time::Duration,
+            ) -> Result<SignInCodeIssued> {
+                let now = self.now_ms();
+                let expires = now.saturating_add(duration_ms(lifetime));
+                let code = $crate::signin::new_code();
+                let lookup = $crate::signin::lookup(&code);
+                let mut tx = self.begin_write().await?;
+                // Only a live token's secret: the row names the token found by its hash.
+                let token: Option<(String,)> = sqlx::query_as(
+                    "INSERT INTO signin_codes (lookup, token_id, sealed, created_at, expires_at) \
+                     SELECT $1, id, $2, $3, $4 FROM tokens \
+                     WHERE hash = $5 AND revoked_at IS NULL \
+                       AND (expires_at IS NULL OR expires_at > $3) \
+                     RETURNING token_id",
+                )
+                .bind(&lookup)
+                .bind($crate::signin::seal(&code, secret)?)
+                .bind(now)
+                .bind(expires)
+                .bind(token_hash(secret))
+                .fetch_optional(&mut *tx)
+                .await?;
+                let Some((token_id,)) = token else {
+                    tx.rollback().await?;
+                    return Err(StoreError::not_found("token"));
+                };
+                // A token's oldest codes beyond the cap go first.
+                sqlx::query(
+                    "DELETE FROM signin_codes WHERE token_id = $1 AND lookup <> $2 \
+                       AND lookup NOT IN (SELECT lookup FROM signin_codes \
+                         WHERE token_id = $1 AND lookup <> $2 \
+                         ORDER BY created_at DESC, lookup LIMIT $3)",
+                )
+                .bind(&token_id)
+                .bind(&lookup)
+                .bind(i64::from(MAX_SIGNIN_CODES_PER_TOKEN) - 1)
+                .execute(&mut *tx)
+                .await?;
+                tx.commit().await?;
+                Ok(SignInCodeIssued {
+                    code,
+                    expires_at: from_ms(expires),
+                })
+            }
+
+            pub(crate) async fn sql_signin_code_redeem(&self, code: &str) -> Result<String> {
+                // One statement takes the row, live or not: of two redeeming at once, one
+                // deletes it and the other finds nothing.
+                let row: Option<(String, i64)> = sqlx::query_as(
+                    "DELETE FROM signin_codes WHERE lookup = $1 RETURNING sealed, expires_at",
+                )
+                .bind($crate::signin::lookup(code))
+                .fetch_optional(&self.pool)
+                .await?;
+                let now = self.now_ms();
+                row.filter(|(_, expires)| *expires > now)
+                    .and_then(|(sealed, _)| $crate::signin::open(code, &sealed))
+                    .ok_or_else(|| StoreError::not_found("sign-in code"))
+            }
+
+            pub(crate) async fn sql_signin_code_sweep(&self, limit: u32) -> Result<u64> {
+                let done = sqlx::query(
+                    "DELETE FROM signin_codes WHERE lookup IN \
+                       (SELECT lookup FROM signin_codes WHERE expires_at <= $1 LIMIT $2)",
+                )
+                .bind(self.now_ms())
+                .bind(clamp_limit(limit))
+                .execute(&self.pool)
+                .await?;
+                Ok(done.rows_affected())
             }
         }
     };
