@@ -13,7 +13,7 @@ use crate::compare::{CompareInput, ReferenceComparison, SeriesDistances, compare
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::evaluate::{
-    TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory_with_errors,
+    PointError, TrajectoryMetrics, Truth, constant_pose_trajectory, evaluate_trajectory_points,
 };
 use crate::outputs::{
     BASELINES_DIR, CALIBRATION_FILE, CalibrationRecord, TRAJECTORY_FILE, read_run_record,
@@ -22,6 +22,7 @@ use crate::outputs::{
 use crate::pose::{Camera, Pose, Scanner};
 use crate::progress::GO_ON;
 use crate::rectify::{BaselineOutcome, fit_baselines, move_points, track_and_associate};
+use crate::scan::Scan;
 use crate::trajectory::Trajectory;
 use crate::verdict::Verdict;
 use serde::{Deserialize, Serialize};
@@ -124,6 +125,98 @@ pub struct Evaluation {
     pub metrics: Metrics,
     /// Files written into the output folder (metrics.json first), relative to it.
     pub files: Vec<String>,
+    /// The method's evaluated points with each one's error, for the 3D viewer; None when no
+    /// point was measured (a refused registration and no truth).
+    pub point_errors: Option<PointErrors>,
+}
+
+/// The method's cloud as the evaluation measured it, point by point: against the truth, every
+/// evaluated point where the estimate puts it (the truth's scene frame, with the raw scan's
+/// attributes) and its distance from where it truly was; against a reference only, every
+/// compared point in the reference's frame and its signed distance to the reference's surface
+/// (positive in front of it).
+#[derive(Debug, Clone)]
+pub struct PointErrors {
+    pub cloud: Scan,
+    /// One per point of `cloud`, metres.
+    pub error_m: Vec<f32>,
+    /// Whether `error_m` is a signed distance (to the reference) rather than a length.
+    pub signed: bool,
+}
+
+impl PointErrors {
+    /// The method's points against the truth, with the raw scan's attributes.
+    fn against_truth(raw: &Scan, points: &[PointError]) -> Self {
+        let pick = |k: &PointError| k.index;
+        let cloud = Scan {
+            name: "evaluated".into(),
+            points: points.iter().map(|p| p.estimated_s).collect(),
+            intensity: raw
+                .intensity
+                .as_ref()
+                .map(|v| points.iter().map(|p| v[pick(p)]).collect()),
+            time_s: raw
+                .time_s
+                .as_ref()
+                .map(|v| points.iter().map(|p| v[pick(p)]).collect()),
+            color: raw
+                .color
+                .as_ref()
+                .map(|v| points.iter().map(|p| v[pick(p)]).collect()),
+            ..Scan::default()
+        };
+        PointErrors {
+            cloud,
+            error_m: points.iter().map(|p| p.error_m as f32).collect(),
+            signed: false,
+        }
+    }
+
+    /// The method's compared points against the reference, with the attributes of the
+    /// method's cloud `moved` when it is the one measured (its sample in the distances'
+    /// order, `max_points` as the comparison took it); None when no point was compared.
+    fn against_reference(
+        distances: &[(String, SeriesDistances)],
+        moved: Option<&Scan>,
+        max_points: usize,
+    ) -> Option<Self> {
+        let (_, method) = distances.iter().find(|(name, _)| name == "method")?;
+        let sample = moved
+            .map(|m| crate::compare::sample_indices(m.len(), max_points))
+            .filter(|s| s.len() == method.outcomes.len());
+        let mut picked = Vec::new();
+        let mut points = Vec::new();
+        let mut error_m = Vec::new();
+        for (k, (p, o)) in method.points.iter().zip(&method.outcomes).enumerate() {
+            if let Ok(d) = o {
+                picked.push(sample.as_ref().map_or(k, |s| s[k]));
+                points.push(*p);
+                error_m.push(*d as f32);
+            }
+        }
+        if points.is_empty() {
+            return None;
+        }
+        let from = moved.filter(|_| sample.is_some());
+        Some(PointErrors {
+            cloud: Scan {
+                name: "evaluated".into(),
+                points,
+                intensity: from
+                    .and_then(|m| m.intensity.as_ref())
+                    .map(|v| picked.iter().map(|&i| v[i]).collect()),
+                time_s: from
+                    .and_then(|m| m.time_s.as_ref())
+                    .map(|v| picked.iter().map(|&i| v[i]).collect()),
+                color: from
+                    .and_then(|m| m.color.as_ref())
+                    .map(|v| picked.iter().map(|&i| v[i]).collect()),
+                ..Scan::default()
+            },
+            error_m,
+            signed: true,
+        })
+    }
 }
 
 /// `flyscan eval`: scores the rectification against the truth and/or a reference, and draws
@@ -172,10 +265,11 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     let mut figures = Vec::new();
     let mut method = None;
     let mut baselines = BTreeMap::new();
+    let mut point_errors = None;
     if let Some(truth) = &truth {
         let mut series = Vec::new();
-        let mut score = |name: &str, t: &Trajectory| -> Result<TrajectoryMetrics> {
-            let (m, errors) = evaluate_trajectory_with_errors(
+        let mut score = |name: &str, t: &Trajectory| -> Result<(TrajectoryMetrics, Vec<PointError>)> {
+            let (m, points) = evaluate_trajectory_points(
                 &capture.scan,
                 t,
                 &extrinsic,
@@ -183,14 +277,17 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
                 request.max_points,
             )?;
             if plot {
+                let errors = points.iter().map(|p| p.error_m).collect();
                 series.push((name.to_string(), subsample(errors)));
             }
-            Ok(m)
+            Ok((m, points))
         };
-        method = Some(score("method", &estimated)?);
+        let (m, points) = score("method", &estimated)?;
+        method = Some(m);
+        point_errors = Some(PointErrors::against_truth(&capture.scan, &points));
         for (name, t) in &trajectories {
             match score(name, t) {
-                Ok(m) => {
+                Ok((m, _)) => {
                     baselines.insert(name.clone(), m);
                 }
                 Err(e) => {
@@ -212,15 +309,31 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
             // Every cloud from the same raw points in the same order, the method's too, so
             // that each is also measured on the method's points.
             let mut series = Vec::new();
+            let mut method_cloud = None;
             let named = std::iter::once(("method".to_string(), &estimated))
                 .chain(trajectories.iter().map(|(n, t)| (n.clone(), t)));
             for (name, trajectory) in named {
                 let (cloud, _) =
                     move_points(&capture.scan, trajectory, &extrinsic, &config.rectify)?;
+                if method_cloud.is_none() {
+                    method_cloud = Some(cloud.clone());
+                }
                 series.push((name, cloud.points));
             }
             let (comparison, distances) =
                 compare_with_reference(out_dir, r, series, request.max_points, config)?;
+            if point_errors.is_none() {
+                let max_points = if request.max_points > 0 {
+                    request.max_points
+                } else {
+                    config.compare.max_points
+                };
+                point_errors = PointErrors::against_reference(
+                    &distances,
+                    method_cloud.as_ref(),
+                    max_points,
+                );
+            }
             if plot {
                 let (figure, written) = plot_reference(out_dir, &comparison, &distances)?;
                 figures.extend(figure);
@@ -242,7 +355,11 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
         write_evaluation_page(out_dir, &metrics, &figures, &maps)?;
         files.push(EVALUATION_PAGE.to_string());
     }
-    Ok(Evaluation { metrics, files })
+    Ok(Evaluation {
+        metrics,
+        files,
+        point_errors,
+    })
 }
 
 /// An even subsample of at most [`HISTOGRAM_MAX_VALUES`].
@@ -275,7 +392,12 @@ pub fn compare_output_with_reference(
     write_evaluation_page(write_dir, &metrics, &figures, &maps)?;
     let mut files = written_files(write_dir, &figures, &maps);
     files.push(EVALUATION_PAGE.to_string());
-    Ok(Evaluation { metrics, files })
+    let point_errors = PointErrors::against_reference(&distances, None, 0);
+    Ok(Evaluation {
+        metrics,
+        files,
+        point_errors,
+    })
 }
 
 /// metrics.json, the figures' PNG and SVG and the pictures, relative to `dir`.

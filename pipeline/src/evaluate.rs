@@ -146,6 +146,35 @@ pub fn evaluate_trajectory_with_errors(
     truth: &Truth,
     max_points: usize,
 ) -> Result<(TrajectoryMetrics, Vec<f64>)> {
+    evaluate_trajectory_points(
+        raw,
+        t_world_camera,
+        extrinsic_camera_scanner,
+        truth,
+        max_points,
+    )
+    .map(|(metrics, points)| (metrics, points.into_iter().map(|p| p.error_m).collect()))
+}
+
+/// One raw point against the truth: which it is, where the estimate puts it (in the truth's
+/// scene frame S) and how far that is from where it truly was.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointError {
+    /// Its index in the raw scan.
+    pub index: usize,
+    pub estimated_s: [f64; 3],
+    pub error_m: f64,
+}
+
+/// [`evaluate_trajectory`], also returning every evaluated point (in scan order), for the
+/// viewer's per-point error.
+pub fn evaluate_trajectory_points(
+    raw: &Scan,
+    t_world_camera: &Trajectory,
+    extrinsic_camera_scanner: &Pose<Camera, Scanner>,
+    truth: &Truth,
+    max_points: usize,
+) -> Result<(TrajectoryMetrics, Vec<PointError>)> {
     let times = raw
         .time_s
         .as_ref()
@@ -161,7 +190,7 @@ pub fn evaluate_trajectory_with_errors(
     } else {
         raw.len().div_ceil(max_points).max(1)
     };
-    let errors: Vec<f64> = (0..raw.len())
+    let points: Vec<PointError> = (0..raw.len())
         .into_par_iter()
         .step_by(step)
         .filter_map(|i| {
@@ -170,10 +199,14 @@ pub fn evaluate_trajectory_with_errors(
             let pose = t_world_camera.pose_at(times[i])?;
             let est =
                 t_scene_world * (pose * (extrinsic_camera_scanner * Point3::new(p[0], p[1], p[2])));
-            Some((est - truth_p).norm())
+            Some(PointError {
+                index: i,
+                estimated_s: [est.x, est.y, est.z],
+                error_m: (est - truth_p).norm(),
+            })
         })
         .collect();
-    if errors.is_empty() {
+    if points.is_empty() {
         return Err(Error::input(
             "trajectory",
             "no scan point lies inside both trajectories' time spans",
@@ -193,12 +226,12 @@ pub fn evaluate_trajectory_with_errors(
     }
     let n_f = n.max(1) as f64;
     let metrics = TrajectoryMetrics {
-        points: errors.len(),
-        point_error_m: ErrorStats::of(errors.clone()),
+        points: points.len(),
+        point_error_m: ErrorStats::of(points.iter().map(|p| p.error_m).collect()),
         ate_m: (sq_pos / n_f).sqrt(),
         rotation_rmse_deg: (sq_rot / n_f).sqrt().to_degrees(),
     };
-    Ok((metrics, errors))
+    Ok((metrics, points))
 }
 
 /// The "raw" baseline as a trajectory: the rig held at its first pose for the whole scan.

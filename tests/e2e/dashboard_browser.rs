@@ -9,6 +9,14 @@
 //! colour, and a click on a drawn point shows its coordinates. Screenshots of every page are
 //! written under the target folder (`CARGO_TARGET_TMPDIR/dashboard/`).
 //!
+//! The browser reaches the service through a relay that cuts the connection of the first
+//! upload in the middle of its body ([`cut_proxy`]): the page's tus upload resumes and
+//! completes, at its full length and with the SHA-256 the page sent verified by the server.
+//! A second job evaluates the rectification against a static ground capture of the same hall
+//! (uploaded by the API): its page shows the reference card (the registration's verdict, every
+//! series' figures, the histogram drawn), and the 3D viewer opens its evaluated cloud with
+//! the per-point error colouring available and changing the picture.
+//!
 //! Needs chromedriver and Chromium (`scripts/services.sh` installs Debian's `chromium` and
 //! `chromium-driver` and sets `FLYSCAN_TEST_CHROMEDRIVER`); opted out with
 //! `FLYSCAN_TEST_SKIP=browser`.
@@ -21,6 +29,9 @@ use std::time::{Duration, Instant};
 use fantoccini::actions::{InputSource, MOUSE_BUTTON_LEFT, MouseActions, PointerAction};
 use fantoccini::{Client, ClientBuilder, Locator};
 use serde_json::json;
+
+#[path = "dashboard/cut_proxy.rs"]
+mod cut_proxy;
 
 const TEST: &str = "dashboard_browser";
 
@@ -331,6 +342,237 @@ return best && [r.left + best[0] * r.width / w, r.top + best[1] * r.height / h];
     eprintln!("viewer checks: {:.1} s", started.elapsed().as_secs_f64());
 }
 
+/// Bytes into the first upload's PATCH at which the relay cuts its connection.
+const CUT_AFTER: usize = 256 << 10;
+
+/// The page's upload through the relay: cut once mid-body, then resumed on the same upload
+/// (a later PATCH of it) and completed at its full length, the SHA-256 the page sent verified
+/// by the server.
+async fn upload_resumed_after_the_cut(
+    api: &flyscan_api::client::Client,
+    seen: &cut_proxy::Seen,
+    archive: &Path,
+    length: u64,
+) {
+    let cut = seen.cut.clone().expect("the relay cut an upload");
+    let id: uuid::Uuid = cut
+        .trim_start_matches("/v1/uploads/")
+        .parse()
+        .expect("an upload id");
+    let of_it: Vec<u64> = seen
+        .patches
+        .iter()
+        .filter(|(path, _)| *path == cut)
+        .map(|(_, offset)| *offset)
+        .collect();
+    assert!(
+        of_it.iter().any(|&o| o > 0 && o < length),
+        "the cut upload resumed from what the server had kept: PATCH offsets {of_it:?}"
+    );
+    let info = api.upload(id).await.expect("the upload");
+    assert_eq!(info.length, length);
+    assert_eq!(info.offset, info.length, "the upload reached its length");
+    assert!(info.complete, "the server verified and completed it");
+    let expected = flyscan_api::client::sha256_file(archive)
+        .await
+        .expect("hash the archive");
+    assert_eq!(
+        info.sha256.as_deref(),
+        Some(expected.as_str()),
+        "the page sent the checksum the server verified"
+    );
+    eprintln!("upload cut after {CUT_AFTER} bytes; PATCH offsets of it {of_it:?}");
+}
+
+/// An `evaluate` job of the rectification against a static ground capture of the same hall
+/// (uploaded by the API): its page shows the reference card with a trusted verdict, every
+/// series' figures and the histogram drawn; its evaluated cloud opens in the viewer with the
+/// per-point error colouring enabled, and choosing it changes the picture.
+async fn evaluate_against_the_ground(
+    client: &Client,
+    api: &flyscan_api::client::Client,
+    base: &str,
+    rectify_job: &str,
+    ground_archive: &Path,
+    shots: &Path,
+) {
+    let started = Instant::now();
+    let upload = api
+        .upload_file(
+            ground_archive,
+            &flyscan_api::client::UploadOptions::default(),
+            &|_, _| {},
+        )
+        .await
+        .expect("upload the ground capture");
+    let ground = api
+        .create_capture(&flyscan_api::CaptureCreate {
+            name: "hall-ground".into(),
+            kind: flyscan_api::CaptureKind::Static,
+            files: Vec::new(),
+            archive: Some(upload.id),
+        })
+        .await
+        .expect("the ground capture");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let c = api.capture(ground.id).await.expect("the ground capture");
+        match c.state {
+            flyscan_api::CaptureState::Valid => break,
+            flyscan_api::CaptureState::Invalid => panic!("the ground capture is invalid: {c:?}"),
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "the ground capture was not validated");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let job = api
+        .create_job(
+            &flyscan_api::JobCreate {
+                kind: "evaluate".into(),
+                captures: Vec::new(),
+                params: json!({"job": rectify_job, "reference": ground.id}),
+            },
+            None,
+        )
+        .await
+        .expect("the evaluate job");
+    client
+        .goto(&format!("{base}/#/jobs/{}", job.id))
+        .await
+        .expect("the evaluation's page");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let j = api.job(job.id).await.expect("the evaluate job");
+        match j.state {
+            flyscan_api::JobState::Succeeded => break,
+            flyscan_api::JobState::Failed | flyscan_api::JobState::Cancelled => {
+                panic!("the evaluation ended {}: {:?}", j.state, j.last_error)
+            }
+            _ => {}
+        }
+        assert!(Instant::now() < deadline, "the evaluation did not end in time");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let evaluated_s = started.elapsed().as_secs_f64();
+    wait_for(
+        client,
+        "return !!document.querySelector('section.reference [data-verdict]');",
+        Duration::from_secs(20),
+        "the reference card",
+    )
+    .await;
+    let verdict = eval(
+        client,
+        "return document.querySelector('section.reference [data-verdict]').dataset.verdict;",
+    )
+    .await;
+    assert_eq!(verdict, json!("trusted"), "the registration's verdict");
+    let series = eval(
+        client,
+        r#"return [...document.querySelectorAll('#reference-series tbody tr')].map(r => [r.dataset.series, [...r.querySelectorAll('td')].map(td => td.textContent)]);"#,
+    )
+    .await;
+    let rows: Vec<(String, Vec<String>)> = serde_json::from_value(series.clone()).expect("rows");
+    assert!(
+        rows.iter().any(|(name, _)| name == "method"),
+        "the method's row: {series}"
+    );
+    assert!(rows.len() >= 2, "the method and the baselines: {series}");
+    for (name, cells) in &rows {
+        // The surface median (mm) is a number for every series, and so is its share.
+        let surface_median = &cells[cells.len() - 5];
+        assert!(
+            surface_median.parse::<f64>().is_ok_and(|v| v >= 0.0),
+            "{name}'s surface median: {cells:?}"
+        );
+        assert!(
+            cells.last().is_some_and(|c| c.contains(" of ")),
+            "{name}: {cells:?}"
+        );
+    }
+    let facts = eval(
+        client,
+        "return document.getElementById('reference-registration').textContent;",
+    )
+    .await;
+    assert!(
+        facts.as_str().is_some_and(|f| f.contains("Overlap") && f.contains("mm")),
+        "{facts}"
+    );
+    wait_for(
+        client,
+        "const i = document.querySelector('section.reference img[data-role=reference-histogram]'); i?.scrollIntoView(); return !!i && i.complete && i.naturalWidth > 0;",
+        Duration::from_secs(20),
+        "the reference histogram drawn",
+    )
+    .await;
+    screenshot(client, shots, "13-evaluation-reference").await;
+
+    // The evaluated cloud in the viewer, coloured by each point's signed distance.
+    wait_for(
+        client,
+        "return !!document.getElementById('view-3d');",
+        Duration::from_secs(10),
+        "the evaluation's View in 3D link",
+    )
+    .await;
+    eval(
+        client,
+        "document.getElementById('view-3d').click(); return true;",
+    )
+    .await;
+    let complete = "const s = document.getElementById('viewer-status'); return !!s && s.dataset.state === 'complete' && Number(s.dataset.points) > 0;";
+    wait_for(
+        client,
+        complete,
+        Duration::from_secs(30),
+        "the evaluated cloud drawn",
+    )
+    .await;
+    assert_eq!(
+        eval(
+            client,
+            "return [document.getElementById('viewer-cloud-evaluated')?.checked, document.getElementById('viewer-mode-error').disabled];"
+        )
+        .await,
+        json!([true, false]),
+        "the evaluated cloud offers its per-point error"
+    );
+    // From intensity (the method's cloud's own) to the error.
+    eval(
+        client,
+        "document.getElementById('viewer-mode-intensity').click(); return true;",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let before = eval(client, CANVAS_PIXELS).await;
+    eval(
+        client,
+        "document.getElementById('viewer-mode-error').click(); return true;",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let after = eval(client, CANVAS_PIXELS).await;
+    assert!(after[0].as_f64().unwrap_or(0.0) > 0.01, "error colours: {after}");
+    let colour_moved: f64 = (0..3)
+        .map(|k| (before[1][k].as_f64().unwrap_or(0.0) - after[1][k].as_f64().unwrap_or(0.0)).abs())
+        .sum();
+    assert!(
+        colour_moved > 10.0,
+        "colouring by error changed nothing: {before} {after}"
+    );
+    let legend = eval(
+        client,
+        "return document.getElementById('viewer-legend')?.textContent || '';",
+    )
+    .await;
+    screenshot(client, shots, "14-viewer-evaluated-error").await;
+    eprintln!(
+        "evaluation against the ground: {evaluated_s:.1} s to succeed, {:.1} s in all; legend {legend}",
+        started.elapsed().as_secs_f64()
+    );
+}
+
 fn chromium() -> Option<(String, String)> {
     let driver = flyscan_testenv::service_var("browser", "FLYSCAN_TEST_CHROMEDRIVER", TEST)?;
     let browser =
@@ -377,33 +619,48 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
     let shots = screenshots_dir();
     let dir = tempfile::tempdir().expect("tempdir");
 
-    // A tiny simulated capture, as the archive a field laptop would hold.
+    // A tiny simulated capture, as the archive a field laptop would hold, and a static
+    // ground capture of the same hall (four frames: a reference scan), simulated at once.
     let capture = dir.path().join("hall-crane");
-    ok(exe()
-        .args([
-            "sim",
-            "--scene",
-            "hall",
-            "--motion",
-            "crane",
-            "--scale",
-            "tiny",
-            "--seed",
-            "4",
-            "--give-extrinsic",
-            "-o",
-        ])
-        .arg(&capture));
-    let archive = dir.path().join("hall-crane.tar");
-    let tar = Command::new("tar")
-        .arg("-cf")
-        .arg(&archive)
-        .arg("-C")
-        .arg(dir.path())
-        .args(["--exclude=truth", "--exclude=preview.png", "hall-crane"])
-        .status()
-        .expect("tar runs");
-    assert!(tar.success(), "tar the capture");
+    let ground = dir.path().join("hall-ground");
+    let sim = |motion: &str, out: &Path, extra: &[&str]| {
+        exe()
+            .args(["sim", "--scene", "hall", "--motion", motion])
+            .args(["--scale", "tiny", "--seed", "4", "--give-extrinsic"])
+            .args(extra)
+            .arg("-o")
+            .arg(out)
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start sim")
+    };
+    let sims = [
+        sim("crane", &capture, &[]),
+        sim("static", &ground, &["--max-frames", "4"]),
+    ];
+    for mut child in sims {
+        assert!(child.wait().expect("sim runs").success(), "simulate");
+    }
+    let tar = |name: &str| {
+        let archive = dir.path().join(format!("{name}.tar"));
+        let status = Command::new("tar")
+            .arg("-cf")
+            .arg(&archive)
+            .arg("-C")
+            .arg(dir.path())
+            .args(["--exclude=truth", "--exclude=preview.png", name])
+            .status()
+            .expect("tar runs");
+        assert!(status.success(), "tar {name}");
+        archive
+    };
+    let archive = tar("hall-crane");
+    let ground_archive = tar("hall-ground");
+    let archive_len = std::fs::metadata(&archive).expect("archive").len();
+    assert!(
+        archive_len > 4 * CUT_AFTER as u64,
+        "the archive ({archive_len} bytes) is cut in the middle"
+    );
 
     // The service with one in-process worker, and chromedriver.
     let data = dir.path().join("service");
@@ -436,7 +693,10 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
             .expect("start chromedriver"),
     );
     wait_listening(driver_port, "chromedriver");
-    let base = format!("http://127.0.0.1:{port}");
+    // The browser goes through the relay that cuts the first upload; API calls go straight.
+    let proxy = cut_proxy::start(port, CUT_AFTER).await;
+    let base = format!("http://127.0.0.1:{}", proxy.port);
+    let direct = format!("http://127.0.0.1:{port}");
     let uploader = token(&data, "field", "uploader");
     let viewer = token(&data, "field", "viewer");
     let stranger = token(&data, "elsewhere", "admin");
@@ -468,6 +728,8 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
     )
     .await;
     screenshot(&client, &shots, "02-upload-done").await;
+    let api = flyscan_api::client::Client::new(&direct, &uploader).expect("an API client");
+    upload_resumed_after_the_cut(&api, &proxy.seen(), &archive, archive_len).await;
     wait_for(
         &client,
         "const box = document.querySelector('#start-job input[type=checkbox]'); return !!box && box.checked;",
@@ -601,6 +863,7 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
     }
     screenshot(&client, &shots, "05-job-succeeded").await;
     view_in_3d(&client, &job_id, &shots).await;
+    evaluate_against_the_ground(&client, &api, &base, &job_id, &ground_archive, &shots).await;
     client
         .goto(&format!("{base}/#/jobs"))
         .await
@@ -615,7 +878,6 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
     screenshot(&client, &shots, "06-jobs-list").await;
 
     // A second job, left queued or running, for the role checks.
-    let api = flyscan_api::client::Client::new(&base, &uploader).expect("an API client");
     let first = api
         .job(job_id.parse().expect("a uuid"))
         .await

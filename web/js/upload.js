@@ -1,5 +1,6 @@
 // Upload for field teams: drop a capture folder (or choose it, or an archive of it), upload
-// every file with tus (resumable: a dropped connection retries from the server's offset, and
+// every file with tus and its SHA-256 for the server to verify (resumable: a dropped
+// connection retries from the server's offset, and
 // a reloaded tab that is given the same files again resumes them, from the upload addresses
 // tus-js-client keeps in local storage under a fingerprint of each file's path, size and
 // date), create the capture, wait for the server's validation (its problems shown in plain
@@ -12,6 +13,9 @@ import { session } from "./session.js";
 const CHUNK = 8 << 20;
 const PARALLEL = 3;
 const RETRY_DELAYS = [0, 1000, 2000, 4000, 8000, 15000, 30000, 30000, 60000];
+/** Largest file whose SHA-256 the page sends for the server to verify (WebCrypto hashes a
+ * whole buffer at once; bigger files are hashed by the server alone). */
+const MAX_HASHED_BYTES = 512 << 20;
 
 /** Captures made from this tab (ids), kept while the tab lives. */
 const made = [];
@@ -152,7 +156,9 @@ export function showUpload(view) {
     }
   }
 
-  function uploadOne(row) {
+  async function uploadOne(row) {
+    row.text.textContent = "checksumming…";
+    const sha256 = await sha256Hex(row.file);
     return new Promise((resolve, reject) => {
       const endpoint = new URL("/v1/uploads", location.href).href;
       const upload = new window.tus.Upload(row.file, {
@@ -160,7 +166,8 @@ export function showUpload(view) {
         chunkSize: CHUNK,
         retryDelays: RETRY_DELAYS,
         headers: { Authorization: `Bearer ${token()}` },
-        metadata: { filename: row.path },
+        // With its SHA-256 the server refuses to complete a file that arrived otherwise.
+        metadata: sha256 ? { filename: row.path, sha256 } : { filename: row.path },
         removeFingerprintOnSuccess: true,
         // The path inside the capture tells two frames of one size and date apart.
         fingerprint: (file) => Promise.resolve(["flyscan", endpoint, row.path, file.size, file.lastModified].join("|")),
@@ -201,6 +208,14 @@ export function showUpload(view) {
         upload.start();
       });
     });
+  }
+
+  /** The file's SHA-256 (hex), or null where WebCrypto is missing (a page not served over
+   * HTTPS or from localhost) or the file is too big to hash in memory. */
+  async function sha256Hex(file) {
+    if (!globalThis.crypto?.subtle || file.size > MAX_HASHED_BYTES) return null;
+    const digest = new Uint8Array(await crypto.subtle.digest("SHA-256", await file.arrayBuffer()));
+    return [...digest].map((b) => b.toString(16).padStart(2, "0")).join("");
   }
 
   /** Waits until an archive is unpacked and the capture validated (valid or invalid). */

@@ -1,4 +1,4 @@
-// The 3D viewer (#/view/<job id>): a job's raw, rectified or merged cloud drawn with WebGL
+// The 3D viewer (#/view/<job id>): a job's raw, rectified, merged or evaluated cloud drawn with WebGL
 // from its level-of-detail files (`viewer/<cloud>.lod.json`, the index, and `.lod.bin`, the
 // nodes; pipeline/src/lod). The index is read once; then the nodes the camera sees are
 // fetched by HTTP Range, coarse to fine by their size on screen, within a point budget, so a
@@ -17,12 +17,13 @@ const CLOUDS = [
   ["rectified", "Rectified"],
   ["raw", "Raw"],
   ["merged", "Merged"],
+  ["evaluated", "Evaluated"],
 ];
 const MODES = [
   ["rgb", "RGB", "this cloud has no colour"],
   ["intensity", "Intensity", "this cloud has no intensity"],
   ["time", "Time", "this cloud has no point times"],
-  ["error", "Error", "no per-point error: only an evaluation against a truth has one"],
+  ["error", "Error", "no per-point error: only an evaluation's cloud has one"],
 ];
 const MODE_CODE = { rgb: 0, intensity: 1, time: 2, error: 3 };
 const INDEX = /^viewer\/([a-z0-9_-]+)\.lod\.json$/;
@@ -56,7 +57,7 @@ export async function addViewerLink(container, job) {
         el("h2", {}, "3D view"),
         el("a", { class: "button", href: `#/view/${job.id}`, id: "view-3d" }, "View in 3D"),
         " ",
-        el("span", { class: "muted" }, "the cloud in the browser, raw and rectified"),
+        el("span", { class: "muted" }, "the cloud in the browser"),
       ),
     );
   } catch {
@@ -476,7 +477,10 @@ export function showViewer(view, jobId) {
       const [t0, t1] = a.time_s;
       facts.push(`time ${(t0 + (entry.arrays.time[i] / 65535) * (t1 - t0)).toFixed(3)} s`);
     }
-    if (entry.arrays.error) facts.push(`error ${((entry.arrays.error[i] / 65535) * a.error_m[1]).toFixed(3)} m`);
+    if (entry.arrays.error) {
+      const [e0, e1] = a.error_m;
+      facts.push(`error ${(e0 + (entry.arrays.error[i] / 65535) * (e1 - e0)).toFixed(3)} m`);
+    }
     if (entry.arrays.rgb) facts.push(`RGB ${entry.arrays.rgb[3 * i]}, ${entry.arrays.rgb[3 * i + 1]}, ${entry.arrays.rgb[3 * i + 2]}`);
     pickOut.textContent = `Point in the ${cloud.name} cloud: ${facts.join(" · ")}`;
     pickOut.dataset.picked = JSON.stringify(world);
@@ -558,7 +562,9 @@ export function showViewer(view, jobId) {
       mode === "time" && a?.time_s
         ? `Time: blue ${a.time_s[0].toFixed(2)} s → red ${a.time_s[1].toFixed(2)} s`
         : mode === "error" && a?.error_m
-          ? `Error: blue 0 m → red ${a.error_m[1].toFixed(3)} m`
+          ? a.error_m[0] < 0
+            ? `Signed distance: blue ${a.error_m[0].toFixed(3)} m (behind) → red ${a.error_m[1].toFixed(3)} m (in front)`
+            : `Error: blue 0 m → red ${a.error_m[1].toFixed(3)} m`
           : mode === "intensity"
             ? "Intensity: dark low → bright high"
             : "";
@@ -585,7 +591,7 @@ export function showViewer(view, jobId) {
       const clouds = viewerClouds(list.artifacts);
       if (clouds.size === 0) {
         status.dataset.state = "failed";
-        status.textContent = "This job has no cloud to view (only rectify, align and survey jobs publish one).";
+        status.textContent = "This job has no cloud to view (only rectify, align, evaluate and survey jobs publish one).";
         return;
       }
       for (const [key, label] of CLOUDS) {

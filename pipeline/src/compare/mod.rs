@@ -318,8 +318,9 @@ pub fn compare_to_reference(
     (comparison, distances)
 }
 
-/// Indices of an evenly spread sample of at most `max` of `n` (all of them for 0).
-fn sample_indices(n: usize, max: usize) -> Vec<usize> {
+/// Indices of an evenly spread sample of at most `max` of `n` (all of them for 0): the points
+/// of a cloud that [`compare_to_reference`] measures, in its [`SeriesDistances`]' order.
+pub(crate) fn sample_indices(n: usize, max: usize) -> Vec<usize> {
     let step = if max == 0 { 1 } else { n.div_ceil(max).max(1) };
     (0..n).step_by(step).collect()
 }

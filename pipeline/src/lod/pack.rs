@@ -6,7 +6,8 @@
 //! every `u8` one, so each starts at an even offset):
 //! - positions: `u16 × 3` per point, relative to the node's cube (`min + q / 65535 · size`);
 //! - time (when the cloud has it): `u16`, over the index's `time_s` span;
-//! - error (when given): `u16`, over `0..=error_m` of the index;
+//! - error (when given): `u16`, over the index's `error_m` span (from 0 for lengths, from
+//!   below 0 for signed distances);
 //! - intensity (when the cloud has it): `u8`, `0..=255` for `0..=1`;
 //! - colour (when the cloud has it): `u8 × 3` per point, RGB.
 
@@ -33,7 +34,9 @@ pub struct LodAttributes {
     pub intensity: bool,
     /// The times' span, seconds (absent: no time).
     pub time_s: Option<[f64; 2]>,
-    /// The per-point error's span, metres, from 0 (absent: no error).
+    /// The per-point error's span, metres: from 0 to the largest for lengths (an error against
+    /// the truth), from the lowest (below 0) for signed distances (to a reference's surface);
+    /// absent: no error.
     pub error_m: Option<[f64; 2]>,
 }
 
@@ -141,7 +144,7 @@ pub fn pack(
                 format!("{} errors for {} points", e.len(), scan.len()),
             ));
         }
-        if let Some(i) = e.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+        if let Some(i) = e.iter().position(|v| !v.is_finite()) {
             return Err(Error::input(
                 "error",
                 format!("point {i} has an error of {} m", e[i]),
@@ -153,7 +156,10 @@ pub fn pack(
         rgb: scan.color.is_some(),
         intensity: scan.intensity.is_some(),
         time_s: scan.time_s.as_ref().map(|t| span_of(t.iter().copied())),
-        error_m: error_m.map(|e| [0.0, span_of(e.iter().map(|&v| f64::from(v)))[1]]),
+        error_m: error_m.map(|e| {
+            let [lo, hi] = span_of(e.iter().map(|&v| f64::from(v)));
+            [lo.min(0.0), hi.max(0.0)]
+        }),
     };
     let (bounds_min, bounds_max) = bounds(&scan.points);
     let has_children: std::collections::HashSet<NodeKey> =
@@ -234,9 +240,9 @@ fn encode_node(
             out.extend_from_slice(&q16(times[i as usize], lo, hi - lo).to_le_bytes());
         }
     }
-    if let (Some(errors), Some([_, hi])) = (error_m, attributes.error_m) {
+    if let (Some(errors), Some([lo, hi])) = (error_m, attributes.error_m) {
         for &i in indices {
-            out.extend_from_slice(&q16(f64::from(errors[i as usize]), 0.0, hi).to_le_bytes());
+            out.extend_from_slice(&q16(f64::from(errors[i as usize]), lo, hi - lo).to_le_bytes());
         }
     }
     if let Some(intensity) = &scan.intensity {
@@ -287,8 +293,10 @@ pub fn decode_node(index: &LodIndex, node: &LodNodeEntry, bytes: &[u8]) -> Resul
             .collect();
         at += n;
     }
-    if let Some([_, hi]) = a.error_m {
-        record.error_m = (0..n).map(|i| u16_at(at + i) / Q16 * hi).collect();
+    if let Some([lo, hi]) = a.error_m {
+        record.error_m = (0..n)
+            .map(|i| lo + u16_at(at + i) / Q16 * (hi - lo))
+            .collect();
         at += n;
     }
     let mut byte = 2 * at;
@@ -351,7 +359,9 @@ mod tests {
             all in any::<bool>(),
         ) {
             let scan = scan_of(points, all);
-            let errors: Vec<f32> = (0..scan.len()).map(|i| (i % 10) as f32 * 0.01).collect();
+            // Signed (distances to a reference's surface) for some clouds, lengths for others.
+            let below = if scan.len() % 2 == 0 { 0.03 } else { 0.0 };
+            let errors: Vec<f32> = (0..scan.len()).map(|i| (i % 10) as f32 * 0.01 - below).collect();
             let config = LodConfig { cells_per_side: 4, leaf_points: 16, max_depth: 5 };
             let (index, data) = pack(&scan, all.then_some(&errors[..]), &config, "c").unwrap();
             let tree = build(&scan.points, &config).unwrap();
@@ -409,12 +419,22 @@ mod tests {
     }
 
     #[test]
+    fn an_error_span_starts_at_zero_for_lengths_and_below_it_for_signed_distances() {
+        let scan = scan_of(vec![[0.0; 3], [1.0; 3], [2.0; 3]], false);
+        let config = LodConfig::default();
+        let lengths = pack(&scan, Some(&[0.5, 0.25, 1.0]), &config, "x").unwrap().0;
+        assert_eq!(lengths.attributes.error_m, Some([0.0, 1.0]));
+        let signed = pack(&scan, Some(&[-0.5, 0.25, 1.0]), &config, "x").unwrap().0;
+        assert_eq!(signed.attributes.error_m, Some([-0.5, 1.0]));
+    }
+
+    #[test]
     fn mismatched_or_bad_errors_are_refused() {
         let scan = scan_of(vec![[0.0; 3], [1.0; 3]], false);
         let config = LodConfig::default();
         assert!(pack(&scan, Some(&[0.1]), &config, "x").is_err());
         assert!(pack(&scan, Some(&[0.1, f32::NAN]), &config, "x").is_err());
-        assert!(pack(&scan, Some(&[0.1, -1.0]), &config, "x").is_err());
+        assert!(pack(&scan, Some(&[0.1, f32::INFINITY]), &config, "x").is_err());
         let (index, data) = pack(&scan, None, &config, "x").unwrap();
         let node = &index.nodes[0];
         assert!(decode_node(&index, node, &data[1..]).is_err());

@@ -6,8 +6,10 @@
 //! "reference"?: "<static capture>", "max_points"?: n}`. The capture's `truth/` is used when
 //! it has one; without it the reference is required. Stage `evaluate` downloads the results,
 //! the capture and the reference and writes metrics.json, the histograms, the distance
-//! pictures and evaluation.html; stage `publish` makes those artifacts (the rectify job's own
-//! files stay with that job). A registration onto the reference that is not trusted fails the
+//! pictures, evaluation.html and the 3D viewer's files of the method's evaluated points with
+//! each one's error (`viewer/evaluated.lod.*`: against the truth where the capture has one,
+//! else the signed distance to the reference's surface); stage `publish` makes those
+//! artifacts (the rectify job's own files stay with that job). A registration onto the reference that is not trusted fails the
 //! job with code `reference_not_trusted` and the reason.
 
 use crate::kinds;
@@ -17,6 +19,11 @@ use flyscan_api::{EvaluateParams, JobParams};
 use flyscan_pipeline::eval_run::{EvalRequest, evaluate_and_plot};
 use flyscan_store::{CaptureId, JobId};
 use std::path::PathBuf;
+
+/// The viewer's cloud of an evaluation (`viewer/evaluated.lod.*`): the method's evaluated
+/// points, each with its error (against the truth where the capture has one, else its signed
+/// distance to the reference's surface).
+pub const EVALUATED_CLOUD: &str = "evaluated";
 
 /// The `evaluate` kind.
 #[derive(Debug, Clone, Copy)]
@@ -105,9 +112,18 @@ async fn run(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             if let Some(why) = e.metrics.reference_refusal() {
                 return Err(JobFailure::permanent("reference_not_trusted", why));
             }
+            let mut files = e.files;
+            if let Some(p) = &e.point_errors {
+                files.extend(kinds::write_view(
+                    &out,
+                    EVALUATED_CLOUD,
+                    &p.cloud,
+                    Some(&p.error_m),
+                )?);
+            }
             Ok(Done {
                 metrics: serde_json::to_value(&e.metrics)?,
-                files: e.files,
+                files,
             })
         })
         .await??;

@@ -400,14 +400,30 @@ pub(crate) fn write_views(
     out: &Path,
     clouds: &[(&str, &flyscan_pipeline::scan::Scan)],
 ) -> Result<(), JobFailure> {
-    let config = flyscan_pipeline::lod::LodConfig::default();
     for (stem, scan) in clouds {
-        if scan.is_empty() {
-            continue;
-        }
-        flyscan_pipeline::lod::write_lod_files(&out.join(VIEWER_DIR), stem, scan, None, &config)?;
+        write_view(out, stem, scan, None)?;
     }
     Ok(())
+}
+
+/// Writes the viewer's files of one cloud, with each point's error (metres) when given, into
+/// `out/viewer/`, and returns their names relative to `out` (none for an empty cloud).
+pub(crate) fn write_view(
+    out: &Path,
+    stem: &str,
+    scan: &flyscan_pipeline::scan::Scan,
+    error_m: Option<&[f32]>,
+) -> Result<Vec<String>, JobFailure> {
+    if scan.is_empty() {
+        return Ok(Vec::new());
+    }
+    let config = flyscan_pipeline::lod::LodConfig::default();
+    let index =
+        flyscan_pipeline::lod::write_lod_files(&out.join(VIEWER_DIR), stem, scan, error_m, &config)?;
+    Ok(vec![
+        format!("{VIEWER_DIR}/{stem}.lod.json"),
+        format!("{VIEWER_DIR}/{}", index.data),
+    ])
 }
 
 /// A stage's checkpoint read back as JSON.
