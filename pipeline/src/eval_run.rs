@@ -268,20 +268,21 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
     let mut point_errors = None;
     if let Some(truth) = &truth {
         let mut series = Vec::new();
-        let mut score = |name: &str, t: &Trajectory| -> Result<(TrajectoryMetrics, Vec<PointError>)> {
-            let (m, points) = evaluate_trajectory_points(
-                &capture.scan,
-                t,
-                &extrinsic,
-                truth,
-                request.max_points,
-            )?;
-            if plot {
-                let errors = points.iter().map(|p| p.error_m).collect();
-                series.push((name.to_string(), subsample(errors)));
-            }
-            Ok((m, points))
-        };
+        let mut score =
+            |name: &str, t: &Trajectory| -> Result<(TrajectoryMetrics, Vec<PointError>)> {
+                let (m, points) = evaluate_trajectory_points(
+                    &capture.scan,
+                    t,
+                    &extrinsic,
+                    truth,
+                    request.max_points,
+                )?;
+                if plot {
+                    let errors = points.iter().map(|p| p.error_m).collect();
+                    series.push((name.to_string(), subsample(errors)));
+                }
+                Ok((m, points))
+            };
         let (m, points) = score("method", &estimated)?;
         method = Some(m);
         point_errors = Some(PointErrors::against_truth(&capture.scan, &points));
@@ -328,11 +329,8 @@ fn evaluate(request: &EvalRequest<'_>, plot: bool) -> Result<Evaluation> {
                 } else {
                     config.compare.max_points
                 };
-                point_errors = PointErrors::against_reference(
-                    &distances,
-                    method_cloud.as_ref(),
-                    max_points,
-                );
+                point_errors =
+                    PointErrors::against_reference(&distances, method_cloud.as_ref(), max_points);
             }
             if plot {
                 let (figure, written) = plot_reference(out_dir, &comparison, &distances)?;

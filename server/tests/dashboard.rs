@@ -353,7 +353,10 @@ async fn a_code_asked_of_one_server_is_traded_once_at_any(db: Db) {
         1,
         "exactly one trade wins: {statuses:?}"
     );
-    assert!(statuses.iter().all(|&s| s == 200 || s == 404), "{statuses:?}");
+    assert!(
+        statuses.iter().all(|&s| s == 200 || s == 404),
+        "{statuses:?}"
+    );
 
     // Expiry by the clock of the store that trades it: eleven minutes on at the second server.
     let code = viewer.sign_in_code().await.unwrap().code;

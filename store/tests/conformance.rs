@@ -334,7 +334,11 @@ async fn job_list_filters_by_capture_and_creation_time_in_the_database(db: TestD
         .await
         .unwrap();
     assert_eq!(
-        window.items.iter().map(|j| j.created_at).collect::<Vec<_>>(),
+        window
+            .items
+            .iter()
+            .map(|j| j.created_at)
+            .collect::<Vec<_>>(),
         times[4..8].iter().rev().copied().collect::<Vec<_>>()
     );
     // Both at once: capture a within the window holds jobs 5 and 7.
@@ -1780,7 +1784,10 @@ async fn signin_codes_are_traded_once_by_any_store_on_the_database_and_expire(db
         .signin_code_issue(&token.secret, lifetime)
         .await
         .unwrap();
-    assert_eq!(issued.expires_at, db.clock.now() + chrono::Duration::minutes(10));
+    assert_eq!(
+        issued.expires_at,
+        db.clock.now() + chrono::Duration::minutes(10)
+    );
     assert_eq!(
         other.signin_code_redeem(&issued.code).await.unwrap(),
         token.secret
@@ -1797,9 +1804,15 @@ async fn signin_codes_are_traded_once_by_any_store_on_the_database_and_expire(db
         .unwrap();
     let mut tasks = Vec::new();
     for i in 0..16 {
-        let store = if i % 2 == 0 { db.store.clone() } else { other.clone() };
+        let store = if i % 2 == 0 {
+            db.store.clone()
+        } else {
+            other.clone()
+        };
         let code = issued.code.clone();
-        tasks.push(tokio::spawn(async move { store.signin_code_redeem(&code).await }));
+        tasks.push(tokio::spawn(async move {
+            store.signin_code_redeem(&code).await
+        }));
     }
     let mut won = 0;
     for t in tasks {

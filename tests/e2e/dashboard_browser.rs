@@ -422,7 +422,10 @@ async fn evaluate_against_the_ground(
             flyscan_api::CaptureState::Invalid => panic!("the ground capture is invalid: {c:?}"),
             _ => {}
         }
-        assert!(Instant::now() < deadline, "the ground capture was not validated");
+        assert!(
+            Instant::now() < deadline,
+            "the ground capture was not validated"
+        );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     let job = api
@@ -450,7 +453,10 @@ async fn evaluate_against_the_ground(
             }
             _ => {}
         }
-        assert!(Instant::now() < deadline, "the evaluation did not end in time");
+        assert!(
+            Instant::now() < deadline,
+            "the evaluation did not end in time"
+        );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     let evaluated_s = started.elapsed().as_secs_f64();
@@ -496,7 +502,9 @@ async fn evaluate_against_the_ground(
     )
     .await;
     assert!(
-        facts.as_str().is_some_and(|f| f.contains("Overlap") && f.contains("mm")),
+        facts
+            .as_str()
+            .is_some_and(|f| f.contains("Overlap") && f.contains("mm")),
         "{facts}"
     );
     wait_for(
@@ -553,7 +561,10 @@ async fn evaluate_against_the_ground(
     .await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let after = eval(client, CANVAS_PIXELS).await;
-    assert!(after[0].as_f64().unwrap_or(0.0) > 0.01, "error colours: {after}");
+    assert!(
+        after[0].as_f64().unwrap_or(0.0) > 0.01,
+        "error colours: {after}"
+    );
     let colour_moved: f64 = (0..3)
         .map(|k| (before[1][k].as_f64().unwrap_or(0.0) - after[1][k].as_f64().unwrap_or(0.0)).abs())
         .sum();

@@ -6,8 +6,8 @@
 //! every `u8` one, so each starts at an even offset):
 //! - positions: `u16 × 3` per point, relative to the node's cube (`min + q / 65535 · size`);
 //! - time (when the cloud has it): `u16`, over the index's `time_s` span;
-//! - error (when given): `u16`, over the index's `error_m` span (from 0 for lengths, from
-//!   below 0 for signed distances);
+//! - error (when given): `u16`, over the index's `error_m` span (from 0 for lengths,
+//!   symmetric about 0 for signed distances);
 //! - intensity (when the cloud has it): `u8`, `0..=255` for `0..=1`;
 //! - colour (when the cloud has it): `u8 × 3` per point, RGB.
 
@@ -35,8 +35,8 @@ pub struct LodAttributes {
     /// The times' span, seconds (absent: no time).
     pub time_s: Option<[f64; 2]>,
     /// The per-point error's span, metres: from 0 to the largest for lengths (an error against
-    /// the truth), from the lowest (below 0) for signed distances (to a reference's surface);
-    /// absent: no error.
+    /// the truth), from −m to m for signed distances (to a reference's surface: 0 in the
+    /// middle); absent: no error.
     pub error_m: Option<[f64; 2]>,
 }
 
@@ -158,7 +158,13 @@ pub fn pack(
         time_s: scan.time_s.as_ref().map(|t| span_of(t.iter().copied())),
         error_m: error_m.map(|e| {
             let [lo, hi] = span_of(e.iter().map(|&v| f64::from(v)));
-            [lo.min(0.0), hi.max(0.0)]
+            if lo < 0.0 {
+                // Signed: symmetric, so that 0 is the middle of a viewer's colour ramp.
+                let m = hi.max(-lo);
+                [-m, m]
+            } else {
+                [0.0, hi]
+            }
         }),
     };
     let (bounds_min, bounds_max) = bounds(&scan.points);
@@ -360,7 +366,7 @@ mod tests {
         ) {
             let scan = scan_of(points, all);
             // Signed (distances to a reference's surface) for some clouds, lengths for others.
-            let below = if scan.len() % 2 == 0 { 0.03 } else { 0.0 };
+            let below = if scan.len().is_multiple_of(2) { 0.03 } else { 0.0 };
             let errors: Vec<f32> = (0..scan.len()).map(|i| (i % 10) as f32 * 0.01 - below).collect();
             let config = LodConfig { cells_per_side: 4, leaf_points: 16, max_depth: 5 };
             let (index, data) = pack(&scan, all.then_some(&errors[..]), &config, "c").unwrap();
@@ -419,13 +425,17 @@ mod tests {
     }
 
     #[test]
-    fn an_error_span_starts_at_zero_for_lengths_and_below_it_for_signed_distances() {
+    fn an_error_span_starts_at_zero_for_lengths_and_is_symmetric_for_signed_distances() {
         let scan = scan_of(vec![[0.0; 3], [1.0; 3], [2.0; 3]], false);
         let config = LodConfig::default();
-        let lengths = pack(&scan, Some(&[0.5, 0.25, 1.0]), &config, "x").unwrap().0;
+        let lengths = pack(&scan, Some(&[0.5, 0.25, 1.0]), &config, "x")
+            .unwrap()
+            .0;
         assert_eq!(lengths.attributes.error_m, Some([0.0, 1.0]));
-        let signed = pack(&scan, Some(&[-0.5, 0.25, 1.0]), &config, "x").unwrap().0;
-        assert_eq!(signed.attributes.error_m, Some([-0.5, 1.0]));
+        let signed = pack(&scan, Some(&[-0.5, 0.25, 1.0]), &config, "x")
+            .unwrap()
+            .0;
+        assert_eq!(signed.attributes.error_m, Some([-1.0, 1.0]));
     }
 
     #[test]

@@ -6,9 +6,9 @@
 
 use std::time::Duration;
 
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
-use axum::Json;
 use flyscan_api::{Problem, SignInCode, SignInToken};
 use flyscan_store::StoreError;
 use utoipa_axum::{router::OpenApiRouter, routes};
@@ -74,7 +74,11 @@ pub async fn redeem_code(
         StoreError::NotFound { .. } => ApiError::NotFound(UNKNOWN_CODE.into()),
         other => other.into(),
     };
-    let token = state.store.signin_code_redeem(&code).await.map_err(unknown)?;
+    let token = state
+        .store
+        .signin_code_redeem(&code)
+        .await
+        .map_err(unknown)?;
     // A token revoked since the code was issued signs nobody in.
     state
         .store

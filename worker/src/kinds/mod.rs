@@ -418,8 +418,13 @@ pub(crate) fn write_view(
         return Ok(Vec::new());
     }
     let config = flyscan_pipeline::lod::LodConfig::default();
-    let index =
-        flyscan_pipeline::lod::write_lod_files(&out.join(VIEWER_DIR), stem, scan, error_m, &config)?;
+    let index = flyscan_pipeline::lod::write_lod_files(
+        &out.join(VIEWER_DIR),
+        stem,
+        scan,
+        error_m,
+        &config,
+    )?;
     Ok(vec![
         format!("{VIEWER_DIR}/{stem}.lod.json"),
         format!("{VIEWER_DIR}/{}", index.data),
