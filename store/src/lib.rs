@@ -9,6 +9,7 @@ pub mod error;
 pub mod notify;
 pub mod purge;
 pub mod schema;
+mod signin;
 pub mod sql;
 pub mod store;
 pub mod types;

@@ -1,11 +1,12 @@
 //! Maintenance of the queue and the uploads: requeue jobs whose worker vanished (lease
-//! rescue), delete uploads that stopped before completing (tus expiration), and apply the
-//! retention policy (finished jobs' per-attempt objects, completed uploads no capture uses,
-//! and, when configured, whole finished jobs), and retry object deletes that failed (or that
-//! a process died before doing) until the objects are gone. Each is a `*_once` pass that returns counts
-//! (tests call it directly, [`Maintenance::run_once`] runs them all) inside a thin loop; time
-//! is the store's clock, so tests move it. Running it in several processes at once is safe:
-//! every change is a conditional update, and deletes of objects are idempotent.
+//! rescue); delete uploads that stopped before completing (tus expiration) and sign-in codes
+//! nobody used in time; apply the retention policy (finished jobs' per-attempt objects,
+//! completed uploads no capture uses, and, when configured, whole finished jobs); and retry
+//! object deletes that failed (or that a process died before doing) until the objects are
+//! gone. Each is a `*_once` pass that returns counts (tests call it directly,
+//! [`Maintenance::run_once`] runs them all) inside a thin loop; time is the store's clock, so
+//! tests move it. Running it in several processes at once is safe: every change is a
+//! conditional update, and deletes of objects are idempotent.
 
 use flyscan_store::purge;
 use flyscan_store::{Backoff, BlobStore, JobRescue, RescueCounts, Store, StoreError};
@@ -89,6 +90,8 @@ pub struct DeleteRetryCounts {
 pub struct MaintenanceCounts {
     pub rescued: RescueCounts,
     pub expired: ExpiryCounts,
+    /// Sign-in codes deleted unused after their expiry.
+    pub signin_codes_expired: u64,
     pub retention: RetentionCounts,
     pub deletes: DeleteRetryCounts,
 }
@@ -165,6 +168,19 @@ impl Maintenance {
             tracing::info!(?counts, "expired stale uploads");
         }
         Ok(counts)
+    }
+
+    /// Deletes sign-in codes past their expiry (by the store's clock), at most the expiry
+    /// limit per pass.
+    pub async fn expire_signin_codes_once(&self) -> Result<u64, StoreError> {
+        let n = self
+            .store
+            .signin_code_sweep(self.config.expiry_limit)
+            .await?;
+        if n > 0 {
+            tracing::info!(codes = n, "deleted expired sign-in codes");
+        }
+        Ok(n)
     }
 
     /// One pass of the retention policy, by the store's clock.
@@ -250,11 +266,13 @@ impl Maintenance {
         Ok(counts)
     }
 
-    /// Every pass once: lease rescue, upload expiry, retention, recorded deletes.
+    /// Every pass once: lease rescue, upload and sign-in code expiry, retention, recorded
+    /// deletes.
     pub async fn run_once(&self) -> Result<MaintenanceCounts, StoreError> {
         Ok(MaintenanceCounts {
             rescued: self.rescue_once().await?,
             expired: self.expire_uploads_once().await?,
+            signin_codes_expired: self.expire_signin_codes_once().await?,
             retention: self.retention_once().await?,
             deletes: self.retry_deletes_once().await?,
         })
@@ -281,6 +299,9 @@ impl Maintenance {
                     }
                     if let Err(e) = self.retry_deletes_once().await {
                         tracing::warn!(error = %e, "retrying object deletes failed");
+                    }
+                    if let Err(e) = self.expire_signin_codes_once().await {
+                        tracing::warn!(error = %e, "sign-in code expiry failed");
                     }
                 }
                 _ = retention.tick() => {
