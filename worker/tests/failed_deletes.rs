@@ -3,12 +3,13 @@
 //! store whose deletes fail on demand, on SQLite and PostgreSQL.
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use bytes::Bytes;
 use flyscan_store::testkit::{BlobBackend, DbBackend, test_blob, test_db};
 use flyscan_store::*;
 use flyscan_worker::*;
 use serde_json::json;
-use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -26,15 +27,6 @@ async fn postgres() {
 }
 
 const HOUR: Duration = Duration::from_secs(3600);
-
-async fn keys(blob: &BlobStore) -> Vec<String> {
-    blob.list("")
-        .await
-        .unwrap()
-        .into_iter()
-        .map(|o| o.key)
-        .collect()
-}
 
 /// A finished job of kind `kind` with one artifact object.
 async fn finished_job(store: &Arc<dyn Store>, blob: &BlobStore, p: ProjectId, kind: &str) -> Job {
@@ -94,37 +86,7 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
         .unwrap();
     let key = "uploads/u1/data".to_string();
     blob.put(&key, Bytes::from_static(b"abc")).await.unwrap();
-    let upload = store
-        .upload_create(UploadCreate {
-            project_id: p,
-            length: 3,
-            metadata: BTreeMap::new(),
-            object_key: key.clone(),
-            multipart_id: None,
-            capture_id: Some(capture.id),
-            file_path: None,
-            expires_at: store.now() + chrono::Duration::hours(24),
-        })
-        .await
-        .unwrap();
-    store
-        .upload_append_progress(UploadAppend {
-            id: upload.id,
-            expected_offset: 0,
-            new_offset: 3,
-            part: None,
-            checksum_state: None,
-            expires_at: store.now() + chrono::Duration::hours(24),
-        })
-        .await
-        .unwrap();
-    store
-        .upload_complete(UploadComplete {
-            id: upload.id,
-            sha256: "ab".repeat(32),
-        })
-        .await
-        .unwrap();
+    common::completed_upload(&store, p, &key, Some(capture.id)).await;
     store
         .capture_file_add(CaptureFileAdd {
             capture_id: capture.id,
@@ -139,7 +101,7 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
     // deletes the objects.
     let aged = finished_job(&store, &blob, p, "aged").await;
     let orphaned = finished_job(&store, &blob, p, "orphaned").await;
-    let before = keys(&blob).await;
+    let before = common::keys(&blob).await;
     assert_eq!(before.len(), 3, "{before:?}");
 
     // The capture's delete fails: the record is gone, the failure recorded.
@@ -160,7 +122,7 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
         store.job_delete(orphaned.id, Some(p)).await.unwrap(),
         vec![orphaned.id]
     );
-    assert_eq!(keys(&blob).await, before);
+    assert_eq!(common::keys(&blob).await, before);
 
     let maintenance = Maintenance::new(
         store.clone(),
@@ -191,7 +153,7 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
         store.job_get(aged.id, None).await,
         Err(StoreError::NotFound { .. })
     ));
-    assert_eq!(keys(&blob).await, before);
+    assert_eq!(common::keys(&blob).await, before);
     let pending = store.object_deletes_pending(100).await.unwrap();
     let targets: Vec<_> = pending.iter().map(|d| d.target.clone()).collect();
     for expected in [
@@ -212,7 +174,11 @@ async fn failed_deletes_are_retried_until_the_objects_go(backend: DbBackend, nam
     let counts = maintenance.run_once().await.unwrap();
     assert_eq!(counts.deletes.tried, pending.len() as u64, "{counts:?}");
     assert_eq!(counts.deletes.done, counts.deletes.tried, "{counts:?}");
-    assert!(keys(&blob).await.is_empty(), "{:?}", keys(&blob).await);
+    assert!(
+        common::keys(&blob).await.is_empty(),
+        "{:?}",
+        common::keys(&blob).await
+    );
     assert!(store.object_deletes_pending(100).await.unwrap().is_empty());
     // And nothing is left to do.
     db.clock.advance(2 * HOUR);

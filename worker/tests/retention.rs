@@ -4,12 +4,13 @@
 //! objects are really removed. On SQLite and PostgreSQL, over a local folder and S3 (moto).
 #![allow(clippy::unwrap_used)]
 
+mod common;
+
 use bytes::Bytes;
 use flyscan_store::testkit::{BlobBackend, test_blob, test_db};
 use flyscan_store::*;
 use flyscan_worker::*;
 use serde_json::json;
-use std::collections::BTreeMap;
 use std::time::Duration;
 
 macro_rules! matrix {
@@ -31,15 +32,6 @@ matrix! {
 }
 
 const HOUR: Duration = Duration::from_secs(3600);
-
-async fn keys(blob: &BlobStore) -> Vec<String> {
-    blob.list("")
-        .await
-        .unwrap()
-        .into_iter()
-        .map(|o| o.key)
-        .collect()
-}
 
 async fn retention_removes_what_has_aged(db: DbBackend, blob: BlobBackend, name: &str) {
     let Some(db) = test_db(db, name).await else {
@@ -103,37 +95,7 @@ async fn retention_removes_what_has_aged(db: DbBackend, blob: BlobBackend, name:
     blob.put("uploads/u1/tail-0", Bytes::from_static(b"a"))
         .await
         .unwrap();
-    let upload = store
-        .upload_create(UploadCreate {
-            project_id: project.id,
-            length: 3,
-            metadata: BTreeMap::new(),
-            object_key: upload_key.clone(),
-            multipart_id: None,
-            capture_id: None,
-            file_path: None,
-            expires_at: store.now() + chrono::Duration::hours(24),
-        })
-        .await
-        .unwrap();
-    store
-        .upload_append_progress(UploadAppend {
-            id: upload.id,
-            expected_offset: 0,
-            new_offset: 3,
-            part: None,
-            checksum_state: None,
-            expires_at: store.now() + chrono::Duration::hours(24),
-        })
-        .await
-        .unwrap();
-    store
-        .upload_complete(UploadComplete {
-            id: upload.id,
-            sha256: "ab".repeat(32),
-        })
-        .await
-        .unwrap();
+    let upload = common::completed_upload(&store, project.id, &upload_key, None).await;
 
     let maintenance = Maintenance::new(
         store.clone(),
@@ -148,12 +110,12 @@ async fn retention_removes_what_has_aged(db: DbBackend, blob: BlobBackend, name:
             ..MaintenanceConfig::default()
         },
     );
-    let all = keys(&blob).await;
+    let all = common::keys(&blob).await;
     assert_eq!(all.len(), 5, "{all:?}");
     // Young: nothing goes.
     let counts = maintenance.run_once().await.unwrap();
     assert_eq!(counts.retention, RetentionCounts::default());
-    assert_eq!(keys(&blob).await, all);
+    assert_eq!(common::keys(&blob).await, all);
 
     db.clock.advance(2 * HOUR);
     let counts = maintenance.run_once().await.unwrap();
@@ -167,7 +129,7 @@ async fn retention_removes_what_has_aged(db: DbBackend, blob: BlobBackend, name:
             delete_errors: 0,
         }
     );
-    assert_eq!(keys(&blob).await, vec![artifact.clone()]);
+    assert_eq!(common::keys(&blob).await, vec![artifact.clone()]);
     assert!(store.upload_get(upload.id, None).await.is_err());
     let swept = store.job_get(job.id, None).await.unwrap();
     assert_eq!(swept.state, JobState::Succeeded);
@@ -182,7 +144,7 @@ async fn retention_removes_what_has_aged(db: DbBackend, blob: BlobBackend, name:
     db.clock.advance(48 * HOUR);
     let counts = maintenance.run_once().await.unwrap();
     assert_eq!(counts.retention.jobs_deleted, 1, "{counts:?}");
-    assert!(keys(&blob).await.is_empty());
+    assert!(common::keys(&blob).await.is_empty());
     assert!(matches!(
         store.job_get(job.id, None).await,
         Err(StoreError::NotFound { .. })
