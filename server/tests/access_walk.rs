@@ -139,25 +139,9 @@ async fn token(app: &TestApp, role: Role) -> (String, String) {
 
 async fn fixture(app: &TestApp) -> Fixture {
     let admin = app.admin();
-    let complete = admin.create_upload(3, None, None).await.unwrap();
-    admin
-        .upload_chunk(complete, 0, bytes::Bytes::from_static(b"ply"))
-        .await
-        .unwrap();
+    let (complete, capture) = common::static_capture(&admin, "walk").await;
     let active = admin.create_upload(10, None, None).await.unwrap();
     let disposable = admin.create_upload(10, None, None).await.unwrap();
-    let capture = admin
-        .create_capture(&flyscan_api::CaptureCreate {
-            name: "walk".into(),
-            kind: flyscan_api::CaptureKind::Static,
-            files: vec![flyscan_api::CaptureFileRef {
-                path: "scan.ply".into(),
-                upload_id: complete,
-            }],
-            archive: None,
-        })
-        .await
-        .unwrap();
     // A job with an artifact, made as a worker would.
     let job = admin
         .create_job(
@@ -200,23 +184,7 @@ async fn fixture(app: &TestApp) -> Fixture {
         .await
         .unwrap();
     // What the deletes delete: a capture of its own upload, and a finished job.
-    let disposable_upload = admin.create_upload(3, None, None).await.unwrap();
-    admin
-        .upload_chunk(disposable_upload, 0, bytes::Bytes::from_static(b"ply"))
-        .await
-        .unwrap();
-    let capture_disposable = admin
-        .create_capture(&flyscan_api::CaptureCreate {
-            name: "walk-disposable".into(),
-            kind: flyscan_api::CaptureKind::Static,
-            files: vec![flyscan_api::CaptureFileRef {
-                path: "scan.ply".into(),
-                upload_id: disposable_upload,
-            }],
-            archive: None,
-        })
-        .await
-        .unwrap();
+    let (_, capture_disposable) = common::static_capture(&admin, "walk-disposable").await;
     let job_disposable = admin
         .create_job(
             &flyscan_api::JobCreate {

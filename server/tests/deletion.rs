@@ -37,23 +37,7 @@ async fn captures_and_jobs_are_deleted_with_their_objects(db: Db) {
     let uploader = app.client_with(Role::Uploader).await;
     let (_, other) = app.other_project().await;
 
-    let upload = admin.create_upload(3, None, None).await.unwrap();
-    admin
-        .upload_chunk(upload, 0, bytes::Bytes::from_static(b"ply"))
-        .await
-        .unwrap();
-    let capture = admin
-        .create_capture(&flyscan_api::CaptureCreate {
-            name: "to-delete".into(),
-            kind: flyscan_api::CaptureKind::Static,
-            files: vec![flyscan_api::CaptureFileRef {
-                path: "scan.ply".into(),
-                upload_id: upload,
-            }],
-            archive: None,
-        })
-        .await
-        .unwrap();
+    let (upload, capture) = common::static_capture(&admin, "to-delete").await;
     let file_key = app
         .state
         .store

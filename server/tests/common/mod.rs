@@ -201,3 +201,26 @@ pub fn sha256_hex(data: &[u8]) -> String {
     use sha2::Digest;
     hex::encode(sha2::Sha256::digest(data))
 }
+
+/// A static capture `name` of one 3-byte `scan.ply`, uploaded by `client`; answers the
+/// upload's id beside the capture.
+pub async fn static_capture(client: &Client, name: &str) -> (uuid::Uuid, flyscan_api::Capture) {
+    let upload = client.create_upload(3, None, None).await.unwrap();
+    client
+        .upload_chunk(upload, 0, bytes::Bytes::from_static(b"ply"))
+        .await
+        .unwrap();
+    let capture = client
+        .create_capture(&flyscan_api::CaptureCreate {
+            name: name.into(),
+            kind: flyscan_api::CaptureKind::Static,
+            files: vec![flyscan_api::CaptureFileRef {
+                path: "scan.ply".into(),
+                upload_id: upload,
+            }],
+            archive: None,
+        })
+        .await
+        .unwrap();
+    (upload, capture)
+}
