@@ -392,6 +392,44 @@ fn plan_zip(
     Ok((tally.finish()?, plan))
 }
 
+/// The files unpacked so far, held to what the archive declared: an archive whose entries
+/// write more bytes than its headers sum to is refused as it unpacks, not after.
+struct Unpacking {
+    declared_bytes: u64,
+    written_total: u64,
+    files: Vec<Unpacked>,
+}
+
+impl Unpacking {
+    fn new(declared: Declared) -> Self {
+        Unpacking {
+            declared_bytes: declared.unpacked_bytes,
+            written_total: 0,
+            files: Vec::new(),
+        }
+    }
+
+    fn push(
+        &mut self,
+        path: String,
+        file: PathBuf,
+        size: u64,
+        sha256: String,
+    ) -> Result<(), ArchiveRefusal> {
+        self.written_total += size;
+        if self.written_total > self.declared_bytes {
+            return Err(refuse("", "unpacks to more than it declares"));
+        }
+        self.files.push(Unpacked {
+            path,
+            file,
+            size,
+            sha256,
+        });
+        Ok(())
+    }
+}
+
 fn unpack_zip(
     archive: &Path,
     out: &Path,
@@ -399,26 +437,16 @@ fn unpack_zip(
 ) -> Result<Vec<Unpacked>, ArchiveRefusal> {
     let (declared, plan) = plan_zip(archive, limits)?;
     let mut zip = open_zip(archive)?;
-    let mut written_total = 0u64;
-    let mut files = Vec::new();
+    let mut unpacked = Unpacking::new(declared);
     for (index, path, size) in plan {
         let mut entry = zip
             .by_index(index)
             .map_err(|e| refuse(&path, format!("cannot read the entry: {e}")))?;
         let dest = out.join(&path);
         let (written, sha256) = copy_checked(&mut entry, &dest, size, &path)?;
-        written_total += written;
-        if written_total > declared.unpacked_bytes {
-            return Err(refuse("", "unpacks to more than it declares"));
-        }
-        files.push(Unpacked {
-            path,
-            file: dest,
-            size: written,
-            sha256,
-        });
+        unpacked.push(path, dest, written, sha256)?;
     }
-    Ok(files)
+    Ok(unpacked.files)
 }
 
 fn open_tar(
@@ -477,8 +505,7 @@ fn unpack_tar(
         .entries()
         .map_err(|e| refuse("", format!("not a readable tar: {e}")))?;
     let mut count = 0usize;
-    let mut written_total = 0u64;
-    let mut files = Vec::new();
+    let mut unpacked = Unpacking::new(declared);
     for entry in entries {
         let mut entry = entry.map_err(|e| refuse("", format!("corrupt tar entry: {e}")))?;
         let raw_name = String::from_utf8_lossy(&entry.path_bytes()).into_owned();
@@ -496,18 +523,9 @@ fn unpack_tar(
         if written != size {
             return Err(refuse(&path, "is shorter than its header says"));
         }
-        written_total += written;
-        if written_total > declared.unpacked_bytes {
-            return Err(refuse("", "unpacks to more than it declares"));
-        }
-        files.push(Unpacked {
-            path,
-            file: dest,
-            size: written,
-            sha256,
-        });
+        unpacked.push(path, dest, written, sha256)?;
     }
-    Ok(files)
+    Ok(unpacked.files)
 }
 
 #[cfg(test)]
