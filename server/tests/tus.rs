@@ -315,11 +315,13 @@ async fn dropped_connection_keeps_what_arrived_and_resumes() {
         .send()
         .await;
     assert!(result.is_err(), "the body error should fail the request");
-    // The server keeps what it received; it may take a moment to notice the break, so wait
-    // until the offset has stopped moving.
+    // The server keeps what it received; it may take a moment to notice the break (seconds on
+    // a loaded machine: the PATCH may still be authenticating), so wait until the offset has
+    // stopped moving.
     let mut offset = 0;
     let mut stable = 0;
-    for _ in 0..100 {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while std::time::Instant::now() < deadline {
         let now = head_offset(&app, &url).await;
         stable = if now == offset && now > 0 {
             stable + 1
