@@ -108,8 +108,16 @@ fn rectify(capture_dir: &Path, out_dir: &Path) {
     .expect("write outputs");
 }
 
-/// Truth medians closer than this ratio are a tie that no measurement of this size resolves
-/// (the reference-based estimate itself agrees with the truth to about 15 %).
+/// Truth medians closer than this ratio are a tie that no measurement along surface normals
+/// resolves. Not tightened (issue 20, bench/RESULTS.md): the 3D estimate sees only each
+/// error's component along the reference's normal and assumes errors point every way alike,
+/// and how far they do differs per series. The true errors' own normal components (no
+/// measurement noise), scaled as the estimate scales them, already swap what the estimate
+/// swaps: on the tiny hall 22.2 mm for smooth_c2 and 20.8 mm for visual_odometry (3D 19.2
+/// and 21.1 mm on the same cores), on the small hall 182 mm for raw and 185 mm for
+/// constant_velocity (3D 500 and 440 mm). A local 3D displacement (neighbouring cores' M3C2
+/// distances solved for one translation) was tried and read the method at over 100x its
+/// truth.
 const TIE_RATIO: f64 = 1.25;
 
 /// Pairs of series that the reference-based estimate orders otherwise than the truth, among
