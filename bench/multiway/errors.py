@@ -46,6 +46,31 @@ def main():
               f"| {max(st) * 1e3:.3f} mm, {max(sr):.5f}° |")
     print(f"| worst | {worst['flyscan'][0] * 1e3:.2f} mm, {worst['flyscan'][1]:.4f}° | "
           f"{worst['open3d'][0] * 1e3:.2f} mm, {worst['open3d'][1]:.4f}° | |")
+    # Each pair's own registration against the truth, as the tools registered it.
+    o3d_pairs = {(p["target"], p["source"]): p for p in o["pairs"]}
+    print("\n| pair (source → target) | flyscan registration error | flyscan score, conflicts, verdict "
+          "| Open3D registration error | Open3D fitness |")
+    print("|---|---|---|---|---|")
+    for p in mw.get("pairs", []):
+        i, j = p["target"], p["source"]
+        truth = np.linalg.inv(truths[i]) @ truths[j]
+        cell = "not registered"
+        if p.get("t_target_source"):
+            t = p["t_target_source"]
+            T = np.eye(4)
+            T[:3, :3] = quat_to_rot(*t["rotation"])
+            T[:3, 3] = t["translation"]
+            dt, dr = err(T, truth)
+            cell = f"{dt * 1e3:.2f} mm, {dr:.4f}°"
+        c = p.get("free_space_conflicts")
+        fly_note = f"{p.get('score', 0):.3f}, {'–' if c is None else f'{c:.4f}'}, {p.get('verdict')}"
+        q = o3d_pairs.get((i, j))
+        o_cell, o_fit = "–", "–"
+        if q and "t_target_source" in q:
+            dt, dr = err(np.array(q["t_target_source"]), truth)
+            o_cell, o_fit = f"{dt * 1e3:.2f} mm, {dr:.4f}°", f"{q['fitness']:.3f}"
+        print(f"| {os.path.basename(caps[j])} → {os.path.basename(caps[i])} | {cell} | {fly_note} "
+              f"| {o_cell} | {o_fit} |")
     kept = [p for p in mw.get("pairs", []) if p.get("verdict") in ("kept", "kept_bridge")]
     cut = [p for p in mw.get("pairs", []) if p.get("verdict") == "cut"]
     print(f"\nflyscan: {mw.get('registered_pairs')} of {mw.get('candidate_pairs')} pairs registered, "

@@ -61,7 +61,8 @@ def main():
         for t in range(s + 1, n):
             # Open3D's convention: the transform maps the source (s) into the target (t)...
             T, info, fit, rmse = pair(clouds[s], clouds[t])
-            pairs.append({"source": s, "target": t, "fitness": fit, "rmse_m": rmse})
+            pairs.append({"source": s, "target": t, "fitness": fit, "rmse_m": rmse,
+                          "t_target_source": np.asarray(T).tolist()})
             if t == s + 1:
                 odometry = T @ odometry
                 graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odometry)))

@@ -4,12 +4,17 @@
 # aerial (balloon) and two static ground scans, up to 30 m apart, headings 0-288 degrees, all
 # "rectified" by their TRUE trajectories (static: the identity) and written as PLY, so the
 # errors are the alignment's alone. Both tools get the five clouds with no guess.
-# usage: [FLYSCAN=bin] bench/multiway/run.sh [WORKDIR] [SCALE]   (needs: pip install open3d numpy)
+# Frames are not used (no landmarks: the clouds carry none), so only two are rendered; W is
+# the first one's exposure midpoint as always. SEED_OFFSET shifts every capture's seed (the
+# same geometry, other noise and motion: a second seed).
+# usage: [FLYSCAN=bin] [SEED_OFFSET=0] bench/multiway/run.sh [WORKDIR] [SCALE]
+#   needs: pip install open3d numpy (Open3D's wheel also wants libusb-1.0: apt-get install libusb-1.0-0)
 set -euo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 REPO="$(cd "$HERE/../.." && pwd)"
 WORK="${1:-/tmp/flyscan-bench-multiway}"
 SCALE="${2:-small}"
+SEED_OFFSET="${SEED_OFFSET:-0}"
 mkdir -p "$WORK"
 if [ -z "${FLYSCAN:-}" ]; then
   (cd "$REPO" && cargo build --release -p flyscan >/dev/null)
@@ -24,11 +29,14 @@ g3 static -18,-24,1.6 216 34
 a4 balloon -8,-10,17 288 35"
 CAPS=(); CLOUDS=()
 while read -r name motion origin heading seed; do
-  [ -d "$name" ] || "$F" sim --scene temple --motion "$motion" --scale "$SCALE" --seed "$seed" \
-      --origin="$origin" --heading "$heading" --give-extrinsic -o "$name" >/dev/null
+  [ -d "$name" ] || "$F" sim --scene temple --motion "$motion" --scale "$SCALE" \
+      --seed "$((seed + SEED_OFFSET))" --origin="$origin" --heading "$heading" --give-extrinsic \
+      --max-frames 2 -o "$name" >/dev/null
   python3 "$REPO/bench/align/true_trajectory.py" "$name" "$name.true.tum"
   [ -d "r$name" ] || "$F" rectify "$name" -o "r$name" --trajectory "$name.true.tum" --format ply >/dev/null
-  CAPS+=("$name"); CLOUDS+=("r$name/rectified.ply")
+  # One file name per capture: the tools' reports name scans by their file.
+  ln -sf "r$name/rectified.ply" "$name.ply"
+  CAPS+=("$name"); CLOUDS+=("$name.ply")
 done <<< "$SURVEY"
 echo "machine: $(bash "$REPO/bench/machine.sh" 2>/dev/null | tr '\n' ' ')"
 echo "flyscan: $("$F" --version 2>/dev/null || echo "$F")"

@@ -6,6 +6,7 @@ use super::icp::IcpConfig;
 use super::matching::MatchConfig;
 use super::multiway::MultiwayConfig;
 use super::ransac::RansacConfig;
+use super::visibility::FreeSpaceConfig;
 use crate::config::Rules;
 use crate::error::Result;
 use serde::{Deserialize, Serialize};
@@ -91,6 +92,8 @@ pub struct AlignConfig {
     pub retrack_missing: bool,
     /// Three scans or more: the pair graph and the joint solve.
     pub multiway: MultiwayConfig,
+    /// Hypotheses are ranked by their agreement less their free-space conflicts.
+    pub free_space: FreeSpaceConfig,
 }
 
 impl Default for AlignConfig {
@@ -114,6 +117,7 @@ impl Default for AlignConfig {
             static_tracked_frames: 4,
             retrack_missing: true,
             multiway: MultiwayConfig::default(),
+            free_space: FreeSpaceConfig::default(),
         }
     }
 }
@@ -171,6 +175,24 @@ impl AlignConfig {
         )?;
         r.positive("icp.converged_rotation_rad", i.converged_rotation_rad)?;
         r.positive("icp.converged_translation_m", i.converged_translation_m)?;
+        let f = &self.free_space;
+        r.non_negative("free_space.weight", f.weight)?;
+        r.non_negative("free_space.margin_m", f.margin_m)?;
+        r.within("free_space.margin_fraction", f.margin_fraction, 0.0, 1.0)?;
+        r.positive("free_space.resolution_spacings", f.resolution_spacings)?;
+        r.within(
+            "free_space.min_resolution_deg",
+            f.min_resolution_deg,
+            0.01,
+            90.0,
+        )?;
+        r.within(
+            "free_space.max_resolution_deg",
+            f.max_resolution_deg,
+            0.01,
+            90.0,
+        )?;
+        r.at_least("free_space.max_points", f.max_points, 1)?;
         let m = &self.multiway;
         r.at_least("multiway.all_pairs_max_scans", m.all_pairs_max_scans, 2)?;
         r.at_least("multiway.window", m.window, 1)?;

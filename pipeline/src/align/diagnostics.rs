@@ -72,6 +72,11 @@ pub struct PairRegistration {
     /// Share of the thinned source within the finest pairing distance whose point-to-plane
     /// residual is below `score_residual_m`: the agreement the route was chosen by.
     pub score: f64,
+    /// Share of the thinned source the target's scanner saw through under the transform, plus
+    /// the share of the target the source's saw through (the free-space check,
+    /// `align::visibility`); `None` when the check is off or a cloud had too few points.
+    #[serde(default)]
+    pub free_space_conflicts: Option<f64>,
     /// The ICP pairing distance of the last stage, as resolved for these clouds.
     pub finest_pairing_m: f64,
     /// Seconds thinning the source for ICP (the target's share is in `prepare_s`).
@@ -87,6 +92,14 @@ pub struct PairRegistration {
     #[serde(default)]
     pub icp_cpu_s: Option<f64>,
     pub notes: Vec<String>,
+}
+
+impl PairRegistration {
+    /// The agreement registrations are ranked by: `score` less `weight` times the free-space
+    /// conflicts.
+    pub fn agreement(&self, weight: f64) -> f64 {
+        self.score - weight * self.free_space_conflicts.unwrap_or(0.0)
+    }
 }
 
 /// The result of aligning several scans.
@@ -128,6 +141,10 @@ pub struct MultiwayPair {
     pub inliers: usize,
     /// The agreement the route was chosen by.
     pub score: f64,
+    /// The free-space check's conflicts under the pair's registration (see
+    /// [`PairRegistration::free_space_conflicts`]).
+    #[serde(default)]
+    pub free_space_conflicts: Option<f64>,
     /// `Σ JᵀJ` of the inliers (rows; `[ω, v]` about the target's centroid, target's axes).
     pub information: [[f64; 6]; 6],
     /// RMS normal displacement of the inliers between the pair's own transform and the

@@ -40,6 +40,7 @@ pub mod ransac;
 pub mod report;
 mod routes;
 pub mod run;
+pub mod visibility;
 pub mod voxel;
 
 pub use config::{AlignConfig, AlignRoute, GeometricConfig};
@@ -117,6 +118,8 @@ pub struct PreparedTarget {
     pub extent_m: f64,
     pub landmarks: Option<Vec<Landmark>>,
     pub viewpoint: [f64; 3],
+    /// What the target's scanner saw (the free-space check); `None` when the check is off.
+    pub view: Option<visibility::RangeImage>,
     geometric: Option<GeometricCloud>,
 }
 
@@ -149,6 +152,14 @@ pub fn prepare_target(cloud: &AlignCloud, config: &AlignConfig) -> PreparedTarge
     };
     let icp = IcpTarget::new(&thinned, &params, &cloud.viewpoint);
     let extent_m = extent(&thinned);
+    let fs = &config.free_space;
+    let view = (fs.weight > 0.0).then(|| {
+        visibility::RangeImage::new(
+            &thinned,
+            &cloud.viewpoint,
+            visibility::resolution_for(&thinned, &cloud.viewpoint, spacing_m, fs),
+        )
+    });
     PreparedTarget {
         thinned,
         icp,
@@ -156,6 +167,7 @@ pub fn prepare_target(cloud: &AlignCloud, config: &AlignConfig) -> PreparedTarge
         extent_m,
         landmarks: cloud.landmarks.clone(),
         viewpoint: cloud.viewpoint,
+        view,
         geometric: None,
     }
 }
@@ -185,17 +197,46 @@ fn resolved_icp(target: &PreparedTarget, config: &AlignConfig) -> IcpConfig {
     }
 }
 
+/// The source's side of the free-space check in one registration: its points and what its
+/// scanner saw.
+struct SourceView<'a> {
+    thinned: &'a [[f64; 3]],
+    view: visibility::RangeImage,
+}
+
+/// Free-space conflicts of `t_target_source` both ways (`None` when the check is off).
+fn conflicts_of(
+    source: Option<&SourceView>,
+    target: &PreparedTarget,
+    t_target_source: &Isometry3<f64>,
+    config: &AlignConfig,
+) -> Option<f64> {
+    let (s, tv) = (source?, target.view.as_ref()?);
+    Some(visibility::conflicts_both_ways(
+        s.thinned,
+        &s.view,
+        &target.thinned,
+        tv,
+        t_target_source,
+        &config.free_space,
+    ))
+}
+
 /// Refines every hypothesis with ICP and keeps the one under which the most source points
-/// agree tightly with the target (`score`).
-#[allow(clippy::too_many_arguments)]
+/// agree tightly with the target (`score`), less the free-space check's penalty for points
+/// where the other scan saw through (see [`visibility`]). Returns the ICP result, its score
+/// and conflicts, and the wall and CPU seconds.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn refine_best(
     hypotheses: &[Isometry3<f64>],
     thinned: &[[f64; 3]],
     target: &PreparedTarget,
     icp_config: &IcpConfig,
     tight_m: f64,
-) -> Option<(IcpResult, f64, f64, Option<f64>)> {
-    let mut best: Option<(IcpResult, f64)> = None;
+    source_view: Option<&SourceView>,
+    config: &AlignConfig,
+) -> Option<(IcpResult, f64, Option<f64>, f64, Option<f64>)> {
+    let mut best: Option<(IcpResult, f64, Option<f64>, f64)> = None;
     let clock = Stopwatch::start();
     for h in hypotheses {
         let r = icp_point_to_plane(thinned, &target.icp, h, icp_config);
@@ -206,15 +247,17 @@ fn refine_best(
             icp_config.min_correspondence_m,
             tight_m,
         );
+        let conflicts = conflicts_of(source_view, target, &r.t_target_source, config);
+        let key = score - config.free_space.weight * conflicts.unwrap_or(0.0);
         tracing::debug!(
-            score, overlap = r.overlap, rmse_m = r.rmse_m,
+            score, conflicts, overlap = r.overlap, rmse_m = r.rmse_m,
             translation = ?r.t_target_source.translation.vector.as_slice(), "hypothesis refined"
         );
-        if best.as_ref().is_none_or(|b| score > b.1) {
-            best = Some((r, score));
+        if best.as_ref().is_none_or(|b| key > b.3) {
+            best = Some((r, score, conflicts, key));
         }
     }
-    best.map(|(r, score)| (r, score, clock.wall_s(), clock.cpu_s()))
+    best.map(|(r, score, conflicts, _)| (r, score, conflicts, clock.wall_s(), clock.cpu_s()))
 }
 
 /// Registers `source` onto a prepared target (`target_points` are the target's full points,
@@ -234,9 +277,21 @@ pub fn register_pair(
     let finest = icp_config.min_correspondence_m;
     let tight = config.score_residual_m;
     let can_icp = target.icp.len() >= 6 && thinned.len() >= 6;
+    let source_view =
+        (config.free_space.weight > 0.0 && target.view.is_some()).then(|| SourceView {
+            thinned: &thinned,
+            view: visibility::view_of(&thinned, &source.viewpoint, &config.free_space),
+        });
     let registration = |route, hypotheses: &[Isometry3<f64>], target: &PreparedTarget| {
-        let (icp, score, icp_s, icp_cpu_s) =
-            refine_best(hypotheses, &thinned, target, &icp_config, tight)?;
+        let (icp, score, free_space_conflicts, icp_s, icp_cpu_s) = refine_best(
+            hypotheses,
+            &thinned,
+            target,
+            &icp_config,
+            tight,
+            source_view.as_ref(),
+            config,
+        )?;
         Some(PairRegistration {
             t_target_source: icp.t_target_source,
             route,
@@ -244,6 +299,7 @@ pub fn register_pair(
             geometric: None,
             icp,
             score,
+            free_space_conflicts,
             finest_pairing_m: finest,
             thin_s,
             global_s: 0.0,
@@ -319,6 +375,7 @@ pub fn register_pair(
                         rmse_m: r.rmse_m,
                     },
                     score: r.inliers.len() as f64 / n,
+                    free_space_conflicts: None,
                     finest_pairing_m: 0.0,
                     thin_s,
                     global_s: 0.0,
@@ -335,7 +392,11 @@ pub fn register_pair(
             c.global_cpu_s = global_cpu_s;
             c.landmarks = landmark_diag.clone();
             c.geometric = Some(diag);
-            if best.as_ref().is_none_or(|b| c.score > b.score) {
+            let w = config.free_space.weight;
+            if best
+                .as_ref()
+                .is_none_or(|b| c.agreement(w) > b.agreement(w))
+            {
                 best = Some(c);
             }
         }

@@ -266,7 +266,7 @@ pub fn align_multiway(
                 let evidence = evidence_of(&scans, i, j, &r.t_target_source, config);
                 tracing::info!(
                     scan = %clouds[j].name, onto = %clouds[i].name, route = ?r.route,
-                    score = r.score, inliers = evidence.inliers,
+                    score = r.score, conflicts = r.free_space_conflicts, inliers = evidence.inliers,
                     residual_m = evidence.inlier_rms_m, "pair registered"
                 );
                 if evidence.inliers >= mw.min_inliers {
@@ -400,9 +400,11 @@ pub fn align_multiway(
             };
             tracing::info!(
                 scan = %clouds[j].name, onto = %clouds[i].name, first = r.registration.score,
-                again = again.score, "cut pair registered again from the graph"
+                again = again.score, first_conflicts = r.registration.free_space_conflicts,
+                again_conflicts = again.free_space_conflicts, "cut pair registered again from the graph"
             );
-            if again.score >= r.registration.score {
+            let w = config.free_space.weight;
+            if again.agreement(w) >= r.registration.agreement(w) {
                 r.evidence = evidence_of(&scans, i, j, &again.t_target_source, config);
                 let mut again = again;
                 again.notes.push(format!(
@@ -542,6 +544,7 @@ pub fn align_multiway(
                 residual_m: r.evidence.inlier_rms_m,
                 inliers: r.evidence.inliers,
                 score: r.registration.score,
+                free_space_conflicts: r.registration.free_space_conflicts,
                 information: matrix_rows(&r.evidence.information),
                 graph_displacement_m: Some(d),
                 weight: Some(solution.weights[k]),
@@ -569,6 +572,7 @@ pub fn align_multiway(
                     residual_m: f64::NAN,
                     inliers: 0,
                     score: 0.0,
+                    free_space_conflicts: None,
                     information: [[0.0; 6]; 6],
                     graph_displacement_m: None,
                     weight: None,

@@ -34,10 +34,10 @@ pub fn multiway_report(m: &MultiwayDiagnostics) -> String {
     let _ = writeln!(s, "## Pairs\n");
     let _ = writeln!(
         s,
-        "| source → target | route | overlap | residual mm | inliers | graph disagreement mm | \
-         weight | verdict | why |"
+        "| source → target | route | overlap | residual mm | inliers | free-space conflicts | \
+         graph disagreement mm | weight | verdict | why |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
     for p in &m.pairs {
         let route = p
             .route
@@ -45,7 +45,7 @@ pub fn multiway_report(m: &MultiwayDiagnostics) -> String {
             .unwrap_or_else(|| "–".into());
         let _ = writeln!(
             s,
-            "| {} → {} | {}{}{} | {:.3} | {:.2} | {} | {} | {} | {} | {} |",
+            "| {} → {} | {}{}{} | {:.3} | {:.2} | {} | {} | {} | {} | {} | {} |",
             p.source_name,
             p.target_name,
             route,
@@ -54,6 +54,8 @@ pub fn multiway_report(m: &MultiwayDiagnostics) -> String {
             p.overlap,
             p.residual_m * 1e3,
             p.inliers,
+            p.free_space_conflicts
+                .map_or("–".into(), |c| format!("{:.2} %", c * 100.0)),
             p.graph_displacement_m
                 .map_or("–".into(), |d| format!("{:.2}", d * 1e3)),
             p.weight.map_or("–".into(), |w| format!("{w:.3}")),
