@@ -47,7 +47,8 @@ def main():
     print(f"| worst | {worst['flyscan'][0] * 1e3:.2f} mm, {worst['flyscan'][1]:.4f}° | "
           f"{worst['open3d'][0] * 1e3:.2f} mm, {worst['open3d'][1]:.4f}° | |")
     # Each pair's own registration against the truth, as the tools registered it.
-    o3d_pairs = {(p["target"], p["source"]): p for p in o["pairs"]}
+    # Open3D's pairs map its "source" (the earlier scan) into its "target" (the later one).
+    o3d_pairs = {(p["source"], p["target"]): p for p in o["pairs"]}
     print("\n| pair (source → target) | flyscan registration error | flyscan score, conflicts, verdict "
           "| Open3D registration error | Open3D fitness |")
     print("|---|---|---|---|---|")
@@ -67,7 +68,7 @@ def main():
         q = o3d_pairs.get((i, j))
         o_cell, o_fit = "–", "–"
         if q and "t_target_source" in q:
-            dt, dr = err(np.array(q["t_target_source"]), truth)
+            dt, dr = err(np.linalg.inv(np.array(q["t_target_source"])), truth)
             o_cell, o_fit = f"{dt * 1e3:.2f} mm, {dr:.4f}°", f"{q['fitness']:.3f}"
         print(f"| {os.path.basename(caps[j])} → {os.path.basename(caps[i])} | {cell} | {fly_note} "
               f"| {o_cell} | {o_fit} |")

@@ -185,6 +185,9 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         assert!(st.iter().all(|v| *v > 0.0 && *v < 0.01), "{st:?}");
     }
     for p in m.pairs.iter().filter(|p| p.registered) {
+        // Every registration was checked against what the other scan saw through.
+        let conflicts = p.free_space_conflicts.expect("a free-space check");
+        assert!((0.0..=2.0).contains(&conflicts), "{conflicts}");
         assert!(p.verdict.is_some() && !p.reason.is_empty());
         assert!(p.inliers > 0 && p.residual_m.is_finite() && p.overlap > 0.0);
         assert!(p.information[3][3] > 0.0);

@@ -107,7 +107,7 @@ impl RangeImage {
     fn bin(&self, p: &Vector3<f64>) -> Option<(usize, f64)> {
         let d = p - self.viewpoint;
         let r = d.norm();
-        if !(r > 1e-6 && r.is_finite()) {
+        if r.is_nan() || r <= 1e-6 || r.is_infinite() {
             return None;
         }
         let azimuth = d.y.atan2(d.x) + PI;
@@ -145,7 +145,7 @@ pub fn resolution_for(
         .collect();
     let lo = config.min_resolution_deg.to_radians();
     let hi = config.max_resolution_deg.to_radians().max(lo);
-    if ranges.is_empty() || !(spacing_m > 0.0) {
+    if ranges.is_empty() || spacing_m.is_nan() || spacing_m <= 0.0 {
         return hi;
     }
     let mid = ranges.len() / 2;
