@@ -183,13 +183,13 @@ impl AlignConfig {
         r.within(
             "free_space.min_resolution_deg",
             f.min_resolution_deg,
-            0.01,
+            0.1,
             90.0,
         )?;
         r.within(
             "free_space.max_resolution_deg",
             f.max_resolution_deg,
-            0.01,
+            0.1,
             90.0,
         )?;
         r.at_least("free_space.max_points", f.max_points, 1)?;

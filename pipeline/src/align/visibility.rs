@@ -64,10 +64,10 @@ pub struct RangeImage {
 }
 
 impl RangeImage {
-    /// The view of `points` from `viewpoint` with bins `resolution_rad` wide (clamped to at
-    /// least 0.01°).
+    /// The view of `points` from `viewpoint` with bins `resolution_rad` wide (at least 0.1°:
+    /// finer would cost memory, 26 MB a copy at 0.1°).
     pub fn new(points: &[[f64; 3]], viewpoint: &[f64; 3], resolution_rad: f64) -> RangeImage {
-        let resolution_rad = resolution_rad.max(0.01f64.to_radians());
+        let resolution_rad = resolution_rad.max(0.1f64.to_radians());
         let width = (TAU / resolution_rad).ceil() as usize;
         let height = (PI / resolution_rad).ceil() as usize;
         let mut image = RangeImage {
