@@ -1,14 +1,18 @@
 //! The tus upload engine: streams PATCH bodies into the object store's multipart upload in
 //! parts of a size fixed by the upload's length (so that the largest upload fits in the
-//! object store's part limit), never holding more than about one part per upload in memory,
-//! and keeps in the database everything needed to resume after a dropped connection or a server
-//! restart: the offset, each part's number and ETag, and the running SHA-256 state.
+//! object store's part limit), and keeps in the database everything needed to resume after
+//! a dropped connection or a server restart: the offset, each part's number and ETag, and the
+//! running SHA-256 state.
 //!
 //! Layout: the file's object is `uploads/<uuid>/data`; bytes received after the last whole
 //! part (the "tail", less than one part) are saved as `uploads/<uuid>/tail-<start offset>`
 //! when a PATCH ends, and become the head of the next part. The whole-file hasher covers the
 //! bytes in finished parts; it is serialised into the upload's `checksum_state` together
 //! with the tail's length, so the state always describes exactly the acknowledged offset.
+//!
+//! One part is written while the next one arrives (receiving and writing overlap, so an
+//! upload goes at the speed of the slower of the two), so an upload holds at most about two
+//! parts in memory: the one being written and the one filling.
 //!
 //! With an `Upload-Checksum` header nothing of the PATCH is acknowledged until the body's
 //! checksum verifies (tus checksum extension); without one, each finished part is
@@ -125,6 +129,63 @@ struct PendingPart {
     offset: u64,
 }
 
+/// A part being written by a task of its own while the body goes on.
+struct InFlight {
+    task: tokio::task::JoinHandle<Result<String, StoreError>>,
+    number: u32,
+    size: u64,
+    /// Whole-file hasher state after this part.
+    state: Vec<u8>,
+    /// Offset at the end of this part.
+    offset: u64,
+}
+
+impl InFlight {
+    /// Starts writing part `number`, which lies at `offset` of the object.
+    fn start(
+        state: &AppState,
+        key: &str,
+        multipart_id: &str,
+        number: u32,
+        offset: u64,
+        bytes: Bytes,
+        hasher_state: Vec<u8>,
+    ) -> InFlight {
+        let blobs = state.blobs.clone();
+        let (key, id) = (key.to_owned(), multipart_id.to_owned());
+        let size = bytes.len() as u64;
+        let task = tokio::spawn(async move {
+            blobs
+                .multipart_put_part(&key, &id, number, offset, bytes)
+                .await
+        });
+        InFlight {
+            task,
+            number,
+            size,
+            state: hasher_state,
+            offset: offset + size,
+        }
+    }
+
+    /// Waits for the write; the part to acknowledge.
+    async fn finish(self) -> Result<PendingPart, ApiError> {
+        let etag = self
+            .task
+            .await
+            .map_err(|e| ApiError::Internal(format!("a part's write task failed: {e}")))??;
+        Ok(PendingPart {
+            part: UploadPart {
+                number: self.number,
+                etag,
+                size: self.size,
+            },
+            state: self.state,
+            offset: self.offset,
+        })
+    }
+}
+
 /// How a PATCH body ended.
 enum BodyEnd {
     Complete,
@@ -187,6 +248,7 @@ pub async fn append(
     let mut next_number = u32::try_from(upload.parts.len() + 1)
         .map_err(|_| ApiError::Internal("too many parts".into()))?;
     let mut pending: Vec<PendingPart> = Vec::new();
+    let mut in_flight: Option<InFlight> = None;
     let idle = state.limits.upload_idle_timeout;
 
     let mut stream = body.into_data_stream();
@@ -209,37 +271,44 @@ pub async fn append(
         }
         buffer.extend_from_slice(&next);
         while buffer.len() >= part_size {
-            let bytes = buffer.split_to(part_size).freeze();
             // The final part is written when the upload completes, so a file that is an exact
             // multiple of the part size still has a last part to finish with.
-            if parts_end + bytes.len() as u64 == length {
-                buffer = BytesMut::from(&bytes[..]);
+            if parts_end + part_size as u64 == length {
                 break;
             }
+            let bytes = buffer.split_to(part_size).freeze();
             hasher.update(&bytes);
-            let size = bytes.len() as u64;
-            let etag = state
-                .blobs
-                .multipart_put_part(&key, &multipart_id, next_number, bytes)
-                .await?;
-            parts_end += size;
-            let part = PendingPart {
-                part: UploadPart {
-                    number: next_number,
-                    etag,
-                    size,
-                },
-                state: ResumeState::encode(&hasher, 0),
-                offset: parts_end,
-            };
+            let offset = parts_end;
+            parts_end += bytes.len() as u64;
+            let next = InFlight::start(
+                state,
+                &key,
+                &multipart_id,
+                next_number,
+                offset,
+                bytes,
+                ResumeState::encode(&hasher, 0),
+            );
             next_number += 1;
-            if defer {
-                pending.push(part);
-            } else {
-                upload = commit_part(state, upload, part).await?;
+            // One part in flight: the one before must be written (and acknowledged) first.
+            if let Some(before) = in_flight.replace(next) {
+                let part = before.finish().await?;
+                if defer {
+                    pending.push(part);
+                } else {
+                    upload = commit_part(state, upload, part).await?;
+                }
             }
         }
     };
+    if let Some(last) = in_flight.take() {
+        let part = last.finish().await?;
+        if defer {
+            pending.push(part);
+        } else {
+            upload = commit_part(state, upload, part).await?;
+        }
+    }
 
     if let BodyEnd::Broken(reason) = &end {
         tracing::info!(upload = %upload.id, %reason, received, "upload body ended early");
@@ -277,7 +346,7 @@ pub async fn append(
         let size = last.len() as u64;
         let etag = state
             .blobs
-            .multipart_put_part(&key, &multipart_id, next_number, last)
+            .multipart_put_part(&key, &multipart_id, next_number, parts_end, last)
             .await?;
         for part in pending {
             upload = commit_part(state, upload, part).await?;

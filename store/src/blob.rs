@@ -1,6 +1,11 @@
 //! Object storage for uploads, checkpoints and artifacts: one `BlobStore` over object_store,
 //! either a local folder (single machine) or S3 (scale-out), with the same operations on both,
 //! including multipart uploads whose part ids the caller keeps (S3 has no ListParts).
+//!
+//! A local multipart upload writes each part in place, at its byte offset, into one staging
+//! file (`_multipart/<id>/staging`), and completes by truncating it to the parts' total,
+//! fsync and a rename onto the object: every byte is written once, and a crash before the
+//! rename leaves the staging file for a resumed upload to finish.
 
 use crate::error::{Result, StoreError};
 use crate::types::UploadPart;
@@ -23,14 +28,21 @@ pub const S3_MIN_PART_SIZE: u64 = 5 * 1024 * 1024;
 const STREAM_CHUNK: usize = 8 * 1024 * 1024;
 /// Parts of a streaming upload in flight at once.
 const STREAM_CONCURRENCY: usize = 4;
-/// Where the local folder keeps parts of unfinished multipart uploads.
+/// Where the local folder keeps the staging files of unfinished multipart uploads.
 const LOCAL_PARTS_PREFIX: &str = "_multipart";
 
 /// Where the objects live.
 #[derive(Debug, Clone)]
 enum Backend {
-    Local { root: PathBuf },
-    S3 { s3: Arc<AmazonS3>, bucket: String },
+    Local {
+        root: PathBuf,
+        /// The folder's object_store, for its key-to-file mapping (the staging files).
+        fs: Arc<LocalFileSystem>,
+    },
+    S3 {
+        s3: Arc<AmazonS3>,
+        bucket: String,
+    },
 }
 
 /// S3 settings given explicitly (tests, or when the environment is not the source).
@@ -102,10 +114,10 @@ impl BlobStore {
     pub fn local(root: &Path) -> Result<BlobStore> {
         std::fs::create_dir_all(root)?;
         let root = root.canonicalize()?;
-        let fs = LocalFileSystem::new_with_prefix(&root)?.with_automatic_cleanup(true);
+        let fs = Arc::new(LocalFileSystem::new_with_prefix(&root)?.with_automatic_cleanup(true));
         Ok(BlobStore {
-            inner: Arc::new(fs),
-            backend: Backend::Local { root },
+            inner: fs.clone(),
+            backend: Backend::Local { root, fs },
             prefix: String::new(),
         })
     }
@@ -171,7 +183,7 @@ impl BlobStore {
     /// `local:<folder>` or `s3://bucket/prefix`, for logs.
     pub fn describe(&self) -> String {
         match &self.backend {
-            Backend::Local { root } => format!("local:{}", root.join(&self.prefix).display()),
+            Backend::Local { root, .. } => format!("local:{}", root.join(&self.prefix).display()),
             Backend::S3 { bucket, .. } => format!("s3://{bucket}/{}", self.prefix),
         }
     }
@@ -179,7 +191,7 @@ impl BlobStore {
     /// The local folder, when the store is one (lets callers check free space).
     pub fn local_root(&self) -> Option<PathBuf> {
         match &self.backend {
-            Backend::Local { root } => Some(root.join(&self.prefix)),
+            Backend::Local { root, .. } => Some(root.join(&self.prefix)),
             Backend::S3 { .. } => None,
         }
     }
@@ -380,20 +392,36 @@ impl BlobStore {
         }
     }
 
-    fn local_part_key(id: &str, number: u32) -> Result<String> {
+    /// The key of a local multipart upload's staging file.
+    fn local_staging_key(id: &str) -> Result<String> {
         if id.is_empty() || !id.chars().all(|c| c.is_ascii_alphanumeric()) {
             return Err(StoreError::Invalid(format!("bad multipart id {id:?}")));
         }
-        Ok(format!("{LOCAL_PARTS_PREFIX}/{id}/{number:06}"))
+        Ok(format!("{LOCAL_PARTS_PREFIX}/{id}/staging"))
     }
 
-    /// Uploads part `number` (1-based, contiguous) and returns its ETag. On S3 every part
-    /// but the last must be at least [`S3_MIN_PART_SIZE`].
+    /// The file behind `key` in the local folder.
+    fn local_file(&self, fs: &LocalFileSystem, key: &str) -> Result<PathBuf> {
+        Ok(fs.path_to_filesystem(&self.path(key)?)?)
+    }
+
+    /// The ETag of a local part: where it lies. Its bytes are not hashed again here: the
+    /// caller's whole-file SHA-256 covers them, and completion checks that the parts tile
+    /// the file.
+    fn local_etag(offset: u64, size: u64) -> String {
+        format!("\"local-{offset}-{size}\"")
+    }
+
+    /// Uploads part `number` (1-based, contiguous), which holds the object's bytes from
+    /// `offset` on (the sizes of the parts before it added up), and returns its ETag. On S3
+    /// every part but the last must be at least [`S3_MIN_PART_SIZE`]; the local folder
+    /// writes the bytes in place at `offset`. A part put again replaces the first.
     pub async fn multipart_put_part(
         &self,
         key: &str,
         id: &str,
         number: u32,
+        offset: u64,
         bytes: Bytes,
     ) -> Result<String> {
         if number == 0 || number > 10_000 {
@@ -414,11 +442,13 @@ impl BlobStore {
                     .await?;
                 Ok(part.content_id)
             }
-            Backend::Local { .. } => {
-                use sha2::Digest;
-                let etag = format!("\"{}\"", hex::encode(sha2::Sha256::digest(&bytes)));
-                self.put(&Self::local_part_key(id, number)?, bytes).await?;
-                Ok(etag)
+            Backend::Local { fs, .. } => {
+                let staging = self.local_file(fs, &Self::local_staging_key(id)?)?;
+                let size = bytes.len() as u64;
+                tokio::task::spawn_blocking(move || write_at(&staging, offset, &bytes))
+                    .await
+                    .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+                Ok(Self::local_etag(offset, size))
             }
         }
     }
@@ -452,34 +482,24 @@ impl BlobStore {
                 s3.complete_multipart(&path, &id.to_string(), ids).await?;
                 Ok(())
             }
-            Backend::Local { .. } => {
-                let upload = self.inner.put_multipart(&path).await?;
-                let mut writer = WriteMultipart::new_with_chunk_size(upload, STREAM_CHUNK);
+            Backend::Local { fs, .. } => {
+                let mut total = 0u64;
                 for p in parts {
-                    let part_key = Self::local_part_key(id, p.number)?;
-                    let (_, mut stream) = match self.get_stream(&part_key).await {
-                        Ok(s) => s,
-                        Err(e) => {
-                            let _ = writer.abort().await;
-                            return Err(e);
-                        }
-                    };
-                    while let Some(chunk) = stream.next().await {
-                        let chunk = match chunk {
-                            Ok(c) => c,
-                            Err(e) => {
-                                let _ = writer.abort().await;
-                                return Err(e);
-                            }
-                        };
-                        writer.wait_for_capacity(STREAM_CONCURRENCY).await?;
-                        writer.put(chunk);
+                    if p.etag != Self::local_etag(total, p.size) {
+                        return Err(StoreError::Invalid(format!(
+                            "part {} has ETag {} but lies at {total}..{}",
+                            p.number,
+                            p.etag,
+                            total + p.size
+                        )));
                     }
+                    total += p.size;
                 }
-                writer.finish().await?;
-                self.delete_prefix(&format!("{LOCAL_PARTS_PREFIX}/{id}"))
-                    .await?;
-                Ok(())
+                let staging = self.local_file(fs, &Self::local_staging_key(id)?)?;
+                let target = fs.path_to_filesystem(&path)?;
+                tokio::task::spawn_blocking(move || publish_staging(&staging, total, &target))
+                    .await
+                    .map_err(|e| StoreError::Io(std::io::Error::other(e)))?
             }
         }
     }
@@ -493,7 +513,7 @@ impl BlobStore {
                 Err(e) => Err(e.into()),
             },
             Backend::Local { .. } => {
-                Self::local_part_key(id, 1)?;
+                Self::local_staging_key(id)?;
                 self.delete_prefix(&format!("{LOCAL_PARTS_PREFIX}/{id}"))
                     .await?;
                 Ok(())
@@ -510,6 +530,68 @@ pub fn upload_prefix(object_key: &str) -> Option<&str> {
     object_key
         .strip_suffix("/data")
         .filter(|prefix| !prefix.is_empty())
+}
+
+/// Writes `bytes` at `offset` of the file (created with its folder if missing) and syncs
+/// them, so that a part the caller acknowledges survives a crash of the machine. (The caller
+/// keeps the next part arriving meanwhile; the sync overlaps with it.)
+fn write_at(file: &Path, offset: u64, bytes: &[u8]) -> std::io::Result<()> {
+    use std::os::unix::fs::FileExt;
+    let open = || {
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(file)
+    };
+    let f = match open() {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            if let Some(parent) = file.parent() {
+                std::fs::create_dir_all(parent)?;
+            }
+            open()?
+        }
+        other => other?,
+    };
+    f.write_all_at(bytes, offset)?;
+    f.sync_data()
+}
+
+/// Makes a staging file of `len` bytes the object at `target`: truncates what lies past
+/// `len` (a part cut off by a crash and written again shorter), syncs the bytes, renames
+/// it into place and syncs the folder, so that the object appears whole or not at all.
+fn publish_staging(staging: &Path, len: u64, target: &Path) -> Result<()> {
+    let f = match std::fs::OpenOptions::new().write(true).open(staging) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(StoreError::NotFound {
+                what: format!("the staging file of {}", target.display()),
+            });
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let have = f.metadata()?.len();
+    if have < len {
+        return Err(StoreError::Invalid(format!(
+            "the staging file holds {have} bytes; the parts add up to {len}"
+        )));
+    }
+    if have > len {
+        f.set_len(len)?;
+    }
+    f.sync_all()?;
+    drop(f);
+    let folder = target
+        .parent()
+        .ok_or_else(|| StoreError::Invalid(format!("no folder for {}", target.display())))?;
+    std::fs::create_dir_all(folder)?;
+    std::fs::rename(staging, target)?;
+    std::fs::File::open(folder)?.sync_all()?;
+    // The upload's own folder is empty now (best effort: a leftover is harmless).
+    if let Some(own) = staging.parent() {
+        let _ = std::fs::remove_dir(own);
+    }
+    Ok(())
 }
 
 /// Reading a file as a stream of chunks (tokio-util's ReaderStream does this; a dozen lines

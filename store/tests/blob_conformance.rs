@@ -38,6 +38,7 @@ conformance!(
     ranged_reads,
     streams_in_and_out_through_files,
     multipart_parts_assemble_in_order_and_abort_cleans_up,
+    a_part_written_again_replaces_the_first,
     missing_objects_and_bad_keys,
 );
 
@@ -142,15 +143,15 @@ async fn multipart_parts_assemble_in_order_and_abort_cleans_up(t: TestBlob) {
     let id = b.multipart_create("mp/file").await.unwrap();
     // Parts may arrive in any order (a resumed upload); the ETags are what we keep.
     let e2 = b
-        .multipart_put_part("mp/file", &id, 2, Bytes::from(p2.clone()))
+        .multipart_put_part("mp/file", &id, 2, part as u64, Bytes::from(p2.clone()))
         .await
         .unwrap();
     let e1 = b
-        .multipart_put_part("mp/file", &id, 1, Bytes::from(p1.clone()))
+        .multipart_put_part("mp/file", &id, 1, 0, Bytes::from(p1.clone()))
         .await
         .unwrap();
     let e3 = b
-        .multipart_put_part("mp/file", &id, 3, Bytes::from(p3.clone()))
+        .multipart_put_part("mp/file", &id, 3, 2 * part as u64, Bytes::from(p3.clone()))
         .await
         .unwrap();
     let parts = vec![
@@ -192,16 +193,76 @@ async fn multipart_parts_assemble_in_order_and_abort_cleans_up(t: TestBlob) {
     assert_eq!(keys, vec!["mp/file"]);
 
     let id2 = b.multipart_create("mp/aborted").await.unwrap();
-    b.multipart_put_part("mp/aborted", &id2, 1, Bytes::from_static(b"x"))
+    b.multipart_put_part("mp/aborted", &id2, 1, 0, Bytes::from_static(b"x"))
         .await
         .unwrap();
     b.multipart_abort("mp/aborted", &id2).await.unwrap();
     assert_eq!(b.head("mp/aborted").await.unwrap(), None);
     assert_eq!(b.list("").await.unwrap().len(), 1);
     assert!(matches!(
-        b.multipart_put_part("mp/x", &id2, 0, Bytes::new()).await,
+        b.multipart_put_part("mp/x", &id2, 0, 0, Bytes::new()).await,
         Err(StoreError::Invalid(_))
     ));
+}
+
+/// A resumed upload writes a part again (its first write was never acknowledged), maybe
+/// shorter as the new last part: the object holds the second write only, with nothing of the
+/// first past its end.
+async fn a_part_written_again_replaces_the_first(t: TestBlob) {
+    let b = &t.blob;
+    let part = b.min_part_size().max(1024) as usize;
+    let p1 = pattern(part, 1);
+    let lost = pattern(part, 9);
+    let p2 = pattern(700, 2);
+    let id = b.multipart_create("again/file").await.unwrap();
+    let e1 = b
+        .multipart_put_part("again/file", &id, 1, 0, Bytes::from(p1.clone()))
+        .await
+        .unwrap();
+    b.multipart_put_part("again/file", &id, 2, part as u64, Bytes::from(lost))
+        .await
+        .unwrap();
+    let e2 = b
+        .multipart_put_part("again/file", &id, 2, part as u64, Bytes::from(p2.clone()))
+        .await
+        .unwrap();
+    let parts = vec![
+        UploadPart {
+            number: 1,
+            etag: e1.clone(),
+            size: part as u64,
+        },
+        UploadPart {
+            number: 2,
+            etag: e2,
+            size: p2.len() as u64,
+        },
+    ];
+    // A part list that does not match what was written is refused, and the upload stays.
+    let wrong = vec![UploadPart {
+        number: 1,
+        etag: "\"not-an-etag\"".into(),
+        size: part as u64,
+    }];
+    assert!(
+        b.multipart_complete("again/file", &id, &wrong)
+            .await
+            .is_err()
+    );
+    b.multipart_complete("again/file", &id, &parts)
+        .await
+        .unwrap();
+    let got = b.get("again/file").await.unwrap();
+    assert_eq!(got.len(), part + p2.len());
+    assert!(got.as_ref() == [p1, p2].concat().as_slice());
+    let keys: Vec<String> = b
+        .list("")
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|o| o.key)
+        .collect();
+    assert_eq!(keys, vec!["again/file"]);
 }
 
 async fn missing_objects_and_bad_keys(t: TestBlob) {

@@ -799,7 +799,7 @@ async fn maintenance_expires_stale_uploads_and_their_parts(env: Env) {
     let key = "uploads/stale.bin";
     let mp = blob.multipart_create(key).await.unwrap();
     let etag = blob
-        .multipart_put_part(key, &mp, 1, Bytes::from_static(b"partial"))
+        .multipart_put_part(key, &mp, 1, 0, Bytes::from_static(b"partial"))
         .await
         .unwrap();
     let upload = env

@@ -22,7 +22,7 @@ async fn expiry_removes_tails_too(backend: DbBackend) {
     // The server's layout: `<prefix>/data`, and tails at the offsets PATCHes ended at.
     let key = "uploads/0123abcd/data";
     let multipart = blob.multipart_create(key).await.unwrap();
-    blob.multipart_put_part(key, &multipart, 1, Bytes::from_static(b"part"))
+    blob.multipart_put_part(key, &multipart, 1, 0, Bytes::from_static(b"part"))
         .await
         .unwrap();
     for offset in [0, 4, 9] {
