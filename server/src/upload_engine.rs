@@ -169,10 +169,17 @@ impl InFlight {
     }
 
     /// Waits for the write; the part to acknowledge.
-    async fn finish(self) -> Result<PendingPart, ApiError> {
-        let etag = self
-            .task
-            .await
+    async fn finish(mut self) -> Result<PendingPart, ApiError> {
+        let joined = (&mut self.task).await;
+        self.written(joined)
+    }
+
+    /// The part to acknowledge, from its write task's outcome.
+    fn written(
+        self,
+        joined: Result<Result<String, StoreError>, tokio::task::JoinError>,
+    ) -> Result<PendingPart, ApiError> {
+        let etag = joined
             .map_err(|e| ApiError::Internal(format!("a part's write task failed: {e}")))??;
         Ok(PendingPart {
             part: UploadPart {
@@ -253,7 +260,29 @@ pub async fn append(
 
     let mut stream = body.into_data_stream();
     let end = loop {
-        let next = match tokio::time::timeout(idle, stream.next()).await {
+        // While the body's next bytes are awaited, a part in flight whose write ends is
+        // acknowledged at once (without a checksum header): a client that stalls or is cut
+        // after a whole part has arrived keeps that part.
+        let polled = match in_flight.as_mut() {
+            Some(flight) if !defer => {
+                let next = tokio::select! {
+                    joined = &mut flight.task => Err(joined),
+                    polled = tokio::time::timeout(idle, stream.next()) => Ok(polled),
+                };
+                match next {
+                    Ok(polled) => polled,
+                    Err(joined) => {
+                        if let Some(flight) = in_flight.take() {
+                            let part = flight.written(joined)?;
+                            upload = commit_part(state, upload, part).await?;
+                        }
+                        continue;
+                    }
+                }
+            }
+            _ => tokio::time::timeout(idle, stream.next()).await,
+        };
+        let next = match polled {
             Err(_) => break BodyEnd::Broken(format!("no bytes for {} s", idle.as_secs())),
             Ok(None) => break BodyEnd::Complete,
             Ok(Some(Err(error))) => break BodyEnd::Broken(error.to_string()),
