@@ -322,21 +322,13 @@ pub async fn append(
             // One part in flight: the one before must be written (and acknowledged) first.
             if let Some(before) = in_flight.replace(next) {
                 let part = before.finish().await?;
-                if defer {
-                    pending.push(part);
-                } else {
-                    upload = commit_part(state, upload, part).await?;
-                }
+                upload = acknowledge_or_defer(state, upload, part, defer, &mut pending).await?;
             }
         }
     };
     if let Some(last) = in_flight.take() {
         let part = last.finish().await?;
-        if defer {
-            pending.push(part);
-        } else {
-            upload = commit_part(state, upload, part).await?;
-        }
+        upload = acknowledge_or_defer(state, upload, part, defer, &mut pending).await?;
     }
 
     if let BodyEnd::Broken(reason) = &end {
@@ -418,6 +410,23 @@ pub async fn append(
     .await?;
     remove_old_tails(state, &prefix, parts_bytes, parts_end).await;
     Ok(upload)
+}
+
+/// A written part: acknowledged at once, or (`defer`: the PATCH carries a checksum) kept in
+/// `pending` until the body's checksum verifies.
+async fn acknowledge_or_defer(
+    state: &AppState,
+    upload: Upload,
+    part: PendingPart,
+    defer: bool,
+    pending: &mut Vec<PendingPart>,
+) -> Result<Upload, ApiError> {
+    if defer {
+        pending.push(part);
+        Ok(upload)
+    } else {
+        commit_part(state, upload, part).await
+    }
 }
 
 /// Acknowledges one finished part in the database.
