@@ -1,6 +1,6 @@
 //! `flyscan align`: brings rectified scans, static captures and plain scan files into the
 //! first one's frame (DESIGN §4 step 7) and writes the merged cloud, the transforms, the
-//! diagnostics and a top view.
+//! diagnostics and a top view (and, with `--copc`, the merged cloud as COPC).
 
 use crate::progress::StageBars;
 use anyhow::bail;
@@ -8,7 +8,9 @@ use clap::Args;
 use flyscan_pipeline::align::AlignRoute;
 use flyscan_pipeline::align::output::TransformsFile;
 use flyscan_pipeline::align::{self, AlignRequest, AlignRun};
+use flyscan_pipeline::formats::copc;
 use flyscan_pipeline::outputs::REPORT_FILE;
+use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::{Config, Verdict};
 use std::path::PathBuf;
 
@@ -36,6 +38,10 @@ pub struct AlignArgs {
     /// stored landmarks); missing keys take defaults, unknown ones are refused.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Also write the merged cloud as COPC (OUT/merged.copc.laz, cloud-optimised LAZ), which
+    /// QGIS, PDAL and Potree open level by level.
+    #[arg(long)]
+    copc: bool,
     /// Replace the output folder if it exists.
     #[arg(long)]
     overwrite: bool,
@@ -137,6 +143,11 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
             q[2],
             q[3]
         );
+    }
+    if args.copc {
+        let merged = align::output::merged_scan(&inputs, &alignment, args.voxel);
+        let path = args.output.join(copc::copc_file_name("merged"));
+        copc::write(&path, &merged, &|| GO_ON)?;
     }
     println!(
         "wrote {} (load {load_s:.1} s, align {align_s:.1} s)",

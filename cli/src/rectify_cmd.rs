@@ -6,7 +6,7 @@ use anyhow::{Context as _, bail};
 use clap::Args;
 use clap::builder::PossibleValuesParser;
 use flyscan_pipeline::capture::Capture;
-use flyscan_pipeline::formats::ScanFormat;
+use flyscan_pipeline::formats::{ScanFormat, copc};
 use flyscan_pipeline::outputs::{OutputRequest, REPORT_FILE, write_no_solution, write_outputs};
 use flyscan_pipeline::progress::GO_ON;
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest};
@@ -44,6 +44,10 @@ pub struct RectifyArgs {
     /// Replace the output folder if it exists.
     #[arg(long)]
     overwrite: bool,
+    /// Also write the rectified cloud as COPC (OUT/rectified.copc.laz, cloud-optimised LAZ),
+    /// which QGIS, PDAL and Potree open level by level.
+    #[arg(long)]
+    copc: bool,
     /// Also fit the baselines (constant velocity, smooth C2, visual odometry) on the same
     /// inputs and save their trajectories in OUT/baselines for `flyscan eval`.
     #[arg(long)]
@@ -103,7 +107,7 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
             return Err(anyhow::Error::new(n).context(format!("{} says why", report.display())));
         }
     };
-    let written = write_outputs(
+    let mut written = write_outputs(
         &args.output,
         &OutputRequest {
             capture: &capture,
@@ -114,6 +118,11 @@ pub fn run(args: RectifyArgs) -> anyhow::Result<()> {
         },
         args.overwrite,
     )?;
+    if args.copc {
+        let path = args.output.join(copc::copc_file_name("rectified"));
+        copc::write(&path, &rectification.rectified, &|| GO_ON)?;
+        written.push(path);
+    }
     for w in &rectification.warnings {
         tracing::warn!("{w}");
     }

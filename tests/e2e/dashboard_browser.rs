@@ -839,7 +839,7 @@ async fn field_upload_to_live_results_with_roles_and_projects_apart() {
     )
     .await;
     let files: Vec<String> = serde_json::from_value(files).expect("names");
-    for expected in ["trajectory.tum", "diagnostics.json"] {
+    for expected in ["trajectory.tum", "diagnostics.json", "rectified.copc.laz"] {
         assert!(
             files.iter().any(|f| f == expected),
             "{expected} not in {files:?}"

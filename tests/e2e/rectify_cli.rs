@@ -206,6 +206,7 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
         &poses_s,
         "--format",
         "las",
+        "--copc",
         "-o",
         &out_s,
     ]);
@@ -233,6 +234,15 @@ fn a_scan_only_capture_rectifies_with_a_given_trajectory() {
     }
     let cal = std::fs::read_to_string(out.join("calibration.json")).expect("calibration.json");
     assert!(cal.contains("identity extrinsic"), "{cal}");
+    // `--copc`: the same points as COPC (in octree order), read back as the LAZ it is.
+    let copc = flyscan_pipeline::formats::read_single_scan(&out.join("rectified.copc.laz"))
+        .expect("rectified.copc.laz");
+    let sorted = |s: &flyscan_pipeline::scan::Scan| {
+        let mut t = s.time_s.clone().expect("times");
+        t.sort_by(f64::total_cmp);
+        t
+    };
+    assert_eq!(sorted(&copc), sorted(&rectified));
 }
 
 /// The server checks capture layouts without the pipeline: both must accept the same scans.

@@ -254,6 +254,7 @@ fn scale_out_with_postgres_s3_and_two_workers_matches_a_local_run() {
         .arg(&capture));
     for f in [
         "rectified.e57",
+        "rectified.copc.laz",
         "trajectory.tum",
         "diagnostics.json",
         "calibration.json",

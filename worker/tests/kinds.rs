@@ -5,8 +5,8 @@
 //! survey holding a static ground capture aligns it with the rectified one and measures the
 //! rectification against it, and `evaluate` does the same without a truth; a failed child
 //! fails its survey with the child's reason, and cancelling a survey cancels its children.
-//! Each rectification publishes the 3D viewer's files of its raw and rectified cloud, the
-//! survey those of its merged cloud.
+//! Each rectification publishes the 3D viewer's files of its raw and rectified cloud and its
+//! rectified cloud as COPC, the survey and the alignment those of their merged cloud.
 #![allow(clippy::unwrap_used)]
 
 use flyscan_pipeline::capture::Capture as PipelineCapture;
@@ -210,8 +210,8 @@ async fn artifact_bytes(env: &Env, job: JobId, name: &str) -> Vec<u8> {
 }
 
 /// A job's viewer files of `cloud` are published, and every node of the index decodes from
-/// its span of the data file (with `points` in all, when given).
-async fn viewer_files(env: &Env, job: JobId, cloud: &str, points: Option<u64>) {
+/// its span of the data file (with `points` in all, when given); returns the point count.
+async fn viewer_files(env: &Env, job: JobId, cloud: &str, points: Option<u64>) -> u64 {
     use flyscan_pipeline::lod::{LodIndex, decode_node};
     let index: LodIndex = serde_json::from_slice(
         &artifact_bytes(env, job, &format!("viewer/{cloud}.lod.json")).await,
@@ -228,6 +228,33 @@ async fn viewer_files(env: &Env, job: JobId, cloud: &str, points: Option<u64>) {
     if let Some(points) = points {
         assert_eq!(index.points, points, "{cloud}: every point once");
     }
+    index.points
+}
+
+/// A job's `<cloud>.copc.laz` is published with its size and checksum, holds the COPC info
+/// as its first VLR (right after the 375-byte LAS 1.4 header, as COPC requires) and reads
+/// back as LAZ with `points` points.
+async fn copc_file(env: &Env, job: JobId, cloud: &str, points: u64) {
+    let name = format!("{cloud}.copc.laz");
+    let bytes = artifact_bytes(env, job, &name).await;
+    let artifact = env.db.store.artifact_get(job, &name).await.unwrap();
+    assert_eq!(artifact.size, bytes.len() as u64, "{name}");
+    assert_eq!(&bytes[0..4], b"LASF");
+    assert_eq!(
+        &bytes[377..382],
+        b"copc\0",
+        "{name}: no COPC info VLR first"
+    );
+    let scans = flyscan_pipeline::formats::las::read_from_reader(
+        std::io::Cursor::new(bytes),
+        Path::new(&name),
+    )
+    .unwrap();
+    assert_eq!(
+        scans[0].len() as u64,
+        points,
+        "{name} of {job}: every point once"
+    );
 }
 
 fn artifact_names(artifacts: &[Artifact]) -> Vec<&str> {
@@ -390,12 +417,15 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
     ] {
         assert!(names.contains(&f), "{f} missing from {names:?}");
     }
-    // The 3D viewer's files: the merged cloud's, and each rectification's raw and rectified.
-    viewer_files(&env, survey.id, "merged", None).await;
+    // The 3D viewer's files: the merged cloud's, and each rectification's raw and rectified;
+    // and the same clouds as COPC.
+    let merged = viewer_files(&env, survey.id, "merged", None).await;
+    copc_file(&env, survey.id, "merged", merged).await;
     for child in &children {
         let points_out = child.result.as_ref().unwrap()["points_out"].as_u64();
-        viewer_files(&env, child.id, "rectified", points_out).await;
+        let rectified = viewer_files(&env, child.id, "rectified", points_out).await;
         viewer_files(&env, child.id, "raw", None).await;
+        copc_file(&env, child.id, "rectified", rectified).await;
     }
     let truth = truth_between(&sims().root.join("a1"), &sims().root.join("a2"));
     let found = second_transform(&artifact_bytes(&env, survey.id, "transforms.json").await);
@@ -430,6 +460,8 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
     for h in handles {
         h.await.unwrap();
     }
+    let merged_alone = viewer_files(&env, align.id, "merged", None).await;
+    copc_file(&env, align.id, "merged", merged_alone).await;
     let again = second_transform(&artifact_bytes(&env, align.id, "transforms.json").await);
     let (dt, dr) = errors(&again, &found);
     assert!(dt < 1e-6 && dr < 1e-6, "align vs survey: {dt} m, {dr} deg");
@@ -822,6 +854,7 @@ async fn a_publish_resumed_on_another_worker_publishes_the_checkpointed_output()
     let names = artifact_names(&artifacts);
     for f in [
         "rectified.e57",
+        "rectified.copc.laz",
         "trajectory.tum",
         "calibration.json",
         "diagnostics.json",

@@ -418,7 +418,7 @@ fn write_header(scan: &Scan, compressed: bool) -> std::result::Result<las::Heade
 
 /// Scale and offset for one axis: 0.1 mm around the middle of the data, coarser (by powers of
 /// ten, with a warning) only when the extent does not fit in 32-bit integers at 0.1 mm.
-fn axis_transform(scan: &Scan, axis: usize) -> std::result::Result<Transform, String> {
+pub(crate) fn axis_transform(scan: &Scan, axis: usize) -> std::result::Result<Transform, String> {
     let (lo, hi) = scan
         .points
         .iter()
@@ -449,32 +449,55 @@ fn axis_transform(scan: &Scan, axis: usize) -> std::result::Result<Transform, St
     Ok(Transform { scale, offset })
 }
 
+/// One point's attributes as flyscan's LAS-family writers store them (this file's and
+/// [`super::copc`]'s), so both encode a scan the same way and [`read`] inverts both.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct StoredAttributes {
+    /// `round(i * 65535)`, 0 without intensity.
+    pub intensity: u16,
+    /// Adjusted standard GPS time (GPS seconds − 1e9), 0 without time.
+    pub gps_time: f64,
+    /// Each 8-bit channel times 257 (full 16-bit range), when the scan has colour.
+    pub rgb: Option<[u16; 3]>,
+}
+
+impl StoredAttributes {
+    /// The stored attributes of point `i` of `scan` (which must be consistent).
+    pub(crate) fn of(scan: &Scan, i: usize) -> StoredAttributes {
+        StoredAttributes {
+            intensity: scan.intensity.as_ref().map_or(0, |v| {
+                (v[i].clamp(0.0, 1.0) * f32::from(u16::MAX)).round() as u16
+            }),
+            gps_time: scan
+                .time_s
+                .as_ref()
+                .map_or(0.0, |t| t[i] - ADJUSTED_STANDARD_OFFSET_S),
+            rgb: scan
+                .color
+                .as_ref()
+                .map(|c| c[i].map(|v| u16::from(v) * 257)),
+        }
+    }
+}
+
 /// Streams the points into a new file at `tmp` and syncs it.
 fn write_points(tmp: &Path, header: las::Header, scan: &Scan) -> std::result::Result<(), String> {
     let file = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
     let mut writer = las::Writer::new(BufWriter::new(file), header).map_err(|e| e.to_string())?;
     for i in 0..scan.len() {
         let [x, y, z] = scan.points[i];
-        let intensity = scan.intensity.as_ref().map_or(0, |v| {
-            (v[i].clamp(0.0, 1.0) * f32::from(u16::MAX)).round() as u16
-        });
-        let gps_time = scan
-            .time_s
-            .as_ref()
-            .map_or(0.0, |t| t[i] - ADJUSTED_STANDARD_OFFSET_S);
-        let color = scan.color.as_ref().map(|c| las::Color {
-            red: u16::from(c[i][0]) * 257,
-            green: u16::from(c[i][1]) * 257,
-            blue: u16::from(c[i][2]) * 257,
-        });
+        let stored = StoredAttributes::of(scan, i);
+        let color = stored
+            .rgb
+            .map(|[red, green, blue]| las::Color { red, green, blue });
         let point = Point {
             x,
             y,
             z,
-            intensity,
+            intensity: stored.intensity,
             return_number: 1,
             number_of_returns: 1,
-            gps_time: Some(gps_time),
+            gps_time: Some(stored.gps_time),
             color,
             ..Default::default()
         };

@@ -1,7 +1,10 @@
 //! Scan file formats: detection by content and extension, and dispatch to one reader and one
 //! writer per format. Every reader returns the scans of a file as [`Scan`]s, validated
 //! (finite coordinates and times, consistent counts), and names the file in its errors.
+//! [`copc`] writes a cloud as COPC (cloud-optimised LAZ) for other viewers; it is read back as
+//! the LAZ file it is.
 
+pub mod copc;
 pub mod e57;
 pub mod las;
 pub mod pcd;

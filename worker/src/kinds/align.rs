@@ -4,8 +4,9 @@
 //! `{"captures": [static capture ids], "jobs": [succeeded rectify job ids], "voxel"?, "route"?,
 //! "config"?}`; the inputs are the captures then the jobs, the first is the frame. Stage
 //! `align` downloads every input into the scratch folder and writes merged.e57,
-//! transforms.json, diagnostics.json, top_view.png and the 3D viewer's files of the merged
-//! cloud (`viewer/merged.lod.*`); stage `publish` makes them artifacts.
+//! transforms.json, diagnostics.json, top_view.png, the 3D viewer's files of the merged
+//! cloud (`viewer/merged.lod.*`) and the merged cloud as COPC (`merged.copc.laz`); stage
+//! `publish` makes them artifacts.
 //! [`align_folders`] is shared with the last step of a `survey`.
 
 use crate::kinds;
@@ -61,7 +62,7 @@ pub(crate) async fn align_folders(
     let summary = ctx
         .run_blocking(
             move |progress,
-                  _cancelled|
+                  cancelled|
                   -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
                 let verdict = align::run(
                     &AlignRequest {
@@ -88,6 +89,7 @@ pub(crate) async fn align_folders(
                 };
                 let merged = align::output::merged_scan(&run.inputs, &run.alignment, voxel);
                 kinds::write_views(&out, &[("merged", &merged)])?;
+                kinds::write_copc(&out, "merged", &merged, cancelled)?;
                 drop(merged);
                 let scans: Vec<serde_json::Value> = run
                     .inputs

@@ -194,7 +194,8 @@ pub(crate) async fn download_capture(
 }
 
 /// Downloads the artifacts of a succeeded job of the job's project into `root` (a rectify
-/// job's: a rectify output folder `align` and `eval` read). Progress as above.
+/// job's: a rectify output folder `align` and `eval` read), less its COPC files. Progress as
+/// above.
 pub(crate) async fn download_results(
     ctx: &StageContext,
     job_id: JobId,
@@ -211,7 +212,17 @@ pub(crate) async fn download_results(
             ),
         ));
     }
-    let artifacts = ctx.store.artifact_list(job_id).await?;
+    // A COPC file is the cloud again, for other viewers: no step reads it back.
+    let artifacts: Vec<_> = ctx
+        .store
+        .artifact_list(job_id)
+        .await?
+        .into_iter()
+        .filter(|a| {
+            !a.name
+                .ends_with(flyscan_pipeline::formats::copc::COPC_SUFFIX)
+        })
+        .collect();
     tokio::fs::create_dir_all(root).await?;
     let total: u64 = artifacts.iter().map(|a| a.size).sum::<u64>().max(1);
     let mut done = 0u64;
@@ -429,6 +440,31 @@ pub(crate) fn write_view(
         format!("{VIEWER_DIR}/{stem}.lod.json"),
         format!("{VIEWER_DIR}/{}", index.data),
     ])
+}
+
+/// Writes the COPC file of a cloud named `stem` into `out` (`<stem>.copc.laz`,
+/// [`flyscan_pipeline::formats::copc`]), so QGIS, PDAL and Potree open the same result as the
+/// dashboard; nothing for an empty cloud. Stops early once the job is cancelled.
+pub(crate) fn write_copc(
+    out: &Path,
+    stem: &str,
+    scan: &flyscan_pipeline::scan::Scan,
+    cancelled: &std::sync::atomic::AtomicBool,
+) -> Result<(), JobFailure> {
+    use flyscan_pipeline::formats::copc;
+    use flyscan_pipeline::progress::{GO_ON, STOP};
+    if scan.is_empty() {
+        return Ok(());
+    }
+    let flow = || {
+        if cancelled.load(std::sync::atomic::Ordering::Relaxed) {
+            STOP
+        } else {
+            GO_ON
+        }
+    };
+    copc::write(&out.join(copc::copc_file_name(stem)), scan, &flow)?;
+    Ok(())
 }
 
 /// A stage's checkpoint read back as JSON.

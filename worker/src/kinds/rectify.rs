@@ -4,7 +4,8 @@
 //! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
 //! pool, writes the output folder exactly as `flyscan rectify` does, with the 3D viewer's
 //! level-of-detail files of the raw and the rectified cloud (`viewer/raw.lod.*`,
-//! `viewer/rectified.lod.*`), and stages its files in object storage; stage `publish` makes
+//! `viewer/rectified.lod.*`) and the rectified cloud as COPC (`rectified.copc.laz`, for QGIS,
+//! PDAL and Potree), and stages its files in object storage; stage `publish` makes
 //! every staged file an artifact (on any worker, without the scratch folder). Both are
 //! idempotent: a rerun replaces what an earlier
 //! attempt left. When the capture admits no solution, stage `rectify` publishes the folder
@@ -111,6 +112,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                     &output.extrinsic_camera_scanner,
                 );
                 kinds::write_views(&out, &[("rectified", &output.rectified), ("raw", &raw)])?;
+                kinds::write_copc(&out, "rectified", &output.rectified, cancelled)?;
                 Ok(Ok(serde_json::json!({
                     "points_in": output.rectify.points_in,
                     "points_out": output.rectify.points_out,
