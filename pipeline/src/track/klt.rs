@@ -10,7 +10,9 @@
 //! input order).
 
 use super::pyramid::{Level, Pyramid};
+use super::window::{LANES, Window, padded};
 use rayon::prelude::*;
+use wide::f32x8;
 
 /// Kernel settings (pixel units are those of level 0 unless named otherwise).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,16 +55,6 @@ pub struct Flow {
     pub iterations: u32,
 }
 
-/// Accumulator lanes of the hot loop: independent partial sums let the compiler vectorise
-/// it (a single f32 running sum would have to be added in order).
-const LANES: usize = 8;
-
-/// Row length of the padded template arrays: the window width rounded up to whole lanes.
-/// Padding entries have zero gradient, so they add nothing.
-fn padded(n: usize) -> usize {
-    n.div_ceil(LANES) * LANES
-}
-
 /// Padding the pyramid needs beyond the window radius: the template's one-pixel ring, the
 /// bilinear neighbour, and the lanes the hot loop reads past the window.
 pub const MARGIN_BEYOND_RADIUS: usize = LANES + 3;
@@ -70,22 +62,31 @@ pub const MARGIN_BEYOND_RADIUS: usize = LANES + 3;
 /// Per-worker buffers, reused across points.
 struct Scratch {
     template: Vec<f32>,
-    /// The template's (2 r + 1)² interior, rows padded to [`padded`] length; `gx`, `gy` alike.
-    inner: Vec<f32>,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    /// The template's (2 r + 1)² interior, rows padded to whole vectors; `gx`, `gy` alike.
+    /// Padding entries stay zero (zero gradient), so they add nothing.
+    inner: Vec<f32x8>,
+    gx: Vec<f32x8>,
+    gy: Vec<f32x8>,
     patch: Vec<f32>,
+    /// The level pixels under the current patch: loaded once and reused by every iteration
+    /// whose patch keeps the same integer origin (most of them, once steps are sub-pixel).
+    window: Window,
+    /// The window [`sample_patch`] fills (templates and the final patch).
+    sampler: Window,
 }
 
 impl Scratch {
     fn new(r: usize) -> Scratch {
         let n = 2 * r + 1;
+        let vectors = n * padded(n) / LANES;
         Scratch {
             template: vec![0.0; (n + 2) * (n + 2)],
-            inner: vec![0.0; n * padded(n)],
-            gx: vec![0.0; n * padded(n)],
-            gy: vec![0.0; n * padded(n)],
+            inner: vec![f32x8::ZERO; vectors],
+            gx: vec![f32x8::ZERO; vectors],
+            gy: vec![f32x8::ZERO; vectors],
             patch: vec![0.0; n * n],
+            window: Window::new(n),
+            sampler: Window::new(n + 2),
         }
     }
 }
@@ -156,8 +157,18 @@ fn patch_origin(level: &Level, x: f64, y: f64, rad: usize) -> (isize, isize, [f3
     )
 }
 
-/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) into `out`.
-fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
+/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) into `out`, through
+/// `window` (which it reloads).
+fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32], window: &mut Window) {
+    let (x0, y0, weights) = patch_origin(level, x, y, rad);
+    window.invalidate();
+    window.load(level, x0, y0, 2 * rad + 1);
+    window.sample_all(weights, out);
+}
+
+/// The plain scalar sampling [`sample_patch`] is tested against.
+#[cfg(test)]
+fn sample_patch_direct(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
     let (x0, y0, [w00, w01, w10, w11]) = patch_origin(level, x, y, rad);
     let n = 2 * rad + 1;
     for (b, row) in out.chunks_exact_mut(n).enumerate() {
@@ -173,9 +184,31 @@ fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
 }
 
 /// The steepest-descent vector Σ (J(x) - T(x)) ∇T(x) of the patch of `level` centred at
-/// (x, y) against the template `tpl` with gradients `gx`, `gy` (all (2 rad + 1)², row-major):
-/// sampling and accumulation in one pass, the kernel's hot loop.
-fn mismatch(
+/// (x, y) against the template the scratch holds: sampling and accumulation in one pass, the
+/// kernel's hot loop, eight columns a vector. Each lane adds its terms in the order of
+/// [`mismatch_direct`]'s, so the two agree to the bit.
+fn mismatch(level: &Level, x: f64, y: f64, rad: usize, s: &mut Scratch) -> (f32, f32) {
+    let (x0, y0, weights) = patch_origin(level, x, y, rad);
+    let n = 2 * rad + 1;
+    s.window.load(level, x0, y0, n);
+    let w = weights.map(f32x8::splat);
+    let chunks = s.window.chunks();
+    let (mut ax, mut ay) = (f32x8::ZERO, f32x8::ZERO);
+    for b in 0..n {
+        for c in 0..chunks {
+            let k = b * chunks + c;
+            let e = s.window.sample(b, c, &w) - s.inner[k];
+            ax += e * s.gx[k];
+            ay += e * s.gy[k];
+        }
+    }
+    (ax.to_array().iter().sum(), ay.to_array().iter().sum())
+}
+
+/// [`mismatch`] reading the level directly, with no window: the reference it is tested
+/// against.
+#[cfg(test)]
+fn mismatch_direct(
     level: &Level,
     x: f64,
     y: f64,
@@ -224,14 +257,17 @@ fn prepare_template(s: &mut Scratch, r: usize, min_eigenvalue: f32) -> Option<(f
     let area = (n * n) as f32;
     let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
     let tn = n + 2;
+    let inner: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.inner);
+    let gxs: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.gx);
+    let gys: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.gy);
     for b in 0..n {
         for a in 0..n {
             let c = (b + 1) * tn + a + 1;
             let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
             let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
-            s.inner[b * np + a] = s.template[c];
-            s.gx[b * np + a] = gx;
-            s.gy[b * np + a] = gy;
+            inner[b * np + a] = s.template[c];
+            gxs[b * np + a] = gx;
+            gys[b * np + a] = gy;
             hxx += gx * gx;
             hxy += gx * gy;
             hyy += gy * gy;
@@ -250,8 +286,10 @@ fn iterate_level(
     r: usize,
     (hxx, hxy, hyy): (f32, f32, f32),
     params: &KltParams,
-    s: &Scratch,
+    s: &mut Scratch,
 ) -> Result<((f64, f64), u32), FlowStatus> {
+    // A new level or template: whatever the window holds is another level's.
+    s.window.invalidate();
     let inv = 1.0 / (hxx * hyy - hxy * hxy);
     let mut last_step = (0.0f32, 0.0f32);
     let mut iterations = 0;
@@ -259,7 +297,7 @@ fn iterate_level(
         if !(q.1 > -1.0 && q.1 < ln.height as f64 && q.0.is_finite()) {
             return Err(FlowStatus::OutOfImage);
         }
-        let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
+        let (bx, by) = mismatch(ln, q.0, q.1, r, s);
         let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
         q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
         iterations = it + 1;
@@ -292,7 +330,7 @@ fn finish(
     if !(q.1 > -1.0 && q.1 < l0.height as f64 && q.0.is_finite()) {
         return lost(FlowStatus::OutOfImage);
     }
-    sample_patch(l0, q.0, q.1, r, &mut s.patch);
+    sample_patch(l0, q.0, q.1, r, &mut s.patch, &mut s.sampler);
     let tn = n + 2;
     let mut sum = 0.0f32;
     for b in 0..n {
@@ -351,7 +389,7 @@ fn track_one(
         }
         let (lp, ln) = (&prev.levels[l], &next.levels[l]);
         let px = (p.0 * scale - 0.5, p.1 * scale - 0.5);
-        sample_patch(lp, px.0, px.1, r + 1, &mut s.template);
+        sample_patch(lp, px.0, px.1, r + 1, &mut s.template, &mut s.sampler);
         let Some(hess) = prepare_template(s, r, params.min_eigenvalue) else {
             if l == 0 {
                 return lost(FlowStatus::LowTexture);
@@ -385,6 +423,7 @@ impl Template {
             p.1 - 0.5,
             window_radius + 1,
             &mut samples,
+            &mut Window::new(n),
         );
         Template { samples }
     }
@@ -496,6 +535,46 @@ mod tests {
         let f = track_serial(&pa, &pa, &[(f64::NAN, 3.0), (1e300, 3.0)], None, &params());
         assert_ne!(f[0].status, FlowStatus::Tracked);
         assert!(f[1].u.is_nan() || (0.0..128.0).contains(&f[1].u));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        #[test]
+        fn windowed_mismatch_equals_the_direct_one(x in 0.0f64..192.0, y in 8.0f64..88.0,
+                                                   steps in proptest::collection::vec((-1.5f64..1.5, -1.5f64..1.5), 1..12)) {
+            // A walk of positions as the iterations take: some keep the integer origin (the
+            // window is reused), some cross it (reloaded), some cross the seam.
+            let a = texture(192, 96, 0.0, 0.0);
+            let pa = Pyramid::build(&a, 2, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+            let r = 7;
+            let mut s = Scratch::new(r);
+            sample_patch(&pa.levels[0], x, y, r + 1, &mut s.template, &mut s.sampler);
+            let mut direct_template = vec![0.0; s.template.len()];
+            sample_patch_direct(&pa.levels[0], x, y, r + 1, &mut direct_template);
+            prop_assert!(direct_template.iter().zip(&s.template).all(|(a, b)| a.to_bits() == b.to_bits()));
+            prop_assume!(prepare_template(&mut s, r, 0.0).is_some());
+            let (inner, gx, gy): (Vec<f32>, Vec<f32>, Vec<f32>) = (
+                wide::bytemuck::cast_slice(&s.inner).to_vec(),
+                wide::bytemuck::cast_slice(&s.gx).to_vec(),
+                wide::bytemuck::cast_slice(&s.gy).to_vec(),
+            );
+            let (mut qx, mut qy) = (x, y);
+            for (dx, dy) in steps {
+                qx += dx;
+                qy += dy;
+                for level in &pa.levels {
+                    s.window.invalidate();
+                    let direct = mismatch_direct(level, qx, qy, r, &inner, &gx, &gy);
+                    let windowed = mismatch(level, qx, qy, r, &mut s);
+                    let again = mismatch(level, qx + 0.01, qy, r, &mut s);
+                    let direct_again = mismatch_direct(level, qx + 0.01, qy, r, &inner, &gx, &gy);
+                    prop_assert_eq!(windowed.0.to_bits(), direct.0.to_bits());
+                    prop_assert_eq!(windowed.1.to_bits(), direct.1.to_bits());
+                    prop_assert_eq!(again.0.to_bits(), direct_again.0.to_bits());
+                    prop_assert_eq!(again.1.to_bits(), direct_again.1.to_bits());
+                }
+            }
+        }
     }
 
     proptest! {

@@ -20,6 +20,7 @@ pub mod descriptor;
 pub mod detect;
 pub mod klt;
 pub mod pyramid;
+pub mod window;
 
 use crate::error::{Error, Result};
 use crate::geometry::equirect_unproject;
