@@ -91,6 +91,34 @@ impl Scratch {
     }
 }
 
+/// The order in which to visit `points` so that consecutive ones read nearby rows and columns
+/// of the levels (bands of 16 rows, by column within a band): the patches' pixels are then
+/// mostly in cache. Each point's result does not depend on it.
+fn spatial_order(points: &[(f64, f64)]) -> Vec<usize> {
+    let band = |v: f64| {
+        if v.is_finite() {
+            (v / 16.0).floor() as i64
+        } else {
+            i64::MAX
+        }
+    };
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (pa, pb) = (points[a], points[b]);
+        band(pa.1).cmp(&band(pb.1)).then(pa.0.total_cmp(&pb.0))
+    });
+    order
+}
+
+/// Results computed in `order` put back in the points' own order.
+fn unpermute(order: &[usize], results: Vec<Flow>) -> Vec<Flow> {
+    let mut out = vec![lost(FlowStatus::OutOfImage); results.len()];
+    for (&k, f) in order.iter().zip(results) {
+        out[k] = f;
+    }
+    out
+}
+
 /// Tracks `points` from `prev` to `next`. `guesses` (same length) are initial positions in
 /// `next` (for example a motion prediction); without them each point starts where it was.
 pub fn track_serial(
@@ -101,14 +129,16 @@ pub fn track_serial(
     params: &KltParams,
 ) -> Vec<Flow> {
     let mut scratch = Scratch::new(params.window_radius);
-    points
+    let order = spatial_order(points);
+    let flows = order
         .iter()
-        .enumerate()
-        .map(|(k, &p)| {
+        .map(|&k| {
+            let p = points[k];
             let g = guesses.map_or(p, |g| g[k]);
             track_one(prev, next, p, g, params, &mut scratch)
         })
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 /// The rayon twin of [`track_serial`]: same arguments, identical results.
@@ -119,18 +149,20 @@ pub fn track_parallel(
     guesses: Option<&[(f64, f64)]>,
     params: &KltParams,
 ) -> Vec<Flow> {
-    points
+    let order = spatial_order(points);
+    let flows = order
         .par_iter()
-        .enumerate()
         .with_min_len(16)
         .map_init(
             || Scratch::new(params.window_radius),
-            |scratch, (k, &p)| {
+            |scratch, &k| {
+                let p = points[k];
                 let g = guesses.map_or(p, |g| g[k]);
                 track_one(prev, next, p, g, params, scratch)
             },
         )
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 /// Top-left pixel indices of a (2 rad + 1)² patch centred at index coordinates (x, y), and
@@ -255,7 +287,6 @@ fn prepare_template(s: &mut Scratch, r: usize, min_eigenvalue: f32) -> Option<(f
     let n = 2 * r + 1;
     let np = padded(n);
     let area = (n * n) as f32;
-    let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
     let tn = n + 2;
     let inner: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.inner);
     let gxs: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.gx);
@@ -263,16 +294,19 @@ fn prepare_template(s: &mut Scratch, r: usize, min_eigenvalue: f32) -> Option<(f
     for b in 0..n {
         for a in 0..n {
             let c = (b + 1) * tn + a + 1;
-            let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
-            let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
             inner[b * np + a] = s.template[c];
-            gxs[b * np + a] = gx;
-            gys[b * np + a] = gy;
-            hxx += gx * gx;
-            hxy += gx * gy;
-            hyy += gy * gy;
+            gxs[b * np + a] = 0.5 * (s.template[c + 1] - s.template[c - 1]);
+            gys[b * np + a] = 0.5 * (s.template[c + tn] - s.template[c - tn]);
         }
     }
+    // The structure tensor in lanes (a sum in one running total would wait on every add).
+    let (mut vxx, mut vxy, mut vyy) = (f32x8::ZERO, f32x8::ZERO, f32x8::ZERO);
+    for (&gx, &gy) in s.gx.iter().zip(&s.gy) {
+        vxx += gx * gx;
+        vxy += gx * gy;
+        vyy += gy * gy;
+    }
+    let (hxx, hxy, hyy) = (vxx.reduce_add(), vxy.reduce_add(), vyy.reduce_add());
     let det = hxx * hyy - hxy * hxy;
     let min_eig = 0.5 * (hxx + hyy - ((hxx - hyy).powi(2) + 4.0 * hxy * hxy).sqrt()) / area;
     (min_eig >= min_eigenvalue && det > f32::EPSILON * area * area).then_some((hxx, hxy, hyy))
@@ -439,13 +473,15 @@ pub fn refine_to_templates(
     params: &KltParams,
 ) -> Vec<Flow> {
     let r = params.window_radius;
-    templates
+    let m = templates.len().min(starts.len());
+    let order = spatial_order(&starts[..m]);
+    let flows = order
         .par_iter()
-        .zip(starts.par_iter())
         .with_min_len(16)
         .map_init(
             || Scratch::new(r),
-            |s, (tpl, &p)| {
+            |s, &k| {
+                let (tpl, p) = (templates[k], starts[k]);
                 if !(p.0.is_finite() && p.1.is_finite()) || tpl.samples.len() != s.template.len() {
                     return lost(FlowStatus::OutOfImage);
                 }
@@ -460,7 +496,8 @@ pub fn refine_to_templates(
                 }
             },
         )
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 #[cfg(test)]
@@ -538,6 +575,35 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn lane_summed_tensor_equals_the_running_sum(x in 0.0f64..192.0, y in 8.0f64..88.0) {
+            let a = texture(192, 96, 0.0, 0.0);
+            let pa = Pyramid::build(&a, 1, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+            let r = 7;
+            let mut s = Scratch::new(r);
+            sample_patch(&pa.levels[0], x, y, r + 1, &mut s.template, &mut s.sampler);
+            let (hxx, hxy, hyy) = prepare_template(&mut s, r, 0.0).expect("textured");
+            // The plain running sums over the same central differences.
+            let (n, tn) = (2 * r + 1, 2 * r + 3);
+            let (mut xx, mut xy, mut yy) = (0.0f64, 0.0f64, 0.0f64);
+            for b in 0..n {
+                for a in 0..n {
+                    let c = (b + 1) * tn + a + 1;
+                    let gx = f64::from(0.5 * (s.template[c + 1] - s.template[c - 1]));
+                    let gy = f64::from(0.5 * (s.template[c + tn] - s.template[c - tn]));
+                    xx += gx * gx;
+                    xy += gx * gy;
+                    yy += gy * gy;
+                }
+            }
+            let tol = 1e-5 * (xx + yy);
+            prop_assert!((f64::from(hxx) - xx).abs() <= tol, "{hxx} vs {xx}");
+            prop_assert!((f64::from(hxy) - xy).abs() <= tol, "{hxy} vs {xy}");
+            prop_assert!((f64::from(hyy) - yy).abs() <= tol, "{hyy} vs {yy}");
+        }
+    }
+
+    proptest! {
         #![proptest_config(ProptestConfig::with_cases(32))]
         #[test]
         fn windowed_mismatch_equals_the_direct_one(x in 0.0f64..192.0, y in 8.0f64..88.0,
@@ -593,6 +659,12 @@ mod tests {
                 .collect();
             let s = track_serial(&pa, &pb, &pts, None, &params());
             let p = track_parallel(&pa, &pb, &pts, None, &params());
+            // Points are visited in a spatial order; each result is still its own point's.
+            for (k, &pt) in pts.iter().enumerate().step_by(7) {
+                let alone = track_serial(&pa, &pb, &[pt], None, &params());
+                prop_assert_eq!(alone[0].status, s[k].status);
+                prop_assert!(alone[0].u.to_bits() == s[k].u.to_bits() || (alone[0].u.is_nan() && s[k].u.is_nan()));
+            }
             for (x, y) in s.iter().zip(&p) {
                 prop_assert_eq!(x.status, y.status);
                 prop_assert!(x.u.to_bits() == y.u.to_bits() || (x.u.is_nan() && y.u.is_nan()));

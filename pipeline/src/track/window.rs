@@ -27,7 +27,6 @@ pub struct Window {
     right: Vec<f32x8>,
     /// What the window holds: the level (by address, only compared), origin and patch width.
     key: Option<(usize, isize, isize, usize)>,
-    row: Vec<f32>,
 }
 
 impl Window {
@@ -41,7 +40,6 @@ impl Window {
             at: vec![f32x8::ZERO; (capacity + 1) * chunks],
             right: vec![f32x8::ZERO; (capacity + 1) * chunks],
             key: None,
-            row: vec![0.0; padded(capacity) + LANES],
         }
     }
 
@@ -72,15 +70,11 @@ impl Window {
         let cols = padded(n) + 1;
         for b in 0..=n {
             let src = level.slice(level.index(x0, y0 + b as isize), cols);
-            for (d, &v) in self.row.iter_mut().zip(src) {
-                *d = f32::from(v);
-            }
             for c in 0..chunks {
-                let mut lanes = [0.0f32; LANES];
-                lanes.copy_from_slice(&self.row[c * LANES..(c + 1) * LANES]);
-                self.at[b * chunks + c] = f32x8::new(lanes);
-                lanes.copy_from_slice(&self.row[c * LANES + 1..(c + 1) * LANES + 1]);
-                self.right[b * chunks + c] = f32x8::new(lanes);
+                let px = &src[c * LANES..c * LANES + LANES + 1];
+                self.at[b * chunks + c] = f32x8::new(std::array::from_fn(|l| f32::from(px[l])));
+                self.right[b * chunks + c] =
+                    f32x8::new(std::array::from_fn(|l| f32::from(px[l + 1])));
             }
         }
         self.n = n;
@@ -104,7 +98,9 @@ impl Window {
         for (b, row) in out.chunks_exact_mut(n).take(n).enumerate() {
             for (c, dst) in row.chunks_mut(LANES).enumerate() {
                 let v = self.sample(b, c, &w).to_array();
-                dst.copy_from_slice(&v[..dst.len()]);
+                for (d, v) in dst.iter_mut().zip(v) {
+                    *d = v;
+                }
             }
         }
     }
