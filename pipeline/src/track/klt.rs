@@ -5,6 +5,10 @@
 //! at the seam and continue past the poles, which that crate's clamped borders cannot do; the
 //! padded [`Level`]s make that free and let one set of bilinear weights serve a whole patch.
 //!
+//! Patches are sampled through a [`Window`] of f32 vectors that each iteration reuses while
+//! the patch's integer origin stays put, and points are visited in a spatial order so that
+//! their patches share the cache; neither changes a result.
+//!
 //! [`track_serial`] is the reference; [`track_parallel`] is its rayon twin with the same
 //! signature and bit-identical output (each point is computed independently, results keep the
 //! input order).

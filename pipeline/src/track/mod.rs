@@ -2,8 +2,9 @@
 //! "2D feature tracking" with a KLT tracker).
 //!
 //! Owns: pyramids of equirectangular frames whose borders continue the sphere
-//! ([`pyramid`]), the pyramidal Lucas–Kanade kernel ([`klt`]), Shi–Tomasi detection on an
-//! equal-area grid ([`detect`]) and the per-track binary descriptor ([`descriptor`]).
+//! ([`pyramid`]), the pyramidal Lucas–Kanade kernel ([`klt`]) and the f32 lanes it samples
+//! a level through ([`window`]), Shi–Tomasi detection on an equal-area grid ([`detect`]) and
+//! the per-track binary descriptor ([`descriptor`]).
 //!
 //! [`track_panoramas`] runs the sequence: detect on frame 0; then for every next frame track
 //! the live features forward, track them back and drop those that do not return within
