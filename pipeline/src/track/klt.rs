@@ -5,12 +5,18 @@
 //! at the seam and continue past the poles, which that crate's clamped borders cannot do; the
 //! padded [`Level`]s make that free and let one set of bilinear weights serve a whole patch.
 //!
+//! Patches are sampled through a [`Window`] of f32 vectors that each iteration reuses while
+//! the patch's integer origin stays put, and points are visited in a spatial order so that
+//! their patches share the cache; neither changes a result.
+//!
 //! [`track_serial`] is the reference; [`track_parallel`] is its rayon twin with the same
 //! signature and bit-identical output (each point is computed independently, results keep the
 //! input order).
 
 use super::pyramid::{Level, Pyramid};
+use super::window::{LANES, Window, padded};
 use rayon::prelude::*;
+use wide::f32x8;
 
 /// Kernel settings (pixel units are those of level 0 unless named otherwise).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,16 +59,6 @@ pub struct Flow {
     pub iterations: u32,
 }
 
-/// Accumulator lanes of the hot loop: independent partial sums let the compiler vectorise
-/// it (a single f32 running sum would have to be added in order).
-const LANES: usize = 8;
-
-/// Row length of the padded template arrays: the window width rounded up to whole lanes.
-/// Padding entries have zero gradient, so they add nothing.
-fn padded(n: usize) -> usize {
-    n.div_ceil(LANES) * LANES
-}
-
 /// Padding the pyramid needs beyond the window radius: the template's one-pixel ring, the
 /// bilinear neighbour, and the lanes the hot loop reads past the window.
 pub const MARGIN_BEYOND_RADIUS: usize = LANES + 3;
@@ -70,24 +66,61 @@ pub const MARGIN_BEYOND_RADIUS: usize = LANES + 3;
 /// Per-worker buffers, reused across points.
 struct Scratch {
     template: Vec<f32>,
-    /// The template's (2 r + 1)² interior, rows padded to [`padded`] length; `gx`, `gy` alike.
-    inner: Vec<f32>,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    /// The template's (2 r + 1)² interior, rows padded to whole vectors; `gx`, `gy` alike.
+    /// Padding entries stay zero (zero gradient), so they add nothing.
+    inner: Vec<f32x8>,
+    gx: Vec<f32x8>,
+    gy: Vec<f32x8>,
     patch: Vec<f32>,
+    /// The level pixels under the current patch: loaded once and reused by every iteration
+    /// whose patch keeps the same integer origin (most of them, once steps are sub-pixel).
+    window: Window,
+    /// The window [`sample_patch`] fills (templates and the final patch).
+    sampler: Window,
 }
 
 impl Scratch {
     fn new(r: usize) -> Scratch {
         let n = 2 * r + 1;
+        let vectors = n * padded(n) / LANES;
         Scratch {
             template: vec![0.0; (n + 2) * (n + 2)],
-            inner: vec![0.0; n * padded(n)],
-            gx: vec![0.0; n * padded(n)],
-            gy: vec![0.0; n * padded(n)],
+            inner: vec![f32x8::ZERO; vectors],
+            gx: vec![f32x8::ZERO; vectors],
+            gy: vec![f32x8::ZERO; vectors],
             patch: vec![0.0; n * n],
+            window: Window::new(n),
+            sampler: Window::new(n + 2),
         }
     }
+}
+
+/// The order in which to visit `points` so that consecutive ones read nearby rows and columns
+/// of the levels (bands of 16 rows, by column within a band): the patches' pixels are then
+/// mostly in cache. Each point's result does not depend on it.
+fn spatial_order(points: &[(f64, f64)]) -> Vec<usize> {
+    let band = |v: f64| {
+        if v.is_finite() {
+            (v / 16.0).floor() as i64
+        } else {
+            i64::MAX
+        }
+    };
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (pa, pb) = (points[a], points[b]);
+        band(pa.1).cmp(&band(pb.1)).then(pa.0.total_cmp(&pb.0))
+    });
+    order
+}
+
+/// Results computed in `order` put back in the points' own order.
+fn unpermute(order: &[usize], results: Vec<Flow>) -> Vec<Flow> {
+    let mut out = vec![lost(FlowStatus::OutOfImage); results.len()];
+    for (&k, f) in order.iter().zip(results) {
+        out[k] = f;
+    }
+    out
 }
 
 /// Tracks `points` from `prev` to `next`. `guesses` (same length) are initial positions in
@@ -100,14 +133,16 @@ pub fn track_serial(
     params: &KltParams,
 ) -> Vec<Flow> {
     let mut scratch = Scratch::new(params.window_radius);
-    points
+    let order = spatial_order(points);
+    let flows = order
         .iter()
-        .enumerate()
-        .map(|(k, &p)| {
+        .map(|&k| {
+            let p = points[k];
             let g = guesses.map_or(p, |g| g[k]);
             track_one(prev, next, p, g, params, &mut scratch)
         })
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 /// The rayon twin of [`track_serial`]: same arguments, identical results.
@@ -118,18 +153,20 @@ pub fn track_parallel(
     guesses: Option<&[(f64, f64)]>,
     params: &KltParams,
 ) -> Vec<Flow> {
-    points
+    let order = spatial_order(points);
+    let flows = order
         .par_iter()
-        .enumerate()
         .with_min_len(16)
         .map_init(
             || Scratch::new(params.window_radius),
-            |scratch, (k, &p)| {
+            |scratch, &k| {
+                let p = points[k];
                 let g = guesses.map_or(p, |g| g[k]);
                 track_one(prev, next, p, g, params, scratch)
             },
         )
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 /// Top-left pixel indices of a (2 rad + 1)² patch centred at index coordinates (x, y), and
@@ -156,8 +193,18 @@ fn patch_origin(level: &Level, x: f64, y: f64, rad: usize) -> (isize, isize, [f3
     )
 }
 
-/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) into `out`.
-fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
+/// Samples a (2 rad + 1)² patch centred at index coordinates (x, y) into `out`, through
+/// `window` (which it reloads).
+fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32], window: &mut Window) {
+    let (x0, y0, weights) = patch_origin(level, x, y, rad);
+    window.invalidate();
+    window.load(level, x0, y0, 2 * rad + 1);
+    window.sample_all(weights, out);
+}
+
+/// The plain scalar sampling [`sample_patch`] is tested against.
+#[cfg(test)]
+fn sample_patch_direct(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
     let (x0, y0, [w00, w01, w10, w11]) = patch_origin(level, x, y, rad);
     let n = 2 * rad + 1;
     for (b, row) in out.chunks_exact_mut(n).enumerate() {
@@ -173,9 +220,31 @@ fn sample_patch(level: &Level, x: f64, y: f64, rad: usize, out: &mut [f32]) {
 }
 
 /// The steepest-descent vector Σ (J(x) - T(x)) ∇T(x) of the patch of `level` centred at
-/// (x, y) against the template `tpl` with gradients `gx`, `gy` (all (2 rad + 1)², row-major):
-/// sampling and accumulation in one pass, the kernel's hot loop.
-fn mismatch(
+/// (x, y) against the template the scratch holds: sampling and accumulation in one pass, the
+/// kernel's hot loop, eight columns a vector. Each lane adds its terms in the order of
+/// [`mismatch_direct`]'s, so the two agree to the bit.
+fn mismatch(level: &Level, x: f64, y: f64, rad: usize, s: &mut Scratch) -> (f32, f32) {
+    let (x0, y0, weights) = patch_origin(level, x, y, rad);
+    let n = 2 * rad + 1;
+    s.window.load(level, x0, y0, n);
+    let w = weights.map(f32x8::splat);
+    let chunks = s.window.chunks();
+    let (mut ax, mut ay) = (f32x8::ZERO, f32x8::ZERO);
+    for b in 0..n {
+        for c in 0..chunks {
+            let k = b * chunks + c;
+            let e = s.window.sample(b, c, &w) - s.inner[k];
+            ax += e * s.gx[k];
+            ay += e * s.gy[k];
+        }
+    }
+    (ax.to_array().iter().sum(), ay.to_array().iter().sum())
+}
+
+/// [`mismatch`] reading the level directly, with no window: the reference it is tested
+/// against.
+#[cfg(test)]
+fn mismatch_direct(
     level: &Level,
     x: f64,
     y: f64,
@@ -222,21 +291,26 @@ fn prepare_template(s: &mut Scratch, r: usize, min_eigenvalue: f32) -> Option<(f
     let n = 2 * r + 1;
     let np = padded(n);
     let area = (n * n) as f32;
-    let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
     let tn = n + 2;
+    let inner: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.inner);
+    let gxs: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.gx);
+    let gys: &mut [f32] = wide::bytemuck::cast_slice_mut(&mut s.gy);
     for b in 0..n {
         for a in 0..n {
             let c = (b + 1) * tn + a + 1;
-            let gx = 0.5 * (s.template[c + 1] - s.template[c - 1]);
-            let gy = 0.5 * (s.template[c + tn] - s.template[c - tn]);
-            s.inner[b * np + a] = s.template[c];
-            s.gx[b * np + a] = gx;
-            s.gy[b * np + a] = gy;
-            hxx += gx * gx;
-            hxy += gx * gy;
-            hyy += gy * gy;
+            inner[b * np + a] = s.template[c];
+            gxs[b * np + a] = 0.5 * (s.template[c + 1] - s.template[c - 1]);
+            gys[b * np + a] = 0.5 * (s.template[c + tn] - s.template[c - tn]);
         }
     }
+    // The structure tensor in lanes (a sum in one running total would wait on every add).
+    let (mut vxx, mut vxy, mut vyy) = (f32x8::ZERO, f32x8::ZERO, f32x8::ZERO);
+    for (&gx, &gy) in s.gx.iter().zip(&s.gy) {
+        vxx += gx * gx;
+        vxy += gx * gy;
+        vyy += gy * gy;
+    }
+    let (hxx, hxy, hyy) = (vxx.reduce_add(), vxy.reduce_add(), vyy.reduce_add());
     let det = hxx * hyy - hxy * hxy;
     let min_eig = 0.5 * (hxx + hyy - ((hxx - hyy).powi(2) + 4.0 * hxy * hxy).sqrt()) / area;
     (min_eig >= min_eigenvalue && det > f32::EPSILON * area * area).then_some((hxx, hxy, hyy))
@@ -250,8 +324,10 @@ fn iterate_level(
     r: usize,
     (hxx, hxy, hyy): (f32, f32, f32),
     params: &KltParams,
-    s: &Scratch,
+    s: &mut Scratch,
 ) -> Result<((f64, f64), u32), FlowStatus> {
+    // A new level or template: whatever the window holds is another level's.
+    s.window.invalidate();
     let inv = 1.0 / (hxx * hyy - hxy * hxy);
     let mut last_step = (0.0f32, 0.0f32);
     let mut iterations = 0;
@@ -259,7 +335,7 @@ fn iterate_level(
         if !(q.1 > -1.0 && q.1 < ln.height as f64 && q.0.is_finite()) {
             return Err(FlowStatus::OutOfImage);
         }
-        let (bx, by) = mismatch(ln, q.0, q.1, r, &s.inner, &s.gx, &s.gy);
+        let (bx, by) = mismatch(ln, q.0, q.1, r, s);
         let step = (inv * (hyy * bx - hxy * by), inv * (hxx * by - hxy * bx));
         q = (q.0 - f64::from(step.0), q.1 - f64::from(step.1));
         iterations = it + 1;
@@ -292,7 +368,7 @@ fn finish(
     if !(q.1 > -1.0 && q.1 < l0.height as f64 && q.0.is_finite()) {
         return lost(FlowStatus::OutOfImage);
     }
-    sample_patch(l0, q.0, q.1, r, &mut s.patch);
+    sample_patch(l0, q.0, q.1, r, &mut s.patch, &mut s.sampler);
     let tn = n + 2;
     let mut sum = 0.0f32;
     for b in 0..n {
@@ -351,7 +427,7 @@ fn track_one(
         }
         let (lp, ln) = (&prev.levels[l], &next.levels[l]);
         let px = (p.0 * scale - 0.5, p.1 * scale - 0.5);
-        sample_patch(lp, px.0, px.1, r + 1, &mut s.template);
+        sample_patch(lp, px.0, px.1, r + 1, &mut s.template, &mut s.sampler);
         let Some(hess) = prepare_template(s, r, params.min_eigenvalue) else {
             if l == 0 {
                 return lost(FlowStatus::LowTexture);
@@ -385,6 +461,7 @@ impl Template {
             p.1 - 0.5,
             window_radius + 1,
             &mut samples,
+            &mut Window::new(n),
         );
         Template { samples }
     }
@@ -400,13 +477,15 @@ pub fn refine_to_templates(
     params: &KltParams,
 ) -> Vec<Flow> {
     let r = params.window_radius;
-    templates
+    let m = templates.len().min(starts.len());
+    let order = spatial_order(&starts[..m]);
+    let flows = order
         .par_iter()
-        .zip(starts.par_iter())
         .with_min_len(16)
         .map_init(
             || Scratch::new(r),
-            |s, (tpl, &p)| {
+            |s, &k| {
+                let (tpl, p) = (templates[k], starts[k]);
                 if !(p.0.is_finite() && p.1.is_finite()) || tpl.samples.len() != s.template.len() {
                     return lost(FlowStatus::OutOfImage);
                 }
@@ -421,7 +500,8 @@ pub fn refine_to_templates(
                 }
             },
         )
-        .collect()
+        .collect();
+    unpermute(&order, flows)
 }
 
 #[cfg(test)]
@@ -499,6 +579,75 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn lane_summed_tensor_equals_the_running_sum(x in 0.0f64..192.0, y in 8.0f64..88.0) {
+            let a = texture(192, 96, 0.0, 0.0);
+            let pa = Pyramid::build(&a, 1, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+            let r = 7;
+            let mut s = Scratch::new(r);
+            sample_patch(&pa.levels[0], x, y, r + 1, &mut s.template, &mut s.sampler);
+            let (hxx, hxy, hyy) = prepare_template(&mut s, r, 0.0).expect("textured");
+            // The plain running sums over the same central differences.
+            let (n, tn) = (2 * r + 1, 2 * r + 3);
+            let (mut xx, mut xy, mut yy) = (0.0f64, 0.0f64, 0.0f64);
+            for b in 0..n {
+                for a in 0..n {
+                    let c = (b + 1) * tn + a + 1;
+                    let gx = f64::from(0.5 * (s.template[c + 1] - s.template[c - 1]));
+                    let gy = f64::from(0.5 * (s.template[c + tn] - s.template[c - tn]));
+                    xx += gx * gx;
+                    xy += gx * gy;
+                    yy += gy * gy;
+                }
+            }
+            let tol = 1e-5 * (xx + yy);
+            prop_assert!((f64::from(hxx) - xx).abs() <= tol, "{hxx} vs {xx}");
+            prop_assert!((f64::from(hxy) - xy).abs() <= tol, "{hxy} vs {xy}");
+            prop_assert!((f64::from(hyy) - yy).abs() <= tol, "{hyy} vs {yy}");
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        #[test]
+        fn windowed_mismatch_equals_the_direct_one(x in 0.0f64..192.0, y in 8.0f64..88.0,
+                                                   steps in proptest::collection::vec((-1.5f64..1.5, -1.5f64..1.5), 1..12)) {
+            // A walk of positions as the iterations take: some keep the integer origin (the
+            // window is reused), some cross it (reloaded), some cross the seam.
+            let a = texture(192, 96, 0.0, 0.0);
+            let pa = Pyramid::build(&a, 2, 7 + MARGIN_BEYOND_RADIUS, 8, false);
+            let r = 7;
+            let mut s = Scratch::new(r);
+            sample_patch(&pa.levels[0], x, y, r + 1, &mut s.template, &mut s.sampler);
+            let mut direct_template = vec![0.0; s.template.len()];
+            sample_patch_direct(&pa.levels[0], x, y, r + 1, &mut direct_template);
+            prop_assert!(direct_template.iter().zip(&s.template).all(|(a, b)| a.to_bits() == b.to_bits()));
+            prop_assume!(prepare_template(&mut s, r, 0.0).is_some());
+            let (inner, gx, gy): (Vec<f32>, Vec<f32>, Vec<f32>) = (
+                wide::bytemuck::cast_slice(&s.inner).to_vec(),
+                wide::bytemuck::cast_slice(&s.gx).to_vec(),
+                wide::bytemuck::cast_slice(&s.gy).to_vec(),
+            );
+            let (mut qx, mut qy) = (x, y);
+            for (dx, dy) in steps {
+                qx += dx;
+                qy += dy;
+                for level in &pa.levels {
+                    s.window.invalidate();
+                    let direct = mismatch_direct(level, qx, qy, r, &inner, &gx, &gy);
+                    let windowed = mismatch(level, qx, qy, r, &mut s);
+                    let again = mismatch(level, qx + 0.01, qy, r, &mut s);
+                    let direct_again = mismatch_direct(level, qx + 0.01, qy, r, &inner, &gx, &gy);
+                    prop_assert_eq!(windowed.0.to_bits(), direct.0.to_bits());
+                    prop_assert_eq!(windowed.1.to_bits(), direct.1.to_bits());
+                    prop_assert_eq!(again.0.to_bits(), direct_again.0.to_bits());
+                    prop_assert_eq!(again.1.to_bits(), direct_again.1.to_bits());
+                }
+            }
+        }
+    }
+
+    proptest! {
         #![proptest_config(ProptestConfig::with_cases(24))]
         #[test]
         fn parallel_twin_matches_serial(dx in -4.0f64..4.0, dy in -3.0f64..3.0, seed in 0u32..1000) {
@@ -514,6 +663,12 @@ mod tests {
                 .collect();
             let s = track_serial(&pa, &pb, &pts, None, &params());
             let p = track_parallel(&pa, &pb, &pts, None, &params());
+            // Points are visited in a spatial order; each result is still its own point's.
+            for (k, &pt) in pts.iter().enumerate().step_by(7) {
+                let alone = track_serial(&pa, &pb, &[pt], None, &params());
+                prop_assert_eq!(alone[0].status, s[k].status);
+                prop_assert!(alone[0].u.to_bits() == s[k].u.to_bits() || (alone[0].u.is_nan() && s[k].u.is_nan()));
+            }
             for (x, y) in s.iter().zip(&p) {
                 prop_assert_eq!(x.status, y.status);
                 prop_assert!(x.u.to_bits() == y.u.to_bits() || (x.u.is_nan() && y.u.is_nan()));
