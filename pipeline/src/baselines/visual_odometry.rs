@@ -25,6 +25,7 @@ use crate::verdict::{Verdict, no_solution};
 use nalgebra::{
     Isometry3, Matrix3, Rotation3, SMatrix, SymmetricEigen, Translation3, UnitQuaternion, Vector3,
 };
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Settings of the visual-odometry baseline.
@@ -351,19 +352,21 @@ impl LeastSquares for RelativePose<'_> {
     /// basis is long, and 5 parameters make this cheap.
     fn linearise(&self, (r, t): &Self::Params) -> Self::Normal {
         let h_step = 1e-7;
+        // The ten moved poses are the same for every pair: built once, not per pair.
+        let moved: [[(Rotation3<f64>, Vector3<f64>); 2]; 5] = std::array::from_fn(|k| {
+            let mut x = V5::zeros();
+            x[k] = h_step;
+            let plus = Self::moved(r, t, &x);
+            x[k] = -h_step;
+            [plus, Self::moved(r, t, &x)]
+        });
         let mut h = SMatrix::<f64, 5, 5>::zeros();
         let mut g = V5::zeros();
         for (bi, bj) in self.pairs {
             let e0 = epipolar_signed(bi, &(r * bj), t);
             let mut j = V5::zeros();
-            for k in 0..5 {
-                let mut x = V5::zeros();
-                x[k] = h_step;
-                let (rp, tp) = Self::moved(r, t, &x);
-                x[k] = -h_step;
-                let (rm, tm) = Self::moved(r, t, &x);
-                j[k] = (epipolar_signed(bi, &(rp * bj), &tp)
-                    - epipolar_signed(bi, &(rm * bj), &tm))
+            for (k, [(rp, tp), (rm, tm)]) in moved.iter().enumerate() {
+                j[k] = (epipolar_signed(bi, &(rp * bj), tp) - epipolar_signed(bi, &(rm * bj), tm))
                     / (2.0 * h_step);
             }
             let (w, _) = huber(e0.abs(), self.huber_rad);
@@ -513,25 +516,54 @@ pub(crate) fn run(
     let mut rng = SplitMix64::new(config.seed);
     let mut diag = VisualOdometryDiagnostics::default();
 
-    // 1. Rotations, chained over consecutive frames.
+    // 1. Rotations, chained over consecutive frames. The frame pairs are independent, so they
+    // run in parallel; each pair's RANSAC draws from where the one sequential stream would
+    // have left it (its own clone, advanced past the earlier pairs' draws), so the result is
+    // the same as one pair after the other, whatever the threads.
+    let frame_pairs: Vec<Vec<(Vector3<f64>, Vector3<f64>)>> = (0..n - 1)
+        .map(|i| {
+            shared(&per_slot[i], &per_slot[i + 1])
+                .iter()
+                .map(|s| (s.1, s.2))
+                .collect()
+        })
+        .collect();
+    let mut streams = Vec::with_capacity(frame_pairs.len());
+    for pairs in &frame_pairs {
+        streams.push(rng.clone());
+        if pairs.len() < config.min_shared_features.max(8) {
+            // The run ends at this pair (or an earlier one): no later draw is used.
+            break;
+        }
+        for _ in 0..config.ransac_iterations {
+            rng.distinct(8, pairs.len());
+        }
+    }
+    let relative: Vec<Option<(Rotation3<f64>, Vector3<f64>, f64)>> = frame_pairs
+        .par_iter()
+        .zip(streams.into_par_iter())
+        .map(|(pairs, mut stream)| {
+            if pairs.len() < config.min_shared_features {
+                return None;
+            }
+            relative_pose(pairs, threshold, config.ransac_iterations, &mut stream)
+        })
+        .collect();
     let mut r_wc = vec![Rotation3::identity(); n];
     let mut inlier_sum = 0.0;
     for i in 0..n - 1 {
-        let sh = shared(&per_slot[i], &per_slot[i + 1]);
-        if sh.len() < config.min_shared_features {
+        let shared_count = frame_pairs[i].len();
+        if shared_count < config.min_shared_features {
             no_solution!(
                 Baseline,
                 TooFewTracks,
                 "visual_odometry: frames {i} and {} share {} tracked features (needs {})",
                 i + 1,
-                sh.len(),
+                shared_count,
                 config.min_shared_features
             );
         }
-        let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = sh.iter().map(|s| (s.1, s.2)).collect();
-        let Some((r, _, frac)) =
-            relative_pose(&pairs, threshold, config.ransac_iterations, &mut rng)
-        else {
+        let Some((r, _, frac)) = relative.get(i).copied().flatten() else {
             no_solution!(
                 Baseline,
                 NoRelativePose,
