@@ -58,17 +58,34 @@ pub(crate) fn all_residuals(problem: &Problem, max_obs: usize) -> Vec<Res> {
     out
 }
 
-/// The residual of `r` when the pose at any time is given by `pose_at`.
-pub(crate) fn residual_with(
-    problem: &Problem,
-    r: &Res,
-    pose_at: &dyn Fn(f64) -> Isometry3<f64>,
-) -> Option<Vector2<f64>> {
-    let a = &problem.anchors[r.anchor as usize];
-    let o = &problem.tracks[r.track as usize][r.obs as usize];
-    let t_obs = pose_at(problem.times[o.slot as usize]);
-    let t_anchor = pose_at(a.time_s);
-    pair_residual(&t_obs, &t_anchor, &a.point, o).map(|x| x.0)
+/// The poses at every time the residuals use (each frame's, each pair's scan time), evaluated
+/// once: a pair has up to a hundred observations, and a pose evaluated per residual twice over
+/// was most of a fitted baseline's time.
+struct PosesAtResidualTimes {
+    frames: Vec<Isometry3<f64>>,
+    anchors: Vec<Isometry3<f64>>,
+}
+
+impl PosesAtResidualTimes {
+    fn new(problem: &Problem, pose_at: &(dyn Fn(f64) -> Isometry3<f64> + Sync)) -> Self {
+        PosesAtResidualTimes {
+            frames: problem.times.par_iter().map(|&t| pose_at(t)).collect(),
+            anchors: problem
+                .anchors
+                .par_iter()
+                .map(|a| pose_at(a.time_s))
+                .collect(),
+        }
+    }
+
+    /// The residual of `r` (None behind the camera).
+    fn residual(&self, problem: &Problem, r: &Res) -> Option<Vector2<f64>> {
+        let a = &problem.anchors[r.anchor as usize];
+        let o = &problem.tracks[r.track as usize][r.obs as usize];
+        let t_obs = &self.frames[o.slot as usize];
+        let t_anchor = &self.anchors[r.anchor as usize];
+        pair_residual(t_obs, t_anchor, &a.point, o).map(|x| x.0)
+    }
 }
 
 /// RMS of the residuals in pixels and the fraction below `inlier_px`, for any trajectory.
@@ -79,9 +96,10 @@ pub(crate) fn score(
     pose_at: &(dyn Fn(f64) -> Isometry3<f64> + Sync),
 ) -> (f64, f64) {
     let limit = inlier_px * problem.rad_per_px;
+    let poses = PosesAtResidualTimes::new(problem, pose_at);
     let (sum, n, inliers) = res
         .par_iter()
-        .map(|r| match residual_with(problem, r, pose_at) {
+        .map(|r| match poses.residual(problem, r) {
             Some(e) => (e.norm_squared(), 1usize, usize::from(e.norm() < limit)),
             None => (0.0, 0, 0),
         })
@@ -147,11 +165,10 @@ pub(crate) fn fit(
         report.converged = conv;
     }
     let limit = options.outlier_px * rad;
+    let poses = PosesAtResidualTimes::new(problem, &|t| model.pose(&params, t));
     let keep: Vec<Res> = res
         .par_iter()
-        .filter(|r| {
-            residual_with(problem, r, &|t| model.pose(&params, t)).is_some_and(|e| e.norm() < limit)
-        })
+        .filter(|r| poses.residual(problem, r).is_some_and(|e| e.norm() < limit))
         .copied()
         .collect();
     if keep.len() < total {
@@ -169,9 +186,10 @@ pub(crate) fn fit(
 
 /// Cost of the residuals (Huber, 0.5-scaled) plus the model's prior.
 fn cost(problem: &Problem, res: &[Res], model: &dyn PoseModel, p: &DVector<f64>, h: f64) -> f64 {
+    let poses = PosesAtResidualTimes::new(problem, &|t| model.pose(p, t));
     let data: f64 = res
         .par_iter()
-        .map(|r| match residual_with(problem, r, &|t| model.pose(p, t)) {
+        .map(|r| match poses.residual(problem, r) {
             Some(e) => 0.5 * huber(e.norm(), h).1,
             // Behind the camera: the largest error a bearing can have, so it still counts.
             None => 0.5 * huber(2.0, h).1,

@@ -348,30 +348,37 @@ impl LeastSquares for RelativePose<'_> {
             .sum()
     }
 
-    /// Central differences: the epipolar error's closed-form Jacobian through the tangent
-    /// basis is long, and 5 parameters make this cheap.
+    /// The closed-form Jacobian of the signed epipolar error `f = b_i · n / |n|`, `n = t × q`,
+    /// `q = R b_j`, in the moves of [`RelativePose::moved`]: a left rotation increment δ turns
+    /// `q` by `δ × q`, a tangent step `(a, b)` moves `t` by `a e₁ + b e₂` (its normalisation is
+    /// second order); with `w = (b_i − f n̂) / |n|`, `∂f/∂δ = q × (w × t)` and
+    /// `∂f/∂(a, b) = w · (e₁,₂ × q)`. Ten central differences per pair cost 20 error
+    /// evaluations and were most of the baseline's time.
     fn linearise(&self, (r, t): &Self::Params) -> Self::Normal {
-        let h_step = 1e-7;
-        // The ten moved poses are the same for every pair: built once, not per pair.
-        let moved: [[(Rotation3<f64>, Vector3<f64>); 2]; 5] = std::array::from_fn(|k| {
-            let mut x = V5::zeros();
-            x[k] = h_step;
-            let plus = Self::moved(r, t, &x);
-            x[k] = -h_step;
-            [plus, Self::moved(r, t, &x)]
-        });
+        let (e1, e2) = tangent_basis(t);
         let mut h = SMatrix::<f64, 5, 5>::zeros();
         let mut g = V5::zeros();
         for (bi, bj) in self.pairs {
-            let e0 = epipolar_signed(bi, &(r * bj), t);
-            let mut j = V5::zeros();
-            for (k, [(rp, tp), (rm, tm)]) in moved.iter().enumerate() {
-                j[k] = (epipolar_signed(bi, &(rp * bj), tp) - epipolar_signed(bi, &(rm * bj), tm))
-                    / (2.0 * h_step);
+            let q = r * bj;
+            let n = t.cross(&q);
+            let norm = n.norm();
+            if norm < 1e-15 {
+                // The error is taken as 0 there (`epipolar_signed`): no gradient.
+                continue;
             }
-            let (w, _) = huber(e0.abs(), self.huber_rad);
-            h += w * j * j.transpose();
-            g += w * e0 * j;
+            let f = bi.dot(&n) / norm;
+            let w = (bi - f * n / norm) / norm;
+            let d_rot = q.cross(&w.cross(t));
+            let j = V5::new(
+                d_rot.x,
+                d_rot.y,
+                d_rot.z,
+                w.dot(&e1.cross(&q)),
+                w.dot(&e2.cross(&q)),
+            );
+            let (weight, _) = huber(f.abs(), self.huber_rad);
+            h += weight * j * j.transpose();
+            g += weight * f * j;
         }
         Normal { h, g }
     }
@@ -786,6 +793,49 @@ mod tests {
                 (x.normalize(), bj)
             })
             .collect()
+    }
+
+    #[test]
+    fn the_closed_form_jacobian_matches_central_differences() {
+        let truth_r = Rotation3::from_euler_angles(0.03, -0.02, 0.04);
+        let truth_t = Vector3::new(0.2, -0.3, 0.1);
+        let pairs = bearings(&truth_r, &truth_t);
+        let problem = RelativePose {
+            pairs: &pairs,
+            huber_rad: 1e3,
+        };
+        // Away from the solution, so the errors are not all zero.
+        let r = Rotation3::from_euler_angles(0.01, 0.02, -0.03) * truth_r;
+        let t = Vector3::new(0.1, -0.35, 0.3).normalize();
+        let normal = problem.linearise(&(r, t));
+        let h_step = 1e-6;
+        let mut h = SMatrix::<f64, 5, 5>::zeros();
+        let mut g = V5::zeros();
+        for (bi, bj) in &pairs {
+            let e0 = epipolar_signed(bi, &(r * bj), &t);
+            let j = V5::from_fn(|k, _| {
+                let mut x = V5::zeros();
+                x[k] = h_step;
+                let (rp, tp) = RelativePose::moved(&r, &t, &x);
+                x[k] = -h_step;
+                let (rm, tm) = RelativePose::moved(&r, &t, &x);
+                (epipolar_signed(bi, &(rp * bj), &tp) - epipolar_signed(bi, &(rm * bj), &tm))
+                    / (2.0 * h_step)
+            });
+            h += j * j.transpose();
+            g += e0 * j;
+        }
+        assert!(g.norm() > 1e-3, "a test away from the solution: {g}");
+        assert!(
+            (normal.g - g).norm() < 1e-6 * g.norm(),
+            "{} vs {g}",
+            normal.g
+        );
+        assert!(
+            (normal.h - h).norm() < 1e-6 * h.norm(),
+            "{} vs {h}",
+            normal.h
+        );
     }
 
     #[test]
