@@ -177,6 +177,9 @@ fn positive_depths(
         .count()
 }
 
+/// Frame j's rotation and unit translation in frame i, and the RANSAC inlier fraction.
+type RelativeMotion = (Rotation3<f64>, Vector3<f64>, f64);
+
 /// Relative pose of frame j in frame i from bearing pairs `(b_i, b_j)`: RANSAC on the
 /// 8-point essential matrix, then robust LM on the epipolar error of the inliers. Returns the
 /// pose and the inlier fraction.
@@ -185,7 +188,7 @@ fn relative_pose(
     threshold_rad: f64,
     iterations: usize,
     rng: &mut SplitMix64,
-) -> Option<(Rotation3<f64>, Vector3<f64>, f64)> {
+) -> Option<RelativeMotion> {
     if pairs.len() < 8 {
         return None;
     }
@@ -546,7 +549,7 @@ pub(crate) fn run(
             rng.distinct(8, pairs.len());
         }
     }
-    let relative: Vec<Option<(Rotation3<f64>, Vector3<f64>, f64)>> = frame_pairs
+    let relative: Vec<Option<RelativeMotion>> = frame_pairs
         .par_iter()
         .zip(streams.into_par_iter())
         .map(|(pairs, mut stream)| {
