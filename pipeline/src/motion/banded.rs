@@ -1,7 +1,9 @@
 //! A symmetric banded matrix and its Cholesky solve, for the global refinement's normal
 //! equations: spline control points have local support, so a residual couples only control
-//! points near its two times and the matrix is banded (nalgebra has no banded solver, and no
-//! sparse crate is in the workspace; the band keeps the solve at `n b²` instead of `n³`).
+//! points near its two times and the matrix is banded (nalgebra has no banded solver; the band
+//! keeps the solve at `n b²` instead of `n³`). When a pair's track spans much of the scan the
+//! band is (nearly) full, and a blocked dense Cholesky (faer's, SIMD and cache-blocked) solves
+//! it several times faster than the banded one's inner products can.
 
 // Band entries are indexed by row and column throughout; index loops read like the maths.
 #![allow(clippy::needless_range_loop)]
@@ -82,6 +84,17 @@ impl Banded {
         }
     }
 
+    /// Adds a matrix of the same size and a band no wider than this one's.
+    pub(crate) fn add_band(&mut self, other: &Banded) {
+        assert!(self.n == other.n && other.bw <= self.bw);
+        for i in 0..self.n {
+            for j in i.saturating_sub(other.bw)..=i {
+                let k = self.at(i, j);
+                self.data[k] += other.data[other.at(i, j)];
+            }
+        }
+    }
+
     /// Element-wise sum of two matrices of the same shape.
     pub(crate) fn add_assign(&mut self, other: &Banded) {
         assert_eq!((self.n, self.bw), (other.n, other.bw));
@@ -148,12 +161,51 @@ impl NormalEquations for BandedNormal {
     type Step = DVector<f64>;
 
     fn solve_damped(&self, lambda: f64, damping: &Damping) -> Option<DVector<f64>> {
-        let mut a = self.h.clone();
-        for d in 0..self.h.n {
-            a.add(d, d, damping.diagonal(lambda, self.h.get(d, d)));
-        }
-        let chol = a.cholesky()?;
-        Some(-DVector::from_vec(chol.cholesky_solve(&self.g)))
+        let diagonal = |d: usize| damping.diagonal(lambda, self.h.get(d, d));
+        let x = if self.h.is_wide() {
+            self.h.dense_solve(diagonal, &self.g)?
+        } else {
+            let mut a = self.h.clone();
+            for d in 0..self.h.n {
+                a.add(d, d, diagonal(d));
+            }
+            a.cholesky()?.cholesky_solve(&self.g)
+        };
+        Some(-DVector::from_vec(x))
+    }
+}
+
+impl Banded {
+    /// Whether a dense factorisation is the cheaper one: the banded one costs `n b² / 2`
+    /// multiply-adds in scalar inner products, the dense one `n³ / 6` in blocked SIMD kernels
+    /// that run several times faster.
+    pub(crate) fn is_wide(&self) -> bool {
+        4 * self.bw >= self.n
+    }
+
+    /// Solves `(self + diag(extra)) x = b` by a dense Cholesky factorisation; None when that
+    /// matrix is not positive definite.
+    pub(crate) fn dense_solve(
+        &self,
+        extra: impl Fn(usize) -> f64,
+        b: &[f64],
+    ) -> Option<Vec<f64>> {
+        use faer::linalg::solvers::Solve;
+        let n = self.n;
+        let a = faer::Mat::<f64>::from_fn(n, n, |i, j| {
+            if i < j || i - j > self.bw {
+                0.0
+            } else if i == j {
+                self.data[self.at(i, i)] + extra(i)
+            } else {
+                self.data[self.at(i, j)]
+            }
+        });
+        let llt = a.llt(faer::Side::Lower).ok()?;
+        let mut x = faer::Col::<f64>::from_fn(n, |i| b[i]);
+        llt.solve_in_place(x.as_mat_mut());
+        let x: Vec<f64> = x.iter().copied().collect();
+        x.iter().all(|v| v.is_finite()).then_some(x)
     }
 }
 
@@ -221,6 +273,61 @@ mod tests {
                 prop_assert!((x[i] - dense[i]).abs() < 1e-9, "{} vs {}", x[i], dense[i]);
             }
         }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        /// The dense path (the band nearly full) solves the damped system as nalgebra's dense
+        /// Cholesky does, whatever the band.
+        #[test]
+        fn dense_solve_matches_dense_cholesky(n in 1usize..60, bw in 0usize..60, seed in 0u64..1000) {
+            let mut rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut next = || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+            };
+            let mut band = Banded::zeros(n, bw);
+            let bw = band.bandwidth();
+            let mut b = DMatrix::<f64>::zeros(n, n);
+            for i in 0..n {
+                for j in i.saturating_sub(bw / 2)..=i {
+                    b[(i, j)] = next();
+                }
+            }
+            let a = &b * b.transpose();
+            for i in 0..n {
+                for j in i.saturating_sub(bw)..=i {
+                    band.add(i, j, a[(i, j)]);
+                }
+            }
+            let extra: Vec<f64> = (0..n).map(|_| 0.5 + next()).collect();
+            let rhs: Vec<f64> = (0..n).map(|_| next()).collect();
+            let x = band.dense_solve(|d| extra[d], &rhs).expect("spd");
+            let damped = &a + DMatrix::from_diagonal(&DVector::from_vec(extra.clone()));
+            let want = damped.cholesky().expect("spd").solve(&DVector::from_vec(rhs.clone()));
+            for i in 0..n {
+                prop_assert!((x[i] - want[i]).abs() < 1e-9 * (1.0 + want[i].abs()), "{} vs {}", x[i], want[i]);
+            }
+            // And the banded path agrees with it.
+            let mut damped_band = band.clone();
+            for d in 0..n {
+                damped_band.add(d, d, extra[d]);
+            }
+            let banded = damped_band.cholesky().expect("spd").cholesky_solve(&rhs);
+            for i in 0..n {
+                prop_assert!((x[i] - banded[i]).abs() < 1e-9 * (1.0 + banded[i].abs()));
+            }
+        }
+    }
+
+    #[test]
+    fn dense_indefinite_is_none() {
+        let mut a = Banded::zeros(3, 2);
+        a.add(0, 0, 1.0);
+        a.add(1, 0, 2.0);
+        a.add(1, 1, 1.0);
+        a.add(2, 2, 1.0);
+        assert!(a.dense_solve(|_| 0.0, &[1.0, 1.0, 1.0]).is_none());
     }
 
     #[test]

@@ -126,9 +126,128 @@ struct Linearised {
     cy: Matrix2x3<f64>,
 }
 
+/// The spline's pose at one time, with what the Jacobians need: the segment and basis weights
+/// it is made of, and the left Jacobian of its rotation vector. Every observation of a frame
+/// shares its frame's, every observation of a pair its pair's: placed once per spline instead
+/// of twice per residual.
+#[derive(Clone, Copy)]
+struct Placed {
+    seg: usize,
+    w: [f64; 4],
+    pose: Isometry3<f64>,
+    jl: Matrix3<f64>,
+}
+
+impl Placed {
+    fn at(s: &PoseSpline, t: f64) -> Placed {
+        let (seg, w, v) = s.value(t);
+        Placed {
+            seg,
+            w,
+            pose: PoseSpline::pose_of_value(&v),
+            jl: left_jacobian(&v.fixed_rows::<3>(0).into_owned()),
+        }
+    }
+}
+
+/// The spline placed at every frame slot and at every pair's time.
+struct Placement {
+    frames: Vec<Placed>,
+    anchors: Vec<Placed>,
+}
+
+/// One thread's share of the data terms' normal equations while it sums pairs: the full
+/// matrix, the couplings between an observation's own four control points (within four of each
+/// other, so a narrow band that stays in cache), and one pair's couplings between its
+/// observations' control points and its own four, summed per observation control point
+/// before they reach the full matrix (every observation of a pair shares the pair's four).
+struct Accumulator {
+    h: Banded,
+    near: Banded,
+    g: Vec<f64>,
+    /// Per control point `k`: `Σ w wo_k coᵀ ca` of the current pair's observations.
+    strip: Vec<Matrix6<f64>>,
+}
+
+/// Half bandwidth of the couplings among one segment's four control points.
+const NEAR_BW: usize = 6 * 4 - 1;
+
+impl Accumulator {
+    fn new(m: usize, bw: usize) -> Accumulator {
+        Accumulator {
+            h: Banded::zeros(6 * m, bw),
+            near: Banded::zeros(6 * m, NEAR_BW),
+            g: vec![0.0; 6 * m],
+            strip: vec![Matrix6::zeros(); m],
+        }
+    }
+
+    /// Adds one pair's linearised residuals with their robust weights: `w Jᵀ J` and `w Jᵀ e`,
+    /// whose 6x6 blocks are the basis weights' products times `coᵀco`, `caᵀca` or `coᵀca`.
+    fn add_pair(&mut self, lins: impl Iterator<Item = (f64, Linearised)>) {
+        let mut aa = Matrix6::zeros();
+        let mut ga = Vector6::zeros();
+        let mut anchor: Option<(usize, [f64; 4])> = None;
+        let (mut lo, mut hi) = (usize::MAX, 0);
+        for (w, lin) in lins {
+            let wco = w * lin.co.transpose();
+            let moo = wco * lin.co;
+            let moa = wco * lin.ca;
+            let go = wco * lin.e;
+            aa += w * lin.ca.transpose() * lin.ca;
+            ga += w * lin.ca.transpose() * lin.e;
+            anchor = Some((lin.sa, lin.wa));
+            for i in 0..4 {
+                let k = lin.so + i;
+                let wi = lin.wo[i];
+                for d in 0..6 {
+                    self.g[6 * k + d] += wi * go[d];
+                }
+                self.strip[k] += wi * moa;
+                for j in 0..=i {
+                    self.near.add_block6(k, lin.so + j, wi * lin.wo[j], &moo);
+                }
+            }
+            lo = lo.min(lin.so);
+            hi = hi.max(lin.so + 4);
+        }
+        let Some((sa, wa)) = anchor else {
+            return;
+        };
+        for i in 0..4 {
+            for d in 0..6 {
+                self.g[6 * (sa + i) + d] += wa[i] * ga[d];
+            }
+            for j in 0..=i {
+                self.h.add_block6(sa + i, sa + j, wa[i] * wa[j], &aa);
+            }
+        }
+        for k in lo..hi {
+            let t = std::mem::replace(&mut self.strip[k], Matrix6::zeros());
+            for (j, wj) in wa.iter().enumerate() {
+                let l = sa + j;
+                match k.cmp(&l) {
+                    std::cmp::Ordering::Greater => self.h.add_block6(k, l, *wj, &t),
+                    std::cmp::Ordering::Less => self.h.add_block6(l, k, *wj, &t.transpose()),
+                    std::cmp::Ordering::Equal => {
+                        self.h.add_block6(k, k, *wj, &(t + t.transpose()));
+                    }
+                }
+            }
+        }
+    }
+
+    /// The summed matrix and gradient.
+    fn finish(mut self) -> (Banded, Vec<f64>) {
+        self.h.add_band(&self.near);
+        (self.h, self.g)
+    }
+}
+
+#[cfg(test)]
 impl Linearised {
-    /// Adds `w Jᵀ J` and `w Jᵀ e` into the normal equations. `Jᵀ J`'s 6x6 blocks are the
-    /// basis weights' products times one of three matrices (`coᵀco`, `caᵀca`, `coᵀca`).
+    /// The serial reference of [`Accumulator::add_pair`]: adds `w Jᵀ J` and `w Jᵀ e` of one
+    /// residual, block by block.
     fn accumulate(&self, w: f64, h: &mut Banded, g: &mut [f64]) {
         let moo = self.co.transpose() * self.co;
         let maa = self.ca.transpose() * self.ca;
@@ -400,52 +519,55 @@ impl<'a> Refinement<'a> {
 
     /// An observation's residual and its Jacobians at spline `s` with the pair's point at
     /// `local`.
-    fn obs_eval(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<Linearised> {
-        let problem = self.problem;
-        let a = &problem.anchors[r.anchor as usize];
-        let o = &problem.tracks[r.track as usize][r.obs as usize];
-        let (so, wo, vo) = s.value(problem.times[o.slot as usize]);
-        let (sa, wa, va) = s.value(a.time_s);
-        let to = PoseSpline::pose_of_value(&vo);
-        let ta = PoseSpline::pose_of_value(&va);
+    fn obs_eval(&self, pl: &Placement, local: &Vector3<f64>, r: &Res) -> Option<Linearised> {
+        let o = &self.problem.tracks[r.track as usize][r.obs as usize];
+        let (po, pa) = (&pl.frames[o.slot as usize], &pl.anchors[r.anchor as usize]);
         // Unweighted by time: the track's own error, which the sequential step's drift weight
         // stands in for, is what each pair's point now takes up.
-        let (e, jo, ja) = pair_residual(&to, &ta, local, o)?;
-        let cy = ja.fixed_view::<2, 3>(0, 3) * ta.rotation.to_rotation_matrix().matrix();
-        let jlo = left_jacobian(&vo.fixed_rows::<3>(0).into_owned());
-        let jla = left_jacobian(&va.fixed_rows::<3>(0).into_owned());
+        let (e, jo, ja) = pair_residual(&po.pose, &pa.pose, local, o)?;
+        let cy = ja.fixed_view::<2, 3>(0, 3) * pa.pose.rotation.to_rotation_matrix().matrix();
         let mut co = jo;
-        let rot = jo.fixed_view::<2, 3>(0, 0) * jlo;
+        let rot = jo.fixed_view::<2, 3>(0, 0) * po.jl;
         co.fixed_view_mut::<2, 3>(0, 0).copy_from(&rot);
         let mut ca = ja;
-        let rot = ja.fixed_view::<2, 3>(0, 0) * jla;
+        let rot = ja.fixed_view::<2, 3>(0, 0) * pa.jl;
         ca.fixed_view_mut::<2, 3>(0, 0).copy_from(&rot);
         Some(Linearised {
             e,
-            so,
-            wo,
+            so: po.seg,
+            wo: po.w,
             co,
-            sa,
-            wa,
+            sa: pa.seg,
+            wa: pa.w,
             ca,
             cy,
         })
     }
 
+    /// The spline placed at every frame and at every pair's time.
+    fn place(&self, s: &PoseSpline) -> Placement {
+        let problem = self.problem;
+        Placement {
+            frames: problem.times.par_iter().map(|&t| Placed::at(s, t)).collect(),
+            anchors: problem
+                .anchors
+                .par_iter()
+                .map(|a| Placed::at(s, a.time_s))
+                .collect(),
+        }
+    }
+
     /// An observation's residual alone, as [`Refinement::obs_eval`] has it: costs need no
     /// Jacobians.
-    fn obs_residual(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<Vector2<f64>> {
-        let problem = self.problem;
-        let a = &problem.anchors[r.anchor as usize];
-        let o = &problem.tracks[r.track as usize][r.obs as usize];
-        let to = PoseSpline::pose_of_value(&s.value(problem.times[o.slot as usize]).2);
-        let ta = PoseSpline::pose_of_value(&s.value(a.time_s).2);
-        pair_residual(&to, &ta, local, o).map(|x| x.0)
+    fn obs_residual(&self, pl: &Placement, local: &Vector3<f64>, r: &Res) -> Option<Vector2<f64>> {
+        let o = &self.problem.tracks[r.track as usize][r.obs as usize];
+        let (to, ta) = (&pl.frames[o.slot as usize].pose, &pl.anchors[r.anchor as usize].pose);
+        pair_residual(to, ta, local, o).map(|x| x.0)
     }
 
     /// The unweighted bearing error of an observation, radians.
-    fn obs_error_rad(&self, s: &PoseSpline, local: &Vector3<f64>, r: &Res) -> Option<f64> {
-        self.obs_residual(s, local, r).map(|e| e.norm())
+    fn obs_error_rad(&self, pl: &Placement, local: &Vector3<f64>, r: &Res) -> Option<f64> {
+        self.obs_residual(pl, local, r).map(|e| e.norm())
     }
 
     /// The whitened prior error of pair `ai`'s point against its scan point.
@@ -459,16 +581,16 @@ impl<'a> Refinement<'a> {
     }
 
     /// The data cost of one pair: its prior and its observations.
-    fn pair_cost(&self, s: &PoseSpline, pt: &PairPoint, ai: usize, rs: &[Res]) -> f64 {
+    fn pair_cost(&self, pl: &Placement, pt: &PairPoint, ai: usize, rs: &[Res]) -> f64 {
         0.5 * huber(self.prior_error(pt, ai).norm(), self.huber_rad).1
             + rs.iter()
-                .map(|r| self.obs_cost(self.obs_residual(s, &pt.local, r).as_ref()))
+                .map(|r| self.obs_cost(self.obs_residual(pl, &pt.local, r).as_ref()))
                 .sum::<f64>()
     }
 
     /// A Gauss–Newton step of pair `ai`'s point with the trajectory held, if it lowers that
     /// pair's cost.
-    fn point_step(&self, s: &PoseSpline, ai: usize, rs: &[Res]) -> Option<Vector3<f64>> {
+    fn point_step(&self, pl: &Placement, ai: usize, rs: &[Res]) -> Option<Vector3<f64>> {
         let pt = self.points[ai];
         let prior = self.prior_error(&pt, ai);
         let (wp, _) = huber(prior.norm(), self.huber_rad);
@@ -478,7 +600,7 @@ impl<'a> Refinement<'a> {
         // The pair's cost as it stands, from the same linearisations ([`pair_cost`]).
         let mut before = 0.5 * huber(prior.norm(), self.huber_rad).1;
         for r in rs {
-            let lin = self.obs_eval(s, &pt.local, r);
+            let lin = self.obs_eval(pl, &pt.local, r);
             before += self.obs_cost(lin.as_ref().map(|l| &l.e));
             if let Some(lin) = lin {
                 let (w, _) = cauchy(lin.e.norm(), self.cauchy_rad);
@@ -491,17 +613,18 @@ impl<'a> Refinement<'a> {
             local: pt.local - step,
             ..pt
         };
-        (self.pair_cost(s, &candidate, ai, rs) < before).then_some(candidate.local)
+        (self.pair_cost(pl, &candidate, ai, rs) < before).then_some(candidate.local)
     }
 
     /// Steps every pair's point of `groups` (the pairs are independent with the trajectory
     /// held).
     fn update_points_of(&mut self, s: &PoseSpline, res: &[Res], groups: &Groups) {
         let this = &*self;
+        let pl = self.place(s);
         let moved: Vec<(usize, Vector3<f64>)> = groups
             .par_iter()
             .filter_map(|(ai, range)| {
-                this.point_step(s, *ai, &res[range.clone()])
+                this.point_step(&pl, *ai, &res[range.clone()])
                     .map(|local| (*ai, local))
             })
             .collect();
@@ -521,10 +644,11 @@ impl<'a> Refinement<'a> {
 
     /// RMS bearing error of the inliers, pixels.
     fn rms_px(&self, s: &PoseSpline) -> f64 {
+        let pl = self.place(s);
         let (sum, n) = self
             .res
             .par_iter()
-            .filter_map(|r| self.obs_error_rad(s, &self.points[r.anchor as usize].local, r))
+            .filter_map(|r| self.obs_error_rad(&pl, &self.points[r.anchor as usize].local, r))
             .map(|e| (e * e, 1usize))
             .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         (sum / n.max(1) as f64).sqrt() / self.rad_per_px
@@ -533,9 +657,10 @@ impl<'a> Refinement<'a> {
     /// RMS bearing error of the inliers per frame slot, pixels (NaN where a frame has none).
     fn per_frame_rms_px(&self, s: &PoseSpline) -> Vec<f64> {
         let problem = self.problem;
+        let pl = self.place(s);
         let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
         for r in &self.res {
-            if let Some(e) = self.obs_error_rad(s, &self.points[r.anchor as usize].local, r) {
+            if let Some(e) = self.obs_error_rad(&pl, &self.points[r.anchor as usize].local, r) {
                 let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
                 per_frame[slot].0 += e * e;
                 per_frame[slot].1 += 1;
@@ -576,13 +701,14 @@ impl<'a> Refinement<'a> {
     /// pair's point, of pairs whose scan point lies within it (in the prior's units) of that
     /// point.
     fn select(&mut self, s: &PoseSpline, res: Vec<Res>) {
+        let pl = self.place(s);
         self.res = res
             .into_par_iter()
             .filter(|r| {
                 let ai = r.anchor as usize;
                 self.prior_error(&self.points[ai], ai).norm() < self.outlier_rad
                     && self
-                        .obs_error_rad(s, &self.points[ai].local, r)
+                        .obs_error_rad(&pl, &self.points[ai].local, r)
                         .is_some_and(|e| e < self.outlier_rad)
             })
             .collect();
@@ -610,17 +736,31 @@ impl<'a> Refinement<'a> {
     /// The data terms' normal equations of some pairs, in order (the serial kernel, and
     /// each parallel chunk's).
     fn accumulate(&self, s: &PoseSpline, groups: &[(usize, Range<usize>)]) -> (Banded, Vec<f64>) {
+        let pl = self.place(s);
+        let mut acc = Accumulator::new(s.coeffs.len(), self.bw);
+        for (ai, range) in groups {
+            let local = self.points[*ai].local;
+            acc.add_pair(self.res[range.clone()].iter().filter_map(|r| {
+                let lin = self.obs_eval(&pl, &local, r)?;
+                Some((cauchy(lin.e.norm(), self.cauchy_rad).0, lin))
+            }));
+        }
+        acc.finish()
+    }
+
+    /// [`Refinement::accumulate`] residual by residual, straight into the full matrix: the
+    /// reference its per-pair sums must reproduce.
+    #[cfg(test)]
+    fn accumulate_per_residual(&self, s: &PoseSpline) -> (Banded, Vec<f64>) {
+        let pl = self.place(s);
         let p = 6 * s.coeffs.len();
         let mut h = Banded::zeros(p, self.bw);
         let mut g = vec![0.0; p];
-        for (ai, range) in groups {
-            let local = self.points[*ai].local;
+        for (ai, range) in &self.groups {
             for r in &self.res[range.clone()] {
-                let Some(lin) = self.obs_eval(s, &local, r) else {
-                    continue;
-                };
-                let (w, _) = cauchy(lin.e.norm(), self.cauchy_rad);
-                lin.accumulate(w, &mut h, &mut g);
+                if let Some(lin) = self.obs_eval(&pl, &self.points[*ai].local, r) {
+                    lin.accumulate(cauchy(lin.e.norm(), self.cauchy_rad).0, &mut h, &mut g);
+                }
             }
         }
         (h, g)
@@ -656,10 +796,11 @@ impl LeastSquares for Refinement<'_> {
 
     /// Data, smoothing and gauge terms.
     fn cost(&self, s: &PoseSpline) -> f64 {
+        let pl = self.place(s);
         let data: f64 = self
             .groups
             .par_iter()
-            .map(|(ai, range)| self.pair_cost(s, &self.points[*ai], *ai, &self.res[range.clone()]))
+            .map(|(ai, range)| self.pair_cost(&pl, &self.points[*ai], *ai, &self.res[range.clone()]))
             .sum();
         data + smoothing_cost(s, self.rc)
             + 0.5 * GAUGE_WEIGHT * (s.value(self.gauge_time).2 - self.gauge_value).norm_squared()
@@ -979,6 +1120,17 @@ mod tests {
         let serial = refinement.linearise_serial(&spline);
         let p = serial.g.len();
         let scale = (0..p).map(|i| serial.h.get(i, i)).fold(0.0, f64::max);
+        // The per-pair sums equal the residual-by-residual ones.
+        let reference = refinement.with_regularisers(&spline, refinement.accumulate_per_residual(&spline));
+        for i in 0..p {
+            for j in i.saturating_sub(refinement.bw)..=i {
+                let (a, b) = (serial.h.get(i, j), reference.h.get(i, j));
+                assert!((a - b).abs() <= 1e-12 * scale, "per pair h({i}, {j}) {a} vs {b}");
+            }
+            let (a, b) = (serial.g[i], reference.g[i]);
+            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "per pair g[{i}] {a} vs {b}");
+        }
+        assert!((0..p).any(|i| reference.h.get(i, 0) != 0.0 && i >= 24), "no wide couplings");
         for threads in [1, 2, 5] {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -1006,7 +1158,7 @@ mod tests {
                 .iter()
                 .map(|(ai, range)| {
                     refinement.pair_cost(
-                        &spline,
+                        &refinement.place(&spline),
                         &refinement.points[*ai],
                         *ai,
                         &refinement.res[range.clone()],
