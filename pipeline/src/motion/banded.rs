@@ -185,11 +185,7 @@ impl Banded {
 
     /// Solves `(self + diag(extra)) x = b` by a dense Cholesky factorisation; None when that
     /// matrix is not positive definite.
-    pub(crate) fn dense_solve(
-        &self,
-        extra: impl Fn(usize) -> f64,
-        b: &[f64],
-    ) -> Option<Vec<f64>> {
+    pub(crate) fn dense_solve(&self, extra: impl Fn(usize) -> f64, b: &[f64]) -> Option<Vec<f64>> {
         use faer::linalg::solvers::Solve;
         let n = self.n;
         let a = faer::Mat::<f64>::from_fn(n, n, |i, j| {

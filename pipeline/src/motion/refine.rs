@@ -6,9 +6,11 @@
 //! observation. Robust block-coordinate descent (Cauchy on the bearings, Huber on the priors):
 //! the points by Gauss–Newton with the trajectory held (each point alone), then an LM step on
 //! the spline's coefficients with the points held; a residual then touches only the 4 control
-//! points around its own time, so the normal equations (6 per control point) are narrowly
-//! banded and solved by banded Cholesky. The trajectory's problem is a [`Refinement`], its
-//! steps the estimator core's driver's ([`Lm`]).
+//! points around its own time and the 4 around its pair's, so the normal equations (6 per
+//! control point) are banded — narrowly while tracks are short, fully once a pair's track spans
+//! the scan — and solved by banded or dense Cholesky ([`Banded`]); a pair's terms are summed
+//! per pair before they reach that matrix ([`Accumulator`]). The trajectory's problem is a
+//! [`Refinement`], its steps the estimator core's driver's ([`Lm`]).
 
 use super::banded::{Banded, BandedNormal};
 use super::spline::{PoseSpline, left_jacobian};
@@ -548,7 +550,11 @@ impl<'a> Refinement<'a> {
     fn place(&self, s: &PoseSpline) -> Placement {
         let problem = self.problem;
         Placement {
-            frames: problem.times.par_iter().map(|&t| Placed::at(s, t)).collect(),
+            frames: problem
+                .times
+                .par_iter()
+                .map(|&t| Placed::at(s, t))
+                .collect(),
             anchors: problem
                 .anchors
                 .par_iter()
@@ -561,7 +567,10 @@ impl<'a> Refinement<'a> {
     /// Jacobians.
     fn obs_residual(&self, pl: &Placement, local: &Vector3<f64>, r: &Res) -> Option<Vector2<f64>> {
         let o = &self.problem.tracks[r.track as usize][r.obs as usize];
-        let (to, ta) = (&pl.frames[o.slot as usize].pose, &pl.anchors[r.anchor as usize].pose);
+        let (to, ta) = (
+            &pl.frames[o.slot as usize].pose,
+            &pl.anchors[r.anchor as usize].pose,
+        );
         pair_residual(to, ta, local, o).map(|x| x.0)
     }
 
@@ -800,7 +809,9 @@ impl LeastSquares for Refinement<'_> {
         let data: f64 = self
             .groups
             .par_iter()
-            .map(|(ai, range)| self.pair_cost(&pl, &self.points[*ai], *ai, &self.res[range.clone()]))
+            .map(|(ai, range)| {
+                self.pair_cost(&pl, &self.points[*ai], *ai, &self.res[range.clone()])
+            })
             .sum();
         data + smoothing_cost(s, self.rc)
             + 0.5 * GAUGE_WEIGHT * (s.value(self.gauge_time).2 - self.gauge_value).norm_squared()
@@ -1121,16 +1132,26 @@ mod tests {
         let p = serial.g.len();
         let scale = (0..p).map(|i| serial.h.get(i, i)).fold(0.0, f64::max);
         // The per-pair sums equal the residual-by-residual ones.
-        let reference = refinement.with_regularisers(&spline, refinement.accumulate_per_residual(&spline));
+        let reference =
+            refinement.with_regularisers(&spline, refinement.accumulate_per_residual(&spline));
         for i in 0..p {
             for j in i.saturating_sub(refinement.bw)..=i {
                 let (a, b) = (serial.h.get(i, j), reference.h.get(i, j));
-                assert!((a - b).abs() <= 1e-12 * scale, "per pair h({i}, {j}) {a} vs {b}");
+                assert!(
+                    (a - b).abs() <= 1e-12 * scale,
+                    "per pair h({i}, {j}) {a} vs {b}"
+                );
             }
             let (a, b) = (serial.g[i], reference.g[i]);
-            assert!((a - b).abs() <= 1e-12 * (1.0 + b.abs()), "per pair g[{i}] {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-12 * (1.0 + b.abs()),
+                "per pair g[{i}] {a} vs {b}"
+            );
         }
-        assert!((0..p).any(|i| reference.h.get(i, 0) != 0.0 && i >= 24), "no wide couplings");
+        assert!(
+            (0..p).any(|i| reference.h.get(i, 0) != 0.0 && i >= 24),
+            "no wide couplings"
+        );
         for threads in [1, 2, 5] {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
