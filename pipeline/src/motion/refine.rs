@@ -519,8 +519,8 @@ impl<'a> Refinement<'a> {
         PairPoint { local: x, whiten }
     }
 
-    /// An observation's residual and its Jacobians at spline `s` with the pair's point at
-    /// `local`.
+    /// An observation's residual and its Jacobians on the placed spline `pl` with the pair's
+    /// point at `local`.
     fn obs_eval(&self, pl: &Placement, local: &Vector3<f64>, r: &Res) -> Option<Linearised> {
         let o = &self.problem.tracks[r.track as usize][r.obs as usize];
         let (po, pa) = (&pl.frames[o.slot as usize], &pl.anchors[r.anchor as usize]);
