@@ -232,16 +232,25 @@ mod tests {
     use nalgebra::{DMatrix, DVector};
     use proptest::prelude::*;
 
+    /// Uniform numbers in [-0.5, 0.5) from a seed (a linear congruential generator).
+    fn uniform(seed: u64) -> impl FnMut() -> f64 {
+        let mut rng = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        move || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        }
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(32))]
         #[test]
         fn solve_matches_dense_cholesky(n in 1usize..40, bw in 0usize..12, seed in 0u64..1000) {
             // A random banded SPD matrix: B Bᵀ of a banded B, plus the identity.
-            let mut rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            let mut next = || {
-                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-            };
+            let mut next = uniform(seed);
             let half = bw / 2;
             let mut b = DMatrix::<f64>::zeros(n, n);
             for i in 0..n {
@@ -277,11 +286,7 @@ mod tests {
         /// Cholesky does, whatever the band.
         #[test]
         fn dense_solve_matches_dense_cholesky(n in 1usize..60, bw in 0usize..60, seed in 0u64..1000) {
-            let mut rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            let mut next = || {
-                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-            };
+            let mut next = uniform(seed);
             let mut band = Banded::zeros(n, bw);
             let bw = band.bandwidth();
             let mut b = DMatrix::<f64>::zeros(n, n);
@@ -316,16 +321,7 @@ mod tests {
         }
     }
 
-    #[test]
-    fn dense_indefinite_is_none() {
-        let mut a = Banded::zeros(3, 2);
-        a.add(0, 0, 1.0);
-        a.add(1, 0, 2.0);
-        a.add(1, 1, 1.0);
-        a.add(2, 2, 1.0);
-        assert!(a.dense_solve(|_| 0.0, &[1.0, 1.0, 1.0]).is_none());
-    }
-
+    /// Both factorisations refuse an indefinite matrix.
     #[test]
     fn indefinite_is_none() {
         let mut a = Banded::zeros(3, 1);
@@ -334,5 +330,6 @@ mod tests {
         a.add(1, 1, 1.0);
         a.add(2, 2, 1.0);
         assert!(a.cholesky().is_none());
+        assert!(a.dense_solve(|_| 0.0, &[1.0, 1.0, 1.0]).is_none());
     }
 }
