@@ -200,6 +200,27 @@ enum BodyEnd {
     Broken(String),
 }
 
+/// [`append`] on a task of its own that holds the upload's lock to its end. A client that goes
+/// away mid-body can make the server drop the request's future; the bytes that arrived must
+/// still be written and recorded, and a HEAD waiting on the lock must learn the offset that
+/// includes them, so none of that may run in the request's future.
+pub async fn append_detached(
+    state: &AppState,
+    upload: Upload,
+    body: Body,
+    checksum: Option<(ChecksumAlgorithm, Vec<u8>)>,
+    held: tokio::sync::OwnedMutexGuard<()>,
+) -> Result<Upload, ApiError> {
+    let state = state.clone();
+    tokio::spawn(async move {
+        let appended = append(&state, upload, body, checksum).await;
+        drop(held);
+        appended
+    })
+    .await
+    .map_err(|error| ApiError::Internal(format!("the upload's append task failed: {error}")))?
+}
+
 /// Appends a PATCH body at the upload's offset; answers the upload as now stored. The
 /// caller has checked the project, the state, the expiry and `Upload-Offset`, and holds the
 /// upload's lock.

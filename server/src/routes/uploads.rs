@@ -229,9 +229,8 @@ pub async fn create_upload(
     } else if header_str(&headers, header::CONTENT_TYPE.as_str()) == Some(tus::OFFSET_OCTET_STREAM)
     {
         let checksum = parse_checksum(&headers)?;
-        let lock = state.upload_lock(upload.id);
-        let _held = lock.lock().await;
-        upload = upload_engine::append(&state, upload, body, checksum).await?;
+        let held = state.upload_lock(upload.id).lock_owned().await;
+        upload = upload_engine::append_detached(&state, upload, body, checksum, held).await?;
     }
     let mut response = StatusCode::CREATED.into_response();
     set(
@@ -419,8 +418,7 @@ pub async fn patch_upload(
             })
         })?;
     let checksum = parse_checksum(&headers)?;
-    let lock = state.upload_lock(UploadId(id));
-    let _held = match lock.try_lock() {
+    let held = match state.upload_lock(UploadId(id)).try_lock_owned() {
         Ok(held) => held,
         Err(_) => {
             return Err(ApiError::conflict(
@@ -442,7 +440,7 @@ pub async fn patch_upload(
             "the upload is already complete",
         ));
     }
-    let upload = upload_engine::append(&state, upload, body, checksum).await?;
+    let upload = upload_engine::append_detached(&state, upload, body, checksum, held).await?;
     let mut response = StatusCode::NO_CONTENT.into_response();
     upload_headers(&mut response, &upload);
     Ok(response)
