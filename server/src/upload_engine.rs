@@ -223,8 +223,8 @@ pub async fn append_detached(
 
 /// Appends a PATCH body at the upload's offset; answers the upload as now stored. The
 /// caller has checked the project, the state, the expiry and `Upload-Offset`, and holds the
-/// upload's lock.
-pub async fn append(
+/// upload's lock; it runs only through [`append_detached`].
+async fn append(
     state: &AppState,
     mut upload: Upload,
     body: Body,

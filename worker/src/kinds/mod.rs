@@ -452,19 +452,25 @@ pub(crate) fn write_copc(
     cancelled: &std::sync::atomic::AtomicBool,
 ) -> Result<(), JobFailure> {
     use flyscan_pipeline::formats::copc;
-    use flyscan_pipeline::progress::{GO_ON, STOP};
     if scan.is_empty() {
         return Ok(());
     }
-    let flow = || {
-        if cancelled.load(std::sync::atomic::Ordering::Relaxed) {
-            STOP
-        } else {
-            GO_ON
-        }
-    };
-    copc::write(&out.join(copc::copc_file_name(stem)), scan, &flow)?;
+    copc::write(&out.join(copc::copc_file_name(stem)), scan, &|| {
+        flow_of(cancelled)
+    })?;
     Ok(())
+}
+
+/// What the pipeline's progress callbacks answer for a job's cancel flag: stop once it is set.
+pub(crate) fn flow_of(
+    cancelled: &std::sync::atomic::AtomicBool,
+) -> flyscan_pipeline::progress::Flow {
+    use flyscan_pipeline::progress::{GO_ON, STOP};
+    if cancelled.load(std::sync::atomic::Ordering::Relaxed) {
+        STOP
+    } else {
+        GO_ON
+    }
 }
 
 /// A stage's checkpoint read back as JSON.

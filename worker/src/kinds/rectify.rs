@@ -19,7 +19,6 @@ use flyscan_api::RectifyParams;
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_no_solution, write_outputs};
-use flyscan_pipeline::progress::{GO_ON, STOP};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
 use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::CaptureId;
@@ -80,11 +79,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                 let verdict = rectify::run(&request, &config, &|stage, f| {
                     let (start, end) = stage_span(stage);
                     progress(start + (end - start) * f.clamp(0.0, 1.0));
-                    if cancelled.load(Ordering::Relaxed) {
-                        STOP
-                    } else {
-                        GO_ON
-                    }
+                    kinds::flow_of(cancelled)
                 })?;
                 let output = match verdict {
                     Verdict::Solved(output) => output,
