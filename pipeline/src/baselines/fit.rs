@@ -8,7 +8,7 @@
 //! blocks of the parameters. The normal equations are dense; baselines have tens of parameters.
 
 use crate::estimate::{Damping, LeastSquares, LmSettings, Normal, Shrink, Stop, huber, minimise};
-use crate::motion::{Problem, pair_residual};
+use crate::motion::{AtResidualTimes, Problem, pair_residual};
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Matrix6, Vector2};
 use rayon::prelude::*;
 
@@ -58,34 +58,16 @@ pub(crate) fn all_residuals(problem: &Problem, max_obs: usize) -> Vec<Res> {
     out
 }
 
-/// The poses at every time the residuals use (each frame's, each pair's scan time), evaluated
-/// once: a pair has up to a hundred observations, and a pose evaluated per residual twice over
-/// was most of a fitted baseline's time.
-struct PosesAtResidualTimes {
-    frames: Vec<Isometry3<f64>>,
-    anchors: Vec<Isometry3<f64>>,
-}
+/// The poses at every time the residuals use.
+type PosesAtResidualTimes = AtResidualTimes<Isometry3<f64>>;
 
-impl PosesAtResidualTimes {
-    fn new(problem: &Problem, pose_at: &(dyn Fn(f64) -> Isometry3<f64> + Sync)) -> Self {
-        PosesAtResidualTimes {
-            frames: problem.times.par_iter().map(|&t| pose_at(t)).collect(),
-            anchors: problem
-                .anchors
-                .par_iter()
-                .map(|a| pose_at(a.time_s))
-                .collect(),
-        }
-    }
-
-    /// The residual of `r` (None behind the camera).
-    fn residual(&self, problem: &Problem, r: &Res) -> Option<Vector2<f64>> {
-        let a = &problem.anchors[r.anchor as usize];
-        let o = &problem.tracks[r.track as usize][r.obs as usize];
-        let t_obs = &self.frames[o.slot as usize];
-        let t_anchor = &self.anchors[r.anchor as usize];
-        pair_residual(t_obs, t_anchor, &a.point, o).map(|x| x.0)
-    }
+/// The residual of `r` on poses placed at every residual time (None behind the camera).
+fn residual_at(problem: &Problem, poses: &PosesAtResidualTimes, r: &Res) -> Option<Vector2<f64>> {
+    let a = &problem.anchors[r.anchor as usize];
+    let o = &problem.tracks[r.track as usize][r.obs as usize];
+    let t_obs = &poses.frames[o.slot as usize];
+    let t_anchor = &poses.anchors[r.anchor as usize];
+    pair_residual(t_obs, t_anchor, &a.point, o).map(|x| x.0)
 }
 
 /// RMS of the residuals in pixels and the fraction below `inlier_px`, for any trajectory.
@@ -96,10 +78,10 @@ pub(crate) fn score(
     pose_at: &(dyn Fn(f64) -> Isometry3<f64> + Sync),
 ) -> (f64, f64) {
     let limit = inlier_px * problem.rad_per_px;
-    let poses = PosesAtResidualTimes::new(problem, pose_at);
+    let poses = problem.at_residual_times(pose_at);
     let (sum, n, inliers) = res
         .par_iter()
-        .map(|r| match poses.residual(problem, r) {
+        .map(|r| match residual_at(problem, &poses, r) {
             Some(e) => (e.norm_squared(), 1usize, usize::from(e.norm() < limit)),
             None => (0.0, 0, 0),
         })
@@ -165,10 +147,10 @@ pub(crate) fn fit(
         report.converged = conv;
     }
     let limit = options.outlier_px * rad;
-    let poses = PosesAtResidualTimes::new(problem, &|t| model.pose(&params, t));
+    let poses = problem.at_residual_times(|t| model.pose(&params, t));
     let keep: Vec<Res> = res
         .par_iter()
-        .filter(|r| poses.residual(problem, r).is_some_and(|e| e.norm() < limit))
+        .filter(|r| residual_at(problem, &poses, r).is_some_and(|e| e.norm() < limit))
         .copied()
         .collect();
     if keep.len() < total {
@@ -186,10 +168,10 @@ pub(crate) fn fit(
 
 /// Cost of the residuals (Huber, 0.5-scaled) plus the model's prior.
 fn cost(problem: &Problem, res: &[Res], model: &dyn PoseModel, p: &DVector<f64>, h: f64) -> f64 {
-    let poses = PosesAtResidualTimes::new(problem, &|t| model.pose(p, t));
+    let poses = problem.at_residual_times(|t| model.pose(p, t));
     let data: f64 = res
         .par_iter()
-        .map(|r| match poses.residual(problem, r) {
+        .map(|r| match residual_at(problem, &poses, r) {
             Some(e) => 0.5 * huber(e.norm(), h).1,
             // Behind the camera: the largest error a bearing can have, so it still counts.
             None => 0.5 * huber(2.0, h).1,
@@ -219,16 +201,10 @@ impl LeastSquares for ModelFit<'_> {
         let n = model.param_count();
         let threads = rayon::current_num_threads().max(1);
         // Poses and their Jacobians at every time the residuals use.
-        let at_frames: Vec<PoseJacobian> = problem
-            .times
-            .par_iter()
-            .map(|&t| model.pose_jacobian(params, t))
-            .collect();
-        let at_anchors: Vec<PoseJacobian> = problem
-            .anchors
-            .par_iter()
-            .map(|a| model.pose_jacobian(params, a.time_s))
-            .collect();
+        let AtResidualTimes {
+            frames: at_frames,
+            anchors: at_anchors,
+        } = problem.at_residual_times(|t| model.pose_jacobian(params, t));
         let chunk = res.len().div_ceil(threads).max(1);
         let (mut h, mut g) = res
             .par_chunks(chunk)

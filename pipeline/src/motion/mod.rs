@@ -185,6 +185,16 @@ impl Anchor {
     }
 }
 
+/// Something evaluated at every time a residual uses: each frame slot's exposure time and each
+/// pair's scan time, in the problem's orders. A pair has up to a hundred observations, so a
+/// pose (and what its Jacobians need) is computed once per time, not twice per residual.
+pub(crate) struct AtResidualTimes<T> {
+    /// Per frame slot.
+    pub frames: Vec<T>,
+    /// Per pair ([`Problem::anchors`]).
+    pub anchors: Vec<T>,
+}
+
 /// Everything the two steps share.
 pub(crate) struct Problem {
     /// Frame exposure midpoints, per slot.
@@ -201,6 +211,18 @@ pub(crate) struct Problem {
 }
 
 impl Problem {
+    /// `f` at every frame slot's time and every pair's time, in parallel.
+    pub(crate) fn at_residual_times<T: Send>(
+        &self,
+        f: impl Fn(f64) -> T + Sync,
+    ) -> AtResidualTimes<T> {
+        use rayon::prelude::*;
+        AtResidualTimes {
+            frames: self.times.par_iter().map(|&t| f(t)).collect(),
+            anchors: self.anchors.par_iter().map(|a| f(a.time_s)).collect(),
+        }
+    }
+
     pub(crate) fn new(
         frames: &[FrameInfo],
         obs: &[Vec<Obs2d>],

@@ -14,7 +14,7 @@
 
 use super::banded::{Banded, BandedNormal};
 use super::spline::{PoseSpline, left_jacobian};
-use super::{MotionConfig, Problem, pair_residual};
+use super::{AtResidualTimes, MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
 use crate::estimate::{Damping, LeastSquares, Lm, Shrink, Stop, cauchy, huber};
 use crate::progress::{Flow, check};
@@ -153,10 +153,7 @@ impl Placed {
 }
 
 /// The spline placed at every frame slot and at every pair's time.
-struct Placement {
-    frames: Vec<Placed>,
-    anchors: Vec<Placed>,
-}
+type Placement = AtResidualTimes<Placed>;
 
 /// One thread's share of the data terms' normal equations while it sums pairs: the full
 /// matrix, the couplings between an observation's own four control points (within four of each
@@ -548,19 +545,7 @@ impl<'a> Refinement<'a> {
 
     /// The spline placed at every frame and at every pair's time.
     fn place(&self, s: &PoseSpline) -> Placement {
-        let problem = self.problem;
-        Placement {
-            frames: problem
-                .times
-                .par_iter()
-                .map(|&t| Placed::at(s, t))
-                .collect(),
-            anchors: problem
-                .anchors
-                .par_iter()
-                .map(|a| Placed::at(s, a.time_s))
-                .collect(),
-        }
+        self.problem.at_residual_times(|t| Placed::at(s, t))
     }
 
     /// An observation's residual alone, as [`Refinement::obs_eval`] has it: costs need no
