@@ -326,6 +326,14 @@ pub(crate) fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 /// Bearing error of direction `q` (camera frame, any length) against observation `o`, and its
 /// derivative by `q`. `None` when `q` points away from the observation's hemisphere.
 pub(crate) fn bearing_error(o: &Obs, q: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+    let (r, qh, n) = bearing_residual(o, q)?;
+    let proj = (Matrix3::identity() - qh * qh.transpose()) / n;
+    let e = Matrix2x3::from_rows(&[o.e1.transpose(), o.e2.transpose()]);
+    Some((r, e * proj))
+}
+
+/// [`bearing_error`]'s value alone, with the unit direction and length it came from.
+fn bearing_residual(o: &Obs, q: &Vector3<f64>) -> Option<(Vector2<f64>, Vector3<f64>, f64)> {
     let n = q.norm();
     if n.is_nan() || n <= 1e-9 {
         return None;
@@ -334,10 +342,7 @@ pub(crate) fn bearing_error(o: &Obs, q: &Vector3<f64>) -> Option<(Vector2<f64>, 
     if qh.dot(&o.b) <= 0.0 {
         return None;
     }
-    let r = Vector2::new(o.e1.dot(&qh), o.e2.dot(&qh));
-    let proj = (Matrix3::identity() - qh * qh.transpose()) / n;
-    let e = Matrix2x3::from_rows(&[o.e1.transpose(), o.e2.transpose()]);
-    Some((r, e * proj))
+    Some((Vector2::new(o.e1.dot(&qh), o.e2.dot(&qh)), qh, n))
 }
 
 /// Eq. 4/5's residual: the pair's point `x` (C at its time, pose `t_anchor`) seen from pose
@@ -348,13 +353,62 @@ pub(crate) fn pair_residual(
     x: &Vector3<f64>,
     o: &Obs,
 ) -> Option<(Vector2<f64>, Matrix2x6<f64>, Matrix2x6<f64>)> {
-    let ri_t = t_obs.rotation.to_rotation_matrix().matrix().transpose();
-    let rdx = t_anchor.rotation * x;
-    let p = rdx + t_anchor.translation.vector;
-    let rel = p - t_obs.translation.vector;
-    let q = ri_t * rel;
+    let (r, jacobians) =
+        placed_residual(&Viewer::at(t_obs), &PlacedPoint::of(t_anchor, x), o, true)?;
+    let (j_obs, j_anchor) = jacobians?;
+    Some((r, j_obs, j_anchor))
+}
+
+/// What [`pair_residual`] needs of the observing pose, for a solve that holds it fixed.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Viewer {
+    /// The pose's rotation, transposed (world to camera).
+    ri_t: Matrix3<f64>,
+    position: Vector3<f64>,
+}
+
+impl Viewer {
+    pub(crate) fn at(t_obs: &Isometry3<f64>) -> Viewer {
+        Viewer {
+            ri_t: t_obs.rotation.to_rotation_matrix().matrix().transpose(),
+            position: t_obs.translation.vector,
+        }
+    }
+}
+
+/// A pair's point placed in W by its anchor pose, for a solve that holds that pose fixed.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PlacedPoint {
+    /// The point rotated by the anchor pose (the lever arm of its rotation increment).
+    rotated: Vector3<f64>,
+    world: Vector3<f64>,
+}
+
+impl PlacedPoint {
+    pub(crate) fn of(t_anchor: &Isometry3<f64>, x: &Vector3<f64>) -> PlacedPoint {
+        let rotated = t_anchor.rotation * x;
+        PlacedPoint {
+            rotated,
+            world: rotated + t_anchor.translation.vector,
+        }
+    }
+}
+
+/// [`pair_residual`] from its poses' parts; the Jacobians (by the observing and the anchor
+/// pose) only when asked, since a cost needs none.
+pub(crate) fn placed_residual(
+    viewer: &Viewer,
+    point: &PlacedPoint,
+    o: &Obs,
+    jacobians: bool,
+) -> Option<(Vector2<f64>, Option<(Matrix2x6<f64>, Matrix2x6<f64>)>)> {
+    let rel = point.world - viewer.position;
+    let q = viewer.ri_t * rel;
+    if !jacobians {
+        return Some((bearing_residual(o, &q)?.0, None));
+    }
     let (r, dq) = bearing_error(o, &q)?;
-    let a = dq * ri_t;
+    let a = dq * viewer.ri_t;
     let mut j_obs = Matrix2x6::zeros();
     j_obs
         .fixed_view_mut::<2, 3>(0, 0)
@@ -363,9 +417,9 @@ pub(crate) fn pair_residual(
     let mut j_anchor = Matrix2x6::zeros();
     j_anchor
         .fixed_view_mut::<2, 3>(0, 0)
-        .copy_from(&(-a * skew(&rdx)));
+        .copy_from(&(-a * skew(&point.rotated)));
     j_anchor.fixed_view_mut::<2, 3>(0, 3).copy_from(&a);
-    Some((r, j_obs, j_anchor))
+    Some((r, Some((j_obs, j_anchor))))
 }
 
 /// Bearing error of a world point `p` seen from `pose` against unit bearing `b`, with its

@@ -7,7 +7,9 @@
 //! unsolved, the nearer solved one stands in (the refinement then uses exact times).
 
 use super::solver::{LmOptions, solve_pose};
-use super::{Anchor, FrameDiagnostics, MotionConfig, Obs, Problem, pair_residual};
+use super::{
+    Anchor, FrameDiagnostics, MotionConfig, Obs, PlacedPoint, Problem, Viewer, placed_residual,
+};
 use crate::error::Result;
 use crate::geometry::interpolate_pose;
 use crate::progress::{Flow, check};
@@ -32,11 +34,48 @@ fn resolve(a: &Anchor, solved: &[bool], n: usize) -> Option<[(usize, f64); 2]> {
     }
 }
 
-/// One residual of frame `n`'s solve.
+/// One residual of frame `n`'s solve, with what of it stays fixed while `n`'s pose moves
+/// (computed once per frame rather than at every evaluation of the solve).
 struct Term<'a> {
     anchor: &'a Anchor,
     obs: &'a Obs,
     terms: [(usize, f64); 2],
+    /// The observation's drift weight ([`Problem::scale`]).
+    scale: f64,
+    /// The observing frame's pose, when that frame is not `n`.
+    viewer: Option<Viewer>,
+    /// The pair's point in W, when its pose does not involve `n`.
+    placed: Option<PlacedPoint>,
+}
+
+impl<'a> Term<'a> {
+    fn new(
+        problem: &Problem,
+        anchor: &'a Anchor,
+        obs: &'a Obs,
+        terms: [(usize, f64); 2],
+        poses: &[Option<Isometry3<f64>>],
+        n: usize,
+    ) -> Term<'a> {
+        let viewer = match poses[obs.slot as usize] {
+            Some(p) if obs.slot as usize != n => Some(Viewer::at(&p)),
+            _ => None,
+        };
+        let [(a, _), (b, wb)] = terms;
+        let moves = a == n || (wb != 0.0 && b == n);
+        let placed = (!moves).then(|| {
+            let fixed = pose_of(&terms, poses, n, &Isometry3::identity());
+            PlacedPoint::of(&fixed, &anchor.point)
+        });
+        Term {
+            anchor,
+            obs,
+            terms,
+            scale: problem.scale(anchor, obs),
+            viewer,
+            placed,
+        }
+    }
 }
 
 fn pose_of(
@@ -168,11 +207,7 @@ pub(crate) fn run(
             for &ai in &problem.anchors_of_track[k as usize] {
                 let a = &problem.anchors[ai as usize];
                 if let Some(t) = resolve(a, &solved, n) {
-                    terms.push(Term {
-                        anchor: a,
-                        obs: o,
-                        terms: t,
-                    });
+                    terms.push(Term::new(problem, a, o, t, &poses, n));
                 }
             }
         }
@@ -186,11 +221,7 @@ pub(crate) fn run(
             }
             for (_, o) in problem.observations_of(a, max_obs) {
                 if o.slot as usize != n && solved[o.slot as usize] {
-                    terms.push(Term {
-                        anchor: a,
-                        obs: o,
-                        terms: t,
-                    });
+                    terms.push(Term::new(problem, a, o, t, &poses, n));
                 }
             }
         }
@@ -198,28 +229,28 @@ pub(crate) fn run(
         let init = initial_guess(&poses, &problem.times, n);
         let eval = |terms: &[Term],
                     pose: &Isometry3<f64>,
+                    jacobians: bool,
                     sink: &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)| {
+            let viewer_n = Viewer::at(pose);
             for t in terms {
-                let obs_pose = if t.obs.slot as usize == n {
-                    *pose
-                } else {
-                    poses[t.obs.slot as usize].unwrap_or(*pose)
-                };
-                let anchor_pose = pose_of(&t.terms, &poses, n, pose);
-                let Some((r, jo, ja)) =
-                    pair_residual(&obs_pose, &anchor_pose, &t.anchor.point, t.obs)
-                else {
+                let placed = t.placed.unwrap_or_else(|| {
+                    PlacedPoint::of(&pose_of(&t.terms, &poses, n, pose), &t.anchor.point)
+                });
+                let viewer = t.viewer.as_ref().unwrap_or(&viewer_n);
+                let Some((r, js)) = placed_residual(viewer, &placed, t.obs, jacobians) else {
                     continue;
                 };
-                let w = problem.scale(t.anchor, t.obs);
+                let w = t.scale;
                 let r = w * r;
                 let mut j = Matrix2x6::zeros();
-                if t.obs.slot as usize == n {
-                    j += jo;
-                }
-                for &(s, w) in &t.terms {
-                    if s == n {
-                        j += w * ja;
+                if let Some((jo, ja)) = js {
+                    if t.obs.slot as usize == n {
+                        j += jo;
+                    }
+                    for &(s, w) in &t.terms {
+                        if s == n {
+                            j += w * ja;
+                        }
                     }
                 }
                 sink(&r, &(w * j));
@@ -227,7 +258,7 @@ pub(crate) fn run(
         };
         let rms = |terms: &[Term], pose: &Isometry3<f64>| {
             let (mut sum, mut count) = (0.0, 0usize);
-            eval(terms, pose, &mut |r, _| {
+            eval(terms, pose, false, &mut |r, _| {
                 sum += r.norm_squared();
                 count += 1;
             });
@@ -239,14 +270,14 @@ pub(crate) fn run(
         frames[n].rms_before_px = rms(&terms, &init).0;
         let mut result = None;
         if terms.len() >= config.min_residuals_per_frame {
-            result = solve_pose(&init, &options, &|p, s| eval(&terms, p, s));
+            result = solve_pose(&init, &options, &|p, j, s| eval(&terms, p, j, s));
             // Drop the outliers of the first solve and solve again.
             if let Some((pose, _)) = result {
                 let keep: Vec<bool> = terms
                     .iter()
                     .map(|t| {
                         let mut ok = false;
-                        eval(std::slice::from_ref(t), &pose, &mut |r, _| {
+                        eval(std::slice::from_ref(t), &pose, false, &mut |r, _| {
                             ok = r.norm() < outlier_rad
                         });
                         ok
@@ -255,7 +286,7 @@ pub(crate) fn run(
                 let mut it = keep.iter();
                 terms.retain(|_| *it.next().unwrap_or(&false));
                 if terms.len() >= config.min_residuals_per_frame {
-                    result = solve_pose(&pose, &options, &|p, s| eval(&terms, p, s)).map(
+                    result = solve_pose(&pose, &options, &|p, j, s| eval(&terms, p, j, s)).map(
                         |(p, mut r)| {
                             r.iterations += result.map_or(0, |x| x.1.iterations);
                             (p, r)

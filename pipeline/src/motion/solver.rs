@@ -6,9 +6,10 @@ use crate::estimate::{Damping, LeastSquares, LmSettings, Normal, Stop, huber, mi
 use crate::geometry::apply_increment;
 use nalgebra::{Isometry3, Matrix2x6, Matrix6, Vector2, Vector6};
 
-/// Calls its sink with every residual and its Jacobian by the pose increment.
+/// Calls its sink with every residual and its Jacobian by the pose increment; when its flag is
+/// false only the residuals are wanted (a cost), and the Jacobians may be zero.
 pub(crate) type PoseResiduals<'a> =
-    dyn Fn(&Isometry3<f64>, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)) + 'a;
+    dyn Fn(&Isometry3<f64>, bool, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)) + 'a;
 
 /// Settings of one pose solve.
 #[derive(Debug, Clone, Copy)]
@@ -39,7 +40,7 @@ impl LeastSquares for PoseProblem<'_, '_> {
 
     fn cost(&self, pose: &Isometry3<f64>) -> f64 {
         let mut c = 0.0;
-        (self.eval)(pose, &mut |r, _| {
+        (self.eval)(pose, false, &mut |r, _| {
             c += 0.5 * huber(r.norm(), self.huber_rad).1
         });
         c
@@ -48,7 +49,7 @@ impl LeastSquares for PoseProblem<'_, '_> {
     fn linearise(&self, pose: &Isometry3<f64>) -> Self::Normal {
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
-        (self.eval)(pose, &mut |r, j| {
+        (self.eval)(pose, true, &mut |r, j| {
             let (w, _) = huber(r.norm(), self.huber_rad);
             let jt = j.transpose();
             h += w * jt * j;
@@ -65,7 +66,7 @@ impl LeastSquares for PoseProblem<'_, '_> {
 
 /// Minimises `Σ ρ(|r_k(pose)|)` over a pose, with increments in the workspace convention
 /// ([`apply_increment`]). `eval(pose, sink)` calls `sink(r, J)` for every residual, `J` being
-/// `∂r/∂increment`. Returns `None` if the cost is not finite at the start.
+/// `∂r/∂increment` (wanted when `eval`'s flag is true). Returns `None` if the cost is not finite at the start.
 pub(crate) fn solve_pose(
     initial: &Isometry3<f64>,
     options: &LmOptions,
@@ -117,7 +118,7 @@ mod tests {
             huber_rad: 0.01,
             step_tolerance: 1e-12,
         };
-        let (pose, report) = solve_pose(&Isometry3::identity(), &options, &|pose, sink| {
+        let (pose, report) = solve_pose(&Isometry3::identity(), &options, &|pose, _, sink| {
             for (p, b) in points.iter().zip(&obs) {
                 let (r, j) = bearing_residual_jacobians(pose, p, b);
                 sink(&r, &j);
