@@ -8,20 +8,21 @@
 #   bench/run.sh [--quick] [AREA...]
 #
 # AREA is one of: sim rectify calibrate compare align multiway klt service queue load viewer
-# (default: all). --quick runs each at its smallest size (tiny captures, small uploads), to
-# check that the harness and the scripts work; its figures are not the ones to record.
+# uploads (default: all). --quick runs each at its smallest size (tiny captures, small
+# uploads), to check that the harness and the scripts work; its figures are not the ones to
+# record.
 # OUT=FILE picks the output (default bench/out/<UTC date and time>.md; bench/out is ignored by
 # git). WORK=DIR keeps the captures and outputs the areas make (default: a temporary folder).
 # Peers: align and multiway need `pip install open3d numpy scipy`, klt `pip install
 # opencv-python-headless numpy`, viewer Debian's chromium and chromium-driver; queue and load
-# start PostgreSQL through scripts/services.sh.
+# start PostgreSQL through scripts/services.sh, uploads moto (S3=0 leaves S3 out).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 repo=$PWD
 
 quick=0
 if [ "${1:-}" = "--quick" ]; then quick=1; shift; fi
-all=(sim rectify calibrate compare align multiway klt service queue load viewer)
+all=(sim rectify calibrate compare align multiway klt service queue load viewer uploads)
 [ $# -gt 0 ] || set -- "${all[@]}"
 for area in "$@"; do
   [ -x "bench/$area/run.sh" ] || { echo "bench/run.sh: no area '$area' (one of: ${all[*]})" >&2; exit 2; }
@@ -45,6 +46,7 @@ missing() {
     klt) python3 -c 'import cv2, numpy' 2>/dev/null || echo "needs OpenCV (pip install opencv-python-headless numpy)" ;;
     viewer) { command -v chromium && command -v chromedriver; } >/dev/null || echo "needs chromium and chromedriver (apt)" ;;
     sim | rectify | compare) [ -x /usr/bin/time ] || echo "needs GNU time (apt-get install time)" ;;
+    uploads) command -v curl >/dev/null || echo "needs curl" ;;
   esac
 }
 
@@ -60,6 +62,7 @@ args() {
     multiway) full="$work/multiway small"; quick_args="$work/multiway tiny" ;;
     klt) full="2048 5400"; quick_args="2048" ;;
     service) full="1024 2048"; quick_args="64" ;;
+    uploads) full=""; quick_args="--mib 64 --s3-mib 16" ;;
     queue | load | viewer) full=""; quick_args="" ;;
   esac
   if [ "$quick" = 1 ]; then echo "$quick_args"; else echo "$full"; fi

@@ -4,8 +4,9 @@
 # and `cp` + `sync` of the same bytes to the same disk, with the server's peak memory; then,
 # unless S3=0, a smaller one into S3 on a moto server (scripts/services.sh starts it) beside
 # a plain PUT to the same moto. Prints the machine and Markdown tables for bench/RESULTS.md.
-# FLYSCAN_BIN picks the binary (default: a release build, built here if missing); extra
-# arguments go to uploads.py (e.g. `--mib 512`).
+# FLYSCAN_BIN picks the binary (default: a release build, built here if missing);
+# BASELINE_BIN adds a second one (e.g. main's), measured back to back with it in the same run
+# between the same peers. Extra arguments go to uploads.py (e.g. `--mib 512`).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 target="${CARGO_TARGET_DIR:-$PWD/target}"
@@ -23,4 +24,9 @@ fi
 bench/machine.sh
 echo "- binary: $binary"
 echo "- disk: $(df -T "${TMPDIR:-/tmp}" | awk 'NR==2 {print $1, $2}')"
-python3 bench/uploads/uploads.py --binary "$binary" --work "${TMPDIR:-/tmp}" "${extra[@]}" "$@"
+binaries=(--binary "$binary")
+if [ -n "${BASELINE_BIN:-}" ]; then
+    echo "- baseline binary: $BASELINE_BIN"
+    binaries=(--binary "baseline=$BASELINE_BIN" --binary "this=$binary")
+fi
+python3 bench/uploads/uploads.py "${binaries[@]}" --work "${TMPDIR:-/tmp}" "${extra[@]}" "$@"

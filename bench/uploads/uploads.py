@@ -1,17 +1,23 @@
 #!/usr/bin/env python3
 """Uploads at disk speed (a benchmark, not a test): one tus upload of a random file into
 `flyscan serve` over loopback, beside `dd conv=fsync` and `cp` + `sync` of the same bytes to
-the same disk in the same run, and the server's peak memory (VmHWM).
+the same disk in the same run (and `dd oflag=dsync`, a sync per 8 MiB as a durable answer to
+each 8 MiB PATCH needs), and the server's peak memory (VmHWM).
 
 Clients: `curl -T` (one PATCH streaming the whole file; C, so the client is not what limits)
 and a persistent-connection client here sending 8 MiB PATCHes with `Upload-Checksum: sha256`
-as `flyscan submit` does (each
-PATCH ends between parts, so the server saves and reloads a tail each time). Its own speed is
-measured too, against a sink that discards (`client alone`).
+as `flyscan submit` does (each PATCH ends inside a part, and waits for its answer, so its bytes
+must be on the disk before the next is sent). Its own speed is measured too, against a sink
+that discards (`client alone`).
 
 On S3 (`--s3-endpoint`, a moto server) the peer is one `curl -T` PUT of the same bytes to the
 same moto: moto keeps objects in its Python process's memory, so the figure says what the
 engine's part streaming costs against what that server takes, not a disk speed.
+
+`--binary` may be given more than once (`LABEL=PATH`, e.g. `main=...` and `this=...`): each
+upload then runs once per binary, back to back, between the same peers, so that two builds
+compare within one run of the disk. The server's CPU seconds (user + system, from
+/proc/PID/stat) stand beside its wall time.
 
 Prints a Markdown table for bench/RESULTS.md. Standard library only.
 """
@@ -52,6 +58,12 @@ def timed(cmd: list[str]) -> float:
     start = time.monotonic()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return time.monotonic() - start
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (/proc/PID/stat, fields 14 and 15)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def vm_field(pid: int, field: str) -> int:
@@ -233,15 +245,47 @@ def mbps(length: int, seconds: float) -> float:
     return length / seconds / 1e6
 
 
+def labelled(binaries: list[str]) -> list[tuple[str, str]]:
+    """`LABEL=PATH` or `PATH` (labelled by its position when there are several)."""
+    out = []
+    for i, b in enumerate(binaries):
+        label, sep, path = b.partition("=")
+        out.append((label, path) if sep else ("" if len(binaries) == 1 else f"#{i + 1}", b))
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--binary", required=True)
+    p.add_argument("--binary", required=True, action="append",
+                   help="flyscan to measure, PATH or LABEL=PATH; repeat to compare builds")
     p.add_argument("--mib", type=int, default=2048, help="size of the file (MiB)")
     p.add_argument("--work", default=None, help="folder on the disk to measure (a temp one in it)")
     p.add_argument("--s3-endpoint", default=None, help="a moto server: also measure S3")
     p.add_argument("--s3-mib", type=int, default=512, help="size of the S3 file (moto keeps it in memory)")
     p.add_argument("--s3-bucket", default="flyscan-test")
     args = p.parse_args()
+    binaries = labelled(args.binary)
+    named = lambda label, what: f"{what} [{label}]" if label else what
+    clients = (("curl -T, one PATCH", upload_curl),
+               ("8 MiB PATCHes + sha256 (as flyscan submit)", upload_chunked))
+
+    def measure(store: str, env: dict[str, str], src: Path, length: int, sha: str,
+                rows: list) -> None:
+        """Each client against each binary, back to back."""
+        for name, run in clients:
+            for label, binary in binaries:
+                server = Server(binary, work / f"srv{store}{len(rows)}", env)
+                try:
+                    t = run(server, src, length, sha)
+                    hwm = vm_field(server.proc.pid, "VmHWM")
+                    cpu = cpu_seconds(server.proc.pid)
+                    rows.append((store, named(label, name), t, cpu, hwm))
+                    print(f"{store} {named(label, name)}: {t:.2f} s, server {cpu:.2f} CPU s; "
+                          f"VmHWM {server.hwm_at_start / MIB:.0f} MiB at start, "
+                          f"{hwm / MIB:.0f} MiB after", flush=True)
+                finally:
+                    server.stop()
+                    shutil.rmtree(server.data, ignore_errors=True)
 
     work = Path(tempfile.mkdtemp(prefix="flyscan-uploads-", dir=args.work))
     rows: list[tuple[str, str, float, float | None, int | None]] = []
@@ -265,62 +309,56 @@ def main() -> None:
         t = cp()
         (work / "cp.bin").unlink()
         rows.append(("peer", "cp + sync", t, None, None))
+        # What the disk itself gives when every 8 MiB must be on it before the next is sent,
+        # as a durable answer to each 8 MiB PATCH needs (the floor of that client, not dd's).
+        t = timed(["dd", f"if={src}", f"of={work / 'dsync.bin'}", "bs=8M", "oflag=dsync"])
+        (work / "dsync.bin").unlink()
+        rows.append(("peer", "dd bs=8M oflag=dsync (a sync per 8 MiB)", t, None, None))
         t = chunked_client_alone(src, length)
         rows.append(("client alone", "8 MiB PATCHes into a sink", t, None, None))
-        for name, run in (("curl -T, one PATCH", upload_curl),
-                          ("8 MiB PATCHes + sha256 (as flyscan submit)", upload_chunked)):
-            server = Server(args.binary, work / f"srv{len(rows)}", env)
-            try:
-                t = run(server, src, length, sha256)
-                hwm = vm_field(server.proc.pid, "VmHWM")
-                rows.append(("local", name, t, None, hwm))
-                print(f"{name}: {t:.2f} s; VmHWM {server.hwm_at_start / MIB:.0f} MiB at start, "
-                      f"{hwm / MIB:.0f} MiB after", flush=True)
-            finally:
-                server.stop()
-                shutil.rmtree(server.data, ignore_errors=True)
+        measure("local", env, src, length, sha256, rows)
         peers.append(dd())
         (work / "dd.bin").unlink()
         rows.append(("peer", "dd bs=8M conv=fsync (again)", peers[1], None, None))
         disk = mbps(length, sum(peers) / len(peers))
 
-        print(f"\n| store | what | s | MB/s | ratio to dd (mean of the two) | server VmHWM MiB |")
-        print("|---|---|---|---|---|---|")
-        for store, what, t, _, hwm in rows:
+        print(f"\n| store | what | s | server CPU s | MB/s | ratio to dd (mean of the two) | server VmHWM MiB |")
+        print("|---|---|---|---|---|---|---|")
+        for store, what, t, cpu, hwm in rows:
             ratio = mbps(length, t) / disk
             mem = f"{hwm / MIB:.0f}" if hwm else ""
-            print(f"| {store} | {what} | {t:.2f} | {mbps(length, t):.0f} | {ratio:.2f} | {mem} |")
+            cpu_s = f"{cpu:.2f}" if cpu is not None else ""
+            print(f"| {store} | {what} | {t:.2f} | {cpu_s} | {mbps(length, t):.0f} | {ratio:.2f} | {mem} |")
+        print(f"\ndd's two runs: {peers[0]:.2f} s and {peers[1]:.2f} s "
+              f"({max(peers) / min(peers):.2f}x apart)")
 
         if args.s3_endpoint:
-            s3_rows = []
+            s3_rows: list = []
             s3_len = args.s3_mib * MIB
             s3_src = work / "s3.bin"
             with open(src, "rb") as f, open(s3_src, "wb") as out:
-                out.write(f.read(s3_len))
+                for _ in range(0, s3_len, CHUNK):
+                    out.write(f.read(min(CHUNK, s3_len - out.tell())))
             s3_sha = file_sha256(s3_src)
             start = time.monotonic()
             subprocess.run(["curl", "-fsS", "-o", "/dev/null", "-T", str(s3_src),
                             f"{args.s3_endpoint}/{args.s3_bucket}/bench-peer-{os.getpid()}"],
                            check=True)
-            s3_rows.append(("peer", "curl -T PUT to moto", time.monotonic() - start, None))
+            s3_rows.append(("peer", "curl -T PUT to moto", time.monotonic() - start, None, None))
+            subprocess.run(["curl", "-fsS", "-o", "/dev/null", "-X", "DELETE",
+                            f"{args.s3_endpoint}/{args.s3_bucket}/bench-peer-{os.getpid()}"],
+                           check=False)
             s3_env = {**env, "FLYSCAN_STORE_URL": f"s3://{args.s3_bucket}/bench-{os.getpid()}",
                       "AWS_ENDPOINT": args.s3_endpoint}
-            for name, run in (("curl -T, one PATCH", upload_curl),
-                              ("8 MiB PATCHes + sha256 (as flyscan submit)", upload_chunked)):
-                server = Server(args.binary, work / f"s3srv{len(s3_rows)}", s3_env)
-                try:
-                    t = run(server, s3_src, s3_len, s3_sha)
-                    s3_rows.append(("s3 (moto)", name, t, vm_field(server.proc.pid, "VmHWM")))
-                finally:
-                    server.stop()
-                    shutil.rmtree(server.data, ignore_errors=True)
+            measure("s3 (moto)", s3_env, s3_src, s3_len, s3_sha, s3_rows)
             print(f"\nS3 (moto), {args.s3_mib} MiB:")
-            print("| store | what | s | MB/s | ratio to the PUT | ratio to dd | server VmHWM MiB |")
-            print("|---|---|---|---|---|---|---|")
+            print("| store | what | s | server CPU s | MB/s | ratio to the PUT | ratio to dd | server VmHWM MiB |")
+            print("|---|---|---|---|---|---|---|---|")
             put = s3_rows[0][2]
-            for store, what, t, hwm in s3_rows:
+            for store, what, t, cpu, hwm in s3_rows:
                 mem = f"{hwm / MIB:.0f}" if hwm else ""
-                print(f"| {store} | {what} | {t:.2f} | {mbps(s3_len, t):.0f} | {put / t:.2f} | "
+                cpu_s = f"{cpu:.2f}" if cpu is not None else ""
+                print(f"| {store} | {what} | {t:.2f} | {cpu_s} | {mbps(s3_len, t):.0f} | {put / t:.2f} | "
                       f"{mbps(s3_len, t) / disk:.2f} | {mem} |")
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -4,15 +4,21 @@
 //! a dropped connection or a server restart: the offset, each part's number and ETag, and the
 //! running SHA-256 state.
 //!
-//! Layout: the file's object is `uploads/<uuid>/data`; bytes received after the last whole
-//! part (the "tail", less than one part) are saved as `uploads/<uuid>/tail-<start offset>`
-//! when a PATCH ends, and become the head of the next part. The whole-file hasher covers the
-//! bytes in finished parts; it is serialised into the upload's `checksum_state` together
-//! with the tail's length, so the state always describes exactly the acknowledged offset.
+//! Layout: the file's object is `uploads/<uuid>/data`. On the local folder every byte is
+//! written in place into the multipart upload's staging file as its part arrives, and the
+//! upload's one part record grows with each write: a PATCH's last bytes, however few, are
+//! written where they lie, never saved aside and read back. On S3, whose parts have a minimum
+//! size, a PATCH's last part takes the body's last bytes when they make at least a part
+//! (Content-Length says where the body ends); fewer bytes after the last whole part (the
+//! "tail") are saved as `uploads/<uuid>/tail-<start offset>` and become the head of the next
+//! part. The whole-file hasher covers the bytes in written parts; it is serialised into the
+//! upload's `checksum_state` together with the tail's length, so the state always describes
+//! exactly the acknowledged offset.
 //!
 //! One part is written while the next one arrives (receiving and writing overlap, so an
-//! upload goes at the speed of the slower of the two), so an upload holds at most about two
-//! parts in memory: the one being written and the one filling.
+//! upload goes at the speed of the slower of the two), so an upload holds at most about three
+//! parts in memory: the one being written and the one filling, which may take up to a part
+//! more at the end of a PATCH.
 //!
 //! With an `Upload-Checksum` header nothing of the PATCH is acknowledged until the body's
 //! checksum verifies (tus checksum extension); without one, each finished part is
@@ -23,13 +29,20 @@ use std::time::Duration;
 use axum::body::Body;
 use bytes::{Bytes, BytesMut};
 use flyscan_api::tus::ChecksumAlgorithm;
-use flyscan_store::{StoreError, Upload, UploadAppend, UploadComplete, UploadPart, UploadState};
+use flyscan_store::{
+    BlobStore, StoreError, Upload, UploadAppend, UploadComplete, UploadPart, UploadState,
+};
 use futures_util::StreamExt;
 use sha1::Digest as _;
 use sha2::digest::common::hazmat::SerializableState;
 
 use crate::error::ApiError;
 use crate::state::AppState;
+
+/// The bytes of one write into a local staging file: small enough that the disk starts on a
+/// PATCH's bytes while the rest arrive, large enough that its hop to a blocking thread costs
+/// nothing next to it.
+const IN_PLACE_WRITE: usize = 1 << 20;
 
 /// Object key of an upload's data.
 pub fn data_key(prefix: &str) -> String {
@@ -129,11 +142,51 @@ struct PendingPart {
     offset: u64,
 }
 
+/// Where a PATCH's bytes go: the multipart upload of the object, and how parts are recorded.
+#[derive(Clone)]
+struct Layout {
+    key: String,
+    multipart_id: String,
+    /// On a store that stages in place (the local folder), the one part that grows with every
+    /// write: its number and where it starts. (Elsewhere each part gets the next number.)
+    growing: Option<(u32, u64)>,
+}
+
+impl Layout {
+    /// Writes part `number`, which lies at `offset` of the object; answers the part's record.
+    /// In place, `durable` says whether to sync the file before answering (an offset to
+    /// acknowledge) or only to start its writeback; a part put on S3 is always durable.
+    async fn write(
+        &self,
+        state: &AppState,
+        number: u32,
+        offset: u64,
+        bytes: Bytes,
+        durable: bool,
+    ) -> Result<UploadPart, StoreError> {
+        let end = offset + bytes.len() as u64;
+        if let Some((number, start)) = self.growing {
+            state
+                .blobs
+                .multipart_write_at(&self.multipart_id, offset, bytes, durable)
+                .await?;
+            return Ok(BlobStore::in_place_part(number, start, end));
+        }
+        let size = bytes.len() as u64;
+        let etag = state
+            .blobs
+            .multipart_put_part(&self.key, &self.multipart_id, number, offset, bytes)
+            .await?;
+        Ok(UploadPart { number, etag, size })
+    }
+}
+
 /// A part being written by a task of its own while the body goes on.
 struct InFlight {
-    task: tokio::task::JoinHandle<Result<String, StoreError>>,
-    number: u32,
-    size: u64,
+    task: tokio::task::JoinHandle<Result<UploadPart, StoreError>>,
+    /// Whether the bytes up to this part's end will be on the disk once it is written (else
+    /// its record must not be acknowledged: a later durable write covers it).
+    durable: bool,
     /// Whole-file hasher state after this part.
     state: Vec<u8>,
     /// Offset at the end of this part.
@@ -144,52 +197,41 @@ impl InFlight {
     /// Starts writing part `number`, which lies at `offset` of the object.
     fn start(
         state: &AppState,
-        key: &str,
-        multipart_id: &str,
-        number: u32,
-        offset: u64,
+        layout: &Layout,
+        (number, offset, durable): (u32, u64, bool),
         bytes: Bytes,
         hasher_state: Vec<u8>,
     ) -> InFlight {
-        let blobs = state.blobs.clone();
-        let (key, id) = (key.to_owned(), multipart_id.to_owned());
-        let size = bytes.len() as u64;
-        let task = tokio::spawn(async move {
-            blobs
-                .multipart_put_part(&key, &id, number, offset, bytes)
-                .await
-        });
+        let (state, layout) = (state.clone(), layout.clone());
+        let end = offset + bytes.len() as u64;
+        let task =
+            tokio::spawn(async move { layout.write(&state, number, offset, bytes, durable).await });
         InFlight {
             task,
-            number,
-            size,
+            durable,
             state: hasher_state,
-            offset: offset + size,
+            offset: end,
         }
     }
 
-    /// Waits for the write; the part to acknowledge.
-    async fn finish(mut self) -> Result<PendingPart, ApiError> {
+    /// Waits for the write; the part to acknowledge, if its bytes are durable.
+    async fn finish(mut self) -> Result<Option<PendingPart>, ApiError> {
         let joined = (&mut self.task).await;
         self.written(joined)
     }
 
-    /// The part to acknowledge, from its write task's outcome.
+    /// The part to acknowledge (if its bytes are durable), from its write task's outcome.
     fn written(
         self,
-        joined: Result<Result<String, StoreError>, tokio::task::JoinError>,
-    ) -> Result<PendingPart, ApiError> {
-        let etag = joined
+        joined: Result<Result<UploadPart, StoreError>, tokio::task::JoinError>,
+    ) -> Result<Option<PendingPart>, ApiError> {
+        let part = joined
             .map_err(|e| ApiError::Internal(format!("a part's write task failed: {e}")))??;
-        Ok(PendingPart {
-            part: UploadPart {
-                number: self.number,
-                etag,
-                size: self.size,
-            },
+        Ok(self.durable.then_some(PendingPart {
+            part,
             state: self.state,
             offset: self.offset,
-        })
+        }))
     }
 }
 
@@ -203,17 +245,19 @@ enum BodyEnd {
 /// [`append`] on a task of its own that holds the upload's lock to its end. A client that goes
 /// away mid-body can make the server drop the request's future; the bytes that arrived must
 /// still be written and recorded, and a HEAD waiting on the lock must learn the offset that
-/// includes them, so none of that may run in the request's future.
+/// includes them, so none of that may run in the request's future. `body_length` is the
+/// request's Content-Length, when it has one.
 pub async fn append_detached(
     state: &AppState,
     upload: Upload,
     body: Body,
+    body_length: Option<u64>,
     checksum: Option<(ChecksumAlgorithm, Vec<u8>)>,
     held: tokio::sync::OwnedMutexGuard<()>,
 ) -> Result<Upload, ApiError> {
     let state = state.clone();
     tokio::spawn(async move {
-        let appended = append(&state, upload, body, checksum).await;
+        let appended = append(&state, upload, body, body_length, checksum).await;
         drop(held);
         appended
     })
@@ -224,10 +268,16 @@ pub async fn append_detached(
 /// Appends a PATCH body at the upload's offset; answers the upload as now stored. The
 /// caller has checked the project, the state, the expiry and `Upload-Offset`, and holds the
 /// upload's lock; it runs only through [`append_detached`].
+///
+/// Durability: an offset is recorded (and so answered) only after the bytes below it are in
+/// a written part, which on the local folder means written and `fdatasync`ed (a HEAD after a
+/// crash of the machine must not name bytes the disk lost); a part is synced as a whole while
+/// the next one arrives, so the sync a PATCH waits for is its last part's only.
 async fn append(
     state: &AppState,
     mut upload: Upload,
     body: Body,
+    body_length: Option<u64>,
     checksum: Option<(ChecksumAlgorithm, Vec<u8>)>,
 ) -> Result<Upload, ApiError> {
     let resume = ResumeState::decode(&upload)?;
@@ -250,8 +300,26 @@ async fn append(
         state.blobs.min_part_size(),
         state.limits.max_parts,
     );
+    let layout = Layout {
+        key: key.clone(),
+        multipart_id,
+        growing: state
+            .blobs
+            .stages_in_place()
+            .then(|| match upload.parts.last() {
+                Some(last) => (last.number, parts_bytes - last.size),
+                None => (1, 0),
+            }),
+    };
 
-    let mut buffer = BytesMut::with_capacity(part_size);
+    // The bytes a write takes: a part; in place, less, so that the disk starts on a PATCH's
+    // bytes soon after they arrive.
+    let unit = if layout.growing.is_some() {
+        IN_PLACE_WRITE.min(part_size)
+    } else {
+        part_size
+    };
+    let mut buffer = BytesMut::with_capacity(unit);
     if resume.tail_len > 0 {
         let tail = state.blobs.get(&tail_key(&prefix, parts_bytes)).await?;
         if tail.len() as u64 != resume.tail_len {
@@ -273,6 +341,8 @@ async fn append(
     let length = upload.length;
     let mut received: u64 = 0;
     let mut parts_end = parts_bytes;
+    // The end of the last durable write (in place).
+    let mut checkpoint = parts_bytes;
     let mut next_number = u32::try_from(upload.parts.len() + 1)
         .map_err(|_| ApiError::Internal("too many parts".into()))?;
     let mut pending: Vec<PendingPart> = Vec::new();
@@ -293,8 +363,9 @@ async fn append(
                 match next {
                     Ok(polled) => polled,
                     Err(joined) => {
-                        if let Some(flight) = in_flight.take() {
-                            let part = flight.written(joined)?;
+                        if let Some(flight) = in_flight.take()
+                            && let Some(part) = flight.written(joined)?
+                        {
                             upload = commit_part(state, upload, part).await?;
                         }
                         continue;
@@ -320,22 +391,42 @@ async fn append(
             h.update(&next);
         }
         buffer.extend_from_slice(&next);
-        while buffer.len() >= part_size {
-            // The final part is written when the upload completes, so a file that is an exact
-            // multiple of the part size still has a last part to finish with.
-            if parts_end + part_size as u64 == length {
+        while buffer.len() >= unit {
+            // What this PATCH will still bring after a cut here: the buffer's bytes past the
+            // part and the body's rest (as far as Content-Length and Upload-Length tell).
+            let upload_rest = length - start_offset - received;
+            let body_rest =
+                body_length.map_or(upload_rest, |n| n.saturating_sub(received).min(upload_rest));
+            let after_cut = (buffer.len() - unit) as u64 + body_rest;
+            // Less than a part would be left: the upload's final part is written when it
+            // completes (so a file that is an exact multiple of the part size still has a
+            // last part to finish with), and where parts have a minimum size the PATCH's last
+            // part takes its last bytes rather than leaving them to a tail.
+            if after_cut < unit as u64 && (body_rest == upload_rest || layout.growing.is_none()) {
                 break;
             }
-            let bytes = buffer.split_to(part_size).freeze();
+            let bytes = buffer.split_to(unit).freeze();
             hasher.update(&bytes);
             let offset = parts_end;
             parts_end += bytes.len() as u64;
+            // In place, a write is synced where an offset will be acknowledged: every part's
+            // worth of bytes without a checksum header (what a cut keeps), else at the end.
+            let durable =
+                layout.growing.is_none() || (!defer && parts_end - checkpoint >= part_size as u64);
+            if durable {
+                checkpoint = parts_end;
+                // A sync covers the writes before it only once they are done.
+                if layout.growing.is_some()
+                    && let Some(before) = in_flight.take()
+                {
+                    let part = before.finish().await?;
+                    upload = acknowledge_or_defer(state, upload, part, defer, &mut pending).await?;
+                }
+            }
             let next = InFlight::start(
                 state,
-                &key,
-                &multipart_id,
-                next_number,
-                offset,
+                &layout,
+                (next_number, offset, durable),
                 bytes,
                 ResumeState::encode(&hasher, 0),
             );
@@ -376,77 +467,93 @@ async fn append(
     }
     let new_offset = start_offset + received;
 
+    // The bytes still buffered: the upload's final part, a last part of this PATCH (in place,
+    // or at least a part's size), or else a tail for the next PATCH to start its part with.
     // (A broken body that still brought every byte completes too: without a checksum header
     // there is nothing more to verify per chunk.)
-    if new_offset == length {
-        // The last part: everything still buffered.
-        let last = buffer.freeze();
+    let rest = buffer.freeze();
+    let completes = new_offset == length;
+    if completes {
         let mut final_hasher = hasher.clone();
-        final_hasher.update(&last);
-        let sha256 = hex::encode(final_hasher.clone().finalize());
-        check_expected_sha(&upload, &sha256)?;
-        let size = last.len() as u64;
-        let etag = state
-            .blobs
-            .multipart_put_part(&key, &multipart_id, next_number, parts_end, last)
-            .await?;
-        for part in pending {
-            upload = commit_part(state, upload, part).await?;
-        }
-        let part = PendingPart {
-            part: UploadPart {
-                number: next_number,
-                etag,
-                size,
-            },
-            state: ResumeState::encode(&final_hasher, 0),
-            offset: length,
-        };
-        upload = commit_part(state, upload, part).await?;
-        return finalize(state, upload).await;
+        final_hasher.update(&rest);
+        check_expected_sha(&upload, &hex::encode(final_hasher.finalize()))?;
     }
-
+    // In place the PATCH's end is always a durable write, even of no bytes: it syncs the
+    // writes before it.
+    let tail = if completes || layout.growing.is_some() || rest.len() >= part_size {
+        hasher.update(&rest);
+        let part = layout
+            .write(state, next_number, parts_end, rest, true)
+            .await?;
+        parts_end = new_offset;
+        keep_pending(
+            &mut pending,
+            PendingPart {
+                part,
+                state: ResumeState::encode(&hasher, 0),
+                offset: new_offset,
+            },
+        );
+        Bytes::new()
+    } else {
+        rest
+    };
     for part in pending {
         upload = commit_part(state, upload, part).await?;
     }
-    let tail = buffer.freeze();
+    if completes {
+        remove_old_tails(state, &prefix, parts_bytes, parts_end).await;
+        return finalize(state, upload).await;
+    }
     if !tail.is_empty() {
         state
             .blobs
             .put(&tail_key(&prefix, parts_end), tail.clone())
             .await?;
+        let expected_offset = upload.offset;
+        upload = store_append(
+            state,
+            UploadAppend {
+                id: upload.id,
+                expected_offset,
+                new_offset,
+                part: None,
+                checksum_state: Some(ResumeState::encode(&hasher, tail.len() as u64)),
+                expires_at: expiry(state),
+            },
+        )
+        .await?;
     }
-    let expected_offset = upload.offset;
-    upload = store_append(
-        state,
-        UploadAppend {
-            id: upload.id,
-            expected_offset,
-            new_offset: parts_end + tail.len() as u64,
-            part: None,
-            checksum_state: Some(ResumeState::encode(&hasher, tail.len() as u64)),
-            expires_at: expiry(state),
-        },
-    )
-    .await?;
     remove_old_tails(state, &prefix, parts_bytes, parts_end).await;
     Ok(upload)
 }
 
-/// A written part: acknowledged at once, or (`defer`: the PATCH carries a checksum) kept in
+/// A written part whose bytes are durable: acknowledged at once, or (`defer`: the PATCH carries a checksum) kept in
 /// `pending` until the body's checksum verifies.
 async fn acknowledge_or_defer(
     state: &AppState,
     upload: Upload,
-    part: PendingPart,
+    part: Option<PendingPart>,
     defer: bool,
     pending: &mut Vec<PendingPart>,
 ) -> Result<Upload, ApiError> {
+    let Some(part) = part else {
+        return Ok(upload);
+    };
     if defer {
-        pending.push(part);
+        keep_pending(pending, part);
         Ok(upload)
     } else {
         commit_part(state, upload, part).await
+    }
+}
+
+/// Adds a written part to those a PATCH acknowledges at its end; a part that grows (written
+/// in place) supersedes its record before.
+fn keep_pending(pending: &mut Vec<PendingPart>, part: PendingPart) {
+    match pending.last_mut() {
+        Some(last) if last.part.number == part.part.number => *last = part,
+        _ => pending.push(part),
     }
 }
 

@@ -272,6 +272,98 @@ async fn chunked_upload_postgres() {
     chunked_upload(Db::Postgres).await;
 }
 
+/// The upload's record.
+async fn upload_of(app: &common::TestApp, url: &str) -> flyscan_store::Upload {
+    let id: uuid::Uuid = url.rsplit('/').next().unwrap().parse().unwrap();
+    app.state
+        .store
+        .upload_get(flyscan_store::UploadId(id), None)
+        .await
+        .unwrap()
+}
+
+/// The objects the engine keeps beside an upload's data (tails), by key.
+async fn kept_aside(app: &common::TestApp, upload: &flyscan_store::Upload) -> Vec<String> {
+    let prefix = flyscan_store::upload_prefix(&upload.object_key).unwrap();
+    let data = &upload.object_key;
+    app.state
+        .blobs
+        .list(prefix)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|o| o.key)
+        .filter(|key| key != data)
+        .collect()
+}
+
+/// On the local folder a PATCH's last bytes, however few, are written in place: chunks that
+/// end inside a part, each with its checksum (as `flyscan submit` sends them), leave nothing
+/// aside, the upload's one part record covers exactly its offset, and the file completes.
+#[tokio::test]
+async fn patches_ending_inside_a_part_are_written_in_place() {
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let data = bytes(1_500_007, 11);
+    let url = create(&app, data.len(), Some(&sha256_hex(&data))).await;
+    let mut offset = 0;
+    // 300 001 bytes: a whole 256 KiB part and a bit, then the bit grows into the next part.
+    for chunk in data.chunks(300_001) {
+        let checksum = format!(
+            "sha256 {}",
+            base64::engine::general_purpose::STANDARD.encode(sha2::Sha256::digest(chunk))
+        );
+        let response = patch(&app, &url, offset, chunk.to_vec(), Some(checksum)).await;
+        assert_eq!(response.status(), 204, "{:?}", response.text().await);
+        offset += chunk.len();
+        let upload = upload_of(&app, &url).await;
+        assert_eq!(upload.offset, offset as u64);
+        if offset < data.len() {
+            assert_eq!(kept_aside(&app, &upload).await, Vec::<String>::new());
+            let covered: Vec<(u32, u64)> =
+                upload.parts.iter().map(|p| (p.number, p.size)).collect();
+            assert_eq!(covered, [(1, offset as u64)], "at {offset}");
+        }
+    }
+    assert_eq!(stored_object(&app, &url).await, data);
+}
+
+/// A PATCH cut mid-body (the client's socket closes after `sent` bytes, no checksum): on the
+/// local folder every byte that arrived is kept, not only whole parts, and the upload resumed
+/// from there completes byte for byte.
+#[tokio::test]
+async fn a_patch_cut_mid_body_keeps_every_byte_that_arrived() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let app = spawn(Db::Sqlite).await.unwrap();
+    let data = bytes(1_000_000, 12);
+    let url = create(&app, data.len(), Some(&sha256_hex(&data))).await;
+    let sent = 700_001;
+    let (host, path) = url
+        .strip_prefix("http://")
+        .unwrap()
+        .split_once('/')
+        .unwrap();
+    let mut socket = tokio::net::TcpStream::connect(host).await.unwrap();
+    let head = format!(
+        "PATCH /{path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {}\r\n\
+         Tus-Resumable: 1.0.0\r\nContent-Type: application/offset+octet-stream\r\n\
+         Upload-Offset: 0\r\nContent-Length: {}\r\n\r\n",
+        app.admin_token,
+        data.len()
+    );
+    socket.write_all(head.as_bytes()).await.unwrap();
+    socket.write_all(&data[..sent]).await.unwrap();
+    socket.shutdown().await.unwrap();
+    // Whatever the server answers a cut body, it has kept the bytes when it answers.
+    let mut answer = Vec::new();
+    let _ = socket.read_to_end(&mut answer).await;
+    assert_eq!(head_offset(&app, &url).await, sent as u64);
+    let upload = upload_of(&app, &url).await;
+    assert_eq!(kept_aside(&app, &upload).await, Vec::<String>::new());
+    let response = patch(&app, &url, sent, data[sent..].to_vec(), None).await;
+    assert_eq!(response.status(), 204);
+    assert_eq!(stored_object(&app, &url).await, data);
+}
+
 #[tokio::test]
 async fn typed_client_uploads_a_file_in_chunks() {
     let app = spawn(Db::Sqlite).await.unwrap();

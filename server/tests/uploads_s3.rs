@@ -1,8 +1,8 @@
 //! Uploads larger than the fixed-size parts allowed (5 MiB × 10,000 parts = 48.8 GiB): the
 //! part size grows with `Upload-Length` so that `Tus-Max-Size` is reachable. Against moto
 //! (which enforces S3's 5 MiB minimum for every part but the last), a part limit of 3 makes a
-//! 20 MiB upload take 7 MiB parts, the size the same function gives a 64 GiB upload under
-//! S3's 10,000, and the upload assembles with the right SHA-256.
+//! 20 MiB upload take parts of at least 7 MiB, the size the same function gives a 64 GiB
+//! upload under S3's 10,000, and the upload assembles with the right SHA-256 and no tail left.
 
 #![allow(clippy::unwrap_used)]
 mod common;
@@ -39,7 +39,9 @@ async fn a_large_upload_takes_larger_parts_and_assembles_on_s3() {
     let content = common::bytes(length, 7);
     let path = app.dir.path().join("big.bin");
     std::fs::write(&path, &content).unwrap();
-    // Chunks that do not line up with parts, so parts are cut across PATCHes (tails).
+    // Chunks that do not line up with parts: 3 MiB and 6 MiB wait in tails (below S3's
+    // minimum), and the PATCH that brings 9 MiB sends them as one part rather than a 7 MiB
+    // part and a 2 MiB tail.
     let options = flyscan_api::client::UploadOptions {
         chunk_size: 3 << 20,
         ..Default::default()
@@ -58,7 +60,16 @@ async fn a_large_upload_takes_larger_parts_and_assembles_on_s3() {
         .await
         .unwrap();
     let sizes: Vec<u64> = upload.parts.iter().map(|p| p.size).collect();
-    assert_eq!(sizes, [7 << 20, 7 << 20, (6 << 20) + 12_345]);
+    assert_eq!(sizes, [9 << 20, 9 << 20, (2 << 20) + 12_345]);
+    let prefix = flyscan_store::upload_prefix(&upload.object_key).unwrap();
+    let left: Vec<String> = blobs
+        .list(prefix)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|o| o.key)
+        .collect();
+    assert_eq!(left, [upload.object_key.clone()], "only the data is left");
     let stored = blobs.get(&upload.object_key).await.unwrap();
     assert_eq!(stored.len(), length);
     assert_eq!(sha256_hex(&stored), sha256_hex(&content));

@@ -4,8 +4,8 @@
 //!
 //! A local multipart upload writes each part in place, at its byte offset, into one staging
 //! file (`_multipart/<id>/staging`), and completes by truncating it to the parts' total,
-//! fsync and a rename onto the object: every byte is written once, and a crash before the
-//! rename leaves the staging file for a resumed upload to finish.
+//! fsync and a rename onto the object: every byte is written once and never read back, and a
+//! crash before the rename leaves the staging file for a resumed upload to finish.
 
 use crate::error::{Result, StoreError};
 use crate::types::UploadPart;
@@ -445,11 +445,61 @@ impl BlobStore {
             Backend::Local { fs, .. } => {
                 let staging = self.local_file(fs, &Self::local_staging_key(id)?)?;
                 let size = bytes.len() as u64;
-                tokio::task::spawn_blocking(move || write_at(&staging, offset, &bytes))
-                    .await
-                    .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+                tokio::task::spawn_blocking(move || {
+                    write_at(&staging, offset, &bytes, Flush::Durable)
+                })
+                .await
+                .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
                 Ok(Self::local_etag(offset, size))
             }
+        }
+    }
+
+    /// Whether multipart uploads land in place in one staging file (the local folder): then a
+    /// part of any size can be written where its bytes lie as they arrive, one part record
+    /// ([`BlobStore::in_place_part`]) may grow across requests, and no bytes have to wait in
+    /// a tail for a part's minimum size.
+    pub fn stages_in_place(&self) -> bool {
+        matches!(self.backend, Backend::Local { .. })
+    }
+
+    /// Writes `bytes` at `offset` of an in-place multipart upload's staging file
+    /// ([`BlobStore::stages_in_place`]; other stores refuse). With `durable` the file's bytes
+    /// are synced before it returns, as an offset to acknowledge needs; without, their
+    /// writeback starts at once, so that the disk works while the next bytes arrive and the
+    /// sync that follows has little left to wait for.
+    pub async fn multipart_write_at(
+        &self,
+        id: &str,
+        offset: u64,
+        bytes: Bytes,
+        durable: bool,
+    ) -> Result<()> {
+        let Backend::Local { fs, .. } = &self.backend else {
+            return Err(StoreError::Invalid(
+                "this store takes whole parts, not writes in place".into(),
+            ));
+        };
+        let staging = self.local_file(fs, &Self::local_staging_key(id)?)?;
+        let flush = if durable {
+            Flush::Durable
+        } else {
+            Flush::Started
+        };
+        tokio::task::spawn_blocking(move || write_at(&staging, offset, &bytes, flush))
+            .await
+            .map_err(|e| StoreError::Io(std::io::Error::other(e)))??;
+        Ok(())
+    }
+
+    /// The record of part `number` of an in-place multipart upload, which holds the bytes
+    /// `start..end` of its staging file (completion checks that the parts tile the file).
+    pub fn in_place_part(number: u32, start: u64, end: u64) -> UploadPart {
+        let size = end.saturating_sub(start);
+        UploadPart {
+            number,
+            etag: Self::local_etag(start, size),
+            size,
         }
     }
 
@@ -532,10 +582,20 @@ pub fn upload_prefix(object_key: &str) -> Option<&str> {
         .filter(|prefix| !prefix.is_empty())
 }
 
-/// Writes `bytes` at `offset` of the file (created with its folder if missing) and syncs
-/// them, so that a part the caller acknowledges survives a crash of the machine. (The caller
-/// keeps the next part arriving meanwhile; the sync overlaps with it.)
-fn write_at(file: &Path, offset: u64, bytes: &[u8]) -> std::io::Result<()> {
+/// What a write into a staging file waits for.
+#[derive(Clone, Copy)]
+enum Flush {
+    /// The file's bytes on the disk (`fdatasync`), so that an offset the caller acknowledges
+    /// survives a crash of the machine.
+    Durable,
+    /// Nothing: the written range's writeback is started and the call returns.
+    Started,
+}
+
+/// Writes `bytes` at `offset` of the file (created with its folder if missing), then syncs
+/// or starts writing back as `flush` says. (The caller keeps the next bytes arriving
+/// meanwhile; the sync overlaps with it.)
+fn write_at(file: &Path, offset: u64, bytes: &[u8], flush: Flush) -> std::io::Result<()> {
     use std::os::unix::fs::FileExt;
     let open = || {
         std::fs::OpenOptions::new()
@@ -554,7 +614,25 @@ fn write_at(file: &Path, offset: u64, bytes: &[u8]) -> std::io::Result<()> {
         other => other?,
     };
     f.write_all_at(bytes, offset)?;
-    f.sync_data()
+    match flush {
+        Flush::Durable => f.sync_data(),
+        Flush::Started => {
+            start_writeback(&f, offset, bytes.len() as u64);
+            Ok(())
+        }
+    }
+}
+
+/// Starts writing back a range of a file without waiting (Linux: `POSIX_FADV_DONTNEED`
+/// writes dirty pages back asynchronously; the kernel would otherwise keep them until the
+/// next sync, which then has them all to write). Only a hint: nothing is lost if it fails.
+fn start_writeback(file: &std::fs::File, offset: u64, len: u64) {
+    #[cfg(target_os = "linux")]
+    if let Some(len) = std::num::NonZeroU64::new(len) {
+        let _ = rustix::fs::fadvise(file, offset, Some(len), rustix::fs::Advice::DontNeed);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (file, offset, len);
 }
 
 /// Makes a staging file of `len` bytes the object at `target`: truncates what lies past
@@ -640,6 +718,55 @@ mod tests {
             store.scoped("t1").path("a/b").expect("path").as_ref(),
             "t1/a/b"
         );
+    }
+
+    /// An in-place part that grows across writes (the upload engine's one record on the
+    /// local folder) completes, and completion makes the staging file itself the object (the
+    /// same inode: nothing is read back or copied).
+    #[tokio::test]
+    async fn a_growing_in_place_part_completes_by_renaming_the_staging_file() {
+        use std::os::unix::fs::MetadataExt;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = BlobStore::local(dir.path()).expect("local store");
+        assert!(store.stages_in_place());
+        let id = store.multipart_create("up/data").await.expect("create");
+        let bytes: Vec<u8> = (0..3000u32).map(|i| (i * 7 % 251) as u8).collect();
+        // Writes whose writeback only starts, then a durable one, as a PATCH makes them.
+        for (start, end, durable) in [(0, 1000, false), (1000, 1001, false), (1001, 3000, true)] {
+            store
+                .multipart_write_at(
+                    &id,
+                    start,
+                    Bytes::copy_from_slice(&bytes[start as usize..end as usize]),
+                    durable,
+                )
+                .await
+                .expect("write in place");
+        }
+        let Backend::Local { fs, .. } = &store.backend else {
+            unreachable!("a local store")
+        };
+        let staging = store
+            .local_file(fs, &BlobStore::local_staging_key(&id).expect("key"))
+            .expect("staging path");
+        let inode = std::fs::metadata(&staging).expect("staging file").ino();
+        // A record that does not tile the file from 0 is refused.
+        let gap = [BlobStore::in_place_part(1, 1, 3000)];
+        assert!(
+            store
+                .multipart_complete("up/data", &id, &gap)
+                .await
+                .is_err()
+        );
+        let whole = [BlobStore::in_place_part(1, 0, 3000)];
+        store
+            .multipart_complete("up/data", &id, &whole)
+            .await
+            .expect("complete");
+        let object = dir.path().join("up/data");
+        assert_eq!(std::fs::metadata(&object).expect("object").ino(), inode);
+        assert_eq!(std::fs::read(&object).expect("read"), bytes);
+        assert!(!staging.exists());
     }
 
     #[test]

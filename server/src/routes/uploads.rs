@@ -64,6 +64,12 @@ fn header_str<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
     headers.get(name).and_then(|v| v.to_str().ok())
 }
 
+/// The request body's Content-Length (hyper holds the body to it), which lets the upload
+/// engine plan its parts.
+fn content_length(headers: &HeaderMap) -> Option<u64> {
+    header_str(headers, header::CONTENT_LENGTH.as_str()).and_then(|text| text.parse().ok())
+}
+
 fn set(response: &mut Response, name: &'static str, value: impl ToString) {
     if let Ok(value) = HeaderValue::from_str(&value.to_string()) {
         response
@@ -230,7 +236,15 @@ pub async fn create_upload(
     {
         let checksum = parse_checksum(&headers)?;
         let held = state.upload_lock(upload.id).lock_owned().await;
-        upload = upload_engine::append_detached(&state, upload, body, checksum, held).await?;
+        upload = upload_engine::append_detached(
+            &state,
+            upload,
+            body,
+            content_length(&headers),
+            checksum,
+            held,
+        )
+        .await?;
     }
     let mut response = StatusCode::CREATED.into_response();
     set(
@@ -440,7 +454,15 @@ pub async fn patch_upload(
             "the upload is already complete",
         ));
     }
-    let upload = upload_engine::append_detached(&state, upload, body, checksum, held).await?;
+    let upload = upload_engine::append_detached(
+        &state,
+        upload,
+        body,
+        content_length(&headers),
+        checksum,
+        held,
+    )
+    .await?;
     let mut response = StatusCode::NO_CONTENT.into_response();
     upload_headers(&mut response, &upload);
     Ok(response)
