@@ -345,9 +345,6 @@ def main() -> None:
                             f"{args.s3_endpoint}/{args.s3_bucket}/bench-peer-{os.getpid()}"],
                            check=True)
             s3_rows.append(("peer", "curl -T PUT to moto", time.monotonic() - start, None, None))
-            subprocess.run(["curl", "-fsS", "-o", "/dev/null", "-X", "DELETE",
-                            f"{args.s3_endpoint}/{args.s3_bucket}/bench-peer-{os.getpid()}"],
-                           check=False)
             s3_env = {**env, "FLYSCAN_STORE_URL": f"s3://{args.s3_bucket}/bench-{os.getpid()}",
                       "AWS_ENDPOINT": args.s3_endpoint}
             measure("s3 (moto)", s3_env, s3_src, s3_len, s3_sha, s3_rows)

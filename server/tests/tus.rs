@@ -226,7 +226,7 @@ async fn x_http_method_override_turns_a_post_into_a_patch() {
 
 async fn chunked_upload(db: Db) {
     let Some(app) = spawn(db).await else { return };
-    // Chunks that do not line up with the 256 KiB parts: tails carry across PATCHes.
+    // Chunks that do not line up with the 256 KiB parts (each PATCH ends inside one).
     let data = bytes(1_000_003, 1);
     let url = create(&app, data.len(), Some(&sha256_hex(&data))).await;
     let mut offset = 0;

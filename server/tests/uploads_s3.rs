@@ -69,7 +69,11 @@ async fn a_large_upload_takes_larger_parts_and_assembles_on_s3() {
         .into_iter()
         .map(|o| o.key)
         .collect();
-    assert_eq!(left, [upload.object_key.clone()], "only the data is left");
+    assert_eq!(
+        left,
+        std::slice::from_ref(&upload.object_key),
+        "only the data is left"
+    );
     let stored = blobs.get(&upload.object_key).await.unwrap();
     assert_eq!(stored.len(), length);
     assert_eq!(sha256_hex(&stored), sha256_hex(&content));
