@@ -187,7 +187,7 @@ pub struct StepTaken {
 }
 
 /// The driver's state between iterations: `λ`, which carries over (a problem whose own
-/// iterations interleave other updates, like the refinement's reselection of inliers between passes, calls
+/// iterations interleave other updates, like the refinement's point steps, calls
 /// [`Lm::step`] itself).
 #[derive(Debug, Clone)]
 pub struct Lm {

@@ -8,6 +8,9 @@
 // Band entries are indexed by row and column throughout; index loops read like the maths.
 #![allow(clippy::needless_range_loop)]
 
+use crate::estimate::{Damping, NormalEquations};
+use nalgebra::DVector;
+
 /// The lower band of a symmetric `n x n` matrix: entries `(i, j)` with `i - bw <= j <= i`.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Banded {
@@ -26,6 +29,11 @@ impl Banded {
             bw,
             data: vec![0.0; n * (bw + 1)],
         }
+    }
+
+    #[cfg(test)]
+    fn bandwidth(&self) -> usize {
+        self.bw
     }
 
     #[inline]
@@ -143,91 +151,27 @@ impl Banded {
     }
 }
 
-/// Banded normal equations `H δ = −g` in the trajectory's unknowns.
+/// Banded normal equations `H δ = −g`, solving themselves for the estimator core's driver.
 pub(crate) struct BandedNormal {
     pub h: Banded,
     pub g: Vec<f64>,
 }
 
-/// Rows `start..` of a band, updated apart from the others' (one part per thread).
-pub(crate) struct BandRows<'a> {
-    start: usize,
-    bw: usize,
-    data: &'a mut [f64],
-}
+impl NormalEquations for BandedNormal {
+    type Step = DVector<f64>;
 
-impl BandRows<'_> {
-    /// The rows this part holds.
-    pub(crate) fn rows(&self) -> std::ops::Range<usize> {
-        self.start..self.start + self.data.len() / (self.bw + 1)
-    }
-
-    /// Row `i`'s entries in columns `j0..=i`, contiguous in storage. Panics outside the band.
-    #[inline]
-    pub(crate) fn row_mut(&mut self, i: usize, j0: usize) -> &mut [f64] {
-        assert!(
-            i - j0 <= self.bw,
-            "({i}, {j0}) outside half bandwidth {}",
-            self.bw
-        );
-        let w = self.bw + 1;
-        let r = (i - self.start) * w + self.bw - i;
-        &mut self.data[r + j0..=r + i]
-    }
-}
-
-impl Banded {
-    /// The rows split into consecutive parts starting at 0 and at each of `starts`
-    /// (increasing).
-    pub(crate) fn split_rows(&mut self, starts: &[usize]) -> Vec<BandRows<'_>> {
-        let (bw, w) = (self.bw, self.bw + 1);
-        let mut parts = Vec::with_capacity(starts.len() + 1);
-        let mut rest = self.data.as_mut_slice();
-        let mut start = 0;
-        for &next in starts {
-            let (head, tail) = rest.split_at_mut((next - start) * w);
-            parts.push(BandRows {
-                start,
-                bw,
-                data: head,
-            });
-            rest = tail;
-            start = next;
-        }
-        parts.push(BandRows {
-            start,
-            bw,
-            data: rest,
-        });
-        parts
-    }
-
-    /// Solves `(self + diag(extra)) x = b` by the cheaper of the banded and the dense
-    /// Cholesky factorisation; None when that matrix is not positive definite.
-    pub(crate) fn solve_shifted(
-        &self,
-        extra: impl Fn(usize) -> f64,
-        b: &[f64],
-    ) -> Option<Vec<f64>> {
-        if self.is_wide() {
-            self.dense_solve(extra, b)
+    fn solve_damped(&self, lambda: f64, damping: &Damping) -> Option<DVector<f64>> {
+        let diagonal = |d: usize| damping.diagonal(lambda, self.h.get(d, d));
+        let x = if self.h.is_wide() {
+            self.h.dense_solve(diagonal, &self.g)?
         } else {
-            let mut a = self.clone();
-            for d in 0..self.n {
-                a.add(d, d, extra(d));
+            let mut a = self.h.clone();
+            for d in 0..self.h.n {
+                a.add(d, d, diagonal(d));
             }
-            Some(a.cholesky()?.cholesky_solve(b))
-        }
-    }
-
-    /// Size of the (square) matrix.
-    pub(crate) fn size(&self) -> usize {
-        self.n
-    }
-
-    #[cfg(test)]
-    fn bandwidth(&self) -> usize {
-        self.bw
+            a.cholesky()?.cholesky_solve(&self.g)
+        };
+        Some(-DVector::from_vec(x))
     }
 }
 
@@ -265,7 +209,7 @@ impl Banded {
 /// dependent additions, which the compiler may not reorder, and it held the factorisation of a
 /// full band (thousands of unknowns) to one addition per four cycles.
 #[inline]
-pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+fn dot(a: &[f64], b: &[f64]) -> f64 {
     const LANES: usize = 8;
     let mut acc = [0.0f64; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));

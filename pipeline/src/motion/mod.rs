@@ -16,7 +16,6 @@
 
 pub(crate) mod banded;
 pub mod refine;
-pub(crate) mod schur;
 pub mod sequential;
 pub(crate) mod solver;
 pub mod spline;

@@ -3,27 +3,23 @@
 //! by the pose at its exact scan time. Each pair's feature is a world point of its own, tied to
 //! its scan point by a prior ([`PairPoint`]): the scan point's error beside the feature is
 //! shared by all the track's observations, and Eq. 5 as written would count it once per
-//! observation. Robust Levenberg–Marquardt (Cauchy on the bearings, Huber on the priors) over
-//! the spline's coefficients and all the points at once ([`Joint`]): a residual touches only
-//! the 4 control points around its own time, the 4 around its pair's and its pair's point, so
-//! each point is eliminated on its own ([`SchurNormal`]) and the trajectory's reduced normal
-//! equations (6 per control point) are banded — narrowly while tracks are short, fully once a
-//! pair's track spans the scan — and solved by banded or dense Cholesky ([`Banded`]); a pair's
-//! terms are summed per pair before they reach that matrix ([`Accumulator`]). The problem is a
-//! [`Refinement`], its steps the estimator core's driver's ([`Lm`]). (Stepping the points with
-//! the trajectory held and the trajectory with the points held instead ran to the iteration
-//! cap on every capture: the trajectory could not move with the points tied to it.)
+//! observation. Robust block-coordinate descent (Cauchy on the bearings, Huber on the priors):
+//! the points by Gauss–Newton with the trajectory held (each point alone), then an LM step on
+//! the spline's coefficients with the points held; a residual then touches only the 4 control
+//! points around its own time and the 4 around its pair's, so the normal equations (6 per
+//! control point) are banded — narrowly while tracks are short, fully once a pair's track spans
+//! the scan — and solved by banded or dense Cholesky ([`Banded`]); a pair's terms are summed
+//! per pair before they reach that matrix ([`Accumulator`]). The trajectory's problem is a
+//! [`Refinement`], its steps the estimator core's driver's ([`Lm`]).
 
 use super::banded::{Banded, BandedNormal};
-use super::schur::{JointStep, PointBlock, SchurNormal};
 use super::spline::{PoseSpline, left_jacobian};
 use super::{AtResidualTimes, MotionConfig, Problem, pair_residual};
 use crate::error::{Error, Result};
 use crate::estimate::{Damping, LeastSquares, Lm, Shrink, Stop, cauchy, huber};
 use crate::progress::{Flow, check};
 use nalgebra::{
-    Isometry3, Matrix2, Matrix2x3, Matrix2x6, Matrix3, Matrix6, Matrix6x3, Vector2, Vector3,
-    Vector6,
+    DVector, Isometry3, Matrix2x3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -132,36 +128,6 @@ struct Linearised {
     cy: Matrix2x3<f64>,
 }
 
-/// A bearing residual's robust weights under the Cauchy loss: the gradient's (the IRLS weight
-/// `w = 1 / (1 + r)`, `r = |e|² / c²`, exact), and the normal equations' 2x2 curvature: `w`
-/// (IRLS), or the loss's own in the error — `w` across the error's direction and
-/// `(1 − r) / (1 + r)²` along it, clamped at zero where the loss bends down. IRLS overstates
-/// the curvature along the error, so its steps fall short and converge only linearly (a half
-/// to a tenth of the cost's gap left per iteration on the tiny captures), but always descend;
-/// the loss's own converges fast near the minimum and can fail far from it.
-struct Weight {
-    gradient: f64,
-    curvature: Matrix2<f64>,
-}
-
-impl Weight {
-    fn cauchy(e: &Vector2<f64>, c: f64, exact: bool) -> Weight {
-        let (w, _) = cauchy(e.norm(), c);
-        let r = e.norm_squared() / (c * c);
-        let along = ((1.0 - r) * w * w).max(0.0);
-        let curvature = if exact && r > 0.0 {
-            let u = e / e.norm();
-            Matrix2::identity() * w + (along - w) * u * u.transpose()
-        } else {
-            Matrix2::identity() * w
-        };
-        Weight {
-            gradient: w,
-            curvature,
-        }
-    }
-}
-
 /// The spline's pose at one time, with what the Jacobians need: the segment and basis weights
 /// it is made of, and the left Jacobian of its rotation vector. Every observation of a frame
 /// shares its frame's, every observation of a pair its pair's: placed once per spline instead
@@ -200,8 +166,6 @@ struct Accumulator {
     g: Vec<f64>,
     /// Per control point `k`: `Σ w wo_k coᵀ ca` of the current pair's observations.
     strip: Vec<Matrix6<f64>>,
-    /// Per control point `k`: the current pair's coupling to its point, `Σ w J_kᵀ cy`.
-    point_strip: Vec<Matrix6x3<f64>>,
 }
 
 /// Half bandwidth of the couplings among one segment's four control points.
@@ -214,45 +178,23 @@ impl Accumulator {
             near: Banded::zeros(6 * m, NEAR_BW),
             g: vec![0.0; 6 * m],
             strip: vec![Matrix6::zeros(); m],
-            point_strip: vec![Matrix6x3::zeros(); m],
         }
     }
 
     /// Adds one pair's linearised residuals with their robust weights: `w Jᵀ J` and `w Jᵀ e`,
-    /// whose 6x6 blocks are the basis weights' products times `coᵀco`, `caᵀca` or `coᵀca`;
-    /// and returns the pair's point block, its prior's `(h, g)` given.
-    fn add_pair(
-        &mut self,
-        pair: usize,
-        (h_prior, g_prior): (Matrix3<f64>, Vector3<f64>),
-        lins: impl Iterator<Item = (Weight, Linearised)>,
-    ) -> PointBlock {
+    /// whose 6x6 blocks are the basis weights' products times `coᵀco`, `caᵀca` or `coᵀca`.
+    fn add_pair(&mut self, lins: impl Iterator<Item = (f64, Linearised)>) {
         let mut aa = Matrix6::zeros();
         let mut ga = Vector6::zeros();
-        let mut ya = Matrix6x3::zeros();
-        let (mut hy, mut gy) = (h_prior, g_prior);
         let mut anchor: Option<(usize, [f64; 4])> = None;
         let (mut lo, mut hi) = (usize::MAX, 0);
-        for (
-            Weight {
-                gradient: w,
-                curvature,
-            },
-            lin,
-        ) in lins
-        {
-            let wco = lin.co.transpose() * curvature;
+        for (w, lin) in lins {
+            let wco = w * lin.co.transpose();
             let moo = wco * lin.co;
             let moa = wco * lin.ca;
-            let go = w * (lin.co.transpose() * lin.e);
-            let moy = wco * lin.cy;
-            let wca = lin.ca.transpose() * curvature;
-            aa += wca * lin.ca;
-            ga += w * (lin.ca.transpose() * lin.e);
-            ya += wca * lin.cy;
-            let wcy = lin.cy.transpose() * curvature;
-            hy += wcy * lin.cy;
-            gy += w * (lin.cy.transpose() * lin.e);
+            let go = wco * lin.e;
+            aa += w * lin.ca.transpose() * lin.ca;
+            ga += w * lin.ca.transpose() * lin.e;
             anchor = Some((lin.sa, lin.wa));
             for i in 0..4 {
                 let k = lin.so + i;
@@ -261,7 +203,6 @@ impl Accumulator {
                     self.g[6 * k + d] += wi * go[d];
                 }
                 self.strip[k] += wi * moa;
-                self.point_strip[k] += wi * moy;
                 for j in 0..=i {
                     self.near.add_block6(k, lin.so + j, wi * lin.wo[j], &moo);
                 }
@@ -270,13 +211,7 @@ impl Accumulator {
             hi = hi.max(lin.so + 4);
         }
         let Some((sa, wa)) = anchor else {
-            return PointBlock {
-                pair,
-                first: 0,
-                coupling: Vec::new(),
-                h: hy,
-                g: gy,
-            };
+            return;
         };
         for i in 0..4 {
             for d in 0..6 {
@@ -299,27 +234,6 @@ impl Accumulator {
                 }
             }
         }
-        for (j, wj) in wa.iter().enumerate() {
-            self.point_strip[sa + j] += *wj * ya;
-        }
-        let (first, last) = (lo.min(sa), hi.max(sa + 4));
-        let n = 6 * (last - first);
-        let mut coupling = vec![0.0; 3 * n];
-        for k in first..last {
-            let b = std::mem::replace(&mut self.point_strip[k], Matrix6x3::zeros());
-            for t in 0..3 {
-                for d in 0..6 {
-                    coupling[t * n + 6 * (k - first) + d] = b[(d, t)];
-                }
-            }
-        }
-        PointBlock {
-            pair,
-            first: 6 * first,
-            coupling,
-            h: hy,
-            g: gy,
-        }
     }
 
     /// The summed matrix and gradient.
@@ -331,15 +245,13 @@ impl Accumulator {
 
 #[cfg(test)]
 impl Linearised {
-    /// The serial reference of [`Accumulator::add_pair`]'s trajectory block: adds `Jᵀ W J`
-    /// and `w Jᵀ e` of one residual, block by block.
-    fn accumulate(&self, weight: &Weight, h: &mut Banded, g: &mut [f64]) {
-        let cw = &weight.curvature;
-        let moo = self.co.transpose() * cw * self.co;
-        let maa = self.ca.transpose() * cw * self.ca;
-        let moa = self.co.transpose() * cw * self.ca;
+    /// The serial reference of [`Accumulator::add_pair`]: adds `w Jᵀ J` and `w Jᵀ e` of one
+    /// residual, block by block.
+    fn accumulate(&self, w: f64, h: &mut Banded, g: &mut [f64]) {
+        let moo = self.co.transpose() * self.co;
+        let maa = self.ca.transpose() * self.ca;
+        let moa = self.co.transpose() * self.ca;
         let mao = moa.transpose();
-        let w = weight.gradient;
         let go = self.co.transpose() * self.e;
         let ga = self.ca.transpose() * self.e;
         let entries: [(usize, f64, bool); 8] = [
@@ -367,7 +279,7 @@ impl Linearised {
                     (false, true) => &moa,
                     (true, false) => &mao,
                 };
-                h.add_block6(i, k, wi * wk, m);
+                h.add_block6(i, k, w * wi * wk, m);
             }
         }
     }
@@ -394,21 +306,10 @@ struct PairPoint {
     whiten: Matrix3<f64>,
 }
 
-/// The refinement's unknowns: the trajectory, and every pair's point.
-#[derive(Clone)]
-struct Joint {
-    spline: PoseSpline,
-    points: Vec<PairPoint>,
-}
-
 /// Consecutive residuals of one pair, as (pair, range in the residual list).
 type Groups = Vec<(usize, Range<usize>)>;
 
-/// An IRLS step that lowers the cost by less than this fraction of it hands over to the loss's
-/// own curvature ([`Weight`]).
-const CURVATURE_SWITCH: f64 = 1e-3;
-
-/// The damping schedule of the joint LM steps.
+/// The damping schedule of the trajectory's LM steps.
 const DAMPING: Damping = Damping {
     initial: 1e-4,
     // The normal equations are positive semi-definite: their diagonal needs no floor.
@@ -429,71 +330,49 @@ pub(crate) fn run(
     progress: &dyn Fn(f64) -> Flow,
 ) -> Result<RefineResult> {
     let rc = &config.refine;
-    let (spline, gauge_time) = initial_spline(problem, sequential, rc)?;
+    let (mut spline, gauge_time) = initial_spline(problem, sequential, rc)?;
     let m = spline.coeffs.len();
     let mut refinement = Refinement::new(problem, config, &spline, gauge_time);
     // Every point starts at its scan point, so the first selection is by the sequential
     // trajectory on Eq. 4/5 as it stands.
-    let mut x = Joint {
-        points: refinement.initial_points(),
-        spline,
-    };
     let everything = refinement.all_residuals();
     let total = everything.len();
-    refinement.select(&x, everything);
-    let rms_initial_px = refinement.rms_px(&x);
+    refinement.select(&spline, everything);
+    let rms_initial_px = refinement.rms_px(&spline);
     let stop = Stop {
         cost_relative: Some(rc.cost_tolerance),
         ..Stop::default()
     };
     let mut lm = Lm::new(DAMPING);
-    let mut current = refinement.cost(&x);
+    let mut current = refinement.cost(&spline);
     let mut iterations = 0;
     let mut converged = false;
     for pass in 0..2 {
         let limit = rc.max_iterations * (pass + 1);
-        // IRLS steps while they gain much, then the loss's own curvature; back to IRLS when
-        // its step fails (a model that does not hold this far from the minimum). A pass ends
-        // when a step of the loss's own curvature gains less than the tolerance, or when no
-        // IRLS step lowers the cost.
-        refinement.exact_curvature = false;
         while iterations < limit {
             iterations += 1;
             let before = current;
-            let step = lm.step(&refinement, &mut x, &mut current);
-            tracing::debug!(
-                iterations,
-                before,
-                current,
-                lambda = lm.lambda(),
-                exact = refinement.exact_curvature,
-                step = step.map(|s| s.norm_max),
-                "refinement step"
-            );
+            // Block-coordinate descent: the points with the trajectory held, then one LM step
+            // of the trajectory with the points held.
+            refinement.update_points(&spline);
+            current = refinement.cost(&spline);
+            let step = lm.step(&refinement, &mut spline, &mut current);
             check(progress(
                 (iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0),
             ))?;
-            let exact = refinement.exact_curvature;
-            converged = match step {
-                None => !exact,
-                Some(_) => exact && stop.cost_converged(before, current),
-            };
+            converged = step.is_none() || stop.cost_converged(before, current);
             if converged {
                 break;
             }
-            refinement.exact_curvature = match step {
-                None => false,
-                Some(_) => exact || before - current < CURVATURE_SWITCH * before,
-            };
         }
         if pass == 0 {
-            refinement.reselect(&mut x);
-            current = refinement.cost(&x);
+            refinement.reselect(&spline);
+            current = refinement.cost(&spline);
             converged = false;
         }
     }
-    let rms_final_px = refinement.rms_px(&x);
-    let per_frame_rms_px = refinement.per_frame_rms_px(&x);
+    let rms_final_px = refinement.rms_px(&spline);
+    let per_frame_rms_px = refinement.per_frame_rms_px(&spline);
     let inliers = refinement.res.len();
     tracing::info!(
         rms_initial_px,
@@ -503,7 +382,7 @@ pub(crate) fn run(
         "refinement done"
     );
     Ok(RefineResult {
-        spline: x.spline,
+        spline,
         diagnostics: RefineDiagnostics {
             control_points: m,
             residuals: total,
@@ -554,9 +433,9 @@ fn initial_spline(
     Ok((spline, gauge_time))
 }
 
-/// The refinement as a least-squares problem over the trajectory and the points
-/// ([`LeastSquares`] of a [`Joint`]): the data and their scales, and the inlier residuals,
-/// grouped by pair.
+/// The refinement as a least-squares problem over the spline ([`LeastSquares`]): the data
+/// and their scales, each pair's point (held while the trajectory moves, updated between its
+/// steps) and the inlier residuals, grouped by pair.
 struct Refinement<'a> {
     problem: &'a Problem,
     rc: &'a RefineConfig,
@@ -568,13 +447,11 @@ struct Refinement<'a> {
     gauge_time: f64,
     /// The gauge: the spline's value at `gauge_time` stays this.
     gauge_value: Vector6<f64>,
+    points: Vec<PairPoint>,
     res: Vec<Res>,
     groups: Groups,
     /// Half bandwidth of the normal equations for `res`.
     bw: usize,
-    /// Whether the normal equations hold the loss's own curvature rather than IRLS's
-    /// ([`Weight`]).
-    exact_curvature: bool,
 }
 
 impl<'a> Refinement<'a> {
@@ -586,7 +463,7 @@ impl<'a> Refinement<'a> {
     ) -> Refinement<'a> {
         let rc = &config.refine;
         let rad_per_px = problem.rad_per_px;
-        Refinement {
+        let mut r = Refinement {
             problem,
             rc,
             rad_per_px,
@@ -596,18 +473,15 @@ impl<'a> Refinement<'a> {
             outlier_rad: rc.outlier_px * rad_per_px,
             gauge_time,
             gauge_value: spline.value(gauge_time).2,
+            points: Vec::new(),
             res: Vec::new(),
             groups: Vec::new(),
             bw: 0,
-            exact_curvature: false,
-        }
-    }
-
-    /// Every pair's point at its scan point.
-    fn initial_points(&self) -> Vec<PairPoint> {
-        (0..self.problem.anchors.len())
-            .map(|ai| self.new_point(ai))
-            .collect()
+        };
+        r.points = (0..problem.anchors.len())
+            .map(|ai| r.new_point(ai))
+            .collect();
+        r
     }
 
     /// Residuals whose frames the sequential step solved (others come in through the
@@ -708,25 +582,15 @@ impl<'a> Refinement<'a> {
                 .sum::<f64>()
     }
 
-    /// The prior's Gauss–Newton block and gradient in its pair's point.
-    fn prior_normal(&self, pt: &PairPoint, ai: usize) -> (Matrix3<f64>, Vector3<f64>) {
-        let prior = self.prior_error(pt, ai);
-        let (wp, _) = huber(prior.norm(), self.huber_rad);
-        let lt = pt.whiten.transpose();
-        (wp * lt * pt.whiten, wp * lt * prior)
-    }
-
     /// A Gauss–Newton step of pair `ai`'s point with the trajectory held, if it lowers that
     /// pair's cost.
-    fn point_step(
-        &self,
-        pl: &Placement,
-        pt: &PairPoint,
-        ai: usize,
-        rs: &[Res],
-    ) -> Option<Vector3<f64>> {
-        let (mut h, mut grad) = self.prior_normal(pt, ai);
-        let prior = self.prior_error(pt, ai);
+    fn point_step(&self, pl: &Placement, ai: usize, rs: &[Res]) -> Option<Vector3<f64>> {
+        let pt = self.points[ai];
+        let prior = self.prior_error(&pt, ai);
+        let (wp, _) = huber(prior.norm(), self.huber_rad);
+        let l = pt.whiten;
+        let mut h = wp * l.transpose() * l;
+        let mut grad = wp * l.transpose() * prior;
         // The pair's cost as it stands, from the same linearisations ([`pair_cost`]).
         let mut before = 0.5 * huber(prior.norm(), self.huber_rad).1;
         for r in rs {
@@ -741,46 +605,56 @@ impl<'a> Refinement<'a> {
         let step = h.cholesky()?.solve(&grad);
         let candidate = PairPoint {
             local: pt.local - step,
-            ..*pt
+            ..pt
         };
         (self.pair_cost(pl, &candidate, ai, rs) < before).then_some(candidate.local)
     }
 
     /// Steps every pair's point of `groups` (the pairs are independent with the trajectory
     /// held).
-    fn update_points_of(&self, x: &mut Joint, res: &[Res], groups: &Groups) {
-        let pl = self.place(&x.spline);
+    fn update_points_of(&mut self, s: &PoseSpline, res: &[Res], groups: &Groups) {
+        let this = &*self;
+        let pl = self.place(s);
         let moved: Vec<(usize, Vector3<f64>)> = groups
             .par_iter()
             .filter_map(|(ai, range)| {
-                self.point_step(&pl, &x.points[*ai], *ai, &res[range.clone()])
+                this.point_step(&pl, *ai, &res[range.clone()])
                     .map(|local| (*ai, local))
             })
             .collect();
         for (ai, local) in moved {
-            x.points[ai].local = local;
+            self.points[ai].local = local;
         }
     }
 
+    /// Steps the inlier pairs' points.
+    fn update_points(&mut self, s: &PoseSpline) {
+        let res = std::mem::take(&mut self.res);
+        let groups = std::mem::take(&mut self.groups);
+        self.update_points_of(s, &res, &groups);
+        self.res = res;
+        self.groups = groups;
+    }
+
     /// RMS bearing error of the inliers, pixels.
-    fn rms_px(&self, x: &Joint) -> f64 {
-        let pl = self.place(&x.spline);
+    fn rms_px(&self, s: &PoseSpline) -> f64 {
+        let pl = self.place(s);
         let (sum, n) = self
             .res
             .par_iter()
-            .filter_map(|r| self.obs_error_rad(&pl, &x.points[r.anchor as usize].local, r))
+            .filter_map(|r| self.obs_error_rad(&pl, &self.points[r.anchor as usize].local, r))
             .map(|e| (e * e, 1usize))
             .reduce(|| (0.0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         (sum / n.max(1) as f64).sqrt() / self.rad_per_px
     }
 
     /// RMS bearing error of the inliers per frame slot, pixels (NaN where a frame has none).
-    fn per_frame_rms_px(&self, x: &Joint) -> Vec<f64> {
+    fn per_frame_rms_px(&self, s: &PoseSpline) -> Vec<f64> {
         let problem = self.problem;
-        let pl = self.place(&x.spline);
+        let pl = self.place(s);
         let mut per_frame = vec![(0.0, 0usize); problem.times.len()];
         for r in &self.res {
-            if let Some(e) = self.obs_error_rad(&pl, &x.points[r.anchor as usize].local, r) {
+            if let Some(e) = self.obs_error_rad(&pl, &self.points[r.anchor as usize].local, r) {
                 let slot = problem.tracks[r.track as usize][r.obs as usize].slot as usize;
                 per_frame[slot].0 += e * e;
                 per_frame[slot].1 += 1;
@@ -798,21 +672,18 @@ impl<'a> Refinement<'a> {
             .collect()
     }
 
-    /// Half bandwidth of the joint normal equations' reduced system for a residual set: the
-    /// widest span of the segments a pair's residuals touch (its point couples them all), and
-    /// the smoothing terms' four neighbours.
-    fn bandwidth_of(&self, s: &PoseSpline, res: &[Res], groups: &Groups) -> usize {
+    /// Half bandwidth of the normal equations for a residual set: the widest gap between the
+    /// segments a residual touches (and the smoothing terms' four neighbours).
+    fn bandwidth_of(&self, s: &PoseSpline, res: &[Res]) -> usize {
         let problem = self.problem;
-        let blocks = groups
+        let blocks = res
             .par_iter()
-            .map(|(ai, range)| {
-                let sa = s.locate(problem.anchors[*ai].time_s).0;
-                let (lo, hi) = res[range.clone()].iter().fold((sa, sa), |(lo, hi), r| {
-                    let o = &problem.tracks[r.track as usize][r.obs as usize];
-                    let so = s.locate(problem.times[o.slot as usize]).0;
-                    (lo.min(so), hi.max(so))
-                });
-                hi - lo + 3
+            .map(|r| {
+                let a = &problem.anchors[r.anchor as usize];
+                let o = &problem.tracks[r.track as usize][r.obs as usize];
+                let so = s.locate(problem.times[o.slot as usize]).0;
+                let sa = s.locate(a.time_s).0;
+                so.abs_diff(sa) + 3
             })
             .max()
             .unwrap_or(0)
@@ -823,83 +694,66 @@ impl<'a> Refinement<'a> {
     /// Keeps the inliers of `res` as the inlier set: observations within outlier_px of their
     /// pair's point, of pairs whose scan point lies within it (in the prior's units) of that
     /// point.
-    fn select(&mut self, x: &Joint, res: Vec<Res>) {
-        let pl = self.place(&x.spline);
+    fn select(&mut self, s: &PoseSpline, res: Vec<Res>) {
+        let pl = self.place(s);
         self.res = res
             .into_par_iter()
             .filter(|r| {
                 let ai = r.anchor as usize;
-                self.prior_error(&x.points[ai], ai).norm() < self.outlier_rad
+                self.prior_error(&self.points[ai], ai).norm() < self.outlier_rad
                     && self
-                        .obs_error_rad(&pl, &x.points[ai].local, r)
+                        .obs_error_rad(&pl, &self.points[ai].local, r)
                         .is_some_and(|e| e < self.outlier_rad)
             })
             .collect();
         self.groups = groups_of(&self.res);
-        self.bw = self.bandwidth_of(&x.spline, &self.res, &self.groups);
+        self.bw = self.bandwidth_of(s, &self.res);
     }
 
     /// Between the passes: re-selects the inliers by the refined trajectory; pairs left out
     /// so far start again from their scan point.
-    fn reselect(&mut self, x: &mut Joint) {
-        let mut used = vec![false; x.points.len()];
+    fn reselect(&mut self, s: &PoseSpline) {
+        let mut used = vec![false; self.points.len()];
         for (ai, _) in &self.groups {
             used[*ai] = true;
         }
         for (ai, u) in used.iter().enumerate() {
             if !u {
-                x.points[ai] = self.new_point(ai);
+                self.points[ai] = self.new_point(ai);
             }
         }
         let everything = self.all_residuals();
-        self.update_points_of(x, &everything, &groups_of(&everything));
-        self.select(x, everything);
+        self.update_points_of(s, &everything, &groups_of(&everything));
+        self.select(s, everything);
     }
 
     /// The data terms' normal equations of some pairs, in order (the serial kernel, and
-    /// each parallel chunk's): the trajectory's block and gradient, and the pairs' point
-    /// blocks.
-    fn accumulate(
-        &self,
-        x: &Joint,
-        groups: &[(usize, Range<usize>)],
-    ) -> (Banded, Vec<f64>, Vec<PointBlock>) {
-        let pl = self.place(&x.spline);
-        let mut acc = Accumulator::new(x.spline.coeffs.len(), self.bw);
-        let blocks = groups
-            .iter()
-            .map(|(ai, range)| {
-                let pt = &x.points[*ai];
-                acc.add_pair(
-                    *ai,
-                    self.prior_normal(pt, *ai),
-                    self.res[range.clone()].iter().filter_map(|r| {
-                        let lin = self.obs_eval(&pl, &pt.local, r)?;
-                        Some((
-                            Weight::cauchy(&lin.e, self.cauchy_rad, self.exact_curvature),
-                            lin,
-                        ))
-                    }),
-                )
-            })
-            .collect();
-        let (h, g) = acc.finish();
-        (h, g, blocks)
+    /// each parallel chunk's).
+    fn accumulate(&self, s: &PoseSpline, groups: &[(usize, Range<usize>)]) -> (Banded, Vec<f64>) {
+        let pl = self.place(s);
+        let mut acc = Accumulator::new(s.coeffs.len(), self.bw);
+        for (ai, range) in groups {
+            let local = self.points[*ai].local;
+            acc.add_pair(self.res[range.clone()].iter().filter_map(|r| {
+                let lin = self.obs_eval(&pl, &local, r)?;
+                Some((cauchy(lin.e.norm(), self.cauchy_rad).0, lin))
+            }));
+        }
+        acc.finish()
     }
 
-    /// [`Refinement::accumulate`]'s trajectory block residual by residual, straight into the
-    /// full matrix: the reference its per-pair sums must reproduce.
+    /// [`Refinement::accumulate`] residual by residual, straight into the full matrix: the
+    /// reference its per-pair sums must reproduce.
     #[cfg(test)]
-    fn accumulate_per_residual(&self, x: &Joint) -> (Banded, Vec<f64>) {
-        let pl = self.place(&x.spline);
-        let p = 6 * x.spline.coeffs.len();
+    fn accumulate_per_residual(&self, s: &PoseSpline) -> (Banded, Vec<f64>) {
+        let pl = self.place(s);
+        let p = 6 * s.coeffs.len();
         let mut h = Banded::zeros(p, self.bw);
         let mut g = vec![0.0; p];
         for (ai, range) in &self.groups {
             for r in &self.res[range.clone()] {
-                if let Some(lin) = self.obs_eval(&pl, &x.points[*ai].local, r) {
-                    let weight = Weight::cauchy(&lin.e, self.cauchy_rad, self.exact_curvature);
-                    lin.accumulate(&weight, &mut h, &mut g);
+                if let Some(lin) = self.obs_eval(&pl, &self.points[*ai].local, r) {
+                    lin.accumulate(cauchy(lin.e.norm(), self.cauchy_rad).0, &mut h, &mut g);
                 }
             }
         }
@@ -925,68 +779,54 @@ impl<'a> Refinement<'a> {
 
     /// The serial reference of [`LeastSquares::linearise`]: the same sums in one order.
     #[cfg(test)]
-    fn linearise_serial(&self, x: &Joint) -> SchurNormal {
-        let (h, g, points) = self.accumulate(x, &self.groups);
-        SchurNormal {
-            trajectory: self.with_regularisers(&x.spline, (h, g)),
-            points,
-        }
+    fn linearise_serial(&self, s: &PoseSpline) -> BandedNormal {
+        self.with_regularisers(s, self.accumulate(s, &self.groups))
     }
 }
 
 impl LeastSquares for Refinement<'_> {
-    type Params = Joint;
-    type Normal = SchurNormal;
+    type Params = PoseSpline;
+    type Normal = BandedNormal;
 
     /// Data, smoothing and gauge terms.
-    fn cost(&self, x: &Joint) -> f64 {
-        let s = &x.spline;
+    fn cost(&self, s: &PoseSpline) -> f64 {
         let pl = self.place(s);
         let data: f64 = self
             .groups
             .par_iter()
-            .map(|(ai, range)| self.pair_cost(&pl, &x.points[*ai], *ai, &self.res[range.clone()]))
+            .map(|(ai, range)| {
+                self.pair_cost(&pl, &self.points[*ai], *ai, &self.res[range.clone()])
+            })
             .sum();
         data + smoothing_cost(s, self.rc)
             + 0.5 * GAUGE_WEIGHT * (s.value(self.gauge_time).2 - self.gauge_value).norm_squared()
     }
 
-    /// The Gauss–Newton normal equations in the spline's coefficients and the inlier pairs'
-    /// points: one chunk of pairs per thread, summed in chunk order.
-    fn linearise(&self, x: &Joint) -> SchurNormal {
-        let p = 6 * x.spline.coeffs.len();
+    /// The Gauss–Newton normal equations in the spline's coefficients, the points held: one
+    /// chunk of pairs per thread, summed in chunk order.
+    fn linearise(&self, s: &PoseSpline) -> BandedNormal {
+        let p = 6 * s.coeffs.len();
         let threads = rayon::current_num_threads().max(1);
         let chunk = self.groups.len().div_ceil(threads).max(1);
-        let (h, g, points) = self
+        let hg = self
             .groups
             .par_chunks(chunk)
-            .map(|part| self.accumulate(x, part))
+            .map(|part| self.accumulate(s, part))
             .reduce(
-                || (Banded::zeros(p, self.bw), vec![0.0; p], Vec::new()),
+                || (Banded::zeros(p, self.bw), vec![0.0; p]),
                 |mut a, b| {
                     a.0.add_assign(&b.0);
                     for (x, y) in a.1.iter_mut().zip(&b.1) {
                         *x += y;
                     }
-                    a.2.extend(b.2);
                     a
                 },
             );
-        SchurNormal {
-            trajectory: self.with_regularisers(&x.spline, (h, g)),
-            points,
-        }
+        self.with_regularisers(s, hg)
     }
 
-    fn retract(&self, x: &Joint, step: &JointStep) -> Joint {
-        let mut points = x.points.clone();
-        for (ai, dy) in &step.points {
-            points[*ai].local += dy;
-        }
-        Joint {
-            spline: x.spline.add(&step.trajectory),
-            points,
-        }
+    fn retract(&self, s: &PoseSpline, step: &DVector<f64>) -> PoseSpline {
+        s.add(step)
     }
 }
 
@@ -1086,9 +926,7 @@ fn add_regularisers(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimate::NormalEquations;
     use crate::motion::{Anchor, Obs};
-    use nalgebra::{DMatrix, DVector};
 
     /// The smoothing and gauge terms are quadratic in the control points, so their gradient
     /// and matrix must reproduce the cost's change for any step exactly.
@@ -1177,18 +1015,13 @@ mod tests {
     /// and anchored once by a scan point `lateral_px` beside it (the same error for all its
     /// observations); and the true poses as the sequential start.
     fn synthetic(lateral_px: f64) -> (Problem, Vec<Option<Isometry3<f64>>>) {
-        synthetic_of(400, lateral_px)
-    }
-
-    /// [`synthetic`] with `points` points.
-    fn synthetic_of(points: u32, lateral_px: f64) -> (Problem, Vec<Option<Isometry3<f64>>>) {
         let mut rng = Lcg(11);
         let rad_per_px = std::f64::consts::PI / 512.0;
         let times: Vec<f64> = (0..48).map(|k| f64::from(k) / 16.0).collect();
         let mut tracks = Vec::new();
         let mut anchors = Vec::new();
         let mut anchors_of_track = Vec::new();
-        for k in 0..points {
+        for k in 0..400u32 {
             let lat = (rng.uniform() - 0.5) * 2.0;
             let lon = rng.uniform() * std::f64::consts::TAU;
             let dir = Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
@@ -1267,190 +1100,6 @@ mod tests {
         (median(&mut rot), median(&mut pos))
     }
 
-    /// The refinement of `problem` set up as [`run`] starts it: every point at its scan
-    /// point, the inliers selected by the sequential trajectory.
-    fn selected<'a>(
-        problem: &'a Problem,
-        start: &[Option<Isometry3<f64>>],
-        config: &'a MotionConfig,
-    ) -> (Refinement<'a>, Joint) {
-        let (spline, gauge_time) = initial_spline(problem, start, &config.refine).expect("spline");
-        let mut refinement = Refinement::new(problem, config, &spline, gauge_time);
-        let x = Joint {
-            points: refinement.initial_points(),
-            spline,
-        };
-        let everything = refinement.all_residuals();
-        refinement.select(&x, everything);
-        (refinement, x)
-    }
-
-    /// The joint normal equations assembled densely, residual by residual (each Jacobian
-    /// block in its own columns: the trajectory's, then the inlier pairs' points in order),
-    /// with the priors and the regularisers.
-    fn dense_joint(refinement: &Refinement, x: &Joint) -> (DMatrix<f64>, DVector<f64>) {
-        let m = x.spline.coeffs.len();
-        let p = 6 * m + 3 * refinement.groups.len();
-        let mut h = DMatrix::<f64>::zeros(p, p);
-        let mut g = DVector::<f64>::zeros(p);
-        let pl = refinement.place(&x.spline);
-        for (k, (ai, range)) in refinement.groups.iter().enumerate() {
-            let y = 6 * m + 3 * k;
-            let pt = &x.points[*ai];
-            let (hp, gp) = refinement.prior_normal(pt, *ai);
-            for a in 0..3 {
-                g[y + a] += gp[a];
-                for b in 0..3 {
-                    h[(y + a, y + b)] += hp[(a, b)];
-                }
-            }
-            for r in &refinement.res[range.clone()] {
-                let Some(lin) = refinement.obs_eval(&pl, &pt.local, r) else {
-                    continue;
-                };
-                let weight =
-                    Weight::cauchy(&lin.e, refinement.cauchy_rad, refinement.exact_curvature);
-                // The Jacobian's non-zero columns (a column may come twice: they add up).
-                let mut cols: Vec<(usize, Vector2<f64>)> = Vec::new();
-                for i in 0..4 {
-                    for d in 0..6 {
-                        cols.push((6 * (lin.so + i) + d, lin.wo[i] * lin.co.column(d)));
-                        cols.push((6 * (lin.sa + i) + d, lin.wa[i] * lin.ca.column(d)));
-                    }
-                }
-                for d in 0..3 {
-                    cols.push((y + d, lin.cy.column(d).into_owned()));
-                }
-                for (a, ja) in &cols {
-                    g[*a] += weight.gradient * ja.dot(&lin.e);
-                    for (b, jb) in &cols {
-                        h[(*a, *b)] += ja.dot(&(weight.curvature * jb));
-                    }
-                }
-            }
-        }
-        let n = 6 * m;
-        let mut reg = Banded::zeros(n, n);
-        let mut reg_g = vec![0.0; n];
-        add_regularisers(
-            &x.spline,
-            refinement.rc,
-            refinement.gauge_time,
-            &refinement.gauge_value,
-            &mut reg,
-            &mut reg_g,
-        );
-        for i in 0..n {
-            g[i] += reg_g[i];
-            for j in 0..n {
-                h[(i, j)] += reg.get(i, j);
-            }
-        }
-        (h, g)
-    }
-
-    /// The Schur-reduced solve (each point eliminated, the trajectory's reduced system
-    /// solved, the points back-substituted) is the whole joint system's, assembled densely and
-    /// solved by nalgebra's Cholesky with the same damping.
-    #[test]
-    fn the_reduced_solve_is_the_dense_joint_solve() {
-        let (problem, start) = synthetic_of(40, 0.6);
-        let config = MotionConfig::default();
-        let (refinement, x) = selected(&problem, &start, &config);
-        assert!(refinement.groups.len() > 30, "{}", refinement.groups.len());
-        let normal = refinement.linearise(&x);
-        let (h, g) = dense_joint(&refinement, &x);
-        let n = 6 * x.spline.coeffs.len();
-        for lambda in [1e-4, 0.3] {
-            let step = normal.solve_damped(lambda, &DAMPING).expect("spd");
-            let mut damped = h.clone();
-            for d in 0..h.nrows() {
-                damped[(d, d)] += DAMPING.diagonal(lambda, h[(d, d)]);
-            }
-            let want = -damped.cholesky().expect("spd").solve(&g);
-            let scale = want.amax();
-            let mut got = step.trajectory.as_slice().to_vec();
-            for (k, ((pair, dy), (ai, _))) in step.points.iter().zip(&refinement.groups).enumerate()
-            {
-                assert_eq!(pair, ai, "point block {k}");
-                got.extend(dy.iter());
-            }
-            assert_eq!(got.len(), want.len());
-            for (i, (a, b)) in got.iter().zip(want.iter()).enumerate() {
-                let what = if i < n { "trajectory" } else { "point" };
-                assert!(
-                    (a - b).abs() <= 1e-7 * scale,
-                    "lambda {lambda}: {what} unknown {i}: {a} vs {b} (largest {scale})"
-                );
-            }
-        }
-    }
-
-    /// The joint gradient is the cost's: the robust weights, the priors and the regularisers
-    /// the normal equations hold are those the cost counts (central differences of the cost
-    /// along a random joint step).
-    #[test]
-    fn the_joint_gradient_is_the_costs() {
-        let (problem, start) = synthetic_of(40, 0.6);
-        let config = MotionConfig::default();
-        let (refinement, x) = selected(&problem, &start, &config);
-        let normal = refinement.linearise(&x);
-        let mut rng = Lcg(5);
-        let n = 6 * x.spline.coeffs.len();
-        let direction = |scale: f64, rng: &mut Lcg| JointStep {
-            trajectory: DVector::from_fn(n, |_, _| scale * 1e-4 * (rng.uniform() - 0.5)),
-            points: refinement
-                .groups
-                .iter()
-                .map(|(ai, _)| {
-                    (
-                        *ai,
-                        Vector3::from_fn(|_, _| scale * 1e-3 * (rng.uniform() - 0.5)),
-                    )
-                })
-                .collect(),
-        };
-        for _ in 0..3 {
-            let seed = rng.0;
-            let plus = direction(1.0, &mut Lcg(seed));
-            let minus = direction(-1.0, &mut Lcg(seed));
-            direction(1.0, &mut rng);
-            let numeric = 0.5
-                * (refinement.cost(&refinement.retract(&x, &plus))
-                    - refinement.cost(&refinement.retract(&x, &minus)));
-            let analytic = normal
-                .trajectory
-                .g
-                .iter()
-                .zip(plus.trajectory.iter())
-                .map(|(a, b)| a * b)
-                .sum::<f64>()
-                + normal
-                    .points
-                    .iter()
-                    .zip(&plus.points)
-                    .map(|(block, (_, dy))| block.g.dot(dy))
-                    .sum::<f64>();
-            assert!(
-                (numeric - analytic).abs() <= 1e-4 * analytic.abs(),
-                "cost slope {numeric} vs gradient {analytic}"
-            );
-        }
-    }
-
-    /// The joint steps converge within one pass's iteration cap (block-coordinate descent ran
-    /// to the cap).
-    #[test]
-    fn the_joint_refinement_converges() {
-        let (problem, start) = synthetic(0.6);
-        let config = MotionConfig::default();
-        let result = run(&problem, &start, &config, &|_| crate::progress::GO_ON).expect("refine");
-        let d = &result.diagnostics;
-        eprintln!("{d:?}");
-        assert!(d.converged, "{d:?}");
-        assert!(d.iterations <= config.refine.max_iterations, "{d:?}");
-    }
-
     /// The parallel linearisation (chunks per thread, summed in order) agrees with its
     /// serial reference to rounding, and equals it on one thread; and so does the cost.
     #[test]
@@ -1460,23 +1109,16 @@ mod tests {
         let (spline, gauge_time) =
             initial_spline(&problem, &start, &config.refine).expect("spline");
         let mut refinement = Refinement::new(&problem, &config, &spline, gauge_time);
-        let mut x = Joint {
-            points: refinement.initial_points(),
-            spline,
-        };
         let everything = refinement.all_residuals();
-        refinement.select(&x, everything);
-        refinement.update_points_of(&mut x, &refinement.res, &refinement.groups);
+        refinement.select(&spline, everything);
+        refinement.update_points(&spline);
         assert!(refinement.res.len() > 10_000, "{}", refinement.res.len());
-        let SchurNormal {
-            trajectory: serial,
-            points: serial_points,
-        } = refinement.linearise_serial(&x);
+        let serial = refinement.linearise_serial(&spline);
         let p = serial.g.len();
         let scale = (0..p).map(|i| serial.h.get(i, i)).fold(0.0, f64::max);
         // The per-pair sums equal the residual-by-residual ones.
         let reference =
-            refinement.with_regularisers(&x.spline, refinement.accumulate_per_residual(&x));
+            refinement.with_regularisers(&spline, refinement.accumulate_per_residual(&spline));
         for i in 0..p {
             for j in i.saturating_sub(refinement.bw)..=i {
                 let (a, b) = (serial.h.get(i, j), reference.h.get(i, j));
@@ -1500,18 +1142,7 @@ mod tests {
                 .num_threads(threads)
                 .build()
                 .expect("pool");
-            let SchurNormal {
-                trajectory: parallel,
-                points,
-            } = pool.install(|| refinement.linearise(&x));
-            // A pair's point block is summed within one chunk: the same on any thread count.
-            assert_eq!(points.len(), serial_points.len());
-            for (a, b) in points.iter().zip(&serial_points) {
-                assert_eq!(
-                    (a.pair, a.first, &a.coupling, a.h, a.g),
-                    (b.pair, b.first, &b.coupling, b.h, b.g)
-                );
-            }
+            let parallel = pool.install(|| refinement.linearise(&spline));
             if threads == 1 {
                 assert_eq!(parallel.h, serial.h);
                 assert_eq!(parallel.g, serial.g);
@@ -1527,21 +1158,20 @@ mod tests {
                     "g[{i}] {a} vs {b}"
                 );
             }
-            let cost = pool.install(|| refinement.cost(&x));
-            let spline = &x.spline;
+            let cost = pool.install(|| refinement.cost(&spline));
             let serial_cost: f64 = refinement
                 .groups
                 .iter()
                 .map(|(ai, range)| {
                     refinement.pair_cost(
-                        &refinement.place(spline),
-                        &x.points[*ai],
+                        &refinement.place(&spline),
+                        &refinement.points[*ai],
                         *ai,
                         &refinement.res[range.clone()],
                     )
                 })
                 .sum::<f64>()
-                + smoothing_cost(spline, &config.refine)
+                + smoothing_cost(&spline, &config.refine)
                 + 0.5
                     * GAUGE_WEIGHT
                     * (spline.value(gauge_time).2 - refinement.gauge_value).norm_squared();
