@@ -270,7 +270,9 @@ pub(crate) fn run(
         frames[n].rms_before_px = rms(&terms, &init).0;
         let mut result = None;
         if terms.len() >= config.min_residuals_per_frame {
-            result = solve_pose(&init, &options, &|p, j, s| eval(&terms, p, j, s));
+            result = solve_pose(&init, &options, terms.len(), &|p, j, r, s| {
+                eval(&terms[r], p, j, s)
+            });
             // Drop the outliers of the first solve and solve again.
             if let Some((pose, _)) = result {
                 let keep: Vec<bool> = terms
@@ -286,12 +288,13 @@ pub(crate) fn run(
                 let mut it = keep.iter();
                 terms.retain(|_| *it.next().unwrap_or(&false));
                 if terms.len() >= config.min_residuals_per_frame {
-                    result = solve_pose(&pose, &options, &|p, j, s| eval(&terms, p, j, s)).map(
-                        |(p, mut r)| {
-                            r.iterations += result.map_or(0, |x| x.1.iterations);
-                            (p, r)
-                        },
-                    );
+                    result = solve_pose(&pose, &options, terms.len(), &|p, j, r, s| {
+                        eval(&terms[r], p, j, s)
+                    })
+                    .map(|(p, mut r)| {
+                        r.iterations += result.map_or(0, |x| x.1.iterations);
+                        (p, r)
+                    });
                 } else {
                     result = None;
                 }

@@ -5,11 +5,26 @@
 use crate::estimate::{Damping, LeastSquares, LmSettings, Normal, Stop, huber, minimise};
 use crate::geometry::apply_increment;
 use nalgebra::{Isometry3, Matrix2x6, Matrix6, Vector2, Vector6};
+use rayon::prelude::*;
+use std::ops::Range;
 
-/// Calls its sink with every residual and its Jacobian by the pose increment; when its flag is
-/// false only the residuals are wanted (a cost), and the Jacobians may be zero.
-pub(crate) type PoseResiduals<'a> =
-    dyn Fn(&Isometry3<f64>, bool, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>)) + 'a;
+/// Calls its sink with the residuals of the terms in its range, each with its Jacobian by the
+/// pose increment; when its flag is false only the residuals are wanted (a cost), and the
+/// Jacobians may be zero. Ranges are evaluated in parallel.
+pub(crate) type PoseResiduals<'a> = dyn Fn(&Isometry3<f64>, bool, Range<usize>, &mut dyn FnMut(&Vector2<f64>, &Matrix2x6<f64>))
+    + Sync
+    + 'a;
+
+/// Terms per parallel task. Fixed, and the tasks' sums are added in order, so a solve's result
+/// does not depend on the number of threads.
+const TERMS_PER_TASK: usize = 512;
+
+/// The ranges of `count` terms, one per task, in order.
+fn tasks(count: usize) -> impl IndexedParallelIterator<Item = Range<usize>> {
+    (0..count.div_ceil(TERMS_PER_TASK))
+        .into_par_iter()
+        .map(move |c| c * TERMS_PER_TASK..((c + 1) * TERMS_PER_TASK).min(count))
+}
 
 /// Settings of one pose solve.
 #[derive(Debug, Clone, Copy)]
@@ -31,6 +46,7 @@ pub(crate) struct LmReport {
 /// One pose's bearing residuals under Huber weights.
 struct PoseProblem<'a, 'b> {
     eval: &'a PoseResiduals<'b>,
+    terms: usize,
     huber_rad: f64,
 }
 
@@ -39,23 +55,41 @@ impl LeastSquares for PoseProblem<'_, '_> {
     type Normal = Normal<Matrix6<f64>, Vector6<f64>>;
 
     fn cost(&self, pose: &Isometry3<f64>) -> f64 {
-        let mut c = 0.0;
-        (self.eval)(pose, false, &mut |r, _| {
-            c += 0.5 * huber(r.norm(), self.huber_rad).1
-        });
-        c
+        let parts: Vec<f64> = tasks(self.terms)
+            .map(|range| {
+                let mut c = 0.0;
+                (self.eval)(pose, false, range, &mut |r, _| {
+                    c += 0.5 * huber(r.norm(), self.huber_rad).1
+                });
+                c
+            })
+            .collect();
+        parts.iter().sum()
     }
 
     fn linearise(&self, pose: &Isometry3<f64>) -> Self::Normal {
-        let mut h = Matrix6::<f64>::zeros();
-        let mut g = Vector6::<f64>::zeros();
-        (self.eval)(pose, true, &mut |r, j| {
-            let (w, _) = huber(r.norm(), self.huber_rad);
-            let jt = j.transpose();
-            h += w * jt * j;
-            g += w * jt * r;
-        });
-        Normal { h, g }
+        let parts: Vec<(Matrix6<f64>, Vector6<f64>)> = tasks(self.terms)
+            .map(|range| {
+                let mut h = Matrix6::<f64>::zeros();
+                let mut g = Vector6::<f64>::zeros();
+                (self.eval)(pose, true, range, &mut |r, j| {
+                    let (w, _) = huber(r.norm(), self.huber_rad);
+                    let jt = j.transpose();
+                    h += w * jt * j;
+                    g += w * jt * r;
+                });
+                (h, g)
+            })
+            .collect();
+        let mut normal = Normal {
+            h: Matrix6::zeros(),
+            g: Vector6::zeros(),
+        };
+        for (h, g) in parts {
+            normal.h += h;
+            normal.g += g;
+        }
+        normal
     }
 
     fn retract(&self, pose: &Isometry3<f64>, step: &Vector6<f64>) -> Isometry3<f64> {
@@ -65,15 +99,18 @@ impl LeastSquares for PoseProblem<'_, '_> {
 }
 
 /// Minimises `Σ ρ(|r_k(pose)|)` over a pose, with increments in the workspace convention
-/// ([`apply_increment`]). `eval(pose, sink)` calls `sink(r, J)` for every residual, `J` being
+/// ([`apply_increment`]). `eval(pose, jacobians, range, sink)` calls `sink(r, J)` for the
+/// residuals of the terms in `range` (of `terms`), `J` being
 /// `∂r/∂increment` (wanted when `eval`'s flag is true). Returns `None` if the cost is not finite at the start.
 pub(crate) fn solve_pose(
     initial: &Isometry3<f64>,
     options: &LmOptions,
+    terms: usize,
     eval: &PoseResiduals,
 ) -> Option<(Isometry3<f64>, LmReport)> {
     let problem = PoseProblem {
         eval,
+        terms,
         huber_rad: options.huber_rad,
     };
     let settings = LmSettings {
@@ -118,12 +155,18 @@ mod tests {
             huber_rad: 0.01,
             step_tolerance: 1e-12,
         };
-        let (pose, report) = solve_pose(&Isometry3::identity(), &options, &|pose, _, sink| {
-            for (p, b) in points.iter().zip(&obs) {
-                let (r, j) = bearing_residual_jacobians(pose, p, b);
-                sink(&r, &j);
-            }
-        })
+        let n = points.len();
+        let (pose, report) = solve_pose(
+            &Isometry3::identity(),
+            &options,
+            n,
+            &|pose, _, range, sink| {
+                for (p, b) in points[range.clone()].iter().zip(&obs[range]) {
+                    let (r, j) = bearing_residual_jacobians(pose, p, b);
+                    sink(&r, &j);
+                }
+            },
+        )
         .expect("finite");
         assert!(report.converged, "{report:?}");
         assert!((pose.translation.vector - truth.translation.vector).norm() < 1e-7);
