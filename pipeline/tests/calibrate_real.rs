@@ -7,10 +7,14 @@
 //! different measurements of the same surfaces, as on a real rig, so the cross-modal matching
 //! is exercised on real data.
 //!
-//! The displacement is the first one the seed draws (0.12 m, no rotation to speak of): the
-//! feature stage lands 3° off on this room, the patches then disagree, and the search by
-//! gradient orientation must bring it back. The seed's second draw (3° and 0.12 m) does not
-//! calibrate yet (bench/RESULTS.md, "Calibration on the pump room"), so it is not asserted.
+//! The displacements are the first six the seed draws (up to 5° and 15 cm; the issue asks for
+//! 3°), chosen before their results were seen and all kept: on this room the feature stage
+//! lands 3–6° off, the patches then disagree, and the search by gradient orientation (a first
+//! look over rotations, then descents from its best basins) must bring each back into the
+//! patches' basin: every draw must calibrate. The issue's bar (0.2°, 3 cm) is asserted on the
+//! first draw, as before; the fine stage ends 0.05–0.25° off on the others (draw 5: 0.24°,
+//! bench/RESULTS.md, "Calibration on the pump room from any draw"), so it is printed for them,
+//! not asserted.
 
 use flyscan_pipeline::calibrate::pinhole::Camera;
 use flyscan_pipeline::calibrate::reflectance::ReflectanceImage;
@@ -21,10 +25,13 @@ use flyscan_pipeline::formats::read_single_scan;
 use flyscan_pipeline::scan::Scan;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::path::PathBuf;
+use std::time::Instant;
 
 /// Issue 14's bar for this sample.
 const MAX_ROTATION_DEG: f64 = 0.2;
 const MAX_TRANSLATION_M: f64 = 0.03;
+/// How many of the seed's displacements are calibrated.
+const DRAWS: usize = 6;
 
 fn pump_scan() -> Scan {
     let path = PathBuf::from(concat!(
@@ -88,11 +95,12 @@ fn the_pump_room_calibrates_from_its_intensity_against_its_colour() {
         height: 1024,
     };
     let mut rng = SplitMix64::new(14);
-    let mut worst = (0.0f64, 0.0f64);
-    for trial in 0..1 {
+    let mut misses = Vec::new();
+    for draw in 1..=DRAWS {
         let truth = displacement(&mut rng, 5.0, 0.15);
         let panorama = colour_panorama(&scan, &camera, &truth);
-        let cal = calibrate_scan_image(
+        let started = Instant::now();
+        let verdict = calibrate_scan_image(
             &scan,
             &panorama,
             &camera,
@@ -101,24 +109,40 @@ fn the_pump_room_calibrates_from_its_intensity_against_its_colour() {
             &CalibrateConfig::default(),
             &|_| {},
         )
-        .unwrap_or_else(|e| panic!("trial {trial}: calibration failed: {e}"))
-        .into_result()
-        .unwrap_or_else(|n| panic!("trial {trial}: no calibration: {n}"));
+        .unwrap_or_else(|e| panic!("draw {draw}: calibration failed: {e}"));
+        let seconds = started.elapsed().as_secs_f64();
+        let displaced = format!(
+            "draw {draw}: displaced {:.2} deg {:.3} m",
+            truth.rotation.angle().to_degrees(),
+            truth.translation.vector.norm()
+        );
+        let cal = match verdict.into_result() {
+            Ok(cal) => cal,
+            Err(n) => {
+                eprintln!(
+                    "{displaced}; no calibration ({seconds:.0} s): {n}; {}",
+                    n.diagnostics
+                        .as_ref()
+                        .map(|d| d.to_string())
+                        .unwrap_or_default()
+                );
+                misses.push(format!("{displaced}: no calibration: {n}"));
+                continue;
+            }
+        };
         let e = cal.extrinsic_camera_scanner;
         let rot = e.rotation().angle_to(&truth.rotation).to_degrees();
         let tr = (e.translation() - truth.translation.vector).norm();
         eprintln!(
-            "trial {trial}: displaced {:.2} deg {:.3} m; error {rot:.4} deg {tr:.4} m; {:?}",
-            truth.rotation.angle().to_degrees(),
-            truth.translation.vector.norm(),
+            "{displaced}; error {rot:.4} deg {tr:.4} m ({seconds:.0} s); {:?}",
             cal.diagnostics
         );
-        worst = (worst.0.max(rot), worst.1.max(tr));
+        if draw == 1 && (rot > MAX_ROTATION_DEG || tr > MAX_TRANSLATION_M) {
+            misses.push(format!(
+                "{displaced}: error {rot:.4} deg, {tr:.4} m (bar {MAX_ROTATION_DEG} deg, \
+                 {MAX_TRANSLATION_M} m)"
+            ));
+        }
     }
-    assert!(
-        worst.0 <= MAX_ROTATION_DEG && worst.1 <= MAX_TRANSLATION_M,
-        "worst error {:.4} deg, {:.4} m (bar {MAX_ROTATION_DEG} deg, {MAX_TRANSLATION_M} m)",
-        worst.0,
-        worst.1
-    );
+    assert!(misses.is_empty(), "{}", misses.join("\n"));
 }

@@ -5,7 +5,7 @@
 //! lines, and no optimisation crate here takes an SE(3) increment.
 
 use crate::geometry::apply_increment;
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Matrix3, Vector3};
 
 /// The search's outcome.
 #[derive(Debug, Clone, PartialEq)]
@@ -18,11 +18,14 @@ pub struct CompassSearch {
 
 /// Minimises `cost` from `start` with steps of two `pixel_rad` in rotation (and the
 /// translation that moves a point at `range_m` as far), halving to a quarter pixel, at most
-/// `max_moves` accepted moves. A cost of None means the pose cannot be judged.
+/// `max_moves` accepted moves. A translation step `v` turns by `steering · v` with it (zero:
+/// the plain axes), so that a step can follow a valley where shift and turn trade off. A cost
+/// of None means the pose cannot be judged.
 pub fn compass_search(
     start: &Isometry3<f64>,
     pixel_rad: f64,
     range_m: f64,
+    steering: &Matrix3<f64>,
     max_moves: usize,
     cost: &mut dyn FnMut(&Isometry3<f64>) -> Option<f64>,
 ) -> CompassSearch {
@@ -42,7 +45,14 @@ pub fn compass_search(
         for axis in 0..6 {
             for sign in [1.0, -1.0] {
                 let mut delta = [0.0; 6];
-                delta[axis] = sign * if axis < 3 { step } else { step * range_m };
+                if axis < 3 {
+                    delta[axis] = sign * step;
+                } else {
+                    let mut shift = Vector3::zeros();
+                    shift[axis - 3] = sign * step * range_m;
+                    let turn = steering * shift;
+                    delta = [turn.x, turn.y, turn.z, shift.x, shift.y, shift.z];
+                }
                 let candidate = apply_increment(&best, &delta);
                 evaluations += 1;
                 if let Some(c) = cost(&candidate)

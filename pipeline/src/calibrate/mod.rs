@@ -224,9 +224,9 @@ pub fn calibrate_scan_image(
     let (sol, inliers) = match patches.run(&mut estimate, &mut diag)? {
         Verdict::Solved(done) => done,
         // The patches do not agree under the estimate: search it densely by where the two
-        // images have their edges (a wider basin, and no likeness of brightness needed), from
-        // the estimate and, without a given one, from the prior (upright, together); the
-        // better-scoring search is refined again.
+        // images have their edges (a wider basin, and no likeness of brightness needed), over
+        // rotations about the estimate and, without a given one, about the prior (upright,
+        // together); the searches' ends are refined again, best first, until the patches agree.
         Verdict::NoSolution(disagreement)
             if disagreement.reason == NoSolutionReason::ImagesDisagree =>
         {
@@ -240,22 +240,17 @@ pub fn calibrate_scan_image(
                 let coarser = downsample(img, cam);
                 coarse_to_fine.insert(0, coarser);
             }
-            let mut starts = vec![estimate];
+            let mut centres = vec![estimate];
             if init.is_none() && matches!(camera, Camera::Equirect { .. }) {
-                starts.push(Isometry3::identity());
+                centres.push(Isometry3::identity());
             }
-            let Some((found, search)) = starts
-                .iter()
-                .filter_map(|start| {
-                    gradient_orientation::align_by_gradients(
-                        scan,
-                        &coarse_to_fine,
-                        start,
-                        spacing_rad,
-                    )
-                })
-                .max_by(|a, b| a.1.score_end.total_cmp(&b.1.score_end))
-            else {
+            let Some((candidates, mut search)) = gradient_orientation::search_by_gradients(
+                scan,
+                &pano,
+                &coarse_to_fine,
+                &centres,
+                spacing_rad,
+            ) else {
                 return Ok(Verdict::NoSolution(disagreement).or_diagnostics(&diag));
             };
             tracing::info!(
@@ -265,9 +260,24 @@ pub fn calibrate_scan_image(
                 moved_m = search.moved_m,
                 "patches disagreed: searched by gradient orientation"
             );
-            estimate = found;
+            let mut last = disagreement;
+            let mut refined = None;
+            for (k, candidate) in candidates.iter().enumerate() {
+                let mut from = candidate.extrinsic_camera_scanner;
+                match patches.run(&mut from, &mut diag)? {
+                    Verdict::Solved(done) => {
+                        search.chosen = k;
+                        refined = Some(done);
+                        break;
+                    }
+                    Verdict::NoSolution(n) => last = n,
+                }
+            }
             diag.gradient_search = Some(search);
-            solved!(patches.run(&mut estimate, &mut diag)?, diagnostics = &diag)
+            match refined {
+                Some(done) => done,
+                None => return Ok(Verdict::NoSolution(last).or_diagnostics(&diag)),
+            }
         }
         Verdict::NoSolution(other) => {
             return Ok(Verdict::NoSolution(other).or_diagnostics(&diag));
