@@ -394,14 +394,17 @@ impl PlacedPoint {
     }
 }
 
-/// [`pair_residual`] from its poses' parts; the Jacobians (by the observing and the anchor
-/// pose) only when asked, since a cost needs none.
+/// A residual's derivatives by the observing pose's and the anchor pose's increments.
+pub(crate) type PairJacobians = (Matrix2x6<f64>, Matrix2x6<f64>);
+
+/// [`pair_residual`] from its poses' parts; the Jacobians only when asked, since a cost needs
+/// none.
 pub(crate) fn placed_residual(
     viewer: &Viewer,
     point: &PlacedPoint,
     o: &Obs,
     jacobians: bool,
-) -> Option<(Vector2<f64>, Option<(Matrix2x6<f64>, Matrix2x6<f64>)>)> {
+) -> Option<(Vector2<f64>, Option<PairJacobians>)> {
     let rel = point.world - viewer.position;
     let q = viewer.ri_t * rel;
     if !jacobians {
