@@ -330,6 +330,39 @@ fn translation_steering(
     Some((range_m, steering))
 }
 
+/// One level's compass searches, from every live start, on the measure `score` (higher is
+/// better): their ends, best first, and the evaluations they made added to `evaluations`.
+fn descend_all(
+    live: &[(Isometry3<f64>, f64)],
+    scan: &Scan,
+    camera: &Camera,
+    pixel: f64,
+    evaluations: &mut usize,
+    score: &(dyn Fn(&Isometry3<f64>) -> Option<f64> + Sync),
+) -> Vec<(Isometry3<f64>, f64)> {
+    let ends: Vec<CompassSearch> = live
+        .par_iter()
+        .filter_map(|(start, _)| {
+            let (range_m, steering) = translation_steering(scan, camera, start)?;
+            Some(compass_search(
+                start,
+                pixel,
+                range_m,
+                &steering,
+                200,
+                &mut |t| score(t).map(|s| -s),
+            ))
+        })
+        .collect();
+    *evaluations += ends.iter().map(|e| e.evaluations).sum::<usize>();
+    let mut ends: Vec<(Isometry3<f64>, f64)> = ends
+        .into_iter()
+        .filter_map(|e| e.cost.map(|c| (e.best, -c)))
+        .collect();
+    ends.sort_by(|a, b| b.1.total_cmp(&a.1));
+    ends
+}
+
 /// Searches the extrinsic whose drawing of the scan's intensity has its edges where the camera
 /// image has them, over `levels` (image and camera, coarse to fine), from the best basins of a
 /// first look over rotations about each of `centres`; `laser` is the scan's intensity drawn in
@@ -375,26 +408,14 @@ pub fn search_by_gradients(
             search.starts = starts.len();
             live = starts.into_iter().map(|s| (s, f64::NAN)).collect();
         }
-        let ends: Vec<CompassSearch> = live
-            .par_iter()
-            .filter_map(|(start, _)| {
-                let (range_m, steering) = translation_steering(scan, &level.1, start)?;
-                Some(compass_search(
-                    start,
-                    pixel,
-                    range_m,
-                    &steering,
-                    200,
-                    &mut |t| turned.measure(t).map(|s| -s),
-                ))
-            })
-            .collect();
-        search.evaluations += ends.iter().map(|e| e.evaluations).sum::<usize>();
-        live = ends
-            .into_iter()
-            .filter_map(|e| e.cost.map(|c| (e.best, -c)))
-            .collect();
-        live.sort_by(|a, b| b.1.total_cmp(&a.1));
+        live = descend_all(
+            &live,
+            scan,
+            &level.1,
+            pixel,
+            &mut search.evaluations,
+            &|t| turned.measure(t),
+        );
     }
     if live.is_empty() {
         search.starts = centres.len();
@@ -406,26 +427,9 @@ pub fn search_by_gradients(
         search.level_pixel_deg.push(pixel.to_degrees());
         let g = gradients(image, camera.wraps());
         let splat = (0.6 * spacing_rad / pixel).max(0.7);
-        let ends: Vec<CompassSearch> = live
-            .par_iter()
-            .filter_map(|(start, _)| {
-                let (range_m, steering) = translation_steering(scan, camera, start)?;
-                Some(compass_search(
-                    start,
-                    pixel,
-                    range_m,
-                    &steering,
-                    200,
-                    &mut |t| measure(scan, camera, &g, t, splat).map(|s| -s),
-                ))
-            })
-            .collect();
-        search.evaluations += ends.iter().map(|e| e.evaluations).sum::<usize>();
-        live = ends
-            .into_iter()
-            .filter_map(|e| e.cost.map(|c| (e.best, -c)))
-            .collect();
-        live.sort_by(|a, b| b.1.total_cmp(&a.1));
+        live = descend_all(&live, scan, camera, pixel, &mut search.evaluations, &|t| {
+            measure(scan, camera, &g, t, splat)
+        });
     }
     let best = live.first()?;
     search.score_end = best.1;
