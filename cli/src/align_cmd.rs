@@ -100,6 +100,7 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         alignment,
         load_s,
         align_s,
+        merged,
         ..
     } = run;
     println!(
@@ -145,7 +146,6 @@ pub fn run(args: AlignArgs) -> anyhow::Result<()> {
         );
     }
     if args.copc {
-        let merged = align::output::merged_scan(&inputs, &alignment, args.voxel);
         let path = args.output.join(copc::copc_file_name("merged"));
         copc::write(&path, &merged, &|| GO_ON)?;
     }

@@ -154,7 +154,8 @@ pub fn merged_scan(inputs: &[LoadedScan], alignment: &Alignment, voxel_m: Option
 
 /// Writes the output folder (created; must not exist or be empty unless `overwrite`).
 /// `diagnostics` is written as diagnostics.json, with the whole configuration under `config`.
-/// Returns the paths written.
+/// Returns the paths written and the merged cloud, so that a caller writing it in other forms
+/// (COPC, the viewer's levels) does not merge the scans again.
 pub fn write_alignment(
     out_dir: &Path,
     inputs: &[LoadedScan],
@@ -163,7 +164,7 @@ pub fn write_alignment(
     voxel_m: Option<f64>,
     diagnostics: &serde_json::Value,
     overwrite: bool,
-) -> Result<Vec<PathBuf>> {
+) -> Result<(Vec<PathBuf>, Scan)> {
     if out_dir.exists() {
         let empty = std::fs::read_dir(out_dir)
             .map_err(|e| Error::io(out_dir, e))?
@@ -177,7 +178,7 @@ pub fn write_alignment(
         }
     }
     let staging = temporary_sibling(out_dir);
-    let result = (|| -> Result<Vec<String>> {
+    let result = (|| -> Result<(Vec<String>, Scan)> {
         if staging.exists() {
             std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
         }
@@ -227,9 +228,9 @@ pub fn write_alignment(
             )?;
             written.push(MULTIWAY_REPORT_FILE.into());
         }
-        Ok(written)
+        Ok((written, merged))
     })();
-    let names = match result {
+    let (names, merged) = match result {
         Ok(n) => n,
         Err(e) => {
             let _ = std::fs::remove_dir_all(&staging);
@@ -240,7 +241,7 @@ pub fn write_alignment(
         std::fs::remove_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     }
     std::fs::rename(&staging, out_dir).map_err(|e| Error::io(out_dir, e))?;
-    Ok(names.into_iter().map(|n| out_dir.join(n)).collect())
+    Ok((names.into_iter().map(|n| out_dir.join(n)).collect(), merged))
 }
 
 /// diagnostics.json: per scan its kind, landmark source, route, matches, inliers, overlap,

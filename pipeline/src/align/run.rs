@@ -10,6 +10,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::outputs::{write_folder, write_no_solution_files};
 use crate::pose::{Input, Pose, Reference};
+use crate::scan::Scan;
 use crate::verdict::{NoSolution, Verdict};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -40,6 +41,8 @@ pub struct AlignRun {
     pub align_s: f64,
     /// The files written.
     pub files: Vec<PathBuf>,
+    /// The merged cloud as written, for the caller's other forms of it.
+    pub merged: Scan,
 }
 
 /// Loads, aligns and writes. `progress(phase, fraction)` reports `load` then `align`.
@@ -118,7 +121,7 @@ pub fn run(
             serde_json::json!({ "load": load_s, "align": align_s }),
         );
     }
-    let files = write_alignment(
+    let (files, merged) = write_alignment(
         request.output,
         &inputs,
         &alignment,
@@ -133,6 +136,7 @@ pub fn run(
         load_s,
         align_s,
         files,
+        merged,
     }))
 }
 

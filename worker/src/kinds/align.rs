@@ -83,11 +83,11 @@ pub(crate) async fn align_folders(
                     },
                 )?;
                 // No solution: the folder holds the report saying why.
-                let run = match verdict {
+                let mut run = match verdict {
                     Verdict::Solved(run) => run,
                     Verdict::NoSolution(n) => return Ok(Err(n)),
                 };
-                let merged = align::output::merged_scan(&run.inputs, &run.alignment, voxel);
+                let merged = std::mem::take(&mut run.merged);
                 kinds::write_views(&out, &[("merged", &merged)])?;
                 kinds::write_copc(&out, "merged", &merged, cancelled)?;
                 drop(merged);
