@@ -24,6 +24,11 @@ pub struct RectifyParams {
     /// Also save the fitted baselines' trajectories (for a later `evaluate`).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub baselines: bool,
+    /// The path, among the capture's files, of a TUM trajectory of the camera
+    /// (`t_world_camera`, as `flyscan rectify --trajectory` reads it), e.g. from an INS: the
+    /// capture is rectified with it and its motion is not estimated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<String>,
 }
 
 /// `calibrate`: one static capture; the result is a rig.json with the estimated extrinsic.
@@ -126,6 +131,11 @@ pub struct SurveyParams {
     pub config: Option<serde_json::Value>,
     #[serde(default)]
     pub align: AlignSettings,
+    /// The path, among each aerial capture's files, of its own TUM trajectory of the camera
+    /// (the `trajectory` of its `rectify` child): every aerial capture is rectified with its
+    /// file at this path, none has its motion estimated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<String>,
 }
 
 /// `validate`: the content check of one capture, queued by the server when the capture's
@@ -323,6 +333,7 @@ impl JobParams {
                 if !object(&p.config) {
                     problem("params.config", "must be an object".into());
                 }
+                check_trajectory(&p.trajectory, "params.trajectory", &mut problem);
             }
             JobParams::Calibrate(p) => {
                 if captures.len() != 1 {
@@ -376,6 +387,7 @@ impl JobParams {
                     problem("params.config", "must be an object".into());
                 }
                 check_align(&p.align, "params.align.", &mut problem);
+                check_trajectory(&p.trajectory, "params.trajectory", &mut problem);
             }
             JobParams::Validate(_) => {
                 if captures.len() != 1 {
@@ -387,6 +399,18 @@ impl JobParams {
             }
         }
         problems
+    }
+}
+
+/// A given trajectory names a file inside a capture: a safe relative path.
+fn check_trajectory(path: &Option<String>, key: &str, problem: &mut dyn FnMut(&str, String)) {
+    if let Some(path) = path
+        && let Err(why) = flyscan_layout::check_path(path)
+    {
+        problem(
+            key,
+            format!("must name a file among the capture's files: {why}"),
+        );
     }
 }
 
@@ -496,6 +520,15 @@ mod tests {
         err("survey", &ids(1), json!({}));
         let twice = [Uuid::from_u128(1), Uuid::from_u128(1)];
         err("survey", &twice, json!({}));
+        // A given trajectory names a file inside the capture.
+        assert!(ok("rectify", &ids(1), json!({"trajectory": "ins/poses.tum"})));
+        assert!(ok("survey", &ids(2), json!({"trajectory": "trajectory.tum"})));
+        for bad in ["../poses.tum", "/tmp/poses.tum", ""] {
+            let e = err("rectify", &ids(1), json!({"trajectory": bad}));
+            assert_eq!(e[0].path, "params.trajectory", "{bad:?}: {e:?}");
+            let e = err("survey", &ids(2), json!({"trajectory": bad}));
+            assert_eq!(e[0].path, "params.trajectory", "{bad:?}: {e:?}");
+        }
         assert!(ok("validate", &ids(1), json!({"anything": 1})));
         err("validate", &[], json!({}));
         assert!(check("noop", &[], json!({"anything": 1})).is_none());

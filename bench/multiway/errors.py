@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Errors of each scan's transform into the first scan's frame against the simulator's truth,
-for flyscan (transforms.json) and Open3D (open3d_multiway.py's output), and the table.
+for flyscan (transforms.json) and Open3D (open3d_multiway.py's output), and the table; with
+--survey, also the `survey` job's (its artifacts as `flyscan submit -o` downloads them).
 
-usage: errors.py FLYSCAN_OUT OPEN3D.json CAPTURE0 CAPTURE1 ...
+usage: errors.py FLYSCAN_OUT OPEN3D.json [--survey SURVEY_OUT] CAPTURE0 CAPTURE1 ...
 """
 import json, os, sys
 import numpy as np
@@ -16,36 +17,65 @@ def err(T, truth):
     return float(np.linalg.norm(T[:3, 3] - truth[:3, 3])), float(ang)
 
 
-def main():
-    fly_dir, o3d_path, caps = sys.argv[1], sys.argv[2], sys.argv[3:]
-    w0 = world_of(caps[0])
-    truths = [np.linalg.inv(w0) @ world_of(c) for c in caps]
-    fly = []
-    for e in json.load(open(os.path.join(fly_dir, "transforms.json")))["scans"]:
+def transforms(out_dir):
+    """Each scan's transform in a transforms.json, as 4 x 4 matrices."""
+    poses = []
+    for e in json.load(open(os.path.join(out_dir, "transforms.json")))["scans"]:
         w, x, y, z = e["rotation_wxyz"]
         T = np.eye(4)
         T[:3, :3] = quat_to_rot(x, y, z, w)
         T[:3, 3] = e["translation_m"]
-        fly.append(T)
+        poses.append(T)
+    return poses
+
+
+def main():
+    fly_dir, o3d_path, caps = sys.argv[1], sys.argv[2], sys.argv[3:]
+    survey_dir = None
+    if caps[:1] == ["--survey"]:
+        survey_dir, caps = caps[1], caps[2:]
+    w0 = world_of(caps[0])
+    truths = [np.linalg.inv(w0) @ world_of(c) for c in caps]
+    fly = transforms(fly_dir)
+    survey = transforms(survey_dir) if survey_dir else None
+    if survey is not None and len(survey) != len(caps):
+        raise SystemExit(f"the survey job has {len(survey)} scans, not {len(caps)}")
     o = json.load(open(o3d_path))
     peer = [np.array(p) for p in o["poses"]]
     diag = json.load(open(os.path.join(fly_dir, "diagnostics.json")))
     mw = diag.get("multiway", {})
-    print("| scan | flyscan error | Open3D multiway error | flyscan σ (formal) |")
-    print("|---|---|---|---|")
-    worst = {"flyscan": [0, 0], "open3d": [0, 0]}
+    job_head = " `survey` job error |" if survey else ""
+    print(f"| scan | flyscan align error |{job_head} Open3D multiway error | flyscan σ (formal) |")
+    print("|---|---|---|---|" + ("---|" if survey else ""))
+    worst = {"flyscan": [0, 0], "open3d": [0, 0], "survey": [0, 0]}
+    cell = lambda t, r: f"{t * 1e3:.2f} mm, {r:.4f}°"
     for k, c in enumerate(caps):
         ft, fr = err(fly[k], truths[k])
         ot, orr = err(peer[k], truths[k])
-        for key, (t, r) in (("flyscan", (ft, fr)), ("open3d", (ot, orr))):
+        st_, sr_ = err(survey[k], truths[k]) if survey else (0, 0)
+        for key, (t, r) in (("flyscan", (ft, fr)), ("open3d", (ot, orr)), ("survey", (st_, sr_))):
             worst[key] = [max(worst[key][0], t), max(worst[key][1], r)]
         s = mw.get("scans", [{}] * len(caps))[k]
         st = s.get("sigma_translation_m") or [0, 0, 0]
         sr = s.get("sigma_rotation_deg") or [0, 0, 0]
-        print(f"| {os.path.basename(c)} | {ft * 1e3:.2f} mm, {fr:.4f}° | {ot * 1e3:.2f} mm, {orr:.4f}° "
+        job = f" {cell(st_, sr_)} |" if survey else ""
+        print(f"| {os.path.basename(c)} | {cell(ft, fr)} |{job} {cell(ot, orr)} "
               f"| {max(st) * 1e3:.3f} mm, {max(sr):.5f}° |")
-    print(f"| worst | {worst['flyscan'][0] * 1e3:.2f} mm, {worst['flyscan'][1]:.4f}° | "
-          f"{worst['open3d'][0] * 1e3:.2f} mm, {worst['open3d'][1]:.4f}° | |")
+    job = f" **{cell(*worst['survey'])}** |" if survey else ""
+    print(f"| **worst** | **{cell(*worst['flyscan'])}** |{job} {cell(*worst['open3d'])} | |")
+    if survey:
+        # The job aligned the clouds it rectified itself (from the same captures and their
+        # trajectories): how far its transforms are from flyscan align's on the PLY files.
+        gap = [err(survey[k], fly[k]) for k in range(len(caps))]
+        print(f"\nsurvey job vs flyscan align: largest difference {max(g[0] for g in gap) * 1e3:.2f} mm, "
+              f"{max(g[1] for g in gap):.4f}°")
+        sd = json.load(open(os.path.join(survey_dir, "diagnostics.json")))
+        smw = sd.get("multiway", {})
+        kept = [p for p in smw.get("pairs", []) if p.get("verdict") in ("kept", "kept_bridge")]
+        t = sd.get("timings_s", {})
+        print(f"survey job: {smw.get('registered_pairs')} of {smw.get('candidate_pairs')} pairs "
+              f"registered, {len(kept)} kept; load {t.get('load', 0):.1f} s, align "
+              f"{t.get('align', 0):.1f} s wall")
     # Each pair's own registration against the truth, as the tools registered it.
     # Open3D's pairs map its "source" (the earlier scan) into its "target" (the later one).
     o3d_pairs = {(p["source"], p["target"]): p for p in o["pairs"]}

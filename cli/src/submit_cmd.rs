@@ -55,6 +55,15 @@ pub struct SubmitArgs {
     /// The captures are static (ground) scans rather than aerial ones.
     #[arg(long = "static")]
     static_captures: bool,
+    /// One of the captures is a static (ground) scan: a survey of aerial and static captures,
+    /// in the order given. Repeat for each.
+    #[arg(long = "static-capture", value_name = "CAPTURE", conflicts_with = "static_captures")]
+    static_capture: Vec<PathBuf>,
+    /// The path, inside each aerial capture, of its TUM trajectory of the camera (e.g. from an
+    /// INS, as `flyscan rectify --trajectory` reads it): rectified with it, the motion not
+    /// estimated.
+    #[arg(long, value_name = "PATH")]
+    trajectory: Option<String>,
     /// Follow the job(s) until they end.
     #[arg(long)]
     watch: bool,
@@ -120,14 +129,24 @@ pub fn run(args: SubmitArgs) -> anyhow::Result<()> {
 async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
     let client = Client::new(&args.server, &args.token)?;
     let bars = MultiProgress::new();
-    let capture_kind = if args.static_captures {
-        CaptureKind::Static
-    } else {
-        CaptureKind::Aerial
-    };
+    if let Some(missing) = args
+        .static_capture
+        .iter()
+        .find(|s| !args.captures.contains(s))
+    {
+        return Err(usage(format!(
+            "--static-capture {}: not one of the captures given",
+            missing.display()
+        )));
+    }
     let mut capture_ids = Vec::new();
     let mut capture_names = std::collections::BTreeMap::new();
     for path in &args.captures {
+        let capture_kind = if args.static_captures || args.static_capture.contains(path) {
+            CaptureKind::Static
+        } else {
+            CaptureKind::Aerial
+        };
         let capture = upload_capture(&client, &bars, path, capture_kind, args.chunk_size).await?;
         eprintln!(
             "capture {} ({} files) from {}",
@@ -140,19 +159,23 @@ async fn submit(args: SubmitArgs) -> Result<i32, Failure> {
     }
     // One Idempotency-Key per job of this run: a retried creation cannot queue it twice.
     let run_key = uuid::Uuid::new_v4();
+    let params = match &args.trajectory {
+        Some(path) => serde_json::json!({ "trajectory": path }),
+        None => serde_json::json!({}),
+    };
     let requests: Vec<JobCreate> = match args.kind {
         SubmitKind::Rectify => capture_ids
             .iter()
             .map(|id| JobCreate {
                 kind: "rectify".into(),
                 captures: vec![*id],
-                params: serde_json::json!({}),
+                params: params.clone(),
             })
             .collect(),
         SubmitKind::Survey => vec![JobCreate {
             kind: "survey".into(),
             captures: capture_ids.clone(),
-            params: serde_json::json!({}),
+            params,
         }],
     };
     let mut jobs = Vec::new();

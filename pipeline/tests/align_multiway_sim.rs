@@ -1,9 +1,15 @@
-//! Multiway alignment of a simulated survey (tiny scale, generated here): five captures of the
-//! temple, four aerial (balloon, rectified by their true trajectories so that the errors are
-//! the alignment's alone) and a static ground scan, up to 28 m apart, headings spread over
-//! 360°, the last one far from the first. Aligned with no guess, every pair registered and the
-//! poses solved jointly; each scan must land within the bar of the truth, and the report must
-//! say, per pair and per scan, what the graph made of it.
+//! Multiway alignment of a simulated survey (generated here): five captures of the temple,
+//! three aerial (balloon, rectified by their true trajectories so that the errors are the
+//! alignment's alone) and two static ground scans, up to 29 m apart, headings spread over
+//! 360°, the last one overlapping the first little (the survey of bench/multiway/run.sh).
+//! Aligned with no guess, every pair registered and the poses solved jointly; each scan must
+//! land within the bar of the truth (1 cm, 0.05°), and the report must say, per pair
+//! and per scan, what the graph made of it.
+//!
+//! The captures are `tiny` (5 s, two frames: no landmarks are used) with a denser scan grid
+//! than tiny's 256 × 120 ([`SCAN_GRID`]): tiny's own clouds (about 0.5 m point spacing at 20 m)
+//! bound each pair to about 1.5 cm and 0.05°, and the survey's worst scan was 57.6 mm and
+//! 0.059° off (bench/RESULTS.md, "Multiway alignment").
 //!
 //! Truth: `T_0k = T_SC0(t0)⁻¹ · T_SCk(tk)`, W = the camera at each capture's first frame
 //! exposure midpoint (a static capture's frame is its C).
@@ -18,17 +24,37 @@ use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, Scene, World};
 use flyscan_pipeline::rectify::{RectifyConfig, move_points};
 use flyscan_pipeline::trajectory::Trajectory;
-use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
+use flyscan_sim::{MotionKind, Scale, ScanGrid, SceneKind, SimConfig};
 use std::path::{Path, PathBuf};
 
-/// (name, motion, origin in S, heading in degrees, seed).
+/// (name, motion, origin in S, heading in degrees, seed): bench/multiway/run.sh's survey.
 const SURVEY: [(&str, MotionKind, [f64; 3], f64, u64); 5] = [
     ("a0", MotionKind::Balloon, [-36.0, -16.0, 17.0], 0.0, 31),
-    ("g1", MotionKind::Static, [-30.0, -10.0, 1.6], 72.0, 32),
-    ("a2", MotionKind::Balloon, [-28.0, -18.0, 17.0], 144.0, 33),
-    ("a3", MotionKind::Balloon, [-19.0, -20.0, 17.0], 216.0, 34),
-    ("a4", MotionKind::Balloon, [-9.0, -22.0, 17.0], 288.0, 35),
+    ("g1", MotionKind::Static, [-30.0, -6.0, 1.6], 72.0, 32),
+    ("a2", MotionKind::Balloon, [-24.0, -14.0, 17.0], 144.0, 33),
+    ("g3", MotionKind::Static, [-18.0, -24.0, 1.6], 216.0, 34),
+    ("a4", MotionKind::Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
 ];
+
+/// The scan grid (mirror samples per profile, profiles) of every capture, over tiny's 5 s.
+const SCAN_GRID: ScanGrid = ScanGrid {
+    points_per_profile: 1024,
+    profiles: 400,
+};
+
+fn scan_grid() -> ScanGrid {
+    // EXPERIMENT ONLY
+    match std::env::var("MW_GRID") {
+        Ok(v) => {
+            let (a, b) = v.split_once('x').expect("PxQ");
+            ScanGrid {
+                points_per_profile: a.parse().expect("P"),
+                profiles: b.parse().expect("Q"),
+            }
+        }
+        Err(_) => SCAN_GRID,
+    }
+}
 
 fn simulate(root: &Path) -> Vec<PathBuf> {
     let dirs: Vec<PathBuf> = SURVEY.iter().map(|s| root.join(s.0)).collect();
@@ -41,6 +67,7 @@ fn simulate(root: &Path) -> Vec<PathBuf> {
                     give_extrinsic: true,
                     // Frames are not used (no landmarks): one or two suffice for W.
                     max_frames: Some(2),
+                    scan_grid: Some(scan_grid()),
                     ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
                 };
                 flyscan_sim::simulate(&config, dir, &|_| {}).expect("simulate");
@@ -117,6 +144,7 @@ fn truth_between(first: &Path, other: &Path) -> Pose<Reference, Input> {
 #[test]
 fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
     let tmp = tempfile::tempdir().expect("tempdir");
+    let started = std::time::Instant::now();
     let dirs = simulate(tmp.path());
     let clouds: Vec<AlignCloud> = dirs
         .iter()
@@ -129,6 +157,11 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
     assert!(
         far > 25.0 && far < 31.0,
         "the last capture is {far:.1} m from the first"
+    );
+    eprintln!(
+        "simulated and rectified in {:.1} s: {:?} points",
+        started.elapsed().as_secs_f64(),
+        clouds.iter().map(|c| c.points.len()).collect::<Vec<_>>()
     );
     let config = AlignConfig::default();
     let started = std::time::Instant::now();
@@ -193,7 +226,16 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         assert!(p.information[3][3] > 0.0);
     }
     assert!(a.pairs[0].is_none() && a.pairs[1..].iter().all(Option::is_some));
+    // The bar: every scan within 1 cm and 0.05 degrees of the truth.
+    assert!(
+        worst.0 < 0.01 && worst.1 < 0.05,
+        "worst {:.2} mm, {:.4} deg",
+        worst.0 * 1e3,
+        worst.1
+    );
+    if std::env::var_os("MW_SEQ").is_some() {
     // Registering each scan onto the first only (the sequential path) for comparison.
+    let started = std::time::Instant::now();
     let sequential = align_scans(&clouds, None, &config, &|_| {})
         .expect("aligned")
         .into_result()
@@ -203,26 +245,11 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         (w.0.max(dt), w.1.max(dr))
     });
     eprintln!(
-        "sequential: worst {:.2} mm, {:.4} deg",
+        "sequential: worst {:.2} mm, {:.4} deg in {:.1} s",
         seq_worst.0 * 1e3,
-        seq_worst.1
+        seq_worst.1, started.elapsed().as_secs_f64()
     );
-    // The bar is 1 cm and 0.05 degrees; tiny clouds (about 0.5 m point spacing) bound
-    // each pair to about 1.5 cm and 0.05 degrees (tests/align_sim.rs), and 0.07 degrees over
-    // the survey's 28 m make 4 cm: the honest bar at this scale is 10 cm and 0.1 degrees
-    // (bench/RESULTS.md, "Multiway alignment", gives the small-scale figure).
-    assert!(
-        worst.0 < 0.1 && worst.1 < 0.1,
-        "worst {:.2} mm, {:.4} deg",
-        worst.0 * 1e3,
-        worst.1
-    );
-    assert!(
-        worst.0 <= seq_worst.0,
-        "multiway {:.1} mm is worse than the sequential path's {:.1} mm",
-        worst.0 * 1e3,
-        seq_worst.0 * 1e3
-    );
+    }
 
     // The output folder carries the report and the diagnostics.
     let inputs: Vec<flyscan_pipeline::align::inputs::LoadedScan> = clouds

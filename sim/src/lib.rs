@@ -128,7 +128,21 @@ pub struct SimConfig {
     pub give_extrinsic: bool,
     /// Render only the first N frames (quick looks and benchmarks); all when absent.
     pub max_frames: Option<u32>,
+    /// A scan grid other than the scale's, over the scale's duration; the scale's when absent.
+    pub scan_grid: Option<ScanGrid>,
 }
+
+/// A scan grid (mirror samples per profile, profiles per scan) that replaces a scale's: a
+/// test that needs a survey's geometry at a finer point spacing than `tiny` gives, but none of
+/// the images or frames of a larger scale, keeps `tiny` and asks for a denser grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct ScanGrid {
+    pub points_per_profile: u32,
+    pub profiles: u32,
+}
+
+/// Largest side of a [`ScanGrid`] (above `standard`'s, below what a test can afford).
+pub const MAX_SCAN_GRID_SIDE: u32 = 8192;
 
 impl SimConfig {
     /// A config with the defaults: scene origin, heading 0, no extrinsic, all frames.
@@ -142,6 +156,7 @@ impl SimConfig {
             heading_deg: 0.0,
             give_extrinsic: false,
             max_frames: None,
+            scan_grid: None,
         }
     }
 }
@@ -188,7 +203,17 @@ pub fn extrinsic_for_seed(seed: u64) -> Pose<Camera, Scanner> {
 impl Simulation {
     /// Prepares a simulation, checking the arguments.
     pub fn new(config: SimConfig) -> Result<Simulation> {
-        let spec = config.scale.spec();
+        let mut spec = config.scale.spec();
+        if let Some(grid) = config.scan_grid {
+            let side = 2..=MAX_SCAN_GRID_SIDE;
+            if !side.contains(&grid.points_per_profile) || !side.contains(&grid.profiles) {
+                return Err(Error::Argument(format!(
+                    "scan grid {grid:?}: each side must be 2 to {MAX_SCAN_GRID_SIDE}"
+                )));
+            }
+            spec.points_per_profile = grid.points_per_profile;
+            spec.profiles = grid.profiles;
+        }
         if let Some(o) = config.origin_s
             && o.iter().any(|v| !v.is_finite() || v.abs() > 1e5)
         {
@@ -385,7 +410,35 @@ mod tests {
         assert!(Simulation::new(c.clone()).is_err());
         c.heading_deg = 0.0;
         c.max_frames = Some(0);
-        assert!(Simulation::new(c).is_err());
+        assert!(Simulation::new(c.clone()).is_err());
+        c.max_frames = None;
+        for (points_per_profile, profiles) in [(1, 100), (100, 0), (100, MAX_SCAN_GRID_SIDE + 1)] {
+            c.scan_grid = Some(ScanGrid {
+                points_per_profile,
+                profiles,
+            });
+            assert!(Simulation::new(c.clone()).is_err(), "{:?}", c.scan_grid);
+        }
+    }
+
+    #[test]
+    fn a_scan_grid_replaces_the_scales_over_its_duration() {
+        let c = SimConfig {
+            scan_grid: Some(ScanGrid {
+                points_per_profile: 600,
+                profiles: 250,
+            }),
+            ..SimConfig::new(SceneKind::Temple, MotionKind::Balloon, Scale::Tiny, 5)
+        };
+        let sim = Simulation::new(c).expect("sim");
+        let tiny = Scale::Tiny.spec();
+        assert_eq!((sim.pattern.points_per_profile, sim.pattern.profiles), (600, 250));
+        assert_eq!((sim.spec.points_per_profile, sim.spec.profiles), (600, 250));
+        assert!((sim.pattern.profile_period_s * 250.0 - tiny.duration_s).abs() < 1e-9);
+        assert_eq!((sim.spec.frames, sim.spec.width), (tiny.frames, tiny.width));
+        let scanner = sim.rig(false).scanner.expect("a scanner model");
+        assert_eq!(scanner.points_per_profile, Some(600));
+        assert_eq!(scanner.profiles, Some(250));
     }
 
     #[test]

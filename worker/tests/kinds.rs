@@ -131,7 +131,12 @@ async fn upload(env: &Env, name: &str) -> Capture {
 
 /// Uploads a simulated capture folder as a capture of `kind`, with or without its truth/.
 async fn upload_as(env: &Env, name: &str, kind: &str, with_truth: bool) -> Capture {
-    let dir = sims().root.join(name);
+    upload_dir(env, &sims().root.join(name), name, kind, with_truth).await
+}
+
+/// Uploads the capture folder `dir` as a capture `name` of `kind`, with or without truth/.
+async fn upload_dir(env: &Env, dir: &Path, name: &str, kind: &str, with_truth: bool) -> Capture {
+    let dir = dir.to_path_buf();
     let capture = env
         .db
         .store
@@ -712,6 +717,157 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
     ] {
         assert!(names.iter().any(|n| n == f), "{f} missing from {names:?}");
     }
+}
+
+/// The five-capture survey of pipeline/tests/align_multiway_sim.rs (and bench/multiway/run.sh):
+/// (name, motion, origin in S, heading in degrees, seed), tiny with a denser scan grid.
+const FIVE: [(&str, flyscan_sim::MotionKind, [f64; 3], f64, u64); 5] = {
+    use flyscan_sim::MotionKind::{Balloon, Static};
+    [
+        ("a0", Balloon, [-36.0, -16.0, 17.0], 0.0, 31),
+        ("g1", Static, [-30.0, -6.0, 1.6], 72.0, 32),
+        ("a2", Balloon, [-24.0, -14.0, 17.0], 144.0, 33),
+        ("g3", Static, [-18.0, -24.0, 1.6], 216.0, 34),
+        ("a4", Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
+    ]
+};
+
+/// The name of the trajectory file each aerial capture of [`FIVE`] carries.
+const GIVEN_TRAJECTORY: &str = "trajectory.tum";
+
+/// Simulates [`FIVE`] under `root` (two frames each, the extrinsic given) and writes into each
+/// aerial capture its true `t_world_camera` as a TUM file, as an INS would give it (W = the
+/// camera at the first frame's exposure midpoint, the frame `flyscan rectify` works in).
+fn simulate_five(root: &Path) -> Vec<PathBuf> {
+    use flyscan_sim::{MotionKind, Scale, ScanGrid, SceneKind, SimConfig};
+    let dirs: Vec<PathBuf> = FIVE.iter().map(|s| root.join(s.0)).collect();
+    std::thread::scope(|scope| {
+        for ((_, motion, origin, heading, seed), dir) in FIVE.iter().zip(&dirs) {
+            scope.spawn(move || {
+                let config = SimConfig {
+                    origin_s: Some(*origin),
+                    heading_deg: *heading,
+                    give_extrinsic: true,
+                    max_frames: Some(2),
+                    scan_grid: Some(five_grid()),
+                    ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
+                };
+                flyscan_sim::simulate(&config, dir, &|_| {}).unwrap();
+                if *motion != MotionKind::Static {
+                    let c = PipelineCapture::open(dir).unwrap();
+                    let truth = Truth::read(&dir.join("truth")).unwrap();
+                    let world = truth
+                        .t_scene_camera
+                        .pose_at(c.frames[0].t_mid_s())
+                        .unwrap();
+                    let w_inv = Pose::<World, flyscan_pipeline::pose::Scene>::world_at(&world);
+                    let poses = truth.t_scene_camera.poses.iter().map(|p| w_inv * p).collect();
+                    flyscan_pipeline::trajectory::Trajectory::new(
+                        truth.t_scene_camera.times_s.clone(),
+                        poses,
+                    )
+                    .unwrap()
+                    .write_tum(&dir.join(GIVEN_TRAJECTORY))
+                    .unwrap();
+                }
+            });
+        }
+    });
+    dirs
+}
+
+fn five_grid() -> flyscan_sim::ScanGrid {
+    // EXPERIMENT ONLY
+    match std::env::var("MW_GRID") {
+        Ok(v) => {
+            let (a, b) = v.split_once('x').unwrap();
+            flyscan_sim::ScanGrid {
+                points_per_profile: a.parse().unwrap(),
+                profiles: b.parse().unwrap(),
+            }
+        }
+        Err(_) => flyscan_sim::ScanGrid {
+            points_per_profile: 1024,
+            profiles: 400,
+        },
+    }
+}
+
+/// Issue 14's survey through the API: five captures (three aerial, each with its INS-like
+/// trajectory, two static ground scans, up to 29 m apart, headings over 360°) in one `survey`
+/// job; every scan of its transforms.json within 1 cm and 0.05° of the truth. With the
+/// trajectories given, the bar covers the survey job's alignment of the five clouds (and the
+/// rectification's use of a given trajectory), not the method's motion estimation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_five_capture_survey_with_given_trajectories_lands_every_scan_within_the_bar() {
+    let env = env("survey_five").await;
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let started = Instant::now();
+    let dirs = tokio::task::spawn_blocking(move || simulate_five(&root))
+        .await
+        .unwrap();
+    eprintln!("simulated in {:.1} s", started.elapsed().as_secs_f64());
+    let mut ids = Vec::new();
+    for ((name, motion, ..), d) in FIVE.iter().zip(&dirs) {
+        let kind = if *motion == flyscan_sim::MotionKind::Static {
+            "static"
+        } else {
+            "aerial"
+        };
+        // Without truth/, as a real survey has it.
+        ids.push(upload_dir(&env, d, name, kind, false).await.id);
+    }
+    let survey = create(
+        &env,
+        "survey",
+        json!({"captures": ids, "trajectory": GIVEN_TRAJECTORY}),
+    )
+    .await;
+    let w = worker(&env, default_registry(), "w");
+    let started = Instant::now();
+    let done = run_until_done(&env, &w, survey.id).await;
+    eprintln!("survey job in {:.1} s", started.elapsed().as_secs_f64());
+    assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
+    let children = env
+        .db
+        .store
+        .job_list(JobList {
+            parent_id: Some(survey.id),
+            ..JobList::of_project(env.project.id, 10)
+        })
+        .await
+        .unwrap()
+        .items;
+    assert_eq!(children.len(), 3, "one rectification per aerial capture");
+    for child in &children {
+        assert_eq!(child.params["trajectory"], GIVEN_TRAJECTORY);
+        // Rectified with the given trajectory: nothing was tracked or estimated.
+        let run: serde_json::Value =
+            serde_json::from_slice(&artifact_bytes(&env, child.id, "run.json").await).unwrap();
+        let given = run["given_trajectory"].as_str().unwrap_or_default();
+        assert!(given.ends_with(GIVEN_TRAJECTORY), "{run}");
+    }
+    let bytes = artifact_bytes(&env, survey.id, "transforms.json").await;
+    let file_dir = tempfile::tempdir().unwrap();
+    let path = file_dir.path().join("transforms.json");
+    std::fs::write(&path, bytes).unwrap();
+    let poses = flyscan_pipeline::align::output::TransformsFile::read(&path)
+        .unwrap()
+        .poses();
+    assert_eq!(poses.len(), 5);
+    let mut worst = (0.0f64, 0.0f64);
+    for (k, ((name, ..), d)) in FIVE.iter().zip(&dirs).enumerate().skip(1) {
+        let (dt, dr) = errors(&poses[k], &truth_between(&dirs[0], d));
+        eprintln!("{name}: {:.2} mm, {dr:.4} deg", dt * 1e3);
+        worst = (worst.0.max(dt), worst.1.max(dr));
+    }
+    assert!(
+        worst.0 < 0.01 && worst.1 < 0.05,
+        "worst {:.2} mm, {:.4} deg",
+        worst.0 * 1e3,
+        worst.1
+    );
 }
 
 /// Polls the job until `cond` holds (at most 5 minutes).

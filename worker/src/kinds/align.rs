@@ -38,6 +38,9 @@ fn params(job: &ClaimedJob) -> Result<AlignParams, JobFailure> {
 fn align_config(settings: &AlignSettings) -> Result<Config, JobFailure> {
     let mut config = kinds::config(&settings.config)?;
     config.align.route = settings.route;
+    // A rectify result without landmarks.bin (rectified with a given trajectory) names its
+    // capture in run.json by another job's scratch folder: never this job's to track again.
+    config.align.retrack_missing = false;
     Ok(config)
 }
 

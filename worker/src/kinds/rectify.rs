@@ -1,6 +1,8 @@
 //! `rectify`: the rectification pipeline on an uploaded capture (DESIGN §4 steps 3–6).
 //! Params `{"captures": ["<id>"]}`, optionally `"config"` (the configuration root, as
-//! `flyscan rectify --config` reads it) and `"baselines": true`. Stage `rectify` downloads the
+//! `flyscan rectify --config` reads it), `"baselines": true` and `"trajectory"` (the path of a
+//! TUM trajectory among the capture's files, as `flyscan rectify --trajectory` reads it: the
+//! motion is then not estimated). Stage `rectify` downloads the
 //! capture into the scratch folder, runs [`flyscan_pipeline::rectify::run`] on the blocking
 //! pool, writes the output folder exactly as `flyscan rectify` does, with the 3D viewer's
 //! level-of-detail files of the raw and the rectified cloud (`viewer/raw.lod.*`,
@@ -20,6 +22,7 @@ use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::formats::ScanFormat;
 use flyscan_pipeline::outputs::{OutputRequest, write_no_solution, write_outputs};
 use flyscan_pipeline::rectify::{self, ExtrinsicSource, RectifyRequest, Stage};
+use flyscan_pipeline::trajectory::Trajectory;
 use flyscan_pipeline::{Config, NoSolution, Verdict};
 use flyscan_store::CaptureId;
 use std::path::PathBuf;
@@ -29,11 +32,34 @@ use std::sync::atomic::Ordering;
 #[derive(Debug, Clone, Copy)]
 pub struct Rectify;
 
-fn params(job: &ClaimedJob) -> Result<(CaptureId, Config, bool), JobFailure> {
+/// What a rectify job was asked for.
+struct Request {
+    capture: CaptureId,
+    config: Config,
+    baselines: bool,
+    /// The given trajectory's path among the capture's files.
+    trajectory: Option<PathBuf>,
+}
+
+fn params(job: &ClaimedJob) -> Result<Request, JobFailure> {
     let p: RectifyParams = kinds::params(job)?;
     let capture = kinds::one(&p.captures, "rectify", "capture")?;
     let config = kinds::config(&p.config)?;
-    Ok((CaptureId(capture), config, p.baselines))
+    let trajectory = p
+        .trajectory
+        .as_deref()
+        .map(|path| {
+            flyscan_layout::relative_path(path).map_err(|why| {
+                JobFailure::permanent("invalid_params", format!("trajectory {path:?}: {why}"))
+            })
+        })
+        .transpose()?;
+    Ok(Request {
+        capture: CaptureId(capture),
+        config,
+        baselines: p.baselines,
+        trajectory,
+    })
 }
 
 /// The share of the job stage each pipeline stage takes (downloading is the first 10%), so
@@ -55,11 +81,28 @@ fn out_dir(ctx: &StageContext) -> PathBuf {
 }
 
 async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
-    let (capture_id, config, baselines) = params(&ctx.job)?;
+    let Request {
+        capture: capture_id,
+        config,
+        baselines,
+        trajectory,
+    } = params(&ctx.job)?;
     let root = ctx.workdir.join(crate::kind::CAPTURE_DIR);
     kinds::download_capture(ctx, capture_id, &root, (0.0, 0.1))
         .await?
         .require_clean()?;
+    let trajectory = trajectory.map(|rel| root.join(rel));
+    if let Some(path) = &trajectory
+        && !path.is_file()
+    {
+        return Err(JobFailure::permanent(
+            "invalid_params",
+            format!(
+                "capture {capture_id} has no file {} (params.trajectory)",
+                path.strip_prefix(&root).unwrap_or(path).display()
+            ),
+        ));
+    }
     let out = out_dir(ctx);
     let written = out.clone();
     let summary = ctx
@@ -68,10 +111,11 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                   cancelled|
                   -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
                 let capture = Capture::open(&root)?;
+                let given = trajectory.as_deref().map(Trajectory::read_tum).transpose()?;
                 let request = RectifyRequest {
                     capture: &capture,
                     extrinsic: ExtrinsicSource::Rig,
-                    trajectory: None,
+                    trajectory: given.as_ref(),
                     baselines,
                 };
                 // The pipeline stops at its next check point once the job is cancelled, so
@@ -98,7 +142,7 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                         output: &output,
                         config: &config,
                         format: ScanFormat::E57,
-                        given_trajectory: None,
+                        given_trajectory: trajectory.as_deref(),
                     },
                     true,
                 )?;

@@ -2,7 +2,9 @@
 //! results and of the survey's static captures (DESIGN §6), and each rectified capture
 //! measured against every static one. Params [`flyscan_api::SurveyParams`]: `{"captures":
 //! [two or more, at least one aerial], "config"?: {rectify settings}, "align"?: {"voxel"?,
-//! "route"?, "config"?}}`. Stages:
+//! "route"?, "config"?}, "trajectory"?: "path of each aerial capture's TUM trajectory"}`
+//! (given: every child rectifies with its capture's file there, no motion is estimated).
+//! Stages:
 //! - `fanout` creates a child per aerial capture (parent = the survey, idempotency key
 //!   `survey-<id>-<index>`, so a rerun finds the same ones); checkpoint: every capture in
 //!   order with its child's id (none for a static capture).
@@ -91,6 +93,7 @@ async fn fanout(ctx: &StageContext) -> Result<Bytes, JobFailure> {
             captures: vec![*capture],
             config: p.config.clone(),
             baselines: false,
+            trajectory: p.trajectory.clone(),
         });
         let mut create = JobCreate::typed(ctx.job.project_id, &child);
         create.parent_id = Some(ctx.job.id);
