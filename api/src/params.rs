@@ -521,8 +521,16 @@ mod tests {
         let twice = [Uuid::from_u128(1), Uuid::from_u128(1)];
         err("survey", &twice, json!({}));
         // A given trajectory names a file inside the capture.
-        assert!(ok("rectify", &ids(1), json!({"trajectory": "ins/poses.tum"})));
-        assert!(ok("survey", &ids(2), json!({"trajectory": "trajectory.tum"})));
+        assert!(ok(
+            "rectify",
+            &ids(1),
+            json!({"trajectory": "ins/poses.tum"})
+        ));
+        assert!(ok(
+            "survey",
+            &ids(2),
+            json!({"trajectory": "trajectory.tum"})
+        ));
         for bad in ["../poses.tum", "/tmp/poses.tum", ""] {
             let e = err("rectify", &ids(1), json!({"trajectory": bad}));
             assert_eq!(e[0].path, "params.trajectory", "{bad:?}: {e:?}");

@@ -57,7 +57,11 @@ pub struct SubmitArgs {
     static_captures: bool,
     /// One of the captures is a static (ground) scan: a survey of aerial and static captures,
     /// in the order given. Repeat for each.
-    #[arg(long = "static-capture", value_name = "CAPTURE", conflicts_with = "static_captures")]
+    #[arg(
+        long = "static-capture",
+        value_name = "CAPTURE",
+        conflicts_with = "static_captures"
+    )]
     static_capture: Vec<PathBuf>,
     /// The path, inside each aerial capture, of its TUM trajectory of the camera (e.g. from an
     /// INS, as `flyscan rectify --trajectory` reads it): rectified with it, the motion not

@@ -18,7 +18,7 @@ use flyscan_pipeline::align::output::{
     MULTIWAY_REPORT_FILE, TransformsFile, diagnostics_json, write_alignment,
 };
 use flyscan_pipeline::align::pose_graph::EdgeVerdict;
-use flyscan_pipeline::align::{AlignCloud, AlignConfig, align_multiway, align_scans};
+use flyscan_pipeline::align::{AlignCloud, AlignConfig, align_multiway};
 use flyscan_pipeline::capture::Capture;
 use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, Scene, World};
@@ -36,25 +36,15 @@ const SURVEY: [(&str, MotionKind, [f64; 3], f64, u64); 5] = [
     ("a4", MotionKind::Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
 ];
 
-/// The scan grid (mirror samples per profile, profiles) of every capture, over tiny's 5 s.
+/// The scan grid (mirror samples per profile, profiles) of every capture, over tiny's 5 s:
+/// 0.42° × 0.60° (tiny's is 1.25° × 1.5°, small's 0.31° × 0.45°). Measured on this survey
+/// (bench/RESULTS.md, "Session 14: the survey through the API"): small's grid gives a worst
+/// scan of 4.6 mm and 0.020° but costs twice the CPU; half this grid's density (512 × 200)
+/// registers g3 onto a0 half a turn off and leaves a4 25 mm off.
 const SCAN_GRID: ScanGrid = ScanGrid {
-    points_per_profile: 1024,
-    profiles: 400,
+    points_per_profile: 768,
+    profiles: 300,
 };
-
-fn scan_grid() -> ScanGrid {
-    // EXPERIMENT ONLY
-    match std::env::var("MW_GRID") {
-        Ok(v) => {
-            let (a, b) = v.split_once('x').expect("PxQ");
-            ScanGrid {
-                points_per_profile: a.parse().expect("P"),
-                profiles: b.parse().expect("Q"),
-            }
-        }
-        Err(_) => SCAN_GRID,
-    }
-}
 
 fn simulate(root: &Path) -> Vec<PathBuf> {
     let dirs: Vec<PathBuf> = SURVEY.iter().map(|s| root.join(s.0)).collect();
@@ -67,7 +57,7 @@ fn simulate(root: &Path) -> Vec<PathBuf> {
                     give_extrinsic: true,
                     // Frames are not used (no landmarks): one or two suffice for W.
                     max_frames: Some(2),
-                    scan_grid: Some(scan_grid()),
+                    scan_grid: Some(SCAN_GRID),
                     ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
                 };
                 flyscan_sim::simulate(&config, dir, &|_| {}).expect("simulate");
@@ -233,23 +223,6 @@ fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
         worst.0 * 1e3,
         worst.1
     );
-    if std::env::var_os("MW_SEQ").is_some() {
-    // Registering each scan onto the first only (the sequential path) for comparison.
-    let started = std::time::Instant::now();
-    let sequential = align_scans(&clouds, None, &config, &|_| {})
-        .expect("aligned")
-        .into_result()
-        .expect("a solution");
-    let seq_worst = (1..5).fold((0.0f64, 0.0f64), |w, k| {
-        let (dt, dr) = errors(&sequential.transforms[k], &truth[k]);
-        (w.0.max(dt), w.1.max(dr))
-    });
-    eprintln!(
-        "sequential: worst {:.2} mm, {:.4} deg in {:.1} s",
-        seq_worst.0 * 1e3,
-        seq_worst.1, started.elapsed().as_secs_f64()
-    );
-    }
 
     // The output folder carries the report and the diagnostics.
     let inputs: Vec<flyscan_pipeline::align::inputs::LoadedScan> = clouds

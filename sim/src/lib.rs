@@ -432,7 +432,10 @@ mod tests {
         };
         let sim = Simulation::new(c).expect("sim");
         let tiny = Scale::Tiny.spec();
-        assert_eq!((sim.pattern.points_per_profile, sim.pattern.profiles), (600, 250));
+        assert_eq!(
+            (sim.pattern.points_per_profile, sim.pattern.profiles),
+            (600, 250)
+        );
         assert_eq!((sim.spec.points_per_profile, sim.spec.profiles), (600, 250));
         assert!((sim.pattern.profile_period_s * 250.0 - tiny.duration_s).abs() < 1e-9);
         assert_eq!((sim.spec.frames, sim.spec.width), (tiny.frames, tiny.width));

@@ -4,7 +4,9 @@
 //! same two results agrees; `evaluate` scores a rectification against the capture's truth; a
 //! survey holding a static ground capture aligns it with the rectified one and measures the
 //! rectification against it, and `evaluate` does the same without a truth; a failed child
-//! fails its survey with the child's reason, and cancelling a survey cancels its children.
+//! fails its survey with the child's reason, and cancelling a survey cancels its children;
+//! issue 14's five-capture survey, its aerial captures with their trajectories, lands every
+//! scan within 1 cm and 0.05° of the truth.
 //! Each rectification publishes the 3D viewer's files of its raw and rectified cloud and its
 //! rectified cloud as COPC, the survey and the alignment those of their merged cloud.
 #![allow(clippy::unwrap_used)]
@@ -739,7 +741,7 @@ const GIVEN_TRAJECTORY: &str = "trajectory.tum";
 /// aerial capture its true `t_world_camera` as a TUM file, as an INS would give it (W = the
 /// camera at the first frame's exposure midpoint, the frame `flyscan rectify` works in).
 fn simulate_five(root: &Path) -> Vec<PathBuf> {
-    use flyscan_sim::{MotionKind, Scale, ScanGrid, SceneKind, SimConfig};
+    use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
     let dirs: Vec<PathBuf> = FIVE.iter().map(|s| root.join(s.0)).collect();
     std::thread::scope(|scope| {
         for ((_, motion, origin, heading, seed), dir) in FIVE.iter().zip(&dirs) {
@@ -749,19 +751,21 @@ fn simulate_five(root: &Path) -> Vec<PathBuf> {
                     heading_deg: *heading,
                     give_extrinsic: true,
                     max_frames: Some(2),
-                    scan_grid: Some(five_grid()),
+                    scan_grid: Some(FIVE_GRID),
                     ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
                 };
                 flyscan_sim::simulate(&config, dir, &|_| {}).unwrap();
                 if *motion != MotionKind::Static {
                     let c = PipelineCapture::open(dir).unwrap();
                     let truth = Truth::read(&dir.join("truth")).unwrap();
-                    let world = truth
-                        .t_scene_camera
-                        .pose_at(c.frames[0].t_mid_s())
-                        .unwrap();
+                    let world = truth.t_scene_camera.pose_at(c.frames[0].t_mid_s()).unwrap();
                     let w_inv = Pose::<World, flyscan_pipeline::pose::Scene>::world_at(&world);
-                    let poses = truth.t_scene_camera.poses.iter().map(|p| w_inv * p).collect();
+                    let poses = truth
+                        .t_scene_camera
+                        .poses
+                        .iter()
+                        .map(|p| w_inv * p)
+                        .collect();
                     flyscan_pipeline::trajectory::Trajectory::new(
                         truth.t_scene_camera.times_s.clone(),
                         poses,
@@ -776,22 +780,12 @@ fn simulate_five(root: &Path) -> Vec<PathBuf> {
     dirs
 }
 
-fn five_grid() -> flyscan_sim::ScanGrid {
-    // EXPERIMENT ONLY
-    match std::env::var("MW_GRID") {
-        Ok(v) => {
-            let (a, b) = v.split_once('x').unwrap();
-            flyscan_sim::ScanGrid {
-                points_per_profile: a.parse().unwrap(),
-                profiles: b.parse().unwrap(),
-            }
-        }
-        Err(_) => flyscan_sim::ScanGrid {
-            points_per_profile: 1024,
-            profiles: 400,
-        },
-    }
-}
+/// The scan grid of [`FIVE`]: pipeline/tests/align_multiway_sim.rs's (tiny's is too sparse
+/// for the bar).
+const FIVE_GRID: flyscan_sim::ScanGrid = flyscan_sim::ScanGrid {
+    points_per_profile: 768,
+    profiles: 300,
+};
 
 /// Issue 14's survey through the API: five captures (three aerial, each with its INS-like
 /// trajectory, two static ground scans, up to 29 m apart, headings over 360°) in one `survey`

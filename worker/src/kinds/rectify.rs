@@ -111,7 +111,10 @@ async fn rectify(ctx: &StageContext) -> Result<Bytes, JobFailure> {
                   cancelled|
                   -> Result<Result<serde_json::Value, NoSolution>, JobFailure> {
                 let capture = Capture::open(&root)?;
-                let given = trajectory.as_deref().map(Trajectory::read_tum).transpose()?;
+                let given = trajectory
+                    .as_deref()
+                    .map(Trajectory::read_tum)
+                    .transpose()?;
                 let request = RectifyRequest {
                     capture: &capture,
                     extrinsic: ExtrinsicSource::Rig,
