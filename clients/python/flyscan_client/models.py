@@ -467,11 +467,15 @@ class RectifyParams:
         captures: Filled by the server from the request's `captures`.
         config: Pipeline settings (a `flyscan rectify --config` object); missing keys take
             defaults.
+        trajectory: The path, among the capture's files, of a TUM trajectory of the camera
+            (`t_world_camera`, as `flyscan rectify --trajectory` reads it), e.g. from an INS:
+            the capture is rectified with it and its motion is not estimated.
     """
 
     baselines: Optional[bool] = None
     captures: List[str] = dataclasses.field(default_factory=list)
     config: Optional[Dict[str, Any]] = None
+    trajectory: Optional[str] = None
 
 
 class Role(str, enum.Enum):
@@ -528,11 +532,15 @@ class SurveyParams:
 
     Attributes:
         config: Pipeline settings for every rectification.
+        trajectory: The path, among each aerial capture's files, of its own TUM trajectory of
+            the camera (the `trajectory` of its `rectify` child): every aerial capture is
+            rectified with its file at this path, none has its motion estimated.
     """
 
     align: Optional[AlignSettings] = None
     captures: List[str] = dataclasses.field(default_factory=list)
     config: Optional[Dict[str, Any]] = None
+    trajectory: Optional[str] = None
 
 
 @dataclasses.dataclass
