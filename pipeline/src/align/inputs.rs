@@ -88,23 +88,33 @@ fn load_rectify_output(dir: &Path, config: &Config) -> Result<LoadedScan> {
     let (landmarks, landmark_source) = if lm_path.exists() {
         (Some(read_landmarks(&lm_path)?), LANDMARKS_FILE.to_string())
     } else if config.align.retrack_missing {
-        let capture = Capture::open(&run.capture)?;
-        if capture.frames.len() < 2 {
-            (None, "none: the capture has no frames".to_string())
-        } else {
-            let cal_path = dir.join(CALIBRATION_FILE);
-            let text = std::fs::read_to_string(&cal_path).map_err(|e| Error::io(&cal_path, e))?;
-            let cal: CalibrationRecord = serde_json::from_str(&text)
-                .map_err(|e| Error::invalid(&cal_path, format!("not a calibration record: {e}")))?;
-            let trajectory = Trajectory::read_tum(&dir.join(TRAJECTORY_FILE))?;
-            let lm = landmarks_with_trajectory(
-                &capture,
-                &cal.extrinsic.camera_from_scanner(),
-                &trajectory,
-                &config.track,
-                &config.associate,
-            )?;
-            (Some(lm), "tracked again with trajectory.tum".to_string())
+        // The capture run.json names may be gone (a job's scratch folder, a moved capture):
+        // the landmarks are then missing, not the cloud.
+        match Capture::open(&run.capture) {
+            Err(e) => (
+                None,
+                format!("none: no landmarks.bin, and its capture cannot be tracked again: {e}"),
+            ),
+            Ok(capture) if capture.frames.len() < 2 => {
+                (None, "none: the capture has no frames".to_string())
+            }
+            Ok(capture) => {
+                let cal_path = dir.join(CALIBRATION_FILE);
+                let text =
+                    std::fs::read_to_string(&cal_path).map_err(|e| Error::io(&cal_path, e))?;
+                let cal: CalibrationRecord = serde_json::from_str(&text).map_err(|e| {
+                    Error::invalid(&cal_path, format!("not a calibration record: {e}"))
+                })?;
+                let trajectory = Trajectory::read_tum(&dir.join(TRAJECTORY_FILE))?;
+                let lm = landmarks_with_trajectory(
+                    &capture,
+                    &cal.extrinsic.camera_from_scanner(),
+                    &trajectory,
+                    &config.track,
+                    &config.associate,
+                )?;
+                (Some(lm), "tracked again with trajectory.tum".to_string())
+            }
         }
     } else {
         (None, "none: no landmarks.bin".to_string())
