@@ -78,6 +78,9 @@ pub struct RefineConfig {
     /// other moves, so along that coupled direction every iteration takes the same fraction
     /// of what is left (a tenth, on the simulated captures); a stretched step, the points
     /// following it, is kept when it lowers the cost, and the stretch grows while it does.
+    /// Off by default: it reached lower costs in fewer iterations on some captures, but each
+    /// trial costs a point update and a cost, and overall CPU time rose (bench/RESULTS.md,
+    /// session 14).
     pub overrelaxation_max: f64,
 }
 
@@ -95,7 +98,7 @@ impl Default for RefineConfig {
             point_range_m: 0.005,
             max_observations_per_pair: 100,
             cost_tolerance: 1e-6,
-            overrelaxation_max: 16.0,
+            overrelaxation_max: 1.0,
         }
     }
 }
@@ -1191,6 +1194,39 @@ mod tests {
             v[v.len() / 2]
         };
         (median(&mut rot), median(&mut pos))
+    }
+
+    /// Over-relaxed, the block descent reaches at least as low a cost in fewer iterations,
+    /// and each iteration's trace says how far it moved the output.
+    #[test]
+    fn overrelaxation_converges_in_fewer_iterations() {
+        let (problem, start) = synthetic(0.6);
+        let refine = |overrelaxation_max: f64| {
+            let mut config = MotionConfig::default();
+            config.refine.overrelaxation_max = overrelaxation_max;
+            config.refine.max_iterations = 40;
+            run(&problem, &start, &config, &|_| crate::progress::GO_ON)
+                .expect("refine")
+                .diagnostics
+        };
+        let (plain, stretched) = (refine(1.0), refine(16.0));
+        let last_cost = |d: &RefineDiagnostics| d.trace.last().expect("iterations").cost;
+        eprintln!(
+            "plain: {} iterations, cost {}; over-relaxed: {} iterations, cost {}",
+            plain.iterations,
+            last_cost(&plain),
+            stretched.iterations,
+            last_cost(&stretched)
+        );
+        assert_eq!(plain.trace.len(), plain.iterations);
+        assert!(stretched.iterations < plain.iterations);
+        assert!(last_cost(&stretched) <= last_cost(&plain) * (1.0 + 1e-6));
+        assert!(
+            stretched
+                .trace
+                .iter()
+                .all(|t| t.largest_point_move_mm.is_finite() && t.largest_frame_move_mm >= 0.0)
+        );
     }
 
     /// The parallel linearisation (chunks per thread, summed in order) agrees with its
