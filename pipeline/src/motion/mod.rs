@@ -597,12 +597,6 @@ impl MotionConfig {
                 f.cost_tolerance
             )));
         }
-        if !(f.overrelaxation_max >= 1.0 && f.overrelaxation_max.is_finite()) {
-            return Err(r.fail(format!(
-                "refine.overrelaxation_max must be at least 1, got {}",
-                f.overrelaxation_max
-            )));
-        }
         Ok(())
     }
 }

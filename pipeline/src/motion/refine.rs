@@ -73,15 +73,6 @@ pub struct RefineConfig {
     /// (Ceres' default function tolerance); each iteration at the standard scale factors a
     /// matrix of thousands of unknowns, and steps below this move points by micrometres.
     pub cost_tolerance: f64,
-    /// Largest factor by which an iteration's trajectory step is stretched (1 = never). The
-    /// block descent moves a pose and the points tied to it in turn, each held while the
-    /// other moves, so along that coupled direction every iteration takes the same fraction
-    /// of what is left (a tenth, on the simulated captures); a stretched step, the points
-    /// following it, is kept when it lowers the cost, and the stretch grows while it does.
-    /// Off by default: it reached lower costs in fewer iterations on some captures, but each
-    /// trial costs a point update and a cost, and overall CPU time rose (bench/RESULTS.md,
-    /// session 14).
-    pub overrelaxation_max: f64,
 }
 
 impl Default for RefineConfig {
@@ -98,7 +89,6 @@ impl Default for RefineConfig {
             point_range_m: 0.005,
             max_observations_per_pair: 100,
             cost_tolerance: 1e-6,
-            overrelaxation_max: 1.0,
         }
     }
 }
@@ -115,27 +105,6 @@ pub struct RefineDiagnostics {
     pub rms_initial_px: f64,
     pub rms_final_px: f64,
     pub converged: bool,
-    /// Per iteration: the cost, and how far it moved the output.
-    pub trace: Vec<RefineIteration>,
-}
-
-/// One iteration of the refinement (a point update and a trajectory step), in the output's
-/// terms: how far it moved the rectified points, so a step can be judged against the
-/// accuracy rather than the cost's units.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct RefineIteration {
-    /// 0 before the inliers are selected again, 1 after.
-    pub pass: u32,
-    /// The cost after the iteration.
-    pub cost: f64,
-    /// Its decrease over the iteration, as a fraction of the cost before it.
-    pub cost_decrease: f64,
-    /// The largest displacement of any pair's scan point in W (the rectified cloud's
-    /// points move so), millimetres.
-    pub largest_point_move_mm: f64,
-    /// The largest change of any frame's pose in W: its position (mm) and its rotation (deg).
-    pub largest_frame_move_mm: f64,
-    pub largest_frame_turn_deg: f64,
 }
 
 pub(crate) struct RefineResult {
@@ -340,10 +309,6 @@ struct PairPoint {
 /// Consecutive residuals of one pair, as (pair, range in the residual list).
 type Groups = Vec<(usize, Range<usize>)>;
 
-/// Factor by which a kept over-relaxed step's stretch grows, and the stretch tried after one
-/// was not kept ([`RefineConfig::overrelaxation_max`]).
-const OMEGA_GROWTH: f64 = 1.5;
-
 /// The damping schedule of the trajectory's LM steps.
 const DAMPING: Damping = Damping {
     initial: 1e-4,
@@ -382,47 +347,19 @@ pub(crate) fn run(
     let mut current = refinement.cost(&spline);
     let mut iterations = 0;
     let mut converged = false;
-    let mut trace = Vec::new();
     for pass in 0..2 {
         let limit = rc.max_iterations * (pass + 1);
-        let mut omega = OMEGA_GROWTH;
         while iterations < limit {
             iterations += 1;
             let before = current;
             // Block-coordinate descent: the points with the trajectory held, then one LM step
             // of the trajectory with the points held.
-            let previous = spline.clone();
             refinement.update_points(&spline);
             current = refinement.cost(&spline);
             let step = lm.step(&refinement, &mut spline, &mut current);
-            if step.is_some() && rc.overrelaxation_max > 1.0 {
-                // The descent's slow mode (a pose and the points it carries moving together)
-                // advances by a nearly constant fraction per iteration along a nearly
-                // constant direction: try the step stretched, with the points following, and
-                // keep it when the cost is lower (adaptive over-relaxation).
-                let held = refinement.points.clone();
-                let trial = spline.add(&((omega - 1.0) * spline.difference(&previous)));
-                refinement.update_points(&trial);
-                let c = refinement.cost(&trial);
-                if c.is_finite() && c < current {
-                    spline = trial;
-                    current = c;
-                    omega = (omega * OMEGA_GROWTH).min(rc.overrelaxation_max);
-                } else {
-                    refinement.points = held;
-                    omega = OMEGA_GROWTH;
-                }
-            }
             check(progress(
                 (iterations as f64 / (2 * rc.max_iterations) as f64).min(1.0),
             ))?;
-            let moved = refinement.movement(&previous, &spline);
-            trace.push(RefineIteration {
-                pass: pass as u32,
-                cost: current,
-                cost_decrease: (before - current) / before,
-                ..moved
-            });
             converged = step.is_none() || stop.cost_converged(before, current);
             if converged {
                 break;
@@ -454,7 +391,6 @@ pub(crate) fn run(
             rms_initial_px,
             rms_final_px,
             converged,
-            trace,
         },
         per_frame_rms_px,
     })
@@ -565,38 +501,6 @@ impl<'a> Refinement<'a> {
             }
         }
         res
-    }
-
-    /// How far going from trajectory `a` to `b` moves the output: each as re-based on its
-    /// pose at the first frame (W), the largest displacement of a pair's scan point and the
-    /// largest change of a frame's pose. Maxima, so the same whatever the thread count.
-    fn movement(&self, a: &PoseSpline, b: &PoseSpline) -> RefineIteration {
-        let problem = self.problem;
-        let w_time = problem.times[0];
-        let (base_a, base_b) = (a.pose(w_time).inverse(), b.pose(w_time).inverse());
-        let point_m = problem
-            .anchors
-            .par_iter()
-            .map(|an| {
-                let pa = base_a * a.pose(an.time_s) * nalgebra::Point3::from(an.point);
-                let pb = base_b * b.pose(an.time_s) * nalgebra::Point3::from(an.point);
-                (pa - pb).norm()
-            })
-            .reduce(|| 0.0, f64::max);
-        let (frame_m, frame_rad) = problem
-            .times
-            .par_iter()
-            .map(|&t| {
-                let d = (base_a * a.pose(t)).inverse() * (base_b * b.pose(t));
-                (d.translation.vector.norm(), d.rotation.angle())
-            })
-            .reduce(|| (0.0, 0.0), |x, y| (x.0.max(y.0), x.1.max(y.1)));
-        RefineIteration {
-            largest_point_move_mm: 1e3 * point_m,
-            largest_frame_move_mm: 1e3 * frame_m,
-            largest_frame_turn_deg: frame_rad.to_degrees(),
-            ..RefineIteration::default()
-        }
     }
 
     /// Pair `ai`'s point at its scan point, with the prior of its lateral and range errors.
@@ -1194,39 +1098,6 @@ mod tests {
             v[v.len() / 2]
         };
         (median(&mut rot), median(&mut pos))
-    }
-
-    /// Over-relaxed, the block descent reaches at least as low a cost in fewer iterations,
-    /// and each iteration's trace says how far it moved the output.
-    #[test]
-    fn overrelaxation_converges_in_fewer_iterations() {
-        let (problem, start) = synthetic(0.6);
-        let refine = |overrelaxation_max: f64| {
-            let mut config = MotionConfig::default();
-            config.refine.overrelaxation_max = overrelaxation_max;
-            config.refine.max_iterations = 40;
-            run(&problem, &start, &config, &|_| crate::progress::GO_ON)
-                .expect("refine")
-                .diagnostics
-        };
-        let (plain, stretched) = (refine(1.0), refine(16.0));
-        let last_cost = |d: &RefineDiagnostics| d.trace.last().expect("iterations").cost;
-        eprintln!(
-            "plain: {} iterations, cost {}; over-relaxed: {} iterations, cost {}",
-            plain.iterations,
-            last_cost(&plain),
-            stretched.iterations,
-            last_cost(&stretched)
-        );
-        assert_eq!(plain.trace.len(), plain.iterations);
-        assert!(stretched.iterations < plain.iterations);
-        assert!(last_cost(&stretched) <= last_cost(&plain) * (1.0 + 1e-6));
-        assert!(
-            stretched
-                .trace
-                .iter()
-                .all(|t| t.largest_point_move_mm.is_finite() && t.largest_frame_move_mm >= 0.0)
-        );
     }
 
     /// The parallel linearisation (chunks per thread, summed in order) agrees with its

@@ -149,17 +149,6 @@ impl PoseSpline {
         spline
     }
 
-    /// The coefficients' difference `self − other`, as an increment for [`PoseSpline::add`].
-    pub(crate) fn difference(&self, other: &PoseSpline) -> DVector<f64> {
-        DVector::from_iterator(
-            6 * self.coeffs.len(),
-            self.coeffs
-                .iter()
-                .zip(&other.coeffs)
-                .flat_map(|(a, b)| (a - b).iter().copied().collect::<Vec<_>>()),
-        )
-    }
-
     /// Adds a coefficient increment.
     pub(crate) fn add(&self, delta: &DVector<f64>) -> PoseSpline {
         let mut out = self.clone();
