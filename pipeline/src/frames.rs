@@ -159,24 +159,13 @@ pub fn read_panorama_luma(path: &Path) -> Result<image::GrayImage> {
 /// A JPEG decoded straight to its luma plane: skips the chroma upsampling and the colour
 /// conversion (and back to grey) that a decode to RGB would do on every tracked frame.
 fn decode_jpeg_luma(path: &Path, bytes: &[u8]) -> Result<image::GrayImage> {
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    let (w, h, pixels) = decode_jpeg_to(path, bytes, ColorSpace::Luma)?;
-    image::GrayImage::from_raw(w, h, pixels)
-        .ok_or_else(|| Error::invalid(path, "image does not decode: fewer pixels than its size"))
-}
-
-/// A JPEG decoded by zune-jpeg to `colorspace` (lenient, as `image` decodes): width, height
-/// and the interleaved bytes.
-fn decode_jpeg_to(
-    path: &Path,
-    bytes: &[u8],
-    colorspace: zune_jpeg::zune_core::colorspace::ColorSpace,
-) -> Result<(u32, u32, Vec<u8>)> {
-    use zune_jpeg::zune_core::{bytestream::ZCursor, options::DecoderOptions};
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
     let bad =
         |e: &dyn std::fmt::Display| Error::invalid(path, format!("image does not decode: {e}"));
     let options = DecoderOptions::default()
-        .jpeg_set_out_colorspace(colorspace)
+        .jpeg_set_out_colorspace(ColorSpace::Luma)
         .set_strict_mode(false);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
     let pixels = decoder.decode().map_err(|e| bad(&e))?;
@@ -187,147 +176,7 @@ fn decode_jpeg_to(
         u32::try_from(w).map_err(|e| bad(&e))?,
         u32::try_from(h).map_err(|e| bad(&e))?,
     );
-    let channels = colorspace.num_components();
-    if pixels.len() < w as usize * h as usize * channels {
-        return Err(bad(&"fewer pixels than its size"));
-    }
-    Ok((w, h, pixels))
-}
-
-/// A panorama decoded once for both of its readers: the luma plane tracking follows, and the
-/// colour that colouring reads at a few thousand pixels, kept in the decoder's own form so
-/// that only those pixels are ever converted to RGB.
-#[derive(Debug, Clone)]
-pub struct Panorama {
-    /// Exactly what [`read_panorama_luma`] gives for the same file.
-    pub luma: image::GrayImage,
-    colour: PanoramaColour,
-}
-
-/// The colour of a [`Panorama`], per pixel as [`read_panorama_rgb`] would give it.
-#[derive(Debug, Clone)]
-enum PanoramaColour {
-    /// A YCbCr JPEG: the decoder's upsampled, interleaved Y Cb Cr bytes.
-    YCbCr(Vec<u8>),
-    /// A greyscale JPEG: its colour is its luma, repeated.
-    Grey,
-    /// Any other image: decoded to RGB.
-    Rgb(image::RgbImage),
-}
-
-impl Panorama {
-    /// A panorama from an image decoded elsewhere: luma and RGB as `image` converts them.
-    pub fn from_image(img: image::DynamicImage) -> Panorama {
-        Panorama {
-            luma: img.to_luma8(),
-            colour: PanoramaColour::Rgb(img.into_rgb8()),
-        }
-    }
-
-    /// Width in pixels.
-    pub fn width(&self) -> u32 {
-        self.luma.width()
-    }
-
-    /// Height in pixels.
-    pub fn height(&self) -> u32 {
-        self.luma.height()
-    }
-
-    /// The RGB colour of pixel (i, j), the same bytes [`read_panorama_rgb`] gives there.
-    /// Panics outside the image, like `image`'s own pixel access.
-    pub fn rgb(&self, i: u32, j: u32) -> [u8; 3] {
-        match &self.colour {
-            PanoramaColour::YCbCr(ycc) => {
-                let at = 3 * (j as usize * self.luma.width() as usize + i as usize);
-                ycbcr_to_rgb(ycc[at], ycc[at + 1], ycc[at + 2])
-            }
-            PanoramaColour::Grey => {
-                let y = self.luma.get_pixel(i, j).0[0];
-                [y, y, y]
-            }
-            PanoramaColour::Rgb(rgb) => rgb.get_pixel(i, j).0,
-        }
-    }
-}
-
-/// Decodes a panorama once for tracking and colouring, and checks that it is 2:1: a YCbCr
-/// JPEG is decoded to YCbCr (its Y plane is the luma decode's output, its colour converted
-/// later only where it is read), a greyscale JPEG to luma, any other image through `image`.
-/// A JPEG in another colour space (RGB, CMYK) is decoded twice, as the two readers would.
-pub fn read_panorama(path: &Path) -> Result<Panorama> {
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let panorama = if bytes.starts_with(&[0xFF, 0xD8]) {
-        match jpeg_input_colorspace(path, &bytes)? {
-            ColorSpace::YCbCr => decode_jpeg_ycbcr(path, &bytes)?,
-            ColorSpace::Luma => Panorama {
-                luma: decode_jpeg_luma(path, &bytes)?,
-                colour: PanoramaColour::Grey,
-            },
-            _ => Panorama {
-                luma: decode_jpeg_luma(path, &bytes)?,
-                colour: PanoramaColour::Rgb(read_image(path)?.into_rgb8()),
-            },
-        }
-    } else {
-        Panorama::from_image(
-            image::load_from_memory(&bytes)
-                .map_err(|e| Error::invalid(path, format!("image does not decode: {e}")))?,
-        )
-    };
-    check_panorama_shape(path, panorama.width(), panorama.height())?;
-    Ok(panorama)
-}
-
-/// The colour space a JPEG's headers declare.
-fn jpeg_input_colorspace(
-    path: &Path,
-    bytes: &[u8],
-) -> Result<zune_jpeg::zune_core::colorspace::ColorSpace> {
-    use zune_jpeg::zune_core::{bytestream::ZCursor, options::DecoderOptions};
-    let options = DecoderOptions::default().set_strict_mode(false);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
-    decoder
-        .decode_headers()
-        .map_err(|e| Error::invalid(path, format!("image does not decode: {e}")))?;
-    decoder
-        .input_colorspace()
-        .ok_or_else(|| Error::invalid(path, "image does not decode: no frame header"))
-}
-
-/// A YCbCr JPEG decoded to its (upsampled) YCbCr bytes, with the Y plane split out.
-fn decode_jpeg_ycbcr(path: &Path, bytes: &[u8]) -> Result<Panorama> {
-    use zune_jpeg::zune_core::colorspace::ColorSpace;
-    let (w, h, ycc) = decode_jpeg_to(path, bytes, ColorSpace::YCbCr)?;
-    let luma: Vec<u8> = ycc.chunks_exact(3).map(|p| p[0]).collect();
-    let luma = image::GrayImage::from_raw(w, h, luma)
-        .ok_or_else(|| Error::invalid(path, "image does not decode: fewer pixels than its size"))?;
-    Ok(Panorama {
-        luma,
-        colour: PanoramaColour::YCbCr(ycc),
-    })
-}
-
-/// JFIF's full-range BT.601 YCbCr to RGB in 14-bit fixed point, rounded as the JPEG decoder
-/// (zune-jpeg) rounds its RGB output, so a pixel converted here has the bytes a decode to
-/// RGB gives (checked by the tests against `image`'s decode).
-fn ycbcr_to_rgb(y: u8, cb: u8, cr: u8) -> [u8; 3] {
-    const SHIFT: i32 = 14;
-    const HALF_MINUS: i32 = (1 << (SHIFT - 1)) - 1;
-    // 1.402, 0.714136, 0.344136 and 1.772 in units of 2^-14.
-    const CR_TO_R: i32 = 22970;
-    const CR_TO_G: i32 = -11700;
-    const CB_TO_G: i32 = -5638;
-    const CB_TO_B: i32 = 29032;
-    let y0 = (i32::from(y) << SHIFT) + HALF_MINUS;
-    let (cb, cr) = (i32::from(cb) - 128, i32::from(cr) - 128);
-    let channel = |v: i32| (v >> SHIFT).clamp(0, 255) as u8;
-    [
-        channel(y0 + cr * CR_TO_R),
-        channel(y0 + cr * CR_TO_G + cb * CB_TO_G),
-        channel(y0 + cb * CB_TO_B),
-    ]
+    image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| bad(&"fewer pixels than its size"))
 }
 
 /// Decodes a colour panorama and checks that it is 2:1.
@@ -403,71 +252,6 @@ mod tests {
         )
         .expect("ok");
         assert_eq!(e[0].exposure_s, 0.01);
-    }
-
-    /// A textured test picture: smooth gradients and sharp edges in every channel.
-    fn picture(w: u32, h: u32) -> image::RgbImage {
-        image::RgbImage::from_fn(w, h, |i, j| {
-            let edge = if (i / 5 + j / 3) % 2 == 0 { 90 } else { 0 };
-            image::Rgb([
-                ((i * 255) / w) as u8 ^ edge,
-                ((j * 255) / h) as u8,
-                ((i * 37 + j * 91) % 256) as u8,
-            ])
-        })
-    }
-
-    /// The one-decode panorama against the two decodes it replaces, pixel by pixel.
-    fn assert_same_as_two_decodes(path: &Path) {
-        let panorama = read_panorama(path).expect("one decode");
-        let luma = read_panorama_luma(path).expect("luma decode");
-        let rgb = read_panorama_rgb(path).expect("rgb decode");
-        assert_eq!(panorama.luma, luma, "{}", path.display());
-        assert_eq!((panorama.width(), panorama.height()), rgb.dimensions());
-        let mut differ = 0;
-        for (i, j, px) in rgb.enumerate_pixels() {
-            differ += usize::from(panorama.rgb(i, j) != px.0);
-        }
-        assert_eq!(differ, 0, "{}: pixels whose colour differs", path.display());
-    }
-
-    #[test]
-    fn one_decode_gives_the_luma_and_the_colours_of_two() {
-        let dir = tempfile::tempdir().expect("tempdir");
-        // 90 = the simulator's 4:4:4, 75 = its 4:2:0; width not a multiple of 16 either way.
-        for (w, quality) in [(200, 90), (200, 75), (96, 60)] {
-            let img = picture(w, w / 2);
-            let bytes = flyscan_sim::camera::encode_jpeg(&img, quality).expect("encode");
-            let path = dir.path().join(format!("sim-{w}-{quality}.jpg"));
-            std::fs::write(&path, bytes).expect("write");
-            assert_same_as_two_decodes(&path);
-        }
-        // image's own encoder (4:2:2), in colour and in grey.
-        let img = picture(120, 60);
-        let path = dir.path().join("image.jpg");
-        img.save(&path).expect("save");
-        assert_same_as_two_decodes(&path);
-        let path = dir.path().join("grey.jpg");
-        image::DynamicImage::ImageRgb8(img.clone())
-            .into_luma8()
-            .save(&path)
-            .expect("save");
-        assert_same_as_two_decodes(&path);
-        let path = dir.path().join("lossless.png");
-        img.save(&path).expect("save");
-        assert_same_as_two_decodes(&path);
-        // Not 2:1, and not an image.
-        let path = dir.path().join("square.jpg");
-        picture(64, 64).save(&path).expect("save");
-        assert!(
-            read_panorama(&path)
-                .unwrap_err()
-                .to_string()
-                .contains("2:1")
-        );
-        let path = dir.path().join("junk.jpg");
-        std::fs::write(&path, [0xFF, 0xD8, 0xFF, 0x00, 1, 2, 3]).expect("write");
-        assert!(read_panorama(&path).is_err());
     }
 
     #[test]

@@ -12,7 +12,6 @@
 //! refinement iteration and between steps, and the run then ends with [`Error::Cancelled`].
 
 mod checks;
-pub mod colour;
 pub mod points;
 
 pub use checks::{SCANNER_ONLY_SOURCE, check_estimable, check_rectifiable, rig_extrinsic};
@@ -24,7 +23,7 @@ use crate::calibrate::{CalibrateConfig, CalibrationDiagnostics, calibrate};
 use crate::capture::Capture;
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::frames::{read_panorama, read_panorama_luma, read_panorama_rgb};
+use crate::frames::{read_panorama_luma, read_panorama_rgb};
 use crate::motion::{MotionEstimate, estimate_motion};
 use crate::pose::{Camera, Pose, Scanner};
 use crate::progress::{Flow, check};
@@ -33,7 +32,6 @@ use crate::scan::Scan;
 use crate::track::{TrackSet, track_panoramas};
 use crate::trajectory::Trajectory;
 use crate::verdict::{NoSolution, NoSolutionReason, Verdict, solved};
-use colour::{ColourKeeper, KeptColours, colorize_kept};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -172,30 +170,12 @@ pub fn run(
     )?);
     let extrinsic = extrinsic.camera_from_scanner();
 
-    let mut kept: Option<KeptColours> = None;
     let (trajectory, dense, estimation) = match request.trajectory {
         Some(given) => given_trajectory(given)?,
         None => {
-            // Colouring reads its pixels from tracking's decode when the scan will be coloured.
-            let keeper = config
-                .rectify
-                .colour_from_tracking
-                .then(|| {
-                    ColourKeeper::new(
-                        &capture.scan,
-                        &capture.frames,
-                        &extrinsic,
-                        config.rectify.colour_margin_deg_per_s,
-                    )
-                })
-                .flatten();
-            let tracks = solved!(timed(&mut timings.track_s, || track_keeping(
-                capture,
-                config,
-                progress,
-                keeper.as_ref()
+            let tracks = solved!(timed(&mut timings.track_s, || track(
+                capture, config, progress
             ))?);
-            kept = keeper.map(ColourKeeper::into_kept);
             let associations = timed(&mut timings.associate_s, || {
                 associate_tracks(capture, &tracks, &extrinsic, config, progress)
             })?;
@@ -225,15 +205,8 @@ pub fn run(
         Ok(moved)
     })?;
     if !capture.frames.is_empty() {
-        timed(&mut timings.colour_s, || {
-            colour(
-                capture,
-                &mut rectified,
-                &dense,
-                kept.take(),
-                &mut diagnostics,
-                progress,
-            )
+        diagnostics.coloured = timed(&mut timings.colour_s, || {
+            colour(capture, &mut rectified, &dense, progress)
         })?;
     }
     let baselines = match (&estimation, request.baselines) {
@@ -322,30 +295,11 @@ pub fn track(
     config: &Config,
     progress: Progress<'_>,
 ) -> Result<Verdict<TrackSet>> {
-    track_keeping(capture, config, progress, None)
-}
-
-/// [`track`], handing each decoded frame to `keeper` (when given) before its luma is tracked,
-/// so that colouring needs no second decode.
-fn track_keeping(
-    capture: &Capture,
-    config: &Config,
-    progress: Progress<'_>,
-    keeper: Option<&ColourKeeper<'_>>,
-) -> Result<Verdict<TrackSet>> {
     let frames = &capture.frames;
     let stop = StopLatch::default();
     let load = |k: usize| -> Result<_> {
         stop.check()?;
-        let path = capture.frame_path(&frames[k]);
-        match keeper {
-            None => read_panorama_luma(&path),
-            Some(keeper) => {
-                let panorama = read_panorama(&path)?;
-                keeper.keep(k, &panorama);
-                Ok(panorama.luma)
-            }
-        }
+        read_panorama_luma(&capture.frame_path(&frames[k]))
     };
     let tracks = track_panoramas(frames.len(), &load, &config.track, &|f| {
         stop.hear(progress(Stage::Track, f))
@@ -399,44 +353,23 @@ pub fn track_and_associate(
     Ok(Verdict::Solved((tracks, associations)))
 }
 
-/// Every point coloured from the frame of its time, from the pixels tracking kept when it
-/// kept them (frames decoded again where a point fell outside), else from every frame decoded
-/// again; the counts go to `diagnostics`. A stop asked by `progress` ends the colouring at the
-/// next frame it loads, or at its end.
+/// Every point coloured from the frame of its time. A stop asked by `progress` ends the
+/// colouring at the next frame it loads.
 fn colour(
     capture: &Capture,
     rectified: &mut Scan,
     t_world_camera: &Trajectory,
-    kept: Option<KeptColours>,
-    diagnostics: &mut RectifyDiagnostics,
     progress: Progress<'_>,
-) -> Result<()> {
+) -> Result<usize> {
     let frames = &capture.frames;
     let stop = StopLatch::default();
     let load = |k: usize| -> Result<_> {
         stop.check()?;
         read_panorama_rgb(&capture.frame_path(&frames[k]))
     };
-    let hear = |f: f64| stop.hear(progress(Stage::Colour, f));
-    match kept {
-        Some(kept) => {
-            diagnostics.colour_kept_bytes = kept.bytes();
-            let done = colorize_kept(rectified, frames, t_world_camera, &kept, &load, &hear)?;
-            diagnostics.coloured = done.coloured;
-            diagnostics.coloured_from_tracking = done.from_tracking;
-            diagnostics.colour_misses = done.misses;
-            diagnostics.colour_frames_decoded = done.frames_redecoded;
-        }
-        None => {
-            if let Some(times) = &rectified.time_s {
-                let bounds = points::frame_bounds(times, frames);
-                diagnostics.colour_frames_decoded =
-                    bounds.windows(2).filter(|b| b[0] < b[1]).count();
-            }
-            diagnostics.coloured = colorize(rectified, frames, t_world_camera, &load, &hear)?;
-        }
-    }
-    stop.check()
+    colorize(rectified, frames, t_world_camera, &load, &|f| {
+        stop.hear(progress(Stage::Colour, f))
+    })
 }
 
 /// Remembers a stop asked through a progress report, for a step whose frame loader is its

@@ -4,7 +4,7 @@
 use crate::error::{Error, Result};
 use crate::frames::FrameInfo;
 use crate::geometry::equirect_project;
-use crate::pose::{Camera, Pose, Scanner, World};
+use crate::pose::{Camera, Pose, Scanner};
 use crate::scan::Scan;
 use crate::trajectory::Trajectory;
 use nalgebra::{Isometry3, Point3};
@@ -18,33 +18,18 @@ use serde::{Deserialize, Serialize};
 pub struct RectifyConfig {
     /// Seconds beyond the first/last pose a point may be clamped to the end pose.
     pub max_clamp_s: f64,
-    /// Colour the points from the pixels kept at tracking's decode (one decode per frame)
-    /// rather than decoding every frame again; the colours are the same either way
-    /// ([`super::colour`]).
-    pub colour_from_tracking: bool,
-    /// The fastest a scene point is expected to cross the view, degrees per second, between
-    /// its scan time and its frame's exposure midpoint: the pixels kept around a point's
-    /// predicted position reach 1 px plus this angle times that interval (wider along u
-    /// toward the poles). A point that lands outside costs its frame a second decode.
-    pub colour_margin_deg_per_s: f64,
 }
 
 impl Default for RectifyConfig {
     fn default() -> Self {
-        RectifyConfig {
-            max_clamp_s: 0.1,
-            colour_from_tracking: true,
-            colour_margin_deg_per_s: 40.0,
-        }
+        RectifyConfig { max_clamp_s: 0.1 }
     }
 }
 
 impl RectifyConfig {
-    /// Checks the settings.
+    /// Checks the setting.
     pub fn validate(&self) -> Result<()> {
-        let rules = crate::config::Rules::new("rectify");
-        rules.non_negative("max_clamp_s", self.max_clamp_s)?;
-        rules.non_negative("colour_margin_deg_per_s", self.colour_margin_deg_per_s)
+        crate::config::Rules::new("rectify").non_negative("max_clamp_s", self.max_clamp_s)
     }
 }
 
@@ -59,20 +44,6 @@ pub struct RectifyDiagnostics {
     pub clamped_to_end_pose: usize,
     /// Points that received a colour from a frame.
     pub coloured: usize,
-    /// Of those, the points coloured from the pixels kept at tracking's decode.
-    #[serde(default)]
-    pub coloured_from_tracking: usize,
-    /// Points that fell outside the pixels kept for their frame (each such frame was decoded
-    /// again and coloured wholly from that decode).
-    #[serde(default)]
-    pub colour_misses: usize,
-    /// Frames decoded for colouring: every frame with points when colouring does not read
-    /// tracking's decode, else only those decoded a second time because of a miss.
-    #[serde(default)]
-    pub colour_frames_decoded: usize,
-    /// Bytes of colour kept from tracking's decode, all frames together.
-    #[serde(default)]
-    pub colour_kept_bytes: usize,
 }
 
 /// Moves every point of a raw scan (in L, with per-point time) into W. Attributes travel with
@@ -163,15 +134,26 @@ pub fn colorize(
     progress: &(dyn Fn(f64) + Sync),
 ) -> Result<usize> {
     let Some(times) = scan_w.time_s.as_ref() else {
-        return Err(no_time_to_colour());
+        return Err(Error::input(
+            "scan",
+            "the scan has no per-point time: it cannot be coloured",
+        ));
     };
     if frames.is_empty() {
         return Ok(0);
     }
     let mids: Vec<f64> = frames.iter().map(FrameInfo::t_mid_s).collect();
-    let bounds = frame_bounds(times, frames);
+    // Points are grouped by their nearest frame; the scan is sorted by time, so each group is a
+    // contiguous range found by the midpoints between consecutive frame times.
+    let mut bounds = Vec::with_capacity(frames.len() + 1);
+    bounds.push(0usize);
+    for k in 1..frames.len() {
+        let split = 0.5 * (mids[k - 1] + mids[k]);
+        bounds.push(times.partition_point(|&t| t < split));
+    }
+    bounds.push(times.len());
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let colours: Vec<Result<FrameColours>> = (0..frames.len())
+    let colours: Vec<Result<Vec<Option<[u8; 3]>>>> = (0..frames.len())
         .into_par_iter()
         .map(|k| {
             let range = bounds[k]..bounds[k + 1];
@@ -182,75 +164,28 @@ pub fn colorize(
                 return Ok(vec![None; range.len()]);
             };
             let img = load_rgb(k)?;
-            let out = frame_pixels(&scan_w.points[range], &pose, img.width(), img.height())
-                .into_iter()
-                .map(|px| px.map(|(i, j)| img.get_pixel(i, j).0))
+            let (w, h) = (f64::from(img.width()), f64::from(img.height()));
+            let inv = pose.inverse();
+            let out = scan_w.points[range]
+                .iter()
+                .map(|p| {
+                    let c = inv * Point3::new(p[0], p[1], p[2]);
+                    let (u, v) = equirect_project(&c.coords, w, h);
+                    if !(u.is_finite() && v.is_finite()) {
+                        return None;
+                    }
+                    let i = (u as u32).min(img.width() - 1);
+                    let j = (v as u32).min(img.height() - 1);
+                    Some(img.get_pixel(i, j).0)
+                })
                 .collect();
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(n as f64 / frames.len() as f64);
             Ok(out)
         })
         .collect();
-    set_colours(scan_w, colours)
-}
-
-/// The error for a scan without per-point times.
-pub(crate) fn no_time_to_colour() -> Error {
-    Error::input(
-        "scan",
-        "the scan has no per-point time: it cannot be coloured",
-    )
-}
-
-/// Points grouped by the frame whose exposure midpoint is nearest their time: frame `k`'s are
-/// `bounds[k]..bounds[k + 1]`. The scan is sorted by time, so each group is a contiguous range
-/// found by the midpoints between consecutive frame times. `frames` is not empty.
-pub(crate) fn frame_bounds(times: &[f64], frames: &[FrameInfo]) -> Vec<usize> {
-    let mids: Vec<f64> = frames.iter().map(FrameInfo::t_mid_s).collect();
-    let mut bounds = Vec::with_capacity(frames.len() + 1);
-    bounds.push(0usize);
-    for k in 1..frames.len() {
-        let split = 0.5 * (mids[k - 1] + mids[k]);
-        bounds.push(times.partition_point(|&t| t < split));
-    }
-    bounds.push(times.len());
-    bounds
-}
-
-/// The pixel (i, j) of a `width` x `height` panorama each point (in W) falls on, seen from
-/// `t_world_camera`; None for a point that does not project (at the camera's centre).
-pub(crate) fn frame_pixels(
-    points_w: &[[f64; 3]],
-    t_world_camera: &Pose<World, Camera>,
-    width: u32,
-    height: u32,
-) -> Vec<Option<(u32, u32)>> {
-    let (w, h) = (f64::from(width), f64::from(height));
-    let inv = t_world_camera.inverse();
-    points_w
-        .iter()
-        .map(|p| {
-            let c = &inv * Point3::new(p[0], p[1], p[2]);
-            let (u, v) = equirect_project(&c.coords, w, h);
-            if !(u.is_finite() && v.is_finite()) {
-                return None;
-            }
-            Some(((u as u32).min(width - 1), (v as u32).min(height - 1)))
-        })
-        .collect()
-}
-
-/// One frame's colours for its points, in the scan's order; None where none was found.
-pub(crate) type FrameColours = Vec<Option<[u8; 3]>>;
-
-/// Stores per-frame colours (in the scan's order) in the scan, black where none was found;
-/// answers how many points were coloured.
-pub(crate) fn set_colours(
-    scan_w: &mut Scan,
-    per_frame: Vec<Result<FrameColours>>,
-) -> Result<usize> {
     let mut all = Vec::with_capacity(scan_w.len());
-    for c in per_frame {
+    for c in colours {
         all.extend(c?);
     }
     let coloured = all.iter().filter(|c| c.is_some()).count();
