@@ -26,7 +26,7 @@ if [ -z "${FLYSCAN:-}" ]; then
 fi
 F="${FLYSCAN:-$REPO/target/release/flyscan}"
 cd "$WORK"
-# name motion origin heading seed (the same survey as pipeline/tests/align_multiway_sim.rs)
+# name motion origin heading seed (flyscan_sim::survey::TEMPLE_SURVEY, which the tests simulate)
 SURVEY="a0 balloon -36,-16,17 0 31
 g1 static -30,-6,1.6 72 32
 a2 balloon -24,-14,17 144 33

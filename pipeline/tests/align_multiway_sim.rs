@@ -7,7 +7,7 @@
 //! and per scan, what the graph made of it.
 //!
 //! The captures are `tiny` (5 s, two frames: no landmarks are used) with a denser scan grid
-//! than tiny's 256 × 120 ([`SCAN_GRID`]): tiny's own clouds (about 0.5 m point spacing at 20 m)
+//! than tiny's 256 × 120 (`flyscan_sim::survey`): tiny's own clouds (about 0.5 m point spacing at 20 m)
 //! bound each pair to about 1.5 cm and 0.05°, and the survey's worst scan was 57.6 mm and
 //! 0.059° off (bench/RESULTS.md, "Multiway alignment").
 //!
@@ -24,48 +24,9 @@ use flyscan_pipeline::evaluate::Truth;
 use flyscan_pipeline::pose::{Camera, Input, Pose, Reference, Scene, World};
 use flyscan_pipeline::rectify::{RectifyConfig, move_points};
 use flyscan_pipeline::trajectory::Trajectory;
-use flyscan_sim::{MotionKind, Scale, ScanGrid, SceneKind, SimConfig};
-use std::path::{Path, PathBuf};
-
-/// (name, motion, origin in S, heading in degrees, seed): bench/multiway/run.sh's survey.
-const SURVEY: [(&str, MotionKind, [f64; 3], f64, u64); 5] = [
-    ("a0", MotionKind::Balloon, [-36.0, -16.0, 17.0], 0.0, 31),
-    ("g1", MotionKind::Static, [-30.0, -6.0, 1.6], 72.0, 32),
-    ("a2", MotionKind::Balloon, [-24.0, -14.0, 17.0], 144.0, 33),
-    ("g3", MotionKind::Static, [-18.0, -24.0, 1.6], 216.0, 34),
-    ("a4", MotionKind::Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
-];
-
-/// The scan grid (mirror samples per profile, profiles) of every capture, over tiny's 5 s:
-/// 0.42° × 0.60° (tiny's is 1.25° × 1.5°, small's 0.31° × 0.45°). Measured on this survey
-/// (bench/RESULTS.md, "Session 14: the survey through the API"): small's grid gives a worst
-/// scan of 4.6 mm and 0.020° but costs twice the CPU; half this grid's density (512 × 200)
-/// registers g3 onto a0 half a turn off and leaves a4 25 mm off.
-const SCAN_GRID: ScanGrid = ScanGrid {
-    points_per_profile: 768,
-    profiles: 300,
-};
-
-fn simulate(root: &Path) -> Vec<PathBuf> {
-    let dirs: Vec<PathBuf> = SURVEY.iter().map(|s| root.join(s.0)).collect();
-    std::thread::scope(|scope| {
-        for ((_, motion, origin, heading, seed), dir) in SURVEY.iter().zip(&dirs) {
-            scope.spawn(move || {
-                let config = SimConfig {
-                    origin_s: Some(*origin),
-                    heading_deg: *heading,
-                    give_extrinsic: true,
-                    // Frames are not used (no landmarks): one or two suffice for W.
-                    max_frames: Some(2),
-                    scan_grid: Some(SCAN_GRID),
-                    ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
-                };
-                flyscan_sim::simulate(&config, dir, &|_| {}).expect("simulate");
-            });
-        }
-    });
-    dirs
-}
+use flyscan_sim::MotionKind;
+use flyscan_sim::survey::{TEMPLE_SURVEY, simulate_survey};
+use std::path::Path;
 
 fn world_of(capture: &Path) -> Pose<Scene, Camera> {
     let c = Capture::open(capture).expect("capture");
@@ -135,11 +96,11 @@ fn truth_between(first: &Path, other: &Path) -> Pose<Reference, Input> {
 fn a_five_capture_survey_is_aligned_jointly_within_the_bar() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let started = std::time::Instant::now();
-    let dirs = simulate(tmp.path());
+    let dirs = simulate_survey(tmp.path()).expect("simulate");
     let clouds: Vec<AlignCloud> = dirs
         .iter()
-        .zip(&SURVEY)
-        .map(|(d, s)| cloud_of(d, s.1 != MotionKind::Static))
+        .zip(&TEMPLE_SURVEY)
+        .map(|(d, s)| cloud_of(d, s.motion != MotionKind::Static))
         .collect();
     let truth: Vec<Pose<Reference, Input>> =
         dirs.iter().map(|d| truth_between(&dirs[0], d)).collect();

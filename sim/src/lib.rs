@@ -25,6 +25,7 @@ pub mod motion;
 pub mod rng;
 pub mod scanner;
 pub mod scene;
+pub mod survey;
 pub mod texture;
 mod write;
 

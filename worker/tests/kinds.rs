@@ -721,71 +721,37 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
     }
 }
 
-/// The five-capture survey of pipeline/tests/align_multiway_sim.rs (and bench/multiway/run.sh):
-/// (name, motion, origin in S, heading in degrees, seed), tiny with a denser scan grid.
-const FIVE: [(&str, flyscan_sim::MotionKind, [f64; 3], f64, u64); 5] = {
-    use flyscan_sim::MotionKind::{Balloon, Static};
-    [
-        ("a0", Balloon, [-36.0, -16.0, 17.0], 0.0, 31),
-        ("g1", Static, [-30.0, -6.0, 1.6], 72.0, 32),
-        ("a2", Balloon, [-24.0, -14.0, 17.0], 144.0, 33),
-        ("g3", Static, [-18.0, -24.0, 1.6], 216.0, 34),
-        ("a4", Balloon, [-8.0, -10.0, 17.0], 288.0, 35),
-    ]
-};
-
-/// The name of the trajectory file each aerial capture of [`FIVE`] carries.
+/// The name of the trajectory file each aerial capture of the survey carries.
 const GIVEN_TRAJECTORY: &str = "trajectory.tum";
 
-/// Simulates [`FIVE`] under `root` (two frames each, the extrinsic given) and writes into each
+/// Simulates the survey preset (`flyscan_sim::survey`) under `root` and writes into each
 /// aerial capture its true `t_world_camera` as a TUM file, as an INS would give it (W = the
 /// camera at the first frame's exposure midpoint, the frame `flyscan rectify` works in).
 fn simulate_five(root: &Path) -> Vec<PathBuf> {
-    use flyscan_sim::{MotionKind, Scale, SceneKind, SimConfig};
-    let dirs: Vec<PathBuf> = FIVE.iter().map(|s| root.join(s.0)).collect();
-    std::thread::scope(|scope| {
-        for ((_, motion, origin, heading, seed), dir) in FIVE.iter().zip(&dirs) {
-            scope.spawn(move || {
-                let config = SimConfig {
-                    origin_s: Some(*origin),
-                    heading_deg: *heading,
-                    give_extrinsic: true,
-                    max_frames: Some(2),
-                    scan_grid: Some(FIVE_GRID),
-                    ..SimConfig::new(SceneKind::Temple, *motion, Scale::Tiny, *seed)
-                };
-                flyscan_sim::simulate(&config, dir, &|_| {}).unwrap();
-                if *motion != MotionKind::Static {
-                    let c = PipelineCapture::open(dir).unwrap();
-                    let truth = Truth::read(&dir.join("truth")).unwrap();
-                    let world = truth.t_scene_camera.pose_at(c.frames[0].t_mid_s()).unwrap();
-                    let w_inv = Pose::<World, flyscan_pipeline::pose::Scene>::world_at(&world);
-                    let poses = truth
-                        .t_scene_camera
-                        .poses
-                        .iter()
-                        .map(|p| w_inv * p)
-                        .collect();
-                    flyscan_pipeline::trajectory::Trajectory::new(
-                        truth.t_scene_camera.times_s.clone(),
-                        poses,
-                    )
-                    .unwrap()
-                    .write_tum(&dir.join(GIVEN_TRAJECTORY))
-                    .unwrap();
-                }
-            });
+    use flyscan_sim::MotionKind;
+    use flyscan_sim::survey::{TEMPLE_SURVEY, simulate_survey};
+    let dirs = simulate_survey(root).unwrap();
+    for (capture, dir) in TEMPLE_SURVEY.iter().zip(&dirs) {
+        if capture.motion == MotionKind::Static {
+            continue;
         }
-    });
+        let c = PipelineCapture::open(dir).unwrap();
+        let truth = Truth::read(&dir.join("truth")).unwrap();
+        let world = truth.t_scene_camera.pose_at(c.frames[0].t_mid_s()).unwrap();
+        let w_inv = Pose::<World, flyscan_pipeline::pose::Scene>::world_at(&world);
+        let poses = truth
+            .t_scene_camera
+            .poses
+            .iter()
+            .map(|p| w_inv * p)
+            .collect();
+        flyscan_pipeline::trajectory::Trajectory::new(truth.t_scene_camera.times_s.clone(), poses)
+            .unwrap()
+            .write_tum(&dir.join(GIVEN_TRAJECTORY))
+            .unwrap();
+    }
     dirs
 }
-
-/// The scan grid of [`FIVE`]: pipeline/tests/align_multiway_sim.rs's (tiny's is too sparse
-/// for the bar).
-const FIVE_GRID: flyscan_sim::ScanGrid = flyscan_sim::ScanGrid {
-    points_per_profile: 768,
-    profiles: 300,
-};
 
 /// Issue 14's survey through the API: five captures (three aerial, each with its INS-like
 /// trajectory, two static ground scans, up to 29 m apart, headings over 360°) in one `survey`
@@ -803,14 +769,15 @@ async fn a_five_capture_survey_with_given_trajectories_lands_every_scan_within_t
         .unwrap();
     eprintln!("simulated in {:.1} s", started.elapsed().as_secs_f64());
     let mut ids = Vec::new();
-    for ((name, motion, ..), d) in FIVE.iter().zip(&dirs) {
-        let kind = if *motion == flyscan_sim::MotionKind::Static {
+    let five = &flyscan_sim::survey::TEMPLE_SURVEY;
+    for (capture, d) in five.iter().zip(&dirs) {
+        let kind = if capture.motion == flyscan_sim::MotionKind::Static {
             "static"
         } else {
             "aerial"
         };
         // Without truth/, as a real survey has it.
-        ids.push(upload_dir(&env, d, name, kind, false).await.id);
+        ids.push(upload_dir(&env, d, capture.name, kind, false).await.id);
     }
     let survey = create(
         &env,
@@ -851,9 +818,9 @@ async fn a_five_capture_survey_with_given_trajectories_lands_every_scan_within_t
         .poses();
     assert_eq!(poses.len(), 5);
     let mut worst = (0.0f64, 0.0f64);
-    for (k, ((name, ..), d)) in FIVE.iter().zip(&dirs).enumerate().skip(1) {
+    for (k, (capture, d)) in five.iter().zip(&dirs).enumerate().skip(1) {
         let (dt, dr) = errors(&poses[k], &truth_between(&dirs[0], d));
-        eprintln!("{name}: {:.2} mm, {dr:.4} deg", dt * 1e3);
+        eprintln!("{}: {:.2} mm, {dr:.4} deg", capture.name, dt * 1e3);
         worst = (worst.0.max(dt), worst.1.max(dr));
     }
     assert!(
