@@ -397,16 +397,7 @@ async fn a_survey_rectifies_each_capture_then_aligns_them_and_evaluate_scores_on
         "the survey waited parked, not on a worker"
     );
 
-    let children = env
-        .db
-        .store
-        .job_list(JobList {
-            parent_id: Some(survey.id),
-            ..JobList::of_project(env.project.id, 10)
-        })
-        .await
-        .unwrap()
-        .items;
+    let children = children_of(&env, survey.id).await;
     assert_eq!(children.len(), 2);
     assert!(
         children
@@ -519,21 +510,7 @@ async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
     let mut only_rectify = Registry::new();
     only_rectify.register(flyscan_worker::kinds::rectify::Rectify);
     let wr = worker(&env, only_rectify, "wr");
-    let children = |parent: JobId| {
-        let store = env.db.store.clone();
-        let project = env.project.id;
-        async move {
-            store
-                .job_list(JobList {
-                    parent_id: Some(parent),
-                    ..JobList::of_project(project, 10)
-                })
-                .await
-                .unwrap()
-                .items
-        }
-    };
-    let kids = children(survey.id).await;
+    let kids = children_of(&env, survey.id).await;
     let bad = kids
         .iter()
         .find(|c| c.params["captures"][0] == json!(g.id))
@@ -568,7 +545,7 @@ async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
         ws.run_once().await.unwrap().unwrap().outcome,
         Outcome::Waiting(_)
     ));
-    let kids = children(survey.id).await;
+    let kids = children_of(&env, survey.id).await;
     let bad = kids
         .iter()
         .find(|c| c.params["captures"][0] == json!(g.id))
@@ -607,7 +584,7 @@ async fn a_failed_child_fails_its_survey_and_a_cancel_reaches_the_children() {
         })
         .await
         .unwrap();
-    let kids = children(survey.id).await;
+    let kids = children_of(&env, survey.id).await;
     assert_eq!(kids.len(), 2);
     assert!(
         kids.iter().all(|c| c.state == JobState::Cancelled),
@@ -632,16 +609,7 @@ async fn a_survey_with_a_ground_scan_measures_the_rectification_against_it() {
     let done = run_until_done(&env, &w, survey.id).await;
     assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
     all_stages_checkpointed(&done, &["fanout", "wait", "align", "evaluate", "publish"]);
-    let children = env
-        .db
-        .store
-        .job_list(JobList {
-            parent_id: Some(survey.id),
-            ..JobList::of_project(env.project.id, 10)
-        })
-        .await
-        .unwrap()
-        .items;
+    let children = children_of(&env, survey.id).await;
     assert_eq!(children.len(), 1, "only the aerial capture is rectified");
     let survey_doc: serde_json::Value =
         serde_json::from_slice(&artifact_bytes(&env, survey.id, "survey.json").await).unwrap();
@@ -790,16 +758,7 @@ async fn a_five_capture_survey_with_given_trajectories_lands_every_scan_within_t
     let done = run_until_done(&env, &w, survey.id).await;
     eprintln!("survey job in {:.1} s", started.elapsed().as_secs_f64());
     assert_eq!(done.state, JobState::Succeeded, "{:?}", done.last_error);
-    let children = env
-        .db
-        .store
-        .job_list(JobList {
-            parent_id: Some(survey.id),
-            ..JobList::of_project(env.project.id, 10)
-        })
-        .await
-        .unwrap()
-        .items;
+    let children = children_of(&env, survey.id).await;
     assert_eq!(children.len(), 3, "one rectification per aerial capture");
     for child in &children {
         assert_eq!(child.params["trajectory"], GIVEN_TRAJECTORY);
@@ -829,6 +788,19 @@ async fn a_five_capture_survey_with_given_trajectories_lands_every_scan_within_t
         worst.0 * 1e3,
         worst.1
     );
+}
+
+/// The jobs whose parent is `parent` (a survey's rectifications).
+async fn children_of(env: &Env, parent: JobId) -> Vec<Job> {
+    env.db
+        .store
+        .job_list(JobList {
+            parent_id: Some(parent),
+            ..JobList::of_project(env.project.id, 10)
+        })
+        .await
+        .unwrap()
+        .items
 }
 
 /// Polls the job until `cond` holds (at most 5 minutes).
